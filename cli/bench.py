@@ -1,0 +1,117 @@
+"""`dimde-bench`: latency per stage and end to end, graph FLOPs, projections to other devices.
+
+Thin wrapper over `dimde_infer.bench`. The optional PyTorch comparison (`--checkpoint`) is the only
+part that imports torch, and only when that flag is given and torch is installed.
+"""
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from typing import Any, Callable
+
+import click
+import numpy as np
+
+from dimde_cli.common import debug_option, handle_errors
+from dimde_infer.bench import BenchConfig, TorchRunner, markdown, parse_size, parse_sweep, run_bench, text_summary, write_json
+from dimde_infer.bundle import GRAPH_IO, load_manifest
+from dimde_infer.errors import DimdeError
+from dimde_infer.projection import TARGETS, Efficiency
+
+
+def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> TorchRunner:
+    """Rebuild the nets of a checkpoint in PyTorch; runner(graph, feeds, precision) -> closure (fp32 / bf16 autocast)."""
+    import torch
+
+    from dimde_models import ExportAdapter, ModelConfig, build_models
+
+    try:
+        ckpt = torch.load(str(checkpoint), map_location="cpu", weights_only=False)
+    except Exception as exc:  # torch raises many types for unreadable files
+        raise DimdeError(f"cannot read checkpoint {checkpoint}: {exc}") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != "dimde-checkpoint/1":
+        raise DimdeError(f"{checkpoint}: not a dimde-checkpoint/1 file")
+    cfg = ModelConfig.from_dict(ckpt["config"])
+    if bundle is not None:
+        trained = load_manifest(bundle).training.get("config")
+        if isinstance(trained, dict) and ModelConfig.from_dict(trained).replace(height=cfg.height, width=cfg.width) != cfg:
+            raise DimdeError(f"{checkpoint}: its net config differs from the bundle's training config "
+                             f"(pass the checkpoint the bundle was exported from)")
+    nets = build_models(cfg)
+    for name in ("static_net", "dynamic_net", "iebins_head"):
+        nets[name].load_state_dict(ckpt[name])
+        nets[name].eval()
+    if threads:
+        torch.set_num_threads(threads)
+    mods = {"static_net": ExportAdapter(nets["static_net"]), "dynamic_net": ExportAdapter(nets["dynamic_net"]),
+            "iebins_step": ExportAdapter(nets["iebins_head"])}
+
+    def runner(name: str, feeds: dict[str, np.ndarray], precision: str) -> Callable[[], Any] | None:
+        inputs = [torch.from_numpy(np.ascontiguousarray(feeds[k])) for k in GRAPH_IO[name][0]]
+        mod = mods[name]
+
+        def run() -> Any:
+            with torch.inference_mode():
+                if precision == "bf16":
+                    with torch.autocast("cpu", dtype=torch.bfloat16):
+                        return mod(*inputs)
+                return mod(*inputs)
+        return run if precision in ("fp32", "bf16") else None
+
+    return runner
+
+
+@click.command()
+@click.option("--bundle", "bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
+@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
+@click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's).")
+@click.option("--size", default=None, help="Net input size WxH (default: the bundle's; others need a --dynamic-size bundle).")
+@click.option("--frames", type=int, default=30, show_default=True, help="Timed frames.")
+@click.option("--warmup", type=int, default=5, show_default=True, help="Untimed warm-up frames.")
+@click.option("--iterations", type=int, default=None, help="IEBins steps T (default: the bundle's).")
+@click.option("--input", "input_video", default=None, help="Video to decode (default: a generator video in a temp folder).")
+@click.option("--scenario", default="mixed", show_default=True, help="Generator scenario for the default video.")
+@click.option("--seed", type=int, default=10_000, show_default=True, help="Generator seed for the default video.")
+@click.option("--target", type=click.Choice(sorted(TARGETS) + ["all"]), default="all", show_default=True,
+              help="Device to project latency to.")
+@click.option("--efficiency", type=float, default=None,
+              help="Fraction of the target's peak reached (default 0.20, the FastDepth figure on a TX2).")
+@click.option("--json", "json_path", default=None, help="Write the results (schema: dimde_infer.bench) to FILE.")
+@click.option("--markdown", "as_markdown", is_flag=True, help="Print README-ready markdown tables.")
+@click.option("--sweep", default=None, help="iterations=1,3,5,8 or size=320x96,640x192,1024x320.")
+@click.option("--checkpoint", default=None, type=click.Path(dir_okay=False),
+              help="Checkpoint the bundle was exported from: time the same nets in PyTorch (needs torch).")
+@click.option("--no-pytorch", is_flag=True, help="Skip the PyTorch comparison.")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
+@debug_option
+@handle_errors
+def main(bundle: str | None, provider: str, threads: int | None, size: str | None, frames: int, warmup: int,
+         iterations: int | None, input_video: str | None, scenario: str, seed: int, target: str,
+         efficiency: float | None, json_path: str | None, as_markdown: bool, sweep: str | None,
+         checkpoint: str | None, no_pytorch: bool, progress: bool, debug: bool) -> None:
+    """Benchmark a model bundle on this machine and project its latency to other devices."""
+    if efficiency is not None and not 0 < efficiency <= 1:
+        raise DimdeError(f"efficiency must be in (0, 1] (got {efficiency})")
+    eff = Efficiency() if efficiency is None else Efficiency(compute=efficiency, source="given with --efficiency")
+    cfg = BenchConfig(frames=frames, warmup=warmup, iterations=iterations,
+                      size=parse_size(size) if size else None, provider=provider, threads=threads,
+                      input_video=input_video, scenario=scenario, seed=seed,
+                      targets=tuple(sorted(TARGETS)) if target == "all" else (target,),
+                      efficiency=eff, progress=progress)
+    runner, skip = None, None
+    if no_pytorch:
+        skip = "--no-pytorch"
+    elif checkpoint is None:
+        skip = "no --checkpoint given: the PyTorch comparison needs the checkpoint the bundle was exported from"
+    elif importlib.util.find_spec("torch") is None:
+        skip = "torch is not installed (pip install '.[train]')"
+    else:
+        runner = _torch_runner(Path(checkpoint), bundle, threads)
+    result = run_bench(bundle, cfg, parse_sweep(sweep) if sweep else None, runner, skip)
+    if json_path:
+        write_json(result, json_path)
+    click.echo(markdown(result) if as_markdown else text_summary(result), nl=False)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""Shared CLI helpers: user errors become `error: <message>` + exit 2, Ctrl-C exits 130.
+
+Usage in a click command::
+
+    @click.command()
+    @debug_option
+    @handle_errors
+    def main(..., debug: bool) -> None:
+        ...
+
+or, without the decorator, ``run_cli(lambda: do_work(...), debug)``.
+This module never imports torch (the runtime CLIs import it).
+"""
+from __future__ import annotations
+
+import functools
+import sys
+from typing import Any, Callable, TypeVar
+
+import click
+
+from dimde_infer.errors import DimdeError
+
+EXIT_USER_ERROR = 2
+EXIT_INTERRUPTED = 130
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def error_line(exc: BaseException) -> str:
+    """Return the one-line `error: <message>` text for an exception."""
+    msg = " ".join(str(exc).split()) or type(exc).__name__
+    return f"error: {msg}"
+
+
+def run_cli(fn: Callable[[], Any], debug: bool = False) -> Any:
+    """Call fn(); turn DimdeError into `error: <msg>` + exit 2 and Ctrl-C into exit 130.
+
+    With debug=True exceptions are re-raised (full traceback).
+    """
+    try:
+        return fn()
+    except DimdeError as exc:
+        if debug:
+            raise
+        click.echo(error_line(exc), err=True)
+        sys.exit(EXIT_USER_ERROR)
+    except KeyboardInterrupt:
+        if debug:
+            raise
+        click.echo("interrupted", err=True)
+        sys.exit(EXIT_INTERRUPTED)
+
+
+def handle_errors(fn: F) -> F:
+    """Decorator for a click callback: apply run_cli using its `debug` keyword (default False)."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        debug = bool(kwargs.get("debug", False))
+        return run_cli(lambda: fn(*args, **kwargs), debug)
+
+    return wrapper  # type: ignore[return-value]
+
+
+debug_option = click.option(
+    "--debug", is_flag=True, default=False,
+    help="Show full tracebacks instead of one-line errors.")
+"""Click option `--debug` (a flag passed as the `debug` keyword); pair it with @handle_errors."""
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """Parse `WxH` (pixels) into (height, width); raise DimdeError on bad text."""
+    parts = text.lower().replace(" ", "").split("x")
+    if len(parts) != 2 or not all(p.isdigit() for p in parts):
+        raise DimdeError(f"bad size {text!r}: expected WxH, e.g. 640x192")
+    w, h = int(parts[0]), int(parts[1])
+    if w <= 0 or h <= 0:
+        raise DimdeError(f"bad size {text!r}: width and height must be positive")
+    return h, w
+
+
+def parse_floats(text: str, count: int, what: str) -> tuple[float, ...]:
+    """Parse `a,b,c` into `count` floats; raise DimdeError naming `what` on bad text."""
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise DimdeError(f"bad {what} {text!r}: expected {count} comma-separated numbers") from None
+    if len(vals) != count:
+        raise DimdeError(f"bad {what} {text!r}: expected {count} comma-separated numbers")
+    return vals

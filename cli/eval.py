@@ -1,0 +1,116 @@
+"""`dimde-eval`: depth accuracy on generator sequences, real RGB-D / KITTI frames, or written outputs.
+
+Thin wrapper over `dimde_infer.evaluate` and `dimde_infer.metrics`; never imports torch.
+"""
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import click
+
+from dimde_cli.common import debug_option, handle_errors, parse_size
+from dimde_infer.atomic import atomic_write_text
+from dimde_infer.bundle import load_bundle
+from dimde_infer.errors import DimdeError
+from dimde_infer.evaluate import (EVAL_SEEDS, FORMATS, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
+                                  markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
+                                  summarise)
+from dimde_infer.gt_formats import protocol_for
+from dimde_infer.metrics import CROPS
+
+
+def _seeds(text: str | None) -> tuple[int, ...]:
+    """`10000,10001` -> (10000, 10001); None -> the default evaluation seeds."""
+    if not text:
+        return EVAL_SEEDS
+    try:
+        return tuple(int(s) for s in text.split(",") if s.strip())
+    except ValueError:
+        raise DimdeError(f"bad --seed {text!r}: expected integers separated by commas") from None
+
+
+def _headline(name: str, metrics: dict[str, Any]) -> str:
+    """One line per data set: median-scaled all-pixel metrics + dynamic / boundary / object figures."""
+    return _row_line(name, summarise(metrics))
+
+
+def _row_line(name: str, r: dict[str, Any]) -> str:
+    """One line of a summary row (see dimde_infer.evaluate.summarise)."""
+    return (f"{name}: AbsRel {r['abs_rel']:.4f}  SqRel {r['sq_rel']:.4f}  RMSE {r['rmse']:.3f}  "
+            f"RMSElog {r['rmse_log']:.4f}  d1 {r['a1']:.3f}  d2 {r['a2']:.3f}  d3 {r['a3']:.3f}  | "
+            f"dynamic AbsRel {r['dyn_abs_rel']:.4f}  B-RMSE {r['b_rmse']:.3f}  error bias {r['error_bias_pct']:.1f}% "
+            f"({r['objects']} object-frames)  [median scaling; global-scale AbsRel {r['global_abs_rel']:.4f}]")
+
+
+@click.command()
+@click.option("--bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
+@click.option("--data", default=None, help="Ground truth: a generator sequence (gt.npz) or real RGB-D / KITTI frames.")
+@click.option("--format", "fmt", type=click.Choice(FORMATS), default=None,
+              help="Data format (default: synthetic when DIR holds gt.npz, else detected).")
+@click.option("--pred", "pred_dir", default=None, help="Score predictions already written (16-bit PNGs or .npy) ...")
+@click.option("--gt", "gt_dir", default=None, help="... against this ground truth (gt.npz or depth files, same names).")
+@click.option("--max-depth", type=float, default=None, help="GT cap in metres for --pred/--gt (default 80).")
+@click.option("--crop", type=click.Choice(CROPS), default=None, help="Crop for --pred/--gt (default none).")
+@click.option("--ablation", is_flag=True, help="Full / no IEBins / no DSA / neither on generator scenarios (paper Table 2).")
+@click.option("--scenarios", is_flag=True, help="Moving-target tables on generator scenarios (paper Tables 6-8).")
+@click.option("--seed", "seed_text", default=None, help=f"Generator seeds, comma separated (default {','.join(map(str, EVAL_SEEDS))}).")
+@click.option("--frames", type=int, default=8, show_default=True, help="Frames per generated sequence.")
+@click.option("--size", default=None, help="Generated sequence size WxH (default: the bundle's net size).")
+@click.option("--iterations", type=int, default=None, help="IEBins steps T (default: the bundle's).")
+@click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
+@click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
+@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
+@click.option("--threads", type=int, default=None, help="CPU threads per session.")
+@click.option("--json", "json_path", default=None, help="Write all results to FILE (JSON).")
+@click.option("--markdown", "as_markdown", is_flag=True, help="Print README-ready markdown tables.")
+@click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
+@debug_option
+@handle_errors
+def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | None, gt_dir: str | None,
+         max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
+         frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool, provider: str,
+         threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+    """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
+    if (pred_dir is None) != (gt_dir is None):
+        raise DimdeError("--pred and --gt go together")
+    if not (data or pred_dir or ablation or scenarios):
+        raise DimdeError("nothing to do: pass --data DIR, --pred DIR --gt DIR, --ablation or --scenarios")
+    if frames < 1:
+        raise DimdeError(f"--frames must be >= 1 (got {frames})")
+    cfg = EvalConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
+                     threads=threads, progress=progress)
+    out: dict[str, Any] = {}
+    text: list[str] = []
+    if pred_dir is not None:
+        base = protocol_for(fmt) if fmt and fmt != "synthetic" else SYNTH_METRICS
+        mcfg = base.__class__(min_depth=base.min_depth, max_depth=max_depth or base.max_depth,
+                              crop=crop or base.crop)
+        res = score_dirs(pred_dir, gt_dir, mcfg)  # type: ignore[arg-type]
+        out["files"] = res
+        text.append(markdown_results({"files": res}) if as_markdown else _headline("files", res["metrics"]))
+    if data is not None:
+        res = evaluate(bundle, data, fmt, cfg)
+        out.update(res)
+        for name, r in res["results"].items():
+            text.append(markdown_results({name: r}) if as_markdown else _headline(name, r["metrics"]))
+    gen_size = parse_size(size) if size else None
+    if ablation or scenarios:
+        b = load_bundle(bundle)
+        seeds = _seeds(seed_text)
+        if ablation:
+            out["ablation"] = run_ablation(b, cfg, seeds, gen_size, frames)
+            text.append(markdown_ablation(out["ablation"]) if as_markdown else
+                        "\n".join(_row_line(f"ablation {v}", row) for v, row in out["ablation"]["table"].items()))
+        if scenarios:
+            out["scenarios"] = run_scenarios(b, cfg, seeds, gen_size, frames)
+            text.append(markdown_scenarios(out["scenarios"]) if as_markdown else
+                        "\n".join(_row_line(f"{s} {v}", row) for rows in out["scenarios"]["rows"].values()
+                                  for s, per in rows.items() for v, row in per.items()))
+    if json_path:
+        atomic_write_text(json_path, json.dumps(out, indent=2) + "\n")
+    click.echo("\n".join(text))
+
+
+if __name__ == "__main__":
+    main()

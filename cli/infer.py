@@ -1,0 +1,114 @@
+"""`dimde-infer INPUT --out DIR`: depth for every frame of a video, image folder or image (thin CLI).
+
+The work is in dimde_infer.pipeline.run_video; this file parses options, shows progress and turns
+user errors into one line on stderr with exit code 2. Ctrl-C stops after the frame in flight
+(exit 130); a second Ctrl-C aborts at once. This module never imports torch.
+"""
+from __future__ import annotations
+
+import dataclasses
+import signal
+import sys
+import threading
+from contextlib import contextmanager
+from typing import Any, Iterator
+
+import click
+from tqdm import tqdm
+
+from dimde_cli.common import EXIT_INTERRUPTED, debug_option, handle_errors
+from dimde_infer.engine import DepthEngine, EngineConfig
+from dimde_infer.errors import DimdeError
+from dimde_infer.pipeline import SAVE_KINDS, InferOptions, parse_intrinsics, run_video
+from dimde_infer.sources import SourceOptions, open_source
+
+
+def parse_save(text: str | None) -> tuple[str, ...]:
+    """`npy,color,...` -> tuple of output kinds; DimdeError naming an unknown kind."""
+    if not text:
+        return ()
+    kinds = tuple(dict.fromkeys(k.strip().lower() for k in text.split(",") if k.strip()))
+    bad = [k for k in kinds if k not in SAVE_KINDS]
+    if bad:
+        raise DimdeError(f"unknown --save kind(s) {', '.join(bad)} (choose from {', '.join(SAVE_KINDS)})")
+    return kinds
+
+
+@contextmanager
+def stop_on_sigint(stop: threading.Event) -> Iterator[None]:
+    """First Ctrl-C sets `stop` (finish the frame in flight); the second raises KeyboardInterrupt."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def handler(signum: int, frame: Any) -> None:
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        click.echo("\nstopping after the frame in flight (Ctrl-C again to abort)", err=True)
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _end_report(summary: dict[str, Any], out: str) -> str:
+    """One-line report of a finished run."""
+    fr = summary["frames"]
+    e2e = summary["latency_ms"].get("total", {})
+    p50 = f", engine p50 {e2e['p50']:.1f} ms" if e2e else ""
+    fps = f" ({summary['fps']:.2f} frames/s{p50})" if summary.get("fps") else ""
+    skipped = f", {fr['skipped_complete']} already complete" if fr["skipped_complete"] else ""
+    status = "" if summary["status"] == "complete" else f" [{summary['status']}]"
+    return (f"wrote {fr['written']} frames{skipped} to {out} in {summary['wall_s']:.1f} s{fps}, "
+            f"provider {summary['provider'].get('static_net', '?')}{status}")
+
+
+@click.command()
+@click.argument("input_path", metavar="INPUT", type=click.Path())
+@click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
+@click.option("--bundle", default=None, type=click.Path(), help="Model bundle folder (default: the shipped one).")
+@click.option("--iterations", type=int, default=None, help="IEBins steps T (0..8; default: the bundle's).")
+@click.option("--no-dsa", is_flag=True, help="Paste the dynamic depth without scale alignment.")
+@click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere).")
+@click.option("--temporal/--no-temporal", default=None, help="Temporal scale consistency (default: the engine's).")
+@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",
+              show_default=True, help="onnxruntime execution provider.")
+@click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's).")
+@click.option("--save", default=None, help=f"Extra outputs, comma-separated: {','.join(SAVE_KINDS)}.")
+@click.option("--side-by-side", is_flag=True, help="Colour outputs show the input beside the depth.")
+@click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, or a JSON file.")
+@click.option("--max-frames", type=int, default=None, help="Stop after N frames.")
+@click.option("--stride", type=int, default=1, show_default=True, help="Use every N-th source frame.")
+@click.option("--resume", is_flag=True, help="Skip frames whose outputs are all complete.")
+@click.option("--overwrite", is_flag=True, help="Replace an earlier run in --out.")
+@click.option("--quiet", is_flag=True, help="No progress bar and no end report.")
+@debug_option
+@handle_errors
+def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | None, no_dsa: bool,
+         no_dynamic: bool, temporal: bool | None, provider: str, threads: int | None, save: str | None,
+         side_by_side: bool, intrinsics: str | None, max_frames: int | None, stride: int, resume: bool,
+         overwrite: bool, quiet: bool, debug: bool) -> None:
+    """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image)."""
+    opts = InferOptions(save=parse_save(save), side_by_side=side_by_side, stride=stride,
+                        max_frames=max_frames, resume=resume, overwrite=overwrite)
+    if intrinsics:
+        k, k_src = parse_intrinsics(intrinsics)
+        opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
+    source = open_source(input_path, SourceOptions(stride=stride, max_frames=max_frames))
+    defaults = EngineConfig()
+    cfg = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic,
+                       temporal=defaults.temporal if temporal is None else temporal,
+                       provider=provider, threads=threads)
+    engine = DepthEngine(bundle, cfg)
+    show = not quiet and sys.stderr.isatty()
+    stop = threading.Event()
+    with tqdm(total=source.frame_count(), unit="frame", disable=not show, dynamic_ncols=True,
+              desc="depth", file=sys.stderr) as bar, stop_on_sigint(stop):
+        summary = run_video(source, out_dir, engine, opts, on_frame=bar.update, stop=stop)
+    if not quiet:
+        click.echo(_end_report(summary, out_dir), err=True)
+    if summary["status"] == "interrupted":
+        sys.exit(EXIT_INTERRUPTED)

@@ -1,0 +1,88 @@
+"""`dimde-synth`: render a synthetic driving sequence with exact ground truth (thin wrapper of dimde_infer.synth)."""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from dimde_infer.errors import DimdeError
+from dimde_infer.synth import SCENARIOS, SPEEDS, SynthConfig, scenario_descriptions, write_sequence
+
+
+def _scenario_help() -> str:
+    """The scenario list for --help, one 'name: description' per entry."""
+    return "; ".join(f"{k}: {v}" for k, v in scenario_descriptions().items())
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'WxH' (pixels) -> (width, height); raises DimdeError on anything else."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
+        raise DimdeError(f"bad --size {text!r}: expected WxH in pixels, e.g. 640x192")
+    w, h = int(parts[0]), int(parts[1])
+    if w < 8 or h < 8 or w % 2 or h % 2:
+        raise DimdeError(f"bad --size {text!r}: width and height must be even and >= 8 pixels")
+    return w, h
+
+
+@click.command(help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
+                    "dynamic ids, K and poses, meta.json) into --out. Scenarios: " + _scenario_help())
+@click.option("--out", "out", type=click.Path(path_type=Path), help="Output folder (created; must be empty "
+              "unless --force).")
+@click.option("--scenario", default="mixed", show_default=True, help="Scenario name (see --list-scenarios).")
+@click.option("--seed", default=0, show_default=True, type=int, help="Random seed (same seed, same sequence).")
+@click.option("--frames", "n_frames", default=30, show_default=True, type=int, help="Number of frames.")
+@click.option("--size", default="640x192", show_default=True, help="Image size WxH in pixels.")
+@click.option("--fps", default=10.0, show_default=True, type=float, help="Frame rate (frames per second).")
+@click.option("--n-objects", type=int, default=None, help="Number of moving objects (default: from scenario).")
+@click.option("--speed", type=str, default=None, help=f"Speed of all objects: {'|'.join(SPEEDS)} "
+              "(default: from scenario).")
+@click.option("--object-class", default="mixed", show_default=True,
+              help="vehicle|pedestrian|animal|mixed (mixed: from scenario).")
+@click.option("--camera-speed", default=0.8, show_default=True, type=float, help="Camera speed, metres per frame.")
+@click.option("--lighting", default=1.0, show_default=True, type=float, help="Global brightness gain.")
+@click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
+@click.option("--list-scenarios", is_flag=True, help="List the scenarios and exit.")
+@click.option("--no-progress", is_flag=True, help="No progress bar.")
+@click.option("--debug", is_flag=True, help="Show tracebacks for errors.")
+def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
+         n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
+         force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+    """Entry point of dimde-synth."""
+    if list_scenarios:
+        for name, text in scenario_descriptions().items():
+            click.echo(f"{name:14s} {text}")
+        return
+    try:
+        if out is None:
+            raise DimdeError("--out DIR is required (or --list-scenarios)")
+        if scenario not in SCENARIOS:
+            raise DimdeError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
+        width, height = parse_size(size)
+        cfg = SynthConfig(height=height, width=width, frames=n_frames, fps=fps, seed=seed, scenario=scenario,
+                          n_objects=n_objects, speed=speed, object_class=object_class,
+                          camera_speed=camera_speed, lighting=lighting)
+        from tqdm import tqdm
+        bars: list[tqdm] = []
+
+        def progress(n: int) -> None:
+            if not bars:                      # opened on the first frame, after the folder checks
+                bars.append(tqdm(total=cfg.frames, unit="frame", desc="dimde-synth", disable=no_progress))
+            bars[0].update(n)
+
+        try:
+            write_sequence(cfg, out, overwrite=force, progress=progress)
+        finally:
+            for bar in bars:
+                bar.close()
+        click.echo(f"wrote {cfg.frames} frames ({width}x{height}, scenario {scenario}, seed {seed}) to {out}")
+    except (DimdeError, OSError) as exc:
+        if debug:
+            raise
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

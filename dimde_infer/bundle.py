@@ -1,0 +1,390 @@
+"""Model bundle loader: manifest, integrity check (format version + sha256) and onnxruntime sessions.
+
+A bundle is a folder with ``static_net.onnx``, ``dynamic_net.onnx``, ``iebins_step.onnx`` and
+``manifest.json`` (docs/ARCHITECTURE.md, "Bundle"). This module needs numpy and onnxruntime only;
+it never imports torch or onnx.
+
+CPU threading: the runtime chains three sessions per frame (static net, dynamic net, T IEBins
+steps). With one intra-op pool per session, idle pools spin while the next session works and the
+pools fight for the cores; measured on a 2-core machine (see ``CpuThreading``), per-session pools
+with spinning disabled were as fast as or faster than one process-wide pool, and they need no
+process-global state, so that is what ``create_sessions`` does on CPU.
+"""
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Mapping
+
+import onnxruntime as ort
+
+from dimde_infer.errors import BundleError
+from dimde_infer.iebins import IEBinsConfig
+
+FORMAT_VERSION = "dimde-bundle/1"
+MANIFEST_NAME = "manifest.json"
+GRAPH_NAMES = ("static_net", "dynamic_net", "iebins_step")
+# docs/ARCHITECTURE.md, "The three graphs": input and output names of each graph, in order.
+GRAPH_IO: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "static_net": (("image",), ("disp", "depth", "depth_lr", "context", "hidden0")),
+    "dynamic_net": (("image", "motion"), ("disp", "depth")),
+    "iebins_step": (("context", "hidden", "centres"), ("prob", "depth", "sigma", "hidden_out")),
+}
+PROVIDERS = {
+    "tensorrt": "TensorrtExecutionProvider",
+    "cuda": "CUDAExecutionProvider",
+    "cpu": "CPUExecutionProvider",
+}
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """One graph input or output: name, shape (ints, or strings for dynamic axes), element type."""
+
+    name: str
+    shape: tuple[int | str, ...]
+    dtype: str = "float32"
+
+
+@dataclass(frozen=True)
+class GraphInfo:
+    """One graph of the bundle: file name, sha256 (hex), I/O specs, size and cost figures."""
+
+    file: str
+    sha256: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+    size_bytes: int | None = None
+    params: int | None = None
+    gflops: float | None = None
+
+
+@dataclass(frozen=True)
+class InputSize:
+    """Net input size in pixels (both divisible by 32)."""
+
+    height: int
+    width: int
+
+
+@dataclass(frozen=True)
+class Normalize:
+    """Image normalisation (x / 255 - mean) / std, per RGB channel."""
+
+    mean: tuple[float, float, float]
+    std: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class DepthRange:
+    """Depth range in metres of the model's scale."""
+
+    d_min: float
+    d_max: float
+
+
+@dataclass(frozen=True)
+class IEBinsInfo:
+    """IEBins settings of the bundle (bins, default steps T, elastic rule, head resolution/channels)."""
+
+    n_bins: int
+    default_iterations: int
+    kappa: float
+    init_width_ratio: float
+    min_width_ratio: float
+    stride: int
+    context_channels: int
+    hidden_channels: int
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """Contents of manifest.json (docs/ARCHITECTURE.md, "Bundle")."""
+
+    format: str
+    name: str
+    input_size: InputSize
+    dynamic_size: bool
+    normalize: Normalize
+    depth_range: DepthRange
+    iebins: IEBinsInfo
+    flow_scale: float
+    intrinsics_norm: tuple[tuple[float, float, float], ...]
+    opset: int
+    precision: Mapping[str, str]
+    graphs: Mapping[str, GraphInfo]
+    training: Mapping[str, Any] = field(default_factory=dict)
+    parity: Mapping[str, Any] = field(default_factory=dict)
+    export: Mapping[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict (tuples become lists when dumped)."""
+        return _jsonable(asdict(self))
+
+    def to_json(self) -> str:
+        """Manifest as indented JSON text (keys in a fixed order)."""
+        return json.dumps(self.to_dict(), indent=2) + "\n"
+
+
+def _jsonable(obj: Any) -> Any:
+    """Recursively turn tuples into lists and mappings into dicts."""
+    if isinstance(obj, Mapping):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def _get(d: Mapping[str, Any], key: str, where: str) -> Any:
+    """d[key], or BundleError naming the missing manifest field."""
+    if not isinstance(d, Mapping) or key not in d:
+        raise BundleError(f"{MANIFEST_NAME}: missing field '{where}{key}'")
+    return d[key]
+
+
+def _tensor_specs(items: Any, where: str) -> tuple[TensorSpec, ...]:
+    """Parse a list of {name, shape, dtype} dicts."""
+    if not isinstance(items, list):
+        raise BundleError(f"{MANIFEST_NAME}: field '{where}' must be a list")
+    return tuple(TensorSpec(name=str(_get(t, "name", where + ".")),
+                            shape=tuple(_get(t, "shape", where + ".")),
+                            dtype=str(t.get("dtype", "float32"))) for t in items)
+
+
+def _graph_info(d: Mapping[str, Any], where: str) -> GraphInfo:
+    """Parse one graphs.<name> entry."""
+    return GraphInfo(file=str(_get(d, "file", where)), sha256=str(_get(d, "sha256", where)),
+                     inputs=_tensor_specs(_get(d, "inputs", where), where + "inputs"),
+                     outputs=_tensor_specs(_get(d, "outputs", where), where + "outputs"),
+                     size_bytes=d.get("size_bytes"), params=d.get("params"), gflops=d.get("gflops"))
+
+
+def manifest_from_dict(d: Mapping[str, Any]) -> Manifest:
+    """Build a Manifest from parsed JSON; BundleError naming the first missing or bad field."""
+    try:
+        size, norm = _get(d, "input_size", ""), _get(d, "normalize", "")
+        rng, ieb = _get(d, "depth_range", ""), _get(d, "iebins", "")
+        graphs = _get(d, "graphs", "")
+        if not isinstance(graphs, Mapping):
+            raise BundleError(f"{MANIFEST_NAME}: field 'graphs' must be an object")
+        return Manifest(
+            format=str(_get(d, "format", "")), name=str(_get(d, "name", "")),
+            input_size=InputSize(int(_get(size, "height", "input_size.")), int(_get(size, "width", "input_size."))),
+            dynamic_size=bool(_get(d, "dynamic_size", "")),
+            normalize=Normalize(tuple(float(v) for v in _get(norm, "mean", "normalize.")),
+                                tuple(float(v) for v in _get(norm, "std", "normalize."))),
+            depth_range=DepthRange(float(_get(rng, "d_min", "depth_range.")), float(_get(rng, "d_max", "depth_range."))),
+            iebins=IEBinsInfo(**{k: type_(_get(ieb, k, "iebins.")) for k, type_ in _IEBINS_FIELDS.items()}),
+            flow_scale=float(_get(d, "flow_scale", "")),
+            intrinsics_norm=tuple(tuple(float(v) for v in row) for row in _get(d, "intrinsics_norm", "")),
+            opset=int(_get(d, "opset", "")),
+            precision={str(k): str(v) for k, v in _get(d, "precision", "").items()},
+            graphs={str(k): _graph_info(v, f"graphs.{k}.") for k, v in graphs.items()},
+            training=dict(d.get("training", {})), parity=dict(d.get("parity", {})),
+            export=dict(d.get("export", {})))
+    except (TypeError, ValueError, AttributeError) as exc:
+        raise BundleError(f"{MANIFEST_NAME}: malformed field ({exc})") from None
+
+
+_IEBINS_FIELDS = {"n_bins": int, "default_iterations": int, "kappa": float, "init_width_ratio": float,
+                  "min_width_ratio": float, "stride": int, "context_channels": int, "hidden_channels": int}
+
+
+def sha256_file(path: str | os.PathLike) -> str:
+    """Hex sha256 of a file's bytes, read in 1 MiB chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _read_manifest_json(folder: Path) -> dict[str, Any]:
+    """Parsed manifest.json of a folder; BundleError if it is missing or not JSON."""
+    if not folder.is_dir():
+        raise BundleError(f"{folder}: not a model bundle folder")
+    path = folder / MANIFEST_NAME
+    if not path.is_file():
+        raise BundleError(f"{path}: missing (not a model bundle)")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise BundleError(f"{path}: cannot be parsed as JSON ({type(exc).__name__})") from None
+    if not isinstance(data, dict):
+        raise BundleError(f"{path}: not a JSON object")
+    return data
+
+
+def load_manifest(folder: str | os.PathLike) -> Manifest:
+    """Read and parse manifest.json of a bundle folder (checks the format version, not the hashes)."""
+    folder = Path(folder)
+    data = _read_manifest_json(folder)
+    fmt = data.get("format")
+    if fmt != FORMAT_VERSION:
+        raise BundleError(f"{folder / MANIFEST_NAME}: format version {fmt!r} is not supported "
+                          f"(this runtime reads {FORMAT_VERSION!r})")
+    return manifest_from_dict(data)
+
+
+def verify_bundle(folder: str | os.PathLike) -> Manifest:
+    """Check format version, that every graph is present and that its sha256 matches; return the manifest."""
+    folder = Path(folder)
+    manifest = load_manifest(folder)
+    for name in GRAPH_NAMES:
+        if name not in manifest.graphs:
+            raise BundleError(f"{folder / MANIFEST_NAME}: graph '{name}' is not listed")
+        info = manifest.graphs[name]
+        path = folder / info.file
+        if Path(info.file).name != info.file:
+            raise BundleError(f"{folder / MANIFEST_NAME}: graph file name {info.file!r} must be a plain file name")
+        if not path.is_file():
+            raise BundleError(f"{path}: graph file is missing")
+        digest = sha256_file(path)
+        if digest != info.sha256:
+            raise BundleError(f"{path}: sha256 {digest[:12]}... does not match the manifest's "
+                              f"{info.sha256[:12]}... (file changed or corrupt)")
+    return manifest
+
+
+@dataclass(frozen=True)
+class Bundle:
+    """A verified bundle folder and its manifest."""
+
+    path: Path
+    manifest: Manifest
+    manifest_sha256: str
+
+    @property
+    def name(self) -> str:
+        """Bundle name from the manifest."""
+        return self.manifest.name
+
+    def iebins_config(self) -> IEBinsConfig:
+        """The IEBins arithmetic settings (depths in metres) this bundle was trained with."""
+        ieb, rng = self.manifest.iebins, self.manifest.depth_range
+        return IEBinsConfig(n_bins=ieb.n_bins, d_min=rng.d_min, d_max=rng.d_max,
+                            init_width_ratio=ieb.init_width_ratio, kappa=ieb.kappa,
+                            min_width_ratio=ieb.min_width_ratio)
+
+    def graph_path(self, name: str) -> Path:
+        """Path of one graph file ('static_net', 'dynamic_net' or 'iebins_step')."""
+        if name not in self.manifest.graphs:
+            raise BundleError(f"{self.path}: no graph named '{name}' (has {', '.join(self.manifest.graphs)})")
+        return self.path / self.manifest.graphs[name].file
+
+
+def default_bundle_path() -> Path:
+    """Folder of the default bundle shipped as package data (dimde_infer/default_bundle/)."""
+    return Path(str(resources.files("dimde_infer") / "default_bundle"))
+
+
+def load_bundle(path: str | os.PathLike | None = None) -> Bundle:
+    """Verify and load a bundle folder; None loads the default bundle shipped with the package."""
+    if path is None:
+        folder = default_bundle_path()
+        if not (folder / MANIFEST_NAME).is_file():
+            raise BundleError(f"no default model bundle installed at {folder}; pass a bundle folder "
+                              f"(make one with dimde-export)")
+    else:
+        folder = Path(path)
+    manifest = verify_bundle(folder)
+    return Bundle(path=folder, manifest=manifest, manifest_sha256=sha256_file(folder / MANIFEST_NAME))
+
+
+# ---------------------------------------------------------------------------------------- sessions
+
+def resolve_providers(provider: str, available: list[str]) -> list[str]:
+    """Execution providers to try, best first, always ending with CPU: 'auto'|'cpu'|'cuda'|'tensorrt'."""
+    if provider not in ("auto", *PROVIDERS):
+        raise BundleError(f"unknown provider {provider!r} (choose auto, cpu, cuda or tensorrt)")
+    if provider == "auto":
+        order = [PROVIDERS[p] for p in ("tensorrt", "cuda", "cpu")]
+        return [p for p in order if p in available] or [PROVIDERS["cpu"]]
+    wanted = PROVIDERS[provider]
+    if wanted not in available:
+        raise BundleError(f"provider '{provider}' is not available in this onnxruntime "
+                          f"(has: {', '.join(available)}); install onnxruntime-gpu with CUDA/TensorRT")
+    if provider == "tensorrt":
+        return [wanted] + [p for p in (PROVIDERS["cuda"], PROVIDERS["cpu"]) if p in available]
+    if provider == "cuda":
+        return [wanted, PROVIDERS["cpu"]]
+    return [wanted]
+
+
+def tensorrt_options(cache_dir: Path, precision: str) -> dict[str, Any]:
+    """TensorRT provider options: engine + timing cache in cache_dir, fp32 I/O, fp16/int8 as the graph says."""
+    return {
+        "trt_engine_cache_enable": True,
+        "trt_engine_cache_path": str(cache_dir),
+        "trt_timing_cache_enable": True,
+        "trt_timing_cache_path": str(cache_dir),
+        # Graph inputs/outputs stay fp32 in every bundle; lower precision lives inside the graph.
+        "trt_fp16_enable": precision in ("fp16", "int8"),
+        "trt_int8_enable": precision == "int8",
+    }
+
+
+def _session_options(threads: int | None) -> ort.SessionOptions:
+    """CPU session options: own intra-op pool of `threads` (None: onnxruntime's default), no spinning."""
+    opts = ort.SessionOptions()
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    opts.intra_op_num_threads = int(threads) if threads else 0
+    opts.inter_op_num_threads = 1
+    # Three sessions run one after the other: a pool that spins after its session returns steals
+    # the cores from the next session (measured; see module docstring).
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    opts.add_session_config_entry("session.inter_op.allow_spinning", "0")
+    opts.log_severity_level = 3
+    return opts
+
+
+def default_trt_cache_dir(bundle: Bundle) -> Path:
+    """Per-bundle TensorRT engine cache folder under ~/.cache/dimde/trt/ (bundle folders may be read-only)."""
+    base = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
+    return base / "dimde" / "trt" / bundle.manifest_sha256[:16]
+
+
+def create_sessions(bundle: Bundle, provider: str = "auto", threads: int | None = None,
+                    cache_dir: str | os.PathLike | None = None) -> dict[str, ort.InferenceSession]:
+    """One onnxruntime session per graph, keyed by graph name; provider 'auto' picks TensorRT > CUDA > CPU."""
+    if threads is not None and threads < 0:
+        raise BundleError(f"threads must be >= 0 (got {threads})")
+    providers = resolve_providers(provider, ort.get_available_providers())
+    sessions: dict[str, ort.InferenceSession] = {}
+    for name in GRAPH_NAMES:
+        prov_list: list[Any] = []
+        for p in providers:
+            if p == PROVIDERS["tensorrt"]:
+                trt_dir = Path(cache_dir) if cache_dir else default_trt_cache_dir(bundle)
+                trt_dir.mkdir(parents=True, exist_ok=True)
+                prov_list.append((p, tensorrt_options(trt_dir, bundle.manifest.precision.get(name, "fp32"))))
+            else:
+                prov_list.append(p)
+        try:
+            sess = ort.InferenceSession(str(bundle.graph_path(name)), sess_options=_session_options(threads),
+                                        providers=prov_list)
+        except Exception as exc:  # onnxruntime raises several exception types for unreadable graphs
+            msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+            raise BundleError(f"{bundle.graph_path(name)}: onnxruntime cannot load it ({msg[:200]})") from None
+        _check_io(bundle, name, sess)
+        sessions[name] = sess
+    return sessions
+
+
+def _check_io(bundle: Bundle, name: str, sess: ort.InferenceSession) -> None:
+    """BundleError if a session's input/output names differ from the contract."""
+    want_in, want_out = GRAPH_IO[name]
+    got_in = tuple(i.name for i in sess.get_inputs())
+    got_out = tuple(o.name for o in sess.get_outputs())
+    if got_in != want_in or got_out != want_out:
+        raise BundleError(f"{bundle.graph_path(name)}: inputs {got_in} / outputs {got_out} do not match "
+                          f"the contract {want_in} / {want_out}")
+
+
+def session_providers(sessions: Mapping[str, ort.InferenceSession]) -> dict[str, str]:
+    """The provider each session actually runs on first (e.g. to report in summary.json)."""
+    return {name: sess.get_providers()[0] for name, sess in sessions.items()}

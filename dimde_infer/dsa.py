@@ -1,0 +1,212 @@
+"""Dynamic scale alignment (DSA): one depth scale per moving object, fitted to the static scene around it.
+
+Paper Sec. 3.4: D_aligned(o) = beta_o D_dyn(o), where beta_o minimises the discrepancy between
+beta_o D_dyn(o) and the static depth of the nearby static region.
+
+Ours, closed form per object (NumPy + OpenCV, no torch):
+  * support ring: the pixels within ``gap_px + ring_px`` of the object but more than ``gap_px`` from
+    it (the gap skips the blurred depth right at the boundary), minus every object, with a valid
+    static depth;
+  * border band: the object's pixels within ``band_px`` of its boundary, with a valid dynamic depth;
+  * each ring pixel is paired with its nearest band pixel; the log ratio
+    ``r = log D_static(ring) - log D_dyn(band)`` is the per-pair scale;
+  * ground contact: ring pixels below and beside the lower third of the object (where an object stands
+    on the ground, the ground there has the object's depth) get ``bottom_weighting`` times the weight of
+    the rest (the ring above an object sees the background behind it);
+  * log beta = weighted median of r, refined by a few IRLS iterations with Huber weights, scale from
+    the weighted MAD; beta is clamped to [beta_min, beta_max];
+  * fallback (keep the static depth, beta None, a reason): too little support, support too
+    inconsistent (robust spread of r above ``max_support_spread``), or no valid depth.
+
+The runtime calls `align_objects` at 1/8 of the net size between IEBins steps and at net size at the
+end: use `DSAConfig.scaled(1 / 8)` there (ring, gap and band widths in pixels scale with the size).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import cv2
+import numpy as np
+
+_MAD_TO_SIGMA = 1.4826
+
+
+@dataclass(frozen=True)
+class DSAConfig:
+    """DSA settings; widths and areas in pixels of the working resolution (net size by default)."""
+
+    ring_px: int = 6                  # support ring width (px)
+    gap_px: int = 1                   # gap between object and ring (px), skips boundary blur
+    band_px: int = 3                  # object border band width (px)
+    bottom_weighting: float = 4.0     # weight of ground-contact ring pixels vs the rest (1 = uniform)
+    min_support: int = 24             # fewest valid ring pixels (px) for a fit
+    max_support_spread: float = 0.35  # robust spread (1.4826 MAD) of log ratios above which the fit is rejected
+    beta_min: float = 0.2
+    beta_max: float = 5.0
+    irls_iters: int = 3               # Huber IRLS iterations after the weighted median
+    huber_k: float = 1.345            # Huber threshold in units of the robust spread
+
+    def scaled(self, factor: float) -> "DSAConfig":
+        """The same settings for an array `factor` times the size (e.g. 1/8): widths x factor, areas x factor^2."""
+        if factor <= 0:
+            raise ValueError(f"scale factor must be positive, got {factor}")
+        return replace(self,
+                       ring_px=max(1, int(round(self.ring_px * factor))),
+                       gap_px=max(0, int(round(self.gap_px * factor))),
+                       band_px=max(1, int(round(self.band_px * factor))),
+                       min_support=max(4, int(round(self.min_support * factor * factor))))
+
+
+@dataclass(frozen=True)
+class ObjectScale:
+    """Scale fitted for one object: beta (None on fallback), support (ring pixels used), fallback reason."""
+
+    label: int
+    beta: float | None
+    support: int
+    fallback: str | None
+    spread: float | None = None       # robust spread of the log ratios (1.4826 weighted MAD)
+    clamped: bool = False             # beta hit [beta_min, beta_max]
+
+
+def _valid(depth: np.ndarray) -> np.ndarray:
+    """Pixels with a finite, positive depth: bool, same shape."""
+    return np.isfinite(depth) & (depth > 0)
+
+
+def _disk(radius: int) -> np.ndarray:
+    """Elliptic structuring element of radius `radius` pixels ((2r+1) x (2r+1))."""
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
+
+
+def support_ring(obj_mask: np.ndarray, others_mask: np.ndarray, cfg: DSAConfig) -> np.ndarray:
+    """Ring of static pixels around the object: bool [H, W], width ring_px after a gap of gap_px (pixels)."""
+    obj = obj_mask.astype(np.uint8)
+    outer = cv2.dilate(obj, _disk(cfg.gap_px + cfg.ring_px))
+    inner = cv2.dilate(obj, _disk(cfg.gap_px)) if cfg.gap_px > 0 else obj
+    return (outer > 0) & (inner == 0) & ~others_mask.astype(bool)
+
+
+def border_band(obj_mask: np.ndarray, cfg: DSAConfig) -> np.ndarray:
+    """Object pixels within band_px of its boundary: bool [H, W] (the image edge does not count as boundary)."""
+    obj = obj_mask.astype(np.uint8)
+    core = cv2.erode(obj, _disk(cfg.band_px), borderType=cv2.BORDER_REPLICATE)
+    return (obj > 0) & (core == 0)
+
+
+def ground_contact(obj_mask: np.ndarray) -> np.ndarray:
+    """Rows at or below the top of the object's lower third: bool [H, 1] (broadcasts over columns)."""
+    rows = np.flatnonzero(obj_mask.any(axis=1))
+    h = obj_mask.shape[0]
+    if rows.size == 0:
+        return np.zeros((h, 1), dtype=bool)
+    top, bottom = rows[0], rows[-1]
+    start = bottom - (bottom - top + 1) / 3.0
+    return (np.arange(h) > start)[:, None]
+
+
+def _nearest_band_values(band: np.ndarray, values: np.ndarray, ring: np.ndarray) -> np.ndarray:
+    """For each ring pixel (row-major order), `values` at the nearest band pixel: float [n_ring]."""
+    src = np.where(band, 0, 255).astype(np.uint8)
+    _, nearest = cv2.distanceTransformWithLabels(src, cv2.DIST_L2, 5, labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.zeros(int(nearest.max()) + 1, dtype=np.float64)
+    lut[nearest[band]] = values[band]
+    return lut[nearest[ring]]
+
+
+def _weighted_median(x: np.ndarray, w: np.ndarray) -> float:
+    """Weighted median of x [N] with weights w [N] >= 0 (sum > 0)."""
+    order = np.argsort(x)
+    cw = np.cumsum(w[order])
+    return float(x[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def robust_log_scale(r: np.ndarray, w: np.ndarray, cfg: DSAConfig) -> tuple[float, float]:
+    """Robust location of log ratios r [N] with weights w [N]: (mu, spread), both in log units."""
+    mu = _weighted_median(r, w)
+    spread = _MAD_TO_SIGMA * _weighted_median(np.abs(r - mu), w)
+    scale = max(spread, 1e-3)
+    for _ in range(cfg.irls_iters):
+        # Huber IRLS: weight 1 inside k * scale, k * scale / |e| outside
+        e = np.abs(r - mu) / (cfg.huber_k * scale)
+        hw = w / np.maximum(e, 1.0)
+        mu = float(np.sum(hw * r) / np.sum(hw))
+    return mu, spread
+
+
+def fit_beta(depth_static: np.ndarray, depth_dyn: np.ndarray, obj_mask: np.ndarray,
+             others_mask: np.ndarray, cfg: DSAConfig, label: int = 1) -> ObjectScale:
+    """Scale beta for one object from float [H, W] static/dynamic depth (metres) and bool masks [H, W]."""
+    obj = obj_mask.astype(bool)
+    ring = support_ring(obj, others_mask, cfg) & _valid(depth_static)
+    band = border_band(obj, cfg) & _valid(depth_dyn)
+    support = int(ring.sum())
+    if not band.any():
+        return ObjectScale(label, None, support, "no valid dynamic depth on the object border")
+    if support < cfg.min_support:
+        return ObjectScale(label, None, support, f"support too small ({support} < {cfg.min_support} px)")
+    dyn_pair = _nearest_band_values(band, depth_dyn.astype(np.float64), ring)
+    # Paper Sec. 3.4: beta_o minimises |beta_o D_dyn(o) - D_static(nearby static)|; ours in log space
+    r = np.log(depth_static[ring].astype(np.float64)) - np.log(dyn_pair)
+    w = np.where(np.broadcast_to(ground_contact(obj), obj.shape)[ring], cfg.bottom_weighting, 1.0)
+    mu, spread = robust_log_scale(r, w, cfg)
+    if not np.isfinite(mu) or spread > cfg.max_support_spread:
+        return ObjectScale(label, None, support, f"support inconsistent (spread {spread:.2f} > "
+                           f"{cfg.max_support_spread:.2f})", spread=float(spread))
+    beta = float(np.exp(mu))
+    clamped = not (cfg.beta_min <= beta <= cfg.beta_max)
+    beta = float(np.clip(beta, cfg.beta_min, cfg.beta_max))
+    return ObjectScale(label, beta, support, None, spread=float(spread), clamped=clamped)
+
+
+def _as_2d(a: np.ndarray, name: str) -> np.ndarray:
+    """[H, W] view of an [H, W] or [1, 1, H, W] array."""
+    a = np.asarray(a)
+    if a.ndim == 4 and a.shape[:2] == (1, 1):
+        return a[0, 0]
+    if a.ndim != 2:
+        raise ValueError(f"{name} must be [H, W] or [1, 1, H, W], got shape {a.shape}")
+    return a
+
+
+def _object_crop(obj: np.ndarray, margin: int) -> tuple[slice, slice]:
+    """Bounding box of a bool mask [H, W] grown by `margin` pixels and clipped: (rows, cols) slices."""
+    rows, cols = np.flatnonzero(obj.any(axis=1)), np.flatnonzero(obj.any(axis=0))
+    h, w = obj.shape
+    return (slice(max(0, rows[0] - margin), min(h, rows[-1] + margin + 1)),
+            slice(max(0, cols[0] - margin), min(w, cols[-1] + margin + 1)))
+
+
+def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.ndarray,
+                  cfg: DSAConfig) -> tuple[np.ndarray, list[ObjectScale]]:
+    """Static depth with each object replaced by beta D_dyn: (float32, same shape as depth_static; scales).
+
+    depth_static, depth_dyn: float [H, W] or [1, 1, H, W] (metres); labels int [H, W] or [1, 1, H, W]
+    (0 = static, k = object k). Objects that fall back keep the static depth; invalid dynamic depth
+    (NaN, inf, <= 0) inside an object keeps the static depth there too.
+    """
+    ds, dd, lab = _as_2d(depth_static, "depth_static"), _as_2d(depth_dyn, "depth_dyn"), _as_2d(labels, "labels")
+    if ds.shape != dd.shape or ds.shape != lab.shape:
+        raise ValueError(f"shapes differ: static {ds.shape}, dynamic {dd.shape}, labels {lab.shape}")
+    out = ds.astype(np.float32, copy=True)
+    any_obj = lab > 0
+    dyn_ok = _valid(dd)
+    margin = cfg.gap_px + cfg.ring_px + 1
+    scales: list[ObjectScale] = []
+    for k in np.unique(lab[any_obj]):
+        obj = lab == k
+        rs, cs = _object_crop(obj, margin)
+        o = obj[rs, cs]
+        s = fit_beta(ds[rs, cs], dd[rs, cs], o, any_obj[rs, cs] & ~o, cfg, label=int(k))
+        scales.append(s)
+        if s.beta is not None:
+            # Paper Sec. 3.4: D_aligned(o) = beta_o D_dyn(o), replacing the static depth inside o
+            put = obj & dyn_ok
+            out[put] = (s.beta * dd[put]).astype(np.float32)
+    return out.reshape(np.shape(depth_static)), scales
+
+
+def resize_labels(labels: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Object labels int32 [H, W] resampled to [height, width] by nearest neighbour (e.g. to 1/8 of the net size)."""
+    return cv2.resize(np.ascontiguousarray(labels, dtype=np.int32), (width, height),
+                      interpolation=cv2.INTER_NEAREST_EXACT)

@@ -1,0 +1,417 @@
+"""DepthEngine: one frame in, depth (metres), uncertainty, motion mask and object scales out.
+
+Data flow per frame (shared/DESIGN.md "Data flow per frame", docs/ARCHITECTURE.md):
+resize to the net size and normalise -> motion (flow, ego-compensated mask, objects) at the net
+size -> static net -> dynamic net on M * I + motion channels (only when objects exist) -> T IEBins
+steps with DSA between steps at 1/r -> D_final = depth * up(D_T / depth_lr) -> final DSA compositing
+at the net size -> optional temporal scale consistency -> upsample to the source size.
+
+The engine is stateful: it keeps the previous frame (for flow) and the running scale (temporal).
+Sessions are created once. This module never imports torch.
+"""
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Mapping
+
+import cv2
+import numpy as np
+
+from .bundle import Bundle, create_sessions, load_bundle, session_providers
+from .dsa import DSAConfig, align_objects, resize_labels
+from .errors import DimdeError, InputError
+from .iebins import IEBinsConfig, elastic_update, initial_bins
+from .motion import FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels
+from .sources import to_bgr_uint8
+
+MAX_ITERATIONS = 8
+
+
+@dataclass(frozen=True)
+class EngineConfig:
+    """Run-time settings; iterations None = the bundle's default T (0..8; 0 = static depth only)."""
+
+    iterations: int | None = None
+    use_dsa: bool = True
+    use_dynamic: bool = True
+    temporal: bool = False
+    temporal_momentum: float = 0.9
+    provider: str = "auto"
+    threads: int | None = None
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    dsa: DSAConfig = field(default_factory=DSAConfig)
+
+
+@dataclass(frozen=True)
+class ObjectInfo:
+    """One moving object: label, area (net pixels), bbox (x0, y0, x1, y1) in source pixels, DSA scale beta."""
+
+    label: int
+    area_px: int
+    bbox: tuple[int, int, int, int]
+    beta: float | None
+    support_px: int
+    fallback: str | None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {"label": self.label, "area_px": self.area_px, "bbox": list(self.bbox),
+                "beta": self.beta, "support_px": self.support_px, "fallback": self.fallback}
+
+
+@dataclass(frozen=True)
+class FrameResult:
+    """Result of one frame, all maps at the source size.
+
+    depth float32 [H, W] metres (0 = invalid); sigma float32 [H, W] metres or None when T = 0;
+    mask uint8 [H, W] 0/1; labels int32 [H, W] (0 = static, k = object k); K float64 3x3 (source pixels).
+    """
+
+    depth: np.ndarray
+    sigma: np.ndarray | None
+    mask: np.ndarray
+    labels: np.ndarray
+    objects: tuple[ObjectInfo, ...]
+    timings_ms: Mapping[str, float]
+    flags: tuple[str, ...]
+    iterations: int
+    scale: float
+    K: np.ndarray
+
+    def mean_sigma(self) -> float | None:
+        """Mean uncertainty over valid pixels (metres), None when T = 0 or nothing is valid."""
+        if self.sigma is None:
+            return None
+        good = (self.depth > 0) & np.isfinite(self.sigma)
+        return float(self.sigma[good].mean()) if good.any() else None
+
+
+@dataclass(frozen=True)
+class NetGeometry:
+    """Net input size (H, W pixels), IEBins grid (h, w) and the stride r between them."""
+
+    height: int
+    width: int
+    stride: int
+
+    @property
+    def low(self) -> tuple[int, int]:
+        """IEBins grid size (h, w) = (H / r, W / r)."""
+        return self.height // self.stride, self.width // self.stride
+
+
+def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
+    """K 3x3 (pixels of an image src_hw) -> K for the same camera resized to dst_hw (pixel-centre aligned)."""
+    sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
+    out = np.array(K, dtype=np.float64)
+    out[0, 0], out[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5) * sx - 0.5
+    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def intrinsics_from_normalised(K_norm: Any, height: int, width: int) -> np.ndarray:
+    """Normalised K (row 0 / W, row 1 / H) -> K 3x3 in pixels for an image of height x width."""
+    K = np.array(K_norm, dtype=np.float64).reshape(3, 3).copy()
+    K[0] *= width
+    K[1] *= height
+    return K
+
+
+def _resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_AREA) -> np.ndarray:
+    """Resize an image to (h, w) pixels: area filter when shrinking, bilinear when enlarging."""
+    if image.shape[:2] == hw:
+        return image
+    shrink = hw[0] < image.shape[0] and hw[1] < image.shape[1]
+    return cv2.resize(image, (hw[1], hw[0]), interpolation=interp_down if shrink else cv2.INTER_LINEAR)
+
+
+def _resize_labels(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Nearest-neighbour resize of int32 labels [H, W] to (h, w)."""
+    return labels if labels.shape == hw else resize_labels(labels, hw[0], hw[1])
+
+
+def _finite(*arrays: np.ndarray) -> bool:
+    """True if every array is all finite."""
+    return all(bool(np.isfinite(a).all()) for a in arrays)
+
+
+class _Clock:
+    """Collects per-stage wall times in milliseconds."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+        self.start = self._t = time.perf_counter()
+
+    def lap(self, stage: str) -> None:
+        """Add the time since the last lap to `stage`."""
+        now = time.perf_counter()
+        self.ms[stage] = self.ms.get(stage, 0.0) + 1e3 * (now - self._t)
+        self._t = now
+
+    def add(self, stage: str, ms: float) -> None:
+        """Add `ms` to `stage` (does not move the lap mark)."""
+        self.ms[stage] = self.ms.get(stage, 0.0) + ms
+
+
+class DepthEngine:
+    """Runs the three graphs of a bundle with motion masks, IEBins and DSA; sessions built once."""
+
+    def __init__(self, bundle_or_path: Bundle | str | os.PathLike | None = None,
+                 cfg: EngineConfig | None = None) -> None:
+        self.cfg = cfg or EngineConfig()
+        self.bundle = bundle_or_path if isinstance(bundle_or_path, Bundle) else load_bundle(bundle_or_path)
+        m = self.bundle.manifest
+        self.iterations = m.iebins.default_iterations if self.cfg.iterations is None else int(self.cfg.iterations)
+        if not 0 <= self.iterations <= MAX_ITERATIONS:
+            raise DimdeError(f"iterations must be in 0..{MAX_ITERATIONS} (got {self.iterations})")
+        if not 0.0 <= self.cfg.temporal_momentum < 1.0:
+            raise DimdeError(f"temporal momentum must be in [0, 1) (got {self.cfg.temporal_momentum})")
+        self.geometry = NetGeometry(m.input_size.height, m.input_size.width, m.iebins.stride)
+        self.ieb_cfg: IEBinsConfig = self.bundle.iebins_config()
+        # DSA between IEBins steps works at 1/r: ring, gap and band widths shrink with the grid
+        self.dsa_low = self.cfg.dsa.scaled(1.0 / self.geometry.stride)
+        self.mean = np.array(m.normalize.mean, dtype=np.float32).reshape(1, 3, 1, 1)
+        self.std = np.array(m.normalize.std, dtype=np.float32).reshape(1, 3, 1, 1)
+        self.flow_scale = float(m.flow_scale)
+        self.sessions = create_sessions(self.bundle, self.cfg.provider, self.cfg.threads)
+        self.providers = session_providers(self.sessions)
+        self._flow = FlowEstimator(self.cfg.motion.dis_preset)
+        self._prev_small: np.ndarray | None = None
+        self._log_scale: float | None = None
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget the previous frame and the running scale (start of a new video)."""
+        self._prev_small = None
+        self._log_scale = None
+
+    def default_intrinsics(self, height: int, width: int) -> np.ndarray:
+        """The bundle's normalised K scaled to an image of height x width pixels: float64 3x3."""
+        return intrinsics_from_normalised(self.bundle.manifest.intrinsics_norm, height, width)
+
+    # ------------------------------------------------------------------ stages
+
+    def preprocess(self, small_bgr: np.ndarray) -> np.ndarray:
+        """Net-size BGR uint8 [H, W, 3] -> float32 [1, 3, H, W] RGB, (x / 255 - mean) / std (manifest)."""
+        rgb = small_bgr[:, :, ::-1].astype(np.float32).transpose(2, 0, 1)[None]
+        return np.ascontiguousarray((rgb * (1.0 / 255.0) - self.mean) / self.std, dtype=np.float32)
+
+    def _run(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        """Run one graph; outputs in contract order."""
+        return self.sessions[name].run(None, feeds)
+
+    def _motion(self, prev_small: np.ndarray | None, small: np.ndarray, K_net: np.ndarray,
+                clock: _Clock) -> MotionResult | None:
+        """Flow and moving objects at the net size (None without a previous frame)."""
+        if prev_small is None:
+            return None
+        res = estimate_motion(prev_small, small, K_net, self.cfg.motion, self._flow)
+        clock.add("flow", res.timings.get("flow", 0.0))
+        clock.add("mask", res.timings.get("total", 0.0) - res.timings.get("flow", 0.0))
+        clock.lap("_motion")
+        return res
+
+    def _dynamic(self, x: np.ndarray, motion: MotionResult) -> np.ndarray:
+        """Dynamic net depth float32 [H, W] (metres) on M * I plus (u, v, mask) motion channels."""
+        mask = motion.mask.astype(np.float32)[None, None]
+        # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), flow cues as extra input channels
+        feeds = {"image": np.ascontiguousarray(x * mask),
+                 "motion": motion_channels(motion, self.flow_scale)[None]}
+        return self._run("dynamic_net", feeds)[1][0, 0]
+
+    def _composite(self, depth: np.ndarray, dyn: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, list[Any]]:
+        """Objects' depth into `depth` [h, w]: DSA-aligned (beta D_dyn) or, with DSA off, D_dyn as is."""
+        if self.cfg.use_dsa:
+            # Paper Sec. 3.4: D_aligned(o) = beta_o D_dyn(o) replaces the static depth inside o
+            out, scales = align_objects(depth, dyn, labels, self.cfg.dsa)
+            return out.astype(np.float32), list(scales)
+        inside = labels > 0
+        return np.where(inside, dyn, depth).astype(np.float32), []
+
+    def _iebins(self, context: np.ndarray, hidden: np.ndarray, depth_lr: np.ndarray,
+                dyn_lr: np.ndarray | None, labels_lr: np.ndarray | None,
+                clock: _Clock, flags: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+        """T refinement steps at 1/r with DSA between steps: (D_T, sigma_T) float32 [1, 1, h, w], or None on NaN."""
+        centres, width = initial_bins(depth_lr, self.ieb_cfg)
+        depth_t = sigma_t = None
+        for t in range(1, self.iterations + 1):
+            _prob, depth_t, sigma_t, hidden = self._run(
+                "iebins_step", {"context": context, "hidden": hidden, "centres": centres})
+            clock.lap(f"iebins_{t}")
+            if not _finite(depth_t, sigma_t, hidden):
+                flags.append(f"nonfinite:iebins_step:{t}")
+                return None
+            if dyn_lr is not None and labels_lr is not None and self.cfg.use_dsa:
+                aligned, _ = align_objects(depth_t[0, 0], dyn_lr, labels_lr, self.dsa_low)
+                depth_t = aligned.astype(np.float32)[None, None]
+                clock.lap("dsa")
+            # IEBins rule 2: next bins centred on D_t, w' = min(w, max(kappa sigma, r_min D))
+            centres, width = elastic_update(depth_t, sigma_t, width, self.ieb_cfg)
+        return depth_t, sigma_t
+
+    def _temporal(self, depth: np.ndarray, mask: np.ndarray | None) -> float:
+        """Scale factor that moves this frame's median static depth (metres) onto the running value."""
+        static = depth if mask is None else depth[mask == 0]
+        static = static[np.isfinite(static) & (static > 0)]
+        if static.size == 0:
+            return 1.0
+        log_s = math.log(float(np.median(static)))
+        if self._log_scale is None:
+            self._log_scale = log_s
+            return 1.0
+        # ours: log-scale EMA, s_run <- m s_run + (1 - m) log median(D_static); D <- D exp(s_run - log median)
+        self._log_scale = self.cfg.temporal_momentum * self._log_scale + (1 - self.cfg.temporal_momentum) * log_s
+        return float(math.exp(self._log_scale - log_s))
+
+    # ------------------------------------------------------------------ public
+
+    def warmup(self) -> None:
+        """Run every graph once on zeros (first-call allocations out of the timed frames); keeps no state."""
+        g = self.geometry
+        x = np.zeros((1, 3, g.height, g.width), np.float32)
+        _disp, _depth, depth_lr, context, hidden = self._run("static_net", {"image": x})
+        if self.iterations:
+            centres, _ = initial_bins(np.clip(depth_lr, self.ieb_cfg.d_min, self.ieb_cfg.d_max), self.ieb_cfg)
+            self._run("iebins_step", {"context": context, "hidden": hidden, "centres": centres})
+        if self.cfg.use_dynamic:
+            self._run("dynamic_net", {"image": x, "motion": np.zeros_like(x)})
+
+    def run(self, frame_bgr: np.ndarray, prev_bgr: np.ndarray | None = None,
+            K: np.ndarray | None = None) -> FrameResult:
+        """Depth of one frame BGR uint8 [H, W, 3]; prev_bgr overrides the remembered previous frame.
+
+        K: 3x3 intrinsics in pixels of this frame's size (None: the bundle's normalised K scaled).
+        """
+        clock = _Clock()
+        frame = _as_frame(frame_bgr, "frame")
+        src_hw = frame.shape[:2]
+        g = self.geometry
+        K_src = self.default_intrinsics(*src_hw) if K is None else _as_K(K)
+        K_net = scale_intrinsics(K_src, src_hw, (g.height, g.width))
+        small = _resize(frame, (g.height, g.width))
+        x = self.preprocess(small)
+        prev_small = _resize(_as_frame(prev_bgr, "previous frame"), (g.height, g.width)) \
+            if prev_bgr is not None else self._prev_small
+        self._prev_small = small
+        clock.lap("preprocess")
+        flags: list[str] = []
+        motion = self._motion(prev_small, small, K_net, clock)
+        if motion is None:
+            flags.append("no_previous_frame")
+        depth_net, sigma_lr, scales, labels_net = self._net_depth(x, motion, clock, flags)
+        scale = 1.0
+        if self.cfg.temporal and depth_net is not None:
+            scale = self._temporal(depth_net, None if motion is None else motion.mask)
+            depth_net = depth_net * np.float32(scale)
+            sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
+            clock.lap("temporal")
+        return self._finish(frame, K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
+                            flags, clock)
+
+    def _net_depth(self, x: np.ndarray, motion: MotionResult | None, clock: _Clock,
+                   flags: list[str]) -> tuple[np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
+        """Depth [H, W] and sigma [h, w] at the net size (metres), object scales, labels used; None on NaN."""
+        g = self.geometry
+        _disp, depth, depth_lr, context, hidden = self._run("static_net", {"image": x})
+        clock.lap("static")
+        if not _finite(depth, depth_lr, context, hidden):
+            flags.append("nonfinite:static_net")
+            return None, None, [], None
+        depth2 = depth[0, 0]
+        dyn = labels = None
+        if self.cfg.use_dynamic and motion is not None and motion.objects:
+            dyn = self._dynamic(x, motion)
+            clock.lap("dynamic")
+            if _finite(dyn):
+                labels = motion.labels
+            else:
+                flags.append("nonfinite:dynamic_net")
+                dyn = None
+        sigma_lr = None
+        if self.iterations > 0:
+            dyn_lr = None if dyn is None else _resize(dyn, g.low)
+            labels_lr = None if labels is None else _resize_labels(labels, g.low)
+            refined = self._iebins(context, hidden, depth_lr, dyn_lr, labels_lr, clock, flags)
+            if refined is not None:
+                depth_t, sigma_t = refined
+                # IEBins rule 3: D_final = depth * upsample_bilinear(D_T / depth_lr)
+                ratio = (depth_t[0, 0] / np.maximum(depth_lr[0, 0], 1e-6)).astype(np.float32)
+                depth2 = depth2 * cv2.resize(ratio, (g.width, g.height), interpolation=cv2.INTER_LINEAR)
+                sigma_lr = sigma_t[0, 0]
+                clock.lap("upsample")
+        scales: list[Any] = []
+        if dyn is not None and labels is not None:
+            depth2, scales = self._composite(depth2, dyn, labels)
+            clock.lap("dsa")
+        return depth2.astype(np.float32), sigma_lr, scales, labels
+
+    def _finish(self, frame: np.ndarray, K_src: np.ndarray, depth_net: np.ndarray | None,
+                sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,
+                scales: list[Any], scale: float, flags: list[str], clock: _Clock) -> FrameResult:
+        """Upsample the net-size maps to the source size and package the FrameResult."""
+        src_hw = frame.shape[:2]
+        size_wh = (src_hw[1], src_hw[0])
+        if depth_net is None:
+            depth = np.zeros(src_hw, np.float32)
+        else:
+            depth = cv2.resize(depth_net, size_wh, interpolation=cv2.INTER_LINEAR)
+            bad = ~np.isfinite(depth) | (depth <= 0)
+            if bad.any():
+                flags.append("nonfinite:depth")
+                depth[bad] = 0.0
+        sigma = None if sigma_lr is None or depth_net is None else \
+            cv2.resize(sigma_lr.astype(np.float32), size_wh, interpolation=cv2.INTER_LINEAR)
+        if motion is None:
+            mask = np.zeros(src_hw, np.uint8)
+            labels = np.zeros(src_hw, np.int32)
+        else:
+            labels = _resize_labels(motion.labels, src_hw)
+            mask = (labels > 0).astype(np.uint8)
+        clock.lap("upsample")
+        objects = _object_infos(motion, scales, self.geometry, src_hw, labels_net is not None)
+        timings = {k: v for k, v in clock.ms.items() if not k.startswith("_")}
+        timings["total"] = 1e3 * (time.perf_counter() - clock.start)
+        return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
+                           objects=objects, timings_ms=timings, flags=tuple(flags),
+                           iterations=self.iterations, scale=scale, K=K_src)
+
+
+def _object_infos(motion: MotionResult | None, scales: list[Any], g: NetGeometry,
+                  src_hw: tuple[int, int], composited: bool) -> tuple[ObjectInfo, ...]:
+    """Join motion objects with their DSA scales; bbox mapped from net to source pixels."""
+    if motion is None:
+        return ()
+    by_label = {int(s.label): s for s in scales}
+    sx, sy = src_hw[1] / g.width, src_hw[0] / g.height
+    out = []
+    for obj in motion.objects:
+        x0, y0, x1, y1 = obj.bbox
+        bbox = (int(x0 * sx), int(y0 * sy), min(src_hw[1] - 1, int((x1 + 1) * sx) - 1),
+                min(src_hw[0] - 1, int((y1 + 1) * sy) - 1))
+        s = by_label.get(int(obj.label))
+        if s is not None:
+            beta = None if s.beta is None else float(s.beta)
+            out.append(ObjectInfo(int(obj.label), int(obj.area), bbox, beta, int(s.support), s.fallback))
+        else:
+            reason = "dsa off" if composited else "dynamic net not run"
+            out.append(ObjectInfo(int(obj.label), int(obj.area), bbox, None, 0, reason))
+    return tuple(out)
+
+
+def _as_frame(image: np.ndarray, what: str) -> np.ndarray:
+    """Validate/convert a user image to BGR uint8 [H, W, 3]; InputError if it is not an image array."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+        raise InputError(f"{what} must be an image array [H, W, 3] (BGR uint8)")
+    return to_bgr_uint8(image)
+
+
+def _as_K(K: np.ndarray) -> np.ndarray:
+    """Validate intrinsics: float64 3x3 with positive focal lengths (pixels)."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError("intrinsics K must be a finite 3x3 matrix with positive fx, fy (pixels)")
+    return K

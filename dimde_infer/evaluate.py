@@ -1,0 +1,374 @@
+"""Accuracy evaluation: run a bundle on ground-truth data (or read written outputs) and score it.
+
+Sources of ground truth:
+  * a generator sequence folder (gt.npz + frames/ or video.mp4, docs/ARCHITECTURE.md): every frame
+    is run in order with motion against the previous frame (frame 0 against frame 1); scored on all /
+    static / dynamic / boundary pixels with per-object scale errors (GT depth capped at 80 m);
+  * real RGB-D frames (TUM / NYU / SUN pairs, KITTI object + Velodyne; `dimde_infer.gt_formats`):
+    single-image evaluation (no previous frame, so no motion mask), with the dataset's protocol
+    (KITTI: 80 m cap + Garg crop; NYU: 10 m + Eigen crop; TUM / SUN: 10 m);
+  * already written predictions (`score_dirs`): 16-bit PNGs (depth x 256) or .npy against gt.npz or a
+    folder of GT depth PNGs / .npy with the same file stems.
+Generated tables (`run_ablation`, `run_scenarios`): sequences rendered on the fly with seeds from
+EVAL_SEEDS (10_000 and up; generator sequences for training should use seeds below 10_000), each
+scored with its own global scale; the headline numbers use per-frame median scaling, frame-mean.
+Depths in metres throughout; a random-weight bundle gives meaningless numbers (the pipeline is what
+is exercised then).
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Iterable
+
+import cv2
+import numpy as np
+
+from .bundle import Bundle, load_bundle
+from .engine import DepthEngine, EngineConfig
+from .errors import DimdeError, InputError
+from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load
+from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
+from .motion import reference_index
+from .sources import natural_key
+from .writers import read_depth_png
+
+EVAL_SEEDS = (10_000, 10_001)
+SYNTH_METRICS = MetricsConfig(min_depth=1e-3, max_depth=80.0, crop="none")
+FORMATS = ("synthetic",) + REAL_FORMATS
+# Paper Table 2 layout: full model, without IEBins (T = 0), without DSA, without both.
+VARIANTS: dict[str, dict[str, Any]] = {
+    "full": {},
+    "no_iebins": {"iterations": 0},
+    "no_dsa": {"use_dsa": False},
+    "neither": {"iterations": 0, "use_dsa": False},
+}
+VARIANT_LABELS = {"full": "Full DI-MDE", "no_iebins": "Without IEBins (T = 0)", "no_dsa": "Without DSA",
+                  "neither": "Without both"}
+# Paper Tables 6-8: moving targets, motion complexity, object types.
+SCENARIO_TABLES: dict[str, tuple[str, tuple[str, ...]]] = {
+    "table6": ("Moving targets (paper Table 6)", ("targets3", "targets5", "targets10")),
+    "table7": ("Motion complexity (paper Table 7)", ("speed-low", "speed-medium", "speed-high")),
+    "table8": ("Object types (paper Table 8)", ("vehicle", "pedestrian", "animal")),
+}
+ABLATION_SCENARIOS = ("mixed", "targets5")
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Engine settings for evaluation (steps T, DSA, dynamic net, provider, threads) and a progress bar."""
+
+    iterations: int | None = None
+    use_dsa: bool = True
+    use_dynamic: bool = True
+    provider: str = "auto"
+    threads: int | None = None
+    progress: bool = False
+
+
+def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
+    """A DepthEngine for the bundle with the evaluation settings."""
+    return DepthEngine(bundle, EngineConfig(iterations=cfg.iterations, use_dsa=cfg.use_dsa,
+                                            use_dynamic=cfg.use_dynamic, provider=cfg.provider,
+                                            threads=cfg.threads))
+
+
+def _bar(total: int, desc: str, enabled: bool) -> Any:
+    """tqdm progress bar on stderr (disabled: a no-op bar)."""
+    from tqdm import tqdm
+
+    return tqdm(total=total, desc=desc, disable=not enabled, leave=False, file=sys.stderr)
+
+
+def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | None,
+                     progress: bool = False) -> list[np.ndarray]:
+    """Depth (metres, float32 [H, W]) of every frame of uint8 [F, H, W, 3], motion against the reference frame."""
+    engine.reset()
+    out = []
+    bar = _bar(len(frames), "frames", progress)
+    for i in range(len(frames)):
+        ref = reference_index(i, len(frames))
+        res = engine.run(frames[i], prev_bgr=None if ref is None else frames[ref], K=K)
+        out.append(res.depth)
+        bar.update(1)
+    bar.close()
+    return out
+
+
+def score_sequence(scorer: DepthScorer, preds: list[np.ndarray], depth: np.ndarray, dynamic: np.ndarray | None,
+                   sequence: int = 0) -> None:
+    """Add a sequence's predictions (list of [H, W] metres) against GT depth [F, H, W] and labels [F, H, W]."""
+    if len(preds) != depth.shape[0]:
+        raise DimdeError(f"{len(preds)} predictions for {depth.shape[0]} ground-truth frames")
+    for i, p in enumerate(preds):
+        scorer.add(_fit(p, depth.shape[1:]), depth[i], None if dynamic is None else dynamic[i], sequence)
+
+
+def _fit(pred: np.ndarray, hw: tuple[int, ...]) -> np.ndarray:
+    """Prediction resized (bilinear) to the GT size (h, w) if it differs."""
+    if pred.shape == tuple(hw):
+        return pred
+    return cv2.resize(pred.astype(np.float32), (int(hw[1]), int(hw[0])), interpolation=cv2.INTER_LINEAR)
+
+
+def evaluate_synthetic(bundle: Bundle, folder: str | os.PathLike, cfg: EvalConfig,
+                       mcfg: MetricsConfig = SYNTH_METRICS) -> dict[str, Any]:
+    """Run the bundle over a generator sequence folder and score it (all / static / dynamic / boundary)."""
+    from .synth import read_sequence
+
+    seq = read_sequence(folder)
+    engine = make_engine(bundle, cfg)
+    preds = predict_sequence(engine, seq.frames, seq.K, cfg.progress)
+    scorer = DepthScorer(mcfg)
+    score_sequence(scorer, preds, seq.depth, seq.dynamic)
+    return {"source": str(folder), "format": "synthetic", "frames": len(preds),
+            "scenario": seq.meta.get("scenario"), "seed": seq.meta.get("seed"), "metrics": scorer.result()}
+
+
+def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cfg: EvalConfig) -> dict[str, Any]:
+    """Single-image evaluation on real RGB-D / KITTI frames; fmt None evaluates every format found in folder."""
+    formats = [fmt] if fmt else detect_formats(folder)
+    if not formats:
+        raise InputError(f"{folder}: no gt.npz, KITTI layout or TUM/NYU/SUN RGB-D pairs found (pass --format)")
+    engine = make_engine(bundle, cfg)
+    out: dict[str, Any] = {}
+    for f in formats:
+        sources = find_frames(folder, f)
+        scorer: DepthScorer | None = None
+        names = []
+        bar = _bar(len(sources), f, cfg.progress)
+        for k, src in enumerate(sources):
+            frame = load(src)
+            scorer = scorer or DepthScorer(frame.protocol)
+            engine.reset()
+            res = engine.run(frame.image_bgr, K=frame.K)
+            gt = frame.depth
+            scorer.add(_fit(res.depth, gt.shape), gt, None, sequence=k)  # independent images
+            names.append(src.name)
+            bar.update(1)
+        bar.close()
+        assert scorer is not None
+        out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
+                  "protocol": "single image, no motion; " + _protocol_text(scorer.cfg), "metrics": scorer.result()}
+    return out
+
+
+def _protocol_text(m: MetricsConfig) -> str:
+    """One-line protocol description."""
+    return f"GT in ({m.min_depth:g}, {m.max_depth:g}) m, crop {m.crop}"
+
+
+def read_prediction(path: Path) -> np.ndarray:
+    """A written prediction: 16-bit PNG (depth x 256, 0 invalid) or .npy (metres) -> float32 [H, W]."""
+    if path.suffix.lower() == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"cannot read {path}: {exc}") from None
+        arr = np.squeeze(arr)
+        if arr.ndim != 2:
+            raise InputError(f"{path}: expected a 2-D depth array, got shape {arr.shape}")
+        return arr.astype(np.float32)
+    depth = read_depth_png(path)
+    if depth is None:
+        raise InputError(f"{path}: not a 16-bit depth PNG")
+    return depth
+
+
+def _depth_files(folder: Path) -> list[Path]:
+    """Depth files (.png / .npy) of folder (or folder/depth), naturally sorted."""
+    for d in (folder / "depth", folder):
+        if d.is_dir():
+            files = [p for p in d.iterdir() if p.suffix.lower() in (".png", ".npy") and p.is_file()]
+            if files:
+                return sorted(files, key=lambda p: natural_key(p.name))
+    raise InputError(f"{folder}: no depth .png or .npy files")
+
+
+def score_dirs(pred_dir: str | os.PathLike, gt_dir: str | os.PathLike,
+               mcfg: MetricsConfig = SYNTH_METRICS) -> dict[str, Any]:
+    """Score written predictions against gt.npz (by frame order) or GT depth files (by matching stems)."""
+    pred_dir, gt_dir = Path(pred_dir), Path(gt_dir)
+    if not pred_dir.is_dir():
+        raise InputError(f"prediction folder not found: {pred_dir}")
+    if not gt_dir.is_dir():
+        raise InputError(f"ground-truth folder not found: {gt_dir}")
+    preds = _depth_files(pred_dir)
+    scorer = DepthScorer(mcfg)
+    if (gt_dir / "gt.npz").is_file():
+        from .synth import read_sequence
+
+        seq = read_sequence(gt_dir)
+        if len(preds) != seq.depth.shape[0]:
+            raise InputError(f"{len(preds)} predictions in {pred_dir} but {seq.depth.shape[0]} GT frames in {gt_dir}")
+        score_sequence(scorer, [read_prediction(p) for p in preds], seq.depth, seq.dynamic)
+    else:
+        gts = {p.stem: p for p in _depth_files(gt_dir)}
+        pairs = [(p, gts[p.stem]) for p in preds if p.stem in gts]
+        if not pairs:
+            raise InputError(f"no prediction in {pred_dir} has a GT file with the same name in {gt_dir}")
+        for p, g in pairs:
+            gt = read_prediction(g)
+            scorer.add(_fit(read_prediction(p), gt.shape), gt)
+    return {"source": str(pred_dir), "gt": str(gt_dir), "format": "files", "frames": len(scorer),
+            "metrics": scorer.result()}
+
+
+def _render(scenario: str, seed: int, size: tuple[int, int], frames: int) -> Any:
+    """Render a generator sequence in memory (frames, depth, dynamic, K)."""
+    from .synth import SynthConfig, generate
+
+    return generate(SynthConfig(height=size[0], width=size[1], frames=frames, seed=seed, scenario=scenario))
+
+
+def _variant_engines(bundle: Bundle, cfg: EvalConfig, variants: Iterable[str]) -> dict[str, DepthEngine]:
+    """One engine per ablation variant (sessions built once each)."""
+    return {v: make_engine(bundle, replace(cfg, **VARIANTS[v])) for v in variants}
+
+
+def summarise(result: dict[str, Any], scaling: str = "median") -> dict[str, float]:
+    """Table row: all-pixel frame-mean metrics, dynamic Abs Rel, boundary RMSE / Abs Rel, error bias (%)."""
+    s = result["scalings"][scaling]
+    row = {k: s["all"]["frame_mean"][k] for k in METRIC_KEYS}
+    row.update({"dyn_abs_rel": s["dynamic"]["frame_mean"]["abs_rel"],
+                "b_rmse": s["boundary"]["frame_mean"]["rmse"], "b_abs_rel": s["boundary"]["frame_mean"]["abs_rel"],
+                "error_bias_pct": s["objects"]["error_bias_pct"], "objects": s["objects"]["count"],
+                "global_abs_rel": result["scalings"]["global"]["all"]["frame_mean"]["abs_rel"]})
+    return row
+
+
+def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ...]], variants: tuple[str, ...],
+                seeds: tuple[int, ...], size: tuple[int, int] | None, frames: int) -> dict[str, Any]:
+    """Score every (group, scenario, variant) over the seeds: rows[group][scenario][variant] = summary."""
+    m = bundle.manifest
+    size = size or (m.input_size.height, m.input_size.width)
+    engines = _variant_engines(bundle, cfg, variants)
+    scenarios = sorted({s for g in groups.values() for s in g})
+    scorers = {(s, v): DepthScorer(SYNTH_METRICS) for s in scenarios for v in variants}
+    bar = _bar(len(scenarios) * len(seeds) * len(variants), "sequences", cfg.progress)
+    for s in scenarios:
+        for k, seed in enumerate(seeds):
+            seq = _render(s, seed, size, frames)
+            for v in variants:
+                score_sequence(scorers[(s, v)], predict_sequence(engines[v], seq.frames, seq.K), seq.depth,
+                               seq.dynamic, sequence=k)
+                bar.update(1)
+    bar.close()
+    rows = {g: {s: {v: summarise(scorers[(s, v)].result()) for v in variants} for s in sc} for g, sc in groups.items()}
+    return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
+            "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
+            "metrics_protocol": _protocol_text(SYNTH_METRICS)}
+
+
+def run_ablation(bundle: Bundle, cfg: EvalConfig, seeds: tuple[int, ...] = EVAL_SEEDS,
+                 size: tuple[int, int] | None = None, frames: int = 8,
+                 scenarios: tuple[str, ...] = ABLATION_SCENARIOS) -> dict[str, Any]:
+    """Paper Table 2 layout: full / no IEBins (T = 0) / no DSA / neither, pooled over generator scenarios."""
+    res = _run_tables(bundle, cfg, {"ablation": scenarios}, tuple(VARIANTS), seeds, size, frames)
+    pooled = {v: _mean_rows([res["rows"]["ablation"][s][v] for s in scenarios]) for v in VARIANTS}
+    res["scenarios"] = list(scenarios)
+    res["table"] = pooled
+    return res
+
+
+def _mean_rows(rows: list[dict[str, float]]) -> dict[str, float]:
+    """Mean of table rows over scenarios (NaN-aware; counts are summed)."""
+    out = {}
+    for k in rows[0]:
+        vals = [r[k] for r in rows if r[k] is not None and not (isinstance(r[k], float) and math.isnan(r[k]))]
+        if k == "objects":
+            out[k] = int(sum(vals))
+        else:
+            out[k] = float(np.mean(vals)) if vals else float("nan")
+    return out
+
+
+def run_scenarios(bundle: Bundle, cfg: EvalConfig, seeds: tuple[int, ...] = EVAL_SEEDS,
+                  size: tuple[int, int] | None = None, frames: int = 8,
+                  variants: tuple[str, ...] = ("full", "no_dsa"),
+                  tables: tuple[str, ...] = tuple(SCENARIO_TABLES)) -> dict[str, Any]:
+    """Paper Tables 6-8 on generator scenarios (3 / 5 / 10 targets; low / medium / high speed; object classes)."""
+    groups = {t: SCENARIO_TABLES[t][1] for t in tables}
+    res = _run_tables(bundle, cfg, groups, variants, seeds, size, frames)
+    res["titles"] = {t: SCENARIO_TABLES[t][0] for t in tables}
+    return res
+
+
+def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt: str | None,
+             cfg: EvalConfig) -> dict[str, Any]:
+    """Evaluate a bundle on a data folder: synthetic when it holds gt.npz (or fmt says so), else real formats."""
+    data = Path(data)
+    if not data.exists():
+        raise InputError(f"data folder not found: {data}")
+    if fmt is not None and fmt not in FORMATS:
+        raise DimdeError(f"unknown format {fmt!r}: expected one of {', '.join(FORMATS)}")
+    bundle = load_bundle(bundle_path)
+    header = {"format": "dimde-eval/1", "bundle": {"name": bundle.name, "path": str(bundle.path),
+                                                   "manifest_sha256": bundle.manifest_sha256},
+              "engine": {"iterations": cfg.iterations, "use_dsa": cfg.use_dsa, "use_dynamic": cfg.use_dynamic,
+                         "provider": cfg.provider}}
+    if fmt == "synthetic" or (fmt is None and (data / "gt.npz").is_file()):
+        return {**header, "results": {"synthetic": evaluate_synthetic(bundle, data, cfg)}}
+    return {**header, "results": evaluate_real(bundle, data, fmt, cfg)}
+
+
+# ------------------------------------------------------------------------------------- tables
+
+def _c(v: Any, nd: int = 3) -> str:
+    """Table cell ('-' for None / NaN)."""
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    return f"{v:.{nd}f}"
+
+
+def markdown_results(results: dict[str, Any]) -> str:
+    """Per data set: a table of the Eigen metrics per region (median scaling, frame-mean) + scale figures."""
+    lines = []
+    for name, r in results.items():
+        m = r["metrics"]
+        med = m["scalings"]["median"]
+        lines += [f"**{name}** ({r['frames']} frames; {r.get('protocol', _protocol_text(MetricsConfig(**m['protocol'])))}; "
+                  f"median scaling per frame, frame-mean)", "",
+                  "| region | Abs Rel | Sq Rel | RMSE | RMSE log | d<1.25 | d<1.25^2 | d<1.25^3 | pixels |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for region in ("all", "static", "dynamic", "boundary"):
+            fm = med[region]["frame_mean"]
+            lines.append(f"| {region} | " + " | ".join(_c(fm[k]) for k in METRIC_KEYS) + f" | {med[region]['pixels']} |")
+        g = m["scalings"]["global"]["all"]["frame_mean"]
+        lines += ["", f"Global scale per sequence: Abs Rel {_c(g['abs_rel'])}, RMSE {_c(g['rmse'])} "
+                      f"(scale drift: per-frame scale cv {_c(m['scale_drift']['cv'])}); per-object scale error "
+                      f"{_c(med['objects']['scale_error_mean'])} over {med['objects']['count']} object-frames; "
+                      f"invalid predictions {med['pred_invalid_pixels']} px.", ""]
+    return "\n".join(lines)
+
+
+def markdown_ablation(res: dict[str, Any]) -> str:
+    """Paper Table 2 layout with our dynamic-region and object figures beside."""
+    lines = [f"Ablation on generator scenarios {', '.join(res['scenarios'])}, seeds {res['seeds']}, "
+             f"{res['frames']} frames at {res['size']['width']}x{res['size']['height']} ({res['scaling']}).", "",
+             "| variant | Abs Rel | RMSE | d<1.25 | d<1.25^2 | d<1.25^3 | dynamic Abs Rel | error bias % |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for v, row in res["table"].items():
+        lines.append(f"| {VARIANT_LABELS[v]} | {_c(row['abs_rel'])} | {_c(row['rmse'])} | {_c(row['a1'])} | "
+                     f"{_c(row['a2'])} | {_c(row['a3'])} | {_c(row['dyn_abs_rel'])} | {_c(row['error_bias_pct'], 1)} |")
+    return "\n".join(lines) + "\n"
+
+
+def markdown_scenarios(res: dict[str, Any]) -> str:
+    """Paper Tables 6-8 layout: scenario x variant rows with Abs Rel, RMSE, d<1.25 (%), error bias (%)."""
+    lines = []
+    for t, rows in res["rows"].items():
+        lines += [f"{res['titles'][t]}: seeds {res['seeds']}, {res['frames']} frames at "
+                  f"{res['size']['width']}x{res['size']['height']} ({res['scaling']}).", "",
+                  "| scenario | variant | Abs Rel | RMSE | d<1.25 (%) | dynamic Abs Rel | error bias (%) | object-frames |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|"]
+        for s, per in rows.items():
+            for v, row in per.items():
+                lines.append(f"| {s} | {VARIANT_LABELS[v]} | {_c(row['abs_rel'])} | {_c(row['rmse'])} | "
+                             f"{_c(100 * row['a1'], 1)} | {_c(row['dyn_abs_rel'])} | "
+                             f"{_c(row['error_bias_pct'], 1)} | {row['objects']} |")
+        lines.append("")
+    return "\n".join(lines)

@@ -1,0 +1,584 @@
+"""Video -> depth files: a decode thread, the engine, and a writer thread joined by bounded queues.
+
+Memory stays flat however long the video: at most `queue_size` decoded frames and `queue_size`
+results wait between the threads, latency statistics are fixed-size histograms, and per-frame
+records go straight to `frames.jsonl`.
+
+Output contract (shared/DESIGN.md): `depth/NNNNNN.png` always (NNNNNN = source frame index), optional
+`npy/`, `color/`, `mask/`, `ply/`, `preview.mp4`; `frames.jsonl` (a line per frame, appended only once
+all of that frame's files are renamed into place, so a line means "complete"); `run.json` (what the
+run is, written at start: lets `--resume` check it continues the same job); `summary.json` at the end.
+Every file is written whole or not at all; `frames.jsonl` grows by whole lines, and a resume drops a
+torn last line.
+"""
+from __future__ import annotations
+
+import json
+import math
+import queue
+import re
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterator
+
+import numpy as np
+
+from . import writers
+from .atomic import atomic_write_text
+from .engine import DepthEngine, FrameResult
+from .errors import DimdeError, InputError
+from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, open_source
+
+SAVE_KINDS = ("npy", "color", "video", "mask", "ply")
+PER_FRAME_DIRS = {"depth": ".png", "npy": ".npy", "color": ".png", "mask": ".png", "ply": ".ply"}
+RUN_FORMAT = "dimde-run/1"
+
+
+@dataclass(frozen=True)
+class InferOptions:
+    """What to write and which frames to read. intrinsics: (fx, fy, cx, cy) in source pixels, or None."""
+
+    save: tuple[str, ...] = ()
+    side_by_side: bool = False
+    intrinsics: tuple[float, float, float, float] | None = None
+    intrinsics_source: str | None = None
+    stride: int = 1
+    max_frames: int | None = None
+    resume: bool = False
+    overwrite: bool = False
+    queue_size: int = 4
+    ply_step: int = 1
+    video_fps: float | None = None
+
+
+# ----------------------------------------------------------------------------------- intrinsics
+
+def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]:
+    """`fx,fy,cx,cy` (pixels) or a JSON file -> ((fx, fy, cx, cy), description); DimdeError if bad.
+
+    JSON: {"fx", "fy", "cx", "cy"} or {"K": 3x3}, or Open3D's {"intrinsic_matrix": 9 values
+    column-major}; optional "width"/"height" say which image size they refer to (kept for scaling).
+    """
+    path = Path(text)
+    if text.lower().endswith(".json") or path.is_file():
+        return _intrinsics_from_json(path), f"file {path}"
+    parts = text.split(",")
+    try:
+        vals = tuple(float(v) for v in parts)
+    except ValueError:
+        raise DimdeError(f"bad --intrinsics {text!r}: expected fx,fy,cx,cy (pixels) or a JSON file") from None
+    if len(vals) != 4:
+        raise DimdeError(f"bad --intrinsics {text!r}: expected 4 numbers fx,fy,cx,cy (pixels)")
+    _check_focal(vals, text)
+    return (vals[0], vals[1], vals[2], vals[3]), "command line"
+
+
+def _check_focal(vals: tuple[float, ...], what: str) -> None:
+    """DimdeError unless fx, fy > 0 and all four values finite."""
+    if not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+        raise DimdeError(f"bad intrinsics {what}: fx, fy must be positive and all values finite")
+
+
+def _intrinsics_from_json(path: Path) -> tuple[float, float, float, float]:
+    """Read (fx, fy, cx, cy) from a JSON intrinsics file (see parse_intrinsics)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise DimdeError(f"--intrinsics file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise DimdeError(f"--intrinsics file {path}: cannot read JSON ({type(exc).__name__})") from None
+    try:
+        if all(k in data for k in ("fx", "fy", "cx", "cy")):
+            vals = tuple(float(data[k]) for k in ("fx", "fy", "cx", "cy"))
+        elif "K" in data:
+            K = np.asarray(data["K"], dtype=np.float64).reshape(3, 3)
+            vals = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        elif "intrinsic_matrix" in data:
+            K = np.asarray(data["intrinsic_matrix"], dtype=np.float64).reshape(3, 3).T  # column-major
+            vals = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        else:
+            raise KeyError("fx/fy/cx/cy, K or intrinsic_matrix")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DimdeError(f"--intrinsics file {path}: expected fx, fy, cx, cy, K or intrinsic_matrix ({exc})") from None
+    vals = tuple(float(v) for v in vals)
+    _check_focal(vals, str(path))
+    return (vals[0], vals[1], vals[2], vals[3])
+
+
+def intrinsics_matrix(fx_fy_cx_cy: tuple[float, float, float, float]) -> np.ndarray:
+    """(fx, fy, cx, cy) pixels -> K float64 3x3."""
+    fx, fy, cx, cy = fx_fy_cx_cy
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+# ---------------------------------------------------------------------------------- statistics
+
+class LatencyStats:
+    """Fixed-memory latency percentiles (ms): geometric histogram with 0.5 % wide bins, 1 us .. 1000 s."""
+
+    RATIO = 1.005
+    LO_MS = 1e-3
+
+    def __init__(self) -> None:
+        self.n_bins = int(math.ceil(math.log(1e9) / math.log(self.RATIO))) + 1
+        self.counts: dict[str, np.ndarray] = {}
+        self.sums: dict[str, float] = {}
+        self.maxima: dict[str, float] = {}
+
+    def add(self, stage: str, ms: float) -> None:
+        """Record one sample of `stage` (milliseconds)."""
+        if stage not in self.counts:
+            self.counts[stage] = np.zeros(self.n_bins, np.int64)
+            self.sums[stage], self.maxima[stage] = 0.0, 0.0
+        k = int(math.log(max(ms, self.LO_MS) / self.LO_MS) / math.log(self.RATIO))
+        self.counts[stage][min(max(k, 0), self.n_bins - 1)] += 1
+        self.sums[stage] += ms
+        self.maxima[stage] = max(self.maxima[stage], ms)
+
+    def percentile(self, stage: str, q: float) -> float:
+        """q-th percentile (0..100) of `stage` in ms (bin centre, within 0.25 %)."""
+        counts = self.counts[stage]
+        cum = np.cumsum(counts)
+        k = int(np.searchsorted(cum, max(1, math.ceil(q / 100.0 * cum[-1]))))
+        return min(self.LO_MS * self.RATIO ** (k + 0.5), self.maxima[stage])
+
+    def summary(self) -> dict[str, dict[str, float]]:
+        """{stage: {n, mean, p50, p90, p99, max}} in ms."""
+        out = {}
+        for stage, counts in self.counts.items():
+            n = int(counts.sum())
+            out[stage] = {"n": n, "mean": round(self.sums[stage] / n, 3),
+                          **{f"p{q}": round(self.percentile(stage, q), 3) for q in (50, 90, 99)},
+                          "max": round(self.maxima[stage], 3)}
+        return out
+
+
+# ------------------------------------------------------------------------------- output folder
+
+def frame_path(out_dir: Path, kind: str, index: int) -> Path:
+    """Path of one per-frame output: DIR/<kind>/NNNNNN<ext> (index = source frame index)."""
+    return out_dir / kind / f"{index:06d}{PER_FRAME_DIRS[kind]}"
+
+
+def prepare_output_dir(out_dir: Path) -> None:
+    """Create the output folder; DimdeError (one line) if it is a file or not writable."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise DimdeError(f"--out {out_dir} is a file, not a folder")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        probe = out_dir / f".dimde-write-test-{threading.get_ident()}"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as exc:
+        raise DimdeError(f"--out {out_dir} is not writable ({exc.strerror or type(exc).__name__})") from None
+
+
+def _read_jsonl(path: Path) -> list[dict[str, Any]]:
+    """Whole JSON lines of frames.jsonl (a torn or unparsable line is dropped)."""
+    if not path.is_file():
+        return []
+    records = []
+    for line in path.read_text(encoding="utf-8", errors="replace").splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and isinstance(rec.get("index"), int):
+            records.append(rec)
+    return records
+
+
+_STALE = re.compile(r"^\d{6}\.(png|npy|ply)$")
+
+
+def _clear_previous_run(out_dir: Path) -> None:
+    """Remove the files an earlier dimde-infer run wrote into out_dir (only names this tool writes)."""
+    for kind in PER_FRAME_DIRS:
+        folder = out_dir / kind
+        if folder.is_dir():
+            for p in folder.iterdir():
+                if _STALE.match(p.name):
+                    p.unlink()
+    for name in ("frames.jsonl", "summary.json", "run.json", "preview.mp4"):
+        (out_dir / name).unlink(missing_ok=True)
+
+
+def _has_previous_run(out_dir: Path) -> bool:
+    """True if out_dir holds another run's records or depth maps."""
+    return any((out_dir / n).exists() for n in ("frames.jsonl", "run.json", "summary.json")) or \
+        ((out_dir / "depth").is_dir() and any((out_dir / "depth").iterdir()))
+
+
+# ----------------------------------------------------------------------------------- run state
+
+@dataclass
+class _RunState:
+    """Bookkeeping shared by the threads of one run."""
+
+    out_dir: Path
+    opts: InferOptions
+    stats: LatencyStats = field(default_factory=LatencyStats)
+    written: int = 0
+    skipped: int = 0
+    flagged: int = 0
+    colour: writers.ColourRange | None = None
+    writer_error: BaseException | None = None
+    first_written_at: float | None = None
+    last_written_at: float | None = None
+
+
+_END = object()
+
+
+@dataclass(frozen=True)
+class _Failure:
+    """Decoder error passed through the queue (raised once every good frame is written)."""
+
+    error: BaseException
+
+
+def _put(q: "queue.Queue[Any]", item: Any, stop: threading.Event) -> bool:
+    """Put into a bounded queue, giving up when `stop` is set; True if the item went in."""
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=0.05)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+def _decode_worker(source: FrameSource, q: "queue.Queue[Any]", stop: threading.Event) -> None:
+    """Decode thread: frames (with their decode-done time) into q, then _END or a _Failure."""
+    try:
+        for frame in source:
+            if not _put(q, (frame, time.perf_counter()), stop):
+                return
+        _put(q, _END, stop)
+    except BaseException as exc:  # noqa: BLE001 - handed to the main thread, raised there
+        _put(q, _Failure(exc), stop)
+
+
+def _frames_from(q: "queue.Queue[Any]", failures: list[BaseException]) -> Iterator[tuple[Frame, float]]:
+    """Frames from the decode queue until _END; a _Failure is stored in `failures` and ends the stream."""
+    while True:
+        item = q.get()
+        if item is _END:
+            return
+        if isinstance(item, _Failure):
+            failures.append(item.error)
+            return
+        yield item
+
+
+# -------------------------------------------------------------------------------------- writer
+
+class _Writer:
+    """Writes every output of a frame, then its frames.jsonl line; runs in its own thread."""
+
+    def __init__(self, state: _RunState, K: np.ndarray, fps: float | None,
+                 on_frame: Callable[[int], None] | None) -> None:
+        self.state = state
+        self.K = K
+        self.fps = fps
+        self.on_frame = on_frame
+        self.video: writers.PreviewVideoWriter | None = None
+        self.jsonl = open(state.out_dir / "frames.jsonl", "a", encoding="utf-8")
+
+    def _colour_range(self, depth: np.ndarray) -> writers.ColourRange:
+        """The video's fixed colour range: from the first frame written, kept in run.json."""
+        st = self.state
+        if st.colour is None:
+            st.colour = writers.colour_range_from(depth)
+            run = json.loads((st.out_dir / "run.json").read_text(encoding="utf-8"))
+            run["colour_range"] = st.colour.to_dict()
+            atomic_write_text(st.out_dir / "run.json", json.dumps(run, indent=2) + "\n")
+        return st.colour
+
+    def _colour_image(self, frame: Frame, depth: np.ndarray) -> np.ndarray:
+        """Colourised depth (optionally beside the input frame), BGR uint8."""
+        img = writers.colourise(depth, self._colour_range(depth))
+        return writers.side_by_side(frame.image, img) if self.state.opts.side_by_side else img
+
+    def _video_frame(self, image: np.ndarray) -> None:
+        """Append to the preview MP4, opening it on the first frame."""
+        if self.video is None:
+            self.video = writers.PreviewVideoWriter(self.state.out_dir / "preview.mp4", self.fps or 10.0,
+                                                    (image.shape[1], image.shape[0]))
+        self.video.write(image)
+
+    def write(self, frame: Frame, result: FrameResult | None, t_decoded: float) -> None:
+        """Write a processed frame's files and record; for a resumed (skipped) frame only its preview."""
+        st, save, out = self.state, self.state.opts.save, self.state.out_dir
+        if result is None:
+            if "video" in save:
+                depth = writers.read_depth_png(frame_path(out, "depth", frame.index))
+                if depth is not None:
+                    self._video_frame(self._colour_image(frame, depth))
+            if self.on_frame is not None:
+                self.on_frame(1)
+            return
+        t0 = time.perf_counter()
+        writers.write_depth_png(frame_path(out, "depth", frame.index), result.depth)
+        if "npy" in save:
+            writers.write_depth_npy(frame_path(out, "npy", frame.index), result.depth)
+        if "color" in save or "video" in save:
+            colour = self._colour_image(frame, result.depth)
+            if "color" in save:
+                writers.write_colour_png(frame_path(out, "color", frame.index), colour)
+            if "video" in save:
+                self._video_frame(colour)
+        if "mask" in save:
+            writers.write_mask_png(frame_path(out, "mask", frame.index), result.labels)
+        if "ply" in save:
+            writers.write_ply(frame_path(out, "ply", frame.index), result.depth, frame.image, result.K,
+                              st.opts.ply_step)
+        now = time.perf_counter()
+        self._record(frame, result, 1e3 * (now - t0), 1e3 * (now - t_decoded))
+
+    def _record(self, frame: Frame, result: FrameResult, write_ms: float, e2e_ms: float) -> None:
+        """Append the frame's frames.jsonl line and its latencies."""
+        st = self.state
+        ms = {k: round(v, 3) for k, v in result.timings_ms.items()}
+        ms["write"] = round(write_ms, 3)
+        ms["end_to_end"] = round(e2e_ms, 3)
+        sigma = result.mean_sigma()
+        rec = {"index": frame.index, "time_s": None if frame.time_s is None else round(frame.time_s, 6),
+               "source": frame.name, "objects": [o.to_dict() for o in result.objects],
+               "beta": [o.beta for o in result.objects],
+               "mean_sigma": None if sigma is None else round(sigma, 6),
+               "scale": round(result.scale, 6), "iterations": result.iterations,
+               "ms": ms, "flags": list(result.flags)}
+        self.jsonl.write(json.dumps(rec) + "\n")
+        self.jsonl.flush()
+        for stage, v in ms.items():
+            st.stats.add(stage, v)
+        st.written += 1
+        st.flagged += bool(result.flags and any(f.startswith("nonfinite") for f in result.flags))
+        now = time.perf_counter()
+        st.first_written_at = st.first_written_at or now
+        st.last_written_at = now
+        if self.on_frame is not None:
+            self.on_frame(1)
+
+    def close(self, keep_video: bool) -> None:
+        """Close frames.jsonl and finish (or drop) the preview video."""
+        self.jsonl.close()
+        if self.video is not None:
+            self.video.close() if keep_video else self.video.abort()
+
+
+def _writer_worker(writer: _Writer, q: "queue.Queue[Any]", stop: threading.Event) -> None:
+    """Writer thread: drain q until _END; on an error remember it and ask everyone to stop."""
+    while True:
+        item = q.get()
+        if item is _END:
+            return
+        if writer.state.writer_error is not None:
+            continue  # keep draining so the engine thread never blocks
+        try:
+            writer.write(*item)
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            writer.state.writer_error = exc
+            stop.set()
+
+
+# ---------------------------------------------------------------------------------------- run
+
+def _complete_frames(out_dir: Path, save: tuple[str, ...]) -> tuple[set[int], list[dict[str, Any]]]:
+    """Frames whose outputs all exist and that have a frames.jsonl line: (indices, their records)."""
+    kinds = ["depth"] + [k for k in save if k in PER_FRAME_DIRS]
+    done, keep = set(), []
+    for rec in _read_jsonl(out_dir / "frames.jsonl"):
+        idx = rec["index"]
+        if idx in done:
+            continue
+        if all(frame_path(out_dir, k, idx).is_file() and frame_path(out_dir, k, idx).stat().st_size > 0
+               for k in kinds):
+            done.add(idx)
+            keep.append(rec)
+    return done, keep
+
+
+def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K: np.ndarray,
+                k_source: str) -> dict[str, Any]:
+    """What this run is (input, bundle, settings): the content of run.json."""
+    cfg = engine.cfg
+    return {"format": RUN_FORMAT, "input": str(Path(source.path).resolve()), "input_kind": source.kind,
+            "source_size": {"height": int(source.size[0]), "width": int(source.size[1])},
+            "bundle": {"name": engine.bundle.name, "path": str(engine.bundle.path),
+                       "manifest_sha256": engine.bundle.manifest_sha256},
+            "engine": {"iterations": engine.iterations, "use_dsa": cfg.use_dsa,
+                       "use_dynamic": cfg.use_dynamic, "temporal": cfg.temporal},
+            "intrinsics": {"K": K.tolist(), "source": k_source},
+            "stride": opts.stride, "save": list(opts.save), "side_by_side": opts.side_by_side,
+            "colour_range": None}
+
+
+def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[set[int], writers.ColourRange | None]:
+    """Check/prepare the folder for a fresh or resumed run; returns (complete frames, colour range)."""
+    prepare_output_dir(out_dir)
+    done: set[int] = set()
+    colour = None
+    if opts.resume and (out_dir / "run.json").is_file():
+        try:
+            old = json.loads((out_dir / "run.json").read_text(encoding="utf-8"))
+        except (OSError, json.JSONDecodeError):
+            raise DimdeError(f"--resume: {out_dir / 'run.json'} is unreadable; rerun with --overwrite") from None
+        for key in ("input", "bundle", "engine", "stride", "side_by_side"):
+            if old.get(key) != run[key]:
+                raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
+                                 f"({old.get(key)!r}); use another --out or --overwrite")
+        done, keep = _complete_frames(out_dir, opts.save)
+        atomic_write_text(out_dir / "frames.jsonl", "".join(json.dumps(r) + "\n" for r in keep))
+        if old.get("colour_range"):
+            colour = writers.ColourRange(**old["colour_range"])
+            run["colour_range"] = old["colour_range"]
+    elif _has_previous_run(out_dir):
+        if not opts.overwrite:
+            raise DimdeError(f"--out {out_dir} already holds a dimde-infer run; pass --resume to "
+                             f"continue it or --overwrite to replace it")
+        _clear_previous_run(out_dir)
+    (out_dir / "summary.json").unlink(missing_ok=True)
+    atomic_write_text(out_dir / "run.json", json.dumps(run, indent=2) + "\n")
+    if not opts.resume:
+        atomic_write_text(out_dir / "frames.jsonl", "")
+    return done, colour
+
+
+def resolve_intrinsics(engine: DepthEngine, source: FrameSource, opts: InferOptions) -> tuple[np.ndarray, str]:
+    """K (source pixels) and where it came from: the user's values, else the bundle's normalised K scaled."""
+    h, w = source.size
+    if opts.intrinsics is not None:
+        return intrinsics_matrix(opts.intrinsics), opts.intrinsics_source or "user"
+    return engine.default_intrinsics(h, w), f"bundle manifest intrinsics_norm scaled to {w}x{h}"
+
+
+def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: DepthEngine,
+              opts: InferOptions | None = None, on_frame: Callable[[int], None] | None = None,
+              stop: threading.Event | None = None) -> dict[str, Any]:
+    """Depth for every frame of `source` into out_dir; returns the summary (also in summary.json).
+
+    `stop` (set it, e.g. from a SIGINT handler) ends the run after the frame in flight; the summary's
+    status is then "interrupted". A stream that breaks mid-way writes every good frame, then raises
+    StreamBrokenError (summary status "broken"); other input/writer errors raise DimdeError likewise.
+    """
+    opts = opts or InferOptions()
+    bad = [s for s in opts.save if s not in SAVE_KINDS]
+    if bad:
+        raise DimdeError(f"unknown --save kind(s) {', '.join(bad)} (choose from {', '.join(SAVE_KINDS)})")
+    if opts.resume and opts.overwrite:
+        raise DimdeError("--resume and --overwrite exclude each other")
+    if isinstance(source, (str, Path)):
+        source = open_source(source, SourceOptions(stride=opts.stride, max_frames=opts.max_frames))
+    out_dir = Path(out_dir)
+    K, k_source = resolve_intrinsics(engine, source, opts)
+    run = _run_record(source, engine, opts, K, k_source)
+    done, colour = _start_run(out_dir, run, opts)
+    state = _RunState(out_dir=out_dir, opts=opts, colour=colour)
+    stop = stop or threading.Event()
+    engine.reset()
+    engine.warmup()
+    t_start = time.perf_counter()
+    status, error = _pipeline(source, engine, state, K, done, on_frame, stop)
+    wall = time.perf_counter() - t_start
+    summary = _summary(source, engine, state, run, status, error, wall)
+    atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
+    if error is not None:
+        if isinstance(error, DimdeError):
+            raise error
+        if isinstance(error, OSError):
+            raise DimdeError(f"cannot write to {out_dir}: {error}") from error
+        raise error
+    return summary
+
+
+def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.ndarray,
+              done: set[int], on_frame: Callable[[int], None] | None,
+              stop: threading.Event) -> tuple[str, BaseException | None]:
+    """Run decode -> engine -> writer until the end, a stop request or an error: (status, error)."""
+    q_in: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)
+    q_out: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)
+    decode_stop = threading.Event()
+    writer = _Writer(state, K, state.opts.video_fps or source.fps, on_frame)
+    decoder = threading.Thread(target=_decode_worker, args=(source, q_in, decode_stop), daemon=True,
+                               name="dimde-decode")
+    writing = threading.Thread(target=_writer_worker, args=(writer, q_out, stop), daemon=True,
+                               name="dimde-write")
+    decoder.start()
+    writing.start()
+    failures: list[BaseException] = []
+    status = "complete"
+    try:
+        status = _engine_loop(_frames_from(q_in, failures), engine, K, done, q_out, state, stop)
+    except KeyboardInterrupt:
+        status = "interrupted"
+    finally:
+        decode_stop.set()
+        q_out.put(_END)
+        writing.join()
+        decoder.join(timeout=5.0)
+    error: BaseException | None = state.writer_error or (failures[0] if failures else None)
+    if error is not None:
+        status = "broken" if isinstance(error, StreamBrokenError) else "error"
+    writer.close(keep_video=status in ("complete", "interrupted", "broken"))
+    return status, error
+
+
+def _engine_loop(frames: Iterator[tuple[Frame, float]], engine: DepthEngine, K: np.ndarray,
+                 done: set[int], q_out: "queue.Queue[Any]", state: _RunState,
+                 stop: threading.Event) -> str:
+    """Main-thread loop: peek one frame (frame 0 pairs with frame 1), run the engine, hand results on."""
+    it = iter(frames)
+    current = next(it, None)
+    ahead = next(it, None) if current is not None else None
+    prev_image: np.ndarray | None = None
+    need_prev = True
+    while current is not None:
+        if stop.is_set():
+            return "interrupted"
+        frame, t_decoded = current
+        if frame.index in done:
+            _put(q_out, (frame, None, t_decoded), threading.Event())
+            state.skipped += 1
+            need_prev = True
+        else:
+            ref = prev_image if prev_image is not None else (ahead[0].image if ahead is not None else None)
+            result = engine.run(frame.image, prev_bgr=ref if need_prev else None, K=K)
+            need_prev = False
+            _put(q_out, (frame, result, t_decoded), threading.Event())
+        prev_image = frame.image
+        current, ahead = ahead, (next(it, None) if ahead is not None else None)
+    return "interrupted" if stop.is_set() and state.writer_error is None else "complete"
+
+
+def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: dict[str, Any],
+             status: str, error: BaseException | None, wall: float) -> dict[str, Any]:
+    """The run's summary.json content."""
+    fps = None
+    if state.written and state.last_written_at is not None:
+        fps = round(state.written / max(wall, 1e-9), 3)
+    bad_index = error.index if isinstance(error, StreamBrokenError) else None
+    return {
+        "format": "dimde-summary/1", "status": status,
+        "error": None if error is None else " ".join(str(error).split()),
+        "input": {"path": run["input"], "kind": source.kind, "width": int(source.size[1]),
+                  "height": int(source.size[0]), "fps": source.fps, "frames_expected": source.frame_count()},
+        "bundle": run["bundle"], "provider": engine.providers,
+        "engine": {**run["engine"], "threads": engine.cfg.threads},
+        "intrinsics": run["intrinsics"],
+        "options": {"save": list(state.opts.save), "stride": state.opts.stride,
+                    "max_frames": state.opts.max_frames, "resume": state.opts.resume,
+                    "side_by_side": state.opts.side_by_side},
+        "frames": {"written": state.written, "skipped_complete": state.skipped,
+                   "complete_total": state.written + state.skipped, "flagged_nonfinite": state.flagged,
+                   "bad_index": bad_index},
+        "wall_s": round(wall, 3), "fps": fps,
+        "timing_note": "fps = frames written / wall time of decode+engine+write after warm-up; "
+                       "latency_ms per engine stage, 'write' = file writing, 'end_to_end' = frame "
+                       "decoded -> all its files written (includes queue waits)",
+        "latency_ms": state.stats.summary(),
+        "colour_range": None if state.colour is None else state.colour.to_dict(),
+    }

@@ -1,0 +1,209 @@
+"""Per-frame output files: 16-bit KITTI depth PNG, float32 .npy, colour PNG, mask PNG, PLY, preview MP4.
+
+Every file is written whole or not at all (temp file beside the target + rename, `dimde_infer.atomic`).
+Depth arrays are float32 [H, W] metres at the source size with 0 = invalid.
+"""
+from __future__ import annotations
+
+import io
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .atomic import atomic_path, atomic_write_with
+from .errors import DimdeError
+
+KITTI_SCALE = 256.0
+MAX_PNG_DEPTH_M = 65535.0 / KITTI_SCALE
+
+
+def _write_bytes(target: Path, data: bytes) -> None:
+    """Write bytes to target via temp file + rename (no fsync: the writer thread must keep up)."""
+    atomic_write_with(target, lambda tmp: tmp.write_bytes(data))
+
+
+def _encode_png(image: np.ndarray, compression: int = 1) -> bytes:
+    """PNG bytes of a uint8/uint16 image (grey [H, W] or BGR [H, W, 3])."""
+    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, compression])
+    if not ok:
+        raise OSError("PNG encoding failed")
+    return buf.tobytes()
+
+
+def valid_depth(depth: np.ndarray) -> np.ndarray:
+    """Mask of valid depth pixels (finite and > 0): bool [H, W]."""
+    return np.isfinite(depth) & (depth > 0)
+
+
+def depth_to_kitti_u16(depth: np.ndarray) -> np.ndarray:
+    """Depth float32 [H, W] metres -> uint16 [H, W] = round(depth x 256), 0 = invalid, clipped at 65535."""
+    good = valid_depth(depth)
+    scaled = np.where(good, depth, 0.0).astype(np.float64) * KITTI_SCALE
+    out = np.clip(np.rint(scaled), 0, 65535).astype(np.uint16)
+    out[good & (out == 0)] = 1  # a valid depth below 1/512 m must not read as invalid
+    return out
+
+
+def kitti_u16_to_depth(png: np.ndarray) -> np.ndarray:
+    """uint16 [H, W] KITTI depth PNG values -> float32 [H, W] metres (0 stays 0 = invalid)."""
+    return (png.astype(np.float32) / KITTI_SCALE).astype(np.float32)
+
+
+def write_depth_png(path: Path, depth: np.ndarray) -> None:
+    """Write depth float32 [H, W] metres as a 16-bit PNG, value = depth x 256 (KITTI), 0 = invalid."""
+    _write_bytes(path, _encode_png(depth_to_kitti_u16(depth)))
+
+
+def read_depth_png(path: Path) -> np.ndarray | None:
+    """Read a 16-bit KITTI depth PNG back to float32 [H, W] metres; None if missing or unreadable."""
+    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED) if path.is_file() else None
+    if img is None or img.dtype != np.uint16 or img.ndim != 2:
+        return None
+    return kitti_u16_to_depth(img)
+
+
+def write_depth_npy(path: Path, depth: np.ndarray) -> None:
+    """Write depth as float32 [H, W] metres in .npy format (0 = invalid)."""
+    buf = io.BytesIO()
+    np.save(buf, np.ascontiguousarray(depth, dtype=np.float32))
+    _write_bytes(path, buf.getvalue())
+
+
+@dataclass(frozen=True)
+class ColourRange:
+    """Fixed depth range (metres) of the colour map for a whole video: near = warm, far = cool."""
+
+    near: float
+    far: float
+
+    def to_dict(self) -> dict[str, float]:
+        """JSON-ready dict."""
+        return {"near": self.near, "far": self.far}
+
+
+def colour_range_from(depth: np.ndarray, low_pct: float = 2.0, high_pct: float = 98.0) -> ColourRange:
+    """Colour range from the valid depth percentiles (metres) of one frame, to be kept for the video."""
+    vals = depth[valid_depth(depth)]
+    if vals.size == 0:
+        return ColourRange(1.0, 100.0)
+    near, far = np.percentile(vals, [low_pct, high_pct])
+    near = float(max(near, 1e-3))
+    far = float(max(far, near * 1.5))
+    return ColourRange(near, far)
+
+
+def colourise(depth: np.ndarray, rng: ColourRange, colormap: int = cv2.COLORMAP_TURBO) -> np.ndarray:
+    """Depth float32 [H, W] metres -> BGR uint8 [H, W, 3]; inverse depth in the fixed range, near = warm.
+
+    Invalid pixels are black. Inverse depth spreads the colours over the near field, where most detail is.
+    """
+    good = valid_depth(depth)
+    inv = np.where(good, 1.0 / np.where(good, depth, 1.0), 0.0)
+    lo, hi = 1.0 / rng.far, 1.0 / rng.near
+    t = np.clip((inv - lo) / (hi - lo), 0.0, 1.0)
+    img = cv2.applyColorMap((t * 255.0 + 0.5).astype(np.uint8), colormap)
+    img[~good] = 0
+    return img
+
+
+def side_by_side(frame_bgr: np.ndarray, colour: np.ndarray) -> np.ndarray:
+    """Input frame BGR uint8 [H, W, 3] and colour depth [H, W, 3] side by side: [H, 2W, 3]."""
+    return np.concatenate([frame_bgr, colour], axis=1)
+
+
+def write_colour_png(path: Path, image: np.ndarray) -> None:
+    """Write a BGR uint8 image as PNG."""
+    _write_bytes(path, _encode_png(image))
+
+
+def write_mask_png(path: Path, labels: np.ndarray) -> None:
+    """Write object labels int [H, W] as 8-bit PNG: 0 = static, k = moving object k (capped at 255)."""
+    _write_bytes(path, _encode_png(np.clip(labels, 0, 255).astype(np.uint8)))
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """Valid pixels to camera points: (xyz float32 [N, 3] metres, bool mask [H', W'] of the kept pixels).
+
+    K is 3x3 in pixels; every `step`-th row and column is used (H' = ceil(H / step)).
+    """
+    z = np.ascontiguousarray(depth[::step, ::step], dtype=np.float32)
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    # Pinhole: X = (u - cx) z / fx, Y = (v - cy) z / fy (pixel centres at integer coordinates)
+    rays_x = ((np.arange(0, depth.shape[1], step, dtype=np.float32) - cx) / fx)[None, :]
+    rays_y = ((np.arange(0, depth.shape[0], step, dtype=np.float32) - cy) / fy)[:, None]
+    good = valid_depth(z)
+    zg = z[good]
+    xyz = np.empty((zg.size, 3), np.float32)
+    xyz[:, 0] = (rays_x * z)[good]
+    xyz[:, 1] = (rays_y * z)[good]
+    xyz[:, 2] = zg
+    return xyz, good
+
+
+def ply_bytes(xyz: np.ndarray, rgb: np.ndarray) -> bytes:
+    """Binary little-endian PLY of points xyz float32 [N, 3] (metres) and colours rgb uint8 [N, 3]."""
+    n = xyz.shape[0]
+    header = ("ply\nformat binary_little_endian 1.0\ncomment dimde depth point cloud (camera frame, metres)\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n")
+    rec = np.empty((n, 15), np.uint8)  # 3 x float32 little-endian + 3 x uint8 per vertex
+    rec[:, :12] = np.ascontiguousarray(xyz, dtype="<f4").view(np.uint8).reshape(n, 12)
+    rec[:, 12:] = rgb
+    return header.encode("ascii") + rec.tobytes()
+
+
+def write_ply(path: Path, depth: np.ndarray, frame_bgr: np.ndarray, K: np.ndarray, step: int = 1) -> int:
+    """Write the frame's point cloud (camera frame, metres, xyz + rgb) as binary PLY; returns the point count."""
+    xyz, good = backproject(depth, K, step)
+    rgb = frame_bgr[::step, ::step][good][:, ::-1]
+    _write_bytes(path, ply_bytes(xyz, rgb))
+    return int(xyz.shape[0])
+
+
+class PreviewVideoWriter:
+    """Preview MP4 of colour frames, written to a temp file and renamed onto `path` by `close()`."""
+
+    def __init__(self, path: Path, fps: float, size_wh: tuple[int, int]) -> None:
+        self.path = Path(path)
+        self.size_wh = size_wh
+        self.frames = 0
+        self._ctx = atomic_path(self.path, suffix=".tmp.mp4")
+        self._open = True
+        self._writer: cv2.VideoWriter | None = None
+        tmp = self._ctx.__enter__()
+        self._writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size_wh)
+        if not self._writer.isOpened():
+            self.abort()
+            raise DimdeError(f"{self.path}: cannot open an MP4 writer (OpenCV/FFmpeg mp4v)")
+
+    def write(self, image: np.ndarray) -> None:
+        """Append one BGR uint8 frame [H, W, 3], resized to the size given at open if needed."""
+        if (image.shape[1], image.shape[0]) != self.size_wh:
+            image = cv2.resize(image, self.size_wh, interpolation=cv2.INTER_AREA)
+        assert self._writer is not None
+        self._writer.write(image)
+        self.frames += 1
+
+    def close(self) -> None:
+        """Finish the file and rename it onto the target (nothing is written if no frame came)."""
+        if not self._open:
+            return
+        if self.frames == 0:
+            self.abort()
+            return
+        assert self._writer is not None
+        self._writer.release()
+        self._open = False
+        self._ctx.__exit__(None, None, None)
+
+    def abort(self) -> None:
+        """Drop the temp file; the target is left as it was."""
+        if not self._open:
+            return
+        if self._writer is not None:
+            self._writer.release()
+        self._open = False
+        reason = OSError(f"{self.path}: preview aborted")
+        self._ctx.__exit__(OSError, reason, None)  # atomic_path removes the temp file

@@ -1,0 +1,408 @@
+"""Training data: clips from a video, a folder of frames, the KITTI raw layout or a ground-truth
+sequence, and a torch Dataset of (I_{t-1}, I_t, I_{t+1}) triplets with intrinsics, motion channels
+(from `dimde_infer.motion.estimate_motion`) and augmentation.
+
+Frames are kept as BGR uint8 at the training size; intrinsics K are 3x3 in pixels of the frames they
+belong to (Monodepth2 convention: normalised K has row 0 divided by W and row 1 by H).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from dimde_infer.errors import InputError
+from dimde_infer.motion import FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels
+from dimde_infer.sources import (IMAGE_EXTENSIONS, ImageFolderSource, SourceOptions, StreamBrokenError,
+                                 VideoSource, natural_key, read_image)
+
+# KITTI-like normalised intrinsics used when a plain video or folder comes without any (ManyDepth's).
+DEFAULT_K_NORM = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
+MIN_FRAMES = 3
+
+
+@dataclass
+class Clip:
+    """One sequence of frames: BGR uint8 [F, H, W, 3] at the training size (or files read on demand)."""
+
+    name: str
+    k: np.ndarray                          # float64 [3, 3], pixels of the training size
+    size: tuple[int, int]                  # (height, width) of the frames served
+    frames: np.ndarray | None = None       # uint8 [F, H, W, 3] BGR when preloaded
+    files: list[Path] = field(default_factory=list)  # image files when read on demand
+    source_size: tuple[int, int] = (0, 0)  # (height, width) of the original frames
+
+    def __len__(self) -> int:
+        return len(self.frames) if self.frames is not None else len(self.files)
+
+    def frame(self, i: int) -> np.ndarray:
+        """Frame i as BGR uint8 [H, W, 3] at the training size."""
+        if self.frames is not None:
+            return self.frames[i]
+        image = read_image(self.files[i])
+        if image is None:
+            raise InputError(f"{self.files[i]}: cannot decode image")
+        return resize_frame(image, self.size)
+
+
+def resize_frame(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Resize BGR uint8 [h, w, 3] to size (height, width): area when shrinking, linear when growing."""
+    h, w = size
+    if image.shape[:2] == (h, w):
+        return image
+    shrink = h < image.shape[0] and w < image.shape[1]
+    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def scale_k(k: np.ndarray, sx: float, sy: float) -> np.ndarray:
+    """K 3x3 (pixels) for an image resized by (sx, sy): row 0 times sx, row 1 times sy."""
+    out = np.array(k, dtype=np.float64)
+    out[0] *= sx
+    out[1] *= sy
+    return out
+
+
+def k_from_normalised(k_norm: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """Pixel K 3x3 from normalised K (row 0 / W, row 1 / H) for size (height, width)."""
+    return scale_k(np.asarray(k_norm, dtype=np.float64), size[1], size[0])
+
+
+def k_from_params(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """K 3x3 (pixels) from focal lengths and principal point (pixels)."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def _check_k(k: np.ndarray | None, where: str) -> np.ndarray:
+    """Validated K 3x3 float64 (finite, positive focal lengths); InputError naming `where` otherwise."""
+    if k is None:
+        raise InputError(f"{where}: intrinsics missing")
+    k = np.asarray(k, dtype=np.float64)
+    if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise InputError(f"{where}: intrinsics must be a finite 3x3 matrix with positive focal lengths")
+    return k
+
+
+def _make_clip(name: str, frames: list[np.ndarray], k_src: np.ndarray, size: tuple[int, int] | None) -> Clip:
+    """Clip from decoded source frames (BGR uint8) and K at the source size, resized to size."""
+    if len(frames) < MIN_FRAMES:
+        raise InputError(f"{name}: needs at least {MIN_FRAMES} frames, found {len(frames)}")
+    src = frames[0].shape[:2]
+    out = size or src
+    k = scale_k(k_src, out[1] / src[1], out[0] / src[0])
+    data = np.stack([resize_frame(f, out) for f in frames])
+    return Clip(name=name, k=k, size=out, frames=data, source_size=src)
+
+
+def _default_k(src: tuple[int, int], intrinsics: tuple[float, ...] | None) -> np.ndarray:
+    """User intrinsics (fx, fy, cx, cy in source pixels) or the KITTI-like default K for a source size."""
+    if intrinsics is not None:
+        return _check_k(k_from_params(*intrinsics), "--intrinsics")
+    return k_from_normalised(np.array(DEFAULT_K_NORM), src)
+
+
+def read_video(path: str | Path, size: tuple[int, int] | None = None,
+               intrinsics: tuple[float, ...] | None = None) -> Clip:
+    """All frames of a video file (cv2/FFmpeg) resized to size (height, width); K from intrinsics or default."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(f"{path}: no such video file")
+    try:
+        frames = [f.image for f in VideoSource(path, SourceOptions())]
+    except StreamBrokenError as exc:
+        raise InputError(f"{path}: cannot read video ({exc})") from None
+    if not frames:
+        raise InputError(f"{path}: cannot read video (no frames)")
+    return _make_clip(path.name, frames, _default_k(frames[0].shape[:2], intrinsics), size)
+
+
+def image_files(folder: Path) -> list[Path]:
+    """Image files of a folder in natural order ('2.png' before '10.png')."""
+    return sorted((p for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")
+                   and p.suffix.lower() in IMAGE_EXTENSIONS), key=lambda p: natural_key(p.name))
+
+
+def _folder_clip(folder: Path, name: str, k_src: np.ndarray | None, size: tuple[int, int] | None,
+                 intrinsics: tuple[float, ...] | None, preload_limit: int) -> Clip:
+    """Clip from an image folder; K at source size (None: intrinsics or default); lazy past preload_limit."""
+    source = ImageFolderSource(folder, SourceOptions())
+    src = source.size
+    if len(source.files) < MIN_FRAMES:
+        raise InputError(f"{name}: needs at least {MIN_FRAMES} frames, found {len(source.files)}")
+    k_src = _default_k(src, intrinsics) if k_src is None else k_src
+    if len(source.files) > preload_limit:
+        out = size or src
+        return Clip(name=name, k=scale_k(k_src, out[1] / src[1], out[0] / src[0]), size=out,
+                    files=list(source.files), source_size=src)
+    try:
+        frames = [f.image for f in source]
+    except StreamBrokenError as exc:
+        raise InputError(str(exc)) from None
+    return _make_clip(name, frames, k_src, size)
+
+
+def read_folder(path: str | Path, size: tuple[int, int] | None = None,
+                intrinsics: tuple[float, ...] | None = None, preload_limit: int = 5000) -> Clip:
+    """A folder of frames in natural order, resized to size (height, width); K from intrinsics or default."""
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(f"{path}: no such folder")
+    return _folder_clip(path, path.name, None, size, intrinsics, preload_limit)
+
+
+def parse_kitti_calib(path: Path, camera: str = "02") -> np.ndarray:
+    """K 3x3 (pixels of the rectified image) from P_rect_<camera> in a KITTI calib_cam_to_cam.txt."""
+    key = f"P_rect_{camera}:"
+    try:
+        lines = path.read_text().splitlines()
+    except OSError:
+        raise InputError(f"{path}: cannot read KITTI calibration") from None
+    for line in lines:
+        if line.startswith(key):
+            try:
+                values = np.array([float(v) for v in line[len(key):].split()], dtype=np.float64)
+            except ValueError:
+                raise InputError(f"{path}: bad numbers in {key[:-1]}") from None
+            if values.size != 12:
+                raise InputError(f"{path}: {key[:-1]} must hold 12 numbers, found {values.size}")
+            return _check_k(values.reshape(3, 4)[:, :3], str(path))
+    raise InputError(f"{path}: no {key[:-1]} line (intrinsics missing)")
+
+
+def kitti_drives(path: Path) -> list[Path]:
+    """Drive folders (holding image_02/data) at, or up to two levels below, path."""
+    if (path / "image_02" / "data").is_dir():
+        return [path]
+    found = [p.parent.parent for p in sorted(path.glob("*/image_02/data")) + sorted(path.glob("*/*/image_02/data"))
+             if p.is_dir()]
+    return sorted(set(found), key=lambda p: natural_key(str(p)))
+
+
+def read_kitti(path: str | Path, size: tuple[int, int] | None = None, preload_limit: int = 5000) -> list[Clip]:
+    """Every drive of a KITTI raw layout (date/drive/image_02/data/*.png, date/calib_cam_to_cam.txt)."""
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(f"{path}: no such folder")
+    drives = kitti_drives(path)
+    if not drives:
+        raise InputError(f"{path}: no KITTI drive (image_02/data) found")
+    clips = []
+    for drive in drives:
+        calib = next((c / "calib_cam_to_cam.txt" for c in (drive, drive.parent)
+                      if (c / "calib_cam_to_cam.txt").is_file()), None)
+        if calib is None:
+            raise InputError(f"{drive}: calib_cam_to_cam.txt not found beside or above the drive "
+                             f"(intrinsics missing)")
+        clips.append(_folder_clip(drive / "image_02" / "data", drive.name, parse_kitti_calib(calib),
+                                  size, None, preload_limit))
+    return clips
+
+
+def read_gt_sequence(path: str | Path, size: tuple[int, int] | None = None) -> Clip:
+    """A ground-truth sequence folder (dimde-synth output): its frames/ and the K of gt.npz."""
+    path = Path(path)
+    gt = path / "gt.npz"
+    if not gt.is_file() or not (path / "frames").is_dir():
+        raise InputError(f"{path}: not a ground-truth sequence (needs frames/ and gt.npz)")
+    try:
+        with np.load(gt) as data:
+            k = data["K"] if "K" in data.files else None
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{gt}: cannot read ({exc})") from None
+    k = _check_k(k, f"{gt} (key K)")
+    return _folder_clip(path / "frames", path.name, k, size, None, preload_limit=10 ** 9)
+
+
+def open_clips(path: str | Path, size: tuple[int, int] | None = None,
+               intrinsics: tuple[float, ...] | None = None) -> list[Clip]:
+    """Clips from one data path: a video file, a GT sequence, a KITTI raw layout or a folder of frames.
+
+    intrinsics (fx, fy, cx, cy in pixels of the source frames) apply to videos and plain folders;
+    KITTI and GT sequences carry their own.
+    """
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: data path not found")
+    if path.is_file():
+        return [read_video(path, size, intrinsics)]
+    if (path / "gt.npz").is_file():
+        return [read_gt_sequence(path, size)]
+    if kitti_drives(path):
+        return read_kitti(path, size)
+    if not image_files(path):
+        raise InputError(f"{path}: no video, frames, ground-truth sequence or KITTI drive found")
+    return [read_folder(path, size, intrinsics)]
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Training augmentation (Paper Sec. 4.1: flips, colour jitter, random crops); probabilities in [0, 1]."""
+
+    flip_prob: float = 0.5
+    jitter_prob: float = 0.8
+    brightness: float = 0.2       # factor in [1 - b, 1 + b]
+    contrast: float = 0.2
+    saturation: float = 0.2
+    hue: float = 0.05             # shift in turns of the colour wheel, [-h, h]
+    crop_prob: float = 0.5
+    max_rescale: float = 1.15     # zoom in by up to this factor, then crop back to the training size
+
+    @classmethod
+    def off(cls) -> "AugmentConfig":
+        """No augmentation (evaluation and tests)."""
+        return cls(flip_prob=0.0, jitter_prob=0.0, crop_prob=0.0)
+
+
+@dataclass(frozen=True)
+class DataConfig:
+    """Dataset settings: training size (pixels), augmentation, motion masks, flow scale."""
+
+    height: int = 96
+    width: int = 320
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+    flow_scale: float = 10.0
+    cache_motion: bool = True
+
+
+@dataclass
+class MotionSample:
+    """Motion of frame t against t-1 at the training size: flow float32 [H, W, 2] (px), labels int32 [H, W]."""
+
+    flow: np.ndarray
+    labels: np.ndarray
+
+
+def jitter_params(rng: np.random.Generator, cfg: AugmentConfig) -> tuple[float, float, float, float] | None:
+    """Random (brightness, contrast, saturation, hue) for one triplet, or None (no jitter)."""
+    if rng.random() >= cfg.jitter_prob:
+        return None
+    return (rng.uniform(1 - cfg.brightness, 1 + cfg.brightness), rng.uniform(1 - cfg.contrast, 1 + cfg.contrast),
+            rng.uniform(1 - cfg.saturation, 1 + cfg.saturation), rng.uniform(-cfg.hue, cfg.hue))
+
+
+def colour_jitter(rgb: np.ndarray, params: tuple[float, float, float, float]) -> np.ndarray:
+    """Brightness, contrast, saturation, hue on RGB float32 [H, W, 3] in [0, 1]; same layout back."""
+    b, c, s, h = params
+    x = rgb * b
+    grey = (x @ np.array([0.299, 0.587, 0.114], dtype=np.float32))[..., None]
+    x = (x - grey.mean()) * c + grey.mean()
+    grey = (x @ np.array([0.299, 0.587, 0.114], dtype=np.float32))[..., None]
+    x = np.clip(grey + (x - grey) * s, 0.0, 1.0).astype(np.float32)
+    if h != 0.0:
+        hsv = cv2.cvtColor(x, cv2.COLOR_RGB2HSV)
+        hsv[..., 0] = np.mod(hsv[..., 0] + 360.0 * h, 360.0)
+        x = cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
+    return np.clip(x, 0.0, 1.0).astype(np.float32)
+
+
+def rescale_crop(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np.ndarray, scale: float,
+                 x0: int, y0: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Zoom images [H, W, 3], flow [H, W, 2] (px), labels [H, W] by scale, crop back at (x0, y0); adjust K."""
+    h, w = labels.shape
+    nh, nw = max(h, int(round(h * scale))), max(w, int(round(w * scale)))
+    sx, sy = nw / w, nh / h
+
+    def crop(a: np.ndarray) -> np.ndarray:
+        return a[y0:y0 + h, x0:x0 + w]
+
+    out = [crop(cv2.resize(im, (nw, nh), interpolation=cv2.INTER_LINEAR)) for im in images]
+    fl = crop(cv2.resize(flow, (nw, nh), interpolation=cv2.INTER_LINEAR)) * np.array([sx, sy], np.float32)
+    lab = crop(cv2.resize(labels, (nw, nh), interpolation=cv2.INTER_NEAREST))
+    k2 = scale_k(k, sx, sy)
+    k2[0, 2] -= x0
+    k2[1, 2] -= y0
+    return out, np.ascontiguousarray(fl), np.ascontiguousarray(lab), k2
+
+
+def hflip(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray,
+          k: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    """Mirror images, flow (u negated) and labels left-right; K's cx becomes (W - 1) - cx."""
+    w = labels.shape[1]
+    out = [np.ascontiguousarray(im[:, ::-1]) for im in images]
+    fl = np.ascontiguousarray(flow[:, ::-1]) * np.array([-1.0, 1.0], np.float32)
+    k2 = np.array(k, dtype=np.float64)
+    k2[0, 2] = (w - 1) - k[0, 2]
+    return out, fl, np.ascontiguousarray(labels[:, ::-1]), k2
+
+
+def _to_chw(rgb: np.ndarray) -> torch.Tensor:
+    """RGB float32 [H, W, 3] -> tensor [3, H, W]."""
+    return torch.from_numpy(np.ascontiguousarray(rgb.transpose(2, 0, 1)))
+
+
+class TripletDataset(Dataset):
+    """Samples (I_{t-1}, I_t, I_{t+1}) from clips, with K, motion channels and labels for I_t.
+
+    Item keys: index, or (index, augmentation seed). Sample dict: prev, target, next [3, H, W] RGB in
+    [0, 1] (for the losses), prev_aug, target_aug, next_aug (colour-jittered, for the nets), K, K_inv
+    [3, 3] (pixels), motion [3, H, W] (u / flow_scale, v / flow_scale, mask), mask [1, H, W],
+    labels int64 [H, W], index.
+    """
+
+    def __init__(self, clips: list[Clip], cfg: DataConfig, seed: int = 0) -> None:
+        if not clips:
+            raise InputError("no training clips")
+        self.clips, self.cfg, self.seed = clips, cfg, seed
+        self.items = [(c, t) for c, clip in enumerate(clips) for t in range(1, len(clip) - 1)]
+        if not self.items:
+            raise InputError(f"no clip has at least {MIN_FRAMES} frames")
+        self._motion: dict[int, MotionSample] = {}
+        self._flow = FlowEstimator(cfg.motion.dis_preset)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def motion(self, index: int) -> MotionSample:
+        """Flow and object labels of I_t against I_{t-1} at the training size (cached if configured)."""
+        if index in self._motion:
+            return self._motion[index]
+        c, t = self.items[index]
+        clip = self.clips[c]
+        res = estimate_motion(clip.frame(t - 1), clip.frame(t), clip.k, self.cfg.motion, self._flow)
+        sample = MotionSample(flow=res.flow.astype(np.float32), labels=res.labels.astype(np.int32))
+        if self.cfg.cache_motion:
+            self._motion[index] = sample
+        return sample
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
+        index, aug_seed = (key, 0) if isinstance(key, (int, np.integer)) else key
+        c, t = self.items[int(index)]
+        clip = self.clips[c]
+        rng = np.random.default_rng([self.seed, int(index), int(aug_seed)])
+        images = [cv2.cvtColor(clip.frame(i), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+                  for i in (t - 1, t, t + 1)]
+        mot = self.motion(int(index))
+        flow, labels, k = mot.flow, mot.labels, clip.k
+        images, flow, labels, k = self._geometric(rng, images, flow, labels, k)
+        params = jitter_params(rng, self.cfg.augment)
+        jittered = images if params is None else [colour_jitter(im, params) for im in images]
+        mask = (labels > 0).astype(np.float32)
+        augmented = MotionResult(flow=flow, residual=np.zeros_like(mask), mask=mask.astype(np.uint8),
+                                 labels=labels, objects=[])
+        motion = motion_channels(augmented, self.cfg.flow_scale)
+        out = {name: _to_chw(im) for name, im in zip(("prev", "target", "next"), images)}
+        out.update({f"{name}_aug": _to_chw(im) for name, im in zip(("prev", "target", "next"), jittered)})
+        out.update(K=torch.from_numpy(k.astype(np.float32)),
+                   K_inv=torch.from_numpy(np.linalg.inv(k).astype(np.float32)),
+                   motion=torch.from_numpy(motion), mask=torch.from_numpy(mask[None]),
+                   labels=torch.from_numpy(labels.astype(np.int64)), index=torch.tensor(int(index)))
+        return out
+
+    def _geometric(self, rng: np.random.Generator, images: list[np.ndarray], flow: np.ndarray,
+                   labels: np.ndarray, k: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+        """Random rescale + crop, then random horizontal flip (same for the triplet, flow, labels and K)."""
+        aug = self.cfg.augment
+        h, w = labels.shape
+        if aug.max_rescale > 1.0 and rng.random() < aug.crop_prob:
+            scale = rng.uniform(1.0, aug.max_rescale)
+            nh, nw = max(h, int(round(h * scale))), max(w, int(round(w * scale)))
+            x0, y0 = int(rng.integers(0, nw - w + 1)), int(rng.integers(0, nh - h + 1))
+            images, flow, labels, k = rescale_crop(images, flow, labels, k, scale, x0, y0)
+        if rng.random() < aug.flip_prob:
+            images, flow, labels, k = hflip(images, flow, labels, k)
+        return images, flow, labels, k
+

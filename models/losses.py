@@ -1,0 +1,277 @@
+"""Self-supervised losses: photometric (SSIM + L1), minimum reprojection with auto-masking,
+edge-aware smoothness, multi-scale terms, dynamic-region terms, scale alignment and IEBins stages.
+
+Images are float RGB in [0, 1], [B, 3, H, W]; depth in metres of the model's scale; disparity is the
+nets' sigmoid output. `M_dyn` is a float mask [B, 1, H, W] (1 = moving), `labels` int [B, H, W]
+(0 = static, k = object k) from `dimde_infer.motion`.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from dimde_infer.dsa import DSAConfig, fit_beta, ground_contact, support_ring
+from dimde_models.geometry import warp
+
+DSA_REFERENCE_WIDTH = 640  # LossConfig.scale_align widths are pixels of a 640 px wide image
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    """Loss weights. Paper Sec. 3.3: L_T = l_photo L_photo + l_smooth L_smooth + l_scale L_scale + l_multi L_multiscale."""
+
+    alpha: float = 0.85              # Paper Sec. 3.3: photometric SSIM/L1 trade-off
+    smooth_coef: float = 1e-3        # edge-aware smoothness weight at scale 0, divided by 2^s
+    photo_weight: float = 1.0        # lambda_photo (scale 0, static pixels)
+    smooth_weight: float = 1.0       # lambda_smooth (scale 0)
+    multiscale_weight: float = 1.0   # lambda_multiscale (scales 1..3)
+    scale_lambdas: tuple[float, ...] = (1.0, 1.0, 1.0)  # lambda_s for s = 1..3
+    dyn_weight: float = 1.0          # dynamic-region photometric + smoothness (Paper Sec. 3.1.2)
+    scale_weight: float = 0.1        # lambda_scale (Paper Sec. 3.3/3.4)
+    iebins_weight: float = 1.0       # IEBins stage photometric losses
+    iebins_gamma: float = 0.8        # stage t of T weighted gamma^(T - t)
+    automask: bool = True            # Monodepth2 auto-masking on static pixels
+    dyn_automask: bool = False       # auto-masking also inside M_dyn (off: moving objects are what it drops)
+    identity_noise: float = 1e-5     # tiny noise added to identity errors (breaks ties)
+    scale_align: DSAConfig = field(default_factory=DSAConfig)  # widths for a 640 px wide image, scaled to W
+
+
+@dataclass
+class Views:
+    """One training batch's geometry: target I_t, sources (I_{t-1}, I_{t+1}) and their poses."""
+
+    target: torch.Tensor              # [B, 3, H, W] in [0, 1], not colour-jittered
+    sources: list[torch.Tensor]       # each [B, 3, H, W]
+    poses: list[torch.Tensor]         # each [B, 4, 4]: target-camera points -> source-camera points
+    k: torch.Tensor                   # [B, 3, 3] pixels of the training size
+    k_inv: torch.Tensor               # [B, 3, 3]
+    mask: torch.Tensor                # [B, 1, H, W] float M_dyn
+    labels: torch.Tensor              # [B, H, W] int object labels
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Per-pixel SSIM of x, y [B, C, H, W] in [0, 1] with 3x3 average pooling: [B, C, H, W] in [-1, 1]."""
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    # one pooling call over the five stacked moments (x, y, x^2, y^2, xy)
+    stacked = torch.cat([x, y, x * x, y * y, x * y], 1)
+    pooled = F.avg_pool2d(F.pad(stacked, (1, 1, 1, 1), mode="reflect"), 3, 1)
+    mu_x, mu_y, e_xx, e_yy, e_xy = pooled.chunk(5, 1)
+    sig_x = e_xx - mu_x ** 2
+    sig_y = e_yy - mu_y ** 2
+    sig_xy = e_xy - mu_x * mu_y
+    num = (2 * mu_x * mu_y + c1) * (2 * sig_xy + c2)
+    den = (mu_x ** 2 + mu_y ** 2 + c1) * (sig_x + sig_y + c2)
+    return num / den
+
+
+def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
+    """Paper Sec. 3.3: pe = alpha (1 - SSIM)/2 + (1 - alpha) |I - I'|, mean over channels: [B, 1, H, W]."""
+    l1 = (pred - target).abs().mean(1, keepdim=True)
+    dssim = ((1.0 - ssim(pred, target)) / 2.0).clamp(0.0, 1.0).mean(1, keepdim=True)
+    return alpha * dssim + (1.0 - alpha) * l1
+
+
+def masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x over pixels where mask > 0 (0 with a live graph when the mask is empty)."""
+    mask = mask.expand_as(x)
+    total = mask.sum()
+    return (x * mask).sum() / total.clamp(min=1.0)
+
+
+def reprojection_errors(views: Views, depth: torch.Tensor, alpha: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Errors of every source warped with depth [B, 1, H, W]: ([B, S, H, W], valid [B, S, H, W])."""
+    errs, valids = [], []
+    for src, pose in zip(views.sources, views.poses):
+        warped, valid = warp(src, depth, pose, views.k, views.k_inv)
+        errs.append(photometric_error(warped, views.target, alpha))
+        valids.append(valid)
+    return torch.cat(errs, 1), torch.cat(valids, 1)
+
+
+def identity_errors(views: Views, alpha: float) -> torch.Tensor:
+    """Errors of the unwarped sources against the target (auto-masking): [B, S, H, W]."""
+    return torch.cat([photometric_error(src, views.target, alpha) for src in views.sources], 1)
+
+
+def min_reprojection(errors: torch.Tensor, valid: torch.Tensor, identity: torch.Tensor | None,
+                     noise: float = 1e-5) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Per-pixel minimum over sources (Monodepth2), auto-masked by the identity errors.
+
+    errors, valid [B, S, H, W]; identity [B, S, H, W] or None. Returns (loss map [B, 1, H, W]: the minimum
+    over reprojections and, if given, identity errors + noise; keep [B, 1, H, W]: 1 where a reprojection
+    wins (the auto-mask); any_valid [B, 1, H, W]: 1 where some source projects inside its image).
+    """
+    big = torch.full_like(errors, 1e3)
+    reproj = torch.where(valid > 0, errors, big)
+    best, _ = reproj.min(1, keepdim=True)
+    any_valid = (valid.amax(1, keepdim=True) > 0).to(errors.dtype)
+    if identity is None:
+        return best, any_valid, any_valid
+    ident = identity.detach() + noise * torch.randn_like(identity)
+    ident_best, _ = ident.min(1, keepdim=True)
+    keep = (best < ident_best).to(errors.dtype)
+    loss_map = torch.minimum(best, ident_best)
+    return loss_map, keep, torch.ones_like(any_valid)
+
+
+def smoothness(disp: torch.Tensor, image: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Edge-aware smoothness of mean-normalised disparity [B, 1, h, w] with image [B, 3, h, w] (scalar).
+
+    Paper Sec. 3.3: L_smooth = sum_p |d D(p)| e^{-|d I(p)|}; with mask [B, 1, h, w] only gradients whose two
+    pixels lie in the mask count (Paper Sec. 3.1.2, L_smooth^dyn on M_dyn).
+    """
+    d = disp / disp.mean((2, 3), keepdim=True).clamp(min=1e-7)
+    dx = (d[..., :, :-1] - d[..., :, 1:]).abs()
+    dy = (d[..., :-1, :] - d[..., 1:, :]).abs()
+    ix = (image[..., :, :-1] - image[..., :, 1:]).abs().mean(1, keepdim=True)
+    iy = (image[..., :-1, :] - image[..., 1:, :]).abs().mean(1, keepdim=True)
+    sx, sy = dx * torch.exp(-ix), dy * torch.exp(-iy)
+    if mask is None:
+        return sx.mean() + sy.mean()
+    mx = mask[..., :, :-1] * mask[..., :, 1:]
+    my = mask[..., :-1, :] * mask[..., 1:, :]
+    return masked_mean(sx, mx) + masked_mean(sy, my)
+
+
+def upsample_to(x: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Bilinear resize of [B, C, h, w] to [B, C, H, W] (no-op at the same size)."""
+    if x.shape[-2:] == (height, width):
+        return x
+    return F.interpolate(x, size=(height, width), mode="bilinear", align_corners=False)
+
+
+def static_photometric(views: Views, depth: torch.Tensor, cfg: LossConfig,
+                       identity: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    """Static-region photometric loss for full-res depth [B, 1, H, W], M_dyn excluded: (scalar, auto-mask)."""
+    errs, valid = reprojection_errors(views, depth, cfg.alpha)
+    loss_map, keep, usable = min_reprojection(errs, valid, identity if cfg.automask else None,
+                                              cfg.identity_noise)
+    static = (1.0 - views.mask) * usable
+    return masked_mean(loss_map, static), keep
+
+
+def dynamic_photometric(views: Views, depth_dyn: torch.Tensor, cfg: LossConfig,
+                        identity: torch.Tensor | None) -> torch.Tensor:
+    """Paper Sec. 3.1.2: L_photo^dyn = sum_p M_dyn(p) pe(I_r(p), I_{r<-s}^dyn(p)), mean over M_dyn (scalar)."""
+    errs, valid = reprojection_errors(views, depth_dyn, cfg.alpha)
+    loss_map, _, usable = min_reprojection(errs, valid, identity if cfg.dyn_automask else None,
+                                           cfg.identity_noise)
+    return masked_mean(loss_map, views.mask * usable)
+
+
+def ring_depth(d_static: np.ndarray, obj: np.ndarray, others: np.ndarray, cfg: DSAConfig) -> float | None:
+    """Static depth (metres) of the support ring around obj: ground-contact weighted median, or None if empty.
+
+    d_static float [H, W]; obj, others bool [H, W]. Same ring and weights as dimde_infer.dsa.fit_beta.
+    """
+    ring = support_ring(obj, others, cfg) & np.isfinite(d_static) & (d_static > 0)
+    if not ring.any():
+        return None
+    values = d_static[ring].astype(np.float64)
+    weights = np.where(np.broadcast_to(ground_contact(obj), obj.shape)[ring], cfg.bottom_weighting, 1.0)
+    order = np.argsort(values)
+    cum = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cum, 0.5 * cum[-1])])
+
+
+def object_scales(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Tensor,
+                  cfg: DSAConfig) -> list[tuple[int, float, float]]:
+    """Closed-form (label, beta_o, ring depth) per object of one image, detached (NumPy, dimde_infer.dsa).
+
+    Paper Sec. 3.4: beta_o aligns D_dyn on the object's border band to D_static on the ring around it
+    (dimde_infer.dsa.fit_beta: robust log-ratio fit, bounded); objects that fall back are left out.
+    d_static, d_dyn [H, W] (metres), labels int [H, W].
+    """
+    ds = d_static.detach().float().cpu().numpy()
+    dd = d_dyn.detach().float().cpu().numpy()
+    lab = labels.detach().cpu().numpy()
+    found = []
+    any_obj = lab > 0
+    for k in np.unique(lab[any_obj]):
+        obj = lab == k
+        fit = fit_beta(ds, dd, obj, any_obj & ~obj, cfg, label=int(k))
+        ring = ring_depth(ds, obj, any_obj & ~obj, cfg) if fit.beta is not None else None
+        if fit.beta is not None and ring is not None:
+            found.append((int(k), fit.beta, ring))
+    return found
+
+
+def scale_alignment_loss(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Tensor,
+                         cfg: DSAConfig) -> torch.Tensor:
+    """Paper Sec. 3.3/3.4: L_scale = sum_o |beta_o D_dyn(o) - D_static(ring_o)| (relative, mean over o's pixels).
+
+    d_static, d_dyn [B, 1, H, W] (metres), labels int [B, H, W]. Summed over objects, averaged over the
+    batch; gradients reach D_dyn only (beta_o and the ring's static depth are detached).
+    """
+    total = d_dyn.sum() * 0.0
+    for b in range(d_dyn.shape[0]):
+        for k, beta, ring in object_scales(d_static[b, 0], d_dyn[b, 0], labels[b], cfg):
+            obj = (labels[b] == k).to(d_dyn.dtype)[None, None]
+            diff = (beta * d_dyn[b:b + 1] - ring).abs() / ring
+            total = total + masked_mean(diff, obj)
+    return total / d_dyn.shape[0]
+
+
+def multiscale_terms(views: Views, depths: list[torch.Tensor], disps: list[torch.Tensor], cfg: LossConfig,
+                     identity: torch.Tensor | None) -> dict[str, torch.Tensor]:
+    """Photometric and smoothness per scale; every depth [B, 1, H, W] already upsampled to full size.
+
+    Returns photo (scale 0), smooth (scale 0), multiscale (Paper "Multi-Scale Depth Prediction":
+    sum_{s>=1} lambda_s (L_photo^s + L_smooth^s)) and automask (scale 0, float fraction kept).
+    """
+    out: dict[str, torch.Tensor] = {}
+    multi = depths[0].sum() * 0.0
+    for s, (depth, disp) in enumerate(zip(depths, disps)):
+        photo, keep = static_photometric(views, depth, cfg, identity)
+        image = F.interpolate(views.target, size=disp.shape[-2:], mode="area") if s else views.target
+        smooth = smoothness(disp, image) * (cfg.smooth_coef / 2 ** s)
+        if s == 0:
+            out["photo"], out["smooth"] = photo, smooth
+            out["automask"] = keep.mean().detach()
+        else:
+            lam = cfg.scale_lambdas[min(s - 1, len(cfg.scale_lambdas) - 1)]
+            multi = multi + lam * (photo + smooth)
+    out["multiscale"] = multi
+    return out
+
+
+def iebins_stage_loss(views: Views, stage_depths: list[torch.Tensor], cfg: LossConfig,
+                      identity: torch.Tensor | None) -> torch.Tensor:
+    """Weighted photometric loss of each IEBins stage's full-res depth [B, 1, H, W]: sum_t gamma^(T-t) L_t / sum gamma."""
+    if not stage_depths:
+        return views.target.sum() * 0.0
+    n = len(stage_depths)
+    weights = [cfg.iebins_gamma ** (n - 1 - t) for t in range(n)]
+    total = sum(w * static_photometric(views, d, cfg, identity)[0] for w, d in zip(weights, stage_depths))
+    return total / sum(weights)
+
+
+def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: list[torch.Tensor],
+               dyn_depth: torch.Tensor | None, dyn_disp: torch.Tensor | None,
+               stage_depths: list[torch.Tensor], cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """All training terms and their weighted sum ("total"); scalars keyed by name for logging.
+
+    static_depths: per scale, full-res depth [B, 1, H, W] (metres); static_disps: per scale, disparity at its
+    own resolution; dyn_depth / dyn_disp [B, 1, H, W] or None; stage_depths: IEBins full-res depths.
+    """
+    _, _, h, w = views.target.shape
+    identity = identity_errors(views, cfg.alpha)
+    depths = [upsample_to(d, h, w) for d in static_depths]
+    terms = multiscale_terms(views, depths, static_disps, cfg, identity)
+    zero = depths[0].sum() * 0.0
+    terms["photo_dyn"], terms["smooth_dyn"], terms["scale"] = zero, zero, zero
+    if dyn_depth is not None and dyn_disp is not None and views.mask.sum() > 0:
+        terms["photo_dyn"] = dynamic_photometric(views, dyn_depth, cfg, identity)
+        terms["smooth_dyn"] = smoothness(dyn_disp, views.target, views.mask) * cfg.smooth_coef
+        terms["scale"] = scale_alignment_loss(depths[0], dyn_depth, views.labels,
+                                               cfg.scale_align.scaled(w / DSA_REFERENCE_WIDTH))
+    terms["iebins"] = iebins_stage_loss(views, stage_depths, cfg, identity)
+    # Paper Sec. 3.3: L_T = l_photo L_photo + l_smooth L_smooth + l_scale L_scale + l_multi L_multiscale
+    terms["total"] = (cfg.photo_weight * terms["photo"] + cfg.smooth_weight * terms["smooth"]
+                      + cfg.multiscale_weight * terms["multiscale"]
+                      + cfg.dyn_weight * (terms["photo_dyn"] + terms["smooth_dyn"])
+                      + cfg.scale_weight * terms["scale"] + cfg.iebins_weight * terms["iebins"])
+    return terms

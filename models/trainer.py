@@ -1,0 +1,447 @@
+"""Self-supervised trainer: static + dynamic depth nets, IEBins head and pose net on monocular video.
+
+One step: the static net on I_t gives multi-scale disparity and the IEBins inputs; the pose net gives
+T_{t->t-1} and T_{t->t+1}; the dynamic net sees M_dyn * I_t and the motion channels; IEBins runs
+T_train refinement steps; `dimde_models.losses.total_loss` combines every term. Checkpoints follow
+docs/ARCHITECTURE.md ("Checkpoint") and are written atomically; a run resumes exactly (model,
+optimiser, step, RNG) and Ctrl-C saves a checkpoint first.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import DataLoader
+
+from dimde_infer.atomic import atomic_path, atomic_write_text
+from dimde_infer.errors import DimdeError
+from dimde_infer.motion import MotionConfig
+
+from . import build_models
+from .config import ModelConfig
+from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
+from .iebins_head import run_iebins
+from .layers import disp_to_depth, pose_to_matrix
+from .losses import LossConfig, Views, total_loss
+from .pose_net import split_pose
+
+CHECKPOINT_FORMAT = "dimde-checkpoint/1"
+CHECKPOINT_NAME = "ckpt_last.pt"
+LOG_NAME = "log.jsonl"
+NORM_MEAN, NORM_STD = 0.45, 0.225  # docs/ARCHITECTURE.md: (x / 255 - mean) / std
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training schedule and data settings; sizes in pixels (both multiples of 32)."""
+
+    height: int = 96
+    width: int = 320
+    batch_size: int = 6
+    lr: float = 3e-4                  # paper 1e-4; higher on CPU-sized runs to make progress
+    weight_decay: float = 0.0
+    epochs: int = 20                  # used when steps is not given
+    lr_decay_epochs: int | None = None  # paper: x lr_decay_factor every 20 epochs
+    lr_decay_factor: float = 0.1
+    seed: int = 42
+    iebins_steps: int = 2             # T_train
+    train_dynamic: bool = True
+    ckpt_every: int = 500             # steps
+    log_every: int = 10               # steps
+    num_workers: int = 0
+    grad_clip: float | None = 10.0
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    motion: MotionConfig = field(default_factory=MotionConfig)
+
+    def __post_init__(self) -> None:
+        """Check sizes and rates; DimdeError with a one-line message on a bad value."""
+        if self.height <= 0 or self.width <= 0 or self.height % 32 or self.width % 32:
+            raise DimdeError(f"training size must be positive multiples of 32, got {self.width}x{self.height}")
+        if self.batch_size < 1:
+            raise DimdeError(f"batch size must be >= 1, got {self.batch_size}")
+        if not (self.lr > 0 and math.isfinite(self.lr)):
+            raise DimdeError(f"learning rate must be positive, got {self.lr}")
+        if self.iebins_steps < 0:
+            raise DimdeError(f"iebins_steps must be >= 0, got {self.iebins_steps}")
+        if self.ckpt_every < 1 or self.log_every < 1:
+            raise DimdeError("ckpt_every and log_every must be >= 1")
+
+    @classmethod
+    def preset(cls, name: str) -> "TrainConfig":
+        """"cpu" (small, fast, the default) or "paper" (Paper Sec. 4.1: batch 16, lr 1e-4 x0.1/20 epochs,
+        wd 1e-6, 50 epochs, seed 42, 640x192)."""
+        if name == "cpu":
+            return cls()
+        if name == "paper":
+            return cls(height=192, width=640, batch_size=16, lr=1e-4, weight_decay=1e-6, epochs=50,
+                       lr_decay_epochs=20, lr_decay_factor=0.1, seed=42, iebins_steps=3, ckpt_every=2000,
+                       log_every=50, num_workers=2)
+        raise DimdeError(f"unknown training preset {name!r} (choose from cpu, paper)")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-able dict (nested configs as dicts, tuples as lists)."""
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], base: "TrainConfig | None" = None) -> "TrainConfig":
+        """Config from a dict (e.g. a --config file or a checkpoint), over `base`; unknown keys are an error."""
+        return _from_dict(cls, data, base or cls())
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+
+def _from_dict(cls: type, data: Mapping[str, Any], base: Any) -> Any:
+    """Rebuild a (nested) frozen dataclass from a dict over `base`; DimdeError on unknown keys."""
+    if not isinstance(data, Mapping):
+        raise DimdeError(f"{cls.__name__}: expected a mapping, got {type(data).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise DimdeError(f"{cls.__name__}: unknown key(s) {', '.join(unknown)}")
+    changes = {}
+    for name, value in data.items():
+        current = getattr(base, name)
+        if dataclasses.is_dataclass(current):
+            changes[name] = _from_dict(type(current), value, current)
+        elif isinstance(current, tuple):
+            changes[name] = tuple(value)
+        else:
+            changes[name] = value
+    try:
+        return dataclasses.replace(base, **changes)
+    except TypeError as exc:
+        raise DimdeError(f"{cls.__name__}: {exc}") from None
+
+
+@dataclass
+class TrainResult:
+    """What a run did: final step, checkpoint path, last logged losses, throughput (frames/s)."""
+
+    step: int
+    checkpoint: Path
+    losses: dict[str, float]
+    frames_per_s: float
+    elapsed_s: float
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch (CPU and CUDA) and NumPy's legacy global generator."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % (2 ** 32))
+
+
+def normalise(rgb: torch.Tensor) -> torch.Tensor:
+    """RGB [B, 3, H, W] in [0, 1] -> net input (x - mean) / std."""
+    return (rgb - NORM_MEAN) / NORM_STD
+
+
+def intrinsics_norm(k: np.ndarray, height: int, width: int) -> list[list[float]]:
+    """K 3x3 (pixels) -> normalised K (row 0 / W, row 1 / H) as nested lists."""
+    kn = np.array(k, dtype=np.float64)
+    kn[0] /= width
+    kn[1] /= height
+    return kn.tolist()
+
+
+def predict_poses(pose_net: nn.Module, target_n: torch.Tensor,
+                  sources_n: Sequence[torch.Tensor]) -> list[torch.Tensor]:
+    """T [B, 4, 4] mapping target-camera points into each source camera (pose net on (target, source))."""
+    poses = []
+    for src in sources_n:
+        axisangle, translation = split_pose(pose_net(torch.cat([target_n, src], 1)))
+        poses.append(pose_to_matrix(axisangle, translation))
+    return poses
+
+
+def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tensor], model_cfg: ModelConfig,
+                   train_cfg: TrainConfig) -> dict[str, torch.Tensor]:
+    """One forward pass of all nets on a batch and every loss term (see losses.total_loss)."""
+    target_n = normalise(batch["target_aug"])
+    static = nets["static_net"](target_n)
+    _, _, h, w = target_n.shape
+    # Paper "Multi-Scale Depth Prediction": every scale upsampled to full resolution before the loss
+    depths = [disp_to_depth(F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
+                            model_cfg.d_min, model_cfg.d_max) for d in static["disp"]]
+    poses = predict_poses(nets["pose_net"], target_n,
+                          [normalise(batch["prev_aug"]), normalise(batch["next_aug"])])
+    views = Views(target=batch["target"], sources=[batch["prev"], batch["next"]], poses=poses,
+                  k=batch["K"], k_inv=batch["K_inv"], mask=batch["mask"], labels=batch["labels"])
+    dyn_depth = dyn_disp = None
+    if train_cfg.train_dynamic and float(batch["mask"].sum()) > 0:
+        # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), motion cues as extra channels
+        dyn = nets["dynamic_net"](target_n * batch["mask"], batch["motion"])
+        dyn_depth, dyn_disp = dyn["depth"], dyn["disp"][0]
+    stages: list[torch.Tensor] = []
+    if train_cfg.iebins_steps > 0:
+        ie = run_iebins(nets["iebins_head"], static["context"], static["hidden0"], static["depth_lr"],
+                        static["depth"], train_cfg.iebins_steps, model_cfg)
+        # docs/ARCHITECTURE.md IEBins rule 3: D_final(t) = depth * upsample(D_t / depth_lr), per stage
+        stages = [static["depth"] * F.interpolate(d / static["depth_lr"], size=(h, w), mode="bilinear",
+                                                  align_corners=False) for d in ie["depths"]]
+    return total_loss(views, depths, static["disp"], dyn_depth, dyn_disp, stages, train_cfg.loss)
+
+
+def build_dataset(data_paths: Sequence[str | Path], train_cfg: TrainConfig, flow_scale: float = 10.0,
+                  intrinsics: tuple[float, ...] | None = None) -> TripletDataset:
+    """Triplet dataset over every clip of every data path, at the training size (flow_scale in pixels)."""
+    if not data_paths:
+        raise DimdeError("no --data path given")
+    size = (train_cfg.height, train_cfg.width)
+    clips: list[Clip] = []
+    for path in data_paths:
+        clips.extend(open_clips(path, size, intrinsics))
+    cfg = DataConfig(height=size[0], width=size[1], augment=train_cfg.augment, motion=train_cfg.motion,
+                     flow_scale=flow_scale)
+    return TripletDataset(clips, cfg, seed=train_cfg.seed)
+
+
+class BatchPlan:
+    """Batches of (index, step) keys from `start` to `stop` steps: a fresh permutation per epoch."""
+
+    def __init__(self, n_items: int, batch_size: int, seed: int, start: int, stop: int) -> None:
+        self.n, self.b, self.seed, self.start, self.stop = n_items, batch_size, seed, start, stop
+        self.steps_per_epoch = max(1, n_items // batch_size)
+
+    def batch(self, step: int) -> list[tuple[int, int]]:
+        """Keys of the batch at optimiser step `step` (deterministic in seed and step)."""
+        epoch, pos = divmod(step, self.steps_per_epoch)
+        perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
+        idx = [int(perm[(pos * self.b + j) % self.n]) for j in range(self.b)]
+        return [(i, step) for i in idx]
+
+    def __iter__(self) -> Iterator[list[tuple[int, int]]]:
+        for step in range(self.start, self.stop):
+            yield self.batch(step)
+
+    def __len__(self) -> int:
+        return max(0, self.stop - self.start)
+
+
+def learning_rate(step: int, steps_per_epoch: int, cfg: TrainConfig) -> float:
+    """Paper Sec. 4.1 step schedule: lr x decay_factor every lr_decay_epochs epochs (constant if None)."""
+    if not cfg.lr_decay_epochs:
+        return cfg.lr
+    return cfg.lr * cfg.lr_decay_factor ** ((step // steps_per_epoch) // cfg.lr_decay_epochs)
+
+
+def save_checkpoint(path: Path, nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer, step: int,
+                    model_cfg: ModelConfig, train_cfg: TrainConfig, k_norm: list[list[float]]) -> None:
+    """Write the checkpoint dict (docs/ARCHITECTURE.md "Checkpoint") atomically."""
+    state = {"format": CHECKPOINT_FORMAT, "config": model_cfg.to_dict(), "train_config": train_cfg.to_dict(),
+             "step": int(step), "optimizer": optimizer.state_dict(), "intrinsics_norm": k_norm,
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}
+    if torch.cuda.is_available():
+        state["rng"]["cuda"] = torch.cuda.get_rng_state_all()
+    for name, net in nets.items():
+        state[name] = net.state_dict()
+    with atomic_path(path, suffix=".pt") as tmp:
+        torch.save(state, tmp)
+
+
+def load_checkpoint(path: str | Path, device: str = "cpu") -> dict[str, Any]:
+    """Read a checkpoint dict and check its format; DimdeError naming the file otherwise."""
+    path = Path(path)
+    if not path.is_file():
+        raise DimdeError(f"{path}: checkpoint not found")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=False)
+    except Exception as exc:  # torch raises many types for a corrupt file
+        raise DimdeError(f"{path}: cannot read checkpoint ({type(exc).__name__})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise DimdeError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
+    return ckpt
+
+
+def nets_from_checkpoint(ckpt: Mapping[str, Any], device: str = "cpu") -> tuple[dict[str, nn.Module], ModelConfig]:
+    """Rebuild the four nets from a checkpoint dict and load their weights (eval mode)."""
+    cfg = ModelConfig.from_dict(ckpt["config"])
+    nets = build_models(cfg)
+    for name, net in nets.items():
+        net.load_state_dict(ckpt[name])
+        net.to(device).eval()
+    return nets, cfg
+
+
+@torch.no_grad()
+def predict_depth(nets: Mapping[str, nn.Module], model_cfg: ModelConfig, rgb: torch.Tensor,
+                  iterations: int = 0) -> torch.Tensor:
+    """Depth [B, 1, H, W] (metres, model scale) of RGB [B, 3, H, W] in [0, 1]: static net, then T IEBins steps."""
+    static = nets["static_net"](normalise(rgb))
+    if iterations <= 0:
+        return static["depth"]
+    ie = run_iebins(nets["iebins_head"], static["context"], static["hidden0"], static["depth_lr"],
+                    static["depth"], iterations, model_cfg)
+    return ie["depth"]
+
+
+def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
+             model_cfg: ModelConfig) -> int:
+    """Load weights, optimiser and RNG from a checkpoint into a run; returns its step."""
+    if ModelConfig.from_dict(ckpt["config"]) != model_cfg:
+        raise DimdeError("checkpoint's model config differs from this run's; resume with the same settings")
+    for name, net in nets.items():
+        net.load_state_dict(ckpt[name])
+    optimizer.load_state_dict(ckpt["optimizer"])
+    rng = ckpt.get("rng", {})
+    if "torch" in rng:
+        torch.set_rng_state(rng["torch"].cpu())
+    if "numpy" in rng:
+        np.random.set_state(rng["numpy"])
+    if "cuda" in rng and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all(rng["cuda"])
+    return int(ckpt["step"])
+
+
+def _trim_log(log_path: Path, step: int) -> None:
+    """Drop log lines after `step` (a resumed run rewrites them), atomically."""
+    if not log_path.is_file():
+        return
+    keep = []
+    for line in log_path.read_text().splitlines():
+        try:
+            if json.loads(line).get("step", 0) <= step:
+                keep.append(line)
+        except json.JSONDecodeError:
+            continue  # a line cut by a crash
+    atomic_write_text(log_path, "".join(k + "\n" for k in keep))
+
+
+def _to_device(batch: Mapping[str, torch.Tensor], device: torch.device) -> dict[str, torch.Tensor]:
+    """Move every tensor of a batch to device."""
+    return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
+
+
+def _progress(total: int, start: int, enabled: bool) -> Any:
+    """tqdm bar over optimiser steps (None when disabled)."""
+    if not enabled:
+        return None
+    from tqdm import tqdm
+    return tqdm(total=total, initial=start, unit="step", dynamic_ncols=True)
+
+
+def train(data_paths: Sequence[str | Path], out_dir: str | Path, model_cfg: ModelConfig | None = None,
+          train_cfg: TrainConfig | None = None, steps: int | None = None, resume: bool = False,
+          device: str = "cpu", progress: bool = True,
+          intrinsics: tuple[float, ...] | None = None) -> TrainResult:
+    """Train on the clips of data_paths, writing log.jsonl and ckpt_last.pt into out_dir.
+
+    steps: total optimiser steps of the run (a resumed run continues up to it); None = epochs of the
+    config. The net size is the training size (model_cfg.height/width are set from train_cfg).
+    """
+    train_cfg = train_cfg or TrainConfig()
+    model_cfg = (model_cfg or ModelConfig()).replace(height=train_cfg.height, width=train_cfg.width)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise DimdeError("--device cuda requested but CUDA is not available")
+    out = Path(out_dir)
+    ckpt_path, log_path = out / CHECKPOINT_NAME, out / LOG_NAME
+    if ckpt_path.exists() and not resume:
+        raise DimdeError(f"{out} already holds {CHECKPOINT_NAME}: pass --resume or choose another --out")
+    if resume and not ckpt_path.exists():
+        raise DimdeError(f"--resume: no {CHECKPOINT_NAME} in {out}")
+    seed_everything(train_cfg.seed)
+    dataset = build_dataset(data_paths, train_cfg, model_cfg.flow_scale, intrinsics)
+    dev = torch.device(device)
+    nets = {k: v.to(dev) for k, v in build_models(model_cfg).items()}
+    params = [p for n, net in nets.items() if n != "dynamic_net" or train_cfg.train_dynamic
+              for p in net.parameters()]
+    optimizer = torch.optim.Adam(params, lr=train_cfg.lr, betas=(0.9, 0.999), weight_decay=train_cfg.weight_decay)
+    start = 0
+    if resume:
+        start = _restore(load_checkpoint(ckpt_path, device), nets, optimizer, model_cfg)
+        _trim_log(log_path, start)
+    plan_probe = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, 0, 0)
+    total = steps if steps is not None else train_cfg.epochs * plan_probe.steps_per_epoch
+    if total < 0:
+        raise DimdeError(f"--steps must be >= 0, got {total}")
+    out.mkdir(parents=True, exist_ok=True)
+    k_norm = intrinsics_norm(dataset.clips[0].k, train_cfg.height, train_cfg.width)
+    run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev)
+    plan = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total))
+    loader = DataLoader(dataset, batch_sampler=plan, num_workers=train_cfg.num_workers,
+                        persistent_workers=False)
+    return run.loop(loader, plan, start, max(start, total), progress)
+
+
+class _Run:
+    """The mutable state of one training run (nets, optimiser, log and checkpoint paths)."""
+
+    def __init__(self, nets: dict[str, nn.Module], optimizer: torch.optim.Optimizer, model_cfg: ModelConfig,
+                 train_cfg: TrainConfig, ckpt_path: Path, log_path: Path, k_norm: list[list[float]],
+                 device: torch.device) -> None:
+        self.nets, self.optimizer, self.model_cfg, self.train_cfg = nets, optimizer, model_cfg, train_cfg
+        self.ckpt_path, self.log_path, self.k_norm, self.device = ckpt_path, log_path, k_norm, device
+
+    def save(self, step: int) -> None:
+        """Checkpoint at `step` completed optimiser steps."""
+        save_checkpoint(self.ckpt_path, self.nets, self.optimizer, step, self.model_cfg, self.train_cfg, self.k_norm)
+
+    def step(self, batch: Mapping[str, torch.Tensor], lr: float) -> dict[str, float]:
+        """One optimiser step; returns the loss terms as floats."""
+        for g in self.optimizer.param_groups:
+            g["lr"] = lr
+        for net in self.nets.values():
+            net.train()
+        terms = forward_losses(self.nets, _to_device(batch, self.device), self.model_cfg, self.train_cfg)
+        if not torch.isfinite(terms["total"]):
+            raise DimdeError("training diverged (non-finite loss); lower --lr")
+        self.optimizer.zero_grad(set_to_none=True)
+        terms["total"].backward()
+        if self.train_cfg.grad_clip:
+            params = [p for grp in self.optimizer.param_groups for p in grp["params"]]
+            torch.nn.utils.clip_grad_norm_(params, self.train_cfg.grad_clip)
+        self.optimizer.step()
+        return {k: float(v.detach()) for k, v in terms.items()}
+
+    def loop(self, loader: DataLoader, plan: BatchPlan, start: int, stop: int, progress: bool) -> TrainResult:
+        """Run steps start..stop, logging and checkpointing; Ctrl-C saves, then re-raises."""
+        bar = _progress(stop, start, progress)
+        t0 = time.perf_counter()
+        last: dict[str, float] = {}
+        fps, step = 0.0, start
+        frames = 0
+        try:
+            with self.log_path.open("a") as log:
+                tick = time.perf_counter()
+                for batch in loader:
+                    lr = learning_rate(step, plan.steps_per_epoch, self.train_cfg)
+                    last = self.step(batch, lr)
+                    step += 1
+                    now = time.perf_counter()
+                    n = int(batch["target"].shape[0])
+                    frames += n
+                    fps = n / max(now - tick, 1e-9) if fps == 0 else 0.9 * fps + 0.1 * n / max(now - tick, 1e-9)
+                    tick = now
+                    if step % self.train_cfg.log_every == 0 or step == stop:
+                        entry = {"step": step, **{k: round(v, 6) for k, v in last.items()}, "lr": lr,
+                                 "frames_per_s": round(fps, 3), "elapsed_s": round(now - t0, 3)}
+                        log.write(json.dumps(entry) + "\n")
+                        log.flush()
+                    if step % self.train_cfg.ckpt_every == 0:
+                        self.save(step)
+                    if bar is not None:
+                        bar.update(1)
+                        bar.set_postfix(loss=f"{last['total']:.4f}", photo=f"{last['photo']:.4f}",
+                                        fps=f"{fps:.1f}")
+        except KeyboardInterrupt:
+            self.save(step)
+            if bar is not None:
+                bar.close()
+            raise
+        if bar is not None:
+            bar.close()
+        self.save(step)
+        elapsed = time.perf_counter() - t0
+        avg = frames / elapsed if elapsed > 0 and frames else 0.0
+        return TrainResult(step=step, checkpoint=self.ckpt_path, losses=last, frames_per_s=avg, elapsed_s=elapsed)

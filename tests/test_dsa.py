@@ -1,0 +1,180 @@
+"""Dynamic scale alignment: recovery of a known scale error, fallbacks, bounds, shapes, NaN safety."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dimde_infer.dsa import (DSAConfig, ObjectScale, align_objects, border_band, fit_beta,
+                             resize_labels, support_ring)
+
+H, W = 96, 320
+FOCAL, CY, CAM_HEIGHT = 230.0, 30.0, 1.5
+
+
+def ground_scene(box: tuple[int, int, int, int]) -> tuple[np.ndarray, np.ndarray, float]:
+    """Static depth of a ground plane (metres) with a hole of wrong depth where an upright box stands.
+
+    box = (x0, y0, x1, y1) inclusive pixels; returns (static depth float32 [H, W], labels int32 [H, W],
+    true box depth = ground depth at the box's bottom row).
+    """
+    ys = np.arange(H, dtype=np.float32)[:, None] + 0.5
+    ground = np.where(ys > CY + 2, FOCAL * CAM_HEIGHT / np.maximum(ys - CY, 1e-3), 80.0)
+    static = np.broadcast_to(np.minimum(ground, 80.0), (H, W)).astype(np.float32).copy()
+    labels = np.zeros((H, W), np.int32)
+    x0, y0, x1, y1 = box
+    labels[y0:y1 + 1, x0:x1 + 1] = 1
+    z_true = float(FOCAL * CAM_HEIGHT / (y1 + 0.5 - CY))
+    static[labels == 1] = 70.0            # the static net's "hole": a moving object predicted far away
+    return static, labels, z_true
+
+
+@pytest.mark.parametrize("factor", [2.5, 0.4])
+def test_known_scale_error_is_removed(factor: float) -> None:
+    static, labels, z_true = ground_scene((140, 40, 179, 61))
+    rng = np.random.default_rng(0)
+    dyn = (z_true * factor * (1 + 0.01 * rng.standard_normal((H, W)))).astype(np.float32)
+    out, scales = align_objects(static, dyn, labels, DSAConfig())
+    assert len(scales) == 1 and scales[0].fallback is None and scales[0].label == 1
+    assert scales[0].beta == pytest.approx(1.0 / factor, rel=0.05)
+    obj_depth = float(np.median(out[labels == 1]))
+    assert obj_depth == pytest.approx(z_true, rel=0.05)
+    # within 5% of the static depth around it: the ground beside its contact row
+    assert obj_depth == pytest.approx(float(np.median(static[61, 125:140])), rel=0.05)
+    # outside the object nothing changes
+    np.testing.assert_array_equal(out[labels == 0], static[labels == 0])
+    assert out.dtype == np.float32 and np.isfinite(out).all()
+
+
+def test_bottom_weighting_beats_background_above() -> None:
+    """The ring above the object sees a far wall; the ground contact must still win."""
+    static, labels, z_true = ground_scene((140, 40, 179, 61))
+    static[:40, :] = 60.0                 # far wall right above the object
+    dyn = np.full((H, W), 3.0 * z_true, np.float32)
+    _, uniform = align_objects(static, dyn, labels, DSAConfig(bottom_weighting=1.0, max_support_spread=9))
+    _, weighted = align_objects(static, dyn, labels, DSAConfig())
+    err_w = abs(weighted[0].beta * 3.0 - 1.0)
+    err_u = abs(uniform[0].beta * 3.0 - 1.0)
+    assert err_w < 0.05 and err_w < err_u
+
+
+def test_tiny_support_falls_back_to_static() -> None:
+    static, labels, _ = ground_scene((140, 40, 179, 61))
+    dyn = np.full((H, W), 5.0, np.float32)
+    others = np.zeros((H, W), np.int32)
+    others[30:75, 125:195] = 2            # a second object surrounds the first: almost no static ring
+    others[labels == 1] = 1
+    others[62, 150:152] = 0               # two static pixels left next to object 1
+    out, scales = align_objects(static, dyn, others, DSAConfig())
+    s1 = next(s for s in scales if s.label == 1)
+    assert s1.beta is None and s1.fallback is not None and "support" in s1.fallback
+    assert s1.support < DSAConfig().min_support
+    np.testing.assert_array_equal(out[others == 1], static[others == 1])
+
+
+def test_inconsistent_support_falls_back() -> None:
+    static, labels, _ = ground_scene((140, 40, 179, 61))
+    rng = np.random.default_rng(1)
+    static = np.exp(rng.uniform(np.log(2), np.log(60), (H, W))).astype(np.float32)
+    static[labels == 1] = 70.0
+    dyn = np.full((H, W), 5.0, np.float32)
+    out, scales = align_objects(static, dyn, labels, DSAConfig())
+    assert scales[0].beta is None and "inconsistent" in scales[0].fallback
+    assert scales[0].spread > DSAConfig().max_support_spread
+    np.testing.assert_array_equal(out, static)
+
+
+@pytest.mark.parametrize("factor,bound", [(20.0, 0.2), (0.05, 5.0)])
+def test_beta_is_bounded(factor: float, bound: float) -> None:
+    static, labels, z_true = ground_scene((140, 40, 179, 61))
+    dyn = np.full((H, W), z_true * factor, np.float32)
+    cfg = DSAConfig()
+    out, scales = align_objects(static, dyn, labels, cfg)
+    assert scales[0].beta == pytest.approx(bound) and scales[0].clamped
+    assert cfg.beta_min <= scales[0].beta <= cfg.beta_max
+    np.testing.assert_allclose(out[labels == 1], bound * z_true * factor, rtol=1e-5)
+
+
+def test_nan_and_invalid_depth_never_leak() -> None:
+    static, labels, z_true = ground_scene((140, 40, 179, 61))
+    dyn = np.full((H, W), 2.0 * z_true, np.float32)
+    dyn[45:50, 150:160] = np.nan          # inside the object
+    dyn[40, 140:150] = np.inf             # on its border band
+    dyn[61, 160:170] = 0.0
+    static[62:64, 100:200] = np.nan       # part of the ring
+    out, scales = align_objects(static, dyn, labels, DSAConfig())
+    assert scales[0].beta == pytest.approx(0.5, rel=0.05)
+    inside = labels == 1
+    assert np.isfinite(out[inside]).all()
+    # where the dynamic depth is invalid the static depth is kept
+    np.testing.assert_array_equal(out[45:50, 150:160], static[45:50, 150:160])
+    # static NaNs outside objects are passed through untouched, none are created
+    assert np.isnan(out).sum() == np.isnan(static).sum()
+
+
+def test_all_invalid_dynamic_depth_falls_back() -> None:
+    static, labels, _ = ground_scene((140, 40, 179, 61))
+    dyn = np.full((H, W), np.nan, np.float32)
+    out, scales = align_objects(static, dyn, labels, DSAConfig())
+    assert scales[0].beta is None and scales[0].fallback
+    np.testing.assert_array_equal(out, static)
+
+
+def test_two_objects_get_their_own_scale() -> None:
+    static, labels, z1 = ground_scene((40, 40, 79, 61))
+    _, lab2, z2 = ground_scene((220, 50, 259, 75))
+    labels[lab2 == 1] = 2
+    static[lab2 == 1] = 70.0
+    dyn = np.where(labels == 1, 2.5 * z1, 0.4 * z2).astype(np.float32)
+    out, scales = align_objects(static, dyn, labels, DSAConfig())
+    by = {s.label: s for s in scales}
+    assert by[1].beta == pytest.approx(0.4, rel=0.05) and by[2].beta == pytest.approx(2.5, rel=0.05)
+    assert np.median(out[labels == 1]) == pytest.approx(z1, rel=0.05)
+    assert np.median(out[labels == 2]) == pytest.approx(z2, rel=0.05)
+
+
+def test_low_resolution_with_scaled_config() -> None:
+    """At 1/8 of the size (the IEBins grid) the scaled config still recovers the scale; NCHW shapes pass."""
+    h, w = 24, 80
+    static = np.full((1, 1, h, w), 12.0, np.float32)   # a fronto-parallel wall with the object on it
+    labels = np.zeros((h, w), np.int32)
+    labels[8:14, 30:40] = 1
+    static[0, 0][labels == 1] = 40.0
+    dyn = np.full((1, 1, h, w), 30.0, np.float32)
+    cfg = DSAConfig().scaled(1 / 8)
+    assert cfg.ring_px >= 1 and cfg.band_px >= 1 and cfg.min_support <= DSAConfig().min_support
+    out, scales = align_objects(static, dyn, labels, cfg)
+    assert out.shape == (1, 1, h, w)
+    assert scales[0].beta == pytest.approx(0.4, rel=1e-3)
+    np.testing.assert_allclose(out[0, 0][labels == 1], 12.0, rtol=1e-3)
+    # the minimum support scales with the area: 40 px at 1/8 is more than this 1 px ring holds
+    strict = DSAConfig(min_support=64 * 40).scaled(1 / 8)
+    assert strict.min_support == 40
+    _, few = align_objects(static, dyn, labels, strict)
+    assert few[0].beta is None and 0 < few[0].support < 40
+
+
+def test_fit_beta_direct_and_helpers() -> None:
+    static, labels, z_true = ground_scene((140, 40, 179, 61))
+    obj = labels == 1
+    s = fit_beta(static, np.full((H, W), z_true / 2, np.float32), obj, np.zeros_like(obj), DSAConfig(), label=7)
+    assert isinstance(s, ObjectScale) and s.label == 7 and s.beta == pytest.approx(2.0, rel=0.05)
+    band = border_band(obj, DSAConfig(band_px=2))
+    assert band.sum() == 40 * 22 - 36 * 18    # a 40 x 22 box minus its core shrunk by 2 px a side
+    assert not (band & ~obj).any()
+    ring = support_ring(obj, np.zeros_like(obj), DSAConfig(ring_px=3, gap_px=1))
+    assert not (ring & obj).any() and ring.sum() > 0
+    small = resize_labels(labels, H // 8, W // 8)
+    assert small.shape == (H // 8, W // 8) and small.dtype == np.int32 and set(np.unique(small)) == {0, 1}
+
+
+def test_no_objects_returns_static_copy() -> None:
+    static = np.random.default_rng(2).uniform(1, 50, (H, W)).astype(np.float32)
+    out, scales = align_objects(static, static * 3, np.zeros((H, W), np.int32), DSAConfig())
+    assert scales == [] and out is not static
+    np.testing.assert_array_equal(out, static)
+
+
+def test_shape_mismatch_is_rejected() -> None:
+    with pytest.raises(ValueError):
+        align_objects(np.ones((10, 10), np.float32), np.ones((10, 12), np.float32),
+                      np.zeros((10, 10), np.int32), DSAConfig())

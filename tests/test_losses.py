@@ -1,0 +1,175 @@
+"""Losses: SSIM, photometric error, minimum reprojection + auto-masking, smoothness, L_scale, total."""
+from __future__ import annotations
+
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from dimde_infer.dsa import DSAConfig  # noqa: E402
+from dimde_models.layers import pose_to_matrix  # noqa: E402
+from dimde_models.losses import (LossConfig, Views, identity_errors, min_reprojection, photometric_error,  # noqa: E402
+                                 reprojection_errors, scale_alignment_loss, smoothness, ssim,
+                                 static_photometric, total_loss)
+
+pytestmark = pytest.mark.torch
+
+
+def _texture(h: int, w: int, seed: int = 0) -> torch.Tensor:
+    """Smooth-ish random RGB texture [1, 3, h, w] in [0, 1]."""
+    g = torch.Generator().manual_seed(seed)
+    coarse = torch.rand(1, 3, h // 2, w // 2, generator=g)
+    return torch.nn.functional.interpolate(coarse, size=(h, w), mode="bilinear", align_corners=False)
+
+
+def _shift_views(patch: tuple[slice, slice] | None = None) -> tuple[Views, torch.Tensor]:
+    """Target and one source seen 2 px to the right (camera translation), with an optional patch that
+    does not change between the frames (moves with the camera); returns views and the true depth."""
+    h, w = 24, 48
+    k = torch.tensor([[[100.0, 0.0, 24.0], [0.0, 100.0, 12.0], [0.0, 0.0, 1.0]]])
+    tgt = _texture(h, w)
+    src = torch.zeros_like(tgt)
+    src[..., 2:] = tgt[..., :-2]
+    if patch is not None:
+        src[..., patch[0], patch[1]] = tgt[..., patch[0], patch[1]]
+    pose = pose_to_matrix(torch.zeros(1, 3), torch.tensor([[0.2, 0.0, 0.0]]))  # 100 * 0.2 / 10 = 2 px
+    views = Views(target=tgt, sources=[src], poses=[pose], k=k, k_inv=torch.inverse(k),
+                  mask=torch.zeros(1, 1, h, w), labels=torch.zeros(1, h, w, dtype=torch.long))
+    return views, torch.full((1, 1, h, w), 10.0)
+
+
+def test_ssim_of_identical_images_is_one_and_photometric_error_zero():
+    x = torch.rand(2, 3, 16, 20)
+    assert torch.allclose(ssim(x, x), torch.ones_like(x), atol=1e-5)
+    assert float(photometric_error(x, x).abs().max()) < 1e-6
+    y = (x + 0.2 * torch.rand_like(x)).clamp(0, 1)
+    pe = photometric_error(y, x)
+    assert pe.shape == (2, 1, 16, 20) and float(pe.mean()) > 0.01
+
+
+def test_photometric_error_mixes_ssim_and_l1_with_alpha():
+    x = torch.rand(1, 3, 12, 12)
+    y = torch.rand(1, 3, 12, 12)
+    l1 = (x - y).abs().mean(1, keepdim=True)
+    dssim = ((1 - ssim(x, y)) / 2).clamp(0, 1).mean(1, keepdim=True)
+    assert torch.allclose(photometric_error(x, y, 0.85), 0.85 * dssim + 0.15 * l1, atol=1e-6)
+    assert torch.allclose(photometric_error(x, y, 0.0), l1, atol=1e-6)
+
+
+def test_min_reprojection_takes_the_best_source_and_skips_invalid_ones():
+    errors = torch.tensor([[[[0.5]], [[0.2]]]])
+    valid = torch.tensor([[[[1.0]], [[1.0]]]])
+    best, keep, usable = min_reprojection(errors, valid, None)
+    assert float(best) == pytest.approx(0.2) and float(keep) == 1.0
+    best, _, usable = min_reprojection(errors, torch.tensor([[[[1.0]], [[0.0]]]]), None)
+    assert float(best) == pytest.approx(0.5) and float(usable) == 1.0
+    _, _, usable = min_reprojection(errors, torch.zeros_like(valid), None)
+    assert float(usable) == 0.0
+
+
+def test_correct_depth_and_pose_give_low_loss_and_wrong_depth_higher():
+    views, depth = _shift_views()
+    errs, valid = reprojection_errors(views, depth, 0.85)
+    inner = (slice(None), slice(None), slice(2, -2), slice(4, -4))
+    assert float(errs[inner].mean()) < 1e-3
+    wrong, _ = reprojection_errors(views, depth * 0.5, 0.85)
+    assert float(wrong[inner].mean()) > 10 * float(errs[inner].mean())
+
+
+def test_automask_keeps_out_a_pixel_that_does_not_change():
+    patch = (slice(8, 16), slice(20, 30))
+    views, depth = _shift_views(patch)
+    loss, keep = static_photometric(views, depth, LossConfig(), identity_errors(views, 0.85))
+    core = keep[0, 0, 10:14, 22:28]
+    outside = keep[0, 0, 2:-2, 4:16]
+    assert float(core.max()) == 0.0            # unchanged pixels: identity wins, auto-mask drops them
+    assert float(outside.mean()) > 0.95        # moving texture explained by the warp: kept
+    no_mask, _ = static_photometric(views, depth, LossConfig(automask=False), None)
+    assert float(loss) < float(no_mask)        # the unchanged patch no longer contributes its warp error
+
+
+def test_static_loss_excludes_dynamic_pixels():
+    views, depth = _shift_views()
+    depth_bad = depth.clone()
+    depth_bad[..., 8:16, 20:30] = 2.0          # wrong depth inside a region
+    base, _ = static_photometric(views, depth_bad, LossConfig(automask=False), None)
+    views.mask[..., 6:18, 18:32] = 1.0         # ...which is marked dynamic
+    masked, _ = static_photometric(views, depth_bad, LossConfig(automask=False), None)
+    assert float(masked) < 0.3 * float(base)
+
+
+def test_smoothness_is_zero_for_constant_disparity_and_edge_aware():
+    img = torch.zeros(1, 3, 16, 16)
+    assert float(smoothness(torch.full((1, 1, 16, 16), 0.3), img)) == pytest.approx(0.0, abs=1e-7)
+    step = torch.full((1, 1, 16, 16), 0.2)
+    step[..., 8:] = 0.6
+    flat_cost = float(smoothness(step, img))
+    edge_img = img.clone()
+    edge_img[..., 8:] = 1.0                    # an image edge where the disparity steps
+    assert flat_cost > 0 and float(smoothness(step, edge_img)) < 0.5 * flat_cost
+    # mean normalisation: scaling the disparity does not change the cost
+    assert float(smoothness(step * 3, img)) == pytest.approx(flat_cost, rel=1e-5)
+    # restricted to a mask that does not cover the step: zero
+    mask = torch.zeros(1, 1, 16, 16)
+    mask[..., :6] = 1.0
+    assert float(smoothness(step, img, mask)) == pytest.approx(0.0, abs=1e-7)
+
+
+def _object_scene(core_factor: float, scale: float = 1.0) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Static depth 10 m everywhere, one object; dynamic depth scale * 10 m on the object's border and
+    scale * 10 * core_factor m in its core."""
+    h, w = 48, 64
+    labels = torch.zeros(1, h, w, dtype=torch.long)
+    labels[0, 16:36, 20:44] = 1
+    d_static = torch.full((1, 1, h, w), 10.0)
+    d_dyn = torch.full((1, 1, h, w), 10.0 * scale)
+    d_dyn[..., 22:30, 26:38] = 10.0 * scale * core_factor
+    return d_static, d_dyn.requires_grad_(True), labels
+
+
+def test_scale_loss_zero_when_dynamic_depth_matches_ring_and_grows_with_mismatch():
+    cfg = DSAConfig().scaled(0.1)
+    d_static, d_dyn, labels = _object_scene(1.0)
+    assert scale_alignment_loss(d_static, d_dyn, labels, cfg).item() == pytest.approx(0.0, abs=1e-6)
+    # a uniform scale error is absorbed by beta_o (closed form): still zero
+    d_static, d_dyn, labels = _object_scene(1.0, scale=2.5)
+    assert scale_alignment_loss(d_static, d_dyn, labels, cfg).item() == pytest.approx(0.0, abs=1e-5)
+    losses = []
+    for factor in (1.2, 1.5, 2.0):
+        d_static, d_dyn, labels = _object_scene(factor)
+        loss = scale_alignment_loss(d_static, d_dyn, labels, cfg)
+        loss.backward()
+        assert d_dyn.grad is not None and float(d_dyn.grad[..., 22:30, 26:38].abs().sum()) > 0
+        assert float(d_dyn.grad[..., :10, :].abs().sum()) == 0.0  # no gradient off the object
+        losses.append(loss.item())
+    assert 0 < losses[0] < losses[1] < losses[2]
+    # a scale beyond beta's bounds cannot be absorbed: |0.2 * 100 - 10| / 10 = 1
+    d_static, d_dyn, labels = _object_scene(1.0, scale=10.0)
+    assert scale_alignment_loss(d_static, d_dyn, labels, cfg).item() == pytest.approx(1.0, rel=1e-4)
+
+
+def test_scale_loss_without_objects_is_zero():
+    d_static, d_dyn, labels = _object_scene(2.0)
+    assert scale_alignment_loss(d_static, d_dyn, torch.zeros_like(labels), DSAConfig()).item() == 0.0
+
+
+def test_total_loss_terms_are_named_finite_and_weighted():
+    views, depth = _shift_views()
+    views.mask[..., 8:16, 20:30] = 1.0
+    views.labels[..., 8:16, 20:30] = 1
+    disp = [torch.full((1, 1, 24 // 2 ** s, 48 // 2 ** s), 0.1, requires_grad=True) for s in range(4)]
+    depths = [torch.full((1, 1, 24 // 2 ** s, 48 // 2 ** s), 10.0) * (1 + 0 * d) for s, d in enumerate(disp)]
+    dyn = depth.clone().requires_grad_(True)
+    stage = [depth.clone(), depth * 1.1]
+    cfg = LossConfig()
+    terms = total_loss(views, depths, disp, dyn, disp[0], stage, cfg)
+    for name in ("photo", "smooth", "multiscale", "photo_dyn", "smooth_dyn", "scale", "iebins", "total"):
+        assert name in terms and torch.isfinite(terms[name])
+    expected = (terms["photo"] + terms["smooth"] + terms["multiscale"] + terms["photo_dyn"]
+                + terms["smooth_dyn"] + cfg.scale_weight * terms["scale"] + terms["iebins"])
+    assert terms["total"].item() == pytest.approx(expected.item(), rel=1e-5)
+    terms["total"].backward()
+    assert dyn.grad is not None and float(dyn.grad.abs().sum()) > 0
+    zeroed = total_loss(views, depths, disp, dyn, disp[0], stage,
+                        LossConfig(photo_weight=0, smooth_weight=0, multiscale_weight=0, dyn_weight=0,
+                                   scale_weight=0, iebins_weight=0))
+    assert zeroed["total"].item() == 0.0
