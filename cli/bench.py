@@ -14,9 +14,25 @@ import numpy as np
 
 from dimde_cli.common import debug_option, handle_errors
 from dimde_infer.bench import BenchConfig, TorchRunner, markdown, parse_size, parse_sweep, run_bench, text_summary, write_json
-from dimde_infer.bundle import GRAPH_IO, load_manifest
+from dimde_infer.bundle import GRAPH_IO, load_bundle, sha256_file
 from dimde_infer.errors import DimdeError
 from dimde_infer.projection import TARGETS, Efficiency
+
+
+def _check_origin(checkpoint: Path, bundle: str | None, cfg: Any) -> None:
+    """DimdeError unless the bundle was exported from this checkpoint (manifest sha256, else the net config)."""
+    from dimde_models import ModelConfig
+
+    training = load_bundle(bundle).manifest.training
+    recorded = (training.get("checkpoint") or {}).get("sha256")
+    if recorded:
+        if sha256_file(checkpoint) != recorded:
+            raise DimdeError(f"{checkpoint}: not the checkpoint this bundle was exported from (sha256 differs "
+                             f"from the manifest's training.checkpoint)")
+        return
+    trained = training.get("config")
+    if isinstance(trained, dict) and ModelConfig.from_dict(trained) != cfg:
+        raise DimdeError(f"{checkpoint}: its net config differs from the bundle's training config")
 
 
 def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> TorchRunner:
@@ -32,11 +48,7 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
     if not isinstance(ckpt, dict) or ckpt.get("format") != "dimde-checkpoint/1":
         raise DimdeError(f"{checkpoint}: not a dimde-checkpoint/1 file")
     cfg = ModelConfig.from_dict(ckpt["config"])
-    if bundle is not None:
-        trained = load_manifest(bundle).training.get("config")
-        if isinstance(trained, dict) and ModelConfig.from_dict(trained).replace(height=cfg.height, width=cfg.width) != cfg:
-            raise DimdeError(f"{checkpoint}: its net config differs from the bundle's training config "
-                             f"(pass the checkpoint the bundle was exported from)")
+    _check_origin(checkpoint, bundle, cfg)
     nets = build_models(cfg)
     for name in ("static_net", "dynamic_net", "iebins_head"):
         nets[name].load_state_dict(ckpt[name])

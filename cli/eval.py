@@ -5,6 +5,7 @@ Thin wrapper over `dimde_infer.evaluate` and `dimde_infer.metrics`; never import
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from typing import Any
 
 import click
@@ -17,7 +18,7 @@ from dimde_infer.evaluate import (EVAL_SEEDS, FORMATS, SYNTH_METRICS, EvalConfig
                                   markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
                                   summarise)
 from dimde_infer.gt_formats import protocol_for
-from dimde_infer.metrics import CROPS
+from dimde_infer.metrics import CROPS, json_safe
 
 
 def _seeds(text: str | None) -> tuple[int, ...]:
@@ -84,8 +85,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     text: list[str] = []
     if pred_dir is not None:
         base = protocol_for(fmt) if fmt and fmt != "synthetic" else SYNTH_METRICS
-        mcfg = base.__class__(min_depth=base.min_depth, max_depth=max_depth or base.max_depth,
-                              crop=crop or base.crop)
+        mcfg = replace(base, max_depth=max_depth or base.max_depth, crop=crop or base.crop)
         res = score_dirs(pred_dir, gt_dir, mcfg)  # type: ignore[arg-type]
         out["files"] = res
         text.append(markdown_results({"files": res}) if as_markdown else _headline("files", res["metrics"]))
@@ -108,7 +108,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                         "\n".join(_row_line(f"{s} {v}", row) for rows in out["scenarios"]["rows"].values()
                                   for s, per in rows.items() for v, row in per.items()))
     if json_path:
-        atomic_write_text(json_path, json.dumps(out, indent=2) + "\n")
+        atomic_write_text(json_path, json.dumps(json_safe(out), indent=2, allow_nan=False) + "\n")
     click.echo("\n".join(text))
 
 

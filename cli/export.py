@@ -24,8 +24,7 @@ def _summary(out: Path) -> str:
     if "int8_depth_error" in m.parity:
         e = m.parity["int8_depth_error"]
         lines.append(f"  int8 depth error vs fp32: median {e['median_rel']:.2e}, p99 {e['p99_rel']:.2e}")
-    total = sum(v for v in m.export.get("time_s", {}).values())
-    lines.append(f"  export time {total:.1f} s")
+    lines.append(f"  export time {m.export.get('time_s', {}).get('total', float('nan')):.1f} s")
     return "\n".join(lines)
 
 

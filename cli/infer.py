@@ -7,6 +7,7 @@ user errors into one line on stderr with exit code 2. Ctrl-C stops after the fra
 from __future__ import annotations
 
 import dataclasses
+import os
 import signal
 import sys
 import threading
@@ -42,6 +43,7 @@ def stop_on_sigint(stop: threading.Event) -> Iterator[None]:
         return
 
     def handler(signum: int, frame: Any) -> None:
+        """SIGINT: ask the run to stop; a second one aborts."""
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set()
@@ -92,6 +94,11 @@ def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | No
          side_by_side: bool, intrinsics: str | None, max_frames: int | None, stride: int, resume: bool,
          overwrite: bool, quiet: bool, debug: bool) -> None:
     """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image)."""
+    if not debug:
+        # FFmpeg prints decoder complaints (e.g. on a truncated file) straight to stderr; the error
+        # line says what matters. Read by OpenCV when it opens its first capture in this process.
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     opts = InferOptions(save=parse_save(save), side_by_side=side_by_side, stride=stride,
                         max_frames=max_frames, resume=resume, overwrite=overwrite)
     if intrinsics:
@@ -112,3 +119,7 @@ def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | No
         click.echo(_end_report(summary, out_dir), err=True)
     if summary["status"] == "interrupted":
         sys.exit(EXIT_INTERRUPTED)
+
+
+if __name__ == "__main__":
+    main()

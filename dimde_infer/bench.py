@@ -11,7 +11,8 @@ over the frames where it ran (`runs` says how many).
 
 JSON schema (`--json FILE`, "dimde-bench/1"; ms = milliseconds, all keys always present):
   format, bundle {name, path, manifest_sha256, dynamic_size, input_size}
-  machine {cpu, cores, python, platform, numpy, onnxruntime, opencv}
+  machine {cpu, cores, load_avg_1m (other work on the machine when the run started), python, platform,
+           numpy, onnxruntime, opencv}
   provider, providers (per graph), size {height, width} (net input, pixels), source_size,
   iterations, frames, warmup, input ("generator:<scenario>:seed" or the video path)
   stages.<name>.{p50_ms, p90_ms, p99_ms, mean_ms, runs}
@@ -49,6 +50,7 @@ from .engine import DepthEngine, EngineConfig, NetGeometry
 from .errors import DimdeError
 from .flops import ONNX_MISSING, GraphCost, bundle_input_shapes, count_graph, onnx_available
 from .iebins import initial_bins
+from .metrics import json_safe
 from .projection import (PAPER, TARGETS, Efficiency, calibrate_cpu, measure_bandwidth, measure_cpu_peak,
                          project_all)
 from .sources import open_source
@@ -103,7 +105,8 @@ def machine_info() -> dict[str, Any]:
                 break
     except OSError:
         pass
-    return {"cpu": cpu, "cores": os.cpu_count(), "python": platform.python_version(),
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else None
+    return {"cpu": cpu, "cores": os.cpu_count(), "load_avg_1m": load, "python": platform.python_version(),
             "platform": platform.platform(), "numpy": np.__version__, "onnxruntime": ort.__version__,
             "opencv": cv2.__version__}
 
@@ -338,6 +341,7 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
     for t in cfg.targets:
         if t not in TARGETS:
             raise DimdeError(f"unknown target {t!r}: expected one of {', '.join(TARGETS)} or all")
+    machine = machine_info()  # before any work of ours, so the load average is other work
     bundle = load_bundle(bundle_path)
     m = bundle.manifest
     size = cfg.size or (m.input_size.height, m.input_size.width)
@@ -357,7 +361,7 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
             "bundle": {"name": bundle.name, "path": str(bundle.path), "manifest_sha256": bundle.manifest_sha256,
                        "dynamic_size": m.dynamic_size,
                        "input_size": {"height": m.input_size.height, "width": m.input_size.width}},
-            "machine": machine_info(),
+            "machine": machine,
             "provider": cfg.provider,
             "providers": dict(engine.providers),
             "size": {"height": size[0], "width": size[1]},
@@ -413,14 +417,7 @@ def _sweep(bundle: Bundle, cfg: BenchConfig, sweep: tuple[str, list[Any]], size:
 
 def write_json(result: dict[str, Any], path: str | os.PathLike) -> None:
     """Write the result as indented JSON, whole or not at all."""
-    atomic_write_text(path, json.dumps(result, indent=2, default=_json_default) + "\n")
-
-
-def _json_default(obj: Any) -> Any:
-    """JSON fallback for NumPy scalars and tuples."""
-    if isinstance(obj, (np.floating, np.integer)):
-        return obj.item()
-    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+    atomic_write_text(path, json.dumps(json_safe(result), indent=2, allow_nan=False) + "\n")
 
 
 def _f(v: Any, nd: int = 2) -> str:
@@ -432,7 +429,8 @@ def markdown(result: dict[str, Any]) -> str:
     """README-ready markdown: machine line, stage table, graph table, projection table, PyTorch, sweep."""
     mach = result["machine"]
     size = result["size"]
-    lines = [f"Measured on {mach['cpu']} ({mach['cores']} cores), onnxruntime {mach['onnxruntime']}, "
+    load = "" if mach.get("load_avg_1m") is None else f", 1-min load average {mach['load_avg_1m']:.1f} at start"
+    lines = [f"Measured on {mach['cpu']} ({mach['cores']} cores{load}), onnxruntime {mach['onnxruntime']}, "
              f"provider {', '.join(sorted(set(result['providers'].values())))}; net {size['width']}x{size['height']}, "
              f"T = {result['iterations']}, {result['frames']} frames after {result['warmup']} warm-up, "
              f"input {result['input']}; peak RSS {result['peak_rss_mb']:.0f} MB.", "",
@@ -456,7 +454,7 @@ def markdown(result: dict[str, Any]) -> str:
         lines += ["", f"PROJECTIONS (roofline, not measurements): max(FLOPs / (peak x efficiency), bytes / "
                       f"bandwidth) per graph + this machine's non-net stages x the target's assumed CPU slowdown.",
                   "", "| target | precision | nets ms | CPU stages ms | projected ms/frame | paper ms | "
-                      "paper model (124.7 GFLOPs) at this efficiency, ms |", "|---|---|---:|---:|---:|---:|---:|"]
+                      "paper model (124.7 GFLOPs) at this efficiency, compute only, ms |", "|---|---|---:|---:|---:|---:|---:|"]
         for t, per in result["projections"].items():
             for p, pr in per.items():
                 lines.append(f"| {t} | {p} | {_f(pr['net_ms'])} | {_f(pr['cpu_stages'].get('ms'))} | "

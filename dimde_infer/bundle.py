@@ -5,10 +5,16 @@ A bundle is a folder with ``static_net.onnx``, ``dynamic_net.onnx``, ``iebins_st
 it never imports torch or onnx.
 
 CPU threading: the runtime chains three sessions per frame (static net, dynamic net, T IEBins
-steps). With one intra-op pool per session, idle pools spin while the next session works and the
-pools fight for the cores; measured on a 2-core machine (see ``CpuThreading``), per-session pools
-with spinning disabled were as fast as or faster than one process-wide pool, and they need no
-process-global state, so that is what ``create_sessions`` does on CPU.
+steps). By default each session owns an intra-op pool whose threads keep spinning after their
+session returns, stealing the cores from the next session. Measured on the 2-core development
+machine (shared with other jobs, so absolute figures are noisy), "cpu" preset at 640x192, static +
+dynamic + 5 steps per frame, 2 threads, median ms over 25 frames per run, interleaved runs
+(3 for the default, 5 for the others):
+per-session pools with spinning (default) 447-750; one process-wide pool
+(`set_global_thread_pool_sizes` + `use_per_session_threads = False`) 260-522; per-session pools
+with `session.intra_op.allow_spinning = 0` 86-268, the fastest in every round. So
+`create_sessions` uses per-session pools without spinning; it also needs no process-global state
+(a global pool can be sized once per process, before the first session).
 """
 from __future__ import annotations
 

@@ -173,8 +173,11 @@ class DepthEngine:
         self.ieb_cfg: IEBinsConfig = self.bundle.iebins_config()
         # DSA between IEBins steps works at 1/r: ring, gap and band widths shrink with the grid
         self.dsa_low = self.cfg.dsa.scaled(1.0 / self.geometry.stride)
-        self.mean = np.array(m.normalize.mean, dtype=np.float32).reshape(1, 3, 1, 1)
-        self.std = np.array(m.normalize.std, dtype=np.float32).reshape(1, 3, 1, 1)
+        mean = np.array(m.normalize.mean, dtype=np.float64)
+        std = np.array(m.normalize.std, dtype=np.float64)
+        # (x / 255 - mean) / std = x * gain - offset, constants in BGR order to match the frame
+        self._gain = (1.0 / (255.0 * std))[::-1].astype(np.float32)
+        self._offset = (mean / std)[::-1].astype(np.float32)
         self.flow_scale = float(m.flow_scale)
         self.sessions = create_sessions(self.bundle, self.cfg.provider, self.cfg.threads)
         self.providers = session_providers(self.sessions)
@@ -197,8 +200,8 @@ class DepthEngine:
 
     def preprocess(self, small_bgr: np.ndarray) -> np.ndarray:
         """Net-size BGR uint8 [H, W, 3] -> float32 [1, 3, H, W] RGB, (x / 255 - mean) / std (manifest)."""
-        rgb = small_bgr[:, :, ::-1].astype(np.float32).transpose(2, 0, 1)[None]
-        return np.ascontiguousarray((rgb * (1.0 / 255.0) - self.mean) / self.std, dtype=np.float32)
+        x = small_bgr.astype(np.float32) * self._gain - self._offset
+        return np.ascontiguousarray(x.transpose(2, 0, 1)[::-1])[None]  # HWC BGR -> 1CHW RGB
 
     def _run(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Run one graph; outputs in contract order."""

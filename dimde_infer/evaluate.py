@@ -30,7 +30,7 @@ import numpy as np
 from .bundle import Bundle, load_bundle
 from .engine import DepthEngine, EngineConfig
 from .errors import DimdeError, InputError
-from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load
+from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
 from .motion import reference_index
 from .sources import natural_key
@@ -137,12 +137,11 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
     out: dict[str, Any] = {}
     for f in formats:
         sources = find_frames(folder, f)
-        scorer: DepthScorer | None = None
+        scorer = DepthScorer(protocol_for(f))
         names = []
         bar = _bar(len(sources), f, cfg.progress)
         for k, src in enumerate(sources):
             frame = load(src)
-            scorer = scorer or DepthScorer(frame.protocol)
             engine.reset()
             res = engine.run(frame.image_bgr, K=frame.K)
             gt = frame.depth
@@ -150,7 +149,6 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
             names.append(src.name)
             bar.update(1)
         bar.close()
-        assert scorer is not None
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
                   "protocol": "single image, no motion; " + _protocol_text(scorer.cfg), "metrics": scorer.result()}
     return out
@@ -266,7 +264,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
 def run_ablation(bundle: Bundle, cfg: EvalConfig, seeds: tuple[int, ...] = EVAL_SEEDS,
                  size: tuple[int, int] | None = None, frames: int = 8,
                  scenarios: tuple[str, ...] = ABLATION_SCENARIOS) -> dict[str, Any]:
-    """Paper Table 2 layout: full / no IEBins (T = 0) / no DSA / neither, pooled over generator scenarios."""
+    """Paper Table 2 layout: full / no IEBins (T = 0) / no DSA / neither, averaged over generator scenarios."""
     res = _run_tables(bundle, cfg, {"ablation": scenarios}, tuple(VARIANTS), seeds, size, frames)
     pooled = {v: _mean_rows([res["rows"]["ablation"][s][v] for s in scenarios]) for v in VARIANTS}
     res["scenarios"] = list(scenarios)

@@ -306,3 +306,17 @@ def score_frames(preds: list[np.ndarray], gts: list[np.ndarray], dynamics: list[
     for i, (p, g) in enumerate(zip(preds, gts)):
         scorer.add(p, g, None if dynamics is None else dynamics[i])
     return scorer.result()
+
+
+def json_safe(obj: object) -> object:
+    """A copy of a JSON-ready structure with NaN / inf floats as None (strict JSON) and tuples as lists."""
+    if isinstance(obj, float):
+        return obj if math.isfinite(obj) else None
+    if isinstance(obj, (np.floating, np.integer)):
+        return json_safe(obj.item())
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    return obj
+

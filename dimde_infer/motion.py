@@ -19,19 +19,29 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
        from where a static point could be). This is the cue for pure forward translation, where
        epipolar lines are radial and an object moving along its line (a car ahead pulling away) has
        ~zero epipolar distance but flow of the wrong sign.
+   The residual vector is measured through the local structure tensor (only its component across
+   image edges counts: along a straight edge flow is not observable, the aperture problem), and
+   pixels with too little texture (sky, blank walls) or a static parallax too large for DIS are not
+   judged. It is computed on ``residual_step`` blocks (DIS "fast" works at 1/4 size anyway).
    Fallbacks: if the camera barely moves (median flow < ``min_parallax``) the raw flow magnitude is
    the residual (paper Sec. 3.1.1); if it only rotates (rotation-compensated parallax <
    ``min_parallax``) the rotation-compensated flow magnitude; if RANSAC fails or finds too few
    inliers, the raw magnitude.
-4. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual instead,
-   then a morphological open/close and connected components with a minimum area give the objects.
+   Optional: with a depth map of the current frame (any scale, e.g. the static net's), each static
+   pixel must move by the parallax its depth predicts (a rigid-flow test; the unknown translation
+   length is the median over textured pixels), which also finds objects moving along their epipolar
+   line.
+4. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual instead
+   (T = t_motion + t_rel |d|, flow error grows with the parallax), then a morphological open/close
+   and connected components with a minimum area give the objects.
 
 Limitations (see shared/ANCHORS.md, "the hard case"): an object moving exactly with the camera (a car
 ahead at the camera's speed) has ~zero flow relative to the camera and is indistinguishable from a
-point at infinity, so it cannot be found from two-frame flow alone. An object moving along its own
-epipolar line towards the static direction (an oncoming car in a pure forward drive) looks like a
-closer static point: without depth its motion is not observable either. Flow is also unreliable in
-textureless regions and at occlusion boundaries, which the morphology only partly cleans.
+point at infinity, so it cannot be found from two-frame flow alone. More generally, without depth any
+object moving along its own epipolar line in the static direction (in a forward drive: oncoming
+traffic, or traffic ahead slower than the camera) looks like a static point at another depth and is
+not found; only crossing objects and objects pulling away are. DIS also loses small fast objects
+(it follows the background there) and large displacements near the image bottom.
 """
 from __future__ import annotations
 
@@ -55,8 +65,12 @@ class MotionConfig:
     """Motion-mask settings; all lengths in pixels of the image passed in (the net size at run time)."""
 
     dis_preset: str = "fast"          # OpenCV DIS preset: "ultrafast" | "fast" | "medium"
-    t_motion: float = 1.25            # threshold on the ego-compensated residual (px) ...
-    t_rel: float = 0.15               # ... plus this fraction of the translational parallax |d| (flow error grows with |d|)
+    dis_finest_scale: int | None = None  # override the preset's finest pyramid level (0 = full size)
+    t_motion: float = 1.0             # threshold on the ego-compensated residual (px) ...
+    t_rel: float = 0.15               # ... plus this fraction of the static parallax |d| (flow error grows with |d|)
+    t_rel_depth: float = 0.3          # the same fraction when a depth map predicts the parallax
+    max_parallax_frac: float = 0.04   # static parallax above this fraction of the width is not judged
+                                      # (DIS loses such large motions, e.g. the road at the image bottom)
     open_px: int = 3                  # morphological opening kernel (px), removes speckles; 0 = off
     close_px: int = 7                 # morphological closing kernel (px), fills holes; 0 = off
     min_area_px: int = 48             # smallest object kept (px) ...
@@ -65,15 +79,17 @@ class MotionConfig:
     ransac_prob: float = 0.999        # RANSAC confidence
     ransac_max_iters: int = 500       # RANSAC iteration cap
     ransac_method: str = "usac"       # "usac" (OpenCV USAC: RANSAC with local optimisation) or "ransac"
-    max_vote_points: int = 128        # inliers used for the cheirality vote among E's four poses
+    max_vote_points: int = 64         # inliers used for the cheirality vote among E's four poses
     grid_step: int = 16               # spacing of the flow correspondences used for the pose (px)
     border_px: int = 8                # margin left out of the correspondence grid (px)
     min_points: int = 24              # fewest correspondences for an essential matrix
     min_inlier_ratio: float = 0.35    # below this the pose is rejected (fallback: raw magnitude)
     min_parallax: float = 0.5         # median flow / parallax (px) below which the camera is "not moving"
-    residual_step: int = 2            # residual is computed on step x step blocks, then upsampled
-    min_texture: float = 0.5          # weaker structure-tensor direction (grey levels / px) below which
-                                      # flow is not trusted (sky, blank walls, straight edges); 0 = off
+    residual_step: int = 4            # residual and mask are computed on step x step blocks (DIS "fast"
+                                      # estimates flow at 1/4 size anyway), then upsampled
+    aperture: bool = True             # count only the residual across image edges (structure tensor)
+    min_texture: float = 1.0          # gradient strength (grey levels / px) below which flow is not
+                                      # trusted (sky, blank walls); 0 = off (needs aperture)
     connectivity: int = 8             # connected-component connectivity (4 or 8)
 
     def min_area(self, height: int, width: int) -> int:
@@ -106,12 +122,19 @@ class MotionResult:
 class FlowEstimator:
     """Holds one OpenCV DIS object for a preset (create once per video, not per frame)."""
 
-    def __init__(self, preset: str = "fast") -> None:
+    def __init__(self, preset: str = "fast", finest_scale: int | None = None) -> None:
         """Create the DIS optical-flow object for `preset` ("ultrafast" | "fast" | "medium")."""
         if preset not in _DIS_PRESETS:
             raise InputError(f"unknown DIS preset {preset!r} (choose from {', '.join(_DIS_PRESETS)})")
         self.preset = preset
+        self.finest_scale = finest_scale
         self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[preset])
+        if finest_scale is not None:
+            self._dis.setFinestScale(int(finest_scale))
+
+    def matches(self, cfg: MotionConfig) -> bool:
+        """Whether this estimator was built for cfg's DIS settings."""
+        return self.preset == cfg.dis_preset and self.finest_scale == cfg.dis_finest_scale
 
     def flow(self, prev_gray: np.ndarray, cur_gray: np.ndarray) -> np.ndarray:
         """Flow float32 [H, W, 2] (pixels) on cur's grid into prev: cur(x) ~ prev(x + flow(x))."""
@@ -143,7 +166,8 @@ def to_gray(img: np.ndarray) -> np.ndarray:
 def compute_flow(prev_gray: np.ndarray, cur_gray: np.ndarray, cfg: MotionConfig,
                  estimator: FlowEstimator | None = None) -> np.ndarray:
     """DIS flow float32 [H, W, 2] (pixels) on cur's grid pointing into prev: cur(x) ~ prev(x + flow(x))."""
-    est = estimator if estimator is not None and estimator.preset == cfg.dis_preset else FlowEstimator(cfg.dis_preset)
+    est = estimator if estimator is not None and estimator.matches(cfg) else FlowEstimator(cfg.dis_preset,
+                                                                                          cfg.dis_finest_scale)
     return est.flow(prev_gray, cur_gray)
 
 
@@ -160,28 +184,38 @@ def _grid_correspondences(flow: np.ndarray, cfg: MotionConfig) -> tuple[np.ndarr
     return p_cur[inside], p_prev[inside]
 
 
-def _cheirality_count(R: np.ndarray, t: np.ndarray, x_cur: np.ndarray, x_prev: np.ndarray) -> int:
-    """Points (normalised homogeneous [N, 3]) with positive depth in both views for X_prev = R X_cur + t."""
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product of [N, 3] arrays (or a [3] vector with an [N, 3] array)."""
+    a, b = np.broadcast_arrays(a, b)
+    return np.stack([a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1], a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2],
+                     a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]], axis=1)
+
+
+def _depth_signs(R: np.ndarray, t: np.ndarray, x_cur: np.ndarray, x_prev: np.ndarray) -> tuple[int, int]:
+    """For X_prev = R X_cur + t and normalised points [N, 3]: (points in front of both views, behind both)."""
     rx = x_cur @ R.T
-    c = np.cross(rx, x_prev)
-    den = np.maximum(np.einsum("ij,ij->i", c, c), 1e-12)
+    c = _cross(rx, x_prev)
     # z_prev x_prev = z_cur R x_cur + t, solved by cross products with x_prev and R x_cur.
-    z_cur = -np.einsum("ij,ij->i", np.cross(t, x_prev), c) / den
-    z_prev = -np.einsum("ij,ij->i", np.cross(t, rx), c) / den
-    return int(np.count_nonzero((z_cur > 0) & (z_prev > 0)))
+    z_cur = -np.sum(_cross(t, x_prev) * c, axis=1)
+    z_prev = -np.sum(_cross(t, rx) * c, axis=1)
+    return int(np.count_nonzero((z_cur > 0) & (z_prev > 0))), int(np.count_nonzero((z_cur < 0) & (z_prev < 0)))
 
 
 def _pose_from_essential(E: np.ndarray, K: np.ndarray, p_cur: np.ndarray,
                          p_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(R 3x3, t unit 3-vector) with X_prev = R X_cur + t, chosen among E's four by a cheirality vote."""
+    """(R 3x3, t unit 3-vector) with X_prev = R X_cur + t from E and inlier pixels [N, 2] (cheirality vote).
+
+    Of E's two rotations the one nearer the identity is kept (consecutive video frames never turn by
+    more than 90 degrees; the other differs by a half turn about t); the sign of t puts the points in front.
+    """
     R1, R2, t = cv2.decomposeEssentialMat(E)
+    R = R1 if np.trace(R1) >= np.trace(R2) else R2
     kinv = np.linalg.inv(K)
     x_cur = np.c_[p_cur, np.ones(len(p_cur))] @ kinv.T
     x_prev = np.c_[p_prev, np.ones(len(p_prev))] @ kinv.T
     t = t.ravel()
-    candidates = [(R1, t), (R1, -t), (R2, t), (R2, -t)]
-    scores = [_cheirality_count(R, tt, x_cur, x_prev) for R, tt in candidates]
-    return candidates[int(np.argmax(scores))]
+    front, behind = _depth_signs(R, t, x_cur, x_prev)
+    return R, (t if front >= behind else -t)
 
 
 def estimate_ego(flow: np.ndarray, K: np.ndarray, cfg: MotionConfig) -> dict:
@@ -235,18 +269,28 @@ def _block_coords(h: int, w: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     return np.broadcast_to(xs[None, :], (hs, ws)), np.broadcast_to(ys[:, None], (hs, ws))
 
 
-def ego_residual(flow: np.ndarray, K: np.ndarray, ego: dict,
-                 cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Ego-compensated residual and translational parallax |d|, both float32 [H, W] (pixels, previous image)."""
+def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig, gray: np.ndarray | None,
+                     depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Residual, expected static parallax (px) and texture (grey levels / px) on blocks: float32 [h/step, w/step].
+
+    Sets ego["depth_scale"] when `depth` (float [H, W], any scale; <= 0 or non-finite = unknown) is used.
+    """
     h, w = flow.shape[:2]
     step = max(1, cfg.residual_step)
-    f = flow if step == 1 else cv2.resize(flow, (-(-w // step), -(-h // step)), interpolation=cv2.INTER_AREA)
+    small = (-(-w // step), -(-h // step))
+    f = flow if step == 1 else cv2.resize(flow, small, interpolation=cv2.INTER_AREA)
     x, y = _block_coords(h, w, step)
     u, v = f[..., 0], f[..., 1]
     x2, y2 = x + u, y + v
+    texture = sxx = sxy = syy = lam_max = None
+    if gray is not None:
+        g = gray if step == 1 else cv2.resize(gray, small, interpolation=cv2.INTER_AREA)
+        sxx, sxy, syy = _structure_tensor(g, step)
+        lam_max = 0.5 * (sxx + syy + np.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
+        texture = np.sqrt(lam_max).astype(np.float32)
     if ego["mode"] == "magnitude":
-        res = np.sqrt(u * u + v * v)
-        par = res
+        rx, ry = u, v
+        par = np.sqrt(u * u + v * v)
     else:
         H = (K @ ego["R"] @ np.linalg.inv(K)).astype(np.float32)
         den = H[2, 0] * x + H[2, 1] * y + H[2, 2]
@@ -254,31 +298,113 @@ def ego_residual(flow: np.ndarray, K: np.ndarray, ego: dict,
         qy = (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / den
         dx, dy = x2 - qx, y2 - qy            # translational parallax (px): flow minus the rotation's flow
         par = np.sqrt(dx * dx + dy * dy)
-        res = par if ego["mode"] == "rotation" else _half_line_distance(dx, dy, qx, qy, K, ego["t"])
-    res, par = res.astype(np.float32), par.astype(np.float32)
-    outside = (x2 < 0) | (x2 > w - 1) | (y2 < 0) | (y2 > h - 1)
-    res[outside] = 0.0                       # the flow leaves the image: no evidence either way
-    if step > 1:
-        res = cv2.resize(res, (w, h), interpolation=cv2.INTER_LINEAR)
-        par = cv2.resize(par, (w, h), interpolation=cv2.INTER_LINEAR)
-    return res, par
+        if ego["mode"] == "rotation":
+            rx, ry = dx, dy
+        elif depth is not None:
+            inv = _inverse_depth_blocks(depth, small)
+            rx, ry, par = _depth_offset(dx, dy, qx, qy, den, inv, K, ego, texture, cfg)
+        else:
+            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego["t"])
+    if lam_max is not None:
+        quad = (sxx * rx * rx + 2.0 * sxy * rx * ry + syy * ry * ry) / np.maximum(lam_max, 1e-6)
+        res = np.sqrt(np.maximum(quad, 0.0))
+    else:
+        res = np.sqrt(rx * rx + ry * ry)
+    res = res.astype(np.float32)
+    res[(x2 < 0) | (x2 > w - 1) | (y2 < 0) | (y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
+    return res, par.astype(np.float32), texture
 
 
-def _half_line_distance(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray,
-                        K: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Distance (px) from parallax (dx, dy) to the static half-line from q along the static direction."""
+def _inverse_depth_blocks(depth: np.ndarray, small: tuple[int, int]) -> np.ndarray:
+    """Block means of inverse depth float32 [h/step, w/step] (1 / depth units; 0 where depth is unknown)."""
+    d = np.asarray(depth, dtype=np.float32)
+    inv = np.where(np.isfinite(d) & (d > 0), 1.0 / np.maximum(d, 1e-6), 0.0).astype(np.float32)
+    return inv if inv.shape[::-1] == small else cv2.resize(inv, small, interpolation=cv2.INTER_AREA)
+
+
+def _depth_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray, mz: np.ndarray,
+                  inv: np.ndarray, K: np.ndarray, ego: dict, texture: np.ndarray | None,
+                  cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Offset (px) of the parallax from the static parallax that the depth predicts, and that parallax's length.
+
+    A static point of inverse depth rho moves by d = lam s with lam = tau rho / (m_z + tau rho (K t)_z)
+    (s as in `_half_line_offset`, m_z the rotated ray's z, tau the unknown translation length over the
+    depth's scale). tau is the median over textured pixels of the value that explains each pixel's
+    parallax along s, so moving objects (a minority) do not bias it.
+    """
+    kt = (K @ ego["t"]).astype(np.float32)
+    sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
+    norm = np.sqrt(sx * sx + sy * sy)
+    lam_obs = (dx * sx + dy * sy) / np.maximum(norm * norm, 1e-6)
+    ok = (inv > 0) & (norm > 4.0 * max(1, cfg.residual_step)) & (lam_obs > 0) & (lam_obs * kt[2] < 0.5)
+    if texture is not None and cfg.min_texture > 0:
+        ok &= texture >= cfg.min_texture
+    if np.count_nonzero(ok) < cfg.min_points:
+        ego["depth_scale"] = None
+        return (*_half_line_offset(dx, dy, qx, qy, K, ego["t"]), np.sqrt(dx * dx + dy * dy))
+    lo = lam_obs[ok]
+    tau = float(np.median(lo * mz[ok] / ((1.0 - lo * kt[2]) * inv[ok])))
+    ego["depth_scale"] = tau
+    tr = np.float32(tau) * inv
+    lam = tr / np.maximum(mz + tr * kt[2], 1e-6)
+    px, py = lam * sx, lam * sy
+    return dx - px, dy - py, np.sqrt(px * px + py * py)
+
+
+def _upsample(a: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Bilinear resize of a float32 block map to [h, w] (a no-op at full size)."""
+    return a if a.shape == (h, w) else cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def ego_residual(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig,
+                 gray: np.ndarray | None = None,
+                 depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Ego-compensated residual, static parallax |d| and texture, float32 [H, W] (pixels; grey levels / px).
+
+    With `gray` (the current frame, uint8 [H, W]) the residual vector r is measured through the local
+    structure tensor S: sqrt(r^T S r / lambda_max(S)), so only the flow component across image edges
+    counts (along a straight edge the flow is not observable: the aperture problem); texture is
+    sqrt(lambda_max) (grey levels per pixel), the gradient strength used by the texture gate.
+    """
+    h, w = flow.shape[:2]
+    res, par, tex = _residual_blocks(flow, K, ego, cfg, gray, depth)
+    return _upsample(res, h, w), _upsample(par, h, w), None if tex is None else _upsample(tex, h, w)
+
+
+def _structure_tensor(gray: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Structure tensor (Sxx, Sxy, Syy) float32 [h, w] of uint8 `gray`, in (grey levels per image pixel)^2."""
+    # 3x3 Sobel = 8 x the gradient per (block) pixel; a block pixel is `step` image pixels
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / (8 * step))
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / (8 * step))
+    box = (5, 5)
+    return cv2.blur(gx * gx, box), cv2.blur(gx * gy, box), cv2.blur(gy * gy, box)
+
+
+def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray,
+                      K: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vector (px) from the nearest static position to the observed parallax (dx, dy): (rx, ry).
+
+    Static positions form the half-line from q (the point at infinity) along s = (K t)_xy - (K t)_z q:
+    towards the epipole for forward motion (t_z > 0, where they also stop at the epipole), away from
+    it for backward motion, along (fx tx, fy ty) for sideways motion. The offset's component across
+    the line is the epipolar distance in the previous image; along the line, flow of the wrong sign
+    (towards where no static point can go) is the cue for pure forward translation.
+    """
     kt = (K @ t).astype(np.float32)
-    # Static direction s = (K t)_xy - (K t)_z q: towards the epipole for forward motion (t_z > 0),
-    # away from it for backward motion, along (fx tx, fy ty) for sideways motion.
     sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
     norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
-    along = (dx * sx + dy * sy) / norm       # + towards where static points go
-    across = np.abs(dx * sy - dy * sx) / norm  # epipolar distance in the previous image
-    wrong = np.maximum(-along, 0.0)          # forward-translation cue: flow of the wrong sign
-    if kt[2] > 1e-6:
-        # forward motion: static points stay within the segment [q, e]; beyond the epipole is motion
-        wrong = wrong + np.maximum(along - norm / kt[2], 0.0)
-    return np.sqrt(across * across + wrong * wrong)
+    ex, ey = sx / norm, sy / norm
+    along = dx * ex + dy * ey                # + towards where static points go
+    hi = norm / kt[2] if kt[2] > 1e-6 else np.float32(np.inf)
+    nearest = np.clip(along, 0.0, hi)        # nearest feasible static position on the half-line
+    return dx - nearest * ex, dy - nearest * ey
+
+
+def half_line_distance(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray,
+                       K: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Distance (px) from parallax (dx, dy) to the static half-line from q (see `_half_line_offset`)."""
+    rx, ry = _half_line_offset(dx, dy, qx, qy, K, t)
+    return np.sqrt(rx * rx + ry * ry)
 
 
 def _kernel(size: int) -> np.ndarray:
@@ -286,58 +412,71 @@ def _kernel(size: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
 
 
-def texture_strength(gray: np.ndarray, step: int) -> np.ndarray:
-    """Weaker structure-tensor direction float32 [H, W] (grey levels per pixel of `gray`), on step x step blocks."""
-    h, w = gray.shape
-    g = gray if step == 1 else cv2.resize(gray, (-(-w // step), -(-h // step)), interpolation=cv2.INTER_AREA)
-    # cornerMinEigenVal (3x3 Sobel, 5x5 window) on uint8 gives sqrt(lambda_min) = 2 g / 255 for a ramp
-    # of slope g grey levels per (block) pixel, so g = 127.5 sqrt(lambda_min) / step per image pixel.
-    lam = cv2.cornerMinEigenVal(g, 5, 3)
-    tex = (127.5 / step) * np.sqrt(np.maximum(lam, 0.0))
-    return tex if step == 1 else cv2.resize(tex, (w, h), interpolation=cv2.INTER_LINEAR)
-
-
-def motion_threshold(parallax: np.ndarray | None, ego_mode: str, cfg: MotionConfig,
+def motion_threshold(parallax: np.ndarray | None, ego: dict, cfg: MotionConfig, width: int,
                      texture: np.ndarray | None = None) -> np.ndarray | float:
-    """Per-pixel threshold (px): t_motion, plus t_rel |d| where the pose is used, infinite where untextured."""
+    """Per-pixel threshold (px): t_motion + t_rel |d| where the pose is used; infinite where untextured
+    or where the static parallax |d| exceeds max_parallax_frac * width (image pixels)."""
     thr: np.ndarray | float = cfg.t_motion
-    if parallax is not None and ego_mode != "magnitude" and cfg.t_rel > 0:
-        thr = cfg.t_motion + cfg.t_rel * parallax
+    if parallax is not None and ego["mode"] != "magnitude":
+        rel = cfg.t_rel_depth if ego.get("depth_scale") is not None else cfg.t_rel
+        thr = cfg.t_motion + rel * parallax
+        if cfg.max_parallax_frac > 0:
+            thr = np.where(parallax <= cfg.max_parallax_frac * width, thr, np.float32(np.inf))
     if texture is not None and cfg.min_texture > 0:
-        thr = np.where(texture >= cfg.min_texture, thr, np.float32(np.inf)).astype(np.float32)
-    return thr
+        thr = np.where(texture >= cfg.min_texture, thr, np.float32(np.inf))
+    return thr if np.isscalar(thr) else np.asarray(thr, dtype=np.float32)
 
 
-def segment_objects(residual: np.ndarray, threshold: np.ndarray | float,
-                    cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray, list[MotionObject]]:
-    """Threshold (px, scalar or [H, W]), clean and split the residual float32 [H, W] (px): (mask, labels, objects)."""
+def segment_objects(residual: np.ndarray, threshold: np.ndarray | float, cfg: MotionConfig,
+                    step: int = 1, out_shape: tuple[int, int] | None = None
+                    ) -> tuple[np.ndarray, np.ndarray, list[MotionObject]]:
+    """Threshold, clean and split a residual map (px, on step x step blocks): (mask uint8, labels int32, objects).
+
+    residual and threshold (scalar or same shape) are float32 [h, w] on blocks of `step` image pixels;
+    the outputs are on the image grid `out_shape` (default h*step x w*step), with areas and boxes in
+    image pixels; kernel sizes and the minimum area in `cfg` are in image pixels too.
+    """
+    hs, ws = residual.shape
+    H, W = out_shape if out_shape is not None else (hs * step, ws * step)
     # Paper Sec. 3.1.1: M_dyn(x, y) = 1 if |F(x, y)| > T_motion (ours: on the ego-compensated residual)
     mask = (residual > threshold).astype(np.uint8)
-    if cfg.open_px > 1:
-        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _kernel(cfg.open_px))
-    if cfg.close_px > 1:
-        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _kernel(cfg.close_px))
+    k_open, k_close = (max(1, int(round(k / step))) for k in (cfg.open_px, cfg.close_px))
+    if cfg.open_px > 1 and k_open > 1:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, _kernel(k_open))
+    if cfg.close_px > 1 and k_close > 1:
+        mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, _kernel(k_close))
     n, comp, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=cfg.connectivity, ltype=cv2.CV_32S)
-    min_area = cfg.min_area(*residual.shape)
+    min_blocks = cfg.min_area(H, W) / float(step * step)
     lut = np.zeros(n, dtype=np.int32)
-    objects: list[MotionObject] = []
+    boxes: list[tuple[int, int, int, int]] = []
     for i in range(1, n):
         x0, y0, bw, bh, area = (int(a) for a in stats[i])
-        if area < min_area:
+        if area < min_blocks:
             continue
-        lut[i] = len(objects) + 1
-        objects.append(MotionObject(label=len(objects) + 1, area=area, bbox=(x0, y0, x0 + bw - 1, y0 + bh - 1)))
+        lut[i] = len(boxes) + 1
+        boxes.append((x0 * step, y0 * step, min(W, (x0 + bw) * step) - 1, min(H, (y0 + bh) * step) - 1))
     labels = lut[comp]
+    if step > 1:
+        labels = cv2.resize(labels, (ws * step, hs * step), interpolation=cv2.INTER_NEAREST)
+    labels = np.ascontiguousarray(labels[:H, :W])
+    areas = np.bincount(labels.ravel(), minlength=len(boxes) + 1)
+    objects = [MotionObject(label=k + 1, area=int(areas[k + 1]), bbox=box) for k, box in enumerate(boxes)]
     return (labels > 0).astype(np.uint8), labels, objects
 
 
 def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
-                    estimator: FlowEstimator | None = None) -> MotionResult:
+                    estimator: FlowEstimator | None = None, depth: np.ndarray | None = None) -> MotionResult:
     """Moving objects of the current frame from (previous, current) uint8 BGR [H, W, 3] and K 3x3 (pixels).
 
     Frame 0 of a video has no previous frame: pass frame 1 as `prev_bgr` (see `reference_index`); the
     mask is then that of frame 0 against frame 1 and the flow points into frame 1. Pass a
     `FlowEstimator` built once per video to avoid re-creating the DIS object.
+
+    `depth` (optional, float [H, W] of the current frame in any scale, e.g. the static net's depth;
+    <= 0 or non-finite = unknown) turns the half-line test into a rigid-flow test: each static pixel
+    must move by the parallax its depth predicts, which also finds objects moving along their
+    epipolar line (oncoming, or slower than the camera), as long as the depth there is not already
+    corrupted by the motion (the static net's "holes" for same-speed cars are not).
     """
     t0 = time.perf_counter()
     prev_g, cur_g = to_gray(prev_bgr), to_gray(cur_bgr)
@@ -348,10 +487,14 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     t1 = time.perf_counter()
     ego = estimate_ego(flow, K, cfg)
     t2 = time.perf_counter()
-    residual, parallax = ego_residual(flow, K, ego, cfg)
-    texture = texture_strength(cur_g, max(1, cfg.residual_step)) if cfg.min_texture > 0 else None
+    h, w = cur_g.shape
+    if depth is not None and np.shape(depth) != cur_g.shape:
+        raise InputError(f"depth shape {np.shape(depth)} differs from the frame's {cur_g.shape}")
+    res_b, par_b, tex_b = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth)
     t3 = time.perf_counter()
-    mask, labels, objects = segment_objects(residual, motion_threshold(parallax, ego["mode"], cfg, texture), cfg)
+    mask, labels, objects = segment_objects(res_b, motion_threshold(par_b, ego, cfg, w, tex_b), cfg,
+                                            max(1, cfg.residual_step), (h, w))
+    residual = _upsample(res_b, h, w)
     t4 = time.perf_counter()
     timings = {"flow": 1e3 * (t1 - t0), "ego": 1e3 * (t2 - t1), "residual": 1e3 * (t3 - t2),
                "segment": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}

@@ -190,6 +190,12 @@ def _read_jsonl(path: Path) -> list[dict[str, Any]]:
     return records
 
 
+def _sort_jsonl(path: Path) -> None:
+    """Rewrite frames.jsonl in frame order, one line per frame (after a resume mixed old and new lines)."""
+    records = {r["index"]: r for r in _read_jsonl(path)}
+    atomic_write_text(path, "".join(json.dumps(records[k]) + "\n" for k in sorted(records)))
+
+
 _STALE = re.compile(r"^\d{6}\.(png|npy|ply)$")
 
 
@@ -251,10 +257,15 @@ def _put(q: "queue.Queue[Any]", item: Any, stop: threading.Event) -> bool:
 
 
 def _decode_worker(source: FrameSource, q: "queue.Queue[Any]", stop: threading.Event) -> None:
-    """Decode thread: frames (with their decode-done time) into q, then _END or a _Failure."""
+    """Decode thread: (frame, decode ms) into q, then _END or a _Failure."""
     try:
-        for frame in source:
-            if not _put(q, (frame, time.perf_counter()), stop):
+        frames = iter(source)
+        while True:
+            t0 = time.perf_counter()
+            frame = next(frames, None)
+            if frame is None:
+                break
+            if not _put(q, (frame, 1e3 * (time.perf_counter() - t0)), stop):
                 return
         _put(q, _END, stop)
     except BaseException as exc:  # noqa: BLE001 - handed to the main thread, raised there
@@ -309,7 +320,7 @@ class _Writer:
                                                     (image.shape[1], image.shape[0]))
         self.video.write(image)
 
-    def write(self, frame: Frame, result: FrameResult | None, t_decoded: float) -> None:
+    def write(self, frame: Frame, result: FrameResult | None, t_started: float, decode_ms: float) -> None:
         """Write a processed frame's files and record; for a resumed (skipped) frame only its preview."""
         st, save, out = self.state, self.state.opts.save, self.state.out_dir
         if result is None:
@@ -336,14 +347,13 @@ class _Writer:
             writers.write_ply(frame_path(out, "ply", frame.index), result.depth, frame.image, result.K,
                               st.opts.ply_step)
         now = time.perf_counter()
-        self._record(frame, result, 1e3 * (now - t0), 1e3 * (now - t_decoded))
+        self._record(frame, result, {"decode": decode_ms, "write": 1e3 * (now - t0),
+                                     "end_to_end": decode_ms + 1e3 * (now - t_started)})
 
-    def _record(self, frame: Frame, result: FrameResult, write_ms: float, e2e_ms: float) -> None:
-        """Append the frame's frames.jsonl line and its latencies."""
+    def _record(self, frame: Frame, result: FrameResult, extra_ms: dict[str, float]) -> None:
+        """Append the frame's frames.jsonl line and its latencies (engine stages + decode, write, end_to_end)."""
         st = self.state
-        ms = {k: round(v, 3) for k, v in result.timings_ms.items()}
-        ms["write"] = round(write_ms, 3)
-        ms["end_to_end"] = round(e2e_ms, 3)
+        ms = {k: round(v, 3) for k, v in {**result.timings_ms, **extra_ms}.items()}
         sigma = result.mean_sigma()
         rec = {"index": frame.index, "time_s": None if frame.time_s is None else round(frame.time_s, 6),
                "source": frame.name, "objects": [o.to_dict() for o in result.objects],
@@ -484,6 +494,8 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
     t_start = time.perf_counter()
     status, error = _pipeline(source, engine, state, K, done, on_frame, stop)
     wall = time.perf_counter() - t_start
+    if opts.resume:
+        _sort_jsonl(out_dir / "frames.jsonl")
     summary = _summary(source, engine, state, run, status, error, wall)
     atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if error is not None:
@@ -511,16 +523,19 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
     writing.start()
     failures: list[BaseException] = []
     status = "complete"
+    engine_error: BaseException | None = None
     try:
         status = _engine_loop(_frames_from(q_in, failures), engine, K, done, q_out, state, stop)
     except KeyboardInterrupt:
         status = "interrupted"
+    except Exception as exc:  # noqa: BLE001 - finish the files, write the summary, then re-raise
+        engine_error = exc
     finally:
         decode_stop.set()
         q_out.put(_END)
         writing.join()
         decoder.join(timeout=5.0)
-    error: BaseException | None = state.writer_error or (failures[0] if failures else None)
+    error: BaseException | None = engine_error or state.writer_error or (failures[0] if failures else None)
     if error is not None:
         status = "broken" if isinstance(error, StreamBrokenError) else "error"
     writer.close(keep_video=status in ("complete", "interrupted", "broken"))
@@ -539,16 +554,17 @@ def _engine_loop(frames: Iterator[tuple[Frame, float]], engine: DepthEngine, K: 
     while current is not None:
         if stop.is_set():
             return "interrupted"
-        frame, t_decoded = current
+        frame, decode_ms = current
+        t_started = time.perf_counter()
         if frame.index in done:
-            _put(q_out, (frame, None, t_decoded), threading.Event())
+            _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
             state.skipped += 1
             need_prev = True
         else:
             ref = prev_image if prev_image is not None else (ahead[0].image if ahead is not None else None)
             result = engine.run(frame.image, prev_bgr=ref if need_prev else None, K=K)
             need_prev = False
-            _put(q_out, (frame, result, t_decoded), threading.Event())
+            _put(q_out, (frame, result, t_started, decode_ms), threading.Event())
         prev_image = frame.image
         current, ahead = ahead, (next(it, None) if ahead is not None else None)
     return "interrupted" if stop.is_set() and state.writer_error is None else "complete"
@@ -576,9 +592,10 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
                    "complete_total": state.written + state.skipped, "flagged_nonfinite": state.flagged,
                    "bad_index": bad_index},
         "wall_s": round(wall, 3), "fps": fps,
-        "timing_note": "fps = frames written / wall time of decode+engine+write after warm-up; "
-                       "latency_ms per engine stage, 'write' = file writing, 'end_to_end' = frame "
-                       "decoded -> all its files written (includes queue waits)",
+        "timing_note": "fps = frames written / wall time of the threaded decode+engine+write loop after "
+                       "one warm-up pass; latency_ms per engine stage ('total' = engine.run), 'decode' = "
+                       "reading the frame, 'write' = writing its files, 'end_to_end' = decode + engine "
+                       "+ hand-off + write of one frame (time waiting in the decode queue excluded)",
         "latency_ms": state.stats.summary(),
         "colour_range": None if state.colour is None else state.colour.to_dict(),
     }

@@ -127,6 +127,8 @@ class SynthConfig:
             raise DimdeError(f"unknown scenario {self.scenario!r}; choose one of: {', '.join(SCENARIOS)}")
         if not (8 <= self.height <= 8192 and 8 <= self.width <= 8192):
             raise DimdeError(f"image size {self.width}x{self.height} out of range (8..8192 pixels per side)")
+        if self.seed < 0:
+            raise DimdeError(f"seed must be >= 0, got {self.seed}")
         if self.frames < 1:
             raise DimdeError(f"frames must be >= 1, got {self.frames}")
         if not self.fps > 0:
@@ -223,6 +225,7 @@ class _Scene:
     ambient: float
     gain: float
     ground_salt: int
+    noise_seed: int
     max_depth: float
 
 
@@ -245,7 +248,7 @@ def _make_camera(cfg: SynthConfig, rng: np.random.Generator) -> _Camera:
                    pitch_amp=math.radians(rng.uniform(0.1, 0.4)), periods=periods, phases=phases)
 
 
-def camera_pose(cam: _Camera, t: float) -> np.ndarray:
+def _camera_pose(cam: _Camera, t: float) -> np.ndarray:
     """Camera-to-world pose (float64 [4,4], metres) at frame t: forward motion plus wobble."""
     w = [math.sin(2 * math.pi * t / p + ph) for p, ph in zip(cam.periods, cam.phases)]
     yaw, pitch = cam.yaw_amp * w[2], cam.pitch_amp * w[1]
@@ -297,7 +300,7 @@ def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float) -> lis
         # lamp posts on the sidewalk every ~25 m (thin static structures)
         z = z_min + float(rng.uniform(0, 25))
         while z < z_max:
-            boxes.append(_Box(centre0=(side * 6.9, -2.5, z), half=(0.09, 2.5, 0.09), yaw=0.0,
+            boxes.append(_Box(centre0=(side * 7.55, -2.5, z), half=(0.09, 2.5, 0.09), yaw=0.0,
                               velocity=(0.0, 0.0, 0.0), kind=_KIND_POLE, dyn_id=0, colour=(0.35, 0.37, 0.38),
                               colour2=(0.2, 0.2, 0.2), variant=0, period=1.0, salt=int(rng.integers(1, 2**31))))
             z += float(rng.uniform(20.0, 30.0))
@@ -308,7 +311,8 @@ def _resolve_objects(cfg: SynthConfig, rng: np.random.Generator) -> tuple[int, l
     """Number, classes and speed names of the moving objects, and whether the first is a same-speed car."""
     spec = SCENARIOS[cfg.scenario]
     n = cfg.n_objects if cfg.n_objects is not None else int(rng.integers(spec.n_range[0], spec.n_range[1] + 1))
-    same = n > 0 and rng.random() < spec.same_speed_prob
+    # the same-speed case is a car: not with an object class other than vehicles
+    same = n > 0 and cfg.object_class in ("mixed", "vehicle") and rng.random() < spec.same_speed_prob
     classes = list(spec.classes) if cfg.object_class == "mixed" else [cfg.object_class]
     speeds = list(spec.speeds) if cfg.speed is None else [cfg.speed]
     cls = [classes[int(rng.integers(len(classes)))] for _ in range(n)]
@@ -351,7 +355,7 @@ def _propose(cls: str, speed_name: str, same: bool, cfg: SynthConfig, rng: np.ra
     """A random trajectory for one object: (position at t_mid (m), yaw (rad), speed (m/frame), motion)."""
     speed = CLASS_SPEED[cls][SPEEDS.index(speed_name)] * float(rng.uniform(0.85, 1.15)) / cfg.fps
     if same:
-        return (0.0, 0.0, cam_z_mid + float(rng.uniform(9.0, 15.0))), 0.0, cfg.camera_speed, "same-speed"
+        return (0.0, 0.0, cam_z_mid + float(rng.uniform(10.0, 18.0))), 0.0, cfg.camera_speed, "same-speed"
     ahead = cam_z_mid + float(rng.uniform(8.0, 45.0))
     r = rng.random()
     if cls == "vehicle":
@@ -365,7 +369,7 @@ def _propose(cls: str, speed_name: str, same: bool, cfg: SynthConfig, rng: np.ra
     if r < 0.45:                                              # along a sidewalk / verge
         side = 1.0 if rng.random() < 0.5 else -1.0
         yaw = 0.0 if rng.random() < 0.5 else math.pi
-        return (side * float(rng.uniform(5.8, 7.4)), 0.0, ahead), yaw + float(rng.uniform(-0.1, 0.1)), speed, \
+        return (side * float(rng.uniform(5.8, 7.0)), 0.0, ahead), yaw + float(rng.uniform(-0.1, 0.1)), speed, \
             "along" if yaw == 0.0 else "oncoming"
     yaw = (math.pi / 2 if rng.random() < 0.5 else -math.pi / 2) + float(rng.uniform(-0.45, 0.45))
     return (float(rng.uniform(-6.0, 6.0)), 0.0, ahead), yaw, speed, "across"
@@ -385,7 +389,7 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
         half = (0.5 * w * float(rng.uniform(0.9, 1.1)), 0.5 * h * float(rng.uniform(0.9, 1.1)),
                 0.5 * length * float(rng.uniform(0.9, 1.1)))
         best = None
-        for attempt in range(80):
+        for _ in range(80):
             t_mid = float(rng.uniform(0.25, 0.75)) * (cfg.frames - 1)
             cam_z_mid = float(np.interp(t_mid, frames, poses[:, 2, 3]))
             pos, yaw, v, motion = _propose(cls, spd, same and i == 0, cfg, rng, cam_z_mid, t_mid)
@@ -396,8 +400,8 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
                 vel = np.array([0.0, 0.0, v])
             track = p0[None] + frames[:, None] * vel[None]
             fp = _footprint_half(half, yaw)
-            if np.any(np.abs(track[:, 0]) + fp[0] > SIDEWALK_OUTER + 0.25):
-                continue                                      # would walk into a building
+            if np.any(np.abs(track[:, 0]) + fp[0] > SIDEWALK_OUTER - 0.3):
+                continue                                      # would walk into a lamp post or a building
             if _overlaps((track, fp), cam_track, 0.0) or any(_overlaps((track, fp), o, 0.4) for o in placed):
                 continue
             vis = _visible_frames(track, poses, K, (cfg.height, cfg.width), cfg.max_depth)
@@ -424,335 +428,416 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
     return boxes
 
 
-def build_scene(cfg: SynthConfig) -> _Scene:
+def _build_scene(cfg: SynthConfig) -> _Scene:
     """The static street, camera path, lighting and moving objects for a config (deterministic by seed)."""
     seeds = np.random.SeedSequence(cfg.seed).spawn(4)
     rng_cam, rng_bld, rng_light, rng_obj = (np.random.default_rng(s) for s in seeds)
     cam = _make_camera(cfg, rng_cam)
     K = intrinsics(cfg)
-    poses = np.stack([camera_pose(cam, t) for t in range(cfg.frames)])
+    poses = np.stack([_camera_pose(cam, t) for t in range(cfg.frames)])
     z_last = float(poses[-1, 2, 3])
     backdrop_z = z_last + cfg.backdrop_distance if cfg.backdrop_distance > 0 else None
     z_far = backdrop_z if backdrop_z is not None else z_last + cfg.max_depth
     buildings = _make_buildings(rng_bld, -40.0, z_far)
     skyline = tuple((float(a), float(f), float(p)) for a, f, p in zip(
-        rng_light.uniform(1.0, 6.0, 3), rng_light.uniform(0.01, 0.08, 3), rng_light.uniform(0, 2 * math.pi, 3)))
-    skyline_base = float(rng_light.uniform(8.0, 25.0))
+        rng_light.uniform(0.5, 4.0, 3), rng_light.uniform(0.01, 0.08, 3), rng_light.uniform(0, 2 * math.pi, 3)))
+    skyline_base = float(rng_light.uniform(4.0, 14.0))
     elev, azim = math.radians(rng_light.uniform(25, 65)), rng_light.uniform(0, 2 * math.pi)
     sun = (math.cos(elev) * math.sin(azim), -math.sin(elev), math.cos(elev) * math.cos(azim))
     ambient = float(rng_light.uniform(0.45, 0.62))
     gain = cfg.lighting * float(rng_light.uniform(0.85, 1.15))
     ground_salt = int(rng_light.integers(1, 2**31))
+    noise_seed = int(rng_light.integers(0, 2**31))
     objects = _make_objects(cfg, rng_obj, poses, K)
     return _Scene(height=cfg.height, width=cfg.width, K=K, camera=cam, boxes=tuple(buildings + objects),
                   backdrop_z=backdrop_z, skyline=skyline, skyline_base=skyline_base, sun=sun, ambient=ambient,
-                  gain=gain, ground_salt=ground_salt, max_depth=cfg.max_depth)
+                  gain=gain, ground_salt=ground_salt, noise_seed=noise_seed,
+                  max_depth=cfg.max_depth)
 
 
 # -------------------------------------------------------------------------------------- textures
 
-_M1, _M2, _M3, _M4 = (np.uint32(0x9E3779B1), np.uint32(0x85EBCA77), np.uint32(0xC2B2AE3D),
-                      np.uint32(0x27D4EB2F))
+_LATTICE = 128                                # lattice cells per noise-table period
+_TEXELS = 4                                   # table texels per lattice cell (bicubic pre-upsampling)
+_CELLS = tuple(4.0 / 3 ** k for k in range(5))   # octave lattice spacings (m): 4, 1.33, 0.44, 0.15, 0.05
+_NOISE_PERIOD = _LATTICE * _CELLS[0]          # 512 m: a whole number of periods of every octave
 
 
-def _hash01(hx: np.ndarray, hy: np.ndarray, salt: np.ndarray | np.uint32) -> np.ndarray:
-    """Hash of pre-multiplied uint32 lattice coordinates to float32 in [0, 1)."""
-    h = hx ^ hy ^ salt
-    h ^= h >> np.uint32(15)
-    h *= _M3
-    h ^= h >> np.uint32(13)
-    h *= _M4
-    h ^= h >> np.uint32(16)
-    return (h >> np.uint32(8)).astype(np.float32) * np.float32(1.0 / 16777216.0)
+def _noise_table(seed: int) -> np.ndarray:
+    """Tileable smooth value-noise table, float32 [512, 512], zero mean (a bicubically upsampled lattice)."""
+    lattice = np.random.default_rng(seed).random((_LATTICE, _LATTICE), dtype=np.float32) - 0.5
+    n = _LATTICE * _TEXELS
+    up = cv2.resize(np.tile(lattice, (3, 3)), (3 * n, 3 * n), interpolation=cv2.INTER_CUBIC)
+    return np.ascontiguousarray(up[n:2 * n, n:2 * n])
 
 
-def _value_noise(u: np.ndarray, v: np.ndarray, cell: float, salt: np.ndarray | np.uint32) -> np.ndarray:
-    """Smooth value noise in [0, 1) at lattice spacing `cell` (metres) of coordinates u, v (metres), float32 [N]."""
-    x, y = u * np.float32(1.0 / cell), v * np.float32(1.0 / cell)
-    fx, fy = np.floor(x), np.floor(y)
-    tx, ty = x - fx, y - fy
-    hx0 = fx.astype(np.int32).view(np.uint32) * _M1
-    hy0 = fy.astype(np.int32).view(np.uint32) * _M2
-    hx1, hy1 = hx0 + _M1, hy0 + _M2
-    a, b = _hash01(hx0, hy0, salt), _hash01(hx1, hy0, salt)
-    c, d = _hash01(hx0, hy1, salt), _hash01(hx1, hy1, salt)
-    sx = tx * tx * (3.0 - 2.0 * tx)
-    sy = ty * ty * (3.0 - 2.0 * ty)
-    ab = a + (b - a) * sx
-    cd = c + (d - c) * sx
-    return ab + (cd - ab) * sy
+def _remap_flat(table: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Bilinear wrap-around samples of table at texel coords x, y (float32 [N], inside the table) -> [N]."""
+    n = x.size
+    cols = 4096
+    rows = -(-n // cols)
+    xy = np.zeros((2, rows * cols), np.float32)      # remap wants 2-D maps under 32767 per side
+    xy[0, :n], xy[1, :n] = x, y
+    out = cv2.remap(table, xy[0].reshape(rows, cols), xy[1].reshape(rows, cols), cv2.INTER_LINEAR,
+                    borderMode=cv2.BORDER_WRAP)
+    return out.ravel()[:n]
 
 
-def _fbm(u: np.ndarray, v: np.ndarray, fp: np.ndarray, cells: tuple[float, ...], salt: np.ndarray | int,
-         persistence: float = 0.65) -> np.ndarray:
-    """Multi-octave value noise (float32 [N], mean 0.5); octaves with cells under 2 footprints fade to the mean."""
-    salt = salt if isinstance(salt, np.ndarray) else np.uint32(salt)
-    out = np.zeros(u.shape, np.float32)
-    amp, norm = 1.0, 0.0
-    for k, cell in enumerate(cells):
-        norm += amp
-        # fade: full weight below fp = cell / 2, none above fp = cell (anti-aliasing without mipmaps)
-        w = np.clip(2.0 - 2.0 * fp * np.float32(1.0 / cell), 0.0, 1.0).astype(np.float32)
-        sel = np.flatnonzero(w > 0)
-        if sel.size:
-            s_k = salt[sel] if isinstance(salt, np.ndarray) else salt
-            s_k = s_k ^ np.uint32(((k + 1) * 0x68E31DA4) & 0xFFFFFFFF)
-            if sel.size == u.size:
-                out += amp * w * (_value_noise(u, v, cell, s_k) - 0.5)
+def _octaves(table: np.ndarray, u: np.ndarray, v: np.ndarray, fp: np.ndarray) -> list[np.ndarray]:
+    """Value-noise octaves at texture coords u, v (metres), float32 [N] each, zero mean, ~0.2 std.
+
+    Octave k has lattice spacing _CELLS[k]; it fades out where the pixel footprint fp (metres) exceeds half a
+    cell (none left at one cell), which anti-aliases distant texture without mipmaps. Octaves that only a few
+    near pixels need are evaluated on those pixels alone.
+    """
+    # wrap once in metres: every octave's period divides _NOISE_PERIOD, so the texture is unchanged
+    inv_period = np.float32(1.0 / _NOISE_PERIOD)
+    u = u - np.float32(_NOISE_PERIOD) * np.floor(u * inv_period)
+    v = v - np.float32(_NOISE_PERIOD) * np.floor(v * inv_period)
+    size = np.float32(table.shape[0])
+    out = []
+    for k, cell in enumerate(_CELLS):
+        w = np.clip(np.float32(2.0) - fp * np.float32(2.0 / cell), 0.0, 1.0)
+        sel = np.flatnonzero(w) if k >= 2 else None
+        if sel is not None and sel.size > 0.6 * w.size:
+            sel = None
+        uk, vk = (u, v) if sel is None else (np.take(u, sel), np.take(v, sel))
+        noise = np.zeros_like(u)
+        if uk.size:
+            scale = np.float32(_TEXELS / cell)
+            x = uk * scale + np.float32(151.3 * k)
+            y = vk * scale + np.float32(89.9 * k)
+            if _NOISE_PERIOD / cell * _TEXELS + 151.3 * k > size:   # wrap into the table: remap is much
+                x -= size * np.floor(x * (1 / size))               # slower on out-of-range coordinates
+                y -= size * np.floor(y * (1 / size))
+            if sel is None:
+                noise = _remap_flat(table, x, y) * w
             else:
-                out[sel] += amp * w[sel] * (_value_noise(u[sel], v[sel], cell, s_k) - 0.5)
-        amp *= persistence
-    return 0.5 + out / norm
+                noise[sel] = _remap_flat(table, x, y) * np.take(w, sel)
+        out.append(noise)
+    return out
+
+
+def _fbm(octaves: list[np.ndarray], weights: tuple[float, ...]) -> np.ndarray:
+    """Weighted sum of octaves (one weight per _CELLS entry), scaled to about unit standard deviation."""
+    out = np.zeros_like(octaves[0])
+    for o, w in zip(octaves, weights):
+        if w:
+            out += np.float32(w) * o
+    return out * np.float32(4.0 / math.sqrt(sum(w * w for w in weights)))
 
 
 def _pulse(x: np.ndarray, duty: float, width: np.ndarray) -> np.ndarray:
     """Box-filtered pulse train (period 1, 'on' for x mod 1 < duty) over filter width (periods), in [0,1]."""
-    w = np.maximum(width, 1e-3).astype(np.float32)
+    w = np.maximum(width, np.float32(1e-3))
     y = x - np.floor(x)
 
     def integral(z: np.ndarray) -> np.ndarray:
-        return np.floor(z) * duty + np.minimum(z - np.floor(z), duty)
+        fz = np.floor(z)
+        return fz * np.float32(duty) + np.minimum(z - fz, np.float32(duty))
 
     return np.clip((integral(y + 0.5 * w) - integral(y - 0.5 * w)) / w, 0.0, 1.0)
 
 
-def _band(x: np.ndarray, lo: float, hi: float, width: np.ndarray) -> np.ndarray:
+def _band(x: np.ndarray, lo: float | np.ndarray, hi: float | np.ndarray, width: np.ndarray) -> np.ndarray:
     """Box-filtered indicator of lo <= x < hi (same units as x) over filter width, in [0,1]."""
-    w = np.maximum(width, 1e-4)
+    w = np.maximum(width, np.float32(1e-4))
     return np.clip((np.minimum(x + 0.5 * w, hi) - np.maximum(x - 0.5 * w, lo)) / w, 0.0, 1.0)
 
 
-def _mix(base: np.ndarray, other: np.ndarray, alpha: np.ndarray) -> np.ndarray:
-    """Blend colours [N,3] by alpha [N] (1 = other)."""
-    return base + (other - base) * alpha[:, None]
+@dataclass(frozen=True)
+class _Texel:
+    """The pixels of one material: face coords u (along, m), v (m), footprint fp (m), face axis and sign
+    (local box frame), noise octaves, and a per-pixel parameter lookup `p(name)`."""
+
+    u: np.ndarray
+    v: np.ndarray
+    fp: np.ndarray
+    axis: np.ndarray
+    sign: np.ndarray
+    octaves: list
+    p: Callable[[str], np.ndarray]
 
 
-def _ground_colour(x: np.ndarray, z: np.ndarray, fp: np.ndarray, salt: int) -> np.ndarray:
-    """Road, lane markings, curbs, sidewalk and verge colour (BGR [N,3]) at ground points (X, Z metres)."""
-    ax = np.abs(x)
-    grain = _fbm(x, z, fp, (2.0, 0.5, 0.12, 0.03), salt)
-    asphalt = np.array([0.33, 0.33, 0.34], np.float32) * (0.55 + 0.9 * grain)[:, None]
-    slabs = 1.0 - 0.35 * np.maximum(_pulse(x / 1.2, 0.04, fp / 1.2), _pulse(z / 1.2, 0.04, fp / 1.2))
-    walk = np.array([0.62, 0.66, 0.68], np.float32) * ((0.7 + 0.6 * grain) * slabs)[:, None]
-    grass_n = _fbm(x, z, fp, (1.0, 0.25, 0.06), np.uint32(salt ^ 0x5A5A5A))
-    grass = np.array([0.18, 0.45, 0.32], np.float32) * (0.45 + 1.1 * grass_n)[:, None]
-    col = _mix(asphalt, walk, _band(ax, ROAD_HALF + CURB, SIDEWALK_OUTER, fp))
-    col = _mix(col, np.full_like(col, 0.75), _band(ax, ROAD_HALF, ROAD_HALF + CURB, fp))
-    col = _mix(col, grass, _band(ax, SIDEWALK_OUTER, 1e9, fp))
-    white = np.full_like(col, 0.9)
-    edge = _band(ax, ROAD_HALF - 0.35, ROAD_HALF - 0.2, fp)
-    dashes = _band(ax, 0.5 * LANE_WIDTH - 0.075, 0.5 * LANE_WIDTH + 0.075, fp) * _pulse(z / 9.0, 1 / 3, fp / 9.0)
-    return _mix(col, white, np.maximum(edge, dashes))
+def _compose(layers: list[tuple[np.ndarray | None, np.ndarray | float, tuple | np.ndarray]], n: int
+             ) -> np.ndarray:
+    """Stack colour layers bottom-up into planar BGR [3,n]; a layer is (coverage alpha [n] (None: the base),
+    gain [n] or scalar, colour: a BGR triple or planar [3,n]); layer k weighs alpha_k prod_{j>k} (1 - alpha_j).
+
+    Planar arrays: NumPy is several times faster on [3,n] than on [n,3].
+    """
+    rest = np.ones(n, np.float32)
+    out = np.zeros((3, n), np.float32)
+    for alpha, gain, colour in reversed(layers):
+        if alpha is None:
+            w = rest
+        else:
+            if not alpha.any():
+                continue
+            w = rest * alpha
+            rest = rest - w
+        wg = w * gain
+        if isinstance(colour, np.ndarray):
+            out += wg * colour
+        else:
+            for ch in range(3):
+                out[ch] += wg * np.float32(colour[ch])
+    return out
 
 
-def _facade_colour(u: np.ndarray, v: np.ndarray, fp: np.ndarray, axis: np.ndarray, p: dict) -> np.ndarray:
-    """Building wall colour (BGR [N,3]) at face coordinates u (along, m), v (height above ground, m)."""
-    noise = _fbm(u, v, fp, (3.0, 0.8, 0.2, 0.05), p["salt"])
-    variant = p["variant"]
-    brick_rows = v / 0.3
-    odd = (np.floor(brick_rows) % 2) * 0.5
-    mortar = np.maximum(_pulse(brick_rows, 0.12, fp / 0.3), _pulse(u / 0.6 + odd, 0.06, fp / 0.6))
-    panels = np.maximum(_pulse(u / 1.5, 0.03, fp / 1.5), _pulse(v / 3.0, 0.02, fp / 3.0))
-    pattern = np.where(variant == 1, mortar, np.where(variant == 2, panels, 0.0))
-    shade = (0.7 + 0.6 * noise) * (1.0 - 0.3 * pattern)
-    col = p["colour"] * shade[:, None]
-    period = p["period"]
-    win = _pulse(u / period, 0.45, fp / period) * _pulse((v - 0.9) / 3.0, 0.55, fp / 3.0)
-    win *= _band(v, 0.9, p["top"] - 0.8, fp)
-    glass = p["colour2"] * (0.6 + 0.8 * _fbm(u, v, fp, (1.0, 0.25), p["salt"] ^ 0x1234))[:, None]
-    return _mix(col, glass, win)
+def _ground_colour(s: _Texel) -> np.ndarray:
+    """Road, lane markings, curbs, sidewalk and verge (BGR [N,3]); u = world X, v = world Z (m)."""
+    ax, z, fp = np.abs(s.u), s.v, s.fp
+    grain = _fbm(s.octaves, (0.3, 0.5, 0.7, 0.9, 1.0))
+    walk = _band(ax, ROAD_HALF + CURB, SIDEWALK_OUTER, fp)
+    seams = 0.0
+    if walk.any():
+        seams = np.maximum(_pulse(s.u * np.float32(1 / 1.2), 0.04, fp / 1.2),
+                           _pulse(z * np.float32(1 / 1.2), 0.04, fp / 1.2))
+    dashes = _band(ax, 0.5 * LANE_WIDTH - 0.075, 0.5 * LANE_WIDTH + 0.075, fp)
+    if dashes.any():
+        dashes *= _pulse(z * np.float32(1 / 9.0), 1 / 3, fp / 9.0)
+    marks = np.maximum(_band(ax, ROAD_HALF - 0.35, ROAD_HALF - 0.2, fp), dashes)
+    grass = _band(ax, SIDEWALK_OUTER, 1e9, fp)
+    grass_gain = 1.0 + 0.35 * _fbm(s.octaves, (0.9, 1.0, 1.0, 1.0, 0.8)) if grass.any() else 1.0
+    return _compose([(None, 1.0 + 0.22 * grain, (0.33, 0.33, 0.34)),
+                     (walk, (1.0 + 0.14 * grain) * (1.0 - 0.35 * seams), (0.62, 0.66, 0.68)),
+                     (_band(ax, ROAD_HALF, ROAD_HALF + CURB, fp), 1.0, (0.75, 0.75, 0.75)),
+                     (grass, grass_gain, (0.18, 0.45, 0.32)),
+                     (marks, 1.0, (0.88, 0.88, 0.88))], ax.size)
 
 
-def _vehicle_colour(u: np.ndarray, v: np.ndarray, fp: np.ndarray, axis: np.ndarray, p: dict) -> np.ndarray:
-    """Car body, windows, wheels and lights (BGR [N,3]); u along the face, v height above the ground (m)."""
-    noise = _fbm(u, v, fp, (0.6, 0.15, 0.04), p["salt"])
-    col = p["colour"] * (0.8 + 0.4 * noise)[:, None]
+def _backdrop_colour(s: _Texel) -> np.ndarray:
+    """Distant hills (BGR [N,3]) hazier towards the top; u = world X, v = height above the ground (m)."""
+    gain = 1.0 + 0.3 * _fbm(s.octaves, (1.0, 1.0, 0.8, 0.5, 0.3))
+    haze = 0.3 + 0.4 * np.clip(s.v / s.p("height"), 0.0, 1.0)
+    return _compose([(None, gain, (0.35, 0.50, 0.40)), (haze, 1.0, (0.80, 0.75, 0.70))], gain.size)
+
+
+def _facade_colour(s: _Texel) -> np.ndarray:
+    """Building walls: plaster, bricks or panels with a window grid (BGR [N,3]); v = height above ground (m)."""
+    u, v, fp = s.u, s.v, s.fp
+    variant = s.p("variant")
+    pattern = np.zeros_like(u)
+    bricks, panels = variant == 1, variant == 2
+    if bricks.any():
+        rows = v * np.float32(1 / 0.3)
+        half_rows = rows * np.float32(0.5)
+        odd = (half_rows - np.floor(half_rows) >= 0.5) * np.float32(0.5)      # alternate rows shift half a brick
+        mortar = np.maximum(_pulse(rows, 0.12, fp / 0.3), _pulse(u * np.float32(1 / 0.6) + odd, 0.06, fp / 0.6))
+        pattern += mortar * bricks
+    if panels.any():
+        seams = np.maximum(_pulse(u * np.float32(1 / 1.5), 0.03, fp / 1.5),
+                           _pulse(v * np.float32(1 / 3.0), 0.02, fp / 3.0))
+        pattern += seams * panels
+    grain = _fbm(s.octaves, (0.25, 0.4, 0.5, 0.6, 0.5))
+    period = s.p("period")
+    win = _pulse(u / period, 0.45, fp / period) * _pulse((v - 0.9) * np.float32(1 / 3.0), 0.55, fp / 3.0)
+    win *= _band(v, 0.9, s.p("height") - 0.8, fp)
+    glass_gain = 1.0 + 0.35 * _fbm(s.octaves, (0.0, 0.8, 1.0, 0.6, 0.0))
+    return _compose([(None, (1.0 + 0.15 * grain) * (1.0 - 0.3 * pattern), s.p("colour")),
+                     (win, glass_gain, s.p("colour2"))], u.size)
+
+
+def _vehicle_colour(s: _Texel) -> np.ndarray:
+    """Car body, windows, wheels, lamps and bumpers (BGR [N,3]); v = height above the ground (m)."""
+    u, v, fp, axis = s.u, s.v, s.fp, s.axis
+    grain = _fbm(s.octaves, (0.0, 0.3, 0.4, 0.5, 0.5))
     vertical = axis != 1
-    h = p["height"]
-    glass = _band(v, 0.6 * h, 0.9 * h, fp) * vertical
-    dark = np.array([0.12, 0.1, 0.1], np.float32) * (0.7 + 0.6 * noise)[:, None]
-    col = _mix(col, dark, glass)
-    side = (axis == 0)
-    length = p["length"]
+    h, length, width = s.p("height"), s.p("length"), s.p("width")
     wheels = (_band(u, 0.35, 1.05, fp) + _band(u, length - 1.05, length - 0.35, fp)) * _band(v, 0.0, 0.6, fp)
-    col = _mix(col, np.full_like(col, 0.06), wheels * side)
-    ends = (axis == 2)
-    width = p["width"]
     lights = (_band(u, 0.1, 0.4, fp) + _band(u, width - 0.4, width - 0.1, fp)) * _band(v, 0.55, 0.75, fp)
-    # the front face (local +Z, the heading) has white lamps, the back red ones
-    lamp = np.where((p["sign"] > 0)[:, None], np.array([0.85, 0.9, 0.95], np.float32),
-                    np.array([0.1, 0.1, 0.8], np.float32))
-    col = _mix(col, lamp, lights * ends)
-    bumper = _band(v, 0.0, 0.25, fp) * vertical
-    return _mix(col, np.full_like(col, 0.1), 0.8 * bumper)
+    lights *= axis == 2
+    front = s.sign > 0                   # the front face (local +Z, the heading): white lamps; the back: red
+    return _compose([(None, 1.0 + 0.12 * grain, s.p("colour")),
+                     (_band(v, 0.6 * h, 0.9 * h, fp) * vertical, 1.0 + 0.25 * grain, (0.12, 0.10, 0.10)),
+                     (wheels * (axis == 0), 1.0, (0.06, 0.06, 0.06)),
+                     (lights * front, 1.0, (0.85, 0.9, 0.95)),
+                     (lights * ~front, 1.0, (0.1, 0.1, 0.8)),
+                     (0.8 * _band(v, 0.0, 0.25, fp) * vertical, 1.0, (0.1, 0.1, 0.1))], u.size)
 
 
-def _pedestrian_colour(u: np.ndarray, v: np.ndarray, fp: np.ndarray, axis: np.ndarray, p: dict) -> np.ndarray:
-    """Head, shirt and trousers (BGR [N,3]) by height v above the ground (m)."""
-    noise = _fbm(u, v, fp, (0.3, 0.08, 0.02), p["salt"])
-    h = p["height"]
-    shirt = p["colour"] * (0.7 + 0.6 * noise)[:, None]
-    trousers = p["colour2"] * (0.7 + 0.6 * noise)[:, None]
-    skin = np.array([0.45, 0.6, 0.8], np.float32) * (0.85 + 0.3 * noise)[:, None]
-    col = _mix(shirt, trousers, _band(v, -1.0, 0.47 * h, fp))
-    stripes = _pulse(v / p["period"], 0.3, fp / p["period"]) * (p["variant"] == 1)
-    col = col * (1.0 - 0.3 * stripes)[:, None]
-    return _mix(col, skin, _band(v, 0.87 * h, 10.0, fp))
+def _pedestrian_colour(s: _Texel) -> np.ndarray:
+    """Head, shirt (plain or striped) and trousers by height v above the ground (BGR [N,3])."""
+    v, fp = s.v, s.fp
+    grain = 1.0 + 0.15 * _fbm(s.octaves, (0.0, 0.0, 0.5, 0.8, 1.0))
+    h, period = s.p("height"), s.p("period")
+    stripes = _pulse(v / period, 0.3, fp / period) * (s.p("variant") == 1)
+    return _compose([(None, grain * (1.0 - 0.3 * stripes), s.p("colour")),
+                     (_band(v, -1.0, 0.47 * h, fp), grain, s.p("colour2")),
+                     (_band(v, 0.87 * h, 10.0, fp), grain, (0.45, 0.6, 0.8))], v.size)
 
 
-def _animal_colour(u: np.ndarray, v: np.ndarray, fp: np.ndarray, axis: np.ndarray, p: dict) -> np.ndarray:
+def _animal_colour(s: _Texel) -> np.ndarray:
     """Fur with patches or stripes (BGR [N,3])."""
-    noise = _fbm(u, v, fp, (0.4, 0.1, 0.025), p["salt"])
-    patches = _fbm(u, v, fp, (0.25,), p["salt"] ^ 0x777)
-    col = p["colour"] * (0.6 + 0.8 * noise)[:, None]
-    spots = np.clip((patches - 0.55) * 8.0, 0.0, 1.0) * (p["variant"] != 2)
-    stripes = _pulse(u / p["period"], 0.35, fp / p["period"]) * (p["variant"] == 2)
-    return col * (1.0 - 0.6 * np.maximum(spots, stripes))[:, None]
+    grain = 1.0 + 0.2 * _fbm(s.octaves, (0.0, 0.3, 0.8, 1.0, 1.0))
+    variant, period = s.p("variant"), s.p("period")
+    spots = np.clip(_fbm(s.octaves, (0.0, 0.0, 1.0, 0.4, 0.0)) * 3.0 - 1.0, 0.0, 1.0) * (variant != 2)
+    stripes = _pulse(s.u / period, 0.35, s.fp / period) * (variant == 2)
+    return _compose([(None, grain * (1.0 - 0.6 * np.maximum(spots, stripes)), s.p("colour"))], grain.size)
 
 
-def _pole_colour(u: np.ndarray, v: np.ndarray, fp: np.ndarray, axis: np.ndarray, p: dict) -> np.ndarray:
-    """Painted metal pole (BGR [N,3]) with a dark base."""
-    noise = _fbm(u, v, fp, (0.5, 0.1), p["salt"])
-    col = p["colour"] * (0.8 + 0.4 * noise)[:, None]
-    return _mix(col, np.full_like(col, 0.12), _band(v, 0.0, 0.4, fp))
+def _pole_colour(s: _Texel) -> np.ndarray:
+    """Painted metal pole with a dark base (BGR [N,3])."""
+    gain = 1.0 + 0.15 * _fbm(s.octaves, (0.0, 0.0, 0.3, 0.5, 0.5))
+    return _compose([(None, gain, s.p("colour")), (_band(s.v, 0.0, 0.4, s.fp), 1.0, (0.12, 0.12, 0.12))],
+                    gain.size)
 
 
-_MATERIALS = {_KIND_BUILDING: _facade_colour, _KIND_VEHICLE: _vehicle_colour,
-              _KIND_PEDESTRIAN: _pedestrian_colour, _KIND_ANIMAL: _animal_colour, _KIND_POLE: _pole_colour}
+_KIND_GROUND, _KIND_BACKDROP, _KIND_SKY = 10, 11, -1
+# material code (1-based; 0 = sky) -> colour function; surfaces map their kind to a code
+_MATERIALS = (_ground_colour, _backdrop_colour, _facade_colour, _vehicle_colour, _pedestrian_colour,
+              _animal_colour, _pole_colour)
+_MATERIAL_CODE = {_KIND_SKY: 0, _KIND_GROUND: 1, _KIND_BACKDROP: 2, _KIND_BUILDING: 3, _KIND_VEHICLE: 4,
+                  _KIND_PEDESTRIAN: 5, _KIND_ANIMAL: 6, _KIND_POLE: 7}
 
 
 # ------------------------------------------------------------------------------------- rendering
 
 
-@dataclass(frozen=True)
-class _BoxTable:
-    """Per-box parameters as arrays (index = box number) for vectorised lookups per pixel."""
-
-    half: np.ndarray       # float32 [B,3] m
-    cos: np.ndarray        # float32 [B]
-    sin: np.ndarray        # float32 [B]
-    kind: np.ndarray       # int32 [B]
-    dyn: np.ndarray        # uint8 [B + 3] dynamic id per surface id (sky, ground, backdrop, boxes)
-    colour: np.ndarray     # float32 [B,3]
-    colour2: np.ndarray    # float32 [B,3]
-    variant: np.ndarray    # int32 [B]
-    period: np.ndarray     # float32 [B]
-    salt: np.ndarray       # uint32 [B]
-
-
-def _box_table(boxes: tuple[_Box, ...]) -> _BoxTable:
-    """Stack the boxes' parameters for per-pixel lookups."""
-    arr = lambda vals, dt: np.array(vals, dtype=dt)  # noqa: E731
-    return _BoxTable(half=arr([b.half for b in boxes], np.float32).reshape(-1, 3),
-                     cos=arr([math.cos(b.yaw) for b in boxes], np.float32),
-                     sin=arr([math.sin(b.yaw) for b in boxes], np.float32),
-                     kind=arr([b.kind for b in boxes], np.int32),
-                     dyn=arr([0, 0, 0] + [b.dyn_id for b in boxes], np.uint8),
-                     colour=arr([b.colour for b in boxes], np.float32).reshape(-1, 3),
-                     colour2=arr([b.colour2 for b in boxes], np.float32).reshape(-1, 3),
-                     variant=arr([b.variant for b in boxes], np.int32),
-                     period=arr([b.period for b in boxes], np.float32),
-                     salt=arr([b.salt for b in boxes], np.uint32))
-
-
-def _box_rect(corners_w: np.ndarray, pose: np.ndarray, K: np.ndarray, size: tuple[int, int]
-              ) -> tuple[int, int, int, int] | None:
-    """Image rectangle (y0, y1, x0, x1) that contains a box's projection (corners [8,3] world m), or None."""
-    h, w = size
-    cam = (corners_w - pose[:3, 3]) @ pose[:3, :3]
-    z = cam[:, 2]
-    if np.all(z <= 0.05):
-        return None
-    if np.any(z <= 0.05):
-        return 0, h, 0, w                                    # straddles the camera plane: test every pixel
-    u = K[0, 0] * cam[:, 0] / z + K[0, 2]
-    v = K[1, 1] * cam[:, 1] / z + K[1, 2]
-    x0, x1 = max(int(math.floor(u.min())) - 1, 0), min(int(math.ceil(u.max())) + 2, w)
-    y0, y1 = max(int(math.floor(v.min())) - 1, 0), min(int(math.ceil(v.max())) + 2, h)
-    if x0 >= x1 or y0 >= y1:
-        return None
-    return y0, y1, x0, x1
+def _surface_tables(scene: _Scene) -> dict[str, np.ndarray]:
+    """Per-surface parameters indexed by surface id (0 sky, 1 ground, 2 backdrop, 3+ boxes)."""
+    boxes = scene.boxes
+    n = len(boxes) + _FIRST_BOX
+    f32 = np.float32
+    kinds = [_KIND_SKY, _KIND_GROUND, _KIND_BACKDROP] + [b.kind for b in boxes]
+    tab = {"material": np.array([_MATERIAL_CODE[k] for k in kinds], np.int8),
+           "dyn": np.array([0, 0, 0] + [b.dyn_id for b in boxes], np.uint8),
+           "half_x": np.array([1, 1, 1] + [b.half[0] for b in boxes], f32),
+           "half_y": np.array([1, 1, 1] + [b.half[1] for b in boxes], f32),
+           "half_z": np.array([1, 1, 1] + [b.half[2] for b in boxes], f32),
+           "cos": np.array([1, 1, 1] + [math.cos(b.yaw) for b in boxes], f32),
+           "sin": np.array([0, 0, 0] + [math.sin(b.yaw) for b in boxes], f32),
+           "colour": np.array([(0, 0, 0)] * 3 + [b.colour for b in boxes], f32).reshape(n, 3).T.copy(),
+           "colour2": np.array([(0, 0, 0)] * 3 + [b.colour2 for b in boxes], f32).reshape(n, 3).T.copy(),
+           "variant": np.array([0, 0, 0] + [b.variant for b in boxes], np.int32),
+           "period": np.array([1, 1, 1] + [b.period for b in boxes], f32),
+           "height": np.array([1, 1, scene.skyline_base + 6.0] + [2 * b.half[1] for b in boxes], f32),
+           "length": np.array([1, 1, 1] + [2 * b.half[2] for b in boxes], f32),
+           "width": np.array([1, 1, 1] + [2 * b.half[0] for b in boxes], f32)}
+    salts = np.array([1, scene.ground_salt, scene.ground_salt ^ 0x2545F491] + [b.salt for b in boxes], np.int64)
+    # a random texture offset per surface (m), so that no two surfaces share a pattern
+    tab["off_u"] = ((salts & 0xFFFF) / 65536.0 * _NOISE_PERIOD).astype(f32)
+    tab["off_v"] = (((salts >> 16) & 0x7FFF) / 32768.0 * _NOISE_PERIOD).astype(f32)
+    return tab
 
 
 _CORNER_SIGNS = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], np.float64)
+# the 12 edges of a box as pairs of corner indices (corners differing in one sign)
+_EDGES = np.array([(i, j) for i in range(8) for j in range(i + 1, 8)
+                   if np.sum(_CORNER_SIGNS[i] != _CORNER_SIGNS[j]) == 1])
+_NEAR = 0.05                                   # metres: the near plane used for screen-rectangle culling
 
 
-def _box_corners(box: _Box, t: int) -> np.ndarray:
-    """World corners [8,3] (m) of a box at frame t."""
-    c, s = math.cos(box.yaw), math.sin(box.yaw)
-    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    centre = np.array(box.centre0) + t * np.array(box.velocity)
-    return centre + (_CORNER_SIGNS * np.array(box.half)) @ rot.T
+def _corner_offsets(boxes: tuple[_Box, ...]) -> np.ndarray:
+    """Corners relative to the centre (m, float64 [B,8,3]) of every box (yaw rotation applied)."""
+    out = np.zeros((len(boxes), 8, 3))
+    for b, box in enumerate(boxes):
+        c, s = math.cos(box.yaw), math.sin(box.yaw)
+        rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+        out[b] = (_CORNER_SIGNS * np.array(box.half)) @ rot.T
+    return out
+
+
+def _box_rects(cam: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> list[tuple[int, int, int, int] | None]:
+    """Image rectangles (y0, y1, x0, x1) holding each box's projection, from camera-frame corners
+    cam [B,8,3] (m); None where a box is behind the camera or off the image. Boxes crossing the near plane
+    are clipped to it (edge intersections), so a building beside the camera covers only its side."""
+    h, w = size
+    z = cam[..., 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = K[0, 0] * cam[..., 0] / z + K[0, 2]
+        v = K[1, 1] * cam[..., 1] / z + K[1, 2]
+    front = z > _NEAR
+    rects: list[tuple[int, int, int, int] | None] = []
+    for b in range(cam.shape[0]):
+        if not front[b].any():
+            rects.append(None)
+            continue
+        ub, vb = u[b][front[b]], v[b][front[b]]
+        if not front[b].all():
+            p, q = cam[b, _EDGES[:, 0]], cam[b, _EDGES[:, 1]]
+            cross = (p[:, 2] > _NEAR) != (q[:, 2] > _NEAR)
+            p, q = p[cross], q[cross]
+            a = ((_NEAR - p[:, 2]) / (q[:, 2] - p[:, 2]))[:, None]
+            x = p + a * (q - p)                                # edge points on the near plane
+            ub = np.concatenate([ub, K[0, 0] * x[:, 0] / _NEAR + K[0, 2]])
+            vb = np.concatenate([vb, K[1, 1] * x[:, 1] / _NEAR + K[1, 2]])
+        x0, x1 = max(math.floor(max(ub.min(), -1e6)) - 1, 0), min(math.ceil(min(ub.max(), 1e6)) + 2, w)
+        y0, y1 = max(math.floor(max(vb.min(), -1e6)) - 1, 0), min(math.ceil(min(vb.max(), 1e6)) + 2, h)
+        rects.append((y0, y1, x0, x1) if x0 < x1 and y0 < y1 else None)
+    return rects
 
 
 class _Renderer:
-    """Casts one ray per pixel into a scene; holds the per-scene constant arrays (camera rays, tables)."""
+    """Casts one ray per pixel into a scene; holds the per-scene constants (camera rays, tables, noise)."""
 
     def __init__(self, scene: _Scene) -> None:
-        """Precompute camera-frame ray directions (z = 1) and the box table."""
+        """Precompute camera-frame ray directions (z = 1), surface tables and the noise table."""
         self.scene = scene
         h, w = scene.height, scene.width
         K = scene.K
         self.rx = ((np.arange(w, dtype=np.float64) - K[0, 2]) / K[0, 0]).astype(np.float32)[None, :]
         self.ry = ((np.arange(h, dtype=np.float64) - K[1, 2]) / K[1, 1]).astype(np.float32)[:, None]
-        self.ray_norm = np.sqrt(self.rx ** 2 + self.ry ** 2 + 1.0).astype(np.float32)   # [H,W]
-        self.table = _box_table(scene.boxes)
+        self.ray_norm = np.sqrt(self.rx ** 2 + self.ry ** 2 + 1.0).astype(np.float32).ravel()   # [H*W]
+        self.tables = _surface_tables(scene)
+        self.centre0 = np.array([b.centre0 for b in scene.boxes], np.float64).reshape(-1, 3)
+        self.velocity = np.array([b.velocity for b in scene.boxes], np.float64).reshape(-1, 3)
+        self.corners = _corner_offsets(scene.boxes)
+        self.noise = _noise_table(scene.noise_seed)
         self.focal = float(0.5 * (K[0, 0] + K[1, 1]))
 
     def render(self, t: int, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Frame t: (BGR uint8 [H,W,3], depth float32 [H,W] m, dynamic uint8 [H,W])."""
         sc = self.scene
-        h, w = sc.height, sc.width
         R = pose[:3, :3].astype(np.float32)
         C = pose[:3, 3]
         d = [R[i, 0] * self.rx + R[i, 1] * self.ry + R[i, 2] for i in range(3)]     # world rays [H,W]
         for di in d:
             di[di == 0] = 1e-12
-        inv = [np.float32(1.0) / di for di in d]
-        tbest = np.full((h, w), np.inf, np.float32)
-        sid = np.zeros((h, w), np.int32)
-        # ground plane Y = 0 (camera above it at C_y < 0): t = -C_y / d_y for rays going down
-        tg = np.float32(-C[1]) * inv[1]
-        hit = d[1] > 0
-        np.copyto(tbest, tg, where=hit)
-        sid[hit] = _GROUND
-        if sc.backdrop_z is not None:
-            self._backdrop(C, d, inv, tbest, sid)
-        for b, box in enumerate(sc.boxes):
-            self._box(b, box, t, pose, C, d, inv, tbest, sid)
-        depth = np.where((sid != _SKY) & (tbest <= sc.max_depth), tbest, 0.0).astype(np.float32)
-        dyn = self.table.dyn[sid]
-        image = self._shade(C, d, tbest, sid, t)
+        with np.errstate(over="ignore"):
+            inv = [np.float32(1.0) / di for di in d]
+        tbest, sid = self._intersect(t, pose, C, d, inv)
+        # depth = z in camera coordinates = the ray parameter, since camera rays have z = 1
+        depth = np.minimum(tbest, np.float32(1e9)) * ((sid != _SKY) & (tbest <= sc.max_depth))
+        dyn = np.take(self.tables["dyn"], sid)
+        image = self._shade(t, C, d, tbest, sid)
         return image, depth, dyn
 
+    def _intersect(self, t: int, pose: np.ndarray, C: np.ndarray, d: list, inv: list
+                   ) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest hit per pixel: (ray parameter float32 [H,W] (inf = sky), surface id int32 [H,W])."""
+        sc = self.scene
+        tbest = np.full((sc.height, sc.width), np.inf, np.float32)
+        sid = np.zeros((sc.height, sc.width), np.intp)
+        # ground plane Y = 0 (camera above it at C_y < 0): t = -C_y / d_y for rays going down
+        self._keep_nearest(tbest, sid, np.float32(-C[1]) * inv[1], d[1] > 0, _GROUND)
+        if sc.backdrop_z is not None:
+            self._backdrop(C, d, inv, tbest, sid)
+        if sc.boxes:
+            centres = self.centre0 + t * self.velocity                                  # [B,3] m
+            corners = centres[:, None, :] + self.corners                                # [B,8,3] m
+            rects = _box_rects((corners - C) @ pose[:3, :3], sc.K, (sc.height, sc.width))
+            for b, box in enumerate(sc.boxes):
+                if rects[b] is not None:
+                    self._box(b, box, centres[b], rects[b], C, d, inv, tbest, sid)
+        return tbest, sid
+
     def _backdrop(self, C: np.ndarray, d: list, inv: list, tbest: np.ndarray, sid: np.ndarray) -> None:
-        """Hills: the vertical plane Z = backdrop_z, below a smooth skyline (m)."""
+        """Hills: the vertical plane Z = backdrop_z below a smooth skyline (m)."""
         sc = self.scene
         tb = np.float32(sc.backdrop_z - C[2]) * inv[2]
         x = np.float32(C[0]) + tb * d[0]
         y = np.float32(C[1]) + tb * d[1]
-        top = -self._skyline(x)
-        hit = (d[2] > 0) & (tb < tbest) & (y >= top)
-        np.copyto(tbest, tb, where=hit)
-        sid[hit] = _BACKDROP
-
-    def _skyline(self, x: np.ndarray) -> np.ndarray:
-        """Height (m, up) of the backdrop's top edge at world X (m)."""
-        sc = self.scene
-        out = np.full(x.shape, sc.skyline_base, np.float32)
+        top = np.full(x.shape, -sc.skyline_base, np.float32)
         for a, f, ph in sc.skyline:
-            out += np.float32(a) * np.sin(np.float32(f) * x + np.float32(ph))
-        return out
+            top -= np.float32(a) * np.sin(np.float32(f) * x + np.float32(ph))
+        self._keep_nearest(tbest, sid, tb, (d[2] > 0) & (y >= top), _BACKDROP)
 
-    def _box(self, b: int, box: _Box, t: int, pose: np.ndarray, C: np.ndarray, d: list, inv: list,
-             tbest: np.ndarray, sid: np.ndarray) -> None:
-        """Slab test of one box against the rays of its image rectangle; keeps the nearest hits."""
-        sc = self.scene
-        rect = _box_rect(_box_corners(box, t), pose, sc.K, (sc.height, sc.width))
-        if rect is None:
-            return
+    def _box(self, b: int, box: _Box, centre: np.ndarray, rect: tuple[int, int, int, int], C: np.ndarray,
+             d: list, inv: list, tbest: np.ndarray, sid: np.ndarray) -> None:
+        """Slab test of one box (centre [3] m) against the rays of its image rectangle; keeps the nearest hits."""
         y0, y1, x0, x1 = rect
-        centre = np.array(box.centre0) + t * np.array(box.velocity)
         o = C - centre
         c, s = math.cos(box.yaw), math.sin(box.yaw)
         if abs(s) < 1e-12 and c > 0:
@@ -765,106 +850,168 @@ class _Renderer:
             lz = np.float32(s) * dx + np.float32(c) * dz
             lx[lx == 0] = 1e-12
             lz[lz == 0] = 1e-12
-            il = [np.float32(1.0) / lx, inv[1][y0:y1, x0:x1], np.float32(1.0) / lz]
+            with np.errstate(over="ignore"):
+                il = [np.float32(1.0) / lx, inv[1][y0:y1, x0:x1], np.float32(1.0) / lz]
+        # slab test: entry = max over axes of the near plane, exit = min of the far plane
         tnear = tfar = None
         for k in range(3):
             t1 = np.float32(-box.half[k] - ol[k]) * il[k]
             t2 = np.float32(box.half[k] - ol[k]) * il[k]
             lo, hi = np.minimum(t1, t2), np.maximum(t1, t2)
-            tnear = lo if tnear is None else np.maximum(tnear, lo)
-            tfar = hi if tfar is None else np.minimum(tfar, hi)
-        tb = tbest[y0:y1, x0:x1]
-        hit = (tnear <= tfar) & (tnear > 1e-3) & (tnear < tb)
-        np.copyto(tb, tnear, where=hit)
-        sid[y0:y1, x0:x1][hit] = _FIRST_BOX + b
+            tnear = lo if tnear is None else np.maximum(tnear, lo, out=tnear)
+            tfar = hi if tfar is None else np.minimum(tfar, hi, out=tfar)
+        valid = (tnear <= tfar) & (tnear > 1e-3)              # the ray enters the box in front of the camera
+        self._keep_nearest(tbest[y0:y1, x0:x1], sid[y0:y1, x0:x1], tnear, valid, _FIRST_BOX + b)
 
-    def _shade(self, C: np.ndarray, d: list, tbest: np.ndarray, sid: np.ndarray, t: int) -> np.ndarray:
-        """Colour every pixel: sky gradient, textured ground, backdrop and boxes, Lambertian sun light."""
-        sc = self.scene
-        h, w = sc.height, sc.width
-        flat_sid = sid.ravel()
-        dflat = [di.ravel() for di in d]
-        norm = self.ray_norm.ravel()
-        out = np.empty((h * w, 3), np.float32)
-        sun = np.array(sc.sun, np.float32)
-        # sky: horizon haze to zenith blue by ray elevation (depends on direction only)
-        sky = np.flatnonzero(flat_sid == _SKY)
-        if sky.size:
-            elev = np.clip(-dflat[1][sky] / norm[sky], 0.0, 1.0)
-            horizon, zenith = np.array([0.92, 0.86, 0.80], np.float32), np.array([0.85, 0.55, 0.30], np.float32)
-            out[sky] = horizon + (zenith - horizon) * np.sqrt(elev)[:, None]
-        light = lambda ndotl: (sc.ambient + (1.0 - sc.ambient) * np.maximum(ndotl, 0.0)) * sc.gain  # noqa: E731
-        ground = np.flatnonzero(flat_sid == _GROUND)
-        if ground.size:
-            tg = tbest.ravel()[ground]
-            x = np.float32(C[0]) + tg * dflat[0][ground]
-            z = np.float32(C[2]) + tg * dflat[2][ground]
-            cos = np.abs(dflat[1][ground]) / norm[ground]
-            fp = self._footprint(tg * norm[ground], cos)
-            out[ground] = _ground_colour(x, z, fp, sc.ground_salt) * light(-sun[1])
-        back = np.flatnonzero(flat_sid == _BACKDROP)
-        if back.size:
-            tb = tbest.ravel()[back]
-            x = np.float32(C[0]) + tb * dflat[0][back]
-            up = -(np.float32(C[1]) + tb * dflat[1][back])
-            fp = self._footprint(tb * norm[back], np.abs(dflat[2][back]) / norm[back])
-            noise = _fbm(x, up, fp, (12.0, 3.0, 0.8, 0.2), sc.ground_salt ^ 0xBADC0DE)
-            hills = np.array([0.35, 0.50, 0.40], np.float32) * (0.6 + 0.8 * noise)[:, None]
-            haze = np.array([0.80, 0.75, 0.70], np.float32)
-            frac = np.clip(up / (sc.skyline_base + 6.0), 0.0, 1.0)[:, None]
-            out[back] = (hills + (haze - hills) * (0.3 + 0.4 * frac)) * light(-sun[2])
-        boxes = np.flatnonzero(flat_sid >= _FIRST_BOX)
-        if boxes.size:
-            self._shade_boxes(boxes, flat_sid[boxes] - _FIRST_BOX, C, dflat, tbest.ravel(), norm, t, sun,
-                              light, out)
-        img = np.clip(out * 255.0 + 0.5, 0, 255).astype(np.uint8)
-        return img.reshape(h, w, 3)
+    @staticmethod
+    def _keep_nearest(tbest: np.ndarray, sid: np.ndarray, tcand: np.ndarray, valid: np.ndarray, surface: int
+                      ) -> None:
+        """Where valid and nearer, write ray parameter tcand and surface id into tbest, sid (views, in place)."""
+        with np.errstate(divide="ignore", invalid="ignore"):
+            tc = np.maximum(tcand, np.float32(1e-3)) / valid      # inf where not valid (arithmetic, no branches)
+        hit = tc < tbest
+        np.minimum(tbest, tc, out=tbest)
+        sid += (surface - sid) * hit
 
-    def _footprint(self, dist: np.ndarray, cos: np.ndarray) -> np.ndarray:
-        """World size (m) of a pixel at distance dist (m) on a surface seen at incidence cosine cos."""
-        return (dist / np.float32(self.focal)) / np.sqrt(np.maximum(cos, 0.03))
+    def _shade(self, t: int, C: np.ndarray, d: list, tbest: np.ndarray, sid: np.ndarray) -> np.ndarray:
+        """Colour every pixel: sky gradient, textured surfaces, Lambertian sun light (BGR uint8 [H,W,3]).
 
-    def _shade_boxes(self, pix: np.ndarray, bidx: np.ndarray, C: np.ndarray, dflat: list, tflat: np.ndarray,
-                     norm: np.ndarray, t: int, sun: np.ndarray, light: Callable, out: np.ndarray) -> None:
-        """Texture and light the box pixels (pix [N] flat indices, bidx [N] box numbers)."""
-        tab = self.table
-        sc = self.scene
-        centres = np.array([np.array(b.centre0) + t * np.array(b.velocity) for b in sc.boxes], np.float64)
-        tt = tflat[pix]
-        # hit point relative to the box centre, in float64 then float32 (world coordinates can be large)
-        rel = [(C[k] - centres[bidx, k]) + tt.astype(np.float64) * dflat[k][pix] for k in range(3)]
-        c, s = tab.cos[bidx], tab.sin[bidx]
-        lx = (c * rel[0] - s * rel[2]).astype(np.float32)
-        ly = rel[1].astype(np.float32)
-        lz = (s * rel[0] + c * rel[2]).astype(np.float32)
-        half = tab.half[bidx]
-        ratios = np.stack([np.abs(lx) / half[:, 0], np.abs(ly) / half[:, 1], np.abs(lz) / half[:, 2]], 1)
-        axis = np.argmax(ratios, axis=1)
-        local = np.stack([lx, ly, lz], 1)
-        sign = np.sign(np.take_along_axis(local, axis[:, None], 1)[:, 0]).astype(np.float32)
-        # face coordinates: u horizontal along the face from one edge, v height above the box bottom (m)
-        v = np.where(axis == 1, lz + half[:, 2], half[:, 1] - ly)
-        u = np.where(axis == 0, lz + half[:, 2], lx + half[:, 0])
-        # world normal: R_y (sign e_axis)
-        nl = np.zeros((pix.size, 3), np.float32)
-        nl[np.arange(pix.size), axis] = sign
-        nx = c * nl[:, 0] + s * nl[:, 2]
-        nz = -s * nl[:, 0] + c * nl[:, 2]
-        ny = nl[:, 1]
-        cos = np.abs(nx * dflat[0][pix] + ny * dflat[1][pix] + nz * dflat[2][pix]) / norm[pix]
-        fp = self._footprint(tt * norm[pix], cos)
-        shade = light(nx * sun[0] + ny * sun[1] + nz * sun[2])
-        kinds = tab.kind[bidx]
-        for kind, fn in _MATERIALS.items():
-            sel = np.flatnonzero(kinds == kind)
-            if not sel.size:
+        Pixels are sorted by material once (a radix sort of small ints), so that each material works on a
+        contiguous slice and sky pixels skip the surface geometry.
+        """
+        sc, tab = self.scene, self.tables
+        f32 = np.float32
+        codes = np.take(tab["material"], sid.ravel())
+        order = np.argsort(codes, kind="stable")
+        bounds = np.concatenate([[0], np.cumsum(np.bincount(codes, minlength=len(_MATERIALS) + 1))])
+        n_sky = int(bounds[1])
+        out = np.empty((3, order.size), f32)
+        if n_sky:
+            # sky: horizon haze to zenith blue by ray elevation (depends on the direction only)
+            sky = order[:n_sky]
+            elev = np.sqrt(np.clip(-np.take(d[1].ravel(), sky) / np.take(self.ray_norm, sky), 0.0, 1.0))
+            out[:, :n_sky] = _compose([(None, 1.0, (0.92, 0.86, 0.80)), (elev, 1.0, (0.85, 0.55, 0.30))], n_sky)
+        pix = order[n_sky:]
+        if pix.size:
+            out[:, n_sky:] = self._surfaces(t, C, d, tbest, sid, pix, bounds - n_sky)
+        planes = []
+        for ch in range(3):
+            plane = np.empty(order.size, f32)
+            plane[order] = out[ch]
+            planes.append(np.clip(plane * f32(255.0) + f32(0.5), 0, 255).astype(np.uint8).reshape(sc.height, sc.width))
+        return cv2.merge(planes)
+
+    def _surfaces(self, t: int, C: np.ndarray, d: list, tbest: np.ndarray, sid: np.ndarray, pix: np.ndarray,
+                  bounds: np.ndarray) -> np.ndarray:
+        """Texture and light surface pixels pix [N] (flat indices sorted by material; material m occupies
+        bounds[m]..bounds[m+1]; ground and backdrop first) -> planar BGR float [3,N]."""
+        tab = self.tables
+        f32 = np.float32
+        n = pix.size
+        ids = np.take(sid.ravel(), pix)
+        geo = _Geometry(u=np.empty(n, f32), v=np.empty(n, f32), fp=np.empty(n, f32), shade=np.empty(n, f32),
+                        sign=np.empty(n, f32), axis=np.empty(n, np.int8))
+        rays = (d[0].ravel(), d[1].ravel(), d[2].ravel(), self.ray_norm, tbest.ravel())
+        ground, back = _MATERIAL_CODE[_KIND_GROUND], _MATERIAL_CODE[_KIND_BACKDROP]
+        self._plane_geometry(C, rays, pix, int(bounds[ground]), int(bounds[ground + 1]), 1, geo)
+        self._plane_geometry(C, rays, pix, int(bounds[back]), int(bounds[back + 1]), 2, geo)
+        self._box_geometry(t, C, rays, pix, ids, int(bounds[back + 1]), n, geo)
+        octaves = _octaves(self.noise, geo.u + np.take(tab["off_u"], ids), geo.v + np.take(tab["off_v"], ids),
+                           geo.fp)
+        out = np.empty((3, n), f32)
+        for m, material in enumerate(_MATERIALS, start=1):
+            a, b = int(bounds[m]), int(bounds[m + 1])
+            if a == b:
                 continue
-            bi = bidx[sel]
-            params = {"salt": tab.salt[bi], "variant": tab.variant[bi], "colour": tab.colour[bi],
-                      "colour2": tab.colour2[bi], "period": tab.period[bi], "top": 2 * half[sel, 1],
-                      "height": 2 * half[sel, 1], "length": 2 * half[sel, 2], "width": 2 * half[sel, 0],
-                      "sign": sign[sel]}
-            out[pix[sel]] = fn(u[sel], v[sel], fp[sel], axis[sel], params) * shade[sel, None]
+            ids_m = ids[a:b]
+            texel = _Texel(u=geo.u[a:b], v=geo.v[a:b], fp=geo.fp[a:b], axis=geo.axis[a:b], sign=geo.sign[a:b],
+                           octaves=[o[a:b] for o in octaves],
+                           p=lambda name, ids_m=ids_m: np.take(tab[name], ids_m, axis=-1))
+            out[:, a:b] = material(texel)
+        out *= geo.shade
+        return out
+
+    def _light(self, nx: np.ndarray | float, ny: np.ndarray | float, nz: np.ndarray | float) -> np.ndarray | float:
+        """Lambertian sun plus ambient light, times the scene gain, for world normals (unitless)."""
+        sc = self.scene
+        sun = sc.sun
+        return (sc.ambient + (1.0 - sc.ambient) * np.maximum(nx * sun[0] + ny * sun[1] + nz * sun[2], 0.0)) \
+            * np.float32(sc.gain)
+
+    def _footprint(self, dist: np.ndarray, cos_inc: np.ndarray) -> np.ndarray:
+        """Pixel footprint on a surface (m): distance / focal, stretched at grazing incidence (cos_inc)."""
+        f32 = np.float32
+        return (dist * f32(1.0 / self.focal)) / np.sqrt(np.maximum(cos_inc, f32(0.03)))
+
+    def _plane_geometry(self, C: np.ndarray, rays: tuple, pix: np.ndarray, a: int, b: int, axis: int,
+                        geo: "_Geometry") -> None:
+        """Face coords of the ground (axis 1: u = X, v = Z) or backdrop (axis 2: u = X, v = height) for
+        pix[a:b]; both planes face the camera (normal -Y resp. -Z)."""
+        if a == b:
+            return
+        f32 = np.float32
+        p = pix[a:b]
+        dx, dy, dz, norm, tb = (np.take(r, p) for r in rays)
+        geo.u[a:b] = f32(C[0]) + tb * dx
+        if axis == 1:
+            geo.v[a:b] = f32(C[2]) + tb * dz
+            cos_inc = np.abs(dy) / norm
+            geo.shade[a:b] = self._light(0.0, -1.0, 0.0)
+        else:
+            geo.v[a:b] = -(f32(C[1]) + tb * dy)
+            cos_inc = np.abs(dz) / norm
+            geo.shade[a:b] = self._light(0.0, 0.0, -1.0)
+        geo.fp[a:b] = self._footprint(tb * norm, cos_inc)
+        geo.sign[a:b] = -1.0
+        geo.axis[a:b] = axis
+
+    def _box_geometry(self, t: int, C: np.ndarray, rays: tuple, pix: np.ndarray, ids: np.ndarray, a: int,
+                      b: int, geo: "_Geometry") -> None:
+        """Entry face, face coords (u along the face from an edge, v height above the bottom; top face: depth),
+        footprint and light of the box pixels pix[a:b] (m)."""
+        if a == b:
+            return
+        sc, tab = self.scene, self.tables
+        f32 = np.float32
+        p, ib = pix[a:b], ids[a:b]
+        take = lambda name: np.take(tab[name], ib)  # noqa: E731  (per-pixel lookup of a surface table)
+        dx, dy, dz, norm, tt = (np.take(r, p) for r in rays)
+        # hit point relative to the box centre (float32 is enough because it is local), then into the
+        # box frame (R_y^T)
+        origin = np.zeros((len(sc.boxes) + _FIRST_BOX, 3), np.float64)
+        origin[_FIRST_BOX:] = self.centre0 + t * self.velocity
+        oc = (C[None] - origin).astype(f32)
+        rx, ry, rz = (np.take(oc[:, k], ib) + tt * dk for k, dk in enumerate((dx, dy, dz)))
+        c, s = take("cos"), take("sin")
+        lx, ly, lz = c * rx - s * rz, ry, s * rx + c * rz
+        hx, hy, hz = take("half_x"), take("half_y"), take("half_z")
+        # entry face: the local coordinate closest to its half extent; one-hot masks, no branches
+        qx, qy, qz = np.abs(lx) / hx, np.abs(ly) / hy, np.abs(lz) / hz
+        ex = (qx >= qy) & (qx >= qz)
+        ey = (qy >= qz) & ~ex
+        ez = ~(ex | ey)
+        sign = np.sign(ex * lx + ey * ly + ez * lz)
+        geo.sign[a:b] = sign
+        geo.u[a:b] = lx + hx + ex * (lz + hz - lx - hx)
+        geo.v[a:b] = hy - ly + ey * (lz + hz - hy + ly)
+        geo.axis[a:b] = ey + f32(2) * ez
+        nlx, nly, nlz = sign * ex, sign * ey, sign * ez
+        nx, ny, nz = c * nlx + s * nlz, nly, c * nlz - s * nlx
+        geo.fp[a:b] = self._footprint(tt * norm, np.abs(nx * dx + ny * dy + nz * dz) / norm)
+        geo.shade[a:b] = self._light(nx, ny, nz)
+
+
+@dataclass(frozen=True)
+class _Geometry:
+    """Per-pixel surface geometry, float32 [N] unless noted: face coords u, v (m), footprint fp (m), light
+    shade, face sign (+-1 along the face axis) and face axis (int8, 0/1/2 = local X/Y/Z)."""
+
+    u: np.ndarray
+    v: np.ndarray
+    fp: np.ndarray
+    shade: np.ndarray
+    sign: np.ndarray
+    axis: np.ndarray
 
 
 # ------------------------------------------------------------------------------------------- API
@@ -885,22 +1032,22 @@ def _meta(cfg: SynthConfig, scene: _Scene) -> dict:
 
 def iter_frames(cfg: SynthConfig) -> Iterator[SynthFrame]:
     """Render the sequence one frame at a time (memory stays flat for long sequences)."""
-    scene = build_scene(cfg)
+    scene = _build_scene(cfg)
     renderer = _Renderer(scene)
     for t in range(cfg.frames):
-        pose = camera_pose(scene.camera, t)
+        pose = _camera_pose(scene.camera, t)
         image, depth, dyn = renderer.render(t, pose)
         yield SynthFrame(image, depth, dyn, pose)
 
 
 def sequence_meta(cfg: SynthConfig) -> dict:
     """The meta.json content of the sequence a config describes (without rendering it)."""
-    return _meta(cfg, build_scene(cfg))
+    return _meta(cfg, _build_scene(cfg))
 
 
 def generate(cfg: SynthConfig) -> Sequence:
     """Render a whole sequence in memory (frames, exact depth, dynamic ids, K, poses, meta)."""
-    scene = build_scene(cfg)
+    scene = _build_scene(cfg)
     renderer = _Renderer(scene)
     f, h, w = cfg.frames, cfg.height, cfg.width
     frames = np.empty((f, h, w, 3), np.uint8)
@@ -908,7 +1055,7 @@ def generate(cfg: SynthConfig) -> Sequence:
     dyn = np.empty((f, h, w), np.uint8)
     poses = np.empty((f, 4, 4), np.float64)
     for t in range(f):
-        poses[t] = camera_pose(scene.camera, t)
+        poses[t] = _camera_pose(scene.camera, t)
         frames[t], depth[t], dyn[t] = renderer.render(t, poses[t])
     return Sequence(frames=frames, depth=depth, dynamic=dyn, K=scene.K.copy(), poses=poses,
                     meta=_meta(cfg, scene))
@@ -947,17 +1094,21 @@ def write_sequence(seq_or_cfg: Sequence | SynthConfig, out_dir: str | Path, over
     out_dir = Path(out_dir)
     if not isinstance(seq_or_cfg, (Sequence, SynthConfig)):
         raise TypeError("write_sequence needs a Sequence or a SynthConfig")
+    h, w = ((seq_or_cfg.height, seq_or_cfg.width) if isinstance(seq_or_cfg, SynthConfig)
+            else seq_or_cfg.depth.shape[1:])
+    if h % 2 or w % 2:
+        raise DimdeError(f"video.mp4 (mp4v) needs an even width and height, got {w}x{h}")
     _prepare_dir(out_dir, overwrite)
     if isinstance(seq_or_cfg, SynthConfig):
         cfg = seq_or_cfg
-        scene = build_scene(cfg)
+        scene = _build_scene(cfg)
         renderer = _Renderer(scene)
         f, h, w, fps = cfg.frames, cfg.height, cfg.width, cfg.fps
         K, meta = scene.K, _meta(cfg, scene)
 
         def frames() -> Iterator[SynthFrame]:
             for t in range(f):
-                pose = camera_pose(scene.camera, t)
+                pose = _camera_pose(scene.camera, t)
                 yield SynthFrame(*renderer.render(t, pose), pose)
     else:
         seq = seq_or_cfg

@@ -16,16 +16,17 @@ into place; an existing bundle given `force` is replaced only after the new one 
 """
 from __future__ import annotations
 
+import contextlib
+import errno
 import io
 import os
 import shutil
-import tempfile
 import time
 import uuid
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 import onnx
@@ -72,6 +73,7 @@ class ExportOptions:
     name: str | None = None
     iterations: int | None = None            # T of the end-to-end parity loop; None: config default
     seed: int = 0
+    threads: int = 1                         # torch / onnxruntime CPU threads while exporting
     tolerance: par.ParityTolerance = field(default_factory=par.ParityTolerance)
 
 
@@ -107,6 +109,8 @@ def check_options(opts: ExportOptions) -> None:
         raise DimdeError(f"{opts.calibration}: calibration folder or video not found")
     if opts.calibration_frames < 1:
         raise DimdeError(f"calibration frames must be >= 1 (got {opts.calibration_frames})")
+    if opts.threads < 1:
+        raise DimdeError(f"threads must be >= 1 (got {opts.threads})")
     if opts.iterations is not None and not 0 <= opts.iterations <= 8:
         raise DimdeError(f"parity iterations must be in 0..8 (got {opts.iterations})")
 
@@ -252,9 +256,12 @@ def make_workdir(out: Path) -> tuple[Path, list[Path]]:
         for p in missing:
             p.mkdir()
             created.append(p)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.partial-", dir=out.parent))
+        tmp = out.parent / f".{out.name}.partial-{uuid.uuid4().hex[:12]}"
+        tmp.mkdir(mode=0o777)  # the umask applies, as for any folder the user creates
     except OSError as exc:
         _remove_created(created)
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            raise DimdeError(f"{out.parent}: no write permission ({exc.strerror})") from None
         raise DimdeError(f"{out.parent}: cannot write there ({exc.strerror or type(exc).__name__})") from None
     return tmp, created
 
@@ -375,9 +382,10 @@ def tensor_specs(values: Any) -> tuple[TensorSpec, ...]:
     return tuple(specs)
 
 
-def cpu_session(data: bytes) -> ort.InferenceSession:
+def cpu_session(data: bytes, threads: int = 1) -> ort.InferenceSession:
     """onnxruntime CPU session of a serialised graph (for parity and calibration)."""
     so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
     so.log_severity_level = 3
     so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     return ort.InferenceSession(data, sess_options=so, providers=["CPUExecutionProvider"])
@@ -485,7 +493,7 @@ def build_graphs(ckpt: LoadedCheckpoint, opts: ExportOptions, workdir: Path) -> 
 def run_parity(data: Mapping[str, bytes], ckpt: LoadedCheckpoint, opts: ExportOptions,
                calib_frames: list[np.ndarray] | None) -> dict[str, Any]:
     """Parity report of the serialised graphs (raises DimdeError when a tolerance is exceeded)."""
-    sessions = {g: cpu_session(b) for g, b in data.items()}
+    sessions = {g: cpu_session(b, opts.threads) for g, b in data.items()}
     sizes = [(opts.height, opts.width)]
     if opts.dynamic_size:
         sizes.append(opts.check_size or second_size(opts.height, opts.width))
@@ -509,14 +517,14 @@ def graph_cost(cfg: Any, height: int, width: int) -> dict[str, dict[str, float]]
     from dimde_models.summary import summarize
 
     rows = {r["net"]: r for r in summarize(cfg, height, width)}
-    return {g: {"params": int(rows[g]["params"]), "gflops": float(rows[g]["gflops"])} for g in GRAPH_NAMES}
+    return {g: {"params": int(rows[g]["params"]), "gflops": round(float(rows[g]["gflops"]), 4)} for g in GRAPH_NAMES}
 
 
 def build_manifest(folder: Path, data: Mapping[str, bytes], ckpt: LoadedCheckpoint, opts: ExportOptions,
-                   parity: Mapping[str, Any], export_info: Mapping[str, Any]) -> Manifest:
+                   parity: Mapping[str, Any], export_info: Mapping[str, Any],
+                   cost: Mapping[str, Mapping[str, float]]) -> Manifest:
     """The manifest of the graphs written in `folder` (docs/ARCHITECTURE.md "Bundle")."""
     cfg = ckpt.config
-    cost = graph_cost(cfg, opts.height, opts.width)
     graphs = {}
     for g in GRAPH_NAMES:
         model = onnx.load_from_string(data[g])
@@ -551,6 +559,28 @@ def export_bundle(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike
     opts = options or ExportOptions()
     t0 = time.perf_counter()
     check_options(opts)
+    with torch_threads(opts.threads):
+        return _export(checkpoint_path, out_dir, opts, t0)
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    """Run a block with torch using n intra-op threads, then restore the previous count.
+
+    One thread by default: exporting is light, and on a small shared machine torch's OpenMP pool
+    was measured 10-50x slower than one thread when the cores are busy.
+    """
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+def _export(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike | None, opts: ExportOptions,
+            t0: float) -> Path:
+    """export_bundle's body (inside the thread-count context)."""
     ckpt = load_checkpoint(checkpoint_path)
     out = Path(out_dir) if out_dir is not None else default_out_dir(ckpt.path)
     out = Path(os.path.abspath(out))
@@ -564,11 +594,15 @@ def export_bundle(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike
         t2 = time.perf_counter()
         parity = run_parity(data, ckpt, opts, calib.pop("_frames", None))
         t3 = time.perf_counter()
+        cost = graph_cost(ckpt.config, opts.height, opts.width)
+        t4 = time.perf_counter()
         export_info = {"tool": "dimde-export", "torch": torch.__version__, "onnx": onnx.__version__,
-                       "onnxruntime": ort.__version__, "seed": opts.seed,
-                       "time_s": {"load": round(t1 - t0, 3), "graphs": round(t2 - t1, 3), "parity": round(t3 - t2, 3)},
+                       "onnxruntime": ort.__version__, "seed": opts.seed, "threads": opts.threads,
+                       "time_s": {"load": round(t1 - t0, 3), "graphs": round(t2 - t1, 3),
+                                  "parity": round(t3 - t2, 3), "cost": round(t4 - t3, 3),
+                                  "total": round(t4 - t0, 3)},
                        "calibration": calib or None}
-        manifest = build_manifest(tmp, data, ckpt, opts, parity, export_info)
+        manifest = build_manifest(tmp, data, ckpt, opts, parity, export_info, cost)
         (tmp / MANIFEST_NAME).write_text(manifest.to_json(), encoding="utf-8")
         create_sessions(load_bundle(tmp), provider="cpu", threads=1)  # the runtime loader reads it back
         _fsync_dir(tmp)

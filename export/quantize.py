@@ -48,8 +48,31 @@ def to_fp16(model: onnx.ModelProto) -> onnx.ModelProto:
     except ImportError as exc:  # pragma: no cover - part of every onnxruntime wheel we support
         raise DimdeError(f"--fp16 needs onnxruntime.transformers ({exc})") from None
     converted = convert_float_to_float16(model, keep_io_types=True, disable_shape_infer=False)
+    topo_sort(converted.graph)  # the converter appends its boundary Casts at the end
     onnx.checker.check_model(converted)
     return converted
+
+
+def topo_sort(graph: onnx.GraphProto) -> None:
+    """Reorder graph.node in place so every node comes after its producers (stable: keeps the order otherwise)."""
+    available = {i.name for i in graph.input} | {t.name for t in graph.initializer} | {""}
+    pending = list(graph.node)
+    ordered: list[onnx.NodeProto] = []
+    while pending:
+        rest = []
+        for node in pending:
+            if all(name in available for name in node.input):
+                ordered.append(node)
+                available.update(node.output)
+            else:
+                rest.append(node)
+        if len(rest) == len(pending):
+            raise DimdeError(f"graph {graph.name}: cycle or missing input after fp16 conversion "
+                             f"(node {rest[0].name} needs {[n for n in rest[0].input if n not in available]})")
+        pending = rest
+    copies = [onnx.NodeProto.FromString(n.SerializeToString()) for n in ordered]
+    del graph.node[:]
+    graph.node.extend(copies)
 
 
 def normalise_bgr(frame_bgr: np.ndarray, mean: Sequence[float], std: Sequence[float]) -> np.ndarray:
@@ -161,6 +184,7 @@ def to_int8(model: onnx.ModelProto, feeds: Sequence[Mapping[str, np.ndarray]], w
     """Static QDQ int8 (uint8 activations, int8 per-channel weights) of Conv nodes, MinMax-calibrated on feeds."""
     from onnxruntime.quantization import (CalibrationMethod, QuantFormat, QuantType, quantize_static)
     from onnxruntime.quantization.calibrate import CalibrationDataReader
+    from onnxruntime.quantization.shape_inference import quant_pre_process
 
     class Reader(_FeedReader, CalibrationDataReader):
         """The feed list as a CalibrationDataReader."""
@@ -170,16 +194,19 @@ def to_int8(model: onnx.ModelProto, feeds: Sequence[Mapping[str, np.ndarray]], w
     fd, src = tempfile.mkstemp(suffix=".onnx", dir=workdir)
     os.close(fd)
     dst = Path(src).with_suffix(".int8.onnx")
+    pre = Path(src).with_suffix(".pre.onnx")
     try:
         onnx.save(model, src)
-        quantize_static(src, str(dst), Reader(feeds), quant_format=QuantFormat.QDQ,
+        # onnxruntime's recommended pre-processing: shape inference + basic graph optimisation
+        quant_pre_process(src, str(pre), skip_symbolic_shape=True)
+        quantize_static(str(pre), str(dst), Reader(feeds), quant_format=QuantFormat.QDQ,
                         op_types_to_quantize=["Conv"], per_channel=True,
                         activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
                         calibrate_method=CalibrationMethod.MinMax,
                         extra_options={"ActivationSymmetric": False, "WeightSymmetric": True})
         quantized = onnx.load(str(dst))
     finally:
-        for p in (Path(src), dst, Path(src + "-inferred.onnx"), Path(str(dst) + ".data")):
+        for p in (Path(src), dst, pre, Path(src + "-inferred.onnx"), Path(str(dst) + ".data")):
             if p.exists():
                 p.unlink()
         for p in workdir.glob("augmented_model*.onnx"):

@@ -114,7 +114,9 @@ class IEBinsStep(nn.Module):
 
     @staticmethod
     def encode_centres(centres: torch.Tensor) -> torch.Tensor:
-        """Scale-aware bin code: [log C_n, log C_n - log mean(C)] -> [B, 2N, h, w] from centres [B, N, h, w] (metres)."""
+        """Bin code [log C_n, log C_n - log mean(C)]: centres [B, N, h, w] (metres) -> [B, 2N, h, w].
+
+        The second half is scale-invariant (the bins' spacing relative to their centre)."""
         log_c = torch.log(centres)
         return torch.cat([log_c, log_c - torch.log(centres.mean(dim=1, keepdim=True))], dim=1)
 

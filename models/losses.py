@@ -52,12 +52,19 @@ class Views:
     labels: torch.Tensor              # [B, H, W] int object labels
 
 
+def box3(x: torch.Tensor) -> torch.Tensor:
+    """3x3 mean of [B, C, H, W] without padding -> [B, C, H-2, W-2] (a depthwise conv: faster than avg_pool2d on CPU)."""
+    c = x.shape[1]
+    kernel = torch.full((c, 1, 3, 3), 1.0 / 9.0, dtype=x.dtype, device=x.device)
+    return F.conv2d(x, kernel, groups=c)
+
+
 def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
     """Per-pixel SSIM of x, y [B, C, H, W] in [0, 1] with 3x3 average pooling: [B, C, H, W] in [-1, 1]."""
     c1, c2 = 0.01 ** 2, 0.03 ** 2
-    # one pooling call over the five stacked moments (x, y, x^2, y^2, xy)
+    # 3x3 average pooling of the five stacked moments (x, y, x^2, y^2, xy), reflection at the border
     stacked = torch.cat([x, y, x * x, y * y, x * y], 1)
-    pooled = F.avg_pool2d(F.pad(stacked, (1, 1, 1, 1), mode="reflect"), 3, 1)
+    pooled = box3(F.pad(stacked, (1, 1, 1, 1), mode="reflect"))
     mu_x, mu_y, e_xx, e_yy, e_xy = pooled.chunk(5, 1)
     sig_x = e_xx - mu_x ** 2
     sig_y = e_yy - mu_y ** 2

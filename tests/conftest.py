@@ -24,7 +24,8 @@ def _export_random_bundle(out_dir: Path, height: int, width: int, seed: int = 0)
             "optimizer": {}, "intrinsics_norm": INTRINSICS_NORM}
     ckpt_path = out_dir.parent / f"{out_dir.name}.ckpt"
     torch.save(ckpt, ckpt_path)
-    export_bundle(ckpt_path, out_dir, ExportOptions(height=height, width=width))
+    # iterations=1: the exporter's end-to-end parity loop runs one IEBins step (keeps the fixture fast)
+    export_bundle(ckpt_path, out_dir, ExportOptions(height=height, width=width, iterations=1))
     return out_dir
 
 
@@ -44,3 +45,33 @@ def synth_seq(tmp_path_factory: pytest.TempPathFactory) -> Path:
                                n_objects=2))
     write_sequence(seq, out)
     return out
+
+
+def _smooth_texture(rng: "np.random.Generator", h: int, w: int, blur: float) -> "np.ndarray":
+    """Blurred random BGR texture stretched to 0..255: uint8 [h, w, 3]."""
+    import cv2
+    import numpy as np
+
+    tex = cv2.GaussianBlur(rng.integers(0, 255, (h, w, 3), dtype=np.uint8).astype(np.float32), (0, 0), blur)
+    return cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+
+
+@pytest.fixture(scope="session")
+def moving_frames() -> list:
+    """Still camera, textured background, a textured block moving 3 px/frame right: 5 BGR frames 64x192.
+
+    Source size = the tiny bundle's net size, so net-size maps can be compared pixel for pixel; the
+    motion mask finds the block as one object in every frame (checked in test_engine).
+    """
+    import numpy as np
+
+    rng = np.random.default_rng(0)
+    bg = _smooth_texture(rng, TINY_H, TINY_W, 2.0)
+    block = _smooth_texture(rng, TINY_H // 2, TINY_W // 5, 2.0)
+    frames = []
+    for k in range(5):
+        f = bg.copy()
+        x0, y0 = TINY_W // 4 + 3 * k, TINY_H // 4
+        f[y0:y0 + block.shape[0], x0:x0 + block.shape[1]] = block
+        frames.append(f)
+    return frames

@@ -134,3 +134,16 @@ def test_crops_and_shape_check() -> None:
         crop_mask(10, 10, "bogus")
     with pytest.raises(DimdeError):
         DepthScorer(MetricsConfig()).add(np.ones((4, 4)), np.ones((4, 5)))
+
+
+def test_global_scale_is_per_sequence() -> None:
+    gt, labels = _scene(8, 8)
+    pooled = DepthScorer(MetricsConfig())
+    split = DepthScorer(MetricsConfig())
+    for seq, s in ((0, 2.0), (1, 0.5)):                          # each sequence consistent, scales differ
+        for _ in range(2):
+            pooled.add(s * gt, gt, labels)
+            split.add(s * gt, gt, labels, sequence=seq)
+    assert split.result()["scalings"]["global"]["all"]["frame_mean"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)
+    assert split.result()["scalings"]["global"]["sequence_scales"] == {"0": pytest.approx(0.5), "1": pytest.approx(2.0)}
+    assert pooled.result()["scalings"]["global"]["all"]["frame_mean"]["abs_rel"] > 0.1

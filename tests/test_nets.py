@@ -195,15 +195,16 @@ def test_config_roundtrip_and_errors() -> None:
         ModelConfig(iebins_stride=16)
 
 
-def _randomise_bn(net: nn.Module) -> None:
-    """Non-trivial BatchNorm statistics, so that export-time folding is exercised."""
-    g = torch.Generator().manual_seed(1)
+def _calibrate_bn(net: nn.Module, inputs: tuple) -> None:
+    """Set BatchNorm statistics from one batch (as after training), so that features do not vanish
+    in eval mode and export-time BN folding is exercised."""
     for m in net.modules():
         if isinstance(m, nn.BatchNorm2d):
-            m.running_mean.copy_(torch.randn(m.num_features, generator=g) * 0.1)
-            m.running_var.copy_(torch.rand(m.num_features, generator=g) + 0.5)
-            m.weight.data.copy_(torch.rand(m.num_features, generator=g) + 0.5)
-            m.bias.data.copy_(torch.randn(m.num_features, generator=g) * 0.1)
+            m.momentum = 1.0
+    net.train()
+    with torch.no_grad():
+        net(*inputs)
+    net.eval()
 
 
 def _export_and_compare(net: nn.Module, inputs: tuple, second: tuple, path) -> None:
@@ -226,6 +227,7 @@ def _export_and_compare(net: nn.Module, inputs: tuple, second: tuple, path) -> N
     so.intra_op_num_threads = 1
     sess = ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
     assert [o.name for o in sess.get_outputs()] == names_out
+    assert not net.training, "export must leave the net in eval mode"
     for xs in (inputs, second):
         with torch.no_grad():
             ref = net.forward_export(*xs)
@@ -239,9 +241,10 @@ def test_onnx_export_parity(preset: str, tmp_path) -> None:
     cfg = ModelConfig.preset(preset)
     r = cfg.iebins_stride
     nets = build_models(cfg)
-    for net in nets.values():
-        _randomise_bn(net)
     img = lambda b, h, w: torch.randn(b, 3, h, w)  # noqa: E731
+    _calibrate_bn(nets["static_net"], (img(2, 64, 96),))
+    _calibrate_bn(nets["dynamic_net"], (img(2, 64, 96), img(2, 64, 96)))
+    _calibrate_bn(nets["pose_net"], (torch.randn(2, 6, 64, 96),))
     _export_and_compare(nets["static_net"], (img(1, 64, 96),), (img(2, 96, 128),), tmp_path / "s.onnx")
     _export_and_compare(nets["dynamic_net"], (img(1, 64, 96), img(1, 64, 96)),
                         (img(2, 96, 128), img(2, 96, 128)), tmp_path / "d.onnx")

@@ -177,6 +177,40 @@ def test_moving_pixels_follow_their_objects(mixed: Sequence) -> None:
     assert static_ok[fast].mean() < 0.3
 
 
+def ray_box_depth(seq: Sequence, t: int, obj: dict) -> np.ndarray:
+    """Independent float64 ray cast of one object's (yawed) box at frame t: camera z of the entry point
+    per pixel [H,W], inf where the ray misses it."""
+    h, w = seq.depth.shape[1:]
+    pose = seq.poses[t]
+    rays = world_rays(seq.K, pose, h, w)
+    centre = np.array(obj["position0_m"]) + t * np.array(obj["velocity_m_per_frame"])
+    half = np.array(obj["size_m"]) / 2
+    c, s = np.cos(obj["yaw_rad"]), np.sin(obj["yaw_rad"])
+    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])           # box frame -> world
+    o = rot.T @ (pose[:3, 3] - centre)
+    dl = rays @ rot                                                # world rays in the box frame
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1, t2 = (-half - o) / dl, (half - o) / dl
+    near = np.minimum(t1, t2).max(-1)
+    far = np.maximum(t1, t2).min(-1)
+    return np.where((near <= far) & (near > 0), near, np.inf)
+
+
+def test_object_depth_matches_independent_ray_cast() -> None:
+    seq = generate(small(scenario="targets10", frames=3, seed=0))
+    objects = seq.meta["objects"]
+    assert any(abs(np.sin(2 * o["yaw_rad"])) > 0.1 for o in objects)     # some boxes are yawed
+    for t in (0, 2):
+        for o in objects:
+            ref = ray_box_depth(seq, t, o)
+            mine = seq.dynamic[t] == o["id"]
+            # labelled pixels: the depth is this box's entry point
+            np.testing.assert_allclose(seq.depth[t][mine], ref[mine], rtol=1e-4)
+            # pixels where this box is nearer than what is shown (sky: infinitely far) must be labelled with it
+            shown = np.where(seq.depth[t] > 0, seq.depth[t], np.inf)
+            assert not np.any((ref < shown * (1 - 1e-4)) & (ref < 140.0) & ~mine)
+
+
 def test_same_speed_object_stays_put() -> None:
     seq = generate(small(scenario="same-speed", frames=8, seed=1))
     obj = seq.meta["objects"]
@@ -229,6 +263,8 @@ def test_bad_config_raises_user_error() -> None:
         SynthConfig(speed="warp")
     with pytest.raises(DimdeError):
         SynthConfig(frames=0)
+    with pytest.raises(DimdeError, match="seed"):
+        SynthConfig(seed=-1)
 
 
 def test_write_read_round_trip(tmp_path) -> None:
@@ -242,6 +278,9 @@ def test_write_read_round_trip(tmp_path) -> None:
     for name in ("frames", "depth", "dynamic", "K", "poses"):
         np.testing.assert_array_equal(getattr(back, name), getattr(seq, name))
     assert back.meta == seq.meta
+    with np.load(out / "gt.npz") as gt:                # the contract of docs/ARCHITECTURE.md
+        assert {k: gt[k].dtype for k in gt.files} == {"depth": np.float32, "dynamic": np.uint8,
+                                                       "K": np.float64, "poses": np.float64}
     # without frames/, the video is read (lossy, same shape)
     for p in (out / "frames").iterdir():
         p.unlink()
@@ -262,6 +301,8 @@ def test_write_refuses_non_empty_folder(tmp_path) -> None:
         write_sequence(seq, tmp_path)
     write_sequence(seq, tmp_path, overwrite=True)
     assert read_sequence(tmp_path).depth.shape == (1, H, W)
+    with pytest.raises(DimdeError, match="even"):
+        write_sequence(small(frames=1, width=W + 1), tmp_path / "odd")
 
 
 def test_read_rejects_bad_folders(tmp_path) -> None:

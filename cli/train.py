@@ -1,0 +1,80 @@
+"""`dimde-train`: self-supervised training on videos, frame folders, KITTI raw drives or GT sequences."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import click
+
+from dimde_cli.common import debug_option, handle_errors, parse_floats, parse_size
+from dimde_infer.errors import DimdeError
+
+
+def _read_config(path: str | None) -> dict:
+    """The --config JSON file as a dict: {"model": {...}, "train": {...}} ({} without a file)."""
+    if path is None:
+        return {}
+    try:
+        data = json.loads(Path(path).read_text())
+    except OSError as exc:
+        raise DimdeError(f"{path}: cannot read config ({exc.strerror})") from None
+    except json.JSONDecodeError as exc:
+        raise DimdeError(f"{path}: not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    if not isinstance(data, dict) or not set(data) <= {"model", "train"}:
+        raise DimdeError(f"{path}: config must be a JSON object with keys 'model' and/or 'train'")
+    return data
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--data", "data", multiple=True, type=click.Path(),
+              help="Video file, frame folder, KITTI raw drive/date folder or dimde-synth sequence (repeatable).")
+@click.option("--out", "out", type=click.Path(file_okay=False), help="Run folder (log.jsonl, ckpt_last.pt).")
+@click.option("--config", "config", type=click.Path(dir_okay=False),
+              help='JSON file {"model": {...ModelConfig}, "train": {...TrainConfig}} applied over the preset.')
+@click.option("--preset", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
+              help="Model and training preset.")
+@click.option("--steps", type=int, default=None, help="Total optimiser steps (default: the preset's epochs).")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from ckpt_last.pt.")
+@click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--intrinsics", default=None,
+              help="fx,fy,cx,cy in pixels of the source frames (videos and folders; default KITTI-like).")
+@click.option("--size", default=None, help="Training size WxH, multiples of 32 (cpu preset 320x96).")
+@click.option("--batch-size", type=int, default=None)
+@click.option("--lr", type=float, default=None, help="Adam learning rate.")
+@click.option("--summary", is_flag=True, help="Print params/GFLOPs of the preset's nets at 640x192 and exit.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@debug_option
+@handle_errors
+def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str, steps: int | None,
+         resume: bool, device: str, intrinsics: str | None, size: str | None, batch_size: int | None,
+         lr: float | None, summary: bool, quiet: bool, debug: bool) -> None:
+    """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
+    from dimde_models.config import ModelConfig
+    from dimde_models.trainer import TrainConfig, train
+
+    overrides = _read_config(config)
+    model_cfg = ModelConfig.from_dict({**ModelConfig.preset(preset).to_dict(), **overrides.get("model", {})})
+    if summary:
+        from dimde_models.summary import format_summary, summarize
+        click.echo(f"preset {preset} at 640x192 (batch 1):")
+        click.echo(format_summary(summarize(model_cfg, height=192, width=640)))
+        return
+    if not data:
+        raise DimdeError("give at least one --data PATH")
+    if out is None:
+        raise DimdeError("give --out RUN_DIR")
+    train_cfg = TrainConfig.from_dict(overrides.get("train", {}), TrainConfig.preset(preset))
+    changes: dict = {}
+    if size is not None:
+        changes["height"], changes["width"] = parse_size(size)
+    if batch_size is not None:
+        changes["batch_size"] = batch_size
+    if lr is not None:
+        changes["lr"] = lr
+    train_cfg = train_cfg.replace(**changes) if changes else train_cfg
+    k = parse_floats(intrinsics, 4, "--intrinsics") if intrinsics else None
+    result = train(list(data), out, model_cfg, train_cfg, steps=steps, resume=resume, device=device,
+                   progress=not quiet, intrinsics=k)
+    losses = ", ".join(f"{n} {result.losses[n]:.4f}" for n in ("total", "photo") if n in result.losses)
+    click.echo(f"step {result.step}: {losses}; {result.frames_per_s:.1f} frames/s; "
+               f"checkpoint {result.checkpoint}")

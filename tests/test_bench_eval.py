@@ -1,0 +1,254 @@
+"""dimde-bench and dimde-eval end to end on the tiny bundle, and the real-data readers on shared/data."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from dimde_cli.bench import main as bench_main
+from dimde_cli.eval import main as eval_main
+from dimde_infer.bench import parse_sweep
+from dimde_infer.errors import DimdeError, InputError
+from dimde_infer.gt_formats import (decode_nyu, decode_sun, detect_formats, find_frames, load, read_pgm16_le,
+                                    velodyne_depth)
+from dimde_infer.writers import write_depth_png
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+HAS_ONNX = importlib.util.find_spec("onnx") is not None
+HAS_TORCH = importlib.util.find_spec("torch") is not None
+
+
+def _invoke(main, args: list[str]):
+    res = CliRunner().invoke(main, args)
+    return res
+
+
+# ------------------------------------------------------------------------------------------ bench
+
+def test_bench_json_has_every_field(tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "bench.json"
+    args = ["--bundle", str(tiny_bundle), "--frames", "3", "--warmup", "1", "--iterations", "2",
+            "--json", str(out), "--markdown", "--no-progress", "--threads", "1"]
+    ckpt = tiny_bundle.parent / f"{tiny_bundle.name}.ckpt"
+    if HAS_TORCH and ckpt.is_file():
+        args += ["--checkpoint", str(ckpt)]
+    res = _invoke(bench_main, args)
+    assert res.exit_code == 0, res.output
+    assert "| stage | p50 ms |" in res.output and "PROJECTIONS" in res.output
+    r = json.loads(out.read_text())
+    assert r["format"] == "dimde-bench/1"
+    for key in ("cpu", "cores", "onnxruntime"):
+        assert r["machine"][key]
+    assert r["provider"] == "auto" and set(r["providers"]) == {"static_net", "dynamic_net", "iebins_step"}
+    assert r["size"] == {"height": 64, "width": 192} and r["iterations"] == 2 and r["frames"] == 3
+    for stage in ("decode", "flow", "mask", "static", "iebins_1", "iebins_2", "upsample", "write"):
+        s = r["stages"][stage]
+        assert 0 < s["p50_ms"] <= s["p90_ms"] <= s["p99_ms"], stage
+        assert s["runs"] == 3
+    assert "iebins_3" not in r["stages"]
+    e = r["end_to_end"]
+    assert 0 < e["p50_ms"] <= e["p99_ms"] and e["fps"] > 0
+    # the stages are inside the end-to-end time
+    assert sum(s["mean_ms"] * s["runs"] for s in r["stages"].values()) / 3 <= e["mean_ms"] * 1.001
+    assert r["peak_rss_mb"] > 10
+    if not HAS_ONNX:
+        assert r["graphs"]["note"] == "FLOPs need `pip install onnx`"
+        return
+    g = r["graphs"]
+    for name in ("static_net", "dynamic_net", "iebins_step"):
+        assert g[name]["gflops"] > 0 and g[name]["mbytes"] > 0 and g[name]["params_m"] > 0
+    want = g["static_net"]["gflops"] + g["dynamic_net"]["gflops"] + 2 * g["iebins_step"]["gflops"]
+    assert r["per_frame"]["gflops"] == pytest.approx(want)
+    assert g["iebins_step"]["input_shapes"]["centres"] == [1, 16, 8, 24]
+    for target in ("rtx2080ti", "jetson-tx2"):
+        for prec in ("fp32", "fp16"):
+            p = r["projections"][target][prec]
+            assert p["projection"] is True and p["ms"] > p["net_ms"] > 0
+            assert p["inputs"]["efficiency"] == 0.2 and p["inputs"]["calls_per_frame"]["iebins_step"] == 2
+    tx2, gpu = r["projections"]["jetson-tx2"]["fp32"], r["projections"]["rtx2080ti"]["fp32"]
+    assert tx2["net_ms"] > gpu["net_ms"] and tx2["paper"]["ms"] == 61.9 and r["paper"]["gflops"] == 124.7
+    assert tx2["cpu_stages"]["ms"] == pytest.approx(4.0 * gpu["cpu_stages"]["ms"])
+    assert r["calibration"]["cpu_peak_gflops"] > 0
+    pt = r["pytorch"]
+    if "--checkpoint" in args:
+        assert set(pt["ms"]["fp32"]) == {"static_net", "dynamic_net", "iebins_step"}
+        assert pt["ratio"]["fp32"]["static_net"] == pytest.approx(pt["ms"]["fp32"]["static_net"] / pt["ort_ms"]["static_net"])
+    else:
+        assert "skipped" in pt
+
+
+def test_bench_iteration_sweep_and_errors(tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "sweep.json"
+    res = _invoke(bench_main, ["--bundle", str(tiny_bundle), "--frames", "2", "--warmup", "0", "--iterations", "1",
+                               "--sweep", "iterations=0,3", "--json", str(out), "--no-progress", "--no-pytorch"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(out.read_text())
+    runs = r["sweep"]["runs"]
+    assert [x["iterations"] for x in runs] == [0, 3]
+    assert "iebins_1" not in runs[0]["stages"] and "iebins_3" in runs[1]["stages"]
+    assert r["pytorch"] == {"skipped": "--no-pytorch"}
+    if HAS_ONNX:
+        step = r["graphs"]["iebins_step"]["gflops"]
+        assert runs[1]["per_frame"]["gflops"] - runs[0]["per_frame"]["gflops"] == pytest.approx(3 * step)
+    bad = _invoke(bench_main, ["--bundle", str(tiny_bundle), "--sweep", "size=320x96", "--frames", "1",
+                               "--no-progress", "--no-pytorch"])
+    assert bad.exit_code == 2 and "--dynamic-size" in bad.output and "Traceback" not in bad.output
+    assert _invoke(bench_main, ["--bundle", str(tmp_path / "none"), "--no-progress"]).exit_code == 2
+    if HAS_TORCH:
+        junk = tmp_path / "junk.ckpt"
+        junk.write_bytes(b"not a checkpoint")
+        bad = _invoke(bench_main, ["--bundle", str(tiny_bundle), "--checkpoint", str(junk), "--no-progress"])
+        assert bad.exit_code == 2 and "junk.ckpt" in bad.output
+    assert parse_sweep("size=320x96,640x192") == ("size", [(96, 320), (192, 640)])
+    with pytest.raises(DimdeError):
+        parse_sweep("depth=3")
+
+
+# ------------------------------------------------------------------------------------------- eval
+
+def test_eval_synthetic_sequence_cli(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    out = tmp_path / "eval.json"
+    res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--data", str(synth_seq), "--iterations", "2",
+                              "--json", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "synthetic: AbsRel" in res.output
+    r = json.loads(out.read_text())
+    m = r["results"]["synthetic"]["metrics"]
+    assert r["results"]["synthetic"]["frames"] == 6 and m["frames"] == 6
+    med = m["scalings"]["median"]
+    for region in ("all", "static", "dynamic", "boundary"):
+        for k in ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"):
+            assert k in med[region]["frame_mean"] and k in med[region]["pixel_weighted"]
+    assert med["all"]["pixels"] == med["static"]["pixels"] + med["dynamic"]["pixels"] > 0
+    assert 0 < med["all"]["frame_mean"]["abs_rel"] < 10 and 0 <= med["all"]["frame_mean"]["a1"] <= 1
+    assert len(m["scale_drift"]["frame_scales"]) == 6
+
+
+def test_eval_scores_written_outputs(synth_seq: Path, tmp_path: Path) -> None:
+    from dimde_infer.synth import read_sequence
+
+    seq = read_sequence(synth_seq)
+    npy, png = tmp_path / "npy", tmp_path / "run"
+    npy.mkdir()
+    for i, d in enumerate(seq.depth):
+        np.save(npy / f"{i:06d}.npy", 0.5 * d)                # a scaled but otherwise perfect prediction
+        write_depth_png(png / "depth" / f"{i:06d}.png", d)      # dimde-infer layout, depth x 256
+    out = tmp_path / "files.json"
+    res = _invoke(eval_main, ["--pred", str(npy), "--gt", str(synth_seq), "--json", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    m = json.loads(out.read_text())["files"]["metrics"]
+    assert m["scalings"]["median"]["all"]["frame_mean"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)
+    assert m["scalings"]["none"]["all"]["frame_mean"]["abs_rel"] == pytest.approx(0.5, rel=1e-5)
+    res = _invoke(eval_main, ["--pred", str(png), "--gt", str(synth_seq), "--json", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    m = json.loads(out.read_text())["files"]["metrics"]["scalings"]["none"]["all"]["frame_mean"]
+    assert m["abs_rel"] < 2e-3 and m["a1"] == 1.0                # only the 1/256 m quantisation is left
+    few = tmp_path / "few"
+    few.mkdir()
+    np.save(few / "000000.npy", seq.depth[0])
+    bad = _invoke(eval_main, ["--pred", str(few), "--gt", str(synth_seq), "--no-progress"])
+    assert bad.exit_code == 2 and "error:" in bad.output
+
+
+def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "abl.json"
+    res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--frames", "2", "--seed", "10000",
+                              "--json", str(out), "--markdown", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert "| Without IEBins (T = 0) |" in res.output and "| Without both |" in res.output
+    r = json.loads(out.read_text())["ablation"]
+    assert set(r["table"]) == {"full", "no_iebins", "no_dsa", "neither"} and r["seeds"] == [10000]
+    for row in r["table"].values():
+        assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1
+    assert _invoke(eval_main, ["--no-progress"]).exit_code == 2
+
+
+def test_scenario_tables_library(tiny_bundle: Path) -> None:
+    from dimde_infer.bundle import load_bundle
+    from dimde_infer.evaluate import EvalConfig, markdown_scenarios, run_scenarios
+
+    r = run_scenarios(load_bundle(tiny_bundle), EvalConfig(iterations=1, threads=1), seeds=(10_000,),
+                      frames=2, variants=("full",), tables=("table8",))
+    rows = r["rows"]["table8"]
+    assert list(rows) == ["vehicle", "pedestrian", "animal"]
+    assert all(rows[s]["full"]["objects"] > 0 for s in rows)       # moving objects were scored
+    assert "Object types (paper Table 8)" in markdown_scenarios(r)
+
+
+# ------------------------------------------------------------------------------------ real data
+
+def test_decoders_on_hand_made_values(tmp_path: Path) -> None:
+    mm = np.array([[1500, 0]], np.uint16)
+    stored = ((mm.astype(np.uint32) << 3) | (mm.astype(np.uint32) >> 13)).astype(np.uint16)  # rotate left 3
+    assert decode_sun(stored).tolist() == [[1.5, 0.0]]
+    d = decode_nyu(np.array([[2047, 1000, 1092]], np.uint16))
+    assert d[0, 0] == 0 and d[0, 1] == pytest.approx(351.3 / 92.5) and d[0, 2] == pytest.approx(351.3 / 0.5)
+    pgm = tmp_path / "x.pgm"
+    pgm.write_bytes(b"P5\n# c\n3 1\n65535\n" + np.array([1, 256, 2047], "<u2").tobytes())
+    assert read_pgm16_le(pgm).tolist() == [[1, 256, 2047]]
+    calib = {"P2": np.array([[100.0, 0, 50, 0], [0, 100, 20, 0], [0, 0, 1, 0]]), "R0_rect": np.eye(3),
+             "Tr_velo_to_cam": np.array([[0.0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]])}
+    pts = np.array([[10.0, 0, 0, 1], [5.0, 0, 0, 1], [-3.0, 0, 0, 1]], np.float32)  # two on one pixel, one behind
+    depth = velodyne_depth(pts, calib, 40, 100)
+    assert depth[20, 50] == pytest.approx(5.0) and (depth > 0).sum() == 1   # the nearest point wins
+    with pytest.raises(InputError):
+        find_frames(tmp_path, "tum")
+
+
+@pytest.mark.skipif(not DATA.is_dir(), reason="shared/data not present")
+def test_real_frames_decode_with_sane_depths() -> None:
+    rgbd = DATA / "open3d_rgbd"
+    assert detect_formats(rgbd) == ["tum", "nyu", "sun"]
+    medians = {}
+    for fmt in ("tum", "nyu", "sun"):
+        (src,) = find_frames(rgbd, fmt)
+        f = load(src)
+        valid = f.depth > 0
+        assert f.depth.shape == (480, 640) and f.image_bgr.shape == (480, 640, 3)
+        assert 0.75 < valid.mean() < 0.97
+        medians[fmt] = float(np.median(f.depth[valid]))
+        assert f.K[0, 0] == 525.0 and f.K[1, 2] == 239.5
+    assert medians["tum"] == pytest.approx(2.4, abs=0.1)
+    assert medians["nyu"] == pytest.approx(3.3, abs=0.1)
+    assert 1.0 < medians["sun"] < 10.0
+    kitti = find_frames(DATA / "kitti_object", "kitti")
+    assert [s.name for s in kitti] == ["000000", "000002"]
+    for src in kitti:
+        f = load(src)
+        valid = f.depth > 0
+        assert 15_000 < valid.sum() < 25_000                     # ~20k LiDAR points in view
+        assert 4.0 < f.depth[valid].min() and f.depth[valid].max() < 80.0
+        assert 4.0 < float(np.median(f.depth[valid])) < 80.0
+        assert 700 < f.K[0, 0] < 730 and f.protocol.crop == "garg"           # P2 focal length, pixels
+
+
+@pytest.mark.skipif(not DATA.is_dir(), reason="shared/data not present")
+def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "real.json"
+    res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--data", str(DATA / "open3d_rgbd"), "--iterations", "1",
+                              "--json", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    r = json.loads(out.read_text())["results"]
+    assert set(r) == {"tum", "nyu", "sun"}
+    assert r["nyu"]["metrics"]["protocol"]["max_depth"] == 10.0 and r["nyu"]["metrics"]["protocol"]["crop"] == "nyu"
+    res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--data", str(DATA / "kitti_object"), "--iterations", "1",
+                              "--json", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    k = json.loads(out.read_text())["results"]["kitti"]
+    assert k["frames"] == 2 and k["metrics"]["scalings"]["median"]["all"]["pixels"] > 10_000
+    assert k["metrics"]["scalings"]["median"]["boundary"]["frames"] == 0   # sparse LiDAR: no boundary band
+
+
+def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import dimde_infer.bench as bench
+
+    monkeypatch.setattr(bench, "onnx_available", lambda: False)   # a runtime-only install
+    r = bench.run_bench(tiny_bundle, bench.BenchConfig(frames=1, warmup=0, iterations=0, threads=1))
+    assert r["graphs"] == {"note": "FLOPs need `pip install onnx`"}
+    assert r["projections"]["note"] == r["graphs"]["note"]
+    assert "FLOPs need `pip install onnx`" in bench.text_summary(r) and "FLOPs need" in bench.markdown(r)
+    assert r["stages"]["static"]["runs"] == 1 and "iebins_1" not in r["stages"]

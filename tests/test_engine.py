@@ -1,0 +1,269 @@
+"""DepthEngine: fields of FrameResult, the IEBins rule, DSA compositing, NaN handling, temporal scale, no torch."""
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+
+from dimde_infer import DepthEngine, DimdeError, EngineConfig
+from dimde_infer.dsa import DSAConfig, align_objects
+from dimde_infer.iebins import elastic_update, initial_bins
+from dimde_infer.motion import MotionConfig, estimate_motion, motion_channels
+from dimde_infer.synth import read_sequence
+
+STAGES = {"preprocess", "flow", "mask", "static", "upsample", "total"}
+
+
+def _engine(bundle: Path, **kw: Any) -> DepthEngine:
+    return DepthEngine(bundle, EngineConfig(threads=1, **kw))
+
+
+def _static(engine: DepthEngine, small_bgr: np.ndarray) -> list[np.ndarray]:
+    """Static net outputs for a net-size frame, run directly on the engine's session."""
+    return engine.sessions["static_net"].run(None, {"image": engine.preprocess(small_bgr)})
+
+
+def test_run_returns_every_field_at_source_size(tiny_bundle: Path, synth_seq: Path) -> None:
+    seq = read_sequence(synth_seq)
+    eng = _engine(tiny_bundle)
+    h, w = seq.frames.shape[1:3]
+    results = [eng.run(seq.frames[0], prev_bgr=seq.frames[1], K=seq.K)]
+    results += [eng.run(seq.frames[i], K=seq.K) for i in (1, 2)]
+    for r in results:
+        assert r.depth.shape == (h, w) and r.depth.dtype == np.float32
+        assert np.isfinite(r.depth).all() and (r.depth > 0).all()
+        assert r.depth.min() >= 0.1 * 0.99 and r.depth.max() <= 100 * 1.01
+        assert r.sigma is not None and r.sigma.shape == (h, w) and r.sigma.dtype == np.float32
+        assert (r.sigma >= 0).all() and r.mean_sigma() is not None
+        assert r.mask.shape == (h, w) and r.mask.dtype == np.uint8 and set(np.unique(r.mask)) <= {0, 1}
+        assert r.labels.shape == (h, w) and r.labels.dtype == np.int32
+        assert np.array_equal(r.mask, (r.labels > 0).astype(np.uint8))
+        assert np.array_equal(r.K, seq.K) and r.iterations == 5 and r.flags == ()
+        assert STAGES | {f"iebins_{t}" for t in range(1, 6)} <= set(r.timings_ms)
+        assert r.timings_ms["total"] >= r.timings_ms["static"] > 0
+        assert {"flow", "mask"} <= set(r.timings_ms)
+
+
+def test_first_frame_without_previous_has_no_motion(tiny_bundle: Path, synth_seq: Path) -> None:
+    seq = read_sequence(synth_seq)
+    r = _engine(tiny_bundle).run(seq.frames[0])
+    assert "no_previous_frame" in r.flags and r.mask.sum() == 0 and r.objects == ()
+    assert "flow" not in r.timings_ms
+    # default intrinsics: the manifest's normalised K scaled to the source size
+    h, w = seq.frames.shape[1:3]
+    assert r.K[0, 0] == pytest.approx(0.58 * w) and r.K[1, 1] == pytest.approx(1.92 * h)
+    assert r.K[0, 2] == pytest.approx(0.5 * w) and r.K[1, 2] == pytest.approx(0.5 * h)
+
+
+def test_iterations_zero_is_the_static_depth(tiny_bundle: Path, synth_seq: Path) -> None:
+    seq = read_sequence(synth_seq)
+    eng = _engine(tiny_bundle, iterations=0)
+    r = eng.run(seq.frames[2])
+    g = eng.geometry
+    small = cv2.resize(seq.frames[2], (g.width, g.height), interpolation=cv2.INTER_LINEAR)
+    depth = _static(eng, small)[1][0, 0]
+    h, w = seq.frames.shape[1:3]
+    expected = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
+    assert r.sigma is None and r.iterations == 0 and r.mean_sigma() is None
+    assert not any(k.startswith("iebins") for k in r.timings_ms)
+    np.testing.assert_allclose(r.depth, expected, rtol=1e-5)
+
+
+class _ScaledStep:
+    """IEBins step stand-in: the real step with its depth multiplied by a fixed map (a head that moves D)."""
+
+    def __init__(self, session: Any, factor: np.ndarray) -> None:
+        self.session, self.factor = session, factor
+
+    def run(self, names: Any, feeds: dict) -> list[np.ndarray]:
+        out = self.session.run(names, feeds)
+        out[1] = (out[1] * self.factor).astype(np.float32)
+        return out
+
+
+def test_iebins_rule_final_depth(tiny_bundle: Path, moving_frames: list) -> None:
+    """D_final = depth * up(D_T / depth_lr), bins per dimde_infer.iebins (no objects: no previous frame)."""
+    eng = _engine(tiny_bundle, iterations=3)
+    h, w = eng.geometry.low
+    yy, xx = np.mgrid[0:h, 0:w]
+    factor = (1.0 + 0.3 * np.sin(xx / 3.0) * np.cos(yy / 2.0)).astype(np.float32)[None, None]
+    step = _ScaledStep(eng.sessions["iebins_step"], factor)
+    eng.sessions["iebins_step"] = step
+    frame = moving_frames[0]
+    r = eng.run(frame)
+    _disp, depth, depth_lr, context, hidden = _static(eng, frame)
+    centres, width = initial_bins(depth_lr, eng.ieb_cfg)
+    for _ in range(3):
+        _p, d_t, s_t, hidden = step.run(None, {"context": context, "hidden": hidden, "centres": centres})
+        centres, width = elastic_update(d_t, s_t, width, eng.ieb_cfg)
+    size = (frame.shape[1], frame.shape[0])
+    ratio = cv2.resize(d_t[0, 0] / depth_lr[0, 0], size, interpolation=cv2.INTER_LINEAR)
+    assert np.abs(ratio - 1.0).max() > 0.1
+    np.testing.assert_allclose(r.depth, depth[0, 0] * ratio, rtol=1e-4)
+    up_sigma = cv2.resize(s_t[0, 0], size, interpolation=cv2.INTER_LINEAR)
+    np.testing.assert_allclose(r.sigma, up_sigma, rtol=1e-4, atol=1e-6)
+    # the full-resolution static depth keeps its detail: not simply D_T upsampled
+    assert not np.allclose(r.depth, cv2.resize(d_t[0, 0], size, interpolation=cv2.INTER_LINEAR), rtol=1e-2)
+    assert {"iebins_1", "iebins_2", "iebins_3"} <= set(r.timings_ms) and "iebins_4" not in r.timings_ms
+
+
+def _motion_and_dyn(eng: DepthEngine, prev: np.ndarray, cur: np.ndarray) -> tuple[Any, np.ndarray]:
+    """Motion result and dynamic net depth [H, W] for a net-size pair, computed outside the engine."""
+    K = eng.default_intrinsics(*cur.shape[:2])
+    motion = estimate_motion(prev, cur, K, MotionConfig())
+    x = eng.preprocess(cur)
+    dyn = eng.sessions["dynamic_net"].run(None, {
+        "image": x * motion.mask.astype(np.float32)[None, None],
+        "motion": motion_channels(motion, eng.flow_scale)[None]})[1][0, 0]
+    return motion, dyn
+
+
+def test_dsa_composites_aligned_object_depth(tiny_bundle: Path, moving_frames: list) -> None:
+    eng = _engine(tiny_bundle, iterations=0)
+    prev, cur = moving_frames[1], moving_frames[2]
+    r = eng.run(cur, prev_bgr=prev)
+    motion, dyn = _motion_and_dyn(eng, prev, cur)
+    assert len(motion.objects) == 1 and len(r.objects) == 1
+    static = _static(eng, cur)[1][0, 0]
+    expected, scales = align_objects(static, dyn, motion.labels, DSAConfig())
+    np.testing.assert_allclose(r.depth, expected, rtol=1e-5)
+    obj = r.objects[0]
+    assert obj.beta == pytest.approx(scales[0].beta) and obj.beta is not None and obj.fallback is None
+    inside = motion.labels == obj.label
+    np.testing.assert_allclose(r.depth[inside], obj.beta * dyn[inside], rtol=1e-5)
+    assert {"dynamic", "dsa"} <= set(r.timings_ms)
+    assert np.array_equal(r.labels, motion.labels)
+    x0, y0, x1, y1 = obj.bbox
+    ys, xs = np.nonzero(inside)
+    assert (x0, y0, x1, y1) == (xs.min(), ys.min(), xs.max(), ys.max())
+
+
+def test_no_dsa_pastes_raw_dynamic_depth_and_no_dynamic_keeps_static(tiny_bundle: Path, moving_frames: list) -> None:
+    prev, cur = moving_frames[2], moving_frames[3]
+    eng = _engine(tiny_bundle, iterations=0, use_dsa=False)
+    r = eng.run(cur, prev_bgr=prev)
+    motion, dyn = _motion_and_dyn(eng, prev, cur)
+    static = _static(eng, cur)[1][0, 0]
+    inside = motion.labels > 0
+    np.testing.assert_allclose(r.depth[inside], dyn[inside], rtol=1e-5)
+    np.testing.assert_allclose(r.depth[~inside], static[~inside], rtol=1e-5)
+    assert r.objects[0].beta is None and r.objects[0].fallback == "dsa off"
+
+    eng = _engine(tiny_bundle, iterations=2, use_dynamic=False)
+    r = eng.run(cur, prev_bgr=prev)
+    assert "dynamic" not in r.timings_ms and r.mask.sum() > 0
+    assert r.objects[0].beta is None and r.objects[0].fallback == "dynamic net not run"
+    ref = _engine(tiny_bundle, iterations=2).run(cur)           # same static + IEBins, no objects
+    np.testing.assert_allclose(r.depth, ref.depth, rtol=1e-5)
+
+
+def test_dsa_runs_between_iebins_steps(tiny_bundle: Path, moving_frames: list) -> None:
+    prev, cur = moving_frames[0], moving_frames[1]
+    with_dsa = _engine(tiny_bundle, iterations=3).run(cur, prev_bgr=prev)
+    assert with_dsa.objects and with_dsa.objects[0].beta is not None
+    assert with_dsa.timings_ms["dsa"] > 0 and with_dsa.flags == ()
+
+
+class _Poisoned:
+    """Session stand-in: the real session's outputs with NaN written into output `which`."""
+
+    def __init__(self, session: Any, which: int) -> None:
+        self.session, self.which = session, which
+
+    def run(self, names: Any, feeds: dict) -> list[np.ndarray]:
+        out = self.session.run(names, feeds)
+        out[self.which] = np.full_like(out[self.which], np.nan)
+        return out
+
+
+def test_nonfinite_static_output_flags_frame_and_run_goes_on(tiny_bundle: Path, moving_frames: list) -> None:
+    eng = _engine(tiny_bundle)
+    real = eng.sessions["static_net"]
+    eng.sessions["static_net"] = _Poisoned(real, 1)
+    bad = eng.run(moving_frames[1], prev_bgr=moving_frames[0])
+    assert "nonfinite:static_net" in bad.flags and (bad.depth == 0).all() and bad.sigma is None
+    eng.sessions["static_net"] = real
+    good = eng.run(moving_frames[2])
+    assert good.flags == () and (good.depth > 0).all()
+
+
+def test_nonfinite_iebins_falls_back_to_static(tiny_bundle: Path, moving_frames: list) -> None:
+    eng = _engine(tiny_bundle, iterations=4)
+    eng.sessions["iebins_step"] = _Poisoned(eng.sessions["iebins_step"], 1)
+    r = eng.run(moving_frames[0])
+    static = _static(eng, moving_frames[0])[1][0, 0]
+    assert "nonfinite:iebins_step:1" in r.flags and r.sigma is None
+    np.testing.assert_allclose(r.depth, static, rtol=1e-5)
+
+
+def test_nonfinite_dynamic_output_drops_objects_depth(tiny_bundle: Path, moving_frames: list) -> None:
+    eng = _engine(tiny_bundle, iterations=0)
+    eng.sessions["dynamic_net"] = _Poisoned(eng.sessions["dynamic_net"], 1)
+    r = eng.run(moving_frames[2], prev_bgr=moving_frames[1])
+    static = _static(eng, moving_frames[2])[1][0, 0]
+    assert "nonfinite:dynamic_net" in r.flags and np.isfinite(r.depth).all()
+    np.testing.assert_allclose(r.depth, static, rtol=1e-5)
+
+
+def test_temporal_scale_follows_running_log_median(tiny_bundle: Path, moving_frames: list) -> None:
+    m = 0.8
+    eng_t = _engine(tiny_bundle, iterations=1, use_dynamic=False, temporal=True, temporal_momentum=m)
+    eng_n = _engine(tiny_bundle, iterations=1, use_dynamic=False)
+    frames = [moving_frames[0], cv2.convertScaleAbs(moving_frames[1], alpha=0.6), moving_frames[2]]
+    running = None
+    for k, f in enumerate(frames):
+        rt, rn = eng_t.run(f), eng_n.run(f)
+        log_med = np.log(np.median(rn.depth[rn.mask == 0]))
+        running = log_med if running is None else m * running + (1 - m) * log_med
+        assert rt.scale == pytest.approx(np.exp(running - log_med), rel=1e-4)
+        np.testing.assert_allclose(rt.depth, rn.depth * rt.scale, rtol=1e-4)
+        assert (rt.scale == 1.0) == (k == 0)
+
+
+@pytest.mark.parametrize("iterations", [-1, 9])
+def test_iterations_out_of_range(tiny_bundle: Path, iterations: int) -> None:
+    with pytest.raises(DimdeError, match=r"iterations must be in 0\.\.8"):
+        _engine(tiny_bundle, iterations=iterations)
+
+
+def test_bad_frame_and_intrinsics_are_user_errors(tiny_bundle: Path) -> None:
+    eng = _engine(tiny_bundle)
+    with pytest.raises(DimdeError, match="image array"):
+        eng.run(np.zeros((0, 0, 3), np.uint8))
+    with pytest.raises(DimdeError, match="intrinsics"):
+        eng.run(np.zeros((64, 192, 3), np.uint8), K=np.zeros((3, 3)))
+
+
+def test_runtime_never_imports_torch(tiny_bundle: Path, tmp_path: Path) -> None:
+    code = (
+        "import sys, numpy as np\n"
+        "import dimde_infer, dimde_infer.pipeline, dimde_infer.writers, dimde_cli.infer\n"
+        "from dimde_infer import DepthEngine, EngineConfig, InferOptions, run_video\n"
+        "rng = np.random.default_rng(0)\n"
+        "frames = [rng.integers(0, 255, (40, 100, 3), dtype=np.uint8) for _ in range(2)]\n"
+        "eng = DepthEngine(sys.argv[1], EngineConfig(threads=1))\n"
+        "r = eng.run(frames[1], prev_bgr=frames[0])\n"
+        "import cv2; cv2.imwrite(sys.argv[2] + '/img.png', frames[0])\n"
+        "run_video(sys.argv[2] + '/img.png', sys.argv[2] + '/out', eng, InferOptions(save=('npy', 'ply')))\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n"
+        "print('ok', r.depth.shape)\n")
+    proc = subprocess.run([sys.executable, "-c", code, str(tiny_bundle), str(tmp_path)],
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "ok (40, 100)"
+
+
+def test_preprocess_normalises_rgb_per_manifest(tiny_bundle: Path) -> None:
+    eng = _engine(tiny_bundle)
+    bgr = np.zeros((64, 192, 3), np.uint8)
+    bgr[..., 0], bgr[..., 1], bgr[..., 2] = 10, 120, 250          # B, G, R
+    x = eng.preprocess(bgr)
+    norm = eng.bundle.manifest.normalize
+    assert x.shape == (1, 3, 64, 192) and x.dtype == np.float32 and x.flags["C_CONTIGUOUS"]
+    for c, value in enumerate((250, 120, 10)):                       # R, G, B planes
+        assert x[0, c, 5, 7] == pytest.approx((value / 255 - norm.mean[c]) / norm.std[c], abs=1e-5)

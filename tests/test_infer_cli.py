@@ -1,0 +1,364 @@
+"""`dimde-infer` end to end: output contract, summary, every user error, resume, broken streams, Ctrl-C."""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from dimde_cli.infer import main
+from dimde_infer import DepthEngine, EngineConfig, InferOptions, run_video
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data"
+
+
+def _cli(*args: Any) -> Any:
+    """Run dimde-infer in-process; returns click's Result (exit_code, stdout, stderr)."""
+    return CliRunner().invoke(main, [str(a) for a in args], catch_exceptions=False)
+
+
+def _temp_leftovers(folder: Path) -> list[str]:
+    """Temp files of atomic writes (hidden .NAME.xxx.tmp*) left anywhere under folder."""
+    return [str(p) for p in folder.rglob(".*") if ".tmp" in p.name]
+
+
+def _assert_one_line_error(result: Any, *needles: str) -> None:
+    """Exit code 2, a single `error: ...` line on stderr that contains every needle, no traceback."""
+    assert result.exit_code == 2, (result.exit_code, result.stderr)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
+    for n in needles:
+        assert n in lines[0], lines[0]
+
+
+def _jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    res = _cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--threads", "1",
+               "--save", "npy,color,video,mask,ply", "--side-by-side")
+    assert res.exit_code == 0, res.stderr
+    assert res.stderr.strip().startswith("wrote 6 frames to") and len(res.stderr.strip().splitlines()) == 1
+    gt = np.load(synth_seq / "gt.npz")
+    n, h, w = gt["depth"].shape
+    pngs = sorted((out / "depth").glob("*.png"))
+    assert [p.name for p in pngs] == [f"{k:06d}.png" for k in range(n)]
+    for k, p in enumerate(pngs):
+        png = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        assert png.dtype == np.uint16 and png.shape == (h, w)
+        depth = np.load(out / "npy" / f"{k:06d}.npy")
+        assert depth.shape == (h, w) and depth.dtype == np.float32
+        assert np.array_equal(png, np.clip(np.rint(depth * 256), 0, 65535).astype(np.uint16))
+        colour = cv2.imread(str(out / "color" / f"{k:06d}.png"))
+        assert colour.shape == (h, 2 * w, 3)
+        assert cv2.imread(str(out / "mask" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED).shape == (h, w)
+        head = (out / "ply" / f"{k:06d}.ply").read_bytes()[:200]
+        assert head.startswith(b"ply\nformat binary_little_endian 1.0\n") and f"element vertex {h * w}".encode() in head
+    cap = cv2.VideoCapture(str(out / "preview.mp4"))
+    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == n and int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)) == 2 * w
+    cap.release()
+
+    lines = _jsonl(out / "frames.jsonl")
+    assert [r["index"] for r in lines] == list(range(n))
+    for r in lines:
+        assert {"time_s", "objects", "beta", "mean_sigma", "ms", "flags"} <= set(r)
+        assert {"preprocess", "static", "iebins_5", "upsample", "total", "write", "end_to_end"} <= set(r["ms"])
+        assert len(r["beta"]) == len(r["objects"]) and r["mean_sigma"] > 0
+    assert lines[1]["time_s"] == pytest.approx(0.1, abs=1e-3)  # the generator writes 10 fps
+
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "complete" and s["frames"]["written"] == n and s["frames"]["skipped_complete"] == 0
+    assert s["input"]["width"] == w and s["input"]["height"] == h and s["input"]["kind"] == "video"
+    manifest = (tiny_bundle / "manifest.json").read_bytes()
+    import hashlib
+    assert s["bundle"]["manifest_sha256"] == hashlib.sha256(manifest).hexdigest()
+    assert s["provider"]["static_net"] == "CPUExecutionProvider" and s["fps"] > 0
+    for stage in ("static", "total", "end_to_end"):
+        lat = s["latency_ms"][stage]
+        assert lat["n"] == n and 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"] * 1.0001
+    assert s["intrinsics"]["source"].startswith("bundle manifest")
+    assert s["intrinsics"]["K"][0][0] == pytest.approx(0.58 * w)
+    assert _temp_leftovers(out) == []
+
+
+def test_intrinsics_option_and_json(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    res = _cli(synth_seq / "frames", "--out", tmp_path / "a", "--bundle", tiny_bundle, "--max-frames", "2",
+               "--intrinsics", "100,110,99.5,29.5", "--quiet")
+    assert res.exit_code == 0 and res.stderr == ""
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert s["intrinsics"]["K"] == [[100.0, 0.0, 99.5], [0.0, 110.0, 29.5], [0.0, 0.0, 1.0]]
+    assert s["frames"]["written"] == 2 and s["input"]["kind"] == "folder"
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"width": 200, "height": 60, "intrinsic_matrix": [90, 0, 0, 0, 91, 0, 100, 30, 1]}))
+    res = _cli(synth_seq / "frames", "--out", tmp_path / "b", "--bundle", tiny_bundle, "--max-frames", "1",
+               "--intrinsics", cam, "--quiet")
+    assert res.exit_code == 0
+    k = json.loads((tmp_path / "b" / "summary.json").read_text())["intrinsics"]
+    assert k["K"][0] == [90.0, 0.0, 100.0] and k["K"][1] == [0.0, 91.0, 30.0] and "cam.json" in k["source"]
+
+
+@pytest.mark.parametrize("flags,check", [
+    (["--no-dsa"], lambda e: e["use_dsa"] is False),
+    (["--no-dynamic"], lambda e: e["use_dynamic"] is False),
+    (["--iterations", "0"], lambda e: e["iterations"] == 0),
+    (["--temporal", "--stride", "2"], lambda e: e["temporal"] is True),
+])
+def test_engine_switches_run(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, flags: list, check: Any) -> None:
+    res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "o", "--bundle", tiny_bundle, "--quiet", *flags)
+    assert res.exit_code == 0, res.stderr
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert check(s["engine"])
+    expected = [0, 2, 4] if "--stride" in flags else list(range(6))
+    assert [p.name for p in sorted((tmp_path / "o" / "depth").iterdir())] == [f"{k:06d}.png" for k in expected]
+    if "--iterations" in flags:
+        assert all(r["mean_sigma"] is None and "iebins_1" not in r["ms"] for r in _jsonl(tmp_path / "o" / "frames.jsonl"))
+
+
+def _bad_input(tmp_path: Path, case: str, synth_seq: Path) -> Path:
+    """Create the input for one bad-input case."""
+    if case == "missing":
+        return tmp_path / "nope.mp4"
+    if case == "text_as_mp4":
+        p = tmp_path / "clip.mp4"
+        p.write_text("hello\n" * 50)
+        return p
+    if case == "no_frames":
+        p = tmp_path / "empty.avi"
+        cv2.VideoWriter(str(p), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48)).release()
+        return p
+    if case == "empty_folder":
+        p = tmp_path / "empty"
+        p.mkdir()
+        return p
+    p = tmp_path / "mixed"
+    p.mkdir()
+    shutil.copy(synth_seq / "frames" / "000000.png", p / "000000.png")
+    cv2.imwrite(str(p / "000001.png"), np.zeros((61, 200, 3), np.uint8))
+    return p
+
+
+@pytest.mark.parametrize("case,needle", [("missing", "no such file"), ("text_as_mp4", "not a video"),
+                                         ("no_frames", "no decodable frames"), ("empty_folder", "no images"),
+                                         ("mixed", "mixed image sizes")])
+def test_bad_inputs(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, case: str, needle: str) -> None:
+    out = tmp_path / "out"
+    res = _cli(_bad_input(tmp_path, case, synth_seq), "--out", out, "--bundle", tiny_bundle)
+    _assert_one_line_error(res, needle)
+    assert not out.exists()          # nothing written for an input that cannot be read
+
+
+def test_bad_output_paths(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    a_file = tmp_path / "file.txt"
+    a_file.write_text("x")
+    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", a_file, "--bundle", tiny_bundle), "is a file")
+    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", a_file / "sub", "--bundle", tiny_bundle),
+                           "not writable")
+    assert a_file.read_text() == "x"
+    if os.geteuid() != 0:            # root ignores permission bits
+        ro = tmp_path / "ro"
+        ro.mkdir()
+        ro.chmod(0o500)
+        _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", ro / "x", "--bundle", tiny_bundle),
+                               "not writable")
+
+
+def test_missing_and_tampered_bundle(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tmp_path / "nobundle"),
+                           "nobundle")
+    bad = tmp_path / "tampered"
+    shutil.copytree(tiny_bundle, bad)
+    blob = bytearray((bad / "iebins_step.onnx").read_bytes())
+    blob[-10] ^= 0xFF
+    (bad / "iebins_step.onnx").write_bytes(bytes(blob))
+    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", bad), "iebins_step.onnx", "sha256")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args,needle", [
+    (["--iterations", "9"], "iterations must be in 0..8"),
+    (["--save", "npy,gif"], "unknown --save kind(s) gif"),
+    (["--intrinsics", "1,2,3"], "expected 4 numbers"),
+    (["--intrinsics", "-1,2,3,4"], "fx, fy must be positive"),
+    (["--intrinsics", "missing.json"], "does not exist"),
+    (["--stride", "0"], "stride must be >= 1"),
+])
+def test_bad_options(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, args: list, needle: str) -> None:
+    res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "out", "--bundle", tiny_bundle, *args)
+    _assert_one_line_error(res, needle)
+
+
+def test_existing_run_needs_resume_or_overwrite(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    assert _cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--quiet",
+                "--max-frames", "4").exit_code == 0
+    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle),
+                           "already holds a dimde-infer run")
+    res = _cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--quiet", "--overwrite",
+               "--max-frames", "2")
+    assert res.exit_code == 0
+    assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.png", "000001.png"]
+    assert len(_jsonl(out / "frames.jsonl")) == 2
+    _assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--resume"),
+                           "different input")
+
+
+def test_resume_skips_complete_frames(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    args = [synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--quiet", "--save", "npy,video"]
+    assert _cli(*args, "--max-frames", "3").exit_code == 0
+    first = {p.name: p.stat().st_mtime_ns for p in (out / "depth").iterdir()}
+    (out / "npy" / "000001.npy").unlink()                            # frame 1 is now incomplete
+    with open(out / "frames.jsonl", "a") as f:
+        f.write('{"index": 4, "torn')                                 # a torn last line
+    res = _cli(*args, "--resume")
+    assert res.exit_code == 0, res.stderr
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"]["skipped_complete"] == 2 and s["frames"]["written"] == 4
+    assert s["frames"]["complete_total"] == 6
+    assert (out / "depth" / "000000.png").stat().st_mtime_ns == first["000000.png"]
+    assert (out / "depth" / "000002.png").stat().st_mtime_ns == first["000002.png"]
+    assert (out / "npy" / "000001.npy").is_file()
+    assert [r["index"] for r in _jsonl(out / "frames.jsonl")] == list(range(6))
+    cap = cv2.VideoCapture(str(out / "preview.mp4"))
+    assert cap.get(cv2.CAP_PROP_FRAME_COUNT) == 6                    # preview rebuilt over all frames
+    cap.release()
+    assert _temp_leftovers(out) == []
+
+
+def _truncated_avi(src_video: Path, tmp_path: Path, n_frames: int = 10) -> Path:
+    """An MJPG AVI of n frames from src_video, cut in the middle (the index says n frames)."""
+    cap = cv2.VideoCapture(str(src_video))
+    frames = [cap.read()[1] for _ in range(6)]
+    cap.release()
+    frames = (frames * 2)[:n_frames]
+    full = tmp_path / "full.avi"
+    h, w = frames[0].shape[:2]
+    vw = cv2.VideoWriter(str(full), cv2.VideoWriter_fourcc(*"MJPG"), 10, (w, h))
+    for f in frames:
+        vw.write(f)
+    vw.release()
+    data = full.read_bytes()
+    cut = tmp_path / "cut.avi"
+    cut.write_bytes(data[: len(data) * 6 // 10])
+    return cut
+
+
+def _decodable_frames(path: Path) -> int:
+    """How many frames cv2 reads from a video before it stops."""
+    cap, n = cv2.VideoCapture(str(path)), 0
+    while cap.read()[0]:
+        n += 1
+    cap.release()
+    return n
+
+
+def test_broken_stream_writes_good_frames(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    cut = _truncated_avi(synth_seq / "video.mp4", tmp_path)
+    good = _decodable_frames(cut)
+    assert 0 < good < 10
+    out = tmp_path / "out"
+    # a real process: FFmpeg's own complaints must not reach stderr either
+    proc = subprocess.run([sys.executable, "-m", "dimde_cli.infer", str(cut), "--out", str(out),
+                           "--bundle", str(tiny_bundle), "--save", "npy", "--threads", "1"],
+                          capture_output=True, text=True, timeout=120)
+    res = type("R", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})
+    _assert_one_line_error(res, f"stream broke at source frame {good} of 10")
+    assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{k:06d}.png" for k in range(good)]
+    for p in (out / "depth").iterdir():
+        assert cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape == (60, 200)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["status"] == "broken" and s["frames"]["written"] == good and s["frames"]["bad_index"] == good
+    assert len(_jsonl(out / "frames.jsonl")) == good and _temp_leftovers(out) == []
+
+
+class _NanOnce:
+    """Static-net stand-in returning NaN depth for the call number `bad_call` (0-based)."""
+
+    def __init__(self, session: Any, bad_call: int) -> None:
+        self.session, self.bad_call, self.calls = session, bad_call, 0
+
+    def run(self, names: Any, feeds: dict) -> list[np.ndarray]:
+        out = self.session.run(names, feeds)
+        if self.calls == self.bad_call:
+            out[1] = np.full_like(out[1], np.nan)
+        self.calls += 1
+        return out
+
+
+def test_nan_frame_is_flagged_and_run_goes_on(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    eng = DepthEngine(tiny_bundle, EngineConfig(threads=1))
+    eng.sessions["static_net"] = _NanOnce(eng.sessions["static_net"], bad_call=3)  # warm-up is call 0
+    s = run_video(synth_seq / "video.mp4", tmp_path / "out", eng, InferOptions())
+    assert s["status"] == "complete" and s["frames"]["written"] == 6 and s["frames"]["flagged_nonfinite"] == 1
+    recs = _jsonl(tmp_path / "out" / "frames.jsonl")
+    assert recs[2]["flags"] == ["nonfinite:static_net"] and all(not r["flags"] for i, r in enumerate(recs) if i != 2)
+    bad = cv2.imread(str(tmp_path / "out" / "depth" / "000002.png"), cv2.IMREAD_UNCHANGED)
+    good = cv2.imread(str(tmp_path / "out" / "depth" / "000003.png"), cv2.IMREAD_UNCHANGED)
+    assert (bad == 0).all() and (good > 0).all()
+
+
+def test_interrupt_stops_after_frame_in_flight(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    frames = tmp_path / "long"
+    frames.mkdir()
+    src = sorted((synth_seq / "frames").iterdir())
+    for k in range(400):
+        shutil.copy(src[k % len(src)], frames / f"{k:06d}.png")
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "dimde_cli.infer", str(frames), "--out", str(out),
+                             "--bundle", str(tiny_bundle), "--threads", "1", "--save", "npy"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and len(list((out / "depth").glob("*.png"))) < 3:
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err
+    s = json.loads((out / "summary.json").read_text())
+    n = s["frames"]["written"]
+    assert s["status"] == "interrupted" and 3 <= n < 400
+    assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{k:06d}.png" for k in range(n)]
+    assert len(list((out / "npy").iterdir())) == n and len(_jsonl(out / "frames.jsonl")) == n
+    assert _temp_leftovers(out) == []
+
+
+@pytest.mark.parametrize("clip,size", [(REPO / "samples" / "udacity_solidWhiteRight_48f.mp4", (540, 960)),
+                                       (DATA / "udacity_carnd_lanelines" / "solidWhiteRight.mp4", (540, 960)),
+                                       (DATA / "yolop" / "input1.gif", (240, 320))])
+def test_real_clips(tiny_bundle: Path, tmp_path: Path, clip: Path, size: tuple) -> None:
+    path = clip
+    if not path.is_file():
+        pytest.skip(f"{path} not present")
+    out = tmp_path / "out"
+    res = _cli(path, "--out", out, "--bundle", tiny_bundle, "--max-frames", "3", "--quiet", "--save", "mask")
+    assert res.exit_code == 0, res.stderr
+    pngs = sorted((out / "depth").iterdir())
+    assert [p.name for p in pngs] == ["000000.png", "000001.png", "000002.png"]
+    assert all(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape == size for p in pngs)
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"]["written"] == 3 and s["input"]["height"] == size[0] and s["input"]["width"] == size[1]
+
+
+def test_unavailable_provider_is_a_user_error(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    import onnxruntime as ort
+
+    if "CUDAExecutionProvider" in ort.get_available_providers():
+        pytest.skip("this onnxruntime has CUDA")
+    res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "o", "--bundle", tiny_bundle, "--provider", "cuda")
+    _assert_one_line_error(res, "provider 'cuda' is not available")
+    assert not (tmp_path / "o").exists()

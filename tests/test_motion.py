@@ -1,0 +1,256 @@
+"""Motion masks: flow convention, ego-motion, the forward-translation cue, generator scenes, helpers."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from dimde_infer.errors import DimdeError, InputError
+from dimde_infer.motion import (FlowEstimator, MotionConfig, MotionObject, compute_flow, estimate_motion,
+                                half_line_distance, motion_channels, reference_index, segment_objects)
+from dimde_infer.synth import SynthConfig, generate
+
+H, W = 128, 416
+
+
+# ------------------------------------------------------------------ a tiny street, ray cast in NumPy
+
+
+def _texture(seed: int, n: int = 512) -> np.ndarray:
+    """Smooth multi-scale noise, float32 [n, n] in 0..255."""
+    rng = np.random.default_rng(seed)
+    t = sum(a * cv2.GaussianBlur(rng.random((n, n)).astype(np.float32), (0, 0), s)
+            for s, a in ((1.5, 0.5), (4.0, 1.0), (10.0, 1.0)))
+    return (255 * (t - t.min()) / (t.max() - t.min())).astype(np.float32)
+
+
+def _render(cam_z: float, box: tuple[float, float] | None, textures: list[np.ndarray]
+            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Camera at (0, 0, cam_z) looking down +Z (metres): ground y = 1.5, walls x = +-5, far wall z = 60,
+    optional 2 x 1.6 m textured box facing the camera at (x, z). Returns (BGR, box mask, K, depth)."""
+    f = 0.6 * W
+    K = np.array([[f, 0, W / 2], [0, f, H / 2], [0, 0, 1.0]])
+    ys, xs = np.mgrid[0:H, 0:W].astype(np.float64)
+    dx, dy = (xs - K[0, 2]) / f, (ys - K[1, 2]) / f
+    z = np.full((H, W), 60.0 - cam_z)
+    u, v, tex = dx * z * 8, dy * z * 8, np.zeros((H, W), int)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        zg = np.where(dy > 1e-6, 1.5 / dy, np.inf)
+        zs = np.where(np.abs(dx) > 1e-6, 5.0 / np.abs(dx), np.inf)
+        sel = zg < z
+        z[sel], u[sel], v[sel], tex[sel] = zg[sel], (dx * zg)[sel] * 8, (zg[sel] + cam_z) * 8, 1
+        sel = zs < z
+        z[sel], u[sel], v[sel], tex[sel] = zs[sel], (zs[sel] + cam_z) * 8, (dy * zs)[sel] * 8, 0
+    mask = np.zeros((H, W), bool)
+    if box is not None:
+        zb = box[1] - cam_z
+        X, Y = dx * zb, dy * zb
+        mask = (np.abs(X - box[0]) < 1.0) & (Y > -0.1) & (Y < 1.5) & (zb < z)
+        z[mask], u[mask], v[mask], tex[mask] = zb, (X[mask] - box[0]) * 40, Y[mask] * 40, 2
+    img = np.zeros((H, W), np.float32)
+    for k in range(3):
+        sel = tex == k
+        img[sel] = cv2.remap(textures[k], (np.mod(u, 480) + 10).astype(np.float32),
+                             (np.mod(v, 480) + 10).astype(np.float32), cv2.INTER_LINEAR)[sel]
+    grey = np.clip(img, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(grey, cv2.COLOR_GRAY2BGR), mask.astype(np.uint8), K, z.astype(np.float32)
+
+
+def street_pair(cam_step: float, box0: tuple[float, float] | None, box_step: tuple[float, float]):
+    """Frames 1 and 2 of the street: camera moves cam_step m/frame along Z, the box box_step (dx, dz)."""
+    textures = [_texture(i) for i in range(3)]
+    out = []
+    for i in (1, 2):
+        box = None if box0 is None else (box0[0] + box_step[0] * i, box0[1] + box_step[1] * i)
+        out.append(_render(cam_step * i, box, textures))
+    (prev, _, K, _), (cur, mask, _, depth) = out
+    return prev, cur, mask, K, depth
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks."""
+    return float((a & b).sum() / max(1, (a | b).sum()))
+
+
+def background_fp(mask: np.ndarray, truth: np.ndarray, margin: int = 8) -> float:
+    """Share of static pixels farther than `margin` px from any moving object that are flagged."""
+    near = cv2.dilate(truth.astype(np.uint8), np.ones((2 * margin + 1, 2 * margin + 1), np.uint8)) > 0
+    return float(mask[~near].mean())
+
+
+# ------------------------------------------------------------------ flow and geometry
+
+
+def test_flow_convention_points_into_previous_frame() -> None:
+    prev = _texture(7)[:H, :W].astype(np.uint8)
+    shift = (3.0, -2.0)                   # cur(x) = prev(x + shift)
+    M = np.float32([[1, 0, shift[0]], [0, 1, shift[1]]])
+    cur = cv2.warpAffine(prev, M, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_REFLECT)
+    flow = compute_flow(prev, cur, MotionConfig())
+    assert flow.shape == (H, W, 2) and flow.dtype == np.float32
+    inner = flow[16:-16, 16:-16].reshape(-1, 2)
+    np.testing.assert_allclose(np.median(inner, axis=0), shift, atol=0.2)
+
+
+def test_half_line_distance_forward_cue() -> None:
+    """Forward motion, FOE at the image centre: static flow goes towards it, the wrong way is motion."""
+    K = np.array([[200.0, 0, 200], [0, 200, 60], [0, 0, 1]])
+    t = np.array([0.0, 0.0, 1.0])
+    qx, qy = np.float32([[300.0]]), np.float32([[60.0]])     # 100 px right of the epipole (200, 60)
+    d = lambda a, b: half_line_distance(np.float32([[a]]), np.float32([[b]]), qx, qy, K, t)[0, 0]
+    assert d(-4.0, 0.0) == pytest.approx(0.0, abs=1e-5)        # towards the FOE: a static point
+    assert d(+4.0, 0.0) == pytest.approx(4.0, abs=1e-5)        # away from it: impossible if static
+    assert d(-4.0, 1.5) == pytest.approx(1.5, abs=1e-5)        # off the epipolar line
+    assert d(-130.0, 0.0) == pytest.approx(30.0, abs=1e-4)     # past the epipole
+
+
+def test_crossing_object_with_moving_camera() -> None:
+    prev, cur, truth, K, _ = street_pair(0.5, (2.0, 8.0), (-0.25, 0.0))
+    res = estimate_motion(prev, cur, K, MotionConfig())
+    assert res.ego["mode"] == "essential" and res.ego["inlier_ratio"] > 0.7
+    assert np.degrees(np.arccos(abs(res.ego["t"][2]))) < 10.0   # the camera drives along +Z
+    assert iou(res.mask > 0, truth > 0) >= 0.5
+    assert background_fp(res.mask > 0, truth > 0) < 0.01
+    assert res.mask.dtype == np.uint8 and set(np.unique(res.mask)) <= {0, 1}
+    assert res.labels.dtype == np.int32 and res.residual.dtype == np.float32
+    assert len(res.objects) >= 1
+    for obj in res.objects:
+        assert isinstance(obj, MotionObject)
+        x0, y0, x1, y1 = obj.bbox
+        lab = res.labels == obj.label
+        assert obj.area == int(lab.sum())
+        ys, xs = np.nonzero(lab)
+        assert (xs.min(), ys.min(), xs.max(), ys.max()) == (x0, y0, x1, y1)
+    assert set(res.timings) >= {"flow", "ego", "residual", "segment", "total"}
+
+
+def test_receding_object_found_by_the_forward_cue() -> None:
+    """A box ahead pulling away faster than the camera moves along its epipolar line (no epipolar
+    distance); only the wrong-sign test finds it."""
+    prev, cur, truth, K, _ = street_pair(0.5, (1.5, 10.0), (0.0, 1.5))
+    res = estimate_motion(prev, cur, K, MotionConfig())
+    assert res.ego["mode"] == "essential"
+    assert iou(res.mask > 0, truth > 0) >= 0.4
+    assert background_fp(res.mask > 0, truth > 0) < 0.01
+
+
+def test_same_speed_object_needs_depth() -> None:
+    """The hard case: zero image motion. Invisible to flow alone; the depth-based rigid test finds it."""
+    prev, cur, truth, K, depth = street_pair(0.5, (2.0, 8.0), (0.0, 0.5))
+    alone = estimate_motion(prev, cur, K, MotionConfig())
+    assert (alone.mask[truth > 0] > 0).mean() < 0.1
+    with_depth = estimate_motion(prev, cur, K, MotionConfig(), depth=depth * 0.3)  # depth of any scale
+    assert with_depth.ego["depth_scale"] is not None
+    assert (with_depth.mask[truth > 0] > 0).mean() > 0.6
+    assert iou(with_depth.mask > 0, truth > 0) >= 0.5
+    assert background_fp(with_depth.mask > 0, truth > 0) < 0.01
+
+
+def test_static_street_has_no_objects() -> None:
+    prev, cur, truth, K, depth = street_pair(0.5, None, (0.0, 0.0))
+    assert not truth.any()
+    for dep in (None, depth):
+        res = estimate_motion(prev, cur, K, MotionConfig(), depth=dep)
+        assert res.objects == [] and res.mask.sum() == 0
+
+
+def test_still_camera_falls_back_to_magnitude() -> None:
+    prev, cur, truth, K, _ = street_pair(0.0, (2.0, 8.0), (-0.2, 0.0))
+    res = estimate_motion(prev, cur, K, MotionConfig())
+    assert res.ego["mode"] == "magnitude" and not res.ego["used"]
+    assert iou(res.mask > 0, truth > 0) >= 0.5
+
+
+# ------------------------------------------------------------------ generator scenes
+
+
+def _ego_angle(res_t: np.ndarray, poses: np.ndarray, t: int) -> float:
+    """Angle (degrees) between the estimated and true translation direction X_prev = R X_cur + t."""
+    rel = np.linalg.inv(poses[t - 1]) @ poses[t]
+    true_t = rel[:3, 3] / np.linalg.norm(rel[:3, 3])
+    return float(np.degrees(np.arccos(np.clip(res_t @ true_t, -1, 1))))
+
+
+def test_generator_static_scenario() -> None:
+    """Moving camera, nothing moves: almost no pixel flagged, no object on most frames."""
+    frames_with_objects, n = 0, 0
+    for seed in (0, 1):
+        seq = generate(SynthConfig(height=H, width=W, frames=4, seed=seed, scenario="static"))
+        assert not seq.dynamic.any()
+        est = FlowEstimator("fast")
+        for t in range(1, 4):
+            res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est)
+            assert res.mask.mean() < 0.02
+            assert _ego_angle(res.ego["t"], seq.poses, t) < 5.0
+            frames_with_objects += bool(res.objects)
+            n += 1
+    assert frames_with_objects <= n // 3
+
+
+def test_generator_vehicle_pulling_away() -> None:
+    """A generator vehicle ahead, faster than the camera: found on every frame with IoU >= 0.5 on average."""
+    for seed in range(6):
+        seq = generate(SynthConfig(height=H, width=W, frames=4, seed=seed, scenario="speed-high"))
+        cam = seq.meta["camera_speed_m_per_frame"]
+        ahead = [o for o in seq.meta["objects"] if o["class"] == "vehicle" and o["motion"] == "along"
+                 and o["velocity_m_per_frame"][2] > 1.5 * cam and abs(o["position0_m"][0]) < 2.0
+                 and (seq.dynamic[1:] == o["id"]).sum(axis=(1, 2)).min() > 400]
+        if ahead:
+            break
+    else:
+        pytest.fail("no speed-high sequence with a vehicle pulling away ahead in seeds 0..5")
+    oid = ahead[0]["id"]
+    ious = []
+    est = FlowEstimator("fast")
+    for t in range(1, 4):
+        res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est)
+        truth = seq.dynamic[t] == oid
+        hit = [k for k in np.unique(res.labels[truth]) if k > 0]
+        assert hit, f"frame {t}: the vehicle ahead was not found"
+        ious.append(iou(np.isin(res.labels, hit), truth))
+        assert background_fp(res.mask > 0, seq.dynamic[t] > 0) < 0.02
+    assert np.mean(ious) >= 0.5
+
+
+# ------------------------------------------------------------------ helpers and errors
+
+
+def test_motion_channels_and_reference_index() -> None:
+    prev, cur, truth, K, _ = street_pair(0.5, (2.0, 8.0), (-0.25, 0.0))
+    res = estimate_motion(prev, cur, K, MotionConfig())
+    ch = motion_channels(res, 10.0)
+    assert ch.shape == (3, H, W) and ch.dtype == np.float32
+    np.testing.assert_allclose(ch[0], res.flow[..., 0] / 10.0)
+    np.testing.assert_allclose(ch[1], res.flow[..., 1] / 10.0)
+    np.testing.assert_array_equal(ch[2], res.mask)
+    assert [reference_index(i, 4) for i in range(4)] == [1, 0, 1, 2]
+    assert reference_index(0, 1) is None
+    with pytest.raises(DimdeError):
+        motion_channels(res, 0.0)
+
+
+def test_segment_objects_blocks_and_min_area() -> None:
+    residual = np.zeros((24, 80), np.float32)
+    residual[4:10, 10:20] = 5.0           # 6 x 10 blocks -> 24 x 40 image pixels at step 4
+    residual[20, 70] = 5.0                # a single block: below the minimum area
+    cfg = MotionConfig(open_px=0, close_px=0, min_area_px=100, min_area_frac=0.0)
+    mask, labels, objects = segment_objects(residual, 1.0, cfg, step=4, out_shape=(96, 320))
+    assert mask.shape == (96, 320) and labels.shape == (96, 320)
+    assert len(objects) == 1
+    assert objects[0].bbox == (40, 16, 79, 39) and objects[0].area == 24 * 40 == int(mask.sum())
+
+
+def test_bad_inputs_raise_user_errors() -> None:
+    img = np.zeros((H, W, 3), np.uint8)
+    K = np.eye(3)
+    with pytest.raises(InputError):
+        estimate_motion(img, np.zeros((H, W + 2, 3), np.uint8), K, MotionConfig())
+    with pytest.raises(InputError):
+        estimate_motion(img, img.astype(np.float32), K, MotionConfig())
+    with pytest.raises(InputError):
+        estimate_motion(img, img, np.zeros((3, 3)), MotionConfig())
+    with pytest.raises(InputError):
+        estimate_motion(img, img, K, MotionConfig(), depth=np.ones((4, 4), np.float32))
+    with pytest.raises(InputError):
+        FlowEstimator("slowest")
