@@ -231,7 +231,6 @@ class _RunState:
     flagged: int = 0
     colour: writers.ColourRange | None = None
     writer_error: BaseException | None = None
-    first_written_at: float | None = None
     last_written_at: float | None = None
 
 
@@ -367,17 +366,19 @@ class _Writer:
             st.stats.add(stage, v)
         st.written += 1
         st.flagged += bool(result.flags and any(f.startswith("nonfinite") for f in result.flags))
-        now = time.perf_counter()
-        st.first_written_at = st.first_written_at or now
-        st.last_written_at = now
+        st.last_written_at = time.perf_counter()
         if self.on_frame is not None:
             self.on_frame(1)
 
     def close(self, keep_video: bool) -> None:
         """Close frames.jsonl and finish (or drop) the preview video."""
         self.jsonl.close()
-        if self.video is not None:
-            self.video.close() if keep_video else self.video.abort()
+        if self.video is None:
+            return
+        if keep_video:
+            self.video.close()
+        else:
+            self.video.abort()
 
 
 def _writer_worker(writer: _Writer, q: "queue.Queue[Any]", stop: threading.Event) -> None:
@@ -437,7 +438,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
             old = json.loads((out_dir / "run.json").read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):
             raise DimdeError(f"--resume: {out_dir / 'run.json'} is unreadable; rerun with --overwrite") from None
-        for key in ("input", "bundle", "engine", "stride", "side_by_side"):
+        for key in ("input", "bundle", "engine", "intrinsics", "stride", "side_by_side"):
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
                                  f"({old.get(key)!r}); use another --out or --overwrite")
@@ -447,6 +448,9 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
             colour = writers.ColourRange(**old["colour_range"])
             run["colour_range"] = old["colour_range"]
     elif _has_previous_run(out_dir):
+        if opts.resume:
+            raise DimdeError(f"--resume: {out_dir} has no run.json (not a dimde-infer run folder); "
+                             f"use another --out or --overwrite")
         if not opts.overwrite:
             raise DimdeError(f"--out {out_dir} already holds a dimde-infer run; pass --resume to "
                              f"continue it or --overwrite to replace it")

@@ -806,7 +806,7 @@ class _Renderer:
 
     def _intersect(self, t: int, pose: np.ndarray, C: np.ndarray, d: list, inv: list
                    ) -> tuple[np.ndarray, np.ndarray]:
-        """Nearest hit per pixel: (ray parameter float32 [H,W] (inf = sky), surface id int32 [H,W])."""
+        """Nearest hit per pixel: (ray parameter float32 [H,W] (inf = sky), surface id intp [H,W])."""
         sc = self.scene
         tbest = np.full((sc.height, sc.width), np.inf, np.float32)
         sid = np.zeros((sc.height, sc.width), np.intp)
@@ -870,7 +870,7 @@ class _Renderer:
         with np.errstate(divide="ignore", invalid="ignore"):
             tc = np.maximum(tcand, np.float32(1e-3)) / valid      # inf where not valid (arithmetic, no branches)
         hit = tc < tbest
-        np.minimum(tbest, tc, out=tbest)
+        np.fmin(tbest, tc, out=tbest)                           # fmin: a NaN candidate never wins
         sid += (surface - sid) * hit
 
     def _shade(self, t: int, C: np.ndarray, d: list, tbest: np.ndarray, sid: np.ndarray) -> np.ndarray:

@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import io
+import json
 import os
 import shutil
 import time
@@ -214,7 +215,6 @@ def load_checkpoint(path: str | os.PathLike) -> LoadedCheckpoint:
 def is_bundle_dir(path: Path) -> bool:
     """True if path is a folder whose manifest.json declares a dimde bundle format."""
     try:
-        import json
         data = json.loads((path / MANIFEST_NAME).read_text(encoding="utf-8"))
     except (OSError, ValueError):
         return False
@@ -233,6 +233,16 @@ def check_target(out: Path, force: bool) -> None:
         if not force:
             raise DimdeError(f"{out}: exists and is not a model bundle; pass --force to replace it "
                              f"(its contents will be deleted)")
+
+
+def guard_target(out: Path, checkpoint: Path) -> None:
+    """DimdeError if replacing `out` could delete the checkpoint, the working folder or the home folder."""
+    target = out.resolve()
+    protected = {Path.home().resolve(), Path.cwd().resolve(), Path(target.anchor)}
+    if target in protected or Path.cwd().resolve().is_relative_to(target) \
+            or checkpoint.resolve().is_relative_to(target):
+        raise DimdeError(f"{out}: refusing to write the bundle there (it holds the checkpoint, the working "
+                         f"folder or your home); choose a new folder")
 
 
 def _existing_parent(path: Path) -> Path:
@@ -584,6 +594,7 @@ def _export(checkpoint_path: str | os.PathLike, out_dir: str | os.PathLike | Non
     ckpt = load_checkpoint(checkpoint_path)
     out = Path(out_dir) if out_dir is not None else default_out_dir(ckpt.path)
     out = Path(os.path.abspath(out))
+    guard_target(out, ckpt.path)
     check_target(out, opts.force)
     tmp, created = make_workdir(out)
     try:

@@ -16,7 +16,7 @@ static net -> T IEBins steps -> final depth, where the ONNX side is the NumPy lo
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Mapping, Sequence
+from typing import Any, Mapping
 
 import cv2
 import numpy as np
@@ -166,7 +166,3 @@ def enforce(report: Mapping[str, Any], precision: str, tol: ParityTolerance) -> 
         raise DimdeError(f"parity check failed: {where} is off by {rel:.2e} relative "
                          f"(max abs {abs_err:.2e}), limit {limit:.0e} for {precision}; bundle not written")
 
-
-def summarise_sizes(sizes: Sequence[tuple[int, int]]) -> list[str]:
-    """'HxW' labels of the checked sizes (pixels), in order."""
-    return [f"{h}x{w}" for h, w in sizes]

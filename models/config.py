@@ -92,7 +92,10 @@ class ModelConfig:
             raise DimdeError(f"model config: expected a mapping, got {type(data).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in known}
-        return cls(**kwargs)
+        try:
+            return cls(**kwargs)
+        except (TypeError, ValueError) as exc:
+            raise DimdeError(f"model config: bad value ({exc})") from None
 
     @classmethod
     def preset(cls, name: str) -> "ModelConfig":

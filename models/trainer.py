@@ -157,12 +157,13 @@ def intrinsics_norm(k: np.ndarray, height: int, width: int) -> list[list[float]]
 
 def predict_poses(pose_net: nn.Module, target_n: torch.Tensor,
                   sources_n: Sequence[torch.Tensor]) -> list[torch.Tensor]:
-    """T [B, 4, 4] mapping target-camera points into each source camera (pose net on (target, source))."""
-    poses = []
-    for src in sources_n:
-        axisangle, translation = split_pose(pose_net(torch.cat([target_n, src], 1)))
-        poses.append(pose_to_matrix(axisangle, translation))
-    return poses
+    """T [B, 4, 4] mapping target-camera points into each source camera (pose net on (target, source)).
+
+    All pairs go through the pose net as one batch [S * B, 6, H, W].
+    """
+    pairs = torch.cat([torch.cat([target_n, src], 1) for src in sources_n], 0)
+    axisangle, translation = split_pose(pose_net(pairs))
+    return list(pose_to_matrix(axisangle, translation).chunk(len(sources_n), 0))
 
 
 def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tensor], model_cfg: ModelConfig,

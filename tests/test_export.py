@@ -280,6 +280,7 @@ def test_bad_inputs_exit_2_and_leave_nothing(checkpoint: Path, tmp_path: Path) -
     (d / "busy" / "notes.txt").write_text("mine")
     _assert_user_error([str(checkpoint), "--out", str(d / "busy")], "exists and is not a model bundle", d)
     assert (d / "busy" / "notes.txt").read_text() == "mine"
+    _assert_user_error([str(checkpoint), "--out", str(checkpoint.parent), "--force"], "refusing to write", d)
     _assert_user_error([str(checkpoint), "--fp16", "--int8", "--out", str(d / "o")], "exclude each other", d)
     _assert_user_error([str(checkpoint), "--calibration", str(d), "--out", str(d / "o")], "only used with --int8", d)
 

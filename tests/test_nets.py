@@ -193,6 +193,8 @@ def test_config_roundtrip_and_errors() -> None:
         ModelConfig(height=100)
     with pytest.raises(DimdeError, match="iebins_stride"):
         ModelConfig(iebins_stride=16)
+    with pytest.raises(DimdeError, match="model config"):
+        ModelConfig.from_dict({"height": "tall"})
 
 
 def _calibrate_bn(net: nn.Module, inputs: tuple) -> None:
