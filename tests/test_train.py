@@ -1,0 +1,327 @@
+"""Data readers, the triplet dataset, a short training run, resume, Ctrl-C and the dimde-train command."""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from click.testing import CliRunner  # noqa: E402
+
+from dimde_cli.train import main as train_cli  # noqa: E402
+from dimde_infer.errors import DimdeError, InputError  # noqa: E402
+from dimde_infer.synth import SynthConfig, generate, write_sequence  # noqa: E402
+from dimde_models.config import ModelConfig  # noqa: E402
+from dimde_models.data import (DEFAULT_K_NORM, AugmentConfig, DataConfig, TripletDataset, open_clips,  # noqa: E402
+                               read_folder, read_gt_sequence, read_kitti, read_video)
+from dimde_models.trainer import (CHECKPOINT_FORMAT, TrainConfig, _Run, forward_losses, load_checkpoint,  # noqa: E402
+                                  nets_from_checkpoint, predict_depth, train)
+
+pytestmark = pytest.mark.torch
+
+H, W = 64, 192
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """Other tests run beside these: one torch thread avoids oversubscribing the cores."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture(scope="module")
+def gt_seq(tmp_path_factory) -> tuple[Path, object]:
+    """A 64x192 generator sequence written to disk (frames/, gt.npz, video.mp4) and its arrays."""
+    seq = generate(SynthConfig(height=H, width=W, frames=16, seed=2, scenario="mixed"))
+    out = tmp_path_factory.mktemp("gt") / "seq"
+    write_sequence(seq, out)
+    return out, seq
+
+
+def _frames(n: int, h: int = 40, w: int = 64) -> list[np.ndarray]:
+    """n distinct BGR uint8 frames: frame i has value 10 * i + 5 in its blue channel."""
+    out = []
+    for i in range(n):
+        f = np.zeros((h, w, 3), np.uint8)
+        f[..., 0] = 10 * i + 5
+        f[..., 1] = np.arange(w, dtype=np.uint8)[None, :]
+        out.append(f)
+    return out
+
+
+def _default_k(h: int, w: int) -> np.ndarray:
+    k = np.array(DEFAULT_K_NORM, dtype=np.float64)
+    k[0] *= w
+    k[1] *= h
+    return k
+
+
+# ---------------------------------------------------------------- readers
+
+
+def test_folder_reader_natural_order_size_and_default_k(tmp_path):
+    frames = _frames(11)
+    for i, f in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"img{i}.png"), f)   # img10 sorts after img9
+    clip = read_folder(tmp_path, size=(32, 96))
+    assert clip.frames.shape == (11, 32, 96, 3) and clip.frames.dtype == np.uint8
+    assert [int(round(clip.frame(i)[..., 0].mean())) for i in range(11)] == [10 * i + 5 for i in range(11)]
+    np.testing.assert_allclose(clip.k, _default_k(32, 96))
+    clip = read_folder(tmp_path, size=(32, 96), intrinsics=(50.0, 60.0, 32.0, 20.0))
+    np.testing.assert_allclose(clip.k, [[50 * 1.5, 0, 32 * 1.5], [0, 60 * 0.8, 20 * 0.8], [0, 0, 1]])
+
+
+def test_video_reader(tmp_path):
+    path = tmp_path / "clip.mp4"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), 10.0, (64, 40))
+    for f in _frames(6):
+        writer.write(f)
+    writer.release()
+    clip = read_video(path, size=(32, 64))
+    assert clip.frames.shape == (6, 32, 64, 3)
+    np.testing.assert_allclose(clip.k, _default_k(32, 64))
+    assert abs(float(clip.frames[5][..., 0].mean()) - 55) < 4   # frames in order
+
+
+def test_gt_sequence_reader_uses_frames_and_k(gt_seq):
+    path, seq = gt_seq
+    clip = read_gt_sequence(path, size=(32, 96))
+    assert clip.frames.shape == (16, 32, 96, 3)
+    expected = seq.K.copy()
+    expected[0] *= 0.5
+    expected[1] *= 0.5
+    np.testing.assert_allclose(clip.k, expected)
+    full = open_clips(path)[0]
+    np.testing.assert_array_equal(full.frames, seq.frames)
+
+
+def _kitti(root: Path, calib: bool = True, frames: int = 4) -> Path:
+    """A fake KITTI raw layout: root/2011_09_26/{calib_cam_to_cam.txt, 2011_09_26_drive_0001_sync/image_02/data}."""
+    date = root / "2011_09_26"
+    data = date / "2011_09_26_drive_0001_sync" / "image_02" / "data"
+    data.mkdir(parents=True)
+    for i, f in enumerate(_frames(frames, 50, 150)):
+        cv2.imwrite(str(data / f"{i:010d}.png"), f)
+    if calib:
+        (date / "calib_cam_to_cam.txt").write_text(
+            "calib_time: 09-Jan-2012 13:57:47\n"
+            "S_rect_02: 1.500000e+02 5.000000e+01\n"
+            "P_rect_02: 7.2e+01 0.0e+00 7.4e+01 4.4e+01 0.0e+00 7.1e+01 2.4e+01 2.1e-01 0.0e+00 0.0e+00 1.0e+00 2.7e-03\n")
+    return date
+
+
+def test_kitti_reader_k_from_p_rect_02(tmp_path):
+    date = _kitti(tmp_path)
+    for path in (tmp_path, date, date / "2011_09_26_drive_0001_sync"):
+        clips = open_clips(path, size=(25, 75))
+        assert len(clips) == 1 and clips[0].frames.shape == (4, 25, 75, 3)
+        np.testing.assert_allclose(clips[0].k, [[36.0, 0, 37.0], [0, 35.5, 12.0], [0, 0, 1]])
+
+
+@pytest.mark.parametrize("case", ["missing", "bad_video", "two_frames", "kitti_no_calib", "gt_no_k", "empty"])
+def test_bad_data_raises_one_line_errors(tmp_path, case):
+    if case == "missing":
+        path = tmp_path / "nope"
+    elif case == "bad_video":
+        path = tmp_path / "broken.mp4"
+        path.write_text("not a video")
+    elif case == "two_frames":
+        path = tmp_path / "frames"
+        path.mkdir()
+        for i, f in enumerate(_frames(2)):
+            cv2.imwrite(str(path / f"{i}.png"), f)
+    elif case == "kitti_no_calib":
+        path = _kitti(tmp_path, calib=False)
+    elif case == "gt_no_k":
+        path = tmp_path / "seq"
+        (path / "frames").mkdir(parents=True)
+        for i, f in enumerate(_frames(3)):
+            cv2.imwrite(str(path / "frames" / f"{i:06d}.png"), f)
+        np.savez(path / "gt.npz", depth=np.zeros((3, 40, 64), np.float32))
+    else:
+        path = tmp_path / "empty"
+        path.mkdir()
+    with pytest.raises(InputError) as info:
+        open_clips(path, size=(32, 64))
+    assert "\n" not in str(info.value) and str(info.value)
+    if case == "kitti_no_calib":
+        assert "calib" in str(info.value)
+    if case == "two_frames":
+        assert "at least 3 frames" in str(info.value)
+    if case == "gt_no_k":
+        assert "intrinsics" in str(info.value)
+    if case == "kitti_no_calib":
+        with pytest.raises(InputError):
+            read_kitti(path)
+
+
+# ---------------------------------------------------------------- dataset
+
+
+def test_dataset_samples_shapes_k_and_motion(gt_seq):
+    path, seq = gt_seq
+    clips = open_clips(path, size=(H, W))
+    ds = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig.off()))
+    assert len(ds) == 14
+    s = ds[0]
+    for name in ("prev", "target", "next", "prev_aug", "target_aug", "next_aug", "motion"):
+        assert s[name].shape == (3, H, W) and s[name].dtype == torch.float32
+    assert s["mask"].shape == (1, H, W) and s["labels"].shape == (H, W)
+    np.testing.assert_allclose(s["K"].numpy(), seq.K, rtol=1e-6)
+    np.testing.assert_allclose((s["K"] @ s["K_inv"]).numpy(), np.eye(3), atol=1e-5)
+    rgb = cv2.cvtColor(seq.frames[1], cv2.COLOR_BGR2RGB).astype(np.float32) / 255
+    np.testing.assert_allclose(s["target"].numpy().transpose(1, 2, 0), rgb, atol=1e-6)
+    assert torch.equal(s["target"], s["target_aug"])           # augmentation off
+    # motion channels: the mask channel matches the labels, flow is finite and not all zero
+    assert torch.equal(s["motion"][2], (s["labels"] > 0).float())
+    assert torch.isfinite(s["motion"]).all() and float(s["motion"][:2].abs().max()) > 0
+    assert any(float(ds[i]["mask"].sum()) > 0 for i in range(len(ds)))  # moving objects are found
+
+
+def test_augmentation_flip_and_jitter(gt_seq):
+    path, _ = gt_seq
+    clips = open_clips(path, size=(H, W))
+    plain = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig.off()))
+    flip = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig(
+        flip_prob=1.0, jitter_prob=0.0, crop_prob=0.0)))
+    a, b = plain[3], flip[3]
+    assert torch.equal(b["target"], a["target"].flip(-1))
+    assert torch.allclose(b["motion"][0], -a["motion"][0].flip(-1))   # u negated
+    assert torch.allclose(b["motion"][1], a["motion"][1].flip(-1))
+    assert float(b["K"][0, 2]) == pytest.approx(W - 1 - float(a["K"][0, 2]))
+    jitter = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig(
+        flip_prob=0.0, jitter_prob=1.0, crop_prob=0.0)))
+    c = jitter[(3, 7)]
+    assert torch.equal(c["target"], a["target"])                  # losses see un-jittered frames
+    assert not torch.allclose(c["target_aug"], a["target"], atol=1e-3)
+    # one set of jitter parameters for the whole triplet: the same pixel change ratio in all three
+    assert torch.equal(jitter[(3, 7)]["prev_aug"], c["prev_aug"])  # deterministic per key
+    crop = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig(
+        flip_prob=0.0, jitter_prob=0.0, crop_prob=1.0, max_rescale=1.5)))
+    d = crop[(3, 1)]
+    assert d["target"].shape == (3, H, W)
+    assert float(d["K"][0, 0]) > float(a["K"][0, 0])              # zoomed in: larger focal length
+
+
+# ---------------------------------------------------------------- training
+
+
+def _spearman(a: np.ndarray, b: np.ndarray) -> float:
+    from scipy.stats import spearmanr
+    return float(spearmanr(a, b).correlation)
+
+
+def _evaluate(nets, model_cfg, train_cfg, gt_path, seq) -> tuple[float, float]:
+    """(photometric loss on every triplet, un-augmented; Spearman of static depth vs GT on valid pixels)."""
+    from torch.utils.data import default_collate
+    ds = TripletDataset(open_clips(gt_path, size=(H, W)), DataConfig(height=H, width=W, augment=AugmentConfig.off()))
+    batch = default_collate([ds[i] for i in range(len(ds))])
+    for net in nets.values():
+        net.eval()
+    with torch.no_grad():
+        photo = float(forward_losses(nets, batch, model_cfg, train_cfg)["photo"])
+        rgb = torch.from_numpy(seq.frames[..., ::-1].copy()).permute(0, 3, 1, 2).float() / 255
+        depth = predict_depth(nets, model_cfg, rgb)[:, 0].numpy()
+    valid = seq.depth > 0
+    return photo, _spearman(depth[valid], seq.depth[valid])
+
+
+def _cfg(**kw) -> TrainConfig:
+    return TrainConfig(height=H, width=W, batch_size=2, lr=1e-3, log_every=5, ckpt_every=1000, **kw)
+
+
+def test_short_training_lowers_photometric_loss_and_learns_depth(gt_seq, tmp_path):
+    path, seq = gt_seq
+    from dimde_models import build_models
+    model_cfg = ModelConfig().replace(height=H, width=W)
+    torch.manual_seed(_cfg().seed)  # train() seeds the same way: these are its initial weights
+    photo0, rho0 = _evaluate(build_models(model_cfg), model_cfg, _cfg(), path, seq)
+    result = train([path], tmp_path / "run", model_cfg, _cfg(), steps=80, progress=False)
+    assert result.step == 80 and result.frames_per_s > 0
+    ckpt = load_checkpoint(tmp_path / "run" / "ckpt_last.pt")
+    assert ckpt["format"] == CHECKPOINT_FORMAT and ckpt["step"] == 80
+    assert set(ckpt) >= {"config", "train_config", "static_net", "dynamic_net", "iebins_head", "pose_net",
+                         "optimizer", "intrinsics_norm"}
+    np.testing.assert_allclose(ckpt["intrinsics_norm"][0][0], seq.K[0, 0] / W, rtol=1e-6)
+    nets, cfg = nets_from_checkpoint(ckpt)
+    photo1, rho1 = _evaluate(nets, cfg, _cfg(), path, seq)
+    assert photo1 <= 0.7 * photo0, (photo0, photo1)
+    assert rho1 > rho0 + 0.2 and rho1 > 0.5, (rho0, rho1)
+    log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert [e["step"] for e in log] == list(range(5, 81, 5))
+    for key in ("photo", "smooth", "multiscale", "photo_dyn", "scale", "iebins", "total", "lr",
+                "frames_per_s", "elapsed_s"):
+        assert key in log[-1]
+    assert any(e["photo_dyn"] > 0 for e in log)   # the dynamic net was trained on masked frames
+
+
+def test_resume_continues_from_the_step(gt_seq, tmp_path):
+    path, _ = gt_seq
+    run = tmp_path / "run"
+    model_cfg = ModelConfig().replace(height=H, width=W)
+    straight = train([path], tmp_path / "straight", model_cfg, _cfg(), steps=4, progress=False)
+    train([path], run, model_cfg, _cfg(), steps=2, progress=False)
+    with pytest.raises(DimdeError, match="--resume"):
+        train([path], run, model_cfg, _cfg(), steps=4, progress=False)
+    resumed = train([path], run, model_cfg, _cfg(), steps=4, resume=True, progress=False)
+    assert resumed.step == 4 and load_checkpoint(run / "ckpt_last.pt")["step"] == 4
+    a = load_checkpoint(tmp_path / "straight" / "ckpt_last.pt")["static_net"]
+    b = load_checkpoint(run / "ckpt_last.pt")["static_net"]
+    # same data order, same RNG: the resumed run ends where the uninterrupted one does
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
+    assert resumed.losses["total"] == pytest.approx(straight.losses["total"], rel=1e-4)
+
+
+def test_ctrl_c_saves_a_checkpoint(gt_seq, tmp_path, monkeypatch):
+    path, _ = gt_seq
+    real_step = _Run.step
+    calls = {"n": 0}
+
+    def step_then_interrupt(self, batch, lr):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_step(self, batch, lr)
+
+    monkeypatch.setattr(_Run, "step", step_then_interrupt)
+    model_cfg = ModelConfig().replace(height=H, width=W)
+    with pytest.raises(KeyboardInterrupt):
+        train([path], tmp_path / "run", model_cfg, _cfg(), steps=10, progress=False)
+    assert load_checkpoint(tmp_path / "run" / "ckpt_last.pt")["step"] == 2
+
+
+def test_cli_errors_and_summary(tmp_path, gt_seq):
+    runner = CliRunner()
+    res = runner.invoke(train_cli, ["--data", str(tmp_path / "missing"), "--out", str(tmp_path / "r")])
+    assert res.exit_code == 2 and res.output.strip().startswith("error:") and "not found" in res.output
+    assert len(res.output.strip().splitlines()) == 1
+    res = runner.invoke(train_cli, ["--data", str(gt_seq[0]), "--out", str(tmp_path / "r"), "--size", "100x7"])
+    assert res.exit_code == 2 and "32" in res.output
+    res = runner.invoke(train_cli, ["--data", str(gt_seq[0]), "--out", str(tmp_path / "r"), "--resume"])
+    assert res.exit_code == 2 and "--resume" in res.output
+    res = runner.invoke(train_cli, ["--summary"])
+    assert res.exit_code == 0 and "static_net" in res.output and "GFLOPs" in res.output
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"train": {"no_such_key": 1}}))
+    res = runner.invoke(train_cli, ["--data", str(gt_seq[0]), "--out", str(tmp_path / "r"), "--config", str(cfg)])
+    assert res.exit_code == 2 and "no_such_key" in res.output
+
+
+def test_cli_trains_and_resumes(tmp_path, gt_seq):
+    runner = CliRunner()
+    args = ["--data", str(gt_seq[0]), "--out", str(tmp_path / "r"), "--size", f"{W}x{H}", "--batch-size", "2",
+            "--quiet"]
+    res = runner.invoke(train_cli, args + ["--steps", "2"])
+    assert res.exit_code == 0, res.output
+    assert "step 2" in res.output
+    res = runner.invoke(train_cli, args + ["--steps", "3", "--resume"])
+    assert res.exit_code == 0 and "step 3" in res.output
+    ckpt = load_checkpoint(tmp_path / "r" / "ckpt_last.pt")
+    assert ckpt["step"] == 3 and ckpt["config"]["height"] == H and ckpt["train_config"]["batch_size"] == 2
