@@ -6,6 +6,7 @@ part that imports torch, and only when that flag is given and torch is installed
 from __future__ import annotations
 
 import importlib.util
+import os
 from pathlib import Path
 from typing import Any, Callable
 
@@ -37,6 +38,9 @@ def _check_origin(checkpoint: Path, bundle: str | None, cfg: Any) -> None:
 
 def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> TorchRunner:
     """Rebuild the nets of a checkpoint in PyTorch; runner(graph, feeds, precision) -> closure (fp32 / bf16 autocast)."""
+    # onnxruntime runs without spin-waiting (dimde_infer.bundle); give OpenMP in torch the same policy, or a
+    # busy machine makes its spinning threads, not its kernels, the measurement. Read when torch loads.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     import torch
 
     from dimde_models import ExportAdapter, ModelConfig, build_models
@@ -70,6 +74,8 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
                 return mod(*inputs)
         return run if precision in ("fp32", "bf16") else None
 
+    runner.note = (f"PyTorch {torch.__version__}, {torch.get_num_threads()} threads, "  # type: ignore[attr-defined]
+                   f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     return runner
 
 

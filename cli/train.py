@@ -41,13 +41,15 @@ def _read_config(path: str | None) -> dict:
 @click.option("--size", default=None, help="Training size WxH, multiples of 32 (cpu preset 320x96).")
 @click.option("--batch-size", type=int, default=None)
 @click.option("--lr", type=float, default=None, help="Adam learning rate.")
+@click.option("--threads", type=int, default=None,
+              help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).")
 @click.option("--summary", is_flag=True, help="Print params/GFLOPs of the preset's nets at 640x192 and exit.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @debug_option
 @handle_errors
 def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str, steps: int | None,
          resume: bool, device: str, intrinsics: str | None, size: str | None, batch_size: int | None,
-         lr: float | None, summary: bool, quiet: bool, debug: bool) -> None:
+         lr: float | None, threads: int | None, summary: bool, quiet: bool, debug: bool) -> None:
     """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
     from dimde_models.config import ModelConfig
     from dimde_models.trainer import TrainConfig, train
@@ -71,6 +73,8 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
         changes["batch_size"] = batch_size
     if lr is not None:
         changes["lr"] = lr
+    if threads is not None:
+        changes["num_threads"] = threads
     train_cfg = train_cfg.replace(**changes) if changes else train_cfg
     k = parse_floats(intrinsics, 4, "--intrinsics") if intrinsics else None
     result = train(list(data), out, model_cfg, train_cfg, steps=steps, resume=resume, device=device,

@@ -21,7 +21,8 @@ JSON schema (`--json FILE`, "dimde-bench/1"; ms = milliseconds, all keys always 
   graphs.<name>.{gflops, gmacs, mbytes, weight_mbytes, params_m, input_shapes, by_op_gflops, uncounted_ops}
       or graphs = {"note": "FLOPs need `pip install onnx`"}
   per_frame {gflops, params_m}                                (static + dynamic + T x iebins_step)
-  calibration {cpu_peak_gflops, cpu_bandwidth_gbs, graphs.<name>.{measured_ms, roofline_ms, efficiency}}
+  calibration {cpu_peak_gflops, cpu_bandwidth_gbs, note,
+               graphs.<name>.{measured_ms, compute_ms_at_peak, roofline_ms, efficiency}}
   projections.<target>.<fp32|fp16>.{ms, net_ms, fps, projection: true, per_graph, cpu_stages, inputs, paper}
   paper {gflops, params_m, ms.<target>}
   pytorch {ms.<fp32|bf16>.<graph>, ratio.<fp32|bf16>.<graph> (PyTorch ms / ORT ms), ort_ms.<graph>, note}
@@ -313,6 +314,8 @@ def compare_pytorch(engine: DepthEngine, frame_bgr: np.ndarray, runner: TorchRun
             ms.setdefault(p, {})[n] = time_call(fn, repeats)
             ratio.setdefault(p, {})[n] = ms[p][n] / ort_ms[n]
     note = "same inputs, batch 1, median of %d calls; ratio = PyTorch ms / ORT ms" % repeats
+    if getattr(runner, "note", ""):
+        note += "; " + runner.note  # type: ignore[attr-defined]
     if "bf16" not in precisions:
         note += "; bf16 skipped: this CPU has no avx512_bf16 / amx_bf16"
     return {"ms": ms, "ratio": ratio, "ort_ms": ort_ms, "note": note}
@@ -467,8 +470,8 @@ def markdown(result: dict[str, Any]) -> str:
         cal = result["calibration"]
         if "graphs" in cal:
             effs = ", ".join(f"{n} {100 * g['efficiency']:.1f}%" for n, g in cal["graphs"].items())
-            lines.append(f"- cross-check on this CPU (peak {cal['cpu_peak_gflops']:.0f} GFLOP/s by NumPy matmul, "
-                         f"{cal['cpu_bandwidth_gbs']:.1f} GB/s copy): measured ORT reaches {effs} of its roofline.")
+            lines.append(f"- cross-check on this CPU (peak {cal['cpu_peak_gflops']:.0f} GFLOP/s by NumPy matmul): "
+                         f"onnxruntime reaches {effs} of it (FLOPs / (peak x measured ms)).")
     pt = result["pytorch"]
     lines += [""]
     if "skipped" in pt:

@@ -91,6 +91,16 @@ class MotionConfig:
     min_texture: float = 1.0          # gradient strength (grey levels / px) below which flow is not
                                       # trusted (sky, blank walls); 0 = off (needs aperture)
     connectivity: int = 8             # connected-component connectivity (4 or 8)
+    fit_max_points: int = 1500        # blocks used for the depth-based translation fit
+    fit_iters: int = 6                # Gauss-Newton iterations of that fit
+    fit_cauchy_px: float = 1.0        # Cauchy scale (px) of its robust weights
+    rigid_blur_blocks: float = 1.0    # with depth: DIS's smoothing modelled as a blur of the rigid flow (blocks)
+    rigid_tol_blocks: int = 1         # with depth: flow may match the rigid flow of blocks this far away
+    photometric: bool = True          # with depth: also the rigid-warp photometric residual
+    photo_scale: int = 2              # it is computed at 1 / photo_scale resolution
+    photo_tol_px: int = 1             # misalignment (px) the photometric test tolerates
+    occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion test
+    t_photo: float = 3.0              # threshold on the photometric error (grey levels, block mean)
 
     def min_area(self, height: int, width: int) -> int:
         """Smallest kept object area (pixels) for an image of height x width pixels."""
@@ -270,7 +280,8 @@ def _block_coords(h: int, w: int, step: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig, gray: np.ndarray | None,
-                     depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+                     depth: np.ndarray | None = None, prev_gray: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Residual, expected static parallax (px) and texture (grey levels / px) on blocks: float32 [h/step, w/step].
 
     Sets ego["depth_scale"] when `depth` (float [H, W], any scale; <= 0 or non-finite = unknown) is used.
@@ -288,21 +299,35 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConf
         sxx, sxy, syy = _structure_tensor(g, step)
         lam_max = 0.5 * (sxx + syy + np.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
         texture = np.sqrt(lam_max).astype(np.float32)
+    photo = None
     if ego["mode"] == "magnitude":
         rx, ry = u, v
         par = np.sqrt(u * u + v * v)
     else:
         H = (K @ ego["R"] @ np.linalg.inv(K)).astype(np.float32)
+        mx = H[0, 0] * x + H[0, 1] * y + H[0, 2]
+        my = H[1, 0] * x + H[1, 1] * y + H[1, 2]
         den = H[2, 0] * x + H[2, 1] * y + H[2, 2]
-        qx = (H[0, 0] * x + H[0, 1] * y + H[0, 2]) / den
-        qy = (H[1, 0] * x + H[1, 1] * y + H[1, 2]) / den
+        qx, qy = mx / den, my / den
         dx, dy = x2 - qx, y2 - qy            # translational parallax (px): flow minus the rotation's flow
         par = np.sqrt(dx * dx + dy * dy)
+        kt = None
+        if ego["mode"] == "essential" and depth is not None:
+            inv = _inverse_depth_blocks(depth, small)
+            metric = None if lam_max is None else (sxx, sxy, syy, lam_max)
+            kt = fit_translation(x2, y2, (mx, my, den), inv, K @ ego["t"],
+                                 _fit_mask(inv, par, texture, x2, y2, w, h, cfg), metric, cfg)
+        ego["depth_scale"] = None if kt is None else float(np.linalg.norm(np.linalg.solve(K, kt)))
+        ego["kt"] = kt
         if ego["mode"] == "rotation":
             rx, ry = dx, dy
-        elif depth is not None:
-            inv = _inverse_depth_blocks(depth, small)
-            rx, ry, par = _depth_offset(dx, dy, qx, qy, den, inv, K, ego, texture, cfg)
+        elif kt is not None:
+            px, py = _rigid_points((mx, my, den), inv, kt)
+            rx, ry = _blend_offset(x2, y2, px, py, cfg.rigid_blur_blocks)
+            par = np.sqrt((px - qx) ** 2 + (py - qy) ** 2)
+            if prev_gray is not None and gray is not None and cfg.photometric:
+                photo, occ = photometric_residual(prev_gray, gray, depth, H, kt, step, cfg)
+                ego["occluded"] = occ
         else:
             rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego["t"])
     if lam_max is not None:
@@ -312,6 +337,9 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConf
         res = np.sqrt(rx * rx + ry * ry)
     res = res.astype(np.float32)
     res[(x2 < 0) | (x2 > w - 1) | (y2 < 0) | (y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
+    if photo is not None:
+        res[ego["occluded"] > 0.25] = 0.0    # uncovered since the previous frame: flow there is a guess
+    ego["photo"] = None if photo is None else photo[: res.shape[0], : res.shape[1]]
     return res, par.astype(np.float32), texture
 
 
@@ -322,33 +350,186 @@ def _inverse_depth_blocks(depth: np.ndarray, small: tuple[int, int]) -> np.ndarr
     return inv if inv.shape[::-1] == small else cv2.resize(inv, small, interpolation=cv2.INTER_AREA)
 
 
-def _depth_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray, mz: np.ndarray,
-                  inv: np.ndarray, K: np.ndarray, ego: dict, texture: np.ndarray | None,
-                  cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Offset (px) of the parallax from the static parallax that the depth predicts, and that parallax's length.
+def _envelope_offset(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray,
+                     radius: int) -> tuple[np.ndarray, np.ndarray]:
+    """Offset (px) of the flow end points (x2, y2) from the range of rigid end points (px, py) nearby.
 
-    A static point of inverse depth rho moves by d = lam s with lam = tau rho / (m_z + tau rho (K t)_z)
-    (s as in `_half_line_offset`, m_z the rotated ray's z, tau the unknown translation length over the
-    depth's scale). tau is the median over textured pixels of the value that explains each pixel's
-    parallax along s, so moving objects (a minority) do not bias it.
+    Each component is compared with the min..max of the rigid prediction over a (2 radius + 1)^2 block
+    neighbourhood, so a flow that blends both sides of a depth edge (DIS smooths over ~ a patch) or a
+    depth edge a block off is not motion; inside an object every nearby prediction is wrong. float32 [h, w].
     """
-    kt = (K @ ego["t"]).astype(np.float32)
-    sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
-    norm = np.sqrt(sx * sx + sy * sy)
-    lam_obs = (dx * sx + dy * sy) / np.maximum(norm * norm, 1e-6)
-    ok = (inv > 0) & (norm > 4.0 * max(1, cfg.residual_step)) & (lam_obs > 0) & (lam_obs * kt[2] < 0.5)
+    if radius <= 0:
+        return x2 - px, y2 - py
+    ker = np.ones((2 * radius + 1,) * 2, np.uint8)
+    px, py = px.astype(np.float32), py.astype(np.float32)
+    ox = x2 - np.clip(x2, cv2.erode(px, ker), cv2.dilate(px, ker))
+    oy = y2 - np.clip(y2, cv2.erode(py, ker), cv2.dilate(py, ker))
+    return ox, oy
+
+
+def _blend_offset(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray,
+                  sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Offset (px) of the flow end points from the rigid ones or from their blur, whichever is nearer: float32 [h, w].
+
+    DIS smooths the flow over about a patch, so beside a depth edge the flow blends both sides; the rigid
+    end points blurred by `sigma` blocks model that blend. Inside a moving object neither fits.
+    """
+    ox, oy = x2 - px, y2 - py
+    if sigma <= 0:
+        return ox, oy
+    bx = x2 - cv2.GaussianBlur(px.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    by = y2 - cv2.GaussianBlur(py.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    nearer = bx * bx + by * by < ox * ox + oy * oy
+    return np.where(nearer, bx, ox), np.where(nearer, by, oy)
+
+
+def _fit_mask(inv: np.ndarray, par: np.ndarray, texture: np.ndarray | None, x2: np.ndarray, y2: np.ndarray,
+              w: int, h: int, cfg: MotionConfig) -> np.ndarray:
+    """Blocks that may enter the translation fit: known depth, textured, flow inside, parallax DIS can follow."""
+    ok = (inv > 0) & (x2 >= 0) & (x2 <= w - 1) & (y2 >= 0) & (y2 <= h - 1)
+    if cfg.max_parallax_frac > 0:
+        ok &= par <= cfg.max_parallax_frac * w
     if texture is not None and cfg.min_texture > 0:
         ok &= texture >= cfg.min_texture
-    if np.count_nonzero(ok) < cfg.min_points:
-        ego["depth_scale"] = None
-        return (*_half_line_offset(dx, dy, qx, qy, K, ego["t"]), np.sqrt(dx * dx + dy * dy))
-    lo = lam_obs[ok]
-    tau = float(np.median(lo * mz[ok] / ((1.0 - lo * kt[2]) * inv[ok])))
-    ego["depth_scale"] = tau
-    tr = np.float32(tau) * inv
-    lam = tr / np.maximum(mz + tr * kt[2], 1e-6)
-    px, py = lam * sx, lam * sy
-    return dx - px, dy - py, np.sqrt(px * px + py * py)
+    return ok
+
+
+def _rigid_points(m: tuple[np.ndarray, np.ndarray, np.ndarray], inv: np.ndarray,
+                  kt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where static points land in the previous image (px): x' ~ K R K^-1 x + rho K t, any array shapes."""
+    mx, my, mz = m
+    # Paper Sec. 3.1 (rigid flow): x_prev = pi(K (R D K^-1 x + t)), divided by D: K R K^-1 x + (1 / D) K t
+    den = np.maximum(mz + inv * np.float32(kt[2]), 1e-6)
+    return (mx + inv * np.float32(kt[0])) / den, (my + inv * np.float32(kt[1])) / den
+
+
+def fit_translation(x2: np.ndarray, y2: np.ndarray, m: tuple[np.ndarray, np.ndarray, np.ndarray],
+                    inv: np.ndarray, kt_dir: np.ndarray, ok: np.ndarray,
+                    metric: tuple[np.ndarray, ...] | None, cfg: MotionConfig) -> np.ndarray | None:
+    """Robust fit of K t (px x depth units) so that static points of inverse depth `inv` land on the flow end points.
+
+    x2, y2: flow end points in the previous image (px); m: K R K^-1 x (homogeneous, 3 arrays); inv: inverse
+    depth of the current frame (1 / depth units, any global scale); kt_dir: K t of the essential-matrix pose
+    (unit t, its direction starts the fit); ok: blocks that may enter the fit. The scale along kt_dir comes
+    first (median of per-block scales), then Gauss-Newton with Cauchy weights refines all three components
+    (absorbing a small error of the epipole), each residual measured across image edges when `metric`
+    (Sxx, Sxy, Syy, lambda_max) is given. None when too few blocks or a degenerate fit.
+    """
+    idx = np.flatnonzero(ok.ravel())
+    if len(idx) < cfg.min_points:
+        return None
+    if len(idx) > cfg.fit_max_points:
+        idx = idx[:: -(-len(idx) // cfg.fit_max_points)]
+    X2, Y2, rho = (a.ravel()[idx].astype(np.float64) for a in (x2, y2, inv))
+    mx, my, mz = (a.ravel()[idx].astype(np.float64) for a in m)
+    if metric is not None:
+        sxx, sxy, syy, lam = (a.ravel()[idx].astype(np.float64) for a in metric)
+        lam = np.maximum(lam, 1e-9)
+        wxx, wxy, wyy = sxx / lam, sxy / lam, syy / lam
+    else:
+        wxx, wxy, wyy = np.ones_like(rho), np.zeros_like(rho), np.ones_like(rho)
+    a0 = np.asarray(kt_dir, dtype=np.float64)
+    # Scale along kt_dir: x2 (mz + s rho c) = mx + s rho a  =>  s rho (a - x2 c) = x2 mz - mx (and for y)
+    gx, gy = rho * (a0[0] - X2 * a0[2]), rho * (a0[1] - Y2 * a0[2])
+    bx, by = X2 * mz - mx, Y2 * mz - my
+    nn = gx * gx + gy * gy
+    good = nn > 1e-9 * max(1.0, float(np.max(nn)))
+    if np.count_nonzero(good) < cfg.min_points:
+        return None
+    s_i = (gx * bx + gy * by)[good] / nn[good]
+    s = float(np.median(s_i[s_i > 0])) if np.any(s_i > 0) else 0.0
+    if not s > 0:
+        return None
+    kt = s * a0
+    for _ in range(cfg.fit_iters):
+        den = mz + rho * kt[2]
+        if np.any(den <= 1e-6):
+            keep = den > 1e-6
+            if keep.sum() < cfg.min_points:
+                return None
+        den = np.maximum(den, 1e-6)
+        px, py = (mx + rho * kt[0]) / den, (my + rho * kt[1]) / den
+        ex, ey = px - X2, py - Y2
+        r2 = wxx * ex * ex + 2 * wxy * ex * ey + wyy * ey * ey
+        wt = 1.0 / (1.0 + r2 / cfg.fit_cauchy_px ** 2)
+        # Jacobians of (px, py) wrt (a, b, c)
+        g = rho / den
+        jx = np.stack([g, np.zeros_like(g), -g * px], axis=1)
+        jy = np.stack([np.zeros_like(g), g, -g * py], axis=1)
+        wjx = (wxx * jx.T + wxy * jy.T) * wt
+        wjy = (wxy * jx.T + wyy * jy.T) * wt
+        A = wjx @ jx + wjy @ jy
+        b = wjx @ ex + wjy @ ey
+        try:
+            delta = -np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(3), b)
+        except np.linalg.LinAlgError:
+            return None
+        kt = kt + delta
+        if np.linalg.norm(delta) < 1e-4 * np.linalg.norm(kt):
+            break
+    return kt if np.all(np.isfinite(kt)) else None
+
+
+def occluded_in_previous(px: np.ndarray, py: np.ndarray, inv: np.ndarray, r: int, margin: float) -> np.ndarray:
+    """Pixels (on a 1/r grid) whose rigid end point in the previous image is covered by a nearer surface: bool.
+
+    px, py: rigid end points (image pixels) of the grid's cells, inv: their inverse depth. Each cell's
+    inverse depth is splatted (maximum) at its end point, the z-buffer is dilated by one cell to close the
+    gaps of an expanding surface, and a cell is occluded when a surface nearer by more than `margin`
+    (relative) lands where it does: the background just uncovered beside a pole or a building corner.
+    """
+    hs, ws = inv.shape
+    ix = np.rint((px - 0.5 * (r - 1)) / r).astype(np.int64)
+    iy = np.rint((py - 0.5 * (r - 1)) / r).astype(np.int64)
+    ok = (ix >= 0) & (ix < ws) & (iy >= 0) & (iy < hs)
+    cell = np.where(ok, iy * ws + ix, 0)
+    zbuf = np.zeros(hs * ws, np.float32)
+    np.maximum.at(zbuf, cell[ok], inv[ok])
+    zbuf = cv2.dilate(zbuf.reshape(hs, ws), np.ones((3, 3), np.uint8)).ravel()
+    return ok & (zbuf[cell] > inv * (1.0 + margin) + 1e-6)
+
+
+def photometric_residual(prev_gray: np.ndarray, cur_gray: np.ndarray, depth: np.ndarray, H: np.ndarray,
+                         kt: np.ndarray, step: int, cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid-warp photometric error (grey levels) and occluded fraction on step x step blocks: float32 [h/step, w/step].
+
+    The previous frame is warped by the rigid flow that depth and pose predict (not by DIS: DIS follows the
+    background over small moving objects). The error is sampling-insensitive (Birchfield-Tomasi style): a
+    pixel counts only by how far it lies outside the grey range of the other image's k x k neighbourhood
+    (k = 2 photo_tol_px + 1), both ways, so misalignment up to photo_tol_px pixels (pose and depth
+    errors, resampling) costs nothing while a moving textured surface does. Pixels whose rigid end point
+    leaves the image or is hidden by a nearer surface (`occluded_in_previous`) have no error.
+    """
+    h, w = cur_gray.shape
+    r = max(1, cfg.photo_scale)
+    hs, ws = -(-h // r), -(-w // r)
+    d = np.asarray(depth, dtype=np.float32)
+    d = d if r == 1 else cv2.resize(d, (ws, hs), interpolation=cv2.INTER_NEAREST)
+    inv = np.where(np.isfinite(d) & (d > 0), 1.0 / np.maximum(d, 1e-6), 0.0).astype(np.float32)
+    x, y = _block_coords(h, w, r)
+    mx = H[0, 0] * x + H[0, 1] * y + H[0, 2]
+    my = H[1, 0] * x + H[1, 1] * y + H[1, 2]
+    mz = H[2, 0] * x + H[2, 1] * y + H[2, 2]
+    px, py = _rigid_points((mx, my, mz), inv, kt)
+    inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
+    occluded = occluded_in_previous(px, py, inv, r, cfg.occlusion_margin)
+    if r > 1:   # end points are linear in x, so bilinear upsampling of them is exact away from depth edges
+        px = cv2.resize(px.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+        py = cv2.resize(py.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    warped = cv2.remap(prev_gray, px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR,
+                       borderMode=cv2.BORDER_REPLICATE)
+    ker = np.ones((2 * cfg.photo_tol_px + 1,) * 2, np.uint8)
+    # Birchfield-Tomasi: distance of each image to the other's local grey range, the smaller of both ways
+    e1 = cv2.max(cv2.subtract(cur_gray, cv2.dilate(warped, ker)), cv2.subtract(cv2.erode(warped, ker), cur_gray))
+    e2 = cv2.max(cv2.subtract(warped, cv2.dilate(cur_gray, ker)), cv2.subtract(cv2.erode(cur_gray, ker), warped))
+    err = cv2.min(e1, e2).astype(np.float32)
+    out = (-(-w // step), -(-h // step))
+    bad = (occluded | ~inside).astype(np.float32)
+    if r > 1:
+        bad = cv2.resize(bad, (w, h), interpolation=cv2.INTER_NEAREST)
+    err[bad > 0] = 0.0
+    return (cv2.resize(err, out, interpolation=cv2.INTER_AREA),
+            cv2.resize(bad, out, interpolation=cv2.INTER_AREA))
 
 
 def _upsample(a: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -490,9 +671,22 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     h, w = cur_g.shape
     if depth is not None and np.shape(depth) != cur_g.shape:
         raise InputError(f"depth shape {np.shape(depth)} differs from the frame's {cur_g.shape}")
-    res_b, par_b, tex_b = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth)
+    res_b, par_b, tex_b = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, prev_g)
     t3 = time.perf_counter()
-    mask, labels, objects = segment_objects(res_b, motion_threshold(par_b, ego, cfg, w, tex_b), cfg,
+    thr = motion_threshold(par_b, ego, cfg, w, tex_b)
+    photo = ego.pop("photo", None)
+    score = res_b / thr
+    if photo is not None:
+        import os
+        mode = os.environ.get("XCOMB", "max")
+        ps = photo / cfg.t_photo
+        if mode == "max":
+            score = np.maximum(score, ps)
+        elif mode == "photo":
+            score = ps
+        elif mode == "and":
+            score = np.maximum(np.minimum(score, 2 * ps), ps / 2)
+    mask, labels, objects = segment_objects(score, 1.0, cfg,
                                             max(1, cfg.residual_step), (h, w))
     residual = _upsample(res_b, h, w)
     t4 = time.perf_counter()

@@ -9,8 +9,8 @@ when the target has none. Launch overheads, host-device copies and engine build 
 
 Efficiency: the default is the FastDepth figure of ANCHORS.md (0.74 GFLOPs in 5.6 ms on a TX2 =
 132 GFLOP/s = 20 % of its 0.67 TFLOP/s FP32 peak), used for both targets and both precisions.
-`calibrate_cpu` gives a cross-check: this CPU's measured ms against its own roofline with a peak
-measured by a NumPy float32 matmul and a bandwidth measured by a large array copy.
+`calibrate_cpu` gives a cross-check: the fraction of this CPU's own peak (measured by a NumPy float32
+matmul) that the graphs reach under onnxruntime, FLOPs / (peak x measured ms), the same definition.
 Every result carries its inputs, and the paper's figures (38.2 ms RTX 2080 Ti, 61.9 ms TX2,
 124.7 GFLOPs) are shown beside it.
 """
@@ -131,18 +131,23 @@ def project_all(costs: dict[str, GraphCost], iterations: int, cpu_stage_ms: dict
                 for p in PRECISIONS} for t in targets}
 
 
-def measure_cpu_peak(n: int = 1024, repeats: int = 5) -> float:
-    """This CPU's float32 matmul rate in GFLOP/s (best of `repeats` n x n NumPy matmuls, 2 n^3 FLOPs each)."""
+def measure_cpu_peak(sizes: tuple[int, ...] = (256, 512, 1024), repeats: int = 20) -> float:
+    """This CPU's float32 matmul rate in GFLOP/s: best over sizes n and `repeats` NumPy n x n matmuls (2 n^3 FLOPs).
+
+    Best-of, because other work on the machine only ever slows a run down; on a busy machine it is
+    still a lower bound of the peak (so efficiencies derived from it are upper bounds).
+    """
     rng = np.random.default_rng(0)
-    a = rng.standard_normal((n, n), dtype=np.float32)
-    b = rng.standard_normal((n, n), dtype=np.float32)
-    a @ b  # warm-up
-    best = float("inf")
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        a @ b
-        best = min(best, time.perf_counter() - t0)
-    return 2.0 * n ** 3 / best / 1e9
+    best_rate = 0.0
+    for n in sizes:
+        a = rng.standard_normal((n, n), dtype=np.float32)
+        b = rng.standard_normal((n, n), dtype=np.float32)
+        a @ b  # warm-up
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            a @ b
+            best_rate = max(best_rate, 2.0 * n ** 3 / (time.perf_counter() - t0) / 1e9)
+    return best_rate
 
 
 def measure_bandwidth(mbytes: int = 64, repeats: int = 5) -> float:
@@ -160,15 +165,20 @@ def measure_bandwidth(mbytes: int = 64, repeats: int = 5) -> float:
 
 def calibrate_cpu(costs: dict[str, GraphCost], measured_ms: dict[str, float], peak_gflops: float,
                   bandwidth_gbs: float) -> dict:
-    """Per graph: this CPU's roofline ms (efficiency 1) vs the measured ms; efficiency = roofline / measured."""
+    """Per graph on this CPU: efficiency = FLOPs / (matmul peak x measured time) (as the FastDepth 20 %), + roofline ms."""
     out = {}
     for name, ms in measured_ms.items():
         if name not in costs or not ms:
             continue
+        compute_ms = 1e3 * costs[name].flops / (peak_gflops * 1e9)
         roof, _, _ = roofline_ms(costs[name].flops, costs[name].bytes, peak_gflops * 1e9, 1.0, bandwidth_gbs * 1e9)
-        out[name] = {"measured_ms": ms, "roofline_ms": roof, "efficiency": roof / ms}
+        out[name] = {"measured_ms": ms, "compute_ms_at_peak": compute_ms, "roofline_ms": roof,
+                     "efficiency": compute_ms / ms}
     return {"cpu_peak_gflops": peak_gflops, "cpu_bandwidth_gbs": bandwidth_gbs,
-            "peak_source": "best float32 NumPy matmul (1024^3) on this machine",
+            "peak_source": "best float32 NumPy matmul (256^3 .. 1024^3, 20 tries each) on this machine; "
+                           "a lower bound of the peak when other work shares the CPU",
+            "note": "efficiency = FLOPs / (peak x measured ms); the byte term assumes every activation goes "
+                    "through DRAM, which large CPU caches avoid, so roofline_ms can exceed the measured time",
             "graphs": out}
 
 

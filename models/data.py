@@ -351,10 +351,14 @@ class TripletDataset(Dataset):
         if not self.items:
             raise InputError(f"no clip has at least {MIN_FRAMES} frames")
         self._motion: dict[int, MotionSample] = {}
-        self._flow = FlowEstimator(cfg.motion.dis_preset)
+        self._flow: FlowEstimator | None = None  # created on first use (cv2 objects do not pickle to workers)
 
     def __len__(self) -> int:
         return len(self.items)
+
+    def __getstate__(self) -> dict:
+        """Pickle state for DataLoader workers, without the OpenCV flow object."""
+        return {**self.__dict__, "_flow": None}
 
     def motion(self, index: int) -> MotionSample:
         """Flow and object labels of I_t against I_{t-1} at the training size (cached if configured)."""
@@ -362,6 +366,8 @@ class TripletDataset(Dataset):
             return self._motion[index]
         c, t = self.items[index]
         clip = self.clips[c]
+        if self._flow is None:
+            self._flow = FlowEstimator(self.cfg.motion.dis_preset)
         res = estimate_motion(clip.frame(t - 1), clip.frame(t), clip.k, self.cfg.motion, self._flow)
         sample = MotionSample(flow=res.flow.astype(np.float32), labels=res.labels.astype(np.int32))
         if self.cfg.cache_motion:

@@ -21,7 +21,8 @@ DSA_REFERENCE_WIDTH = 640  # LossConfig.scale_align widths are pixels of a 640 p
 
 @dataclass(frozen=True)
 class LossConfig:
-    """Loss weights. Paper Sec. 3.3: L_T = l_photo L_photo + l_smooth L_smooth + l_scale L_scale + l_multi L_multiscale."""
+    """Loss weights (Paper Sec. 3.3): L_T = l_photo L_photo + l_smooth L_smooth + l_scale L_scale
+    + l_multi L_multiscale, plus the dynamic-region and IEBins stage terms."""
 
     alpha: float = 0.85              # Paper Sec. 3.3: photometric SSIM/L1 trade-off
     smooth_coef: float = 1e-3        # edge-aware smoothness weight at scale 0, divided by 2^s
@@ -53,7 +54,7 @@ class Views:
 
 
 def box3(x: torch.Tensor) -> torch.Tensor:
-    """3x3 mean of [B, C, H, W] without padding -> [B, C, H-2, W-2] (a depthwise conv: faster than avg_pool2d on CPU)."""
+    """3x3 mean of [B, C, H, W], no padding -> [B, C, H-2, W-2] (depthwise conv: faster than avg_pool2d on CPU)."""
     c = x.shape[1]
     kernel = torch.full((c, 1, 3, 3), 1.0 / 9.0, dtype=x.dtype, device=x.device)
     return F.conv2d(x, kernel, groups=c)
@@ -247,7 +248,7 @@ def multiscale_terms(views: Views, depths: list[torch.Tensor], disps: list[torch
 
 def iebins_stage_loss(views: Views, stage_depths: list[torch.Tensor], cfg: LossConfig,
                       identity: torch.Tensor | None) -> torch.Tensor:
-    """Weighted photometric loss of each IEBins stage's full-res depth [B, 1, H, W]: sum_t gamma^(T-t) L_t / sum gamma."""
+    """Photometric loss of each IEBins stage's full-res depth [B, 1, H, W]: sum_t gamma^(T-t) L_t / sum gamma."""
     if not stage_depths:
         return views.target.sum() * 0.0
     n = len(stage_depths)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -58,6 +59,7 @@ class TrainConfig:
     ckpt_every: int = 500             # steps
     log_every: int = 10               # steps
     num_workers: int = 0
+    num_threads: int | None = None    # torch CPU threads (None: torch's default; 1 on a busy machine)
     grad_clip: float | None = 10.0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -75,6 +77,8 @@ class TrainConfig:
             raise DimdeError(f"iebins_steps must be >= 0, got {self.iebins_steps}")
         if self.ckpt_every < 1 or self.log_every < 1:
             raise DimdeError("ckpt_every and log_every must be >= 1")
+        if self.num_threads is not None and self.num_threads < 1:
+            raise DimdeError(f"num_threads must be >= 1, got {self.num_threads}")
 
     @classmethod
     def preset(cls, name: str) -> "TrainConfig":
@@ -342,10 +346,22 @@ def train(data_paths: Sequence[str | Path], out_dir: str | Path, model_cfg: Mode
     config. The net size is the training size (model_cfg.height/width are set from train_cfg).
     """
     train_cfg = train_cfg or TrainConfig()
+    threads = torch.get_num_threads()
+    if train_cfg.num_threads:
+        torch.set_num_threads(train_cfg.num_threads)
+    try:
+        return _train(data_paths, Path(out_dir), model_cfg, train_cfg, steps, resume, device, progress, intrinsics)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig | None, train_cfg: TrainConfig,
+           steps: int | None, resume: bool, device: str, progress: bool,
+           intrinsics: tuple[float, ...] | None) -> TrainResult:
+    """The body of `train` (thread count already set)."""
     model_cfg = (model_cfg or ModelConfig()).replace(height=train_cfg.height, width=train_cfg.width)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise DimdeError("--device cuda requested but CUDA is not available")
-    out = Path(out_dir)
     ckpt_path, log_path = out / CHECKPOINT_NAME, out / LOG_NAME
     if ckpt_path.exists() and not resume:
         raise DimdeError(f"{out} already holds {CHECKPOINT_NAME}: pass --resume or choose another --out")
@@ -370,8 +386,9 @@ def train(data_paths: Sequence[str | Path], out_dir: str | Path, model_cfg: Mode
     k_norm = intrinsics_norm(dataset.clips[0].k, train_cfg.height, train_cfg.width)
     run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev)
     plan = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total))
+    # own generator: creating the loader must not draw from the global RNG restored on resume
     loader = DataLoader(dataset, batch_sampler=plan, num_workers=train_cfg.num_workers,
-                        persistent_workers=False)
+                        generator=torch.Generator().manual_seed(train_cfg.seed + start))
     return run.loop(loader, plan, start, max(start, total), progress)
 
 
@@ -439,6 +456,8 @@ class _Run:
             self.save(step)
             if bar is not None:
                 bar.close()
+            sys.stderr.write(f"interrupted at step {step}: checkpoint saved to {self.ckpt_path}; "
+                             f"continue with --resume\n")
             raise
         if bar is not None:
             bar.close()

@@ -7,9 +7,9 @@ torch = pytest.importorskip("torch")
 
 from dimde_infer.dsa import DSAConfig  # noqa: E402
 from dimde_models.layers import pose_to_matrix  # noqa: E402
-from dimde_models.losses import (LossConfig, Views, identity_errors, min_reprojection, photometric_error,  # noqa: E402
-                                 reprojection_errors, scale_alignment_loss, smoothness, ssim,
-                                 static_photometric, total_loss)
+from dimde_models.losses import (LossConfig, Views, box3, identity_errors, min_reprojection,  # noqa: E402
+                                 photometric_error, reprojection_errors, scale_alignment_loss, smoothness,
+                                 ssim, static_photometric, total_loss)
 
 pytestmark = pytest.mark.torch
 
@@ -44,6 +44,11 @@ def test_ssim_of_identical_images_is_one_and_photometric_error_zero():
     y = (x + 0.2 * torch.rand_like(x)).clamp(0, 1)
     pe = photometric_error(y, x)
     assert pe.shape == (2, 1, 16, 20) and float(pe.mean()) > 0.01
+
+
+def test_box3_is_a_3x3_average_pool():
+    x = torch.rand(2, 5, 9, 11)
+    assert torch.allclose(box3(x), torch.nn.functional.avg_pool2d(x, 3, 1), atol=1e-6)
 
 
 def test_photometric_error_mixes_ssim_and_l1_with_alpha():

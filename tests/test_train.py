@@ -112,7 +112,8 @@ def _kitti(root: Path, calib: bool = True, frames: int = 4) -> Path:
         (date / "calib_cam_to_cam.txt").write_text(
             "calib_time: 09-Jan-2012 13:57:47\n"
             "S_rect_02: 1.500000e+02 5.000000e+01\n"
-            "P_rect_02: 7.2e+01 0.0e+00 7.4e+01 4.4e+01 0.0e+00 7.1e+01 2.4e+01 2.1e-01 0.0e+00 0.0e+00 1.0e+00 2.7e-03\n")
+            "P_rect_02: 7.2e+01 0.0e+00 7.4e+01 4.4e+01 0.0e+00 7.1e+01 2.4e+01 2.1e-01 "
+            "0.0e+00 0.0e+00 1.0e+00 2.7e-03\n")
     return date
 
 
@@ -277,6 +278,8 @@ def test_resume_continues_from_the_step(gt_seq, tmp_path):
     for k in a:
         assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
     assert resumed.losses["total"] == pytest.approx(straight.losses["total"], rel=1e-4)
+    log = [json.loads(line)["step"] for line in (run / "log.jsonl").read_text().splitlines()]
+    assert log == [2, 4]
 
 
 def test_ctrl_c_saves_a_checkpoint(gt_seq, tmp_path, monkeypatch):
