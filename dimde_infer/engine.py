@@ -8,6 +8,11 @@ at the net size -> optional temporal scale consistency -> upsample to the source
 
 The engine is stateful: it keeps the previous frame (for flow) and the running scale (temporal).
 Sessions are created once. This module never imports torch.
+
+Temporal scale consistency is off by default: measured on 6 held-out generator sequences (20 frames,
+64x192, a briefly trained "cpu" bundle) it cut the frame-to-frame scale jitter (std of log per-frame
+median scale) from 0.094 to 0.072 but moved global-scale Abs Rel only from 0.807 to 0.806 (median-
+scaled Abs Rel is unchanged by construction). Re-measure with a trained bundle before switching it on.
 """
 from __future__ import annotations
 

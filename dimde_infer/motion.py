@@ -97,7 +97,7 @@ class MotionConfig:
     rigid_blur_blocks: float = 1.0    # with depth: DIS's smoothing modelled as a blur of the rigid flow (blocks)
     rigid_tol_blocks: int = 1         # with depth: flow may match the rigid flow of blocks this far away
     photometric: bool = True          # with depth: also the rigid-warp photometric residual
-    photo_scale: int = 2              # it is computed at 1 / photo_scale resolution
+    photo_scale: int = 1              # it is computed at 1 / photo_scale resolution
     photo_tol_px: int = 1             # misalignment (px) the photometric test tolerates
     occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion test
     t_photo: float = 3.0              # threshold on the photometric error (grey levels, block mean)
@@ -325,8 +325,8 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConf
             px, py = _rigid_points((mx, my, den), inv, kt)
             rx, ry = _blend_offset(x2, y2, px, py, cfg.rigid_blur_blocks)
             par = np.sqrt((px - qx) ** 2 + (py - qy) ** 2)
-            if prev_gray is not None and gray is not None and cfg.photometric:
-                photo, occ = photometric_residual(prev_gray, gray, depth, H, kt, step, cfg)
+            if prev_gray is not None and cfg.photometric:
+                photo, occ = photometric_residual(prev_gray[0], prev_gray[1], depth, H, kt, step, cfg)
                 ego["occluded"] = occ
         else:
             rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego["t"])
@@ -500,7 +500,7 @@ def photometric_residual(prev_gray: np.ndarray, cur_gray: np.ndarray, depth: np.
     errors, resampling) costs nothing while a moving textured surface does. Pixels whose rigid end point
     leaves the image or is hidden by a nearer surface (`occluded_in_previous`) have no error.
     """
-    h, w = cur_gray.shape
+    h, w = cur_gray.shape[:2]
     r = max(1, cfg.photo_scale)
     hs, ws = -(-h // r), -(-w // r)
     d = np.asarray(depth, dtype=np.float32)
@@ -522,7 +522,8 @@ def photometric_residual(prev_gray: np.ndarray, cur_gray: np.ndarray, depth: np.
     # Birchfield-Tomasi: distance of each image to the other's local grey range, the smaller of both ways
     e1 = cv2.max(cv2.subtract(cur_gray, cv2.dilate(warped, ker)), cv2.subtract(cv2.erode(warped, ker), cur_gray))
     e2 = cv2.max(cv2.subtract(warped, cv2.dilate(cur_gray, ker)), cv2.subtract(cv2.erode(cur_gray, ker), warped))
-    err = cv2.min(e1, e2).astype(np.float32)
+    err = cv2.min(e1, e2)
+    err = (err if err.ndim == 2 else err.max(axis=2)).astype(np.float32)
     out = (-(-w // step), -(-h // step))
     bad = (occluded | ~inside).astype(np.float32)
     if r > 1:
@@ -609,7 +610,7 @@ def motion_threshold(parallax: np.ndarray | None, ego: dict, cfg: MotionConfig, 
 
 
 def segment_objects(residual: np.ndarray, threshold: np.ndarray | float, cfg: MotionConfig,
-                    step: int = 1, out_shape: tuple[int, int] | None = None
+                    step: int = 1, out_shape: tuple[int, int] | None = None, seeds: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray, list[MotionObject]]:
     """Threshold, clean and split a residual map (px, on step x step blocks): (mask uint8, labels int32, objects).
 
@@ -630,9 +631,13 @@ def segment_objects(residual: np.ndarray, threshold: np.ndarray | float, cfg: Mo
     min_blocks = cfg.min_area(H, W) / float(step * step)
     lut = np.zeros(n, dtype=np.int32)
     boxes: list[tuple[int, int, int, int]] = []
+    seeded = None
+    if seeds is not None:
+        seeded = np.zeros(n, bool)
+        seeded[comp[seeds & (mask > 0)]] = True
     for i in range(1, n):
         x0, y0, bw, bh, area = (int(a) for a in stats[i])
-        if area < min_blocks:
+        if area < min_blocks or (seeded is not None and not seeded[i]):
             continue
         lut[i] = len(boxes) + 1
         boxes.append((x0 * step, y0 * step, min(W, (x0 + bw) * step) - 1, min(H, (y0 + bh) * step) - 1))
@@ -671,23 +676,26 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     h, w = cur_g.shape
     if depth is not None and np.shape(depth) != cur_g.shape:
         raise InputError(f"depth shape {np.shape(depth)} differs from the frame's {cur_g.shape}")
-    res_b, par_b, tex_b = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, prev_g)
+    res_b, par_b, tex_b = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth,
+                                           (prev_bgr, cur_bgr))
     t3 = time.perf_counter()
     thr = motion_threshold(par_b, ego, cfg, w, tex_b)
     photo = ego.pop("photo", None)
     score = res_b / thr
+    seeds = None
     if photo is not None:
         import os
-        mode = os.environ.get("XCOMB", "max")
+        mode = os.environ.get("XCOMB", "hyst")
         ps = photo / cfg.t_photo
         if mode == "max":
             score = np.maximum(score, ps)
         elif mode == "photo":
             score = ps
-        elif mode == "and":
-            score = np.maximum(np.minimum(score, 2 * ps), ps / 2)
-    mask, labels, objects = segment_objects(score, 1.0, cfg,
-                                            max(1, cfg.residual_step), (h, w))
+        elif mode == "hyst":
+            lo = float(os.environ.get("XLO", "0.5"))
+            seeds = ps > 1.0
+            score = np.maximum(score, ps / lo)
+    mask, labels, objects = segment_objects(score, 1.0, cfg, max(1, cfg.residual_step), (h, w), seeds)
     residual = _upsample(res_b, h, w)
     t4 = time.perf_counter()
     timings = {"flow": 1e3 * (t1 - t0), "ego": 1e3 * (t2 - t1), "residual": 1e3 * (t3 - t2),

@@ -28,7 +28,7 @@ import numpy as np
 from . import writers
 from .atomic import atomic_write_text
 from .engine import DepthEngine, FrameResult
-from .errors import DimdeError, InputError
+from .errors import DimdeError
 from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, open_source
 
 SAVE_KINDS = ("npy", "color", "video", "mask", "ply")
@@ -196,24 +196,28 @@ def _sort_jsonl(path: Path) -> None:
     atomic_write_text(path, "".join(json.dumps(records[k]) + "\n" for k in sorted(records)))
 
 
+RUN_FILES = ("frames.jsonl", "summary.json", "run.json", "preview.mp4")
 _STALE = re.compile(r"^\d{6}\.(png|npy|ply)$")
+# temp files of an atomic write that was killed (dimde_infer.atomic: .NAME.XXXX.tmp...)
+_STALE_TMP = re.compile(r"^\.(\d{6}\.(png|npy|ply)|" + "|".join(re.escape(n) for n in RUN_FILES) + r")\..*\.tmp")
 
 
-def _clear_previous_run(out_dir: Path) -> None:
-    """Remove the files an earlier dimde-infer run wrote into out_dir (only names this tool writes)."""
-    for kind in PER_FRAME_DIRS:
-        folder = out_dir / kind
+def _remove_stale(out_dir: Path, outputs: bool) -> None:
+    """Remove temp files left by a killed run; with outputs=True also every file a run writes (names this tool uses)."""
+    for folder in [out_dir] + [out_dir / kind for kind in PER_FRAME_DIRS]:
         if folder.is_dir():
             for p in folder.iterdir():
-                if _STALE.match(p.name):
+                output = outputs and folder != out_dir and _STALE.match(p.name)
+                if p.is_file() and (output or _STALE_TMP.match(p.name)):
                     p.unlink()
-    for name in ("frames.jsonl", "summary.json", "run.json", "preview.mp4"):
-        (out_dir / name).unlink(missing_ok=True)
+    if outputs:
+        for name in RUN_FILES:
+            (out_dir / name).unlink(missing_ok=True)
 
 
 def _has_previous_run(out_dir: Path) -> bool:
     """True if out_dir holds another run's records or depth maps."""
-    return any((out_dir / n).exists() for n in ("frames.jsonl", "run.json", "summary.json")) or \
+    return any((out_dir / n).exists() for n in RUN_FILES[:3]) or \
         ((out_dir / "depth").is_dir() and any((out_dir / "depth").iterdir()))
 
 
@@ -442,6 +446,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
                                  f"({old.get(key)!r}); use another --out or --overwrite")
+        _remove_stale(out_dir, outputs=False)
         done, keep = _complete_frames(out_dir, opts.save)
         atomic_write_text(out_dir / "frames.jsonl", "".join(json.dumps(r) + "\n" for r in keep))
         if old.get("colour_range"):
@@ -454,7 +459,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
         if not opts.overwrite:
             raise DimdeError(f"--out {out_dir} already holds a dimde-infer run; pass --resume to "
                              f"continue it or --overwrite to replace it")
-        _clear_previous_run(out_dir)
+        _remove_stale(out_dir, outputs=True)
     (out_dir / "summary.json").unlink(missing_ok=True)
     atomic_write_text(out_dir / "run.json", json.dumps(run, indent=2) + "\n")
     if not opts.resume:

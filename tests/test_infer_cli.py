@@ -1,6 +1,7 @@
 """`dimde-infer` end to end: output contract, summary, every user error, resume, broken streams, Ctrl-C."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -84,7 +85,6 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     assert s["status"] == "complete" and s["frames"]["written"] == n and s["frames"]["skipped_complete"] == 0
     assert s["input"]["width"] == w and s["input"]["height"] == h and s["input"]["kind"] == "video"
     manifest = (tiny_bundle / "manifest.json").read_bytes()
-    import hashlib
     assert s["bundle"]["manifest_sha256"] == hashlib.sha256(manifest).hexdigest()
     assert s["provider"]["static_net"] == "CPUExecutionProvider" and s["fps"] > 0
     for stage in ("static", "total", "end_to_end"):
@@ -208,11 +208,13 @@ def test_existing_run_needs_resume_or_overwrite(tiny_bundle: Path, synth_seq: Pa
                 "--max-frames", "4").exit_code == 0
     _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle),
                            "already holds a dimde-infer run")
+    (out / "depth" / ".000009.png.k1ll3d.tmp.png").write_bytes(b"half")   # a killed run's temp file
+    (out / "notes.txt").write_text("mine")                                 # the user's own file
     res = _cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--quiet", "--overwrite",
                "--max-frames", "2")
     assert res.exit_code == 0
     assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.png", "000001.png"]
-    assert len(_jsonl(out / "frames.jsonl")) == 2
+    assert len(_jsonl(out / "frames.jsonl")) == 2 and (out / "notes.txt").read_text() == "mine"
     _assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--resume"),
                            "different input")
 
@@ -225,6 +227,7 @@ def test_resume_skips_complete_frames(tiny_bundle: Path, synth_seq: Path, tmp_pa
     (out / "npy" / "000001.npy").unlink()                            # frame 1 is now incomplete
     with open(out / "frames.jsonl", "a") as f:
         f.write('{"index": 4, "torn')                                 # a torn last line
+    (out / "npy" / ".000004.npy.k1ll3d.tmp.npy").write_bytes(b"half")  # a killed write
     res = _cli(*args, "--resume")
     assert res.exit_code == 0, res.stderr
     s = json.loads((out / "summary.json").read_text())
