@@ -3,11 +3,15 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from dimde_cli.common import debug_option, handle_errors, parse_floats, parse_size
 from dimde_infer.errors import DimdeError
+
+if TYPE_CHECKING:  # torch-side types; imported lazily at run time
+    from dimde_models.config import ModelConfig
 
 
 def _read_config(path: str | None) -> dict:
@@ -23,6 +27,19 @@ def _read_config(path: str | None) -> dict:
     if not isinstance(data, dict) or not set(data) <= {"model", "train"}:
         raise DimdeError(f"{path}: config must be a JSON object with keys 'model' and/or 'train'")
     return data
+
+
+def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig:
+    """The preset's ModelConfig with the --config "model" entries over it; DimdeError on unknown keys."""
+    from dimde_models.config import ModelConfig  # noqa: F811 (the run-time import)
+
+    base = ModelConfig.preset(preset).to_dict()
+    if not isinstance(changes, dict):
+        raise DimdeError(f"{path}: 'model' must be a JSON object")
+    unknown = sorted(set(changes) - set(base))
+    if unknown:
+        raise DimdeError(f"{path}: unknown model config key(s) {', '.join(unknown)}")
+    return ModelConfig.from_dict({**base, **changes})
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -51,11 +68,10 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
          resume: bool, device: str, intrinsics: str | None, size: str | None, batch_size: int | None,
          lr: float | None, threads: int | None, summary: bool, quiet: bool, debug: bool) -> None:
     """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
-    from dimde_models.config import ModelConfig
     from dimde_models.trainer import TrainConfig, train
 
     overrides = _read_config(config)
-    model_cfg = ModelConfig.from_dict({**ModelConfig.preset(preset).to_dict(), **overrides.get("model", {})})
+    model_cfg = _model_config(preset, overrides.get("model", {}), config)
     if summary:
         from dimde_models.summary import format_summary, summarize
         click.echo(f"preset {preset} at 640x192 (batch 1):")

@@ -8,45 +8,54 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
 2. Ego-motion: the flow sampled on a grid gives correspondences ``x_cur -> x_prev``; an essential
    matrix by RANSAC with the intrinsics K and its decomposition (cheirality vote) give the relative
    pose ``X_prev = R X_cur + t`` (|t| = 1, scale unknown).
-3. Residual (pixels, in the previous image): remove the rotation, ``q = K R K^-1 x`` is where a point
-   at infinity lands; a static point of any positive depth lands on the half-line from ``q`` towards
-   the epipole ``e = K t`` (for forward motion, on the segment ``[q, e]``). The residual is the
-   distance of ``x + flow(x)`` to that half-line:
-     * the component across the epipolar line (the epipolar distance; we use the one-sided distance in
-       the previous image, not the Sampson distance, because only the flow end point is noisy: the
-       start point is an exact pixel centre);
-     * the component along the line pointing the wrong way (against the static direction, i.e. away
-       from where a static point could be). This is the cue for pure forward translation, where
-       epipolar lines are radial and an object moving along its line (a car ahead pulling away) has
-       ~zero epipolar distance but flow of the wrong sign.
-   The residual vector is measured through the local structure tensor (only its component across
-   image edges counts: along a straight edge flow is not observable, the aperture problem), and
-   pixels with too little texture (sky, blank walls) or a static parallax too large for DIS are not
-   judged. It is computed on ``residual_step`` blocks (DIS "fast" works at 1/4 size anyway).
-   Fallbacks: if the camera barely moves (median flow < ``min_parallax``) the raw flow magnitude is
-   the residual (paper Sec. 3.1.1); if it only rotates (rotation-compensated parallax <
-   ``min_parallax``) the rotation-compensated flow magnitude; if RANSAC fails or finds too few
-   inliers, the raw magnitude.
-   Optional: with a depth map of the current frame (any scale, e.g. the static net's), each static
-   pixel must move by the parallax its depth predicts (a rigid-flow test; the unknown translation
-   length is the median over textured pixels), which also finds objects moving along their epipolar
-   line.
-4. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual instead
-   (T = t_motion + t_rel |d|, flow error grows with the parallax), then a morphological open/close
-   and connected components with a minimum area give the objects.
+3. Residual without depth (pixels, in the previous image): remove the rotation, ``q = K R K^-1 x`` is
+   where a point at infinity lands; a static point of any positive depth lands on the half-line from
+   ``q`` towards the epipole ``e = K t`` (for forward motion, on the segment ``[q, e]``). The residual
+   is the distance of ``x + flow(x)`` to that half-line: its component across the epipolar line (the
+   one-sided epipolar distance in the previous image: only the flow end point is noisy) and its
+   component along the line pointing the wrong way (the cue for a car ahead pulling away). It is
+   measured through the local structure tensor (only the component across image edges counts: the
+   aperture problem); untextured pixels and static parallax too large for DIS are not judged. It is
+   computed on ``residual_step`` blocks (DIS "fast" works at 1/4 size anyway).
+   Fallbacks: camera barely moving (median flow < ``min_parallax``): raw flow magnitude (paper
+   Sec. 3.1.1); camera only rotating: rotation-compensated magnitude; RANSAC failing: raw magnitude.
+4. Residual with a depth map of the current frame (any global scale, e.g. the static net's depth):
+   a. scale: the translation K t in the depth's units is fitted robustly (median scale along the
+      essential-matrix translation, then Gauss-Newton with Cauchy weights) so that the rigid flow of
+      the depth matches the observed flow on the static majority; the fit absorbs the depth's global
+      scale exactly;
+   b. the depth's own error is measured on the static scene (`depth_error_ratio`) and widens the
+      tolerances below (GT depth: ~0.05, the flow's own error; a net's depth: more);
+   c. photometric test (the main cue): the previous frame warped by the *rigid* flow must match the
+      current frame (colour, sampling-insensitive, tolerant to the measured depth error along the
+      epipolar line, with disocclusions behind poles and corners masked by a z-buffer). DIS cannot
+      provide this: it follows the background over small moving objects, so their DIS flow looks
+      static, but their pixels do not move as their depth predicts;
+   d. flow test: the DIS flow against the rigid flow (and its blur: DIS smooths over depth edges),
+      with a conservative threshold, for untextured objects DIS does track;
+   e. after segmentation each object snaps to the depth-consistent pixels connected to its detection
+      (`refine_with_depth`): fills untextured insides, trims the background the block grid added.
+5. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual (and the
+   photometric error) instead, then a morphological open/close and connected components with a
+   minimum area give the objects.
 
-Limitations (see shared/ANCHORS.md, "the hard case"): an object moving exactly with the camera (a car
-ahead at the camera's speed) has ~zero flow relative to the camera and is indistinguishable from a
-point at infinity, so it cannot be found from two-frame flow alone. More generally, without depth any
-object moving along its own epipolar line in the static direction (in a forward drive: oncoming
-traffic, or traffic ahead slower than the camera) looks like a static point at another depth and is
-not found; only crossing objects and objects pulling away are. DIS also loses small fast objects
-(it follows the background there) and large displacements near the image bottom.
+Measured at 192 x 640 on the generator (DIS flow; see tests/test_motion.py): without depth, objects
+moving along their epipolar line are invisible, so the mask IoU is low (about 0.1-0.2); with the
+generator's depth (or the same depth x 1.7) it is about 0.55 (mixed), 0.65 (speed-high).
+
+Limitations (see shared/ANCHORS.md, "the hard case"): without depth, an object moving along its own
+epipolar line in the static direction (oncoming traffic, traffic ahead slower than the camera, a car
+at the camera's speed) looks like a static point at another depth and is not found; only crossing
+objects and objects pulling away are. With depth, an object's image motion must differ from its
+rigid motion by more than about a pixel (slow pedestrians far away do not) and it must be textured
+enough for the photometric test or large enough for DIS. DIS also loses large displacements near the
+image bottom.
 """
 from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -68,7 +77,6 @@ class MotionConfig:
     dis_finest_scale: int | None = None  # override the preset's finest pyramid level (0 = full size)
     t_motion: float = 1.0             # threshold on the ego-compensated residual (px) ...
     t_rel: float = 0.15               # ... plus this fraction of the static parallax |d| (flow error grows with |d|)
-    t_rel_depth: float = 0.3          # the same fraction when a depth map predicts the parallax
     max_parallax_frac: float = 0.04   # static parallax above this fraction of the width is not judged
                                       # (DIS loses such large motions, e.g. the road at the image bottom)
     open_px: int = 3                  # morphological opening kernel (px), removes speckles; 0 = off
@@ -91,16 +99,29 @@ class MotionConfig:
     min_texture: float = 1.0          # gradient strength (grey levels / px) below which flow is not
                                       # trusted (sky, blank walls); 0 = off (needs aperture)
     connectivity: int = 8             # connected-component connectivity (4 or 8)
-    fit_max_points: int = 1500        # blocks used for the depth-based translation fit
-    fit_iters: int = 6                # Gauss-Newton iterations of that fit
+    # --- with a depth map (estimate_motion(..., depth=...)) ---
+    t_motion_depth: float = 3.0       # threshold on the DIS-vs-rigid flow residual (px) ...
+    t_rel_depth: float = 0.15         # ... plus this fraction of the rigid parallax (at least; more if the
+                                      # depth's measured error is larger)
+    max_parallax_frac_depth: float = 0.025  # rigid parallax above this fraction of the width: flow test off
+    depth_edge_ratio: float = 0.15    # flow test off where inverse depth varies more than this within a block
+    rigid_blur_blocks: float = 1.0    # DIS's smoothing over depth edges, as a blur of the rigid flow (blocks)
+    fit_max_points: int = 1000        # blocks used for the translation-scale fit
+    fit_iters: int = 4                # its Gauss-Newton iterations (0 = scale along the E translation only)
     fit_cauchy_px: float = 1.0        # Cauchy scale (px) of its robust weights
-    rigid_blur_blocks: float = 1.0    # with depth: DIS's smoothing modelled as a blur of the rigid flow (blocks)
-    rigid_tol_blocks: int = 1         # with depth: flow may match the rigid flow of blocks this far away
-    photometric: bool = True          # with depth: also the rigid-warp photometric residual
-    photo_scale: int = 1              # it is computed at 1 / photo_scale resolution
-    photo_tol_px: int = 1             # misalignment (px) the photometric test tolerates
-    occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion test
-    t_photo: float = 3.0              # threshold on the photometric error (grey levels, block mean)
+    depth_tol_min: float = 0.03       # relative depth error tolerated at least (photometric test) ...
+    depth_tol_gain: float = 1.0       # ... or this multiple of the error measured on the static scene
+    depth_tol_max: float = 0.3        # ... at most
+    photometric: bool = True          # the rigid-warp photometric test (needs depth)
+    t_photo: float = 1.0              # its threshold: block-mean error (grey levels) ...
+    photo_noise_gain: float = 3.0     # ... or this multiple of the median block error (image noise)
+    photo_scale: int = 2              # first pass: every photo_scale-th pixel (tolerates photo_scale / 2 px)
+    photo_screen: float = 0.7         # second pass at full size where the first exceeds this x the threshold
+    photo_screen_blocks: int = 6      # ... in at least this many blocks close together
+    occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion (z-buffer) test
+    depth_refine: bool = True         # snap each object to its depth-consistent pixels ...
+    refine_grow_px: int = 8           # ... within this margin (px) of its box
+    refine_tol: float = 0.05          # ... and this relative inverse-depth tolerance
 
     def min_area(self, height: int, width: int) -> int:
         """Smallest kept object area (pixels) for an image of height x width pixels."""
@@ -121,11 +142,12 @@ class MotionResult:
     """Output of `estimate_motion` (all arrays on the current frame's H x W grid)."""
 
     flow: np.ndarray          # float32 [H, W, 2], pixels, cur(x) ~ prev(x + flow(x))
-    residual: np.ndarray      # float32 [H, W], pixels, ego-motion compensated
+    residual: np.ndarray      # float32 [H, W], pixels, ego-motion compensated (flow test)
     mask: np.ndarray          # uint8 [H, W], 0/1, after morphology and the area filter
     labels: np.ndarray        # int32 [H, W], 0 = static, 1..k = objects
     objects: list[MotionObject]
-    ego: dict = field(default_factory=dict)     # mode, used, inlier_ratio, median_flow_px, parallax_px, R, t
+    ego: dict = field(default_factory=dict)     # mode, used, inlier_ratio, median_flow_px, parallax_px, R, t,
+                                                # depth_scale, t_depth, depth_rel_err, depth_tol, photo_threshold
     timings: dict = field(default_factory=dict)  # milliseconds per stage and "total"
 
 
@@ -279,108 +301,141 @@ def _block_coords(h: int, w: int, step: int) -> tuple[np.ndarray, np.ndarray]:
     return np.broadcast_to(xs[None, :], (hs, ws)), np.broadcast_to(ys[:, None], (hs, ws))
 
 
-def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig, gray: np.ndarray | None,
-                     depth: np.ndarray | None = None, prev_gray: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
-    """Residual, expected static parallax (px) and texture (grey levels / px) on blocks: float32 [h/step, w/step].
+def _rotated_rays(H: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """m = H (x, y, 1) for the rotation homography H = K R K^-1: three float32 arrays like x (homogeneous px)."""
+    Hf = H.astype(np.float32)
+    return (Hf[0, 0] * x + Hf[0, 1] * y + Hf[0, 2], Hf[1, 0] * x + Hf[1, 1] * y + Hf[1, 2],
+            Hf[2, 0] * x + Hf[2, 1] * y + Hf[2, 2])
 
-    Sets ego["depth_scale"] when `depth` (float [H, W], any scale; <= 0 or non-finite = unknown) is used.
-    """
+
+def _rigid_points(m: tuple[np.ndarray, np.ndarray, np.ndarray], inv: np.ndarray,
+                  kt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where static points of inverse depth `inv` land in the previous image (px), float32 like inv."""
+    mx, my, mz = m
+    # Paper Sec. 3.1 (rigid flow): x_prev = pi(K (R D K^-1 x + t)) = pi(K R K^-1 x + (1 / D) K t)
+    den = np.maximum(mz + inv * np.float32(kt[2]), np.float32(1e-6))
+    return (mx + inv * np.float32(kt[0])) / den, (my + inv * np.float32(kt[1])) / den
+
+
+def inverse_depth(depth: np.ndarray) -> np.ndarray:
+    """Inverse depth float32 [H, W] (1 / depth units) of a depth map; 0 where depth is <= 0 or NaN."""
+    d = np.asarray(depth, dtype=np.float32)
+    inv = np.zeros_like(d)
+    np.divide(np.float32(1.0), d, out=inv, where=d > 0)
+    return inv
+
+
+class _Blocks(NamedTuple):
+    """Per-block geometry (float32 [h/step, w/step]): centres, flow end points, structure tensor, texture."""
+
+    x: np.ndarray
+    y: np.ndarray
+    x2: np.ndarray
+    y2: np.ndarray
+    tensor: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None   # Sxx, Sxy, Syy, lambda_max
+    texture: np.ndarray | None                                            # sqrt(lambda_max), grey levels / px
+
+
+def _blocks(flow: np.ndarray, gray: np.ndarray | None, step: int) -> _Blocks:
+    """Block means of the flow (end points, px) and of the grey image's structure tensor."""
     h, w = flow.shape[:2]
-    step = max(1, cfg.residual_step)
     small = (-(-w // step), -(-h // step))
     f = flow if step == 1 else cv2.resize(flow, small, interpolation=cv2.INTER_AREA)
     x, y = _block_coords(h, w, step)
-    u, v = f[..., 0], f[..., 1]
-    x2, y2 = x + u, y + v
-    texture = sxx = sxy = syy = lam_max = None
+    tensor = texture = None
     if gray is not None:
         g = gray if step == 1 else cv2.resize(gray, small, interpolation=cv2.INTER_AREA)
         sxx, sxy, syy = _structure_tensor(g, step)
-        lam_max = 0.5 * (sxx + syy + np.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
-        texture = np.sqrt(lam_max).astype(np.float32)
-    photo = None
+        lam = 0.5 * (sxx + syy + np.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
+        tensor, texture = (sxx, sxy, syy, lam), np.sqrt(lam).astype(np.float32)
+    return _Blocks(x, y, x + f[..., 0], y + f[..., 1], tensor, texture)
+
+
+def _aperture_norm(rx: np.ndarray, ry: np.ndarray, tensor: tuple[np.ndarray, ...] | None) -> np.ndarray:
+    """Length (px) of offsets (rx, ry), counting only their part across image edges when `tensor` is given."""
+    if tensor is None:
+        return np.sqrt(rx * rx + ry * ry).astype(np.float32)
+    sxx, sxy, syy, lam = tensor
+    quad = (sxx * rx * rx + 2.0 * sxy * rx * ry + syy * ry * ry) / np.maximum(lam, 1e-6)
+    return np.sqrt(np.maximum(quad, 0.0)).astype(np.float32)
+
+
+class _Residual(NamedTuple):
+    """Block maps (float32 [h/step, w/step]): flow residual (px), parallax (px), texture, photometric error."""
+
+    residual: np.ndarray
+    parallax: np.ndarray
+    texture: np.ndarray | None
+    photo: np.ndarray | None        # grey levels (block mean), only with depth
+    judged: np.ndarray | None       # fraction of each block the photometric test judged
+
+
+def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig, gray: np.ndarray | None,
+                     depth: np.ndarray | None = None,
+                     images: tuple[np.ndarray, np.ndarray] | None = None) -> _Residual:
+    """Residual, static parallax (px), texture and (with depth and images) photometric error on blocks.
+
+    images: (previous, current) uint8 BGR or grey frames for the photometric test. Sets ego["depth_scale"]
+    (None unless `depth`, float [H, W] of any scale, <= 0 or NaN = unknown, was used) and its companions.
+    """
+    h, w = flow.shape[:2]
+    step = max(1, cfg.residual_step)
+    b = _blocks(flow, gray, step)
+    ego["depth_scale"] = None
+    photo = judged = None
     if ego["mode"] == "magnitude":
-        rx, ry = u, v
-        par = np.sqrt(u * u + v * v)
+        rx, ry = b.x2 - b.x, b.y2 - b.y
+        par = np.sqrt(rx * rx + ry * ry)
     else:
-        H = (K @ ego["R"] @ np.linalg.inv(K)).astype(np.float32)
-        mx = H[0, 0] * x + H[0, 1] * y + H[0, 2]
-        my = H[1, 0] * x + H[1, 1] * y + H[1, 2]
-        den = H[2, 0] * x + H[2, 1] * y + H[2, 2]
-        qx, qy = mx / den, my / den
-        dx, dy = x2 - qx, y2 - qy            # translational parallax (px): flow minus the rotation's flow
+        H = K @ ego["R"] @ np.linalg.inv(K)
+        m = _rotated_rays(H, b.x, b.y)
+        qx, qy = m[0] / m[2], m[1] / m[2]
+        dx, dy = b.x2 - qx, b.y2 - qy            # translational parallax (px): flow minus the rotation's flow
         par = np.sqrt(dx * dx + dy * dy)
-        kt = None
+        rigid = None
         if ego["mode"] == "essential" and depth is not None:
-            inv = _inverse_depth_blocks(depth, small)
-            metric = None if lam_max is None else (sxx, sxy, syy, lam_max)
-            kt = fit_translation(x2, y2, (mx, my, den), inv, K @ ego["t"],
-                                 _fit_mask(inv, par, texture, x2, y2, w, h, cfg), metric, cfg)
-        ego["depth_scale"] = None if kt is None else float(np.linalg.norm(np.linalg.solve(K, kt)))
-        ego["kt"] = kt
-        if ego["mode"] == "rotation":
+            rigid = _rigid_residual(b, m, (qx, qy), par, K, H, ego, cfg, depth, images, (h, w, step))
+        if rigid is not None:
+            rx, ry, par, photo, judged = rigid
+        elif ego["mode"] == "rotation":
             rx, ry = dx, dy
-        elif kt is not None:
-            px, py = _rigid_points((mx, my, den), inv, kt)
-            rx, ry = _blend_offset(x2, y2, px, py, cfg.rigid_blur_blocks)
-            par = np.sqrt((px - qx) ** 2 + (py - qy) ** 2)
-            if prev_gray is not None and cfg.photometric:
-                photo, occ = photometric_residual(prev_gray[0], prev_gray[1], depth, H, kt, step, cfg)
-                ego["occluded"] = occ
         else:
             rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego["t"])
-    if lam_max is not None:
-        quad = (sxx * rx * rx + 2.0 * sxy * rx * ry + syy * ry * ry) / np.maximum(lam_max, 1e-6)
-        res = np.sqrt(np.maximum(quad, 0.0))
-    else:
-        res = np.sqrt(rx * rx + ry * ry)
-    res = res.astype(np.float32)
-    res[(x2 < 0) | (x2 > w - 1) | (y2 < 0) | (y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
-    if photo is not None:
-        res[ego["occluded"] > 0.25] = 0.0    # uncovered since the previous frame: flow there is a guess
-    ego["photo"] = None if photo is None else photo[: res.shape[0], : res.shape[1]]
-    return res, par.astype(np.float32), texture
+    res = _aperture_norm(rx, ry, b.tensor)
+    res[(b.x2 < 0) | (b.x2 > w - 1) | (b.y2 < 0) | (b.y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
+    if judged is not None:
+        res[judged < 0.75] = 0.0     # mostly uncovered since the previous frame: the flow there is a guess
+    return _Residual(res, par.astype(np.float32), b.texture, photo, judged)
 
 
-def _inverse_depth_blocks(depth: np.ndarray, small: tuple[int, int]) -> np.ndarray:
-    """Block means of inverse depth float32 [h/step, w/step] (1 / depth units; 0 where depth is unknown)."""
-    d = np.asarray(depth, dtype=np.float32)
-    inv = np.where(np.isfinite(d) & (d > 0), 1.0 / np.maximum(d, 1e-6), 0.0).astype(np.float32)
-    return inv if inv.shape[::-1] == small else cv2.resize(inv, small, interpolation=cv2.INTER_AREA)
-
-
-def _envelope_offset(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray,
-                     radius: int) -> tuple[np.ndarray, np.ndarray]:
-    """Offset (px) of the flow end points (x2, y2) from the range of rigid end points (px, py) nearby.
-
-    Each component is compared with the min..max of the rigid prediction over a (2 radius + 1)^2 block
-    neighbourhood, so a flow that blends both sides of a depth edge (DIS smooths over ~ a patch) or a
-    depth edge a block off is not motion; inside an object every nearby prediction is wrong. float32 [h, w].
-    """
-    if radius <= 0:
-        return x2 - px, y2 - py
-    ker = np.ones((2 * radius + 1,) * 2, np.uint8)
-    px, py = px.astype(np.float32), py.astype(np.float32)
-    ox = x2 - np.clip(x2, cv2.erode(px, ker), cv2.dilate(px, ker))
-    oy = y2 - np.clip(y2, cv2.erode(py, ker), cv2.dilate(py, ker))
-    return ox, oy
-
-
-def _blend_offset(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray,
-                  sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """Offset (px) of the flow end points from the rigid ones or from their blur, whichever is nearer: float32 [h, w].
-
-    DIS smooths the flow over about a patch, so beside a depth edge the flow blends both sides; the rigid
-    end points blurred by `sigma` blocks model that blend. Inside a moving object neither fits.
-    """
-    ox, oy = x2 - px, y2 - py
-    if sigma <= 0:
-        return ox, oy
-    bx = x2 - cv2.GaussianBlur(px.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    by = y2 - cv2.GaussianBlur(py.astype(np.float32), (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    nearer = bx * bx + by * by < ox * ox + oy * oy
-    return np.where(nearer, bx, ox), np.where(nearer, by, oy)
+def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
+                    K: np.ndarray, H: np.ndarray, ego: dict, cfg: MotionConfig, depth: np.ndarray,
+                    images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int]) -> tuple | None:
+    """Depth path: fit the translation scale, then (rx, ry, rigid parallax, photo, judged) on blocks; None if no fit."""
+    h, w, step = size
+    inv_full = inverse_depth(depth)
+    small = (-(-w // step), -(-h // step))
+    inv = inv_full if step == 1 else cv2.resize(inv_full, small, interpolation=cv2.INTER_AREA)
+    ok = _fit_mask(inv, par, b.texture, b.x2, b.y2, w, h, cfg)
+    kt = fit_translation(b.x2, b.y2, m, inv, K @ ego["t"], ok, b.tensor, cfg)
+    if kt is None:
+        return None
+    px, py = _rigid_points(m, inv, kt)
+    rel = depth_error_ratio(b.x2, b.y2, px, py, q[0], q[1], ok)
+    tol = float(np.clip(cfg.depth_tol_gain * rel, cfg.depth_tol_min, cfg.depth_tol_max))
+    t_depth = np.linalg.solve(K, kt)
+    ego.update(depth_scale=float(np.linalg.norm(t_depth)), t_depth=t_depth, depth_rel_err=rel, depth_tol=tol)
+    rx, ry = _blend_offset(b.x2, b.y2, px, py, cfg.rigid_blur_blocks)
+    if cfg.depth_edge_ratio > 0:    # DIS smooths over depth edges: no flow test within a block of one
+        ker = np.ones((3, 3), np.uint8)
+        edge = cv2.dilate(inv, ker) > cv2.erode(inv, ker) * np.float32(1.0 + cfg.depth_edge_ratio)
+        rx, ry = np.where(edge, 0.0, rx), np.where(edge, 0.0, ry)
+    rigid_par = np.sqrt((px - q[0]) ** 2 + (py - q[1]) ** 2)
+    photo = judged = None
+    if images is not None and cfg.photometric:
+        prev_img, cur_img = images
+        photo, judged = photometric_residual(prev_img, cur_img, inv_full, H, kt, step, cfg, tol)
+    return rx, ry, rigid_par, photo, judged
 
 
 def _fit_mask(inv: np.ndarray, par: np.ndarray, texture: np.ndarray | None, x2: np.ndarray, y2: np.ndarray,
@@ -394,34 +449,23 @@ def _fit_mask(inv: np.ndarray, par: np.ndarray, texture: np.ndarray | None, x2: 
     return ok
 
 
-def _rigid_points(m: tuple[np.ndarray, np.ndarray, np.ndarray], inv: np.ndarray,
-                  kt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Where static points land in the previous image (px): x' ~ K R K^-1 x + rho K t, any array shapes."""
-    mx, my, mz = m
-    # Paper Sec. 3.1 (rigid flow): x_prev = pi(K (R D K^-1 x + t)), divided by D: K R K^-1 x + (1 / D) K t
-    den = np.maximum(mz + inv * np.float32(kt[2]), 1e-6)
-    return (mx + inv * np.float32(kt[0])) / den, (my + inv * np.float32(kt[1])) / den
-
-
 def fit_translation(x2: np.ndarray, y2: np.ndarray, m: tuple[np.ndarray, np.ndarray, np.ndarray],
                     inv: np.ndarray, kt_dir: np.ndarray, ok: np.ndarray,
                     metric: tuple[np.ndarray, ...] | None, cfg: MotionConfig) -> np.ndarray | None:
     """Robust fit of K t (px x depth units) so that static points of inverse depth `inv` land on the flow end points.
 
-    x2, y2: flow end points in the previous image (px); m: K R K^-1 x (homogeneous, 3 arrays); inv: inverse
-    depth of the current frame (1 / depth units, any global scale); kt_dir: K t of the essential-matrix pose
-    (unit t, its direction starts the fit); ok: blocks that may enter the fit. The scale along kt_dir comes
-    first (median of per-block scales), then Gauss-Newton with Cauchy weights refines all three components
-    (absorbing a small error of the epipole), each residual measured across image edges when `metric`
-    (Sxx, Sxy, Syy, lambda_max) is given. None when too few blocks or a degenerate fit.
+    x2, y2: flow end points in the previous image (px); m: K R K^-1 (x, y, 1) (3 arrays); inv: inverse
+    depth of the current frame (1 / depth units, any global scale); kt_dir: K t of the essential-matrix
+    pose (unit t: its direction starts the fit); ok: blocks that may enter the fit. First the scale s
+    along kt_dir, the median of the per-block least-squares scales (this absorbs the depth's unknown
+    global scale); then Gauss-Newton with Cauchy weights refines all three components (absorbing a small
+    error of the epipole), each residual measured across image edges when `metric` (Sxx, Sxy, Syy,
+    lambda_max) is given. Returns float64 [3], or None when too few blocks fit.
     """
     idx = np.flatnonzero(ok.ravel())
-    if len(idx) < cfg.min_points:
-        return None
     if len(idx) > cfg.fit_max_points:
         idx = idx[:: -(-len(idx) // cfg.fit_max_points)]
-    X2, Y2, rho = (a.ravel()[idx].astype(np.float64) for a in (x2, y2, inv))
-    mx, my, mz = (a.ravel()[idx].astype(np.float64) for a in m)
+    X2, Y2, rho, mx, my, mz = (a.ravel()[idx].astype(np.float64) for a in (x2, y2, inv, *m))
     if metric is not None:
         sxx, sxy, syy, lam = (a.ravel()[idx].astype(np.float64) for a in metric)
         lam = np.maximum(lam, 1e-9)
@@ -431,37 +475,32 @@ def fit_translation(x2: np.ndarray, y2: np.ndarray, m: tuple[np.ndarray, np.ndar
     a0 = np.asarray(kt_dir, dtype=np.float64)
     # Scale along kt_dir: x2 (mz + s rho c) = mx + s rho a  =>  s rho (a - x2 c) = x2 mz - mx (and for y)
     gx, gy = rho * (a0[0] - X2 * a0[2]), rho * (a0[1] - Y2 * a0[2])
-    bx, by = X2 * mz - mx, Y2 * mz - my
     nn = gx * gx + gy * gy
-    good = nn > 1e-9 * max(1.0, float(np.max(nn)))
-    if np.count_nonzero(good) < cfg.min_points:
+    good = nn > 1e-12
+    s_i = (gx * (X2 * mz - mx) + gy * (Y2 * mz - my))[good] / nn[good]
+    s_i = s_i[s_i > 0]
+    if len(s_i) < cfg.min_points:
         return None
-    s_i = (gx * bx + gy * by)[good] / nn[good]
-    s = float(np.median(s_i[s_i > 0])) if np.any(s_i > 0) else 0.0
-    if not s > 0:
-        return None
-    kt = s * a0
+    kt = float(np.median(s_i)) * a0
     for _ in range(cfg.fit_iters):
         den = mz + rho * kt[2]
-        if np.any(den <= 1e-6):
-            keep = den > 1e-6
-            if keep.sum() < cfg.min_points:
-                return None
-        den = np.maximum(den, 1e-6)
+        front = den > 1e-6                     # points that stay in front of the previous camera
+        if np.count_nonzero(front) < cfg.min_points:
+            return None
+        den = np.where(front, den, 1.0)
         px, py = (mx + rho * kt[0]) / den, (my + rho * kt[1]) / den
         ex, ey = px - X2, py - Y2
-        r2 = wxx * ex * ex + 2 * wxy * ex * ey + wyy * ey * ey
-        wt = 1.0 / (1.0 + r2 / cfg.fit_cauchy_px ** 2)
-        # Jacobians of (px, py) wrt (a, b, c)
-        g = rho / den
-        jx = np.stack([g, np.zeros_like(g), -g * px], axis=1)
-        jy = np.stack([np.zeros_like(g), g, -g * py], axis=1)
-        wjx = (wxx * jx.T + wxy * jy.T) * wt
-        wjy = (wxy * jx.T + wyy * jy.T) * wt
-        A = wjx @ jx + wjy @ jy
-        b = wjx @ ex + wjy @ ey
+        mex, mey = wxx * ex + wxy * ey, wxy * ex + wyy * ey        # metric times residual
+        g = rho / den                                              # J = g [[1, 0, -px], [0, 1, -py]]
+        w_irls = np.where(front, 1.0 / (1.0 + (ex * mex + ey * mey) / cfg.fit_cauchy_px ** 2), 0.0)
+        c, cg = w_irls * g * g, w_irls * g
+        mpx, mpy = wxx * px + wxy * py, wxy * px + wyy * py
+        A = np.array([[c @ wxx, c @ wxy, -(c @ mpx)],
+                      [c @ wxy, c @ wyy, -(c @ mpy)],
+                      [-(c @ mpx), -(c @ mpy), c @ (px * mpx + py * mpy)]])
+        rhs = np.array([cg @ mex, cg @ mey, -(cg @ (px * mex + py * mey))])
         try:
-            delta = -np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(3), b)
+            delta = -np.linalg.solve(A + 1e-9 * np.trace(A) * np.eye(3), rhs)
         except np.linalg.LinAlgError:
             return None
         kt = kt + delta
@@ -470,67 +509,206 @@ def fit_translation(x2: np.ndarray, y2: np.ndarray, m: tuple[np.ndarray, np.ndar
     return kt if np.all(np.isfinite(kt)) else None
 
 
-def occluded_in_previous(px: np.ndarray, py: np.ndarray, inv: np.ndarray, r: int, margin: float) -> np.ndarray:
-    """Pixels (on a 1/r grid) whose rigid end point in the previous image is covered by a nearer surface: bool.
+def depth_error_ratio(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray, qx: np.ndarray,
+                      qy: np.ndarray, ok: np.ndarray, min_parallax: float = 3.0) -> float:
+    """Median relative error of the depth-predicted parallax along the epipolar line, over `ok` blocks (unitless).
 
-    px, py: rigid end points (image pixels) of the grid's cells, inv: their inverse depth. Each cell's
-    inverse depth is splatted (maximum) at its end point, the z-buffer is dilated by one cell to close the
-    gaps of an expanding surface, and a cell is occluded when a surface nearer by more than `margin`
-    (relative) lands where it does: the background just uncovered beside a pole or a building corner.
+    Along its epipolar line a static point's flow end point x2 differs from the rigid one p by
+    (delta rho / rho) |p - q| for an inverse-depth error delta rho, so |(x2 - p) . e| / |p - q| measures
+    the depth's relative error (plus the flow's: about 0.05 for DIS); blocks with a parallax under
+    min_parallax px are left out. 0.0 when no block qualifies.
+    """
+    dx, dy = px - qx, py - qy
+    par = np.sqrt(dx * dx + dy * dy)
+    sel = ok & (par > min_parallax)
+    if not np.any(sel):
+        return 0.0
+    along = ((x2 - px) * dx + (y2 - py) * dy)[sel] / par[sel]
+    return float(np.median(np.abs(along) / par[sel]))
+
+
+def _blend_offset(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray,
+                  sigma: float) -> tuple[np.ndarray, np.ndarray]:
+    """Offset (px) of the flow end points from the rigid ones or from their blur, whichever is nearer.
+
+    DIS smooths the flow over about a patch, so beside a depth edge the flow blends both sides; the rigid
+    end points blurred by `sigma` blocks model that blend. Inside a moving object neither fits.
+    """
+    ox, oy = x2 - px, y2 - py
+    if sigma <= 0:
+        return ox, oy
+    bx = x2 - cv2.GaussianBlur(px, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    by = y2 - cv2.GaussianBlur(py, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+    nearer = bx * bx + by * by < ox * ox + oy * oy
+    return np.where(nearer, bx, ox), np.where(nearer, by, oy)
+
+
+def occluded_in_previous(px: np.ndarray, py: np.ndarray, inv: np.ndarray, r: int, margin: float) -> np.ndarray:
+    """Cells of the grid x = r j, y = r i (image pixels) whose rigid end point is hidden by a nearer surface: bool.
+
+    px, py: rigid end points (image pixels) of the grid's cells, inv: their inverse depth, all [h, w].
+    Each cell's inverse depth is splatted (maximum) at its end point, the z-buffer is dilated by one
+    cell to close the gaps of an expanding surface, and a cell is occluded when a surface nearer by
+    more than `margin` (relative) lands where it does: the background just uncovered in the current
+    frame beside a pole or a building corner (in the previous frame it was behind it).
     """
     hs, ws = inv.shape
-    ix = np.rint((px - 0.5 * (r - 1)) / r).astype(np.int64)
-    iy = np.rint((py - 0.5 * (r - 1)) / r).astype(np.int64)
+    inv_r = np.float32(1.0 / r)
+    ix = np.floor(px * inv_r + np.float32(0.5)).astype(np.int32)
+    iy = np.floor(py * inv_r + np.float32(0.5)).astype(np.int32)
     ok = (ix >= 0) & (ix < ws) & (iy >= 0) & (iy < hs)
-    cell = np.where(ok, iy * ws + ix, 0)
+    cell = iy * ws + ix
+    cell[~ok] = 0
     zbuf = np.zeros(hs * ws, np.float32)
     np.maximum.at(zbuf, cell[ok], inv[ok])
     zbuf = cv2.dilate(zbuf.reshape(hs, ws), np.ones((3, 3), np.uint8)).ravel()
-    return ok & (zbuf[cell] > inv * (1.0 + margin) + 1e-6)
+    return ok & (zbuf[cell] > inv * np.float32(1.0 + margin) + np.float32(1e-6))
 
 
-def photometric_residual(prev_gray: np.ndarray, cur_gray: np.ndarray, depth: np.ndarray, H: np.ndarray,
-                         kt: np.ndarray, step: int, cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid-warp photometric error (grey levels) and occluded fraction on step x step blocks: float32 [h/step, w/step].
+def _half_sample_range(img: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Range (lo, hi) of each pixel and the half-way samples towards its 4 neighbours, uint8 like img."""
+    pad = cv2.copyMakeBorder(img, 1, 1, 1, 1, cv2.BORDER_REPLICATE)
+    c = pad[1:-1, 1:-1]
+    lo = hi = c
+    for dy, dx in ((0, -1), (0, 1), (-1, 0), (1, 0)):
+        nb = pad[1 + dy: pad.shape[0] - 1 + dy, 1 + dx: pad.shape[1] - 1 + dx]
+        half = cv2.addWeighted(c, 0.5, nb, 0.5, 0.0)
+        lo, hi = cv2.min(lo, half), cv2.max(hi, half)
+    return lo, hi
 
-    The previous frame is warped by the rigid flow that depth and pose predict (not by DIS: DIS follows the
-    background over small moving objects). The error is sampling-insensitive (Birchfield-Tomasi style): a
-    pixel counts only by how far it lies outside the grey range of the other image's k x k neighbourhood
-    (k = 2 photo_tol_px + 1), both ways, so misalignment up to photo_tol_px pixels (pose and depth
-    errors, resampling) costs nothing while a moving textured surface does. Pixels whose rigid end point
-    leaves the image or is hidden by a nearer surface (`occluded_in_previous`) have no error.
+
+def _half_sample_error(cur: np.ndarray, warps: list[np.ndarray]) -> np.ndarray:
+    """Birchfield-Tomasi error (grey levels) of `cur` against warped images, uint8 [h, w](, C): uint8 [h, w].
+
+    Images on a grid of spacing s pixels; each pixel's range spans the half-way samples to its neighbours,
+    s / 2 pixels away. `cur` is compared with the range spanned by all warps and the warps' span with
+    cur's range; the smaller excess is kept, the largest over colour channels.
     """
-    h, w = cur_gray.shape[:2]
+    wmin = wmax = warps[0]
+    for wp in warps[1:]:
+        wmin, wmax = cv2.min(wmin, wp), cv2.max(wmax, wp)
+    lo, _ = _half_sample_range(wmin)
+    _, hi = _half_sample_range(wmax)
+    clo, chi = _half_sample_range(cur)
+    e1 = cv2.max(cv2.subtract(cur, hi), cv2.subtract(lo, cur))
+    e2 = cv2.max(cv2.subtract(wmin, chi), cv2.subtract(clo, wmax))
+    return _channel_max(cv2.min(e1, e2))
+
+
+def _brightness_offset(cur: np.ndarray, warped: np.ndarray, good: np.ndarray, stride: int = 4) -> tuple:
+    """Median grey-level offset cur - warped per channel over `good` pixels, sampled every `stride` pixels
+    (a gain change between the frames): a 4-tuple for cv2.subtract."""
+    sel = good[::stride, ::stride] > 0
+    if np.count_nonzero(sel) < 100:
+        return (0.0, 0.0, 0.0, 0.0)
+    diff = (cur[::stride, ::stride].astype(np.int16) - warped[::stride, ::stride].astype(np.int16))[sel]
+    med = np.median(diff, axis=0) if diff.ndim == 2 else np.array([np.median(diff)])
+    return tuple(float(v) for v in med) + (0.0,) * (4 - len(med))
+
+
+def _window_error(cur: np.ndarray, warps: list[np.ndarray]) -> np.ndarray:
+    """Birchfield-Tomasi style error (grey levels) of full-size `cur` against warps, uint8 [h, w](, C): uint8 [h, w].
+
+    Each image is compared with the range of the other over its 3 x 3 neighbourhood (all warps pooled),
+    both ways, and the smaller excess is kept (the largest over colour channels): a misalignment up to
+    1 px costs nothing.
+    """
+    ker = np.ones((3, 3), np.uint8)
+    wmin = wmax = warps[0]
+    for wp in warps[1:]:
+        wmin, wmax = cv2.min(wmin, wp), cv2.max(wmax, wp)
+    e1 = cv2.max(cv2.subtract(cur, cv2.dilate(wmax, ker)), cv2.subtract(cv2.erode(wmin, ker), cur))
+    e2 = cv2.max(cv2.subtract(wmin, cv2.dilate(cur, ker)), cv2.subtract(cv2.erode(cur, ker), wmax))
+    return _channel_max(cv2.min(e1, e2))
+
+
+def _channel_max(err: np.ndarray) -> np.ndarray:
+    """Largest value over the channels of a uint8 [h, w, C] image (a grey image is returned as is)."""
+    if err.ndim == 2:
+        return err
+    chans = cv2.split(err)
+    out = chans[0]
+    for c in chans[1:]:
+        out = cv2.max(out, c)
+    return out
+
+
+def _rigid_warps(prev_img: np.ndarray, H: np.ndarray, kt: np.ndarray, inv: np.ndarray, x: np.ndarray,
+                 y: np.ndarray, depth_tol: float) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
+    """The previous frame sampled at the rigid end points of pixels (x, y) (image px, float32 [h, w]) of inverse
+    depth inv, at the depth and at depth x (1 -+ depth_tol): (warps, px, py) with the central end points."""
+    m = _rotated_rays(H, x, y)
+    px, py = _rigid_points(m, inv, kt)
+    ends = [(px, py)]
+    if depth_tol > 0:     # a relative depth error moves the match along the epipolar line
+        ends += [_rigid_points(m, inv * np.float32(1.0 + f), kt) for f in (-depth_tol, depth_tol)]
+    warps = [cv2.remap(prev_img, ex, ey, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE) for ex, ey in ends]
+    return warps, px, py
+
+
+def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np.ndarray, H: np.ndarray,
+                         kt: np.ndarray, step: int, cfg: MotionConfig,
+                         depth_tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid-warp photometric error (grey levels) and judged fraction on step x step blocks: float32 [h/step, w/step].
+
+    prev_img, cur_img: uint8 [H, W, 3] (BGR) or [H, W]; inv_full: inverse depth float32 [H, W] of the
+    current frame; H = K R K^-1; kt = K t in the depth's units. The current frame is compared with the
+    previous one sampled where the rigid flow sends each pixel (not where DIS does: DIS follows the
+    background over small moving objects), at the depth and at depth x (1 -+ depth_tol), whose matches
+    lie along the epipolar line, with a sampling-insensitive (Birchfield-Tomasi style) error: a small
+    misalignment costs nothing, a moving textured surface does. Two passes: every photo_scale-th pixel
+    (`_half_sample_error`, tolerating photo_scale / 2 px), then the full-size error (`_window_error`,
+    1 px) inside the boxes of blocks above photo_screen x the threshold, which replaces the first pass
+    there. A global brightness offset is removed. Cells whose rigid end point leaves the image or is
+    hidden by a nearer surface (`occluded_in_previous`) are not judged (error 0).
+    """
+    h, w = cur_img.shape[:2]
     r = max(1, cfg.photo_scale)
-    hs, ws = -(-h // r), -(-w // r)
-    d = np.asarray(depth, dtype=np.float32)
-    d = d if r == 1 else cv2.resize(d, (ws, hs), interpolation=cv2.INTER_NEAREST)
-    inv = np.where(np.isfinite(d) & (d > 0), 1.0 / np.maximum(d, 1e-6), 0.0).astype(np.float32)
-    x, y = _block_coords(h, w, r)
-    mx = H[0, 0] * x + H[0, 1] * y + H[0, 2]
-    my = H[1, 0] * x + H[1, 1] * y + H[1, 2]
-    mz = H[2, 0] * x + H[2, 1] * y + H[2, 2]
-    px, py = _rigid_points((mx, my, mz), inv, kt)
-    inside = (px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1)
-    occluded = occluded_in_previous(px, py, inv, r, cfg.occlusion_margin)
-    if r > 1:   # end points are linear in x, so bilinear upsampling of them is exact away from depth edges
-        px = cv2.resize(px.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-        py = cv2.resize(py.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-    warped = cv2.remap(prev_gray, px.astype(np.float32), py.astype(np.float32), cv2.INTER_LINEAR,
-                       borderMode=cv2.BORDER_REPLICATE)
-    ker = np.ones((2 * cfg.photo_tol_px + 1,) * 2, np.uint8)
-    # Birchfield-Tomasi: distance of each image to the other's local grey range, the smaller of both ways
-    e1 = cv2.max(cv2.subtract(cur_gray, cv2.dilate(warped, ker)), cv2.subtract(cv2.erode(warped, ker), cur_gray))
-    e2 = cv2.max(cv2.subtract(warped, cv2.dilate(cur_gray, ker)), cv2.subtract(cv2.erode(cur_gray, ker), warped))
-    err = cv2.min(e1, e2)
-    err = (err if err.ndim == 2 else err.max(axis=2)).astype(np.float32)
+    cur = np.ascontiguousarray(cur_img[::r, ::r])
+    inv = np.ascontiguousarray(inv_full[::r, ::r])
+    hs, ws = inv.shape
+    x = np.broadcast_to(np.arange(ws, dtype=np.float32)[None, :] * np.float32(r), (hs, ws))
+    y = np.broadcast_to(np.arange(hs, dtype=np.float32)[:, None] * np.float32(r), (hs, ws))
+    warps, px, py = _rigid_warps(prev_img, H, kt, inv, x, y, depth_tol)
+    bad = ~((px >= 0) & (px <= w - 1) & (py >= 0) & (py <= h - 1))
+    bad |= occluded_in_previous(px, py, inv, r, cfg.occlusion_margin)
+    good = (~bad).astype(np.uint8)
+    offset = _brightness_offset(cur, warps[0], good)
+    shift = any(abs(v) >= 1.0 for v in offset)
+    err = cv2.multiply(_half_sample_error(cv2.subtract(cur, offset) if shift else cur, warps), good)
     out = (-(-w // step), -(-h // step))
-    bad = (occluded | ~inside).astype(np.float32)
-    if r > 1:
-        bad = cv2.resize(bad, (w, h), interpolation=cv2.INTER_NEAREST)
-    err[bad > 0] = 0.0
-    return (cv2.resize(err, out, interpolation=cv2.INTER_AREA),
-            cv2.resize(bad, out, interpolation=cv2.INTER_AREA))
+    photo = cv2.resize(err.astype(np.float32), out, interpolation=cv2.INTER_AREA)
+    judged = cv2.resize(good.astype(np.float32), out, interpolation=cv2.INTER_AREA)
+    if r == 1 or cfg.photo_screen <= 0:
+        return photo, judged
+    screen = (photo > cfg.photo_screen * photo_threshold(photo, judged, cfg)).astype(np.uint8)
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(cv2.dilate(screen, np.ones((3, 3), np.uint8)),
+                                                         connectivity=8)
+    count = np.bincount(comp[screen > 0], minlength=n)       # screened blocks per merged component
+    for i in range(1, n):
+        if count[i] < cfg.photo_screen_blocks:
+            continue
+        bx, by, bw, bh, _ = (int(v) for v in stats[i])
+        x0, y0, x1, y1 = bx * step, by * step, min(w, (bx + bw) * step), min(h, (by + bh) * step)
+        xs = np.arange(x0, x1, dtype=np.float32)
+        ys = np.arange(y0, y1, dtype=np.float32)
+        xc, yc = np.broadcast_to(xs[None, :], (len(ys), len(xs))), np.broadcast_to(ys[:, None], (len(ys), len(xs)))
+        fw, _, _ = _rigid_warps(prev_img, H, kt, inv_full[y0:y1, x0:x1], xc, yc, depth_tol)
+        cc = cur_img[y0:y1, x0:x1]
+        full = _window_error(cv2.subtract(cc, offset) if shift else cc, fw)
+        g = np.repeat(np.repeat(good[y0 // r:-(-y1 // r), x0 // r:-(-x1 // r)], r, 0), r, 1)[:y1 - y0, :x1 - x0]
+        full = cv2.multiply(full, g).astype(np.float32)
+        nb = (-(-(y1 - y0) // step), -(-(x1 - x0) // step))
+        photo[by:by + nb[0], bx:bx + nb[1]] = cv2.resize(full, (nb[1], nb[0]), interpolation=cv2.INTER_AREA)
+    return photo, judged
+
+
+def photo_threshold(photo: np.ndarray, judged: np.ndarray, cfg: MotionConfig) -> float:
+    """Threshold (grey levels) on the block photometric error: t_photo, raised to photo_noise_gain x the
+    median over judged blocks when the images are noisy (the static majority sets the noise level)."""
+    sel = judged > 0.75
+    noise = float(np.median(photo[sel])) if np.any(sel) else 0.0
+    return max(cfg.t_photo, cfg.photo_noise_gain * noise)
 
 
 def _upsample(a: np.ndarray, h: int, w: int) -> np.ndarray:
@@ -546,11 +724,13 @@ def ego_residual(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig,
     With `gray` (the current frame, uint8 [H, W]) the residual vector r is measured through the local
     structure tensor S: sqrt(r^T S r / lambda_max(S)), so only the flow component across image edges
     counts (along a straight edge the flow is not observable: the aperture problem); texture is
-    sqrt(lambda_max) (grey levels per pixel), the gradient strength used by the texture gate.
+    sqrt(lambda_max) (grey levels per pixel), the gradient strength used by the texture gate. With
+    `depth` the residual is the flow's offset from the rigid flow of that depth (no photometric test).
     """
     h, w = flow.shape[:2]
-    res, par, tex = _residual_blocks(flow, K, ego, cfg, gray, depth)
-    return _upsample(res, h, w), _upsample(par, h, w), None if tex is None else _upsample(tex, h, w)
+    r = _residual_blocks(flow, K, ego, cfg, gray, depth)
+    tex = None if r.texture is None else _upsample(r.texture, h, w)
+    return _upsample(r.residual, h, w), _upsample(r.parallax, h, w), tex
 
 
 def _structure_tensor(gray: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -596,21 +776,27 @@ def _kernel(size: int) -> np.ndarray:
 
 def motion_threshold(parallax: np.ndarray | None, ego: dict, cfg: MotionConfig, width: int,
                      texture: np.ndarray | None = None) -> np.ndarray | float:
-    """Per-pixel threshold (px): t_motion + t_rel |d| where the pose is used; infinite where untextured
-    or where the static parallax |d| exceeds max_parallax_frac * width (image pixels)."""
+    """Per-pixel threshold (px) on the flow residual: t_motion + t_rel |d| where the pose is used (with depth:
+    t_motion_depth + max(t_rel_depth, measured depth error) |d|); infinite where untextured or where the
+    static parallax |d| exceeds max_parallax_frac(_depth) * width (image pixels)."""
     thr: np.ndarray | float = cfg.t_motion
     if parallax is not None and ego["mode"] != "magnitude":
-        rel = cfg.t_rel_depth if ego.get("depth_scale") is not None else cfg.t_rel
-        thr = cfg.t_motion + rel * parallax
-        if cfg.max_parallax_frac > 0:
-            thr = np.where(parallax <= cfg.max_parallax_frac * width, thr, np.float32(np.inf))
+        with_depth = ego.get("depth_scale") is not None
+        if with_depth:
+            rel = max(cfg.t_rel_depth, cfg.depth_tol_gain * ego.get("depth_rel_err", 0.0))
+            thr = cfg.t_motion_depth + rel * parallax
+        else:
+            thr = cfg.t_motion + cfg.t_rel * parallax
+        frac = cfg.max_parallax_frac_depth if with_depth else cfg.max_parallax_frac
+        if frac > 0:
+            thr = np.where(parallax <= frac * width, thr, np.float32(np.inf))
     if texture is not None and cfg.min_texture > 0:
         thr = np.where(texture >= cfg.min_texture, thr, np.float32(np.inf))
     return thr if np.isscalar(thr) else np.asarray(thr, dtype=np.float32)
 
 
 def segment_objects(residual: np.ndarray, threshold: np.ndarray | float, cfg: MotionConfig,
-                    step: int = 1, out_shape: tuple[int, int] | None = None, seeds: np.ndarray | None = None
+                    step: int = 1, out_shape: tuple[int, int] | None = None
                     ) -> tuple[np.ndarray, np.ndarray, list[MotionObject]]:
     """Threshold, clean and split a residual map (px, on step x step blocks): (mask uint8, labels int32, objects).
 
@@ -631,13 +817,9 @@ def segment_objects(residual: np.ndarray, threshold: np.ndarray | float, cfg: Mo
     min_blocks = cfg.min_area(H, W) / float(step * step)
     lut = np.zeros(n, dtype=np.int32)
     boxes: list[tuple[int, int, int, int]] = []
-    seeded = None
-    if seeds is not None:
-        seeded = np.zeros(n, bool)
-        seeded[comp[seeds & (mask > 0)]] = True
     for i in range(1, n):
         x0, y0, bw, bh, area = (int(a) for a in stats[i])
-        if area < min_blocks or (seeded is not None and not seeded[i]):
+        if area < min_blocks:
             continue
         lut[i] = len(boxes) + 1
         boxes.append((x0 * step, y0 * step, min(W, (x0 + bw) * step) - 1, min(H, (y0 + bh) * step) - 1))
@@ -650,6 +832,58 @@ def segment_objects(residual: np.ndarray, threshold: np.ndarray | float, cfg: Mo
     return (labels > 0).astype(np.uint8), labels, objects
 
 
+def refine_with_depth(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray,
+                      cfg: MotionConfig) -> tuple[np.ndarray, list[MotionObject]]:
+    """Snap each object to the depth-consistent pixels connected to its detection: (labels int32 [H, W], objects).
+
+    depth: float [H, W] (any scale; <= 0 or NaN = unknown). An object's inverse depth is the median over
+    its detected pixels; its new extent is the 4-connected region of pixels within refine_tol (relative)
+    of it that touches the detection, inside the box grown by refine_grow_px. This fills the untextured
+    inside that no residual sees and trims the background that the block grid or the trail uncovered
+    behind a crossing object added. An object whose depth-consistent part would be under half its area
+    keeps its detection. Objects are relabelled 1..k in order; boxes and areas are recomputed.
+    """
+    h, w = labels.shape
+    d = np.asarray(depth, dtype=np.float32)
+    g = max(0, int(cfg.refine_grow_px))
+    out = np.zeros_like(labels)
+    crops: list[tuple[int, int, int, int]] = []
+    for obj in objects:
+        x0, y0, x1, y1 = obj.bbox
+        xa, ya, xb, yb = max(0, x0 - g), max(0, y0 - g), min(w, x1 + g + 1), min(h, y1 + g + 1)
+        own = labels[ya:yb, xa:xb] == obj.label
+        new = own
+        inv = inverse_depth(d[ya:yb, xa:xb])
+        seen = own & (inv > 0)
+        if np.count_nonzero(seen) >= 0.5 * obj.area:
+            ref = float(np.median(inv[seen]))
+            cand = (np.abs(inv - ref) <= cfg.refine_tol * ref).astype(np.uint8)
+            n, comp = cv2.connectedComponents(cand, connectivity=4)
+            hit = np.zeros(n, bool)
+            hit[comp[own & (cand > 0)]] = True
+            hit[0] = False
+            grown = hit[comp]
+            if np.count_nonzero(grown) >= 0.5 * obj.area:
+                new = grown
+        view = out[ya:yb, xa:xb]
+        view[new & (view == 0)] = len(crops) + 1
+        crops.append((xa, ya, xb, yb))
+    refined = []
+    for k, (xa, ya, xb, yb) in enumerate(crops, start=1):
+        ys, xs = np.nonzero(out[ya:yb, xa:xb] == k)
+        if len(ys):
+            refined.append(MotionObject(label=k, area=int(len(ys)),
+                                        bbox=(xa + int(xs.min()), ya + int(ys.min()), xa + int(xs.max()),
+                                              ya + int(ys.max()))))
+    if len(refined) < len(crops):      # an object lost all its pixels to an earlier one: relabel densely
+        lut = np.zeros(len(crops) + 1, np.int32)
+        for i, obj in enumerate(refined, start=1):
+            lut[obj.label] = i
+        out = lut[out]
+        refined = [MotionObject(label=i, area=o.area, bbox=o.bbox) for i, o in enumerate(refined, start=1)]
+    return out, refined
+
+
 def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
                     estimator: FlowEstimator | None = None, depth: np.ndarray | None = None) -> MotionResult:
     """Moving objects of the current frame from (previous, current) uint8 BGR [H, W, 3] and K 3x3 (pixels).
@@ -658,45 +892,38 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     mask is then that of frame 0 against frame 1 and the flow points into frame 1. Pass a
     `FlowEstimator` built once per video to avoid re-creating the DIS object.
 
-    `depth` (optional, float [H, W] of the current frame in any scale, e.g. the static net's depth;
-    <= 0 or non-finite = unknown) turns the half-line test into a rigid-flow test: each static pixel
-    must move by the parallax its depth predicts, which also finds objects moving along their
-    epipolar line (oncoming, or slower than the camera), as long as the depth there is not already
-    corrupted by the motion (the static net's "holes" for same-speed cars are not).
+    `depth` (optional, float [H, W] of the current frame in any global scale, e.g. the static net's
+    depth; <= 0 or NaN = unknown) turns on the rigid tests: the translation scale is fitted, the
+    previous frame warped by the rigid flow must match (photometric test) and the DIS flow must match
+    the rigid flow (flow test); this finds objects moving along their epipolar line (oncoming, slower
+    or as fast as the camera) as long as the depth there is not corrupted by the motion, and objects
+    that DIS does not follow. Objects are then snapped to their depth-consistent pixels.
     """
     t0 = time.perf_counter()
     prev_g, cur_g = to_gray(prev_bgr), to_gray(cur_bgr)
     K = np.asarray(K, dtype=np.float64)
     if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise InputError("intrinsics K must be a finite 3x3 matrix with positive focal lengths")
+    h, w = cur_g.shape
+    if depth is not None and np.shape(depth) != cur_g.shape:
+        raise InputError(f"depth shape {np.shape(depth)} differs from the frame's {cur_g.shape}")
     flow = compute_flow(prev_g, cur_g, cfg, estimator)
     t1 = time.perf_counter()
     ego = estimate_ego(flow, K, cfg)
     t2 = time.perf_counter()
-    h, w = cur_g.shape
-    if depth is not None and np.shape(depth) != cur_g.shape:
-        raise InputError(f"depth shape {np.shape(depth)} differs from the frame's {cur_g.shape}")
-    res_b, par_b, tex_b = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth,
-                                           (prev_bgr, cur_bgr))
+    step = max(1, cfg.residual_step)
+    r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr))
+    score = r.residual / motion_threshold(r.parallax, ego, cfg, w, r.texture)
+    ego["photo_threshold"] = None
+    if r.photo is not None:
+        ego["photo_threshold"] = photo_threshold(r.photo, r.judged, cfg)
+        score = np.maximum(score, r.photo / ego["photo_threshold"])
     t3 = time.perf_counter()
-    thr = motion_threshold(par_b, ego, cfg, w, tex_b)
-    photo = ego.pop("photo", None)
-    score = res_b / thr
-    seeds = None
-    if photo is not None:
-        import os
-        mode = os.environ.get("XCOMB", "hyst")
-        ps = photo / cfg.t_photo
-        if mode == "max":
-            score = np.maximum(score, ps)
-        elif mode == "photo":
-            score = ps
-        elif mode == "hyst":
-            lo = float(os.environ.get("XLO", "0.5"))
-            seeds = ps > 1.0
-            score = np.maximum(score, ps / lo)
-    mask, labels, objects = segment_objects(score, 1.0, cfg, max(1, cfg.residual_step), (h, w), seeds)
-    residual = _upsample(res_b, h, w)
+    mask, labels, objects = segment_objects(score, 1.0, cfg, step, (h, w))
+    if depth is not None and cfg.depth_refine and ego["depth_scale"] is not None and objects:
+        labels, objects = refine_with_depth(labels, objects, depth, cfg)
+        mask = (labels > 0).astype(np.uint8)
+    residual = _upsample(r.residual, h, w)
     t4 = time.perf_counter()
     timings = {"flow": 1e3 * (t1 - t0), "ego": 1e3 * (t2 - t1), "residual": 1e3 * (t3 - t2),
                "segment": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}

@@ -315,6 +315,9 @@ def test_cli_errors_and_summary(tmp_path, gt_seq):
     cfg.write_text(json.dumps({"train": {"no_such_key": 1}}))
     res = runner.invoke(train_cli, ["--data", str(gt_seq[0]), "--out", str(tmp_path / "r"), "--config", str(cfg)])
     assert res.exit_code == 2 and "no_such_key" in res.output
+    cfg.write_text(json.dumps({"model": {"bogus_width": 3}}))
+    res = runner.invoke(train_cli, ["--data", str(gt_seq[0]), "--out", str(tmp_path / "r"), "--config", str(cfg)])
+    assert res.exit_code == 2 and "bogus_width" in res.output
 
 
 def test_cli_trains_and_resumes(tmp_path, gt_seq):
