@@ -19,37 +19,40 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
    computed on ``residual_step`` blocks (DIS "fast" works at 1/4 size anyway).
    Fallbacks: camera barely moving (median flow < ``min_parallax``): raw flow magnitude (paper
    Sec. 3.1.1); camera only rotating: rotation-compensated magnitude; RANSAC failing: raw magnitude.
-4. Residual with a depth map of the current frame (any global scale, e.g. the static net's depth):
+4. With a depth map of the current frame (any global scale, e.g. the static net's depth):
    a. scale: the translation K t in the depth's units is fitted robustly (median scale along the
       essential-matrix translation, then Gauss-Newton with Cauchy weights) so that the rigid flow of
-      the depth matches the observed flow on the static majority; the fit absorbs the depth's global
-      scale exactly;
-   b. the depth's own error is measured on the static scene (`depth_error_ratio`) and widens the
-      tolerances below (GT depth: ~0.05, the flow's own error; a net's depth: more);
-   c. photometric test (the main cue): the previous frame warped by the *rigid* flow must match the
-      current frame (colour, sampling-insensitive, tolerant to the measured depth error along the
-      epipolar line, with disocclusions behind poles and corners masked by a z-buffer). DIS cannot
-      provide this: it follows the background over small moving objects, so their DIS flow looks
-      static, but their pixels do not move as their depth predicts;
-   d. flow test: the DIS flow against the rigid flow (and its blur: DIS smooths over depth edges),
-      with a conservative threshold, for untextured objects DIS does track;
-   e. after segmentation each object snaps to the depth-consistent pixels connected to its detection
+      the depth matches the observed flow on the static majority; this absorbs the depth's global
+      scale exactly (depth x 1.7 gives the same mask);
+   b. the depth's own error is measured on the static scene (`depth_error_ratio`: ~0.05 with exact
+      depth, the flow's own error; more with a net's depth) and sets the tolerance of c.;
+   c. photometric test (the cue that decides): the previous frame, sampled where the *rigid* flow sends
+      each pixel, must match the current frame (colour, sampling-insensitive, tolerant to the measured
+      depth error along the epipolar line; disocclusions beside poles and corners masked by a z-buffer;
+      every 2nd pixel first, then full size around candidates). DIS cannot provide this: it follows the
+      background over small moving objects (their DIS flow error is ~7 px median on the generator), so
+      their flow looks static although their pixels do not move as their depth predicts. The DIS flow
+      against the rigid flow is still the `residual` output (and decides with photometric=False), but
+      it fires at depth edges, where DIS smooths, and added nothing on the generator;
+   d. after segmentation each object snaps to the depth-consistent pixels connected to its detection
       (`refine_with_depth`): fills untextured insides, trims the background the block grid added.
-5. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual (and the
+5. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual (or the
    photometric error) instead, then a morphological open/close and connected components with a
    minimum area give the objects.
 
-Measured at 192 x 640 on the generator (DIS flow; see tests/test_motion.py): without depth, objects
-moving along their epipolar line are invisible, so the mask IoU is low (about 0.1-0.2); with the
-generator's depth (or the same depth x 1.7) it is about 0.55 (mixed), 0.65 (speed-high).
+Measured at 192 x 640 on the generator (DIS flow, seeds 0-5, frames 1-7, pooled mask IoU with all true
+moving objects): without depth 0.10 (mixed), 0.04 (targets5), 0.18 (speed-high), 0.00 (same-speed);
+with the generator's depth (identical with depth x 1.7) 0.49, 0.50, 0.64, 0.52; static scenario:
+0.07 % of static pixels flagged (objects on 7 % of frames). Most misses are objects whose image motion
+differs from their rigid motion by under a pixel (slow or far), which two frames cannot show.
 
 Limitations (see shared/ANCHORS.md, "the hard case"): without depth, an object moving along its own
 epipolar line in the static direction (oncoming traffic, traffic ahead slower than the camera, a car
 at the camera's speed) looks like a static point at another depth and is not found; only crossing
 objects and objects pulling away are. With depth, an object's image motion must differ from its
-rigid motion by more than about a pixel (slow pedestrians far away do not) and it must be textured
-enough for the photometric test or large enough for DIS. DIS also loses large displacements near the
-image bottom.
+rigid motion by more than about a pixel and it must be textured enough for the photometric test;
+where the depth itself is wrong (a net's "hole" at a same-speed car) the test sees what the depth says.
+DIS also loses large displacements near the image bottom.
 """
 from __future__ import annotations
 
@@ -100,12 +103,8 @@ class MotionConfig:
                                       # trusted (sky, blank walls); 0 = off (needs aperture)
     connectivity: int = 8             # connected-component connectivity (4 or 8)
     # --- with a depth map (estimate_motion(..., depth=...)) ---
-    t_motion_depth: float = 3.0       # threshold on the DIS-vs-rigid flow residual (px) ...
-    t_rel_depth: float = 0.15         # ... plus this fraction of the rigid parallax (at least; more if the
-                                      # depth's measured error is larger)
-    max_parallax_frac_depth: float = 0.025  # rigid parallax above this fraction of the width: flow test off
-    depth_edge_ratio: float = 0.15    # flow test off where inverse depth varies more than this within a block
-    rigid_blur_blocks: float = 1.0    # DIS's smoothing over depth edges, as a blur of the rigid flow (blocks)
+    t_motion_depth: float = 2.0       # photometric=False only: threshold on the DIS-vs-rigid flow residual
+    t_rel_depth: float = 0.15         # (px) plus this fraction of the rigid parallax (or the depth's error)
     fit_max_points: int = 1000        # blocks used for the translation-scale fit
     fit_iters: int = 4                # its Gauss-Newton iterations (0 = scale along the E translation only)
     fit_cauchy_px: float = 1.0        # Cauchy scale (px) of its robust weights
@@ -425,11 +424,7 @@ def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, 
     tol = float(np.clip(cfg.depth_tol_gain * rel, cfg.depth_tol_min, cfg.depth_tol_max))
     t_depth = np.linalg.solve(K, kt)
     ego.update(depth_scale=float(np.linalg.norm(t_depth)), t_depth=t_depth, depth_rel_err=rel, depth_tol=tol)
-    rx, ry = _blend_offset(b.x2, b.y2, px, py, cfg.rigid_blur_blocks)
-    if cfg.depth_edge_ratio > 0:    # DIS smooths over depth edges: no flow test within a block of one
-        ker = np.ones((3, 3), np.uint8)
-        edge = cv2.dilate(inv, ker) > cv2.erode(inv, ker) * np.float32(1.0 + cfg.depth_edge_ratio)
-        rx, ry = np.where(edge, 0.0, rx), np.where(edge, 0.0, ry)
+    rx, ry = b.x2 - px, b.y2 - py
     rigid_par = np.sqrt((px - q[0]) ** 2 + (py - q[1]) ** 2)
     photo = judged = None
     if images is not None and cfg.photometric:
@@ -525,22 +520,6 @@ def depth_error_ratio(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.nda
         return 0.0
     along = ((x2 - px) * dx + (y2 - py) * dy)[sel] / par[sel]
     return float(np.median(np.abs(along) / par[sel]))
-
-
-def _blend_offset(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray,
-                  sigma: float) -> tuple[np.ndarray, np.ndarray]:
-    """Offset (px) of the flow end points from the rigid ones or from their blur, whichever is nearer.
-
-    DIS smooths the flow over about a patch, so beside a depth edge the flow blends both sides; the rigid
-    end points blurred by `sigma` blocks model that blend. Inside a moving object neither fits.
-    """
-    ox, oy = x2 - px, y2 - py
-    if sigma <= 0:
-        return ox, oy
-    bx = x2 - cv2.GaussianBlur(px, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    by = y2 - cv2.GaussianBlur(py, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
-    nearer = bx * bx + by * by < ox * ox + oy * oy
-    return np.where(nearer, bx, ox), np.where(nearer, by, oy)
 
 
 def occluded_in_previous(px: np.ndarray, py: np.ndarray, inv: np.ndarray, r: int, margin: float) -> np.ndarray:
@@ -778,7 +757,7 @@ def motion_threshold(parallax: np.ndarray | None, ego: dict, cfg: MotionConfig, 
                      texture: np.ndarray | None = None) -> np.ndarray | float:
     """Per-pixel threshold (px) on the flow residual: t_motion + t_rel |d| where the pose is used (with depth:
     t_motion_depth + max(t_rel_depth, measured depth error) |d|); infinite where untextured or where the
-    static parallax |d| exceeds max_parallax_frac(_depth) * width (image pixels)."""
+    static parallax |d| exceeds max_parallax_frac * width (image pixels)."""
     thr: np.ndarray | float = cfg.t_motion
     if parallax is not None and ego["mode"] != "magnitude":
         with_depth = ego.get("depth_scale") is not None
@@ -787,9 +766,8 @@ def motion_threshold(parallax: np.ndarray | None, ego: dict, cfg: MotionConfig, 
             thr = cfg.t_motion_depth + rel * parallax
         else:
             thr = cfg.t_motion + cfg.t_rel * parallax
-        frac = cfg.max_parallax_frac_depth if with_depth else cfg.max_parallax_frac
-        if frac > 0:
-            thr = np.where(parallax <= frac * width, thr, np.float32(np.inf))
+        if cfg.max_parallax_frac > 0:
+            thr = np.where(parallax <= cfg.max_parallax_frac * width, thr, np.float32(np.inf))
     if texture is not None and cfg.min_texture > 0:
         thr = np.where(texture >= cfg.min_texture, thr, np.float32(np.inf))
     return thr if np.isscalar(thr) else np.asarray(thr, dtype=np.float32)
@@ -913,11 +891,12 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     t2 = time.perf_counter()
     step = max(1, cfg.residual_step)
     r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr))
-    score = r.residual / motion_threshold(r.parallax, ego, cfg, w, r.texture)
     ego["photo_threshold"] = None
-    if r.photo is not None:
-        ego["photo_threshold"] = photo_threshold(r.photo, r.judged, cfg)
-        score = np.maximum(score, r.photo / ego["photo_threshold"])
+    if r.photo is not None:     # with depth the photometric test decides (the flow test adds false alarms
+        ego["photo_threshold"] = photo_threshold(r.photo, r.judged, cfg)      # at depth edges, little else)
+        score = r.photo / ego["photo_threshold"]
+    else:
+        score = r.residual / motion_threshold(r.parallax, ego, cfg, w, r.texture)
     t3 = time.perf_counter()
     mask, labels, objects = segment_objects(score, 1.0, cfg, step, (h, w))
     if depth is not None and cfg.depth_refine and ego["depth_scale"] is not None and objects:
