@@ -40,11 +40,13 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
    photometric error) instead, then a morphological open/close and connected components with a
    minimum area give the objects.
 
-Measured at 192 x 640 on the generator (DIS flow, seeds 0-5, frames 1-7, pooled mask IoU with all true
-moving objects): without depth 0.10 (mixed), 0.04 (targets5), 0.18 (speed-high), 0.00 (same-speed);
-with the generator's depth (identical with depth x 1.7) 0.49, 0.50, 0.64, 0.52; static scenario:
-0.07 % of static pixels flagged (objects on 7 % of frames). Most misses are objects whose image motion
-differs from their rigid motion by under a pixel (slow or far), which two frames cannot show.
+Measured at 192 x 640 on the generator (DIS flow, seeds 0-5, frames 1-7, mask IoU pooled over frames,
+against all true moving objects): without depth 0.10 (mixed), 0.04 (targets5), 0.18 (speed-high), 0.00
+(same-speed); with the generator's depth (identical with depth x 1.7) 0.48, 0.49, 0.61, 0.48; with that
+depth blurred, 10 % wrong (smooth field) and x 1.7, 0.30, 0.25, 0.36, 0.20. Static scenario: 0.07 % of
+static pixels flagged with depth (objects on 7 % of frames), 0.12 % without. About 40 % of the object
+frames move less than 1 px against their rigid flow (slow or far objects), which two frames cannot
+show; on the others the IoU is 0.52 / 0.61 / 0.63 / 0.48.
 
 Limitations (see shared/ANCHORS.md, "the hard case"): without depth, an object moving along its own
 epipolar line in the static direction (oncoming traffic, traffic ahead slower than the camera, a car
@@ -109,7 +111,7 @@ class MotionConfig:
     fit_iters: int = 4                # its Gauss-Newton iterations (0 = scale along the E translation only)
     fit_cauchy_px: float = 1.0        # Cauchy scale (px) of its robust weights
     depth_tol_min: float = 0.03       # relative depth error tolerated at least (photometric test) ...
-    depth_tol_gain: float = 1.0       # ... or this multiple of the error measured on the static scene
+    depth_tol_gain: float = 1.5       # ... or this multiple of the error measured on the static scene
     depth_tol_max: float = 0.3        # ... at most
     photometric: bool = True          # the rigid-warp photometric test (needs depth)
     t_photo: float = 1.0              # its threshold: block-mean error (grey levels) ...
@@ -121,6 +123,12 @@ class MotionConfig:
     depth_refine: bool = True         # snap each object to its depth-consistent pixels ...
     refine_grow_px: int = 8           # ... within this margin (px) of its box
     refine_tol: float = 0.05          # ... and this relative inverse-depth tolerance
+
+    def __post_init__(self) -> None:
+        """Reject settings the block and grid arithmetic cannot use, with a one-line message."""
+        if self.residual_step < 1 or self.photo_scale < 1 or self.residual_step % self.photo_scale:
+            raise InputError(f"photo_scale ({self.photo_scale}) must be >= 1 and divide residual_step "
+                             f"({self.residual_step})")
 
     def min_area(self, height: int, width: int) -> int:
         """Smallest kept object area (pixels) for an image of height x width pixels."""
@@ -661,13 +669,7 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
     if r == 1 or cfg.photo_screen <= 0:
         return photo, judged
     screen = (photo > cfg.photo_screen * photo_threshold(photo, judged, cfg)).astype(np.uint8)
-    n, comp, stats, _ = cv2.connectedComponentsWithStats(cv2.dilate(screen, np.ones((3, 3), np.uint8)),
-                                                         connectivity=8)
-    count = np.bincount(comp[screen > 0], minlength=n)       # screened blocks per merged component
-    for i in range(1, n):
-        if count[i] < cfg.photo_screen_blocks:
-            continue
-        bx, by, bw, bh, _ = (int(v) for v in stats[i])
+    for bx, by, bw, bh in _screened_boxes(screen, cfg.photo_screen_blocks):
         x0, y0, x1, y1 = bx * step, by * step, min(w, (bx + bw) * step), min(h, (by + bh) * step)
         xs = np.arange(x0, x1, dtype=np.float32)
         ys = np.arange(y0, y1, dtype=np.float32)
@@ -675,11 +677,36 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
         fw, _, _ = _rigid_warps(prev_img, H, kt, inv_full[y0:y1, x0:x1], xc, yc, depth_tol)
         cc = cur_img[y0:y1, x0:x1]
         full = _window_error(cv2.subtract(cc, offset) if shift else cc, fw)
-        g = np.repeat(np.repeat(good[y0 // r:-(-y1 // r), x0 // r:-(-x1 // r)], r, 0), r, 1)[:y1 - y0, :x1 - x0]
+        g = cv2.resize(good[y0 // r:y1 // r, x0 // r:x1 // r], (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
         full = cv2.multiply(full, g).astype(np.float32)
         nb = (-(-(y1 - y0) // step), -(-(x1 - x0) // step))
         photo[by:by + nb[0], bx:bx + nb[1]] = cv2.resize(full, (nb[1], nb[0]), interpolation=cv2.INTER_AREA)
     return photo, judged
+
+
+def _screened_boxes(screen: np.ndarray, min_blocks: int, gap: int = 4) -> list[tuple[int, int, int, int]]:
+    """Boxes (x, y, w, h in blocks) around groups of >= min_blocks screened blocks (uint8 [h, w]), groups
+    closer than `gap` blocks merged so that few, larger crops are processed."""
+    n, comp, stats, _ = cv2.connectedComponentsWithStats(cv2.dilate(screen, np.ones((3, 3), np.uint8)),
+                                                         connectivity=8)
+    count = np.bincount(comp[screen > 0], minlength=n)       # screened blocks per group
+    boxes = [[int(v) for v in stats[i][:4]] for i in range(1, n) if count[i] >= min_blocks]
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        for i in range(len(boxes)):
+            for j in range(i + 1, len(boxes)):
+                a, b = boxes[i], boxes[j]
+                if (a[0] - gap < b[0] + b[2] and b[0] - gap < a[0] + a[2]
+                        and a[1] - gap < b[1] + b[3] and b[1] - gap < a[1] + a[3]):
+                    x0, y0 = min(a[0], b[0]), min(a[1], b[1])
+                    boxes[i] = [x0, y0, max(a[0] + a[2], b[0] + b[2]) - x0, max(a[1] + a[3], b[1] + b[3]) - y0]
+                    del boxes[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return [tuple(b) for b in boxes]
 
 
 def photo_threshold(photo: np.ndarray, judged: np.ndarray, cfg: MotionConfig) -> float:
@@ -871,11 +898,14 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     `FlowEstimator` built once per video to avoid re-creating the DIS object.
 
     `depth` (optional, float [H, W] of the current frame in any global scale, e.g. the static net's
-    depth; <= 0 or NaN = unknown) turns on the rigid tests: the translation scale is fitted, the
-    previous frame warped by the rigid flow must match (photometric test) and the DIS flow must match
-    the rigid flow (flow test); this finds objects moving along their epipolar line (oncoming, slower
-    or as fast as the camera) as long as the depth there is not corrupted by the motion, and objects
-    that DIS does not follow. Objects are then snapped to their depth-consistent pixels.
+    depth; <= 0 or NaN = unknown) turns on the rigid test: the translation scale is fitted to the flow,
+    and the previous frame sampled where the rigid flow of that depth sends each pixel must match the
+    current frame (`photometric_residual`). This finds objects moving along their epipolar line
+    (oncoming, slower than or as fast as the camera) as long as the depth there is not corrupted by the
+    motion, and small objects that DIS does not follow; objects are then snapped to their
+    depth-consistent pixels (`refine_with_depth`). ego gains depth_scale (|t| in depth units), t_depth,
+    depth_rel_err, depth_tol and photo_threshold; `residual` is then the DIS flow's offset from the
+    rigid flow (px).
     """
     t0 = time.perf_counter()
     prev_g, cur_g = to_gray(prev_bgr), to_gray(cur_bgr)
@@ -892,8 +922,10 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     step = max(1, cfg.residual_step)
     r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr))
     ego["photo_threshold"] = None
-    if r.photo is not None:     # with depth the photometric test decides (the flow test adds false alarms
-        ego["photo_threshold"] = photo_threshold(r.photo, r.judged, cfg)      # at depth edges, little else)
+    if r.photo is not None:
+        # with depth the photometric test decides: the flow test added false alarms at depth edges (where
+        # DIS smooths) and no detections on the generator
+        ego["photo_threshold"] = photo_threshold(r.photo, r.judged, cfg)
         score = r.photo / ego["photo_threshold"]
     else:
         score = r.residual / motion_threshold(r.parallax, ego, cfg, w, r.texture)

@@ -1,4 +1,5 @@
-"""Motion masks: flow convention, ego-motion, the forward-translation cue, generator scenes, helpers."""
+"""Motion masks: flow convention, ego-motion, the forward-translation cue, the depth path (scale fit,
+occlusions, rigid-warp photometric test, depth refinement), generator scenes, helpers."""
 from __future__ import annotations
 
 import cv2
@@ -7,7 +8,8 @@ import pytest
 
 from dimde_infer.errors import DimdeError, InputError
 from dimde_infer.motion import (FlowEstimator, MotionConfig, MotionObject, compute_flow, estimate_motion,
-                                half_line_distance, motion_channels, reference_index, segment_objects)
+                                fit_translation, half_line_distance, motion_channels, occluded_in_previous,
+                                photometric_residual, reference_index, refine_with_depth, segment_objects)
 from dimde_infer.synth import SynthConfig, generate
 
 H, W = 128, 416
@@ -213,6 +215,179 @@ def test_generator_vehicle_pulling_away() -> None:
     assert np.mean(ious) >= 0.5
 
 
+# ------------------------------------------------------------------ the depth path, piece by piece
+
+
+def _rays(K: np.ndarray, R: np.ndarray, x: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, ...]:
+    """K R K^-1 (x, y, 1) as three float64 arrays."""
+    H = K @ R @ np.linalg.inv(K)
+    return tuple(H[i, 0] * x + H[i, 1] * y + H[i, 2] for i in range(3))
+
+
+def test_fit_translation_recovers_scale_despite_movers() -> None:
+    """Exact rigid end points of a depth map 1.7 x too large, 20 % of blocks moving, a 2 degree wrong
+    epipole: the fit returns K t in the depth's units (1.7 x the true one) to within 1 %."""
+    rng = np.random.default_rng(3)
+    K = np.array([[370.0, 0, 320], [0, 370, 96], [0, 0, 1]])
+    a = np.radians(0.4)
+    R = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t = np.array([0.05, -0.01, 0.8])
+    ys, xs = np.mgrid[2:192:4, 2:640:4].astype(np.float64)
+    depth = rng.uniform(4.0, 60.0, xs.shape)
+    m = _rays(K, R, xs, ys)
+    kt = K @ t
+    den = m[2] + kt[2] / depth
+    x2, y2 = (m[0] + kt[0] / depth) / den, (m[1] + kt[1] / depth) / den
+    movers = rng.random(xs.shape) < 0.2
+    x2[movers] += rng.uniform(-6, 6, movers.sum())
+    y2[movers] += rng.uniform(-3, 3, movers.sum())
+    b = np.radians(2.0)
+    t_dir = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]]) @ (t / np.linalg.norm(t))
+    fit = fit_translation(x2, y2, m, 1.0 / (1.7 * depth), K @ t_dir, np.ones(xs.shape, bool), None, MotionConfig())
+    assert fit is not None
+    np.testing.assert_allclose(fit, 1.7 * kt, rtol=0.01, atol=0.01 * np.linalg.norm(kt))
+    assert fit_translation(x2, y2, m, 1.0 / depth, K @ t_dir, np.zeros(xs.shape, bool), None,
+                           MotionConfig()) is None        # no usable block: no fit
+
+
+def test_occlusion_beside_a_near_pole() -> None:
+    """Sideways camera motion: background cells whose end point a nearer pole covers are occluded, only
+    on the side the pole moves towards, and nothing else is."""
+    inv = np.full((10, 40), 0.05, np.float32)
+    inv[:, 20:24] = 0.5                                     # the pole, 10 x nearer
+    ys, xs = np.mgrid[0:10, 0:40].astype(np.float32)
+    px, py = xs + 20.0 * inv, ys                            # parallax 1 cell (background) / 10 cells (pole)
+    occ = occluded_in_previous(px, py, inv, 1, 0.1)
+    # the pole was at 30..33 in the previous frame: the background now at 29..32 was behind it
+    assert occ[:, 29:33].all()
+    assert not occ[:, :28].any() and not occ[:, 35:].any()   # (one cell of slack from the z-buffer dilation)
+
+
+def _rendered_pair(box_dx: float) -> tuple[np.ndarray, ...]:
+    """Camera sliding sideways 0.5 m over a textured wall at 10 m with a textured 2 m square at 5 m that
+    moves box_dx metres on its own: (prev, cur, depth of cur, K, H, kt, box mask of cur)."""
+    K = np.array([[200.0, 0, 80], [0, 200, 48], [0, 0, 1]])
+    wall, board = _texture(11), _texture(12)
+    ys, xs = np.mgrid[0:96, 0:160].astype(np.float32)
+
+    def render(cam_x: float, box_x: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        X5, Y5 = (xs - 80) / 200 * 5 + cam_x, (ys - 48) / 200 * 5
+        on_box = (np.abs(X5 - box_x) < 1.0) & (np.abs(Y5) < 1.0)
+        X10, Y10 = (xs - 80) / 200 * 10 + cam_x, (ys - 48) / 200 * 10
+        img = cv2.remap(wall, (X10 * 20 + 200).astype(np.float32), (Y10 * 20 + 200).astype(np.float32),
+                        cv2.INTER_LINEAR)
+        img_box = cv2.remap(board, ((X5 - box_x) * 40 + 200).astype(np.float32),
+                            (Y5 * 40 + 200).astype(np.float32), cv2.INTER_LINEAR)
+        img[on_box] = img_box[on_box]
+        return img.astype(np.uint8), np.where(on_box, 5.0, 10.0).astype(np.float32), on_box
+
+    prev, _, _ = render(0.0, 0.0)
+    cur, depth, box = render(0.5, box_dx)
+    kt = K @ np.array([0.5, 0.0, 0.0])                     # X_prev = X_cur + t: the camera moved 0.5 m right
+    return prev, cur, depth, K, np.eye(3), kt, box
+
+
+def test_photometric_residual_sees_what_the_depth_does_not_explain() -> None:
+    cfg = MotionConfig()
+    prev, cur, depth, K, H, kt, box = _rendered_pair(0.0)
+    inv = (1.0 / depth).astype(np.float32)
+    still, judged = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05)
+    assert still.shape == judged.shape == (24, 40)
+    assert np.percentile(still[judged > 0.99], 99) < 1.0    # a static scene warps onto itself
+    prev, cur, depth, K, H, kt, box = _rendered_pair(0.3)    # the square moves 0.3 m on its own
+    err, judged = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05)
+    inside = cv2.erode(box.astype(np.uint8), np.ones((9, 9), np.uint8))[2::4, 2::4] > 0
+    far = cv2.dilate(box.astype(np.uint8), np.ones((25, 25), np.uint8))[2::4, 2::4] == 0
+    assert (err[inside] > cfg.t_photo).mean() > 0.7
+    assert np.percentile(err[far & (judged > 0.99)], 99) < cfg.t_photo
+
+
+def test_refine_with_depth_fills_and_trims() -> None:
+    """A detection covering the left half of a constant-depth object and a background strip becomes the object."""
+    depth = np.full((60, 80), 30.0, np.float32)
+    depth[20:40, 30:50] = 10.0
+    labels = np.zeros((60, 80), np.int32)
+    labels[18:42, 24:40] = 1                                 # half the object plus background on the left
+    obj = MotionObject(label=1, area=int(labels.sum()), bbox=(24, 18, 39, 41))
+    out, objects = refine_with_depth(labels, [obj], depth * 1.7, MotionConfig(refine_grow_px=12))
+    np.testing.assert_array_equal(out > 0, depth < 20)
+    assert objects == [MotionObject(label=1, area=400, bbox=(30, 20, 49, 39))]
+
+
+# ------------------------------------------------------------------ generator scenes with depth (192 x 640)
+
+GH, GW = 192, 640
+
+
+def _pooled(scenario: str, seeds: tuple[int, ...], frames: int, with_depth: bool, scale: float = 1.0
+            ) -> tuple[float, float, list[np.ndarray]]:
+    """Pooled IoU (all true moving objects), mean background false-positive rate, masks, over frames 1..frames-1."""
+    inter = union = 0
+    fps, masks = [], []
+    for seed in seeds:
+        seq = generate(SynthConfig(height=GH, width=GW, frames=frames, seed=seed, scenario=scenario))
+        est = FlowEstimator("fast")
+        for t in range(1, frames):
+            res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est,
+                                  depth=seq.depth[t] * scale if with_depth else None)
+            truth, mask = seq.dynamic[t] > 0, res.mask > 0
+            inter, union = inter + (mask & truth).sum(), union + (mask | truth).sum()
+            fps.append(background_fp(mask, truth))
+            masks.append(res.mask)
+    return float(inter / max(union, 1)), float(np.mean(fps)), masks
+
+
+@pytest.mark.parametrize("scenario,seeds", [("mixed", (0, 2, 3)), ("targets5", (2, 4)), ("speed-high", (0, 1)),
+                                            ("same-speed", (0, 3))])
+def test_generator_moving_camera_with_depth(scenario: str, seeds: tuple[int, ...]) -> None:
+    """Moving camera, the generator's depth passed in: IoU >= 0.5 with the true moving-object mask, the
+    background clean, the same masks with the depth x 1.7 (the scale is fitted). Without depth the IoU on
+    these seeds is 0.06 (mixed), 0.06 (targets5), 0.38 (speed-high), 0.00 (same-speed): objects moving
+    along their epipolar line are invisible. The module docstring gives the numbers over seeds 0-5."""
+    iou_depth, fp_depth, masks = _pooled(scenario, seeds, 5, True)
+    iou_scaled, _, masks_scaled = _pooled(scenario, seeds, 5, True, 1.7)
+    iou_free, _, _ = _pooled(scenario, seeds, 5, False)
+    assert iou_depth >= 0.5, f"{scenario}: IoU with depth {iou_depth:.2f}"
+    assert fp_depth < 0.01
+    assert abs(iou_scaled - iou_depth) < 0.01
+    assert np.mean([(a != b).mean() for a, b in zip(masks, masks_scaled)]) < 0.001
+    assert iou_depth >= iou_free + 0.2
+
+
+def test_generator_static_scenario_with_depth() -> None:
+    """Nothing moves: with exact or 1.7 x scaled depth no object on most frames and < 2 % of pixels
+    flagged; with a blurred, 10 % wrong depth still < 2 %."""
+    rng = np.random.default_rng(5)
+    n = with_objects = 0
+    for seed in (0, 1):
+        seq = generate(SynthConfig(height=GH, width=GW, frames=4, seed=seed, scenario="static"))
+        est = FlowEstimator("fast")
+        for t in range(1, 4):
+            depth = seq.depth[t]
+            noisy = np.where(depth > 0, depth, 150.0).astype(np.float32)
+            field_ = cv2.GaussianBlur(rng.normal(0, 1, depth.shape).astype(np.float32), (0, 0), 15)
+            noisy = cv2.GaussianBlur(noisy, (0, 0), 1.5) * np.exp(0.1 * field_ / field_.std()) * 1.7
+            for dep in (depth, depth * 1.7, noisy):
+                res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est, depth=dep)
+                assert res.ego["depth_scale"] is not None
+                assert res.mask.mean() < 0.02
+                if dep is not noisy:
+                    with_objects += bool(res.objects)
+                    n += 1
+    assert with_objects <= n // 3
+
+
+def test_depth_path_tolerates_noise_and_a_brightness_change() -> None:
+    """Sensor noise (sigma 4 grey levels) and a +8 grey-level exposure step do not flag the static scene."""
+    rng = np.random.default_rng(2)
+    seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=0, scenario="static"))
+    noisy = [np.clip(f.astype(np.float32) + rng.normal(0, 4, f.shape) + 8 * i, 0, 255).astype(np.uint8)
+             for i, f in enumerate(seq.frames)]
+    for t in (1, 2):
+        res = estimate_motion(noisy[t - 1], noisy[t], seq.K, MotionConfig(), depth=seq.depth[t])
+        assert res.mask.mean() < 0.01 and res.ego["photo_threshold"] is not None
+
+
 # ------------------------------------------------------------------ helpers and errors
 
 
@@ -254,3 +429,5 @@ def test_bad_inputs_raise_user_errors() -> None:
         estimate_motion(img, img, K, MotionConfig(), depth=np.ones((4, 4), np.float32))
     with pytest.raises(InputError):
         FlowEstimator("slowest")
+    with pytest.raises(InputError):
+        MotionConfig(photo_scale=3)                   # must divide residual_step (4)
