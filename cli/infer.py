@@ -76,6 +76,9 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
 @click.option("--no-dsa", is_flag=True, help="Paste the dynamic depth without scale alignment.")
 @click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere).")
 @click.option("--temporal/--no-temporal", default=None, help="Temporal scale consistency (default: the engine's).")
+@click.option("--motion-depth/--no-motion-depth", default=None,
+              help="Motion masks from flow plus the static net's depth (finds objects moving along "
+                   "epipolar lines; default: the engine's).")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",
               show_default=True, help="onnxruntime execution provider.")
 @click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's).")
@@ -90,8 +93,8 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
 @debug_option
 @handle_errors
 def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | None, no_dsa: bool,
-         no_dynamic: bool, temporal: bool | None, provider: str, threads: int | None, save: str | None,
-         side_by_side: bool, intrinsics: str | None, max_frames: int | None, stride: int, resume: bool,
+         no_dynamic: bool, temporal: bool | None, motion_depth: bool | None, provider: str,
+         threads: int | None, save: str | None, side_by_side: bool, intrinsics: str | None, max_frames: int | None, stride: int, resume: bool,
          overwrite: bool, quiet: bool, debug: bool) -> None:
     """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image)."""
     if not debug:
@@ -108,6 +111,7 @@ def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | No
     defaults = EngineConfig()
     cfg = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic,
                        temporal=defaults.temporal if temporal is None else temporal,
+                       motion_depth=defaults.motion_depth if motion_depth is None else motion_depth,
                        provider=provider, threads=threads)
     engine = DepthEngine(bundle, cfg)
     show = not quiet and sys.stderr.isatty()

@@ -2,7 +2,8 @@
 
 Data flow per frame (shared/DESIGN.md "Data flow per frame", docs/ARCHITECTURE.md):
 resize to the net size and normalise -> motion (flow, ego-compensated mask, objects) at the net
-size -> static net -> dynamic net on M * I + motion channels (only when objects exist) -> T IEBins
+size -> static net (with `EngineConfig.motion_depth` the static net runs first and its net-size depth
+feeds the depth-aware motion test) -> dynamic net on M * I + motion channels (only when objects exist) -> T IEBins
 steps with DSA between steps at 1/r -> D_final = depth * up(D_T / depth_lr) -> final DSA compositing
 at the net size -> optional temporal scale consistency -> upsample to the source size.
 
@@ -48,6 +49,9 @@ class EngineConfig:
     threads: int | None = None
     motion: MotionConfig = field(default_factory=MotionConfig)
     dsa: DSAConfig = field(default_factory=DSAConfig)
+    # True: run the static net first and give its net-size depth to estimate_motion (depth-aware path:
+    # objects moving along epipolar lines); False: motion from flow alone, before the static net
+    motion_depth: bool = False
 
 
 @dataclass(frozen=True)
@@ -213,11 +217,12 @@ class DepthEngine:
         return self.sessions[name].run(None, feeds)
 
     def _motion(self, prev_small: np.ndarray | None, small: np.ndarray, K_net: np.ndarray,
-                clock: _Clock) -> MotionResult | None:
-        """Flow and moving objects at the net size (None without a previous frame)."""
+                clock: _Clock, depth: np.ndarray | None = None) -> MotionResult | None:
+        """Flow and moving objects at the net size (None without a previous frame); depth float32 [H, W]
+        (metres, any global scale) turns on the depth-aware motion path."""
         if prev_small is None:
             return None
-        res = estimate_motion(prev_small, small, K_net, self.cfg.motion, self._flow)
+        res = estimate_motion(prev_small, small, K_net, self.cfg.motion, self._flow, depth=depth)
         clock.add("flow", res.timings.get("flow", 0.0))
         clock.add("mask", res.timings.get("total", 0.0) - res.timings.get("flow", 0.0))
         clock.lap("_motion")
@@ -307,10 +312,16 @@ class DepthEngine:
         self._prev_small = small
         clock.lap("preprocess")
         flags: list[str] = []
-        motion = self._motion(prev_small, small, K_net, clock)
-        if motion is None:
+        if prev_small is None:
             flags.append("no_previous_frame")
-        depth_net, sigma_lr, scales, labels_net = self._net_depth(x, motion, clock, flags)
+        if self.cfg.motion_depth:
+            # static net first: its net-size depth drives the rigid (depth-aware) motion test
+            static = self._static(x, clock, flags)
+            motion = self._motion(prev_small, small, K_net, clock, None if static is None else static[1][0, 0])
+        else:
+            motion = self._motion(prev_small, small, K_net, clock)
+            static = self._static(x, clock, flags)
+        depth_net, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
         scale = 1.0
         if self.cfg.temporal and depth_net is not None:
             scale = self._temporal(depth_net, None if motion is None else motion.mask)
@@ -320,15 +331,27 @@ class DepthEngine:
         return self._finish(frame, K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
                             flags, clock)
 
-    def _net_depth(self, x: np.ndarray, motion: MotionResult | None, clock: _Clock,
-                   flags: list[str]) -> tuple[np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
-        """Depth [H, W] and sigma [h, w] at the net size (metres), object scales, labels used; None on NaN."""
-        g = self.geometry
-        _disp, depth, depth_lr, context, hidden = self._run("static_net", {"image": x})
+    def _static(self, x: np.ndarray, clock: _Clock, flags: list[str]) -> list[np.ndarray] | None:
+        """Static net outputs (disp, depth, depth_lr, context, hidden) for x [1, 3, H, W]; None (flagged) on NaN."""
+        outs = self._run("static_net", {"image": x})
         clock.lap("static")
+        _disp, depth, depth_lr, context, hidden = outs
         if not _finite(depth, depth_lr, context, hidden):
             flags.append("nonfinite:static_net")
+            return None
+        return outs
+
+    def _net_depth(self, x: np.ndarray, static: list[np.ndarray] | None, motion: MotionResult | None,
+                   clock: _Clock, flags: list[str],
+                   ) -> tuple[np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
+        """Depth [H, W] and sigma [h, w] at the net size (metres), object scales, labels used; None on NaN.
+
+        static: this frame's static net outputs (`_static`), None when they were not finite.
+        """
+        g = self.geometry
+        if static is None:
             return None, None, [], None
+        _disp, depth, depth_lr, context, hidden = static
         depth2 = depth[0, 0]
         dyn = labels = None
         if self.cfg.use_dynamic and motion is not None and motion.objects:

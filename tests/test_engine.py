@@ -267,3 +267,135 @@ def test_preprocess_normalises_rgb_per_manifest(tiny_bundle: Path) -> None:
     assert x.shape == (1, 3, 64, 192) and x.dtype == np.float32 and x.flags["C_CONTIGUOUS"]
     for c, value in enumerate((250, 120, 10)):                       # R, G, B planes
         assert x[0, c, 5, 7] == pytest.approx((value / 255 - norm.mean[c]) / norm.std[c], abs=1e-5)
+
+
+# ---------------------------------------------------------------- depth-aware motion (motion_depth)
+
+class _Counted:
+    """Session stand-in: the real session, counting its runs and logging its name into a shared list."""
+
+    def __init__(self, session: Any, name: str, log: list) -> None:
+        self.session, self.name, self.log, self.calls = session, name, log, 0
+
+    def run(self, names: Any, feeds: dict) -> list[np.ndarray]:
+        self.calls += 1
+        self.log.append(self.name)
+        return self.session.run(names, feeds)
+
+
+def _spy_motion(monkeypatch: pytest.MonkeyPatch, log: list, depths: list) -> None:
+    """Wrap the engine's estimate_motion: log "motion" and keep the depth it was given."""
+    import dimde_infer.engine as engine_mod
+
+    real = engine_mod.estimate_motion
+
+    def spy(*args: Any, **kw: Any) -> Any:
+        log.append("motion")
+        depths.append(kw.get("depth"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(engine_mod, "estimate_motion", spy)
+
+
+def _net_pair(eng: DepthEngine, seq: Any, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Frames i - 1, i resized to the net size as the engine does, and K at the net size."""
+    from dimde_infer.engine import scale_intrinsics
+
+    g = eng.geometry
+    prev, cur = (cv2.resize(seq.frames[k], (g.width, g.height), interpolation=cv2.INTER_LINEAR)
+                 for k in (i - 1, i))
+    return prev, cur, scale_intrinsics(seq.K, seq.frames.shape[1:3], (g.height, g.width))
+
+
+def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
+        tiny_bundle: Path, synth_seq: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from dimde_infer.dsa import resize_labels
+
+    seq = read_sequence(synth_seq)
+    eng = _engine(tiny_bundle, iterations=2, motion_depth=True)
+    log: list = []
+    depths: list = []
+    static = eng.sessions["static_net"] = _Counted(eng.sessions["static_net"], "static", log)
+    dynamic = eng.sessions["dynamic_net"] = _Counted(eng.sessions["dynamic_net"], "dynamic", log)
+    _spy_motion(monkeypatch, log, depths)
+    h, w = seq.frames.shape[1:3]
+    results = [eng.run(seq.frames[i], K=seq.K) for i in range(4)]
+    assert static.calls == 4                                    # once per frame, not twice
+    assert log[:3] == ["static", "static", "motion"]            # frame 0 has no motion; then static first
+    assert len(depths) == 3 and dynamic.calls == sum(bool(r.objects) for r in results)
+    assert "no_previous_frame" in results[0].flags
+    changed = False
+    for i in (1, 2, 3):
+        r = results[i]
+        assert r.flags == () and r.mask.shape == (h, w) and r.labels.shape == (h, w)
+        assert r.labels.dtype == np.int32 and np.array_equal(r.mask, (r.labels > 0).astype(np.uint8))
+        assert {"flow", "mask", "static", "total"} <= set(r.timings_ms)
+        assert r.timings_ms["total"] >= r.timings_ms["static"] + r.timings_ms["flow"] > 0
+        prev, cur, K = _net_pair(eng, seq, i)
+        depth = _static(eng, cur)[1][0, 0]
+        # the net-size static depth reached estimate_motion
+        assert depths[i - 1].shape == (eng.geometry.height, eng.geometry.width)
+        np.testing.assert_array_equal(depths[i - 1], depth)
+        with_depth = estimate_motion(prev, cur, K, MotionConfig(), depth=depth)
+        flow_only = estimate_motion(prev, cur, K, MotionConfig())
+        assert with_depth.ego["depth_scale"] is not None
+        np.testing.assert_array_equal(r.labels, resize_labels(with_depth.labels, h, w))
+        assert len(r.objects) == len(with_depth.objects)
+        changed |= not np.array_equal(with_depth.labels, flow_only.labels)
+    assert changed, "the depth-aware path should change the masks on this sequence"
+    assert any(r.objects for r in results[1:])
+
+
+def test_default_path_runs_motion_first_without_depth(
+        tiny_bundle: Path, moving_frames: list, monkeypatch: pytest.MonkeyPatch) -> None:
+    log: list = []
+    depths: list = []
+    _spy_motion(monkeypatch, log, depths)
+    default = _engine(tiny_bundle, iterations=2)
+    assert default.cfg.motion_depth is False
+    static = default.sessions["static_net"] = _Counted(default.sessions["static_net"], "static", log)
+    explicit = _engine(tiny_bundle, iterations=2, motion_depth=False)
+    for k in (1, 2, 3):
+        a = default.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
+        b = explicit.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
+        np.testing.assert_array_equal(a.depth, b.depth)
+        np.testing.assert_array_equal(a.sigma, b.sigma)
+        np.testing.assert_array_equal(a.labels, b.labels)
+        assert a.objects == b.objects and a.flags == b.flags == ()
+        # the flow-only mask, exactly as estimate_motion gives it
+        K = default.default_intrinsics(*moving_frames[k].shape[:2])
+        ref = estimate_motion(moving_frames[k - 1], moving_frames[k], K, MotionConfig())
+        np.testing.assert_array_equal(a.labels, ref.labels)
+    assert static.calls == 3 and log[:2] == ["motion", "static"]
+    assert depths and all(d is None for d in depths)
+
+
+def test_motion_depth_with_nonfinite_static_uses_flow_only_mask(tiny_bundle: Path, moving_frames: list) -> None:
+    eng = _engine(tiny_bundle, motion_depth=True)
+    eng.sessions["static_net"] = _Poisoned(eng.sessions["static_net"], 1)
+    r = eng.run(moving_frames[2], prev_bgr=moving_frames[1])
+    K = eng.default_intrinsics(*moving_frames[2].shape[:2])
+    ref = estimate_motion(moving_frames[1], moving_frames[2], K, MotionConfig())
+    assert r.flags == ("nonfinite:static_net",) and (r.depth == 0).all() and r.sigma is None
+    assert ref.objects and np.array_equal(r.labels, ref.labels)
+    first = _engine(tiny_bundle, motion_depth=True).run(moving_frames[0])
+    assert first.flags == ("no_previous_frame",) and first.mask.sum() == 0 and (first.depth > 0).all()
+
+
+@pytest.mark.parametrize("flag,expected", [("--motion-depth", True), ("--no-motion-depth", False), (None, False)])
+def test_cli_motion_depth_flag_reaches_engine_and_run_record(
+        tiny_bundle: Path, synth_seq: Path, tmp_path: Path, flag: str | None, expected: bool) -> None:
+    import json
+
+    from click.testing import CliRunner
+
+    from dimde_cli.infer import main
+
+    out = tmp_path / "o"
+    args = [str(synth_seq / "frames"), "--out", str(out), "--bundle", str(tiny_bundle), "--threads", "1",
+            "--iterations", "0", "--max-frames", "2", "--quiet"] + ([flag] if flag else [])
+    res = CliRunner().invoke(main, args, catch_exceptions=False)
+    assert res.exit_code == 0, res.stderr
+    assert json.loads((out / "run.json").read_text())["engine"]["motion_depth"] is expected
+    assert json.loads((out / "summary.json").read_text())["engine"]["motion_depth"] is expected
+    assert len(list((out / "depth").glob("*.png"))) == 2
