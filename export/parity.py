@@ -28,7 +28,8 @@ from dimde_infer.errors import DimdeError
 from dimde_infer.iebins import IEBinsConfig, elastic_update, initial_bins
 
 REL_EPS = 1e-6
-RELATIVE_ERROR_DEFINITION = "max|onnx - torch| / (max|torch| + 1e-6), per output"
+RELATIVE_ERROR_DEFINITION = ("max|onnx - ref| / (max|ref| + 1e-6), per output; ref = the torch module in "
+                             "float64; the gate is max(tolerance, 2 x torch fp32's own error vs float64)")
 
 
 @dataclass(frozen=True)
@@ -38,6 +39,7 @@ class ParityTolerance:
     fp32: float = 1e-4
     fp16: float = 1e-2
     int8: float | None = None  # int8 is reported (median / p99 depth error), not gated
+    rounding_factor: float = 2.0  # also accept up to this many times torch fp32's own error vs float64
 
     def limit(self, precision: str) -> float | None:
         """Tolerance for a precision name ('fp32', 'fp16', 'int8')."""
@@ -73,12 +75,37 @@ def torch_outputs(net: nn.Module, feeds: Mapping[str, np.ndarray]) -> list[np.nd
     return [o.detach().cpu().numpy() for o in outs]
 
 
+def torch_outputs_f64(net: nn.Module, feeds: Mapping[str, np.ndarray]) -> list[np.ndarray]:
+    """The same module evaluated in float64 (a copy): the exact function the fp32 graphs approximate."""
+    import copy
+
+    net64 = copy.deepcopy(net).double()
+    args = [torch.from_numpy(np.ascontiguousarray(feeds[n], dtype=np.float64)) for n in net.input_names]
+    with torch.no_grad():
+        outs = net64.forward_export(*args)
+    return [o.detach().cpu().numpy() for o in outs]
+
+
 def graph_parity(session: ort.InferenceSession, net: nn.Module,
                  feeds: Mapping[str, np.ndarray]) -> dict[str, dict[str, float]]:
-    """Errors of every output of one graph on one set of feeds: {output name: {'max_abs', 'max_rel'}}."""
+    """Errors of every output of one graph on one set of feeds: {output: {'max_abs', 'max_rel', ...}}.
+
+    A trained net in fp32 can round differently in PyTorch and onnxruntime by more than 1e-4 of the
+    output range (measured: 1.1e-4 between torch fp32 and float64 on a trained dynamic net, while
+    onnxruntime was 6.6e-5 from float64). So both are compared with the float64 evaluation of the
+    module: `max_rel` is onnxruntime's error against it, `torch_fp32_max_rel` torch fp32's own, and
+    `vs_torch_fp32_max_rel` the direct onnxruntime-vs-torch figure (reported, not gated).
+    """
     got = session.run(None, {k: np.ascontiguousarray(v, dtype=np.float32) for k, v in feeds.items()})
-    ref = torch_outputs(net, feeds)
-    return {name: error_stats(g, r) for name, g, r in zip(net.output_names, got, ref)}
+    ref32 = torch_outputs(net, feeds)
+    ref64 = torch_outputs_f64(net, feeds)
+    report = {}
+    for name, g, r32, r64 in zip(net.output_names, got, ref32, ref64):
+        stats = error_stats(g, r64)
+        stats["torch_fp32_max_rel"] = error_stats(r32, r64)["max_rel"]
+        stats["vs_torch_fp32_max_rel"] = error_stats(g, r32)["max_rel"]
+        report[name] = stats
+    return report
 
 
 def upsample_ratio(depth_full: np.ndarray, depth_t: np.ndarray, depth_lr: np.ndarray) -> np.ndarray:
@@ -162,7 +189,27 @@ def enforce(report: Mapping[str, Any], precision: str, tol: ParityTolerance) -> 
         raise DimdeError(f"parity check failed: {where} gives NaN/inf in onnxruntime ({precision}); "
                          f"bundle not written")
     limit = tol.limit(precision)
-    if limit is not None and rel > limit:
-        raise DimdeError(f"parity check failed: {where} is off by {rel:.2e} relative "
-                         f"(max abs {abs_err:.2e}), limit {limit:.0e} for {precision}; bundle not written")
+    if limit is None:
+        return
+    for where, entry in _entries(report):
+        # the gate: no worse than the tolerance, or than twice torch fp32's own rounding error
+        entry_limit = max(limit, tol.rounding_factor * float(entry.get("torch_fp32_max_rel", 0.0)))
+        if float(entry["max_rel"]) > entry_limit:
+            raise DimdeError(f"parity check failed: {where} is off by {float(entry['max_rel']):.2e} relative "
+                             f"(max abs {float(entry['max_abs']):.2e}), limit {entry_limit:.0e} for "
+                             f"{precision}; bundle not written")
+
+
+def _entries(report: Mapping[str, Any], path: str = "") -> list[tuple[str, Mapping[str, Any]]]:
+    """Every (where, {'max_abs', 'max_rel', ...}) leaf of a nested parity report."""
+    out: list[tuple[str, Mapping[str, Any]]] = []
+    for key, value in report.items():
+        if not isinstance(value, Mapping):
+            continue
+        where = f"{path}/{key}" if path else str(key)
+        if "max_rel" in value and "max_abs" in value:
+            out.append((where, value))
+        else:
+            out.extend(_entries(value, where))
+    return out
 
