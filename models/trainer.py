@@ -9,7 +9,10 @@ optimiser, step, RNG) and Ctrl-C saves a checkpoint first.
 from __future__ import annotations
 
 import dataclasses
+import contextlib
 import json
+import signal
+import threading
 import math
 import sys
 import time
@@ -328,6 +331,26 @@ def _to_device(batch: Mapping[str, torch.Tensor], device: torch.device) -> dict[
     return {k: v.to(device, non_blocking=True) for k, v in batch.items()}
 
 
+@contextlib.contextmanager
+def _stop_signals() -> Iterator[None]:
+    """Turn SIGTERM and SIGINT into KeyboardInterrupt, so a background run (where the shell ignores
+    SIGINT) can be stopped with `kill` and still save its checkpoint; restores the old handlers."""
+    def _raise(signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        for sig in old:
+            signal.signal(sig, _raise)
+        yield
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
+
+
 def _progress(total: int, start: int, enabled: bool) -> Any:
     """tqdm bar over optimiser steps (None when disabled)."""
     if not enabled:
@@ -423,7 +446,12 @@ class _Run:
         return {k: float(v.detach()) for k, v in terms.items()}
 
     def loop(self, loader: DataLoader, plan: BatchPlan, start: int, stop: int, progress: bool) -> TrainResult:
-        """Run steps start..stop, logging and checkpointing; Ctrl-C saves, then re-raises."""
+        """Run steps start..stop, logging and checkpointing; Ctrl-C or SIGTERM saves, then re-raises."""
+        with _stop_signals():
+            return self._loop(loader, plan, start, stop, progress)
+
+    def _loop(self, loader: DataLoader, plan: BatchPlan, start: int, stop: int, progress: bool) -> TrainResult:
+        """The training loop proper (see `loop`)."""
         bar = _progress(stop, start, progress)
         t0 = time.perf_counter()
         last: dict[str, float] = {}

@@ -13,7 +13,7 @@ SEEDS="${SEEDS:-10000,10001,10002}"
 BUNDLE=dimde_infer/default_bundle
 mkdir -p "$FIG"
 
-dimde-export "$CKPT" --out "$BUNDLE" --height 192 --width 640 --dynamic-size --name dimde-default-cpu --force \
+dimde-export "$CKPT" --out "$BUNDLE" --height "${NET_H:-96}" --width "${NET_W:-320}" --dynamic-size --name dimde-default-cpu --force \
   | tee "$FIG/export.txt"
 
 dimde-eval --bundle "$BUNDLE" --ablation --seed "$SEEDS" --frames 8 --markdown --json "$FIG/ablation.json" \
@@ -30,11 +30,14 @@ done
 
 dimde-bench --bundle "$BUNDLE" --frames 40 --warmup 5 --threads 1 --checkpoint "$CKPT" --markdown \
   --json "$FIG/bench.json" --no-progress | tee "$FIG/bench.md"
+dimde-bench --bundle "$BUNDLE" --size 640x192 --frames 40 --warmup 5 --threads 1 --checkpoint "$CKPT" --markdown \
+  --json "$FIG/bench_640x192.json" --no-progress | tee "$FIG/bench_640x192.md"
 dimde-bench --bundle "$BUNDLE" --frames 20 --warmup 3 --threads 1 --no-pytorch --sweep iterations=0,1,3,5,8 \
   --markdown --no-progress | tee "$FIG/sweep_iterations.md"
 dimde-bench --bundle "$BUNDLE" --frames 20 --warmup 3 --threads 1 --no-pytorch --sweep size=320x96,640x192,1024x320 \
   --markdown --no-progress | tee "$FIG/sweep_size.md"
 
+cp docs/MODEL_CARD.md "$BUNDLE/MODEL_CARD.md"
 rm -rf /tmp/dimde_sample_out
 dimde-infer samples/udacity_solidWhiteRight_48f.mp4 --out /tmp/dimde_sample_out --save color,video --side-by-side \
   --threads 1 --quiet

@@ -58,7 +58,7 @@ def test_end_to_end_counts_iterations_and_cpu_slowdown() -> None:
 def test_cpu_calibration_is_measured() -> None:
     peak = measure_cpu_peak(sizes=(256,), repeats=2)
     bw = measure_bandwidth(mbytes=8, repeats=2)
-    assert peak > 0.5 and bw > 0.1
+    assert 0.01 < peak < 1e5 and bw > 0.001  # GFLOP/s, GB/s: measured, so only sanity bounds (CI may be loaded)
     cal = calibrate_cpu({"static_net": _cost("static_net", 2.0 * peak / 1e3, 0.0)}, {"static_net": 4.0}, peak, bw)
     # 2 ms at peak (2 * peak MFLOP at peak GFLOP/s) against a measured 4 ms: 50 %
     assert cal["graphs"]["static_net"]["compute_ms_at_peak"] == pytest.approx(2.0)

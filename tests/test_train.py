@@ -331,3 +331,20 @@ def test_cli_trains_and_resumes(tmp_path, gt_seq):
     assert res.exit_code == 0 and "step 3" in res.output
     ckpt = load_checkpoint(tmp_path / "r" / "ckpt_last.pt")
     assert ckpt["step"] == 3 and ckpt["config"]["height"] == H and ckpt["train_config"]["batch_size"] == 2
+
+
+def test_sigterm_becomes_keyboard_interrupt_so_the_run_saves() -> None:
+    """A background run (SIGINT ignored by the shell) is stopped with kill: SIGTERM must reach the
+    trainer's save-and-exit path, and the old handler comes back afterwards."""
+    import os
+    import signal
+
+    from dimde_models.trainer import _stop_signals
+
+    before = signal.getsignal(signal.SIGTERM)
+    with pytest.raises(KeyboardInterrupt):
+        with _stop_signals():
+            os.kill(os.getpid(), signal.SIGTERM)
+            import time
+            time.sleep(1.0)
+    assert signal.getsignal(signal.SIGTERM) == before
