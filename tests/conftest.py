@@ -29,6 +29,17 @@ def _export_random_bundle(out_dir: Path, height: int, width: int, seed: int = 0)
     return out_dir
 
 
+@pytest.fixture
+def torch_single_thread():
+    """One torch CPU thread and torch seed 0 for a test, restored afterwards (keeps 2-core CI fast)."""
+    torch = pytest.importorskip("torch")
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    yield
+    torch.set_num_threads(old)
+
+
 @pytest.fixture(scope="session")
 def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 64x192 "cpu"-preset bundle from randomly initialised nets (read-only for tests: copy to tamper)."""

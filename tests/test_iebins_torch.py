@@ -18,12 +18,9 @@ BCFG = CFG.iebins_config()
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
+def _one_thread(torch_single_thread):
+    """One torch thread and seed 0 for every test here (tests/conftest.py)."""
     yield
-    torch.set_num_threads(old)
 
 
 def _rand_depth(rng: np.random.Generator, shape=(1, 1, 6, 9)) -> np.ndarray:

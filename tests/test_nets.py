@@ -25,13 +25,9 @@ SIZES = [(96, 320), (64, 192)]
 
 
 @pytest.fixture(autouse=True)
-def _one_thread():
-    """Keep the CPU free for the other test runs."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    torch.manual_seed(0)
+def _one_thread(torch_single_thread):
+    """One torch thread and seed 0 for every test here (tests/conftest.py)."""
     yield
-    torch.set_num_threads(old)
 
 
 def _centres(cfg: ModelConfig, b: int, h: int, w: int) -> torch.Tensor:
