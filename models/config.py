@@ -35,10 +35,20 @@ class ModelConfig:
     pose_encoder: str = "mobile"
     pose_encoder_width: float = 0.5
     pose_channels: int = 64
+    # pose output scales (Monodepth2 uses 0.01 for both): rotation in radians per unit of raw output;
+    # translation larger so the pose net can reach the depth scale set by `init_depth` early, instead
+    # of the depth net shrinking to meet a tiny translation (the 1,000-step model settled at a median
+    # depth of ~0.4 m, pinning near pixels at d_min and the far centre at d_max)
+    pose_rotation_scale: float = 0.01
+    pose_translation_scale: float = 0.1
     # IEBins head (Paper Sec. 3.2; docs/ARCHITECTURE.md "IEBins rule")
     n_bins: int = 16
     d_min: float = 0.1
     d_max: float = 100.0
+    # depth (model units, metres of the model's scale) every pixel starts at: the disparity heads'
+    # bias is set to its sigmoid logit. 3.16 m is the geometric middle of [d_min, d_max], so a scene
+    # spanning 30x either side of its median fits; there the sigmoid works like exp (log-depth).
+    init_depth: float = 3.16
     iebins_stride: int = 8
     context_channels: int = 64
     hidden_channels: int = 32
@@ -70,6 +80,10 @@ class ModelConfig:
             raise DimdeError(f"model config: iebins_stride must be 4 or 8, got {self.iebins_stride}")
         if not 0 < self.d_min < self.d_max:
             raise DimdeError(f"model config: need 0 < d_min < d_max, got {self.d_min}, {self.d_max}")
+        if not self.d_min < self.init_depth < self.d_max:
+            raise DimdeError(f"model config: init_depth must be inside (d_min, d_max), got {self.init_depth}")
+        if self.pose_rotation_scale <= 0 or self.pose_translation_scale <= 0:
+            raise DimdeError("model config: pose output scales must be positive")
         if self.n_bins < 2:
             raise DimdeError(f"model config: n_bins must be at least 2, got {self.n_bins}")
         if self.height % 32 or self.width % 32 or self.height <= 0 or self.width <= 0:
@@ -111,6 +125,10 @@ class ModelConfig:
                        iebins_stride=4, context_channels=128, hidden_channels=128, bin_channels=64,
                        gru_input_channels=192)
         raise DimdeError(f"unknown model preset {name!r} (choose from {', '.join(PRESETS)})")
+
+    def init_disp(self) -> float:
+        """Sigmoid disparity in (0, 1) that maps to `init_depth` (inverse of the Monodepth2 mapping)."""
+        return (1.0 / self.init_depth - 1.0 / self.d_max) / (1.0 / self.d_min - 1.0 / self.d_max)
 
     def iebins_config(self) -> IEBinsConfig:
         """The NumPy-side bin arithmetic settings (dimde_infer.iebins.IEBinsConfig)."""

@@ -1,6 +1,8 @@
 """U-Net disparity decoder (Monodepth2-style): 3x3 conv + ELU, nearest x2 upsampling, skips, 4 sigmoid scales."""
 from __future__ import annotations
 
+import math
+
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -18,7 +20,8 @@ class DepthDecoder(nn.Module):
     which is where CPU time goes (the full-resolution 3x3 convs cost more than the whole encoder).
     """
 
-    def __init__(self, enc_channels: tuple[int, ...], channels: tuple[int, ...], full_res: bool = True) -> None:
+    def __init__(self, enc_channels: tuple[int, ...], channels: tuple[int, ...], full_res: bool = True,
+                 init_disp: float | None = None) -> None:
         super().__init__()
         if len(enc_channels) != 5 or len(channels) != 5:
             raise ValueError("DepthDecoder needs 5 encoder levels and 5 decoder widths")
@@ -35,6 +38,11 @@ class DepthDecoder(nn.Module):
         head0 = 1 if full_res else 4
         self.disp_heads = nn.ModuleList(nn.Conv2d(self.channels[s], head0 if s == 0 else 1, 3, padding=1)
                                         for s in range(4))
+        if init_disp is not None:
+            if not 0.0 < init_disp < 1.0:
+                raise ValueError(f"init_disp must be in (0, 1), got {init_disp}")
+            for head in self.disp_heads:  # every pixel starts at the sigmoid disparity init_disp
+                nn.init.constant_(head.bias, math.log(init_disp / (1.0 - init_disp)))
 
     def forward(self, feats: list[torch.Tensor]) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
         """Pyramid (strides 2..32) -> (disparities in (0, 1) [B, 1, H/2^s, W/2^s] for s = 0..3,

@@ -20,7 +20,8 @@ class DynamicDepthNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = build_encoder(cfg.dynamic_encoder, 6, cfg.dynamic_encoder_width)
-        self.decoder = DepthDecoder(self.encoder.channels, cfg.dynamic_decoder_channels, cfg.full_res_decoder)
+        self.decoder = DepthDecoder(self.encoder.channels, cfg.dynamic_decoder_channels, cfg.full_res_decoder,
+                                    cfg.init_disp())
 
     def forward(self, image_masked: torch.Tensor, motion: torch.Tensor) -> dict[str, torch.Tensor | list[torch.Tensor]]:
         """image_masked [B, 3, H, W] (normalised image x mask), motion [B, 3, H, W] = (u / flow_scale,

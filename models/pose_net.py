@@ -7,8 +7,6 @@ from torch import nn
 from .config import ModelConfig
 from .encoders import build_encoder
 
-POSE_SCALE = 0.01  # Monodepth2 output scale: small initial motions
-
 
 class PoseNet(nn.Module):
     """Frames [B, 6, H, W] (target then source, normalised) -> pose [B, 6] = (axis-angle rad, translation)."""
@@ -18,6 +16,7 @@ class PoseNet(nn.Module):
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
+        self.scale = (cfg.pose_rotation_scale, cfg.pose_translation_scale)
         self.encoder = build_encoder(cfg.pose_encoder, 6, cfg.pose_encoder_width)
         c = cfg.pose_channels
         self.decoder = nn.Sequential(
@@ -29,7 +28,9 @@ class PoseNet(nn.Module):
     def forward(self, frames: torch.Tensor) -> torch.Tensor:
         """[B, 6, H, W] -> [B, 6]: axis-angle (radians, [:, :3]) and translation (model units, [:, 3:])."""
         out = self.decoder(self.encoder(frames)[-1])
-        return POSE_SCALE * out.mean(dim=(2, 3))
+        raw = out.mean(dim=(2, 3))
+        # small initial motions (Monodepth2); translation scaled up to meet the depth scale (ModelConfig)
+        return torch.cat([self.scale[0] * raw[:, :3], self.scale[1] * raw[:, 3:]], dim=1)
 
     def forward_export(self, frames: torch.Tensor) -> tuple[torch.Tensor]:
         """ONNX outputs in `output_names` order."""

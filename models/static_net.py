@@ -21,7 +21,8 @@ class StaticDepthNet(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.encoder = build_encoder(cfg.encoder, 3, cfg.encoder_width)
-        self.decoder = DepthDecoder(self.encoder.channels, cfg.decoder_channels, cfg.full_res_decoder)
+        self.decoder = DepthDecoder(self.encoder.channels, cfg.decoder_channels, cfg.full_res_decoder,
+                                    cfg.init_disp())
         self.level = {4: 2, 8: 3}[cfg.iebins_stride]  # decoder level (and disparity scale) at stride r
         head_in = cfg.decoder_channels[self.level] + self.encoder.channels[self.level - 1] + 1
         # 1x1 heads on [decoder level, encoder skip, disparity] at stride r

@@ -198,7 +198,11 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
         # docs/ARCHITECTURE.md IEBins rule 3: D_final(t) = depth * upsample(D_t / depth_lr), per stage
         stages = [static["depth"] * F.interpolate(d / static["depth_lr"], size=(h, w), mode="bilinear",
                                                   align_corners=False) for d in ie["depths"]]
-    return total_loss(views, depths, static["disp"], dyn_depth, dyn_disp, stages, train_cfg.loss)
+    terms = total_loss(views, depths, static["disp"], dyn_depth, dyn_disp, stages, train_cfg.loss)
+    # monitors, not losses: the model's depth scale (median metres) and camera step (model units)
+    terms["depth_p50"] = static["depth"].detach().median()
+    terms["t_norm"] = torch.linalg.vector_norm(poses[0].detach()[:, :3, 3], dim=1).mean()
+    return terms
 
 
 def build_dataset(data_paths: Sequence[str | Path], train_cfg: TrainConfig, flow_scale: float = 10.0,
