@@ -5,7 +5,8 @@ written to a temp folder, or --input) -> `DepthEngine.run` (its own per-stage cl
 flow, mask, static, dynamic, iebins_1..T, dsa, upsample, temporal) -> write (16-bit PNG encode +
 atomic write to a temp folder). Warm-up frames run first and are not recorded. `dimde-infer`
 overlaps decode and write with the engine in threads, so its throughput can be higher than the
-serial end-to-end figure here. Percentiles are exact (NumPy, linear interpolation) over the timed
+serial end-to-end figure here: `pipeline` measures that throughput by running `dimde-infer`'s own
+pipeline (decode, prepare, nets and writer threads) on the same video into a temp folder. Percentiles are exact (NumPy, linear interpolation) over the timed
 frames; a stage that does not run on a frame (e.g. `dynamic` when no object moves) is summarised
 over the frames where it ran (`runs` says how many).
 
@@ -17,6 +18,8 @@ JSON schema (`--json FILE`, "dimde-bench/1"; ms = milliseconds, all keys always 
   iterations, frames, warmup, input ("generator:<scenario>:seed" or the video path)
   stages.<name>.{p50_ms, p90_ms, p99_ms, mean_ms, runs}
   end_to_end.{p50_ms, p90_ms, p99_ms, mean_ms, fps}          (fps = timed frames / their total time)
+  pipeline {frames, wall_s, fps, note}                        (the threaded dimde-infer pipeline, decode to
+                                                               written depth PNG, on the same video)
   peak_rss_mb                                                 (process peak resident set, MB)
   graphs.<name>.{gflops, gmacs, mbytes, weight_mbytes, params_m, input_shapes, by_op_gflops, uncounted_ops}
       or graphs = {"note": "FLOPs need `pip install onnx`"}
@@ -223,6 +226,21 @@ def time_frames(engine: DepthEngine, video: Path, frames: int, warmup: int, out_
     return stages, e2e, sample
 
 
+def time_pipeline(engine: DepthEngine, video: Path, frames: int, out_dir: Path) -> dict[str, Any]:
+    """Throughput of the threaded dimde-infer pipeline (decode -> prepare -> nets -> 16-bit PNG) on
+    the first `frames` frames of video: {frames, wall_s, fps, note}."""
+    from .pipeline import InferOptions, run_video
+    from .sources import SourceOptions
+
+    source = open_source(video, SourceOptions(max_frames=frames))
+    summary = run_video(source, out_dir, engine, InferOptions(overwrite=True))
+    if summary["status"] != "complete":
+        raise DimdeError(f"pipeline run on {video} ended {summary['status']}: {summary['error']}")
+    return {"frames": summary["frames"]["written"], "wall_s": summary["wall_s"], "fps": summary["fps"],
+            "note": "dimde-infer's threaded pipeline (decode, prepare, nets, writer) after one warm-up "
+                    "pass; fps = frames written / wall time"}
+
+
 def _progress(total: int, desc: str, enabled: bool) -> Any:
     """A tqdm bar on stderr (a no-op object when disabled)."""
     from tqdm import tqdm
@@ -358,6 +376,8 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
             video = _generator_video(work / "gen", size, min(cfg.frames + cfg.warmup, 60), cfg.scenario, cfg.seed)
             src_name = f"generator:{cfg.scenario}:{cfg.seed}"
         engine, samples, e2e, frame = _one_run(bundle, cfg, size, video, work)
+        engine.reset()
+        pipeline = time_pipeline(engine, video, cfg.frames + cfg.warmup, work / "pipeline")
         costs = graph_costs(bundle, size)
         result: dict[str, Any] = {
             "format": FORMAT,
@@ -372,6 +392,7 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
             "iterations": engine.iterations, "frames": cfg.frames, "warmup": cfg.warmup, "input": src_name,
             "stages": stage_table(samples),
             "end_to_end": _end_to_end(e2e),
+            "pipeline": pipeline,
             "peak_rss_mb": peak_rss_mb(),
             "paper": PAPER,
         }
@@ -443,6 +464,10 @@ def markdown(result: dict[str, Any]) -> str:
     e = result["end_to_end"]
     lines.append(f"| **end to end** | **{_f(e['p50_ms'])}** | **{_f(e['p90_ms'])}** | **{_f(e['p99_ms'])}** | "
                  f"{_f(e['fps'], 1)} fps |")
+    pl = result.get("pipeline")
+    if pl:
+        lines += ["", f"Threaded pipeline (dimde-infer: decode, prepare, nets, writer threads; decode to written "
+                      f"16-bit PNG): **{_f(pl['fps'], 1)} frames/s** ({pl['frames']} frames in {_f(pl['wall_s'])} s)."]
     graphs = result["graphs"]
     lines += [""]
     if "note" in graphs:
@@ -499,7 +524,11 @@ def text_summary(result: dict[str, Any]) -> str:
     out = [f"{result['bundle']['name']}: {result['size']['width']}x{result['size']['height']}, "
            f"T={result['iterations']}, {result['frames']} frames on {result['machine']['cpu']}",
            f"end to end: p50 {e['p50_ms']:.2f} ms, p90 {e['p90_ms']:.2f} ms, p99 {e['p99_ms']:.2f} ms, "
-           f"{e['fps']:.1f} fps; peak RSS {result['peak_rss_mb']:.0f} MB"]
+           f"{e['fps']:.1f} fps serial; peak RSS {result['peak_rss_mb']:.0f} MB"]
+    pl = result.get("pipeline")
+    if pl:
+        out.append(f"threaded pipeline (decode to written PNG): {pl['fps']:.1f} frames/s "
+                   f"({pl['frames']} frames in {pl['wall_s']:.2f} s)")
     out += [f"  {n:<10} p50 {s['p50_ms']:8.2f} ms  p90 {s['p90_ms']:8.2f} ms  ({s['runs']} runs)"
             for n, s in result["stages"].items()]
     if "note" not in result["per_frame"]:

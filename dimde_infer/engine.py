@@ -52,6 +52,11 @@ class EngineConfig:
     # True: run the static net first and give its net-size depth to estimate_motion (depth-aware path:
     # objects moving along epipolar lines); False: motion from flow alone, before the static net
     motion_depth: bool = False
+    # True: the dynamic net runs on the bounding box of the moving pixels (grown by dynamic_margin net
+    # pixels, rounded to multiples of 32) instead of the whole frame; needs a dynamic-size bundle
+    # (a fixed-size bundle always runs the whole frame). Its input is M * I, zero outside the objects.
+    dynamic_crop: bool = True
+    dynamic_margin: int = 32
 
 
 @dataclass(frozen=True)
@@ -142,17 +147,47 @@ def _resize_labels(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     return labels if labels.shape == hw else resize_labels(labels, hw[0], hw[1])
 
 
+def crop_box(mask: np.ndarray, margin: int, multiple: int = 32) -> tuple[int, int, int, int] | None:
+    """Box (y0, y1, x0, x1) in pixels around the nonzero pixels of mask [H, W], grown by margin and
+    to multiples of `multiple` (inside the image); None when the mask is empty or the box is the image."""
+    rows, cols = np.flatnonzero(mask.any(axis=1)), np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        return None
+    H, W = mask.shape
+    span = []
+    for lo, hi, size in ((int(rows[0]), int(rows[-1]) + 1, H), (int(cols[0]), int(cols[-1]) + 1, W)):
+        lo, hi = max(0, lo - margin), min(size, hi + margin)
+        n = min(size, -(-(hi - lo) // multiple) * multiple)  # round the side up to the multiple
+        lo = min(max(0, (lo + hi - n) // 2), size - n)       # centre it, keep it inside
+        span.append((lo, lo + n))
+    (y0, y1), (x0, x1) = span
+    if (y1 - y0) * (x1 - x0) >= H * W or (y1 - y0) % multiple or (x1 - x0) % multiple:
+        return None
+    return y0, y1, x0, x1
+
+
 def _finite(*arrays: np.ndarray) -> bool:
     """True if every array is all finite."""
     return all(bool(np.isfinite(a).all()) for a in arrays)
 
 
 class _Clock:
-    """Collects per-stage wall times in milliseconds."""
+    """Collects per-stage wall times in milliseconds (waiting between `pause` and `resume` excluded)."""
 
     def __init__(self) -> None:
         self.ms: dict[str, float] = {}
         self.start = self._t = time.perf_counter()
+        self.idle = 0.0
+
+    def resume(self) -> None:
+        """Start timing again after a wait (e.g. in a queue between pipeline threads)."""
+        now = time.perf_counter()
+        self.idle += now - self._t
+        self._t = now
+
+    def busy_ms(self) -> float:
+        """Milliseconds since creation, less the waits."""
+        return 1e3 * (time.perf_counter() - self.start - self.idle)
 
     def lap(self, stage: str) -> None:
         """Add the time since the last lap to `stage`."""
@@ -163,6 +198,23 @@ class _Clock:
     def add(self, stage: str, ms: float) -> None:
         """Add `ms` to `stage` (does not move the lap mark)."""
         self.ms[stage] = self.ms.get(stage, 0.0) + ms
+
+
+@dataclass(frozen=True)
+class PreparedFrame:
+    """A frame after `DepthEngine.prepare`: source frame BGR uint8 [H, W, 3], K (source and net
+    pixels), net-size BGR frames (this and previous), net input float32 [1, 3, H, W], motion (None
+    without a previous frame or with motion_depth), flags so far, and the frame's clock."""
+
+    frame: np.ndarray
+    K_src: np.ndarray
+    K_net: np.ndarray
+    small: np.ndarray
+    prev_small: np.ndarray | None
+    x: np.ndarray
+    motion: MotionResult | None
+    flags: list[str]
+    clock: _Clock
 
 
 class DepthEngine:
@@ -228,13 +280,23 @@ class DepthEngine:
         clock.lap("_motion")
         return res
 
-    def _dynamic(self, x: np.ndarray, motion: MotionResult) -> np.ndarray:
-        """Dynamic net depth float32 [H, W] (metres) on M * I plus (u, v, mask) motion channels."""
+    def _dynamic(self, x: np.ndarray, motion: MotionResult, fill: np.ndarray) -> np.ndarray:
+        """Dynamic net depth float32 [H, W] (metres) on M * I plus (u, v, mask) motion channels; with
+        `dynamic_crop` only inside the objects' box, `fill` [H, W] (the static depth) elsewhere."""
         mask = motion.mask.astype(np.float32)[None, None]
-        # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), flow cues as extra input channels
-        feeds = {"image": np.ascontiguousarray(x * mask),
-                 "motion": motion_channels(motion, self.flow_scale)[None]}
-        return self._run("dynamic_net", feeds)[1][0, 0]
+        channels = motion_channels(motion, self.flow_scale)[None]
+        box = crop_box(motion.mask, self.cfg.dynamic_margin) \
+            if self.cfg.dynamic_crop and self.bundle.manifest.dynamic_size else None
+        if box is None:
+            # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), flow cues as extra input channels
+            feeds = {"image": np.ascontiguousarray(x * mask), "motion": channels}
+            return self._run("dynamic_net", feeds)[1][0, 0]
+        y0, y1, x0, x1 = box
+        feeds = {"image": np.ascontiguousarray(x[..., y0:y1, x0:x1] * mask[..., y0:y1, x0:x1]),
+                 "motion": np.ascontiguousarray(channels[..., y0:y1, x0:x1])}
+        out = np.array(fill, dtype=np.float32, copy=True)
+        out[y0:y1, x0:x1] = self._run("dynamic_net", feeds)[1][0, 0]
+        return out
 
     def _composite(self, depth: np.ndarray, dyn: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, list[Any]]:
         """Objects' depth into `depth` [h, w]: DSA-aligned (beta D_dyn) or, with DSA off, D_dyn as is."""
@@ -298,7 +360,14 @@ class DepthEngine:
         """Depth of one frame BGR uint8 [H, W, 3]; prev_bgr overrides the remembered previous frame.
 
         K: 3x3 intrinsics in pixels of this frame's size (None: the bundle's normalised K scaled).
+        Same as `infer(prepare(...))`.
         """
+        return self.infer(self.prepare(frame_bgr, prev_bgr, K))
+
+    def prepare(self, frame_bgr: np.ndarray, prev_bgr: np.ndarray | None = None,
+                K: np.ndarray | None = None) -> "PreparedFrame":
+        """The CPU front half of `run` (resize, normalise, flow and motion masks; no graph runs):
+        call it in frame order, e.g. in a thread ahead of `infer`. Arguments as for `run`."""
         clock = _Clock()
         frame = _as_frame(frame_bgr, "frame")
         src_hw = frame.shape[:2]
@@ -314,12 +383,20 @@ class DepthEngine:
         flags: list[str] = []
         if prev_small is None:
             flags.append("no_previous_frame")
+        # with motion_depth the motion test needs the static net's depth, so it waits for `infer`
+        motion = None if self.cfg.motion_depth else self._motion(prev_small, small, K_net, clock)
+        return PreparedFrame(frame, K_src, K_net, small, prev_small, x, motion, flags, clock)
+
+    def infer(self, p: "PreparedFrame") -> FrameResult:
+        """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
+        clock, flags, x, motion = p.clock, list(p.flags), p.x, p.motion
+        clock.resume()
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             static = self._static(x, clock, flags)
-            motion = self._motion(prev_small, small, K_net, clock, None if static is None else static[1][0, 0])
+            motion = self._motion(p.prev_small, p.small, p.K_net, clock,
+                                  None if static is None else static[1][0, 0])
         else:
-            motion = self._motion(prev_small, small, K_net, clock)
             static = self._static(x, clock, flags)
         depth_net, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
         scale = 1.0
@@ -328,7 +405,7 @@ class DepthEngine:
             depth_net = depth_net * np.float32(scale)
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
             clock.lap("temporal")
-        return self._finish(frame, K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
+        return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
                             flags, clock)
 
     def _static(self, x: np.ndarray, clock: _Clock, flags: list[str]) -> list[np.ndarray] | None:
@@ -355,7 +432,7 @@ class DepthEngine:
         depth2 = depth[0, 0]
         dyn = labels = None
         if self.cfg.use_dynamic and motion is not None and motion.objects:
-            dyn = self._dynamic(x, motion)
+            dyn = self._dynamic(x, motion, depth2)
             clock.lap("dynamic")
             if _finite(dyn):
                 labels = motion.labels
@@ -405,7 +482,7 @@ class DepthEngine:
         clock.lap("upsample")
         objects = _object_infos(motion, scales, self.geometry, src_hw, labels_net is not None)
         timings = {k: v for k, v in clock.ms.items() if not k.startswith("_")}
-        timings["total"] = 1e3 * (time.perf_counter() - clock.start)
+        timings["total"] = clock.busy_ms()
         return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
                            objects=objects, timings_ms=timings, flags=tuple(flags),
                            iterations=self.iterations, scale=scale, K=K_src)

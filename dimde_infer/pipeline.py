@@ -275,18 +275,6 @@ def _decode_worker(source: FrameSource, q: "queue.Queue[Any]", stop: threading.E
         _put(q, _Failure(exc), stop)
 
 
-def _frames_from(q: "queue.Queue[Any]", failures: list[BaseException]) -> Iterator[tuple[Frame, float]]:
-    """Frames from the decode queue until _END; a _Failure is stored in `failures` and ends the stream."""
-    while True:
-        item = q.get()
-        if item is _END:
-            return
-        if isinstance(item, _Failure):
-            failures.append(item.error)
-            return
-        yield item
-
-
 # -------------------------------------------------------------------------------------- writer
 
 class _Writer:
@@ -520,22 +508,32 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
 def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.ndarray,
               done: set[int], on_frame: Callable[[int], None] | None,
               stop: threading.Event) -> tuple[str, BaseException | None]:
-    """Run decode -> engine -> writer until the end, a stop request or an error: (status, error)."""
+    """Run decode -> prepare -> engine -> writer until the end, a stop request or an error: (status, error).
+
+    Four threads: decode, prepare (resize, normalise, flow, masks: `DepthEngine.prepare`), the main
+    thread (graphs, IEBins, DSA: `DepthEngine.infer`) and the writer, so on two cores the OpenCV work of
+    frame n + 1 and the writing of frame n - 1 overlap the nets of frame n.
+    """
     q_in: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)
+    q_mid: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, state.opts.queue_size // 2))
     q_out: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)
     decode_stop = threading.Event()
     writer = _Writer(state, K, state.opts.video_fps or source.fps, on_frame)
+    failures: list[BaseException] = []
     decoder = threading.Thread(target=_decode_worker, args=(source, q_in, decode_stop), daemon=True,
                                name="dimde-decode")
+    preparing = threading.Thread(target=_prepare_worker,
+                                 args=(q_in, engine, K, done, q_mid, decode_stop, failures), daemon=True,
+                                 name="dimde-prepare")
     writing = threading.Thread(target=_writer_worker, args=(writer, q_out, stop), daemon=True,
                                name="dimde-write")
     decoder.start()
+    preparing.start()
     writing.start()
-    failures: list[BaseException] = []
     status = "complete"
     engine_error: BaseException | None = None
     try:
-        status = _engine_loop(_frames_from(q_in, failures), engine, K, done, q_out, state, stop)
+        status = _engine_loop(q_mid, engine, q_out, state, stop)
     except KeyboardInterrupt:
         status = "interrupted"
     except Exception as exc:  # noqa: BLE001 - finish the files, write the summary, then re-raise
@@ -544,6 +542,7 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
         decode_stop.set()
         q_out.put(_END)
         writing.join()
+        preparing.join(timeout=5.0)
         decoder.join(timeout=5.0)
     error: BaseException | None = engine_error or state.writer_error or (failures[0] if failures else None)
     if error is not None:
@@ -552,31 +551,74 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
     return status, error
 
 
-def _engine_loop(frames: Iterator[tuple[Frame, float]], engine: DepthEngine, K: np.ndarray,
-                 done: set[int], q_out: "queue.Queue[Any]", state: _RunState,
+def _get(q: "queue.Queue[Any]", stop: threading.Event) -> Any:
+    """Next item of q, or _END once `stop` is set."""
+    while not stop.is_set():
+        try:
+            return q.get(timeout=0.05)
+        except queue.Empty:
+            continue
+    return _END
+
+
+def _decoded(q: "queue.Queue[Any]", failures: list[BaseException],
+             stop: threading.Event) -> Iterator[tuple[Frame, float]]:
+    """Frames from the decode queue until _END or stop; a _Failure is stored in `failures` and ends the stream."""
+    while True:
+        item = _get(q, stop)
+        if item is _END:
+            return
+        if isinstance(item, _Failure):
+            failures.append(item.error)
+            return
+        yield item
+
+
+def _prepare_worker(q_in: "queue.Queue[Any]", engine: DepthEngine, K: np.ndarray, done: set[int],
+                    q_mid: "queue.Queue[Any]", stop: threading.Event, failures: list[BaseException]) -> None:
+    """Prepare thread: peek one frame (frame 0 pairs with frame 1), `engine.prepare` each frame not
+    already done, hand (frame, prepared or None, start time, decode ms) on; then _END or a _Failure."""
+    try:
+        it = _decoded(q_in, failures, stop)
+        current = next(it, None)
+        ahead = next(it, None) if current is not None else None
+        prev_image: np.ndarray | None = None
+        need_prev = True
+        while current is not None:
+            frame, decode_ms = current
+            t_started = time.perf_counter()
+            prepared = None
+            if frame.index in done:
+                need_prev = True
+            else:
+                ref = prev_image if prev_image is not None else (ahead[0].image if ahead is not None else None)
+                prepared = engine.prepare(frame.image, prev_bgr=ref if need_prev else None, K=K)
+                need_prev = False
+            if not _put(q_mid, (frame, prepared, t_started, decode_ms), stop):
+                return
+            prev_image = frame.image
+            current, ahead = ahead, (next(it, None) if ahead is not None else None)
+        _put(q_mid, _END, stop)
+    except BaseException as exc:  # noqa: BLE001 - handed to the main thread, raised there
+        _put(q_mid, _Failure(exc), stop)
+
+
+def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Queue[Any]", state: _RunState,
                  stop: threading.Event) -> str:
-    """Main-thread loop: peek one frame (frame 0 pairs with frame 1), run the engine, hand results on."""
-    it = iter(frames)
-    current = next(it, None)
-    ahead = next(it, None) if current is not None else None
-    prev_image: np.ndarray | None = None
-    need_prev = True
-    while current is not None:
-        if stop.is_set():
-            return "interrupted"
-        frame, decode_ms = current
-        t_started = time.perf_counter()
-        if frame.index in done:
-            _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
+    """Main-thread loop: run the graphs on each prepared frame, hand results to the writer."""
+    while True:
+        item = _get(q_mid, stop)
+        if item is _END:
+            break
+        if isinstance(item, _Failure):
+            raise item.error
+        frame, prepared, t_started, decode_ms = item
+        if prepared is None:
             state.skipped += 1
-            need_prev = True
-        else:
-            ref = prev_image if prev_image is not None else (ahead[0].image if ahead is not None else None)
-            result = engine.run(frame.image, prev_bgr=ref if need_prev else None, K=K)
-            need_prev = False
-            _put(q_out, (frame, result, t_started, decode_ms), threading.Event())
-        prev_image = frame.image
-        current, ahead = ahead, (next(it, None) if ahead is not None else None)
+            _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
+            continue
+        result = engine.infer(prepared)
+        _put(q_out, (frame, result, t_started, decode_ms), threading.Event())
     return "interrupted" if stop.is_set() and state.writer_error is None else "complete"
 
 

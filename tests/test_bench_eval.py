@@ -55,6 +55,9 @@ def test_bench_json_has_every_field(tiny_bundle: Path, tmp_path: Path) -> None:
     # the stages are inside the end-to-end time
     assert sum(s["mean_ms"] * s["runs"] for s in r["stages"].values()) / 3 <= e["mean_ms"] * 1.001
     assert r["peak_rss_mb"] > 10
+    pl = r["pipeline"]                          # the threaded dimde-infer pipeline on the same video
+    assert pl["frames"] == 4 and pl["wall_s"] > 0 and pl["fps"] == pytest.approx(4 / pl["wall_s"], rel=0.01)
+    assert "Threaded pipeline" in res.output
     if not HAS_ONNX:
         assert r["graphs"]["note"] == "FLOPs need `pip install onnx`"
         return

@@ -399,3 +399,68 @@ def test_cli_motion_depth_flag_reaches_engine_and_run_record(
     assert json.loads((out / "run.json").read_text())["engine"]["motion_depth"] is expected
     assert json.loads((out / "summary.json").read_text())["engine"]["motion_depth"] is expected
     assert len(list((out / "depth").glob("*.png"))) == 2
+
+
+def test_crop_box_grows_to_multiples_of_32_inside_the_image() -> None:
+    from dimde_infer.engine import crop_box
+
+    mask = np.zeros((96, 320), np.uint8)
+    assert crop_box(mask, 32) is None
+    mask[40:50, 100:130] = 1
+    y0, y1, x0, x1 = crop_box(mask, 8)
+    assert (y1 - y0) % 32 == 0 and (x1 - x0) % 32 == 0
+    assert 0 <= y0 <= 40 - 8 and y1 >= 50 + 8 and 0 <= x0 <= 100 - 8 and x1 >= 130 + 8 and x1 <= 320
+    mask[:] = 0
+    mask[0:5, 310:320] = 1                      # at the corner: the box is shifted inside, not cut
+    y0, y1, x0, x1 = crop_box(mask, 32)
+    assert y0 == 0 and x1 == 320 and (y1 - y0) % 32 == 0 and (x1 - x0) % 32 == 0
+    mask[:] = 1
+    assert crop_box(mask, 32) is None           # the whole frame: no crop
+
+
+class _Recorder:
+    """Wraps an onnxruntime session and records the input shapes it was run with."""
+
+    def __init__(self, sess: Any) -> None:
+        self.sess, self.shapes = sess, []
+
+    def run(self, names: Any, feeds: dict) -> Any:
+        self.shapes.append(feeds["image"].shape)
+        return self.sess.run(names, feeds)
+
+
+def test_dynamic_net_runs_on_the_objects_box_with_a_dynamic_size_bundle(moving_frames: list) -> None:
+    from dimde_infer.bundle import load_bundle
+
+    bundle = load_bundle(None)                  # the shipped default: exported with --dynamic-size
+    assert bundle.manifest.dynamic_size
+    prev, cur = moving_frames[1], moving_frames[2]
+    out = {}
+    for crop in (True, False):
+        eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False, dynamic_crop=crop))
+        rec = _Recorder(eng.sessions["dynamic_net"])
+        eng.sessions["dynamic_net"] = rec
+        out[crop] = (eng.run(cur, prev_bgr=prev), rec.shapes)
+    (r_crop, shapes_crop), (r_full, shapes_full) = out[True], out[False]
+    H, W = bundle.manifest.input_size.height, bundle.manifest.input_size.width
+    assert shapes_full == [(1, 3, H, W)]
+    (_, _, h, w), = shapes_crop
+    assert h % 32 == 0 and w % 32 == 0 and h * w < H * W
+    inside = r_full.labels > 0
+    assert inside.any() and np.array_equal(r_crop.labels, r_full.labels)
+    # away from the objects the two agree exactly (source-size maps: bilinear upsampling mixes the
+    # boundary); inside, the crop loses only far context
+    near = cv2.dilate(inside.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    np.testing.assert_array_equal(r_crop.depth[~near], r_full.depth[~near])
+    rel = np.abs(r_crop.depth[inside] / r_full.depth[inside] - 1)
+    assert np.median(rel) < 0.05, np.median(rel)
+
+
+def test_prepare_then_infer_equals_run(tiny_bundle: Path, moving_frames: list) -> None:
+    a, b = _engine(tiny_bundle), _engine(tiny_bundle)
+    for i in range(3):
+        r1 = a.run(moving_frames[i])
+        r2 = b.infer(b.prepare(moving_frames[i]))
+        np.testing.assert_array_equal(r1.depth, r2.depth)
+        np.testing.assert_array_equal(r1.labels, r2.labels)
+        assert r2.timings_ms["total"] >= r2.timings_ms["static"]
