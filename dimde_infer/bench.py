@@ -481,13 +481,21 @@ def markdown(result: dict[str, Any]) -> str:
                      f"{_f(pf['gflops'], 3)} | | {_f(pf['params_m'], 3)} |")
         lines += ["", f"PROJECTIONS (roofline, not measurements): max(FLOPs / (peak x efficiency), bytes / "
                       f"bandwidth) per graph + this machine's non-net stages x the target's assumed CPU slowdown.",
-                  "", "| target | precision | nets ms | CPU stages ms | projected ms/frame | paper ms | "
-                      "paper model (124.7 GFLOPs) at this efficiency, compute only, ms |", "|---|---|---:|---:|---:|---:|---:|"]
+                  "", "| target | precision | nets ms | CPU stages ms | projected latency ms/frame | "
+                      "projected pipelined ms/frame (slowest thread) | paper ms | "
+                      "paper model (124.7 GFLOPs) at this efficiency, compute only, ms |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|"]
         for t, per in result["projections"].items():
             for p, pr in per.items():
+                pl = pr.get("pipelined") or {}
+                slow = max(pl["threads_ms"], key=pl["threads_ms"].get) if pl.get("threads_ms") else None
                 lines.append(f"| {t} | {p} | {_f(pr['net_ms'])} | {_f(pr['cpu_stages'].get('ms'))} | "
-                             f"{_f(pr['ms'])} | {pr['paper']['ms']} | "
+                             f"{_f(pr['ms'])} | {_f(pl.get('ms'))}{f' ({slow})' if slow else ''} | "
+                             f"{pr['paper']['ms']} | "
                              f"{_f(pr['paper']['paper_model_ms_at_this_efficiency'], 1)} |")
+        lines += ["", "Latency = nets + every CPU stage in sequence; pipelined = the frame interval of "
+                      "dimde-infer's four threads (decode; prepare = preprocess + flow + mask; nets + IEBins + "
+                      "DSA + upsample; write), i.e. the slowest thread, on a target with >= 4 CPU cores."]
         first = next(iter(next(iter(result["projections"].values())).values()))
         lines += ["", f"Efficiency {first['inputs']['efficiency']:.2f}: {first['inputs']['efficiency_source']}."]
         for t in result["projections"]:
@@ -534,7 +542,9 @@ def text_summary(result: dict[str, Any]) -> str:
     if "note" not in result["per_frame"]:
         out.append(f"per frame: {result['per_frame']['gflops']:.3f} GFLOPs, {result['per_frame']['params_m']:.3f} M params")
         for t, per in result["projections"].items():
-            out.append("PROJECTED " + t + ": " + ", ".join(f"{p} {_f(pr['ms'])} ms" for p, pr in per.items())
+            out.append("PROJECTED " + t + ": " + ", ".join(
+                f"{p} {_f(pr['ms'])} ms latency / {_f((pr.get('pipelined') or {}).get('ms'))} ms pipelined"
+                for p, pr in per.items())
                        + f" (paper {TARGETS[t].paper_ms} ms)")
     else:
         out.append(result["per_frame"]["note"])

@@ -6,6 +6,10 @@ End to end per frame: static_net + dynamic_net (assumed to run on every frame: t
 T x iebins_step, plus the non-net stages (decode, flow, mask, IEBins arithmetic, DSA, upsample,
 write) measured on this CPU and multiplied by the target's assumed CPU slowdown, or "not projected"
 when the target has none. Launch overheads, host-device copies and engine build are not modelled.
+That sum is the latency of one frame. `dimde-infer` runs four threads (decode; prepare = preprocess,
+flow, mask; nets + IEBins + DSA + upsample; write), so on a target with at least four CPU cores (the
+TX2 has six) frames leave at the pace of the slowest thread: the "pipelined" interval = max over
+threads of that thread's projected ms; the per-thread figures are in the result.
 
 Efficiency: the default is the FastDepth figure of ANCHORS.md (0.74 GFLOPs in 5.6 ms on a TX2 =
 132 GFLOP/s = 20 % of its 0.67 TFLOP/s FP32 peak), used for both targets and both precisions.
@@ -25,6 +29,17 @@ from dimde_infer.flops import GraphCost
 
 PRECISIONS = ("fp32", "fp16")
 NET_GRAPHS = ("static_net", "dynamic_net", "iebins_step")
+# which dimde-infer thread runs each non-net stage (any other stage runs beside the nets)
+STAGE_THREAD = {"decode": "decode", "preprocess": "prepare", "flow": "prepare", "mask": "prepare",
+                "write": "write"}
+
+
+def pipelined_ms(net_ms: float, scaled_stage_ms: dict[str, float]) -> tuple[float, dict[str, float]]:
+    """Frame interval (ms) of the threaded pipeline = its slowest thread; and every thread's ms."""
+    threads = {"decode": 0.0, "prepare": 0.0, "nets": net_ms, "write": 0.0}
+    for stage, ms in scaled_stage_ms.items():
+        threads[STAGE_THREAD.get(stage, "nets")] += ms
+    return max(threads.values()), threads
 
 
 @dataclass(frozen=True)
@@ -101,14 +116,18 @@ def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_m
     net_ms = sum(per_graph[n]["ms"] * calls[n] for n in per_graph)
     if target.cpu_slowdown is None:
         cpu = {"ms": None, "note": "not projected"}
-        total = None
+        total = interval = None
+        threads: dict[str, float] | None = None
     else:
         scaled = {k: v * target.cpu_slowdown for k, v in cpu_stage_ms.items()}
         cpu = {"ms": sum(scaled.values()), "per_stage_ms": scaled,
                "measured_here_ms": dict(cpu_stage_ms), "slowdown": target.cpu_slowdown}
         total = net_ms + cpu["ms"]
+        interval, threads = pipelined_ms(net_ms, scaled)
     return {
         "ms": total, "net_ms": net_ms, "fps": (1e3 / total) if total else None,
+        "pipelined": {"ms": interval, "fps": (1e3 / interval) if interval else None, "threads_ms": threads,
+                      "note": "frame interval of dimde-infer's 4 threads (needs >= 4 CPU cores on the target)"},
         "projection": True,
         "per_graph": per_graph, "cpu_stages": cpu,
         "inputs": {"target": target.label, "precision": precision,

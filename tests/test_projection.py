@@ -46,6 +46,12 @@ def test_end_to_end_counts_iterations_and_cpu_slowdown() -> None:
     assert res["cpu_stages"]["ms"] == pytest.approx(10.0)
     assert res["ms"] == pytest.approx(30.0)
     assert res["projection"] is True
+    # pipelined: flow (prepare thread) 8 ms, nets thread 20 + dsa 2 = 22 ms -> the interval is 22 ms
+    pl = res["pipelined"]
+    assert pl["threads_ms"] == pytest.approx({"decode": 0.0, "prepare": 8.0, "nets": 22.0, "write": 0.0})
+    assert pl["ms"] == pytest.approx(22.0) and pl["fps"] == pytest.approx(1e3 / 22.0)
+    slow = project_end_to_end(costs, 5, {"flow": 9.0, "write": 1.0}, TARGETS["jetson-tx2"], "fp32", eff)
+    assert slow["pipelined"]["ms"] == pytest.approx(36.0) and slow["ms"] == pytest.approx(60.0)
     assert res["inputs"]["calls_per_frame"]["iebins_step"] == 5
     assert res["paper"]["ms"] == 61.9
     assert res["paper"]["paper_model_ms_at_this_efficiency"] == pytest.approx(124.7e9 / (0.67e12 * 0.2) * 1e3)
