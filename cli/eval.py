@@ -14,7 +14,7 @@ from dimde_cli.common import debug_option, handle_errors, parse_size
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
 from dimde_infer.errors import DimdeError
-from dimde_infer.evaluate import (EVAL_SEEDS, FORMATS, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
+from dimde_infer.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
                                   markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
                                   summarise)
 from dimde_infer.gt_formats import protocol_for
@@ -61,6 +61,10 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--iterations", type=int, default=None, help="IEBins steps T (default: the bundle's).")
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
+@click.option("--motion-depth", is_flag=True, help="Depth-aware motion masks (static net first), as dimde-infer --motion-depth.")
+@click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,
+              help="Moving-object masks: the engine's own (flow), or the generator's labels (gt: an oracle "
+                   "that separates mask errors from depth and DSA errors; generator data only).")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads per session.")
 @click.option("--json", "json_path", default=None, help="Write all results to FILE (JSON).")
@@ -70,8 +74,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @handle_errors
 def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | None, gt_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
-         frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool, provider: str,
-         threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
+         motion_depth: bool, masks: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
@@ -80,7 +84,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     cfg = EvalConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
-                     threads=threads, progress=progress)
+                     threads=threads, progress=progress, masks=masks, motion_depth=motion_depth)
     out: dict[str, Any] = {}
     text: list[str] = []
     if pred_dir is not None:

@@ -13,6 +13,11 @@ Ours, closed form per object (NumPy + OpenCV, no torch):
   * ground contact: ring pixels below and beside the lower third of the object (where an object stands
     on the ground, the ground there has the object's depth) get ``bottom_weighting`` times the weight of
     the rest (the ring above an object sees the background behind it);
+  * ground contact first: where the object stands on the ground, the ground pixels just below its
+    lowest pixel in each column (``gap_px`` + 1 .. ``gap_px`` + ``contact_px`` rows down) have the depth
+    of that lowest pixel. With at least ``min_contact`` such pairs and a consistent spread, beta comes
+    from them alone (``support`` = "contact"); otherwise from the whole ring as below (the ring above
+    and beside an object mostly sees the farther background, which biases beta up);
   * log beta = weighted median of r, refined by a few IRLS iterations with Huber weights, scale from
     the weighted MAD; beta is clamped to [beta_min, beta_max];
   * fallback (keep the static depth, beta None, a reason): too little support, support too
@@ -45,6 +50,9 @@ class DSAConfig:
     beta_max: float = 5.0
     irls_iters: int = 3               # Huber IRLS iterations after the weighted median
     huber_k: float = 1.345            # Huber threshold in units of the robust spread
+    contact_px: int = 3               # ground rows below the object's lowest pixel per column (px)
+    min_contact: int = 8              # fewest ground-contact pairs for a contact fit
+    max_contact_spread: float = 0.6   # robust spread of contact log ratios above which the ring is used
 
     def scaled(self, factor: float) -> "DSAConfig":
         """The same settings for an array `factor` times the size (e.g. 1/8): widths x factor, areas x factor^2."""
@@ -54,6 +62,8 @@ class DSAConfig:
                        ring_px=max(1, int(round(self.ring_px * factor))),
                        gap_px=max(0, int(round(self.gap_px * factor))),
                        band_px=max(1, int(round(self.band_px * factor))),
+                       contact_px=max(1, int(round(self.contact_px * factor))),
+                       min_contact=max(2, int(round(self.min_contact * factor))),
                        min_support=max(4, int(round(self.min_support * factor * factor))))
 
 
@@ -67,6 +77,7 @@ class ObjectScale:
     fallback: str | None
     spread: float | None = None       # robust spread of the log ratios (1.4826 weighted MAD)
     clamped: bool = False             # beta hit [beta_min, beta_max]
+    cue: str | None = None            # "contact" (ground below the object) or "ring"
 
 
 def _valid(depth: np.ndarray) -> np.ndarray:
@@ -103,6 +114,35 @@ def ground_contact(obj_mask: np.ndarray) -> np.ndarray:
     top, bottom = rows[0], rows[-1]
     start = bottom - (bottom - top + 1) / 3.0
     return (np.arange(h) > start)[:, None]
+
+
+def contact_log_ratios(depth_static: np.ndarray, depth_dyn: np.ndarray, obj: np.ndarray, others: np.ndarray,
+                       cfg: DSAConfig) -> np.ndarray:
+    """log D_static(ground below) - log D_dyn(object's lowest pixel), one per valid (column, row below)
+    pair: float64 [N]. depth float [H, W] metres; obj, others bool [H, W].
+
+    The ground k = gap_px + 1 .. gap_px + contact_px rows below the contact row is a little nearer than
+    the contact point (on a ground plane by about (k + 0.5) / rows-from-the-horizon: beta comes out
+    5-10 % low for an object 30 rows below the horizon). Moving the samples back along a fitted
+    inverse-depth slope removes that on a clean plane but, measured on held-out generator sequences
+    with the trained nets, halved the share of objects with a consistent fit (the static net's depth
+    just below an object is not plane-like), so the samples are used as they are.
+    """
+    h = obj.shape[0]
+    cols = np.flatnonzero(obj.any(axis=0))
+    if cols.size == 0:
+        return np.zeros(0)
+    bottom = h - 1 - np.argmax(obj[::-1, cols], axis=0)           # lowest object row per column
+    d_obj = depth_dyn[bottom, cols].astype(np.float64)
+    out = []
+    for k in range(cfg.gap_px + 1, cfg.gap_px + cfg.contact_px + 1):
+        rows = bottom + k
+        inside = rows < h
+        r, c, d = rows[inside], cols[inside], d_obj[inside]
+        ds = depth_static[r, c].astype(np.float64)
+        ok = ~obj[r, c] & ~others[r, c] & np.isfinite(ds) & (ds > 0) & np.isfinite(d) & (d > 0)
+        out.append(np.log(ds[ok]) - np.log(d[ok]))
+    return np.concatenate(out)
 
 
 def _nearest_band_values(band: np.ndarray, values: np.ndarray, ring: np.ndarray) -> np.ndarray:
@@ -145,18 +185,24 @@ def fit_beta(depth_static: np.ndarray, depth_dyn: np.ndarray, obj_mask: np.ndarr
         return ObjectScale(label, None, support, "no valid dynamic depth on the object border")
     if support < cfg.min_support:
         return ObjectScale(label, None, support, f"support too small ({support} < {cfg.min_support} px)")
-    dyn_pair = _nearest_band_values(band, depth_dyn.astype(np.float64), ring)
-    # Paper Sec. 3.4: beta_o minimises |beta_o D_dyn(o) - D_static(nearby static)|; ours in log space
-    r = np.log(depth_static[ring].astype(np.float64)) - np.log(dyn_pair)
-    w = np.where(np.broadcast_to(ground_contact(obj), obj.shape)[ring], cfg.bottom_weighting, 1.0)
-    mu, spread = robust_log_scale(r, w, cfg)
-    if not np.isfinite(mu) or spread > cfg.max_support_spread:
+    # Paper Sec. 3.4: beta_o minimises |beta_o D_dyn(o) - D_static(nearby static)|; ours in log space,
+    # on the ground-contact pairs when there are enough of them and they agree, else on the ring
+    r = contact_log_ratios(depth_static, depth_dyn, obj, others_mask.astype(bool), cfg)
+    cue = "contact"
+    mu, spread = robust_log_scale(r, np.ones_like(r), cfg) if r.size >= cfg.min_contact else (np.nan, np.inf)
+    if not np.isfinite(mu) or spread > cfg.max_contact_spread:
+        cue = "ring"
+        dyn_pair = _nearest_band_values(band, depth_dyn.astype(np.float64), ring)
+        r = np.log(depth_static[ring].astype(np.float64)) - np.log(dyn_pair)
+        w = np.where(np.broadcast_to(ground_contact(obj), obj.shape)[ring], cfg.bottom_weighting, 1.0)
+        mu, spread = robust_log_scale(r, w, cfg)
+    if not np.isfinite(mu) or (cue == "ring" and spread > cfg.max_support_spread):
         return ObjectScale(label, None, support, f"support inconsistent (spread {spread:.2f} > "
                            f"{cfg.max_support_spread:.2f})", spread=float(spread))
     beta = float(np.exp(mu))
     clamped = not (cfg.beta_min <= beta <= cfg.beta_max)
     beta = float(np.clip(beta, cfg.beta_min, cfg.beta_max))
-    return ObjectScale(label, beta, support, None, spread=float(spread), clamped=clamped)
+    return ObjectScale(label, beta, support, None, spread=float(spread), clamped=clamped, cue=cue)
 
 
 def _as_2d(a: np.ndarray, name: str) -> np.ndarray:

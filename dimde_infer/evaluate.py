@@ -28,11 +28,12 @@ import cv2
 import numpy as np
 
 from .bundle import Bundle, load_bundle
-from .engine import DepthEngine, EngineConfig
+from .dsa import resize_labels
+from .engine import DepthEngine, EngineConfig, PreparedFrame
 from .errors import DimdeError, InputError
 from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
-from .motion import reference_index
+from .motion import MotionObject, MotionResult, reference_index
 from .sources import natural_key
 from .writers import read_depth_png
 
@@ -55,6 +56,7 @@ SCENARIO_TABLES: dict[str, tuple[str, tuple[str, ...]]] = {
     "table8": ("Object types (paper Table 8)", ("vehicle", "pedestrian", "animal")),
 }
 ABLATION_SCENARIOS = ("mixed", "targets5")
+MASK_SOURCES = ("flow", "gt")
 
 
 @dataclass(frozen=True)
@@ -67,13 +69,22 @@ class EvalConfig:
     provider: str = "auto"
     threads: int | None = None
     progress: bool = False
+    # "flow": the engine's own motion masks; "gt": the generator's moving-object labels replace them
+    # (an oracle, to tell mask errors from depth/DSA errors; never a figure of the product)
+    masks: str = "flow"
+    motion_depth: bool = False
+
+    def __post_init__(self) -> None:
+        """Check the mask source."""
+        if self.masks not in MASK_SOURCES:
+            raise DimdeError(f"masks must be one of {', '.join(MASK_SOURCES)}, got {self.masks!r}")
 
 
 def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
     """A DepthEngine for the bundle with the evaluation settings."""
     return DepthEngine(bundle, EngineConfig(iterations=cfg.iterations, use_dsa=cfg.use_dsa,
                                             use_dynamic=cfg.use_dynamic, provider=cfg.provider,
-                                            threads=cfg.threads))
+                                            threads=cfg.threads, motion_depth=cfg.motion_depth))
 
 
 def _bar(total: int, desc: str, enabled: bool) -> Any:
@@ -83,15 +94,34 @@ def _bar(total: int, desc: str, enabled: bool) -> Any:
     return tqdm(total=total, desc=desc, disable=not enabled, leave=False, file=sys.stderr)
 
 
+def oracle_motion(prepared: PreparedFrame, labels: np.ndarray, hw: tuple[int, int]) -> MotionResult:
+    """The prepared frame's motion with its mask and objects replaced by GT labels int [H0, W0] resized
+    (nearest) to the net size hw; flow kept (zeros on a first frame)."""
+    lab = resize_labels(labels.astype(np.int32), hw[0], hw[1])
+    flow = prepared.motion.flow if prepared.motion is not None else np.zeros(hw + (2,), np.float32)
+    objects = []
+    for k in (int(v) for v in np.unique(lab) if v > 0):
+        ys, xs = np.nonzero(lab == k)
+        objects.append(MotionObject(label=k, area=int(ys.size),
+                                    bbox=(int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max()))))
+    return MotionResult(flow=flow, residual=np.zeros(hw, np.float32), mask=(lab > 0).astype(np.uint8),
+                        labels=lab, objects=objects)
+
+
 def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | None,
-                     progress: bool = False) -> list[np.ndarray]:
-    """Depth (metres, float32 [H, W]) of every frame of uint8 [F, H, W, 3], motion against the reference frame."""
+                     progress: bool = False, gt_labels: np.ndarray | None = None) -> list[np.ndarray]:
+    """Depth (metres, float32 [H, W]) of every frame of uint8 [F, H, W, 3], motion against the reference
+    frame; gt_labels int [F, H, W] (oracle) replace the engine's motion masks."""
     engine.reset()
     out = []
     bar = _bar(len(frames), "frames", progress)
+    g = engine.geometry
     for i in range(len(frames)):
         ref = reference_index(i, len(frames))
-        res = engine.run(frames[i], prev_bgr=None if ref is None else frames[ref], K=K)
+        prepared = engine.prepare(frames[i], prev_bgr=None if ref is None else frames[ref], K=K)
+        if gt_labels is not None:
+            prepared = replace(prepared, motion=oracle_motion(prepared, gt_labels[i], (g.height, g.width)))
+        res = engine.infer(prepared)
         out.append(res.depth)
         bar.update(1)
     bar.close()
@@ -121,7 +151,8 @@ def evaluate_synthetic(bundle: Bundle, folder: str | os.PathLike, cfg: EvalConfi
 
     seq = read_sequence(folder)
     engine = make_engine(bundle, cfg)
-    preds = predict_sequence(engine, seq.frames, seq.K, cfg.progress)
+    preds = predict_sequence(engine, seq.frames, seq.K, cfg.progress,
+                             seq.dynamic if cfg.masks == "gt" else None)
     scorer = DepthScorer(mcfg)
     score_sequence(scorer, preds, seq.depth, seq.dynamic)
     return {"source": str(folder), "format": "synthetic", "frames": len(preds),
@@ -130,6 +161,8 @@ def evaluate_synthetic(bundle: Bundle, folder: str | os.PathLike, cfg: EvalConfi
 
 def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cfg: EvalConfig) -> dict[str, Any]:
     """Single-image evaluation on real RGB-D / KITTI frames; fmt None evaluates every format found in folder."""
+    if cfg.masks == "gt":
+        raise InputError(f"{folder}: --masks gt needs generator sequences (real data has no moving-object labels)")
     formats = [fmt] if fmt else detect_formats(folder)
     if not formats:
         raise InputError(f"{folder}: no gt.npz, KITTI layout or TUM/NYU/SUN RGB-D pairs found (pass --format)")
@@ -251,13 +284,16 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
         for k, seed in enumerate(seeds):
             seq = _render(s, seed, size, frames)
             for v in variants:
-                score_sequence(scorers[(s, v)], predict_sequence(engines[v], seq.frames, seq.K), seq.depth,
+                preds = predict_sequence(engines[v], seq.frames, seq.K,
+                                         gt_labels=seq.dynamic if cfg.masks == "gt" else None)
+                score_sequence(scorers[(s, v)], preds, seq.depth,
                                seq.dynamic, sequence=k)
                 bar.update(1)
     bar.close()
     rows = {g: {s: {v: summarise(scorers[(s, v)].result()) for v in variants} for s in sc} for g, sc in groups.items()}
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
+            "masks": cfg.masks, "motion_depth": cfg.motion_depth,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
@@ -343,10 +379,19 @@ def markdown_results(results: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _mask_text(res: dict[str, Any]) -> str:
+    """Which moving-object masks a table used."""
+    if res.get("masks") == "gt":
+        return "ORACLE masks: the generator's moving-object labels, not the engine's"
+    return "the engine's own motion masks" + (" (depth-aware, --motion-depth)" if res.get("motion_depth") else
+                                              " (flow only)")
+
+
 def markdown_ablation(res: dict[str, Any]) -> str:
     """Paper Table 2 layout with our dynamic-region and object figures beside."""
     lines = [f"Ablation on generator scenarios {', '.join(res['scenarios'])}, seeds {res['seeds']}, "
-             f"{res['frames']} frames at {res['size']['width']}x{res['size']['height']} ({res['scaling']}).", "",
+             f"{res['frames']} frames at {res['size']['width']}x{res['size']['height']} ({res['scaling']}); "
+             f"{_mask_text(res)}.", "",
              "| variant | Abs Rel | RMSE | d<1.25 | d<1.25^2 | d<1.25^3 | dynamic Abs Rel | error bias % |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
     for v, row in res["table"].items():
@@ -360,7 +405,7 @@ def markdown_scenarios(res: dict[str, Any]) -> str:
     lines = []
     for t, rows in res["rows"].items():
         lines += [f"{res['titles'][t]}: seeds {res['seeds']}, {res['frames']} frames at "
-                  f"{res['size']['width']}x{res['size']['height']} ({res['scaling']}).", "",
+                  f"{res['size']['width']}x{res['size']['height']} ({res['scaling']}); {_mask_text(res)}.", "",
                   "| scenario | variant | Abs Rel | RMSE | d<1.25 (%) | dynamic Abs Rel | error bias (%) | object-frames |",
                   "|---|---|---:|---:|---:|---:|---:|---:|"]
         for s, per in rows.items():

@@ -182,6 +182,27 @@ def test_scenario_tables_library(tiny_bundle: Path) -> None:
     assert "Object types (paper Table 8)" in markdown_scenarios(r)
 
 
+def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
+    from dimde_infer import DepthEngine, EngineConfig
+    from dimde_infer.bundle import load_bundle
+    from dimde_infer.evaluate import EvalConfig, oracle_motion, predict_sequence
+    from dimde_infer.synth import SynthConfig, generate
+
+    seq = generate(SynthConfig(height=64, width=192, frames=3, seed=5, scenario="vehicle"))
+    eng = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0, use_dsa=False))
+    p = eng.prepare(seq.frames[1], prev_bgr=seq.frames[0], K=seq.K)
+    m = oracle_motion(p, seq.dynamic[1], (64, 192))
+    assert np.array_equal(m.labels, seq.dynamic[1].astype(np.int32)) and np.array_equal(m.flow, p.motion.flow)
+    assert sorted(o.label for o in m.objects) == sorted(int(v) for v in np.unique(seq.dynamic[1]) if v)
+    # with DSA off the objects' pixels carry the dynamic net's depth, elsewhere the static depth
+    flow_pred = predict_sequence(eng, seq.frames, seq.K)
+    gt_pred = predict_sequence(eng, seq.frames, seq.K, gt_labels=seq.dynamic)
+    inside = seq.dynamic[1] > 0
+    assert inside.any() and not np.allclose(flow_pred[1][inside], gt_pred[1][inside])
+    with pytest.raises(DimdeError, match="masks"):
+        EvalConfig(masks="oracle")
+
+
 # ------------------------------------------------------------------------------------ real data
 
 def test_decoders_on_hand_made_values(tmp_path: Path) -> None:

@@ -4,10 +4,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dimde_infer.dsa import (DSAConfig, ObjectScale, align_objects, border_band, fit_beta,
+from dimde_infer.dsa import (DSAConfig, ObjectScale, align_objects, border_band, contact_log_ratios, fit_beta,
                              resize_labels, support_ring)
 
 H, W = 96, 320
+# DSA's ground-contact samples lie 2-4 rows below an object's lowest row; for the box 31 rows below
+# the horizon in these scenes that ground is ~9 % nearer than the contact point (see contact_log_ratios)
+CONTACT_TOL = 0.12
 FOCAL, CY, CAM_HEIGHT = 230.0, 30.0, 1.5
 
 
@@ -35,11 +38,12 @@ def test_known_scale_error_is_removed(factor: float) -> None:
     dyn = (z_true * factor * (1 + 0.01 * rng.standard_normal((H, W)))).astype(np.float32)
     out, scales = align_objects(static, dyn, labels, DSAConfig())
     assert len(scales) == 1 and scales[0].fallback is None and scales[0].label == 1
-    assert scales[0].beta == pytest.approx(1.0 / factor, rel=0.05)
+    assert scales[0].beta == pytest.approx(1.0 / factor, rel=CONTACT_TOL) and scales[0].cue == "contact"
+    assert scales[0].beta < 1.0 / factor          # the ground below is nearer: never the other way
     obj_depth = float(np.median(out[labels == 1]))
-    assert obj_depth == pytest.approx(z_true, rel=0.05)
-    # within 5% of the static depth around it: the ground beside its contact row
-    assert obj_depth == pytest.approx(float(np.median(static[61, 125:140])), rel=0.05)
+    assert obj_depth == pytest.approx(z_true, rel=CONTACT_TOL)
+    # close to the static depth around it: the ground beside its contact row
+    assert obj_depth == pytest.approx(float(np.median(static[61, 125:140])), rel=CONTACT_TOL)
     # outside the object nothing changes
     np.testing.assert_array_equal(out[labels == 0], static[labels == 0])
     assert out.dtype == np.float32 and np.isfinite(out).all()
@@ -50,8 +54,11 @@ def test_bottom_weighting_beats_background_above() -> None:
     static, labels, z_true = ground_scene((140, 40, 179, 61))
     static[:40, :] = 60.0                 # far wall right above the object
     dyn = np.full((H, W), 3.0 * z_true, np.float32)
-    _, uniform = align_objects(static, dyn, labels, DSAConfig(bottom_weighting=1.0, max_support_spread=9))
-    _, weighted = align_objects(static, dyn, labels, DSAConfig())
+    ring_only = 10 ** 6                   # no contact fit: this tests the ring's weighting
+    _, uniform = align_objects(static, dyn, labels, DSAConfig(bottom_weighting=1.0, max_support_spread=9,
+                                                              min_contact=ring_only))
+    _, weighted = align_objects(static, dyn, labels, DSAConfig(min_contact=ring_only))
+    assert weighted[0].cue == "ring"
     err_w = abs(weighted[0].beta * 3.0 - 1.0)
     err_u = abs(uniform[0].beta * 3.0 - 1.0)
     assert err_w < 0.05 and err_w < err_u
@@ -102,7 +109,7 @@ def test_nan_and_invalid_depth_never_leak() -> None:
     dyn[61, 160:170] = 0.0
     static[62:64, 100:200] = np.nan       # part of the ring
     out, scales = align_objects(static, dyn, labels, DSAConfig())
-    assert scales[0].beta == pytest.approx(0.5, rel=0.05)
+    assert scales[0].beta == pytest.approx(0.5, rel=CONTACT_TOL)
     inside = labels == 1
     assert np.isfinite(out[inside]).all()
     # where the dynamic depth is invalid the static depth is kept
@@ -127,9 +134,9 @@ def test_two_objects_get_their_own_scale() -> None:
     dyn = np.where(labels == 1, 2.5 * z1, 0.4 * z2).astype(np.float32)
     out, scales = align_objects(static, dyn, labels, DSAConfig())
     by = {s.label: s for s in scales}
-    assert by[1].beta == pytest.approx(0.4, rel=0.05) and by[2].beta == pytest.approx(2.5, rel=0.05)
-    assert np.median(out[labels == 1]) == pytest.approx(z1, rel=0.05)
-    assert np.median(out[labels == 2]) == pytest.approx(z2, rel=0.05)
+    assert by[1].beta == pytest.approx(0.4, rel=CONTACT_TOL) and by[2].beta == pytest.approx(2.5, rel=CONTACT_TOL)
+    assert np.median(out[labels == 1]) == pytest.approx(z1, rel=CONTACT_TOL)
+    assert np.median(out[labels == 2]) == pytest.approx(z2, rel=CONTACT_TOL)
 
 
 def test_low_resolution_with_scaled_config() -> None:
@@ -157,7 +164,7 @@ def test_fit_beta_direct_and_helpers() -> None:
     static, labels, z_true = ground_scene((140, 40, 179, 61))
     obj = labels == 1
     s = fit_beta(static, np.full((H, W), z_true / 2, np.float32), obj, np.zeros_like(obj), DSAConfig(), label=7)
-    assert isinstance(s, ObjectScale) and s.label == 7 and s.beta == pytest.approx(2.0, rel=0.05)
+    assert isinstance(s, ObjectScale) and s.label == 7 and s.beta == pytest.approx(2.0, rel=CONTACT_TOL)
     band = border_band(obj, DSAConfig(band_px=2))
     assert band.sum() == 40 * 22 - 36 * 18    # a 40 x 22 box minus its core shrunk by 2 px a side
     assert not (band & ~obj).any()
@@ -178,3 +185,18 @@ def test_shape_mismatch_is_rejected() -> None:
     with pytest.raises(ValueError):
         align_objects(np.ones((10, 10), np.float32), np.ones((10, 12), np.float32),
                       np.zeros((10, 10), np.int32), DSAConfig())
+
+
+def test_ground_contact_beats_a_far_background_and_ring_is_the_fallback() -> None:
+    """Ground below the object decides beta even when most of the ring sees a far wall; an object on
+    the image's bottom edge has no ground below it, so the ring decides."""
+    static, labels, z_true = ground_scene((140, 40, 179, 61))
+    static[:58, :] = 60.0                 # far wall above and beside all but the object's lowest rows
+    dyn = np.full((H, W), 3.0 * z_true, np.float32)
+    _, scales = align_objects(static, dyn, labels, DSAConfig())
+    assert scales[0].cue == "contact" and scales[0].beta * 3.0 == pytest.approx(1.0, rel=CONTACT_TOL)
+    r = contact_log_ratios(static, dyn, labels == 1, np.zeros((H, W), bool), DSAConfig())
+    assert r.size == 40 * DSAConfig().contact_px  # one pair per object column and row below
+    static2, labels2, z2 = ground_scene((140, 70, 179, H - 1))
+    _, s2 = align_objects(static2, np.full((H, W), 2.0 * z2, np.float32), labels2, DSAConfig())
+    assert s2[0].cue == "ring" and s2[0].beta is not None
