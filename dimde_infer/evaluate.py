@@ -109,9 +109,11 @@ def oracle_motion(prepared: PreparedFrame, labels: np.ndarray, hw: tuple[int, in
 
 
 def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | None,
-                     progress: bool = False, gt_labels: np.ndarray | None = None) -> list[np.ndarray]:
+                     progress: bool = False, gt_labels: np.ndarray | None = None,
+                     masks_out: list[np.ndarray] | None = None) -> list[np.ndarray]:
     """Depth (metres, float32 [H, W]) of every frame of uint8 [F, H, W, 3], motion against the reference
-    frame; gt_labels int [F, H, W] (oracle) replace the engine's motion masks."""
+    frame; gt_labels int [F, H, W] (oracle) replace the engine's motion masks; the engine's moving-object
+    masks (uint8 [H, W]) are appended to masks_out when given."""
     engine.reset()
     out = []
     bar = _bar(len(frames), "frames", progress)
@@ -123,6 +125,8 @@ def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | No
             prepared = replace(prepared, motion=oracle_motion(prepared, gt_labels[i], (g.height, g.width)))
         res = engine.infer(prepared)
         out.append(res.depth)
+        if masks_out is not None:
+            masks_out.append(res.mask)
         bar.update(1)
     bar.close()
     return out
@@ -279,22 +283,33 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
     engines = _variant_engines(bundle, cfg, variants)
     scenarios = sorted({s for g in groups.values() for s in g})
     scorers = {(s, v): DepthScorer(SYNTH_METRICS) for s in scenarios for v in variants}
+    overlap = {(s, v): [0, 0] for s in scenarios for v in variants}   # mask intersection, union (pixels)
     bar = _bar(len(scenarios) * len(seeds) * len(variants), "sequences", cfg.progress)
     for s in scenarios:
         for k, seed in enumerate(seeds):
             seq = _render(s, seed, size, frames)
             for v in variants:
+                masks: list[np.ndarray] = []
                 preds = predict_sequence(engines[v], seq.frames, seq.K,
-                                         gt_labels=seq.dynamic if cfg.masks == "gt" else None)
+                                         gt_labels=seq.dynamic if cfg.masks == "gt" else None, masks_out=masks)
+                for m, gt in zip(masks, seq.dynamic):
+                    overlap[(s, v)][0] += int(((m > 0) & (gt > 0)).sum())
+                    overlap[(s, v)][1] += int(((m > 0) | (gt > 0)).sum())
                 score_sequence(scorers[(s, v)], preds, seq.depth,
                                seq.dynamic, sequence=k)
                 bar.update(1)
     bar.close()
-    rows = {g: {s: {v: summarise(scorers[(s, v)].result()) for v in variants} for s in sc} for g, sc in groups.items()}
+    rows = {g: {s: {v: {**summarise(scorers[(s, v)].result()), "mask_iou": _iou(*overlap[(s, v)])}
+                    for v in variants} for s in sc} for g, sc in groups.items()}
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": cfg.motion_depth,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
+
+
+def _iou(inter: int, union: int) -> float:
+    """Pooled intersection over union of moving-object masks (NaN when neither has a pixel)."""
+    return float(inter / union) if union else float("nan")
 
 
 def run_ablation(bundle: Bundle, cfg: EvalConfig, seeds: tuple[int, ...] = EVAL_SEEDS,
@@ -392,11 +407,12 @@ def markdown_ablation(res: dict[str, Any]) -> str:
     lines = [f"Ablation on generator scenarios {', '.join(res['scenarios'])}, seeds {res['seeds']}, "
              f"{res['frames']} frames at {res['size']['width']}x{res['size']['height']} ({res['scaling']}); "
              f"{_mask_text(res)}.", "",
-             "| variant | Abs Rel | RMSE | d<1.25 | d<1.25^2 | d<1.25^3 | dynamic Abs Rel | error bias % |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+             "| variant | Abs Rel | RMSE | d<1.25 | d<1.25^2 | d<1.25^3 | dynamic Abs Rel | error bias % | mask IoU |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for v, row in res["table"].items():
         lines.append(f"| {VARIANT_LABELS[v]} | {_c(row['abs_rel'])} | {_c(row['rmse'])} | {_c(row['a1'])} | "
-                     f"{_c(row['a2'])} | {_c(row['a3'])} | {_c(row['dyn_abs_rel'])} | {_c(row['error_bias_pct'], 1)} |")
+                     f"{_c(row['a2'])} | {_c(row['a3'])} | {_c(row['dyn_abs_rel'])} | {_c(row['error_bias_pct'], 1)} | "
+                     f"{_c(row.get('mask_iou'))} |")
     return "\n".join(lines) + "\n"
 
 
@@ -406,12 +422,12 @@ def markdown_scenarios(res: dict[str, Any]) -> str:
     for t, rows in res["rows"].items():
         lines += [f"{res['titles'][t]}: seeds {res['seeds']}, {res['frames']} frames at "
                   f"{res['size']['width']}x{res['size']['height']} ({res['scaling']}); {_mask_text(res)}.", "",
-                  "| scenario | variant | Abs Rel | RMSE | d<1.25 (%) | dynamic Abs Rel | error bias (%) | object-frames |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|"]
+                  "| scenario | variant | Abs Rel | RMSE | d<1.25 (%) | dynamic Abs Rel | error bias (%) | object-frames | mask IoU |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
         for s, per in rows.items():
             for v, row in per.items():
                 lines.append(f"| {s} | {VARIANT_LABELS[v]} | {_c(row['abs_rel'])} | {_c(row['rmse'])} | "
                              f"{_c(100 * row['a1'], 1)} | {_c(row['dyn_abs_rel'])} | "
-                             f"{_c(row['error_bias_pct'], 1)} | {row['objects']} |")
+                             f"{_c(row['error_bias_pct'], 1)} | {row['objects']} | {_c(row.get('mask_iou'))} |")
         lines.append("")
     return "\n".join(lines)

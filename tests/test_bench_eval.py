@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -167,7 +168,15 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     assert set(r["table"]) == {"full", "no_iebins", "no_dsa", "neither"} and r["seeds"] == [10000]
     for row in r["table"].values():
         assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1
+        assert math.isnan(row["mask_iou"]) or 0 <= row["mask_iou"] <= 1
+    assert "| mask IoU |" in res.output and "flow only" in res.output
     assert _invoke(eval_main, ["--no-progress"]).exit_code == 2
+    # oracle masks: the engine's mask is the GT mask, so the IoU is 1 wherever an object moves
+    res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--frames", "2", "--seed", "10000",
+                              "--json", str(out), "--no-progress", "--masks", "gt"])
+    assert res.exit_code == 0, res.output
+    iou = json.loads(out.read_text())["ablation"]["table"]["full"]["mask_iou"]
+    assert iou == pytest.approx(1.0, abs=0.02)
 
 
 def test_scenario_tables_library(tiny_bundle: Path) -> None:
