@@ -18,6 +18,11 @@ dimde-export "$CKPT" --out "$BUNDLE" --height "${NET_H:-96}" --width "${NET_W:-3
 
 dimde-eval --bundle "$BUNDLE" --ablation --seed "$SEEDS" --frames 8 --markdown --json "$FIG/ablation.json" \
   --no-progress | tee "$FIG/ablation.md"
+dimde-eval --bundle "$BUNDLE" --ablation --seed "$SEEDS" --frames 8 --markdown --json "$FIG/ablation_motion_depth.json" \
+  --motion-depth --no-progress | tee "$FIG/ablation_motion_depth.md"
+# oracle masks (the generator's moving-object labels): separates mask errors from depth / DSA errors
+dimde-eval --bundle "$BUNDLE" --ablation --seed "$SEEDS" --frames 8 --markdown --json "$FIG/ablation_oracle_masks.json" \
+  --masks gt --no-progress | tee "$FIG/ablation_oracle_masks.md"
 dimde-eval --bundle "$BUNDLE" --scenarios --seed "$SEEDS" --frames 8 --markdown --json "$FIG/scenarios.json" \
   --no-progress | tee "$FIG/scenarios.md"
 for fmt in kitti:kitti_object tum:open3d_rgbd nyu:open3d_rgbd sun:open3d_rgbd; do
