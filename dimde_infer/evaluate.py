@@ -269,6 +269,7 @@ def summarise(result: dict[str, Any], scaling: str = "median") -> dict[str, floa
     s = result["scalings"][scaling]
     row = {k: s["all"]["frame_mean"][k] for k in METRIC_KEYS}
     row.update({"dyn_abs_rel": s["dynamic"]["frame_mean"]["abs_rel"],
+                "static_abs_rel": s["static"]["frame_mean"]["abs_rel"],
                 "b_rmse": s["boundary"]["frame_mean"]["rmse"], "b_abs_rel": s["boundary"]["frame_mean"]["abs_rel"],
                 "error_bias_pct": s["objects"]["error_bias_pct"], "objects": s["objects"]["count"],
                 "global_abs_rel": result["scalings"]["global"]["all"]["frame_mean"]["abs_rel"]})
@@ -407,11 +408,13 @@ def markdown_ablation(res: dict[str, Any]) -> str:
     lines = [f"Ablation on generator scenarios {', '.join(res['scenarios'])}, seeds {res['seeds']}, "
              f"{res['frames']} frames at {res['size']['width']}x{res['size']['height']} ({res['scaling']}); "
              f"{_mask_text(res)}.", "",
-             "| variant | Abs Rel | RMSE | d<1.25 | d<1.25^2 | d<1.25^3 | dynamic Abs Rel | error bias % | mask IoU |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "| variant | Abs Rel | RMSE | d<1.25 | d<1.25^2 | d<1.25^3 | static Abs Rel | dynamic Abs Rel | "
+             "error bias % | mask IoU |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for v, row in res["table"].items():
         lines.append(f"| {VARIANT_LABELS[v]} | {_c(row['abs_rel'])} | {_c(row['rmse'])} | {_c(row['a1'])} | "
-                     f"{_c(row['a2'])} | {_c(row['a3'])} | {_c(row['dyn_abs_rel'])} | {_c(row['error_bias_pct'], 1)} | "
+                     f"{_c(row['a2'])} | {_c(row['a3'])} | {_c(row.get('static_abs_rel'))} | {_c(row['dyn_abs_rel'])} | "
+                     f"{_c(row['error_bias_pct'], 1)} | "
                      f"{_c(row.get('mask_iou'))} |")
     return "\n".join(lines) + "\n"
 
