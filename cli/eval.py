@@ -62,6 +62,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
 @click.option("--motion-depth", is_flag=True, help="Depth-aware motion masks (static net first), as dimde-infer --motion-depth.")
+@click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
+              help="Motion masks at this multiple of the net size when the frames are that large.")
 @click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,
               help="Moving-object masks: the engine's own (flow), or the generator's labels (gt: an oracle "
                    "that separates mask errors from depth and DSA errors; generator data only).")
@@ -75,7 +77,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | None, gt_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool, masks: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool, motion_scale: int, masks: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
@@ -84,7 +86,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     cfg = EvalConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
-                     threads=threads, progress=progress, masks=masks, motion_depth=motion_depth)
+                     threads=threads, progress=progress, masks=masks, motion_depth=motion_depth,
+                     motion_scale=motion_scale)
     out: dict[str, Any] = {}
     text: list[str] = []
     if pred_dir is not None:

@@ -30,7 +30,7 @@ from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .dsa import DSAConfig, align_objects, resize_labels
 from .errors import DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
-from .motion import FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels
+from .motion import FlowEstimator, MotionConfig, MotionObject, MotionResult, estimate_motion, motion_channels
 from .sources import to_bgr_uint8
 
 MAX_ITERATIONS = 8
@@ -57,6 +57,10 @@ class EngineConfig:
     # (a fixed-size bundle always runs the whole frame). Its input is M * I, zero outside the objects.
     dynamic_crop: bool = True
     dynamic_margin: int = 32
+    # motion masks are computed at motion_scale x the net size when the source frame is at least that
+    # large (then resized to the net size): small objects and slow motions need the pixels (measured on
+    # generator sequences with exact depth: mask IoU 0.56 at 640x192 against 0.24 at 320x96)
+    motion_scale: int = 2
 
 
 @dataclass(frozen=True)
@@ -166,6 +170,27 @@ def crop_box(mask: np.ndarray, margin: int, multiple: int = 32) -> tuple[int, in
     return y0, y1, x0, x1
 
 
+def resize_motion(res: MotionResult, hw: tuple[int, int]) -> MotionResult:
+    """A MotionResult computed on another grid, at (h, w): flow and residual resampled and rescaled to
+    pixels of the new grid, labels by nearest neighbour, objects' areas and boxes recounted."""
+    H, W = res.mask.shape
+    if (H, W) == hw:
+        return res
+    sy, sx = hw[0] / H, hw[1] / W
+    flow = cv2.resize(res.flow, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.array([sx, sy], np.float32)
+    residual = cv2.resize(res.residual, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.float32(sx)
+    labels = resize_labels(res.labels, hw[0], hw[1])
+    objects = []
+    for obj in res.objects:
+        ys, xs = np.nonzero(labels == obj.label)
+        if ys.size:
+            objects.append(MotionObject(label=obj.label, area=int(ys.size),
+                                        bbox=(int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max()))))
+    return MotionResult(flow=flow.astype(np.float32), residual=residual.astype(np.float32),
+                        mask=(labels > 0).astype(np.uint8), labels=labels, objects=objects,
+                        ego=res.ego, timings=res.timings)
+
+
 def _finite(*arrays: np.ndarray) -> bool:
     """True if every array is all finite."""
     return all(bool(np.isfinite(a).all()) for a in arrays)
@@ -202,15 +227,17 @@ class _Clock:
 
 @dataclass(frozen=True)
 class PreparedFrame:
-    """A frame after `DepthEngine.prepare`: source frame BGR uint8 [H, W, 3], K (source and net
-    pixels), net-size BGR frames (this and previous), net input float32 [1, 3, H, W], motion (None
-    without a previous frame or with motion_depth), flags so far, and the frame's clock."""
+    """A frame after `DepthEngine.prepare`: source frame BGR uint8 [H, W, 3], K (source pixels and
+    motion-image pixels), the net-size BGR frame, the motion-size BGR frames (this and previous), net
+    input float32 [1, 3, H, W], motion at the net size (None without a previous frame or with
+    motion_depth), flags so far, and the frame's clock."""
 
     frame: np.ndarray
     K_src: np.ndarray
-    K_net: np.ndarray
+    K_motion: np.ndarray
     small: np.ndarray
-    prev_small: np.ndarray | None
+    motion_image: np.ndarray
+    prev_motion_image: np.ndarray | None
     x: np.ndarray
     motion: MotionResult | None
     flags: list[str]
@@ -243,14 +270,14 @@ class DepthEngine:
         self.sessions = create_sessions(self.bundle, self.cfg.provider, self.cfg.threads)
         self.providers = session_providers(self.sessions)
         self._flow = FlowEstimator(self.cfg.motion.dis_preset)
-        self._prev_small: np.ndarray | None = None
+        self._prev_motion: np.ndarray | None = None
         self._log_scale: float | None = None
 
     # ------------------------------------------------------------------ state
 
     def reset(self) -> None:
         """Forget the previous frame and the running scale (start of a new video)."""
-        self._prev_small = None
+        self._prev_motion = None
         self._log_scale = None
 
     def default_intrinsics(self, height: int, width: int) -> np.ndarray:
@@ -268,13 +295,25 @@ class DepthEngine:
         """Run one graph; outputs in contract order."""
         return self.sessions[name].run(None, feeds)
 
-    def _motion(self, prev_small: np.ndarray | None, small: np.ndarray, K_net: np.ndarray,
+    def motion_size(self, src_hw: tuple[int, int]) -> tuple[int, int]:
+        """Size (h, w) the motion masks are computed at for a source of src_hw pixels."""
+        g, s = self.geometry, max(1, int(self.cfg.motion_scale))
+        if src_hw[0] >= s * g.height and src_hw[1] >= s * g.width:
+            return s * g.height, s * g.width
+        return g.height, g.width
+
+    def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray,
                 clock: _Clock, depth: np.ndarray | None = None) -> MotionResult | None:
-        """Flow and moving objects at the net size (None without a previous frame); depth float32 [H, W]
-        (metres, any global scale) turns on the depth-aware motion path."""
-        if prev_small is None:
+        """Flow and moving objects from motion-size BGR frames, returned at the net size (None without
+        a previous frame); depth float32 [H, W] (net size, metres, any global scale) turns on the
+        depth-aware motion path."""
+        if prev_img is None:
             return None
-        res = estimate_motion(prev_small, small, K_net, self.cfg.motion, self._flow, depth=depth)
+        hw = img.shape[:2]
+        if depth is not None and depth.shape != hw:
+            depth = cv2.resize(depth, (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
+        res = estimate_motion(prev_img, img, K_motion, self.cfg.motion, self._flow, depth=depth)
+        res = resize_motion(res, (self.geometry.height, self.geometry.width))
         clock.add("flow", res.timings.get("flow", 0.0))
         clock.add("mask", res.timings.get("total", 0.0) - res.timings.get("flow", 0.0))
         clock.lap("_motion")
@@ -373,19 +412,21 @@ class DepthEngine:
         src_hw = frame.shape[:2]
         g = self.geometry
         K_src = self.default_intrinsics(*src_hw) if K is None else _as_K(K)
-        K_net = scale_intrinsics(K_src, src_hw, (g.height, g.width))
+        m_hw = self.motion_size(src_hw)
+        K_motion = scale_intrinsics(K_src, src_hw, m_hw)
         small = _resize(frame, (g.height, g.width))
         x = self.preprocess(small)
-        prev_small = _resize(_as_frame(prev_bgr, "previous frame"), (g.height, g.width)) \
-            if prev_bgr is not None else self._prev_small
-        self._prev_small = small
+        motion_img = small if m_hw == small.shape[:2] else _resize(frame, m_hw)
+        prev_img = _resize(_as_frame(prev_bgr, "previous frame"), m_hw) if prev_bgr is not None \
+            else None if self._prev_motion is None else _resize(self._prev_motion, m_hw)
+        self._prev_motion = motion_img
         clock.lap("preprocess")
         flags: list[str] = []
-        if prev_small is None:
+        if prev_img is None:
             flags.append("no_previous_frame")
         # with motion_depth the motion test needs the static net's depth, so it waits for `infer`
-        motion = None if self.cfg.motion_depth else self._motion(prev_small, small, K_net, clock)
-        return PreparedFrame(frame, K_src, K_net, small, prev_small, x, motion, flags, clock)
+        motion = None if self.cfg.motion_depth else self._motion(prev_img, motion_img, K_motion, clock)
+        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, flags, clock)
 
     def infer(self, p: "PreparedFrame") -> FrameResult:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
@@ -394,7 +435,7 @@ class DepthEngine:
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             static = self._static(x, clock, flags)
-            motion = self._motion(p.prev_small, p.small, p.K_net, clock,
+            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock,
                                   None if static is None else static[1][0, 0])
         else:
             static = self._static(x, clock, flags)

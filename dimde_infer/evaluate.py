@@ -73,6 +73,7 @@ class EvalConfig:
     # (an oracle, to tell mask errors from depth/DSA errors; never a figure of the product)
     masks: str = "flow"
     motion_depth: bool = False
+    motion_scale: int = 2
 
     def __post_init__(self) -> None:
         """Check the mask source."""
@@ -84,7 +85,8 @@ def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
     """A DepthEngine for the bundle with the evaluation settings."""
     return DepthEngine(bundle, EngineConfig(iterations=cfg.iterations, use_dsa=cfg.use_dsa,
                                             use_dynamic=cfg.use_dynamic, provider=cfg.provider,
-                                            threads=cfg.threads, motion_depth=cfg.motion_depth))
+                                            threads=cfg.threads, motion_depth=cfg.motion_depth,
+                                            motion_scale=cfg.motion_scale))
 
 
 def _bar(total: int, desc: str, enabled: bool) -> Any:
@@ -304,7 +306,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
                     for v in variants} for s in sc} for g, sc in groups.items()}
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
-            "masks": cfg.masks, "motion_depth": cfg.motion_depth,
+            "masks": cfg.masks, "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 

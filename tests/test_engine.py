@@ -464,3 +464,42 @@ def test_prepare_then_infer_equals_run(tiny_bundle: Path, moving_frames: list) -
         np.testing.assert_array_equal(r1.depth, r2.depth)
         np.testing.assert_array_equal(r1.labels, r2.labels)
         assert r2.timings_ms["total"] >= r2.timings_ms["static"]
+
+
+def test_resize_motion_rescales_flow_labels_and_objects() -> None:
+    from dimde_infer.engine import resize_motion
+    from dimde_infer.motion import MotionObject, MotionResult
+
+    labels = np.zeros((40, 80), np.int32)
+    labels[10:20, 20:40] = 3
+    flow = np.zeros((40, 80, 2), np.float32)
+    flow[..., 0], flow[..., 1] = 4.0, -2.0
+    res = MotionResult(flow=flow, residual=np.full((40, 80), 2.0, np.float32), mask=(labels > 0).astype(np.uint8),
+                       labels=labels, objects=[MotionObject(label=3, area=200, bbox=(20, 10, 39, 19))])
+    small = resize_motion(res, (20, 40))
+    assert small.flow.shape == (20, 40, 2) and np.allclose(small.flow[..., 0], 2.0) and np.allclose(small.flow[..., 1], -1.0)
+    assert np.allclose(small.residual, 1.0)                 # pixels of the smaller grid
+    assert small.labels.shape == (20, 40) and set(np.unique(small.labels)) == {0, 3}
+    (obj,) = small.objects
+    assert obj.label == 3 and obj.area == 50 and obj.bbox == (10, 5, 19, 9)
+    assert np.array_equal(small.mask, (small.labels > 0).astype(np.uint8))
+    assert resize_motion(res, (40, 80)) is res
+
+
+def test_motion_runs_at_twice_the_net_size_for_large_sources(tiny_bundle: Path, moving_frames: list) -> None:
+    big = [cv2.resize(f, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR) for f in moving_frames]
+    eng = _engine(tiny_bundle, iterations=0)
+    g = eng.geometry
+    assert eng.motion_size(big[0].shape[:2]) == (2 * g.height, 2 * g.width)
+    assert eng.motion_size(moving_frames[0].shape[:2]) == (g.height, g.width)
+    p = eng.prepare(big[2], prev_bgr=big[1])
+    assert p.motion_image.shape[:2] == (2 * g.height, 2 * g.width)
+    assert p.motion.mask.shape == (g.height, g.width) and len(p.motion.objects) == 1
+    # the block moves 3 px per frame at the tiny size, 6 px in the doubled frames: the flow comes back
+    # in net pixels
+    inside = p.motion.labels > 0
+    assert abs(float(np.median(p.motion.flow[..., 0][inside]))) == pytest.approx(3.0, abs=1.0)
+    one = _engine(tiny_bundle, iterations=0, motion_scale=1)
+    assert one.motion_size(big[0].shape[:2]) == (g.height, g.width)
+    r = eng.infer(p)
+    assert r.mask.shape == big[0].shape[:2] and r.mask.sum() > 0
