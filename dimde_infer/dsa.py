@@ -142,7 +142,7 @@ def contact_log_ratios(depth_static: np.ndarray, depth_dyn: np.ndarray, obj: np.
         ds = depth_static[r, c].astype(np.float64)
         ok = ~obj[r, c] & ~others[r, c] & np.isfinite(ds) & (ds > 0) & np.isfinite(d) & (d > 0)
         out.append(np.log(ds[ok]) - np.log(d[ok]))
-    return np.concatenate(out)
+    return np.concatenate(out) if out else np.zeros(0)
 
 
 def _nearest_band_values(band: np.ndarray, values: np.ndarray, ring: np.ndarray) -> np.ndarray:
@@ -237,7 +237,7 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
     out = ds.astype(np.float32, copy=True)
     any_obj = lab > 0
     dyn_ok = _valid(dd)
-    margin = cfg.gap_px + cfg.ring_px + 1
+    margin = cfg.gap_px + max(cfg.ring_px, cfg.contact_px) + 1
     scales: list[ObjectScale] = []
     for k in np.unique(lab[any_obj]):
         obj = lab == k

@@ -197,7 +197,7 @@ def _finite(*arrays: np.ndarray) -> bool:
 
 
 class _Clock:
-    """Collects per-stage wall times in milliseconds (waiting between `pause` and `resume` excluded)."""
+    """Collects per-stage wall times in milliseconds (the wait before each `resume` excluded)."""
 
     def __init__(self) -> None:
         self.ms: dict[str, float] = {}
@@ -324,8 +324,10 @@ class DepthEngine:
         `dynamic_crop` only inside the objects' box, `fill` [H, W] (the static depth) elsewhere."""
         mask = motion.mask.astype(np.float32)[None, None]
         channels = motion_channels(motion, self.flow_scale)[None]
-        box = crop_box(motion.mask, self.cfg.dynamic_margin) \
-            if self.cfg.dynamic_crop and self.bundle.manifest.dynamic_size else None
+        # CPU only: on CUDA / TensorRT every new input shape costs an algorithm search / engine build
+        crop = self.cfg.dynamic_crop and self.bundle.manifest.dynamic_size and \
+            self.providers.get("dynamic_net") == "CPUExecutionProvider"
+        box = crop_box(motion.mask, self.cfg.dynamic_margin) if crop else None
         if box is None:
             # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), flow cues as extra input channels
             feeds = {"image": np.ascontiguousarray(x * mask), "motion": channels}

@@ -79,6 +79,9 @@ class EvalConfig:
         """Check the mask source."""
         if self.masks not in MASK_SOURCES:
             raise DimdeError(f"masks must be one of {', '.join(MASK_SOURCES)}, got {self.masks!r}")
+        if self.masks == "gt" and self.motion_depth:
+            raise DimdeError("--masks gt replaces the motion masks; --motion-depth (a way to compute them) "
+                             "does not combine with it")
 
 
 def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
@@ -327,7 +330,8 @@ def run_ablation(bundle: Bundle, cfg: EvalConfig, seeds: tuple[int, ...] = EVAL_
 
 
 def _mean_rows(rows: list[dict[str, float]]) -> dict[str, float]:
-    """Mean of table rows over scenarios (NaN-aware; counts are summed)."""
+    """Mean of table rows over scenarios (NaN-aware; counts are summed; mask_iou is then the mean of the
+    scenarios' pooled IoUs)."""
     out = {}
     for k in rows[0]:
         vals = [r[k] for r in rows if r[k] is not None and not (isinstance(r[k], float) and math.isnan(r[k]))]
@@ -361,7 +365,8 @@ def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt
     header = {"format": "dimde-eval/1", "bundle": {"name": bundle.name, "path": str(bundle.path),
                                                    "manifest_sha256": bundle.manifest_sha256},
               "engine": {"iterations": cfg.iterations, "use_dsa": cfg.use_dsa, "use_dynamic": cfg.use_dynamic,
-                         "provider": cfg.provider}}
+                         "provider": cfg.provider, "masks": cfg.masks, "motion_depth": cfg.motion_depth,
+                         "motion_scale": cfg.motion_scale}}
     if fmt == "synthetic" or (fmt is None and (data / "gt.npz").is_file()):
         return {**header, "results": {"synthetic": evaluate_synthetic(bundle, data, cfg)}}
     return {**header, "results": evaluate_real(bundle, data, fmt, cfg)}

@@ -3,13 +3,15 @@
 Per graph: ms = max(FLOPs / (peak x efficiency), bytes / bandwidth), FP32 or FP16 (FP16 doubles
 the peak of the targets below and halves the bytes of floating-point tensors).
 End to end per frame: static_net + dynamic_net (assumed to run on every frame: the worst case) +
-T x iebins_step, plus the non-net stages (decode, flow, mask, IEBins arithmetic, DSA, upsample,
-write) measured on this CPU and multiplied by the target's assumed CPU slowdown, or "not projected"
+T x iebins_step, plus the non-net stages (decode, preprocess, flow, mask, DSA, upsample, write) measured on this CPU and multiplied by the target's assumed CPU slowdown, or "not projected"
 when the target has none. Launch overheads, host-device copies and engine build are not modelled.
 That sum is the latency of one frame. `dimde-infer` runs four threads (decode; prepare = preprocess,
 flow, mask; nets + IEBins + DSA + upsample; write), so on a target with at least four CPU cores (the
 TX2 has six) frames leave at the pace of the slowest thread: the "pipelined" interval = max over
-threads of that thread's projected ms; the per-thread figures are in the result.
+threads of that thread's projected ms; the per-thread figures are in the result. The thread map is
+that of the default path: with `--motion-depth`, flow and masks run on the nets thread instead.
+The IEBins bin arithmetic (NumPy, between steps) is timed inside each `iebins_<t>` stage and so is
+replaced by the projected graph time, not scaled by the CPU slowdown (an optimistic simplification).
 
 Efficiency: the default is the FastDepth figure of ANCHORS.md (0.74 GFLOPs in 5.6 ms on a TX2 =
 132 GFLOP/s = 20 % of its 0.67 TFLOP/s FP32 peak), used for both targets and both precisions.

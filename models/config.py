@@ -10,6 +10,7 @@ from dimde_infer.iebins import IEBinsConfig
 
 ENCODERS = ("resnet18", "mobile")
 PRESETS = ("cpu", "paper")
+LEGACY_POSE_SCALE = 0.01
 
 
 @dataclass(frozen=True)
@@ -106,6 +107,9 @@ class ModelConfig:
             raise DimdeError(f"model config: expected a mapping, got {type(data).__name__}")
         known = {f.name for f in dataclasses.fields(cls)}
         kwargs = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in known}
+        # checkpoints written before the pose scales were fields used Monodepth2's 0.01 for both
+        for old_key in ("pose_rotation_scale", "pose_translation_scale"):
+            kwargs.setdefault(old_key, LEGACY_POSE_SCALE)
         try:
             return cls(**kwargs)
         except (TypeError, ValueError) as exc:

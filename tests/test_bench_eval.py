@@ -168,7 +168,7 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     assert set(r["table"]) == {"full", "no_iebins", "no_dsa", "neither"} and r["seeds"] == [10000]
     for row in r["table"].values():
         assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1
-        assert math.isnan(row["mask_iou"]) or 0 <= row["mask_iou"] <= 1
+        assert row["mask_iou"] is None or math.isnan(row["mask_iou"]) or 0 <= row["mask_iou"] <= 1
     assert "| mask IoU |" in res.output and "flow only" in res.output
     assert _invoke(eval_main, ["--no-progress"]).exit_code == 2
     # oracle masks: the engine's mask is the GT mask, so the IoU is 1 wherever an object moves
@@ -210,6 +210,8 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     assert inside.any() and not np.allclose(flow_pred[1][inside], gt_pred[1][inside])
     with pytest.raises(DimdeError, match="masks"):
         EvalConfig(masks="oracle")
+    with pytest.raises(DimdeError, match="motion-depth"):
+        EvalConfig(masks="gt", motion_depth=True)
 
 
 # ------------------------------------------------------------------------------------ real data

@@ -177,6 +177,10 @@ def test_config_roundtrip_and_errors() -> None:
     d = json.loads(json.dumps(cfg.to_dict()))
     d["some_future_key"] = 3
     assert ModelConfig.from_dict(d) == cfg
+    # a checkpoint from before the pose scales were fields: Monodepth2's 0.01 for both, not the new default
+    del d["pose_rotation_scale"], d["pose_translation_scale"]
+    old = ModelConfig.from_dict(d)
+    assert old.pose_rotation_scale == old.pose_translation_scale == 0.01 != cfg.pose_translation_scale
     assert ModelConfig.preset("cpu") == ModelConfig()
     assert cfg.iebins_config() == IEBinsConfig(n_bins=16, d_min=0.1, d_max=100.0, init_width_ratio=1.0,
                                                kappa=cfg.kappa, min_width_ratio=cfg.min_width_ratio)
