@@ -65,7 +65,8 @@ class EngineConfig:
 
 @dataclass(frozen=True)
 class ObjectInfo:
-    """One moving object: label, area (net pixels), bbox (x0, y0, x1, y1) in source pixels, DSA scale beta."""
+    """One moving object: label, area (net pixels), bbox (x0, y0, x1, y1) in source pixels, DSA scale
+    beta, its support ring size (net pixels), the fallback reason, and the DSA cue ("contact" / "ring")."""
 
     label: int
     area_px: int
@@ -73,11 +74,12 @@ class ObjectInfo:
     beta: float | None
     support_px: int
     fallback: str | None
+    cue: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
         return {"label": self.label, "area_px": self.area_px, "bbox": list(self.bbox),
-                "beta": self.beta, "support_px": self.support_px, "fallback": self.fallback}
+                "beta": self.beta, "support_px": self.support_px, "fallback": self.fallback, "cue": self.cue}
 
 
 @dataclass(frozen=True)
@@ -546,7 +548,8 @@ def _object_infos(motion: MotionResult | None, scales: list[Any], g: NetGeometry
         s = by_label.get(int(obj.label))
         if s is not None:
             beta = None if s.beta is None else float(s.beta)
-            out.append(ObjectInfo(int(obj.label), int(obj.area), bbox, beta, int(s.support), s.fallback))
+            out.append(ObjectInfo(int(obj.label), int(obj.area), bbox, beta, int(s.support), s.fallback,
+                                  None if s.beta is None else s.cue))
         else:
             reason = "dsa off" if composited else "dynamic net not run"
             out.append(ObjectInfo(int(obj.label), int(obj.area), bbox, None, 0, reason))

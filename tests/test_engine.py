@@ -134,6 +134,7 @@ def test_dsa_composites_aligned_object_depth(tiny_bundle: Path, moving_frames: l
     np.testing.assert_allclose(r.depth, expected, rtol=1e-5)
     obj = r.objects[0]
     assert obj.beta == pytest.approx(scales[0].beta) and obj.beta is not None and obj.fallback is None
+    assert obj.cue == scales[0].cue and obj.cue in ("contact", "ring") and obj.to_dict()["cue"] == obj.cue
     inside = motion.labels == obj.label
     np.testing.assert_allclose(r.depth[inside], obj.beta * dyn[inside], rtol=1e-5)
     assert {"dynamic", "dsa"} <= set(r.timings_ms)
