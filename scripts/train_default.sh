@@ -8,7 +8,8 @@
 # dimde-synth writes last), and an existing run in WORK_DIR/run is resumed up to STEPS.
 # Environment overrides: N_SEQ (sequences, default 24), FRAMES (per sequence, 40), GEN_SIZE (rendered
 # size WxH, 640x192), TRAIN_SIZE (training = net size WxH, 320x96), PRESET (cpu), DEVICE (cpu),
-# SEED (training seed, 42), SEED0 (first generator seed, 1000), THREADS (torch CPU threads, torch's default).
+# SEED (training seed, 42), SEED0 (first generator seed, 1000), THREADS (torch CPU threads, torch's default),
+# LR_DECAY_EPOCHS (11).
 set -euo pipefail
 
 if [ $# -lt 1 ] || ! [[ "$1" =~ ^[0-9]+$ ]]; then
@@ -41,8 +42,10 @@ for ((i = 0; i < N_SEQ; i++)); do
   data_args+=(--data "$dir")
 done
 
-# The training seed is fixed in a config file kept beside the run (the recipe's record).
-printf '{"train": {"seed": %d}}\n' "$SEED" > "$WORK/train_config.json"
+# The training seed and schedule are fixed in a config file kept beside the run (the recipe's record):
+# lr 3e-4, x0.1 after LR_DECAY_EPOCHS epochs (default 11: step 1672 with 24 sequences of 40 frames).
+LR_DECAY_EPOCHS="${LR_DECAY_EPOCHS:-11}"
+printf '{"train": {"seed": %d, "lr_decay_epochs": %d}}\n' "$SEED" "$LR_DECAY_EPOCHS" > "$WORK/train_config.json"
 resume=()
 threads=()
 if [ -n "${THREADS:-}" ]; then
