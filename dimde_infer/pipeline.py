@@ -644,10 +644,11 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
                    "complete_total": state.written + state.skipped, "flagged_nonfinite": state.flagged,
                    "bad_index": bad_index},
         "wall_s": round(wall, 3), "fps": fps,
-        "timing_note": "fps = frames written / wall time of the threaded decode+engine+write loop after "
-                       "one warm-up pass; latency_ms per engine stage ('total' = engine.run), 'decode' = "
-                       "reading the frame, 'write' = writing its files, 'end_to_end' = decode + engine "
-                       "+ hand-off + write of one frame (time waiting in the decode queue excluded)",
+        "timing_note": "fps = frames written / wall time of the threaded decode, prepare, graphs and write "
+                       "loop after one warm-up pass; latency_ms per engine stage ('total' = prepare + infer "
+                       "busy time, queue waits excluded), 'decode' = reading the frame, 'write' = writing "
+                       "its files, 'end_to_end' = decode + the start of prepare to the frame's files written "
+                       "(waits between the prepare and graph threads included, the decode queue excluded)",
         "latency_ms": state.stats.summary(),
         "colour_range": None if state.colour is None else state.colour.to_dict(),
     }
