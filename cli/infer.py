@@ -79,6 +79,9 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
 @click.option("--motion-depth/--no-motion-depth", default=None,
               help="Motion masks from flow plus the static net's depth (finds objects moving along "
                    "epipolar lines; default: the engine's).")
+@click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale, show_default=True,
+              help="Motion masks at this multiple of the net size when the source is that large "
+                   "(1 = at the net size: faster, misses small and slow objects).")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",
               show_default=True, help="onnxruntime execution provider.")
 @click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's).")
@@ -93,7 +96,7 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
 @debug_option
 @handle_errors
 def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | None, no_dsa: bool,
-         no_dynamic: bool, temporal: bool | None, motion_depth: bool | None, provider: str,
+         no_dynamic: bool, temporal: bool | None, motion_depth: bool | None, motion_scale: int, provider: str,
          threads: int | None, save: str | None, side_by_side: bool, intrinsics: str | None, max_frames: int | None, stride: int, resume: bool,
          overwrite: bool, quiet: bool, debug: bool) -> None:
     """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image)."""
@@ -112,7 +115,7 @@ def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | No
     cfg = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic,
                        temporal=defaults.temporal if temporal is None else temporal,
                        motion_depth=defaults.motion_depth if motion_depth is None else motion_depth,
-                       provider=provider, threads=threads)
+                       motion_scale=motion_scale, provider=provider, threads=threads)
     engine = DepthEngine(bundle, cfg)
     show = not quiet and sys.stderr.isatty()
     stop = threading.Event()

@@ -415,7 +415,8 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "manifest_sha256": engine.bundle.manifest_sha256},
             "engine": {"iterations": engine.iterations, "use_dsa": cfg.use_dsa,
                        "use_dynamic": cfg.use_dynamic, "temporal": cfg.temporal,
-                       "motion_depth": cfg.motion_depth},
+                       "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale,
+                       "dynamic_crop": cfg.dynamic_crop},
             "intrinsics": {"K": K.tolist(), "source": k_source},
             "stride": opts.stride, "save": list(opts.save), "side_by_side": opts.side_by_side,
             "colour_range": None}

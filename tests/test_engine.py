@@ -504,3 +504,22 @@ def test_motion_runs_at_twice_the_net_size_for_large_sources(tiny_bundle: Path, 
     assert one.motion_size(big[0].shape[:2]) == (g.height, g.width)
     r = eng.infer(p)
     assert r.mask.shape == big[0].shape[:2] and r.mask.sum() > 0
+
+
+def test_cli_motion_scale_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    import json
+
+    from click.testing import CliRunner
+
+    from dimde_cli.infer import main
+
+    base = [str(synth_seq / "frames"), "--bundle", str(tiny_bundle), "--threads", "1", "--iterations", "0",
+            "--max-frames", "2", "--quiet"]
+    for value, expected in ((None, 2), ("1", 1)):
+        out = tmp_path / f"o{value}"
+        res = CliRunner().invoke(main, base + ["--out", str(out)] + (["--motion-scale", value] if value else []),
+                                 catch_exceptions=False)
+        assert res.exit_code == 0, res.stderr
+        assert json.loads((out / "run.json").read_text())["engine"]["motion_scale"] == expected
+    res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "bad"), "--motion-scale", "9"])
+    assert res.exit_code == 2 and not (tmp_path / "bad").exists()
