@@ -290,8 +290,14 @@ class DepthEngine:
 
     def preprocess(self, small_bgr: np.ndarray) -> np.ndarray:
         """Net-size BGR uint8 [H, W, 3] -> float32 [1, 3, H, W] RGB, (x / 255 - mean) / std (manifest)."""
-        x = small_bgr.astype(np.float32) * self._gain - self._offset
-        return np.ascontiguousarray(x.transpose(2, 0, 1)[::-1])[None]  # HWC BGR -> 1CHW RGB
+        h, w = small_bgr.shape[:2]
+        out = np.empty((1, 3, h, w), np.float32)
+        planes = cv2.split(small_bgr)                 # B, G, R planes, no float HWC copy
+        for c in range(3):                            # output channel c (RGB) is BGR plane 2 - c
+            b = 2 - c
+            np.multiply(planes[b], self._gain[b], out=out[0, c])
+            np.subtract(out[0, c], self._offset[b], out=out[0, c])
+        return out
 
     def _run(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         """Run one graph; outputs in contract order."""
