@@ -58,5 +58,5 @@ fig = sys.argv[1]
 shutil.copy("/tmp/dimde_sample_out/color/000024.png", f"{fig}/sample_preview.png")
 s = json.load(open("/tmp/dimde_sample_out/summary.json"))
 json.dump(s, open(f"{fig}/sample_summary.json", "w"), indent=2)
-print("sample:", s.get("frames_written"), "frames,", s.get("fps"), "fps")
+print("sample:", s["frames"]["written"], "frames,", s["fps"], "fps")
 PY
