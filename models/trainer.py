@@ -241,6 +241,27 @@ class BatchPlan:
         return max(0, self.stop - self.start)
 
 
+def describe_data(data_paths: Sequence[str | Path], dataset: Any) -> list[dict[str, Any]]:
+    """What a run trained on, for the checkpoint and the bundle manifest: per --data path its clips and
+    frames, and a generator sequence's scenario, seed, size and frame count (from its meta.json)."""
+    out: list[dict[str, Any]] = []
+    for p in data_paths:
+        entry: dict[str, Any] = {"path": str(p)}
+        meta = Path(p) / "meta.json"
+        if meta.is_file():
+            try:
+                m = json.loads(meta.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                m = {}
+            cfg = m if isinstance(m, dict) else {}
+            entry["generator"] = {k: cfg.get(k) for k in ("scenario", "seed", "frames", "height", "width")
+                                  if k in cfg}
+        out.append(entry)
+    out.append({"clips": len(dataset.clips), "frames": int(sum(len(c) for c in dataset.clips)),
+                "triplets": len(dataset)})
+    return out
+
+
 def learning_rate(step: int, steps_per_epoch: int, cfg: TrainConfig) -> float:
     """Paper Sec. 4.1 step schedule: lr x decay_factor every lr_decay_epochs epochs (constant if None)."""
     if not cfg.lr_decay_epochs:
@@ -249,11 +270,12 @@ def learning_rate(step: int, steps_per_epoch: int, cfg: TrainConfig) -> float:
 
 
 def save_checkpoint(path: Path, nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer, step: int,
-                    model_cfg: ModelConfig, train_cfg: TrainConfig, k_norm: list[list[float]]) -> None:
+                    model_cfg: ModelConfig, train_cfg: TrainConfig, k_norm: list[list[float]],
+                    data: list[dict[str, Any]] | None = None) -> None:
     """Write the checkpoint dict (docs/ARCHITECTURE.md "Checkpoint") atomically."""
     state = {"format": CHECKPOINT_FORMAT, "config": model_cfg.to_dict(), "train_config": train_cfg.to_dict(),
              "step": int(step), "optimizer": optimizer.state_dict(), "intrinsics_norm": k_norm,
-             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}
+             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}, "data": data}
     if torch.cuda.is_available():
         state["rng"]["cuda"] = torch.cuda.get_rng_state_all()
     for name, net in nets.items():
@@ -411,7 +433,8 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
         raise DimdeError(f"--steps must be >= 0, got {total}")
     out.mkdir(parents=True, exist_ok=True)
     k_norm = intrinsics_norm(dataset.clips[0].k, train_cfg.height, train_cfg.width)
-    run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev)
+    run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev,
+               describe_data(data_paths, dataset))
     plan = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total))
     # own generator: creating the loader must not draw from the global RNG restored on resume
     loader = DataLoader(dataset, batch_sampler=plan, num_workers=train_cfg.num_workers,
@@ -424,13 +447,15 @@ class _Run:
 
     def __init__(self, nets: dict[str, nn.Module], optimizer: torch.optim.Optimizer, model_cfg: ModelConfig,
                  train_cfg: TrainConfig, ckpt_path: Path, log_path: Path, k_norm: list[list[float]],
-                 device: torch.device) -> None:
+                 device: torch.device, data: list[dict[str, Any]] | None = None) -> None:
         self.nets, self.optimizer, self.model_cfg, self.train_cfg = nets, optimizer, model_cfg, train_cfg
         self.ckpt_path, self.log_path, self.k_norm, self.device = ckpt_path, log_path, k_norm, device
+        self.data = data
 
     def save(self, step: int) -> None:
         """Checkpoint at `step` completed optimiser steps."""
-        save_checkpoint(self.ckpt_path, self.nets, self.optimizer, step, self.model_cfg, self.train_cfg, self.k_norm)
+        save_checkpoint(self.ckpt_path, self.nets, self.optimizer, step, self.model_cfg, self.train_cfg, self.k_norm,
+                        self.data)
 
     def step(self, batch: Mapping[str, torch.Tensor], lr: float) -> dict[str, float]:
         """One optimiser step; returns the loss terms as floats."""

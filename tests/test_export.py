@@ -43,7 +43,9 @@ def make_checkpoint(path: Path, cfg: ModelConfig, seed: int = 0) -> Path:
                 p.normal_(0.0, 0.05)
     ckpt = {"format": "dimde-checkpoint/1", "config": cfg.to_dict(), "train_config": {"lr": 1e-4, "epochs": 1},
             "step": 7, "optimizer": {}, "intrinsics_norm": [[0.6, 0.0, 0.5], [0.0, 1.9, 0.5], [0.0, 0.0, 1.0]],
-            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}}  # as the trainer saves
+            "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()},  # as the trainer saves
+            "data": [{"path": "seqs/mixed_1000", "generator": {"scenario": "mixed", "seed": 1000}},
+                     {"clips": 1, "frames": 40, "triplets": 38}]}
     for name, net in nets.items():
         ckpt[name] = net.state_dict()
     torch.save(ckpt, path)
@@ -141,6 +143,7 @@ def test_manifest_and_graph_metadata(bundle_dir: Path, checkpoint: Path) -> None
     assert m.name == "tiny" and m.dynamic_size and (m.input_size.height, m.input_size.width) == (H, W)
     assert m.opset == 13 and dict(m.precision) == {g: "fp32" for g in GRAPHS}
     assert m.training["config"] == ck["config"] and m.training["step"] == 7
+    assert m.training["data"] == ck["data"]          # the training data is recorded in the manifest
     assert [list(r) for r in m.intrinsics_norm] == ck["intrinsics_norm"]
     assert m.iebins.n_bins == 16 and m.iebins.stride == 8 and m.flow_scale == 10.0
     assert m.graphs["static_net"].inputs[0].shape == (1, 3, "height", "width")

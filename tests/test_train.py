@@ -250,6 +250,10 @@ def test_short_training_lowers_photometric_loss_and_learns_depth(gt_seq, tmp_pat
     assert set(ckpt) >= {"config", "train_config", "static_net", "dynamic_net", "iebins_head", "pose_net",
                          "optimizer", "intrinsics_norm"}
     np.testing.assert_allclose(ckpt["intrinsics_norm"][0][0], seq.K[0, 0] / W, rtol=1e-6)
+    # what it trained on: the path, the generator's scenario and seed, and the frame count
+    src, totals = ckpt["data"]
+    assert src["path"] == str(path) and src["generator"]["seed"] == seq.meta["seed"]
+    assert src["generator"]["scenario"] == seq.meta["scenario"] and totals["frames"] == len(seq.frames)
     nets, cfg = nets_from_checkpoint(ckpt)
     photo1, rho1 = _evaluate(nets, cfg, _cfg(), path, seq)
     assert photo1 <= 0.7 * photo0, (photo0, photo1)
