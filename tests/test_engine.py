@@ -420,41 +420,54 @@ def test_crop_box_grows_to_multiples_of_32_inside_the_image() -> None:
 
 
 class _Recorder:
-    """Wraps an onnxruntime session and records the input shapes it was run with."""
+    """Wraps an onnxruntime session and records the feeds and outputs it was run with."""
 
     def __init__(self, sess: Any) -> None:
-        self.sess, self.shapes = sess, []
+        self.sess, self.feeds, self.outputs = sess, [], []
 
     def run(self, names: Any, feeds: dict) -> Any:
-        self.shapes.append(feeds["image"].shape)
-        return self.sess.run(names, feeds)
+        self.feeds.append({k: v.copy() for k, v in feeds.items()})
+        out = self.sess.run(names, feeds)
+        self.outputs.append(out)
+        return out
 
 
 def test_dynamic_net_runs_on_the_objects_box_with_a_dynamic_size_bundle(moving_frames: list) -> None:
     from dimde_infer.bundle import load_bundle
+    from dimde_infer.engine import crop_box
+    from dimde_infer.motion import motion_channels
 
     bundle = load_bundle(None)                  # the shipped default: exported with --dynamic-size
     assert bundle.manifest.dynamic_size
     prev, cur = moving_frames[1], moving_frames[2]
-    out = {}
-    for crop in (True, False):
-        eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False, dynamic_crop=crop))
-        rec = _Recorder(eng.sessions["dynamic_net"])
-        eng.sessions["dynamic_net"] = rec
-        out[crop] = (eng.run(cur, prev_bgr=prev), rec.shapes)
-    (r_crop, shapes_crop), (r_full, shapes_full) = out[True], out[False]
-    H, W = bundle.manifest.input_size.height, bundle.manifest.input_size.width
-    assert shapes_full == [(1, 3, H, W)]
-    (_, _, h, w), = shapes_crop
-    assert h % 32 == 0 and w % 32 == 0 and h * w < H * W
-    inside = r_full.labels > 0
-    assert inside.any() and np.array_equal(r_crop.labels, r_full.labels)
-    # away from the objects the two agree exactly (source-size maps: bilinear upsampling mixes the
-    # boundary); inside, the crop loses only far context
-    near = cv2.dilate(inside.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
-    np.testing.assert_array_equal(r_crop.depth[~near], r_full.depth[~near])
-    rel = np.abs(r_crop.depth[inside] / r_full.depth[inside] - 1)
-    assert np.median(rel) < 0.05, np.median(rel)
+    eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False))
+    H, W = eng.geometry.height, eng.geometry.width
+    p = eng.prepare(cur, prev_bgr=prev)
+    (obj,) = p.motion.objects
+    rec = _Recorder(eng.sessions["dynamic_net"])
+    eng.sessions["dynamic_net"] = rec
+    static = eng.sessions["static_net"].run(None, {"image": p.x})[1][0, 0]
+    dyn = eng._dynamic(p.x, p.motion, static)
+    (feeds,) = rec.feeds
+    y0, y1, x0, x1 = crop_box(p.motion.mask, eng.cfg.dynamic_margin)
+    assert (y1 - y0) % 32 == 0 and (x1 - x0) % 32 == 0 and (y1 - y0) * (x1 - x0) < H * W
+    ox0, oy0, ox1, oy1 = obj.bbox
+    assert y0 <= oy0 and oy1 < y1 and x0 <= ox0 and ox1 < x1          # the box holds the object
+    # the crop is exactly the full-frame input's window: M * I and the motion channels
+    mask = p.motion.mask.astype(np.float32)[None, None]
+    np.testing.assert_array_equal(feeds["image"], (p.x * mask)[..., y0:y1, x0:x1])
+    np.testing.assert_array_equal(feeds["motion"], motion_channels(p.motion, eng.flow_scale)[None][..., y0:y1, x0:x1])
+    # its depth is pasted back at the box; the static depth fills the rest
+    np.testing.assert_array_equal(dyn[y0:y1, x0:x1], rec.outputs[0][1][0, 0])
+    outside = np.ones((H, W), bool)
+    outside[y0:y1, x0:x1] = False
+    np.testing.assert_array_equal(dyn[outside], static[outside])
+    # without the crop the whole frame goes in
+    full = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False, dynamic_crop=False))
+    rec_full = _Recorder(full.sessions["dynamic_net"])
+    full.sessions["dynamic_net"] = rec_full
+    full._dynamic(p.x, p.motion, static)
+    assert rec_full.feeds[0]["image"].shape == (1, 3, H, W)
 
 
 def test_prepare_then_infer_equals_run(tiny_bundle: Path, moving_frames: list) -> None:
