@@ -30,7 +30,8 @@ from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .dsa import DSAConfig, align_objects, resize_labels
 from .errors import DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
-from .motion import FlowEstimator, MotionConfig, MotionObject, MotionResult, estimate_motion, motion_channels
+from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
+                     objects_from_labels)
 from .sources import to_bgr_uint8
 
 MAX_ITERATIONS = 8
@@ -58,8 +59,9 @@ class EngineConfig:
     dynamic_crop: bool = True
     dynamic_margin: int = 32
     # motion masks are computed at motion_scale x the net size when the source frame is at least that
-    # large (then resized to the net size): small objects and slow motions need the pixels (measured on
-    # generator sequences with exact depth: mask IoU 0.56 at 640x192 against 0.24 at 320x96)
+    # large (then resized to the net size): small objects and slow motions need the pixels (held-out
+    # generator streets at 640x192, 320x96 net: mask IoU 0.093 at 2x against 0.049 at 1x, dimde-eval
+    # --ablation --size 640x192 [--motion-scale 1])
     motion_scale: int = 2
 
 
@@ -182,12 +184,7 @@ def resize_motion(res: MotionResult, hw: tuple[int, int]) -> MotionResult:
     flow = cv2.resize(res.flow, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.array([sx, sy], np.float32)
     residual = cv2.resize(res.residual, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.float32(sx)
     labels = resize_labels(res.labels, hw[0], hw[1])
-    objects = []
-    for obj in res.objects:
-        ys, xs = np.nonzero(labels == obj.label)
-        if ys.size:
-            objects.append(MotionObject(label=obj.label, area=int(ys.size),
-                                        bbox=(int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max()))))
+    objects = objects_from_labels(labels, [o.label for o in res.objects])
     return MotionResult(flow=flow.astype(np.float32), residual=residual.astype(np.float32),
                         mask=(labels > 0).astype(np.uint8), labels=labels, objects=objects,
                         ego=res.ego, timings=res.timings)

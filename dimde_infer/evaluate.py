@@ -33,7 +33,7 @@ from .engine import DepthEngine, EngineConfig, PreparedFrame
 from .errors import DimdeError, InputError
 from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
-from .motion import MotionObject, MotionResult, reference_index
+from .motion import MotionResult, objects_from_labels, reference_index
 from .sources import natural_key
 from .writers import read_depth_png
 
@@ -104,13 +104,8 @@ def oracle_motion(prepared: PreparedFrame, labels: np.ndarray, hw: tuple[int, in
     (nearest) to the net size hw; flow kept (zeros on a first frame)."""
     lab = resize_labels(labels.astype(np.int32), hw[0], hw[1])
     flow = prepared.motion.flow if prepared.motion is not None else np.zeros(hw + (2,), np.float32)
-    objects = []
-    for k in (int(v) for v in np.unique(lab) if v > 0):
-        ys, xs = np.nonzero(lab == k)
-        objects.append(MotionObject(label=k, area=int(ys.size),
-                                    bbox=(int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max()))))
     return MotionResult(flow=flow, residual=np.zeros(hw, np.float32), mask=(lab > 0).astype(np.uint8),
-                        labels=lab, objects=objects)
+                        labels=lab, objects=objects_from_labels(lab))
 
 
 def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | None,

@@ -837,6 +837,19 @@ def segment_objects(residual: np.ndarray, threshold: np.ndarray | float, cfg: Mo
     return (labels > 0).astype(np.uint8), labels, objects
 
 
+def objects_from_labels(labels: np.ndarray, keep: list[int] | None = None) -> list[MotionObject]:
+    """One MotionObject per label > 0 of int labels [H, W] (or per label in `keep` that is present):
+    area (pixels) and inclusive bbox recounted from the labels."""
+    wanted = [int(v) for v in np.unique(labels) if v > 0] if keep is None else keep
+    out = []
+    for k in wanted:
+        ys, xs = np.nonzero(labels == k)
+        if ys.size:
+            out.append(MotionObject(label=k, area=int(ys.size),
+                                    bbox=(int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max()))))
+    return out
+
+
 def refine_with_depth(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray,
                       cfg: MotionConfig) -> tuple[np.ndarray, list[MotionObject]]:
     """Snap each object to the depth-consistent pixels connected to its detection: (labels int32 [H, W], objects).
