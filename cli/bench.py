@@ -79,7 +79,7 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
     return runner
 
 
-@click.command()
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--bundle", "bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's).")

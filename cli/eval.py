@@ -44,7 +44,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
             f"({r['objects']} object-frames)  [median scaling; global-scale AbsRel {r['global_abs_rel']:.4f}]")
 
 
-@click.command()
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
 @click.option("--data", default=None, help="Ground truth: a generator sequence (gt.npz) or real RGB-D / KITTI frames.")
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default=None,

@@ -68,7 +68,7 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
             f"provider {summary['provider'].get('static_net', '?')}{status}")
 
 
-@click.command()
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
 @click.option("--bundle", default=None, type=click.Path(), help="Model bundle folder (default: the shipped one).")

@@ -7,7 +7,8 @@ from pathlib import Path
 import click
 
 from dimde_infer.errors import DimdeError
-from dimde_infer.synth import SCENARIOS, SPEEDS, SynthConfig, scenario_descriptions, write_sequence
+from dimde_infer.synth import (SCENARIOS, SPEEDS, SynthConfig, fx_ratio_for_fov, random_camera, scenario_descriptions,
+                               write_sequence)
 
 
 def _scenario_help() -> str:
@@ -26,7 +27,7 @@ def parse_size(text: str) -> tuple[int, int]:
     return w, h
 
 
-@click.command(help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
+@click.command(context_settings={"help_option_names": ["-h", "--help"]}, help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
                     "dynamic ids, K and poses, meta.json) into --out. Scenarios: " + _scenario_help())
 @click.option("--out", "out", type=click.Path(path_type=Path), help="Output folder (created; must be empty "
               "unless --force).")
@@ -42,13 +43,20 @@ def parse_size(text: str) -> tuple[int, int]:
               help="vehicle|pedestrian|animal|mixed (mixed: from scenario).")
 @click.option("--camera-speed", default=0.8, show_default=True, type=float, help="Camera speed, metres per frame.")
 @click.option("--lighting", default=1.0, show_default=True, type=float, help="Global brightness gain.")
+@click.option("--camera-height", default=1.65, show_default=True, type=float, help="Camera height above the road, metres.")
+@click.option("--fov", default=None, type=float,
+              help="Horizontal field of view, degrees (default: KITTI-like fx = 0.58 W, about 81 degrees).")
+@click.option("--camera-pitch", default=0.0, show_default=True, type=float, help="Mean camera pitch, degrees (+: down).")
+@click.option("--random-camera", "random_camera_", is_flag=True,
+              help="Draw camera height, FOV, pitch, speed and lighting from the training ranges (by --seed); "
+                   "overrides those options.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @click.option("--list-scenarios", is_flag=True, help="List the scenarios and exit.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--debug", is_flag=True, help="Show tracebacks for errors.")
 def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
          n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
-         force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+         camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
     """Entry point of dimde-synth."""
     if list_scenarios:
         for name, text in scenario_descriptions().items():
@@ -60,9 +68,14 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
         if scenario not in SCENARIOS:
             raise DimdeError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
         width, height = parse_size(size)
+        if fov is not None and not 5.0 <= fov <= 170.0:
+            raise DimdeError(f"--fov must be in 5..170 degrees, got {fov}")
+        camera = {"camera_speed": camera_speed, "lighting": lighting, "camera_height": camera_height,
+                  "camera_pitch": camera_pitch, "fx_ratio": 0.58 if fov is None else fx_ratio_for_fov(fov)}
+        if random_camera_:
+            camera = random_camera(seed)
         cfg = SynthConfig(height=height, width=width, frames=n_frames, fps=fps, seed=seed, scenario=scenario,
-                          n_objects=n_objects, speed=speed, object_class=object_class,
-                          camera_speed=camera_speed, lighting=lighting)
+                          n_objects=n_objects, speed=speed, object_class=object_class, **camera)
         from tqdm import tqdm
         bars: list[tqdm] = []
 

@@ -52,6 +52,8 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
               help="Model and training preset.")
 @click.option("--steps", type=int, default=None, help="Total optimiser steps (default: the preset's epochs).")
 @click.option("--resume", is_flag=True, help="Continue the run in --out from ckpt_last.pt.")
+@click.option("--init", "init", type=click.Path(dir_okay=False), default=None,
+              help="Start a new run from this checkpoint's net weights (e.g. the shipped weights-only checkpoint).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
 @click.option("--intrinsics", default=None,
               help="fx,fy,cx,cy in pixels of the source frames (videos and folders; default KITTI-like).")
@@ -65,7 +67,7 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @debug_option
 @handle_errors
 def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str, steps: int | None,
-         resume: bool, device: str, intrinsics: str | None, size: str | None, batch_size: int | None,
+         resume: bool, init: str | None, device: str, intrinsics: str | None, size: str | None, batch_size: int | None,
          lr: float | None, threads: int | None, summary: bool, quiet: bool, debug: bool) -> None:
     """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
     from dimde_models.trainer import TrainConfig, train
@@ -94,7 +96,7 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
     train_cfg = train_cfg.replace(**changes) if changes else train_cfg
     k = parse_floats(intrinsics, 4, "--intrinsics") if intrinsics else None
     result = train(list(data), out, model_cfg, train_cfg, steps=steps, resume=resume, device=device,
-                   progress=not quiet, intrinsics=k)
-    losses = ", ".join(f"{n} {result.losses[n]:.4f}" for n in ("total", "photo") if n in result.losses)
+                   progress=not quiet, intrinsics=k, init=init)
+    losses = ", ".join(f"{n} {result.losses[n]:.4f}" for n in ("total", "photo", "sup") if n in result.losses)
     click.echo(f"step {result.step}: {losses}; {result.frames_per_s:.1f} frames/s; "
                f"checkpoint {result.checkpoint}")

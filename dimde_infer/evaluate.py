@@ -163,6 +163,20 @@ def evaluate_synthetic(bundle: Bundle, folder: str | os.PathLike, cfg: EvalConfi
             "scenario": seq.meta.get("scenario"), "seed": seq.meta.get("seed"), "metrics": scorer.result()}
 
 
+PRIOR_CAMERA_HEIGHT = 1.65   # metres (KITTI's); with median scaling the prior's score does not depend on it
+PRIOR_FAR = 80.0             # metres, the prior's depth at and above the horizon row
+
+
+def ground_plane_prior(K: np.ndarray, height: int, width: int, camera_height: float = PRIOR_CAMERA_HEIGHT,
+                       far: float = PRIOR_FAR) -> np.ndarray:
+    """A baseline that looks at no pixel: depth float32 [H, W] (metres) of a flat road seen by a level camera,
+    h / ((v - cy) / fy) below the horizon row cy, `far` at and above it (capped at `far`)."""
+    v = np.arange(height, dtype=np.float64)[:, None] - K[1, 2]
+    with np.errstate(divide="ignore"):
+        d = np.where(v > 0, camera_height * K[1, 1] / np.maximum(v, 1e-9), far)
+    return np.broadcast_to(np.minimum(d, far), (height, width)).astype(np.float32)
+
+
 def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cfg: EvalConfig) -> dict[str, Any]:
     """Single-image evaluation on real RGB-D / KITTI frames; fmt None evaluates every format found in folder."""
     if cfg.masks == "gt":
@@ -175,6 +189,7 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
     for f in formats:
         sources = find_frames(folder, f)
         scorer = DepthScorer(protocol_for(f))
+        prior = DepthScorer(protocol_for(f))
         names = []
         bar = _bar(len(sources), f, cfg.progress)
         for k, src in enumerate(sources):
@@ -183,11 +198,17 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
             res = engine.run(frame.image_bgr, K=frame.K)
             gt = frame.depth
             scorer.add(_fit(res.depth, gt.shape), gt, None, sequence=k)  # independent images
+            prior.add(ground_plane_prior(frame.K, *gt.shape), gt, None, sequence=k)
             names.append(src.name)
             bar.update(1)
         bar.close()
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
                   "protocol": "single image, no motion; " + _protocol_text(scorer.cfg), "metrics": scorer.result()}
+        out[f"{f} ground-plane prior"] = {
+            "source": str(folder), "format": f, "frames": len(names), "names": names, "baseline": True,
+            "protocol": (f"baseline that looks at no pixel: flat road at {PRIOR_CAMERA_HEIGHT:g} m below a level "
+                         f"camera, {PRIOR_FAR:g} m above the horizon; " + _protocol_text(prior.cfg)),
+            "metrics": prior.result()}
     return out
 
 

@@ -8,6 +8,9 @@ Decoding (see shared/data/README.md; all depths returned in metres, 0 = invalid)
   * KITTI object: Velodyne (x, y, z, reflectance) float32 points projected with
     P2 . R0_rect . Tr_velo_to_cam; depth = z of the rectified camera coordinates; the nearest point
     wins when several land on one pixel (about 5 % of pixels are valid).
+  * TRI DGP (DDAD's format): LIDAR points (npz key `data`, X Y Z INTENSITY in the sensor frame)
+    projected into CAMERA_01 with the per-datum world poses of the scene JSON,
+    p_cam = inv(T_cam_world) . T_lidar_world . p_lidar, then the calibration's K.
 Folder layouts: RGB-D pairs `<prefix>color.<ext>` + `<prefix>depth.<ext>` in one folder (the prefix
 names the dataset, e.g. `TUM_color.png`), or `rgb|color/` + `depth/` sub-folders with equal file
 stems; KITTI `[training/]{image_2,velodyne,calib}/<id>.*`. Intrinsics of RGB-D frames come from a
@@ -17,6 +20,7 @@ fx = fy = 525, cx = 319.5, cy = 239.5 scaled to the image size.
 from __future__ import annotations
 
 import json
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -28,7 +32,7 @@ from dimde_infer.errors import InputError
 from dimde_infer.metrics import MetricsConfig
 
 RGBD_FORMATS = ("tum", "nyu", "sun")
-REAL_FORMATS = RGBD_FORMATS + ("kitti",)
+REAL_FORMATS = RGBD_FORMATS + ("kitti", "dgp")
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".ppm", ".bmp")
 _DEPTH_EXT = (".png", ".pgm")
 
@@ -42,6 +46,7 @@ class GTSource:
     color: Path
     depth: Path
     calib: Path | None = None
+    extra: tuple = ()                 # format-specific (DGP: lidar pose, camera pose, K as nested tuples)
 
 
 @dataclass(frozen=True)
@@ -60,6 +65,8 @@ def protocol_for(dataset: str) -> MetricsConfig:
     """Evaluation protocol per dataset: KITTI cap 80 m + Garg crop; NYU cap 10 m + Eigen NYU crop; TUM / SUN cap 10 m."""
     if dataset == "kitti":
         return MetricsConfig.kitti()
+    if dataset == "dgp":   # DDAD's protocol: cap 200 m, no crop
+        return MetricsConfig(min_depth=1e-3, max_depth=200.0, crop="none")
     if dataset == "nyu":
         return MetricsConfig.nyu()
     return MetricsConfig(min_depth=1e-3, max_depth=10.0, crop="none")
@@ -197,6 +204,9 @@ def load(src: GTSource) -> GTFrame:
         calib = read_kitti_calib(src.calib)  # type: ignore[arg-type]
         depth = velodyne_depth(read_kitti_velodyne(src.depth), calib, h, w)
         K = calib["P2"][:, :3].copy()
+    elif src.dataset == "dgp":
+        T_lidar, T_cam, K = (np.asarray(a, dtype=np.float64) for a in src.extra)
+        depth = dgp_depth(read_dgp_points(src.depth), np.linalg.inv(T_cam) @ T_lidar, K, h, w)
     else:
         if src.dataset == "nyu":
             raw = read_pgm16_le(src.depth) if src.depth.suffix.lower() == ".pgm" else read_png16(src.depth)
@@ -212,6 +222,76 @@ def load(src: GTSource) -> GTFrame:
         raise InputError(f"{src.depth}: depth is {depth.shape[1]}x{depth.shape[0]}, image is {w}x{h}")
     return GTFrame(dataset=src.dataset, name=src.name, image_bgr=image, depth=depth, K=K,
                    protocol=protocol_for(src.dataset))
+
+
+def _pose_matrix(pose: dict) -> np.ndarray:
+    """DGP pose {rotation: {qw, qx, qy, qz}, translation: {x, y, z}} -> 4x4 float64 (metres)."""
+    r, t = pose["rotation"], pose["translation"]
+    w, x, y, z = (float(r[k]) for k in ("qw", "qx", "qy", "qz"))
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    w, x, y, z = w / n, x / n, y / n, z / n
+    m = np.eye(4)
+    m[:3, :3] = [[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                 [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                 [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]]
+    m[:3, 3] = [float(t["x"]), float(t["y"]), float(t["z"])]
+    return m
+
+
+def read_dgp_points(path: Path) -> np.ndarray:
+    """DGP LIDAR points float64 [N, 3] (X, Y, Z metres, sensor frame) from an npz with key `data`."""
+    try:
+        with np.load(path) as f:
+            data = np.asarray(f["data"], dtype=np.float64)
+    except (OSError, KeyError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read DGP point cloud ({exc})") from None
+    if data.ndim != 2 or data.shape[1] < 3:
+        raise InputError(f"{path}: expected points [N, >= 3], got {data.shape}")
+    return data[:, :3]
+
+
+def dgp_depth(points: np.ndarray, lidar_to_cam: np.ndarray, K: np.ndarray, height: int, width: int) -> np.ndarray:
+    """Sparse depth float32 [H, W] (metres, 0 invalid): points [N, 3] moved by lidar_to_cam (4x4) and
+    projected with K; the nearest point wins on a pixel."""
+    cam = points @ lidar_to_cam[:3, :3].T + lidar_to_cam[:3, 3]
+    cam = cam[cam[:, 2] > 0.1]
+    uvw = cam @ K.T
+    u = np.round(uvw[:, 0] / uvw[:, 2]).astype(np.int64)
+    v = np.round(uvw[:, 1] / uvw[:, 2]).astype(np.int64)
+    ok = (u >= 0) & (u < width) & (v >= 0) & (v < height)
+    u, v, z = u[ok], v[ok], cam[ok, 2]
+    depth = np.full((height, width), np.inf, dtype=np.float64)
+    np.minimum.at(depth, (v, u), z)
+    depth[~np.isfinite(depth)] = 0.0
+    return depth.astype(np.float32)
+
+
+def find_dgp(folder: Path, camera: str = "CAMERA_01") -> list[GTSource]:
+    """DGP scenes under folder (scene_*.json + calibration/): one GTSource per sample with LIDAR and camera."""
+    out = []
+    for scene_json in sorted(folder.rglob("scene_*.json")):
+        root = scene_json.parent
+        try:
+            scene = json.loads(scene_json.read_text())
+            calibs = {p.stem: json.loads(p.read_text()) for p in (root / "calibration").glob("*.json")}
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{scene_json}: cannot read DGP scene ({exc})") from None
+        data = {d["key"]: d for d in scene.get("data", [])}
+        for sample in scene.get("samples", []):
+            calib = calibs.get(sample.get("calibration_key", ""))
+            if calib is None or camera not in calib.get("names", []):
+                continue
+            ki = calib["intrinsics"][calib["names"].index(camera)]
+            K = ((ki["fx"], ki.get("skew", 0.0), ki["cx"]), (0.0, ki["fy"], ki["cy"]), (0.0, 0.0, 1.0))
+            by_name = {data[k]["id"]["name"]: data[k] for k in sample.get("datum_keys", []) if k in data}
+            if camera not in by_name or "LIDAR" not in by_name:
+                continue
+            img, pc = by_name[camera]["datum"]["image"], by_name["LIDAR"]["datum"]["point_cloud"]
+            color, depth = root / img["filename"], root / pc["filename"]
+            if color.is_file() and depth.is_file():
+                extra = (tuple(map(tuple, _pose_matrix(pc["pose"]))), tuple(map(tuple, _pose_matrix(img["pose"]))), K)
+                out.append(GTSource("dgp", color.stem, color, depth, None, extra))
+    return out
 
 
 def _pairs_flat(folder: Path) -> list[tuple[str, Path, Path]]:
@@ -264,6 +344,8 @@ def find_frames(folder: str | Path, fmt: str) -> list[GTSource]:
         out = [GTSource("kitti", p.stem, p, root / "velodyne" / f"{p.stem}.bin", root / "calib" / f"{p.stem}.txt")
                for p in sorted((root / "image_2").glob("*.png"))
                if (root / "velodyne" / f"{p.stem}.bin").is_file() and (root / "calib" / f"{p.stem}.txt").is_file()]
+    elif fmt == "dgp":
+        out = find_dgp(folder)
     elif fmt in RGBD_FORMATS:
         flat = _pairs_flat(folder)
         named = [t for t in flat if fmt in t[0].lower()]
@@ -285,5 +367,7 @@ def detect_formats(folder: str | Path) -> list[str]:
         return []
     if _kitti_root(folder) is not None:
         return ["kitti"]
+    if next(folder.rglob("scene_*.json"), None) is not None:
+        return ["dgp"]
     prefixes = [t[0].lower() for t in _pairs_flat(folder)]
     return [f for f in RGBD_FORMATS if any(f in p for p in prefixes)]

@@ -115,6 +115,7 @@ class SynthConfig:
     object_class: str = "mixed"           # "vehicle" | "pedestrian" | "animal" | "mixed" (from the scenario)
     camera_speed: float = 0.8             # metres per frame (8 m/s at 10 fps)
     camera_height: float = 1.65           # metres above the ground
+    camera_pitch: float = 0.0             # degrees, mean pitch of the camera (+: looking down), wobble on top
     fx_ratio: float = 0.58                # fx = fx_ratio * width (KITTI-like)
     fy_ratio: float | None = None         # fy = fy_ratio * height; None: square pixels (fy = fx)
     lighting: float = 1.0                 # global brightness gain (a random +-15 % per scene on top)
@@ -144,6 +145,8 @@ class SynthConfig:
             raise DimdeError(f"camera_speed must be in 0..5 m/frame, got {self.camera_speed}")
         if not 0.3 <= self.camera_height <= 10:
             raise DimdeError(f"camera_height must be in 0.3..10 m, got {self.camera_height}")
+        if not -20 <= self.camera_pitch <= 20:
+            raise DimdeError(f"camera_pitch must be in -20..20 degrees, got {self.camera_pitch}")
         if not self.fx_ratio > 0 or (self.fy_ratio is not None and not self.fy_ratio > 0):
             raise DimdeError("focal ratios must be > 0")
         if not self.lighting > 0:
@@ -205,6 +208,7 @@ class _Camera:
     bounce: float
     yaw_amp: float
     pitch_amp: float
+    pitch0: float                         # radians, mean pitch (+: looking down)
     periods: tuple[float, float, float, float]
     phases: tuple[float, float, float, float]
 
@@ -232,6 +236,33 @@ class _Scene:
 # ----------------------------------------------------------------------------------------- scene
 
 
+def fx_ratio_for_fov(fov_deg: float) -> float:
+    """fx / width (pixels per pixel of width) for a horizontal field of view in degrees."""
+    return 0.5 / math.tan(math.radians(fov_deg) / 2.0)
+
+
+@dataclass(frozen=True)
+class CameraRanges:
+    """Ranges a randomised training camera is drawn from: height (m), horizontal FOV (deg), pitch (deg,
+    +: down), speed (m/frame), lighting gain; uniform in each."""
+
+    height: tuple[float, float] = (1.2, 2.4)
+    fov: tuple[float, float] = (40.0, 95.0)
+    pitch: tuple[float, float] = (-4.0, 4.0)
+    speed: tuple[float, float] = (0.3, 1.6)
+    lighting: tuple[float, float] = (0.65, 1.35)
+
+
+def random_camera(seed: int, ranges: CameraRanges = CameraRanges()) -> dict[str, float]:
+    """SynthConfig fields of a randomised camera (height, fx_ratio, pitch, speed, lighting), deterministic by seed."""
+    rng = np.random.default_rng([seed, 0xCA3E])
+    return {"camera_height": float(rng.uniform(*ranges.height)),
+            "fx_ratio": fx_ratio_for_fov(float(rng.uniform(*ranges.fov))),
+            "camera_pitch": float(rng.uniform(*ranges.pitch)),
+            "camera_speed": float(rng.uniform(*ranges.speed)),
+            "lighting": float(rng.uniform(*ranges.lighting))}
+
+
 def intrinsics(cfg: SynthConfig) -> np.ndarray:
     """Pinhole K (pixels, float64 [3,3]) with the principal point at the image centre."""
     fx = cfg.fx_ratio * cfg.width
@@ -245,13 +276,14 @@ def _make_camera(cfg: SynthConfig, rng: np.random.Generator) -> _Camera:
     phases = tuple(float(p) for p in rng.uniform(0, 2 * math.pi, 4))
     return _Camera(speed=cfg.camera_speed, height=cfg.camera_height, sway=float(rng.uniform(0.03, 0.15)),
                    bounce=float(rng.uniform(0.005, 0.02)), yaw_amp=math.radians(rng.uniform(0.3, 1.0)),
-                   pitch_amp=math.radians(rng.uniform(0.1, 0.4)), periods=periods, phases=phases)
+                   pitch_amp=math.radians(rng.uniform(0.1, 0.4)),
+                   pitch0=-math.radians(cfg.camera_pitch), periods=periods, phases=phases)
 
 
 def _camera_pose(cam: _Camera, t: float) -> np.ndarray:
     """Camera-to-world pose (float64 [4,4], metres) at frame t: forward motion plus wobble."""
     w = [math.sin(2 * math.pi * t / p + ph) for p, ph in zip(cam.periods, cam.phases)]
-    yaw, pitch = cam.yaw_amp * w[2], cam.pitch_amp * w[1]
+    yaw, pitch = cam.yaw_amp * w[2], cam.pitch0 + cam.pitch_amp * w[1]
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     r_yaw = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     r_pitch = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])

@@ -15,19 +15,25 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
+from dimde_infer import camera
 from dimde_infer.errors import InputError
 from dimde_infer.motion import FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels
 from dimde_infer.sources import (IMAGE_EXTENSIONS, ImageFolderSource, SourceOptions, StreamBrokenError,
                                  VideoSource, natural_key, read_image)
 
-# KITTI-like normalised intrinsics used when a plain video or folder comes without any (ManyDepth's).
+# KITTI-like normalised intrinsics (ManyDepth's), kept for old checkpoints and tests; clips without
+# intrinsics now get square pixels at dimde_infer.camera.DEFAULT_FOV_DEG.
 DEFAULT_K_NORM = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
 MIN_FRAMES = 3
 
 
 @dataclass
 class Clip:
-    """One sequence of frames: BGR uint8 [F, H, W, 3] at the training size (or files read on demand)."""
+    """One sequence of frames: BGR uint8 [F, H, W, 3] at the training size (or files read on demand).
+
+    Source frames are cropped to the training aspect ratio (centred, `crop` = (y0, x0, h, w) in source
+    pixels) and then resized, so pixels stay square; K follows both steps (dimde_infer.camera).
+    """
 
     name: str
     k: np.ndarray                          # float64 [3, 3], pixels of the training size
@@ -35,6 +41,9 @@ class Clip:
     frames: np.ndarray | None = None       # uint8 [F, H, W, 3] BGR when preloaded
     files: list[Path] = field(default_factory=list)  # image files when read on demand
     source_size: tuple[int, int] = (0, 0)  # (height, width) of the original frames
+    crop: tuple[int, int, int, int] | None = None    # (y0, x0, h, w) of the source kept, None: all
+    depth: np.ndarray | None = None        # float32 [F, H, W] ground-truth depth (metres, 0 invalid)
+    gt_labels: np.ndarray | None = None    # uint8 [F, H, W] ground-truth moving-object ids (0 static)
 
     def __len__(self) -> int:
         return len(self.frames) if self.frames is not None else len(self.files)
@@ -46,7 +55,7 @@ class Clip:
         image = read_image(self.files[i])
         if image is None:
             raise InputError(f"{self.files[i]}: cannot decode image")
-        return resize_frame(image, self.size)
+        return fit_frame(image, self.size, self.crop)
 
 
 def resize_frame(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -58,50 +67,54 @@ def resize_frame(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
 
 
-def scale_k(k: np.ndarray, sx: float, sy: float) -> np.ndarray:
-    """K 3x3 (pixels) for an image resized by (sx, sy): row 0 times sx, row 1 times sy."""
-    out = np.array(k, dtype=np.float64)
-    out[0] *= sx
-    out[1] *= sy
-    return out
+def fit_frame(image: np.ndarray, size: tuple[int, int], box: tuple[int, int, int, int] | None) -> np.ndarray:
+    """Crop image [h, w, ...] to box (y0, x0, h, w; None: whole) and resize it to size (height, width)."""
+    if box is not None:
+        y0, x0, h, w = box
+        image = image[y0:y0 + h, x0:x0 + w]
+    return resize_frame(image, size)
 
 
-def k_from_normalised(k_norm: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Pixel K 3x3 from normalised K (row 0 / W, row 1 / H) for size (height, width)."""
-    return scale_k(np.asarray(k_norm, dtype=np.float64), size[1], size[0])
+def fit_k(k_src: np.ndarray, src: tuple[int, int], out: tuple[int, int]) -> tuple[np.ndarray, tuple | None]:
+    """(K at the training size, crop box or None) for source size src and training size out (pixels)."""
+    box = camera.aspect_crop(src, out)
+    if box == (0, 0, src[0], src[1]):
+        return camera.scale(k_src, src, out), None
+    return camera.scale(camera.crop(k_src, box[1], box[0]), box[2:], out), box
 
 
 def k_from_params(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """K 3x3 (pixels) from focal lengths and principal point (pixels)."""
-    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+    return camera.from_params(fx, fy, cx, cy)
 
 
-def _check_k(k: np.ndarray | None, where: str) -> np.ndarray:
-    """Validated K 3x3 float64 (finite, positive focal lengths); InputError naming `where` otherwise."""
-    if k is None:
-        raise InputError(f"{where}: intrinsics missing")
-    k = np.asarray(k, dtype=np.float64)
-    if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
-        raise InputError(f"{where}: intrinsics must be a finite 3x3 matrix with positive focal lengths")
-    return k
-
-
-def _make_clip(name: str, frames: list[np.ndarray], k_src: np.ndarray, size: tuple[int, int] | None) -> Clip:
-    """Clip from decoded source frames (BGR uint8) and K at the source size, resized to size."""
+def _make_clip(name: str, frames: list[np.ndarray], k_src: np.ndarray, size: tuple[int, int] | None,
+               depth: np.ndarray | None = None, labels: np.ndarray | None = None) -> Clip:
+    """Clip from decoded source frames (BGR uint8) and K at the source size, fitted to size; GT depth
+    float32 [F, h, w] and labels uint8 [F, h, w] at the source size are fitted with nearest neighbours."""
     if len(frames) < MIN_FRAMES:
         raise InputError(f"{name}: needs at least {MIN_FRAMES} frames, found {len(frames)}")
     src = frames[0].shape[:2]
     out = size or src
-    k = scale_k(k_src, out[1] / src[1], out[0] / src[0])
-    data = np.stack([resize_frame(f, out) for f in frames])
-    return Clip(name=name, k=k, size=out, frames=data, source_size=src)
+    k, box = fit_k(k_src, src, out)
+    data = np.stack([fit_frame(f, out, box) for f in frames])
+
+    def nearest(stack: np.ndarray | None) -> np.ndarray | None:
+        if stack is None:
+            return None
+        y0, x0, h, w = box or (0, 0, src[0], src[1])
+        return np.stack([cv2.resize(np.ascontiguousarray(a[y0:y0 + h, x0:x0 + w]), (out[1], out[0]),
+                                    interpolation=cv2.INTER_NEAREST) for a in stack])
+
+    return Clip(name=name, k=k, size=out, frames=data, source_size=src, crop=box, depth=nearest(depth),
+                gt_labels=nearest(labels))
 
 
 def _default_k(src: tuple[int, int], intrinsics: tuple[float, ...] | None) -> np.ndarray:
-    """User intrinsics (fx, fy, cx, cy in source pixels) or the KITTI-like default K for a source size."""
+    """User intrinsics (fx, fy, cx, cy in source pixels) or square pixels at the default horizontal FOV."""
     if intrinsics is not None:
-        return _check_k(k_from_params(*intrinsics), "--intrinsics")
-    return k_from_normalised(np.array(DEFAULT_K_NORM), src)
+        return camera.check(k_from_params(*intrinsics), "--intrinsics")
+    return camera.from_fov(src[0], src[1], camera.DEFAULT_FOV_DEG)
 
 
 def read_video(path: str | Path, size: tuple[int, int] | None = None,
@@ -135,8 +148,8 @@ def _folder_clip(folder: Path, name: str, k_src: np.ndarray | None, size: tuple[
     k_src = _default_k(src, intrinsics) if k_src is None else k_src
     if len(source.files) > preload_limit:
         out = size or src
-        return Clip(name=name, k=scale_k(k_src, out[1] / src[1], out[0] / src[0]), size=out,
-                    files=list(source.files), source_size=src)
+        k, box = fit_k(k_src, src, out)
+        return Clip(name=name, k=k, size=out, files=list(source.files), source_size=src, crop=box)
     try:
         frames = [f.image for f in source]
     except StreamBrokenError as exc:
@@ -153,9 +166,9 @@ def read_folder(path: str | Path, size: tuple[int, int] | None = None,
     return _folder_clip(path, path.name, None, size, intrinsics, preload_limit)
 
 
-def parse_kitti_calib(path: Path, camera: str = "02") -> np.ndarray:
-    """K 3x3 (pixels of the rectified image) from P_rect_<camera> in a KITTI calib_cam_to_cam.txt."""
-    key = f"P_rect_{camera}:"
+def parse_kitti_calib(path: Path, cam_id: str = "02") -> np.ndarray:
+    """K 3x3 (pixels of the rectified image) from P_rect_<cam_id> in a KITTI calib_cam_to_cam.txt."""
+    key = f"P_rect_{cam_id}:"
     try:
         lines = path.read_text().splitlines()
     except OSError:
@@ -168,7 +181,7 @@ def parse_kitti_calib(path: Path, camera: str = "02") -> np.ndarray:
                 raise InputError(f"{path}: bad numbers in {key[:-1]}") from None
             if values.size != 12:
                 raise InputError(f"{path}: {key[:-1]} must hold 12 numbers, found {values.size}")
-            return _check_k(values.reshape(3, 4)[:, :3], str(path))
+            return camera.check(values.reshape(3, 4)[:, :3], str(path))
     raise InputError(f"{path}: no {key[:-1]} line (intrinsics missing)")
 
 
@@ -212,8 +225,19 @@ def read_gt_sequence(path: str | Path, size: tuple[int, int] | None = None) -> C
             k = data["K"] if "K" in data.files else None
     except (OSError, ValueError) as exc:
         raise InputError(f"{gt}: cannot read ({exc})") from None
-    k = _check_k(k, f"{gt} (key K)")
-    return _folder_clip(path / "frames", path.name, k, size, None, preload_limit=10 ** 9)
+    k = camera.check(k, f"{gt} (key K)")
+    source = ImageFolderSource(path / "frames", SourceOptions())
+    try:
+        frames = [f.image for f in source]
+        with np.load(gt) as data:
+            depth = data["depth"].astype(np.float32) if "depth" in data.files else None
+            labels = data["dynamic"].astype(np.uint8) if "dynamic" in data.files else None
+    except StreamBrokenError as exc:
+        raise InputError(str(exc)) from None
+    for name, a in (("depth", depth), ("dynamic", labels)):
+        if a is not None and a.shape != (len(frames),) + frames[0].shape[:2]:
+            raise InputError(f"{gt}: {name} has shape {a.shape}, frames are {len(frames)} x {frames[0].shape[:2]}")
+    return _make_clip(path.name, frames, k, size, depth, labels)
 
 
 def open_clips(path: str | Path, size: tuple[int, int] | None = None,
@@ -249,11 +273,31 @@ class AugmentConfig:
     hue: float = 0.05             # shift in turns of the colour wheel, [-h, h]
     crop_prob: float = 0.5
     max_rescale: float = 1.15     # zoom in by up to this factor, then crop back to the training size
+    # camera-like degradations of the nets' inputs (rendered frames are sharper and cleaner than video)
+    blur_prob: float = 0.0
+    max_blur_sigma: float = 1.2   # pixels of the training size
+    noise_prob: float = 0.0
+    max_noise: float = 0.03       # Gaussian noise sigma, in [0, 1] intensity units
 
     @classmethod
     def off(cls) -> "AugmentConfig":
         """No augmentation (evaluation and tests)."""
-        return cls(flip_prob=0.0, jitter_prob=0.0, crop_prob=0.0)
+        return cls(flip_prob=0.0, jitter_prob=0.0, crop_prob=0.0, blur_prob=0.0, noise_prob=0.0)
+
+
+def degrade(images: list[np.ndarray], rng: np.random.Generator, cfg: AugmentConfig) -> list[np.ndarray]:
+    """Random Gaussian blur and noise (the same draw for the triplet) on RGB float32 [H, W, 3] in [0, 1]."""
+    sigma = rng.uniform(0.3, cfg.max_blur_sigma) if rng.random() < cfg.blur_prob else 0.0
+    noise = rng.uniform(0.0, cfg.max_noise) if rng.random() < cfg.noise_prob else 0.0
+    if sigma == 0.0 and noise == 0.0:
+        return images
+    out = []
+    for im in images:
+        x = cv2.GaussianBlur(im, (0, 0), sigma) if sigma > 0 else im
+        if noise > 0:
+            x = np.clip(x + rng.normal(0.0, noise, x.shape).astype(np.float32), 0.0, 1.0)
+        out.append(x.astype(np.float32))
+    return out
 
 
 @dataclass(frozen=True)
@@ -266,6 +310,9 @@ class DataConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     flow_scale: float = 10.0
     cache_motion: bool = True
+    # clips with ground-truth moving-object ids (generator sequences) use them as M_dyn: the dynamic net
+    # learns an object's depth from a correct mask (at run time its mask comes from the flow)
+    gt_masks: bool = True
 
 
 @dataclass
@@ -300,8 +347,10 @@ def colour_jitter(rgb: np.ndarray, params: tuple[float, float, float, float]) ->
 
 
 def rescale_crop(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np.ndarray, scale: float,
-                 x0: int, y0: int) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
-    """Zoom images [H, W, 3], flow [H, W, 2] (px), labels [H, W] by scale, crop back at (x0, y0); adjust K."""
+                 x0: int, y0: int, depth: np.ndarray
+                 ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Zoom images [H, W, 3], flow [H, W, 2] (px), labels [H, W], GT depth float32 [H, W] (metres, nearest
+    neighbour: a zoom changes the focal length, not the depth) by scale, crop back at (x0, y0); adjust K."""
     h, w = labels.shape
     nh, nw = max(h, int(round(h * scale))), max(w, int(round(w * scale)))
     sx, sy = nw / w, nh / h
@@ -312,21 +361,20 @@ def rescale_crop(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray,
     out = [crop(cv2.resize(im, (nw, nh), interpolation=cv2.INTER_LINEAR)) for im in images]
     fl = crop(cv2.resize(flow, (nw, nh), interpolation=cv2.INTER_LINEAR)) * np.array([sx, sy], np.float32)
     lab = crop(cv2.resize(labels, (nw, nh), interpolation=cv2.INTER_NEAREST))
-    k2 = scale_k(k, sx, sy)
-    k2[0, 2] -= x0
-    k2[1, 2] -= y0
-    return out, np.ascontiguousarray(fl), np.ascontiguousarray(lab), k2
+    dep = crop(cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST))
+    k2 = camera.crop(camera.scale(k, (h, w), (nh, nw)), x0, y0)
+    return out, np.ascontiguousarray(fl), np.ascontiguousarray(lab), k2, np.ascontiguousarray(dep)
 
 
-def hflip(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray,
-          k: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
-    """Mirror images, flow (u negated) and labels left-right; K's cx becomes (W - 1) - cx."""
+def hflip(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np.ndarray, depth: np.ndarray
+          ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mirror images, flow (u negated), labels and GT depth left-right; K's cx becomes (W - 1) - cx."""
     w = labels.shape[1]
     out = [np.ascontiguousarray(im[:, ::-1]) for im in images]
     fl = np.ascontiguousarray(flow[:, ::-1]) * np.array([-1.0, 1.0], np.float32)
     k2 = np.array(k, dtype=np.float64)
     k2[0, 2] = (w - 1) - k[0, 2]
-    return out, fl, np.ascontiguousarray(labels[:, ::-1]), k2
+    return out, fl, np.ascontiguousarray(labels[:, ::-1]), k2, np.ascontiguousarray(depth[:, ::-1])
 
 
 def _to_chw(rgb: np.ndarray) -> torch.Tensor:
@@ -340,7 +388,7 @@ class TripletDataset(Dataset):
     Item keys: index, or (index, augmentation seed). Sample dict: prev, target, next [3, H, W] RGB in
     [0, 1] (for the losses), prev_aug, target_aug, next_aug (colour-jittered, for the nets), K, K_inv
     [3, 3] (pixels), motion [3, H, W] (u / flow_scale, v / flow_scale, mask), mask [1, H, W],
-    labels int64 [H, W], index.
+    labels int64 [H, W], index, depth_gt float32 [1, H, W] (metres; 0 where unknown or no GT).
     """
 
     def __init__(self, clips: list[Clip], cfg: DataConfig, seed: int = 0) -> None:
@@ -350,6 +398,8 @@ class TripletDataset(Dataset):
         self.items = [(c, t) for c, clip in enumerate(clips) for t in range(1, len(clip) - 1)]
         if not self.items:
             raise InputError(f"no clip has at least {MIN_FRAMES} frames")
+        # items whose clip has ground-truth depth (the supervised prior trains on these)
+        self.gt_items = [i for i, (c, _) in enumerate(self.items) if clips[c].depth is not None]
         self._motion: dict[int, MotionSample] = {}
         self._flow: FlowEstimator | None = None  # created on first use (cv2 objects do not pickle to workers)
 
@@ -383,9 +433,14 @@ class TripletDataset(Dataset):
                   for i in (t - 1, t, t + 1)]
         mot = self.motion(int(index))
         flow, labels, k = mot.flow, mot.labels, clip.k
-        images, flow, labels, k = self._geometric(rng, images, flow, labels, k)
+        if clip.gt_labels is not None and self.cfg.gt_masks:
+            labels = clip.gt_labels[t].astype(np.int32)
+        h, w = labels.shape
+        depth = clip.depth[t] if clip.depth is not None else np.zeros((h, w), np.float32)
+        images, flow, labels, k, depth = self._geometric(rng, images, flow, labels, k, depth)
         params = jitter_params(rng, self.cfg.augment)
         jittered = images if params is None else [colour_jitter(im, params) for im in images]
+        jittered = degrade(jittered, rng, self.cfg.augment)
         mask = (labels > 0).astype(np.float32)
         augmented = MotionResult(flow=flow, residual=np.zeros_like(mask), mask=mask.astype(np.uint8),
                                  labels=labels, objects=[])
@@ -395,11 +450,13 @@ class TripletDataset(Dataset):
         out.update(K=torch.from_numpy(k.astype(np.float32)),
                    K_inv=torch.from_numpy(np.linalg.inv(k).astype(np.float32)),
                    motion=torch.from_numpy(motion), mask=torch.from_numpy(mask[None]),
-                   labels=torch.from_numpy(labels.astype(np.int64)), index=torch.tensor(int(index)))
+                   labels=torch.from_numpy(labels.astype(np.int64)), index=torch.tensor(int(index)),
+                   depth_gt=torch.from_numpy(np.ascontiguousarray(depth, dtype=np.float32)[None]))
         return out
 
-    def _geometric(self, rng: np.random.Generator, images: list[np.ndarray], flow: np.ndarray,
-                   labels: np.ndarray, k: np.ndarray) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray]:
+    def _geometric(self, rng: np.random.Generator, images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray,
+                   k: np.ndarray, depth: np.ndarray
+                   ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Random rescale + crop, then random horizontal flip (same for the triplet, flow, labels and K)."""
         aug = self.cfg.augment
         h, w = labels.shape
@@ -407,8 +464,8 @@ class TripletDataset(Dataset):
             scale = rng.uniform(1.0, aug.max_rescale)
             nh, nw = max(h, int(round(h * scale))), max(w, int(round(w * scale)))
             x0, y0 = int(rng.integers(0, nw - w + 1)), int(rng.integers(0, nh - h + 1))
-            images, flow, labels, k = rescale_crop(images, flow, labels, k, scale, x0, y0)
+            images, flow, labels, k, depth = rescale_crop(images, flow, labels, k, scale, x0, y0, depth)
         if rng.random() < aug.flip_prob:
-            images, flow, labels, k = hflip(images, flow, labels, k)
-        return images, flow, labels, k
+            images, flow, labels, k, depth = hflip(images, flow, labels, k, depth)
+        return images, flow, labels, k, depth
 

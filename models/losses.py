@@ -38,6 +38,12 @@ class LossConfig:
     dyn_automask: bool = False       # auto-masking also inside M_dyn (off: moving objects are what it drops)
     identity_noise: float = 1e-5     # tiny noise added to identity errors (breaks ties)
     scale_align: DSAConfig = field(default_factory=DSAConfig)  # widths for a 640 px wide image, scaled to W
+    # supervised prior on ground-truth depth (generator sequences): scale-invariant log loss
+    silog_lambda: float = 0.85       # Eigen et al. 2014 variance weight: 1 fully scale-invariant, 0 plain log-L2
+    sup_min_depth: float = 0.5       # metres: GT outside [min, max] is not used
+    sup_max_depth: float = 80.0
+    sup_dyn_weight: float = 1.0      # supervised dynamic-net term (object pixels) relative to the static one
+    sky_depth: float = 0.0           # metres given to GT-depth-0 pixels (generator: sky or beyond its range); 0: unused
 
 
 @dataclass
@@ -283,3 +289,48 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
                       + cfg.dyn_weight * (terms["photo_dyn"] + terms["smooth_dyn"])
                       + cfg.scale_weight * terms["scale"] + cfg.iebins_weight * terms["iebins"])
     return terms
+
+
+def silog(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, lam: float) -> torch.Tensor:
+    """Scale-invariant log loss (Eigen et al. 2014), per image then averaged over images with GT (scalar).
+
+    pred, gt [B, 1, H, W] in metres, valid [B, 1, H, W] bool; loss_b = sqrt(mean g^2 - lam (mean g)^2) with
+    g = log pred - log gt over the valid pixels of image b (0 with a live graph when no image has any).
+    """
+    g = (torch.log(pred.clamp(min=1e-3)) - torch.log(gt.clamp(min=1e-3))) * valid
+    n = valid.flatten(1).sum(1)
+    has = n > 16
+    if not bool(has.any()):
+        return pred.sum() * 0.0
+    mean = g.flatten(1).sum(1) / n.clamp(min=1)
+    mean_sq = (g * g).flatten(1).sum(1) / n.clamp(min=1)
+    per = torch.sqrt((mean_sq - lam * mean * mean).clamp(min=1e-8))
+    return per[has].mean()
+
+
+def supervised_terms(depths: list[torch.Tensor], stage_depths: list[torch.Tensor], dyn_depth: torch.Tensor | None,
+                     gt: torch.Tensor, mask: torch.Tensor, cfg: LossConfig) -> dict[str, torch.Tensor]:
+    """The learned prior: SILog of every static scale, every IEBins stage and, on object pixels, the dynamic net.
+
+    depths, stage_depths: full-res depth [B, 1, H, W] (metres); dyn_depth [B, 1, H, W] or None; gt [B, 1, H, W]
+    metres (0 = none); mask [B, 1, H, W] M_dyn. Returns sup_static (mean over scales), sup_iebins (gamma-weighted
+    over stages), sup_dyn and their sum "sup".
+    """
+    has_gt = gt.flatten(1).amax(1) > 0
+    if cfg.sky_depth > 0:          # only on images that have GT at all (real clips carry zeros)
+        sky = (gt <= 0) & has_gt[:, None, None, None]
+        gt = torch.where(sky, torch.full_like(gt, cfg.sky_depth), gt)
+    valid = (gt > cfg.sup_min_depth) & (gt <= max(cfg.sup_max_depth, cfg.sky_depth))
+    out = {"sup_static": sum(silog(d, gt, valid, cfg.silog_lambda) for d in depths) / len(depths)}
+    zero = depths[0].sum() * 0.0
+    if stage_depths:
+        n = len(stage_depths)
+        w = [cfg.iebins_gamma ** (n - 1 - t) for t in range(n)]
+        out["sup_iebins"] = sum(wt * silog(d, gt, valid, cfg.silog_lambda) for wt, d in zip(w, stage_depths)) / sum(w)
+    else:
+        out["sup_iebins"] = zero
+    out["sup_dyn"] = zero
+    if dyn_depth is not None:
+        out["sup_dyn"] = silog(dyn_depth, gt, valid & (mask > 0), cfg.silog_lambda)
+    out["sup"] = out["sup_static"] + cfg.iebins_weight * out["sup_iebins"] + cfg.sup_dyn_weight * out["sup_dyn"]
+    return out

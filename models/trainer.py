@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import contextlib
 import json
+import pickle
 import signal
 import threading
 import math
@@ -35,7 +36,7 @@ from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
 from .iebins_head import run_iebins
 from .layers import disp_to_depth, pose_to_matrix
-from .losses import LossConfig, Views, total_loss
+from .losses import LossConfig, Views, supervised_terms, total_loss
 from .pose_net import split_pose
 
 CHECKPOINT_FORMAT = "dimde-checkpoint/1"
@@ -64,6 +65,11 @@ class TrainConfig:
     num_workers: int = 0
     num_threads: int | None = None    # torch CPU threads (None: torch's default; 1 on a busy machine)
     grad_clip: float | None = 10.0
+    # the learned prior (issue: supervised depth from the generator's exact ground truth, then mixed):
+    prior_steps: int = 0              # first steps: supervised terms only, on items with GT depth (no pose net)
+    supervised_weight: float = 0.0    # weight of the supervised terms after prior_steps (0: self-supervised only)
+    real_fraction: float = 0.0        # share of each later batch drawn from clips without GT (0: uniform)
+    iebins_photo_stages: int = 0      # photometric loss on the last k IEBins stages only (0: every stage)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -82,6 +88,10 @@ class TrainConfig:
             raise DimdeError("ckpt_every and log_every must be >= 1")
         if self.num_threads is not None and self.num_threads < 1:
             raise DimdeError(f"num_threads must be >= 1, got {self.num_threads}")
+        if self.prior_steps < 0 or self.supervised_weight < 0 or self.iebins_photo_stages < 0:
+            raise DimdeError("prior_steps, supervised_weight and iebins_photo_stages must be >= 0")
+        if not 0.0 <= self.real_fraction <= 1.0:
+            raise DimdeError(f"real_fraction must be in [0, 1], got {self.real_fraction}")
 
     @classmethod
     def preset(cls, name: str) -> "TrainConfig":
@@ -173,24 +183,42 @@ def predict_poses(pose_net: nn.Module, target_n: torch.Tensor,
     return list(pose_to_matrix(axisangle, translation).chunk(len(sources_n), 0))
 
 
+def _dynamic_depth(nets: Mapping[str, nn.Module], target_n: torch.Tensor, batch: Mapping[str, torch.Tensor],
+                   fill: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+    """The dynamic net on the items that have a moving object only (depth, disp [B, 1, H, W]; the other
+    items get `fill`, detached, where M_dyn is 0 anyway), or None when no item has one."""
+    has = batch["mask"].flatten(1).amax(1) > 0
+    if not bool(has.any()):
+        return None
+    idx = has.nonzero().flatten()
+    # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), motion cues as extra channels
+    dyn = nets["dynamic_net"](target_n[idx] * batch["mask"][idx], batch["motion"][idx])
+    if len(idx) == len(has):
+        return dyn["depth"], dyn["disp"][0]
+    depth = fill.detach().clone().index_copy(0, idx, dyn["depth"])
+    disp = torch.zeros_like(fill).index_copy(0, idx, dyn["disp"][0])
+    return depth, disp
+
+
 def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tensor], model_cfg: ModelConfig,
-                   train_cfg: TrainConfig) -> dict[str, torch.Tensor]:
-    """One forward pass of all nets on a batch and every loss term (see losses.total_loss)."""
+                   train_cfg: TrainConfig, prior: bool = False) -> dict[str, torch.Tensor]:
+    """One forward pass of all nets on a batch and every loss term (see losses.total_loss).
+
+    prior: the supervised prior alone (static, IEBins and dynamic nets against the GT depth; no pose net,
+    no photometric terms). Otherwise the self-supervised terms plus, with train_cfg.supervised_weight, the
+    supervised ones on the items that have GT depth.
+    """
     target_n = normalise(batch["target_aug"])
     static = nets["static_net"](target_n)
     _, _, h, w = target_n.shape
     # Paper "Multi-Scale Depth Prediction": every scale upsampled to full resolution before the loss
     depths = [disp_to_depth(F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
                             model_cfg.d_min, model_cfg.d_max) for d in static["disp"]]
-    poses = predict_poses(nets["pose_net"], target_n,
-                          [normalise(batch["prev_aug"]), normalise(batch["next_aug"])])
-    views = Views(target=batch["target"], sources=[batch["prev"], batch["next"]], poses=poses,
-                  k=batch["K"], k_inv=batch["K_inv"], mask=batch["mask"], labels=batch["labels"])
     dyn_depth = dyn_disp = None
-    if train_cfg.train_dynamic and float(batch["mask"].sum()) > 0:
-        # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), motion cues as extra channels
-        dyn = nets["dynamic_net"](target_n * batch["mask"], batch["motion"])
-        dyn_depth, dyn_disp = dyn["depth"], dyn["disp"][0]
+    if train_cfg.train_dynamic:
+        found = _dynamic_depth(nets, target_n, batch, depths[0])
+        if found is not None:
+            dyn_depth, dyn_disp = found
     stages: list[torch.Tensor] = []
     if train_cfg.iebins_steps > 0:
         ie = run_iebins(nets["iebins_head"], static["context"], static["hidden0"], static["depth_lr"],
@@ -198,10 +226,24 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
         # docs/ARCHITECTURE.md IEBins rule 3: D_final(t) = depth * upsample(D_t / depth_lr), per stage
         stages = [static["depth"] * F.interpolate(d / static["depth_lr"], size=(h, w), mode="bilinear",
                                                   align_corners=False) for d in ie["depths"]]
-    terms = total_loss(views, depths, static["disp"], dyn_depth, dyn_disp, stages, train_cfg.loss)
-    # monitors, not losses: the model's depth scale (median metres) and camera step (model units)
+    sup_weight = 1.0 if prior else train_cfg.supervised_weight
+    if prior:
+        terms = supervised_terms(depths, stages, dyn_depth, batch["depth_gt"], batch["mask"], train_cfg.loss)
+        terms["total"] = terms["sup"]
+    else:
+        poses = predict_poses(nets["pose_net"], target_n,
+                              [normalise(batch["prev_aug"]), normalise(batch["next_aug"])])
+        views = Views(target=batch["target"], sources=[batch["prev"], batch["next"]], poses=poses,
+                      k=batch["K"], k_inv=batch["K_inv"], mask=batch["mask"], labels=batch["labels"])
+        photo_stages = stages[-train_cfg.iebins_photo_stages:] if train_cfg.iebins_photo_stages else stages
+        terms = total_loss(views, depths, static["disp"], dyn_depth, dyn_disp, photo_stages, train_cfg.loss)
+        terms["t_norm"] = torch.linalg.vector_norm(poses[0].detach()[:, :3, 3], dim=1).mean()
+        if sup_weight > 0:
+            sup = supervised_terms(depths, stages, dyn_depth, batch["depth_gt"], batch["mask"], train_cfg.loss)
+            terms.update(sup)
+            terms["total"] = terms["total"] + sup_weight * sup["sup"]
+    # monitor, not a loss: the model's depth scale (median metres)
     terms["depth_p50"] = static["depth"].detach().median()
-    terms["t_norm"] = torch.linalg.vector_norm(poses[0].detach()[:, :3, 3], dim=1).mean()
     return terms
 
 
@@ -220,14 +262,34 @@ def build_dataset(data_paths: Sequence[str | Path], train_cfg: TrainConfig, flow
 
 
 class BatchPlan:
-    """Batches of (index, step) keys from `start` to `stop` steps: a fresh permutation per epoch."""
+    """Batches of (index, step) keys from `start` to `stop` steps, deterministic in (seed, step).
 
-    def __init__(self, n_items: int, batch_size: int, seed: int, start: int, stop: int) -> None:
+    Plain: a fresh permutation of all items per epoch. With `gt_items`: the first `prior_steps` steps draw
+    from the items with GT depth only; later steps, with `real_fraction` > 0, draw that share of each batch
+    from the other items (real video) and the rest from the GT items.
+    """
+
+    def __init__(self, n_items: int, batch_size: int, seed: int, start: int, stop: int,
+                 gt_items: Sequence[int] = (), prior_steps: int = 0, real_fraction: float = 0.0) -> None:
         self.n, self.b, self.seed, self.start, self.stop = n_items, batch_size, seed, start, stop
         self.steps_per_epoch = max(1, n_items // batch_size)
+        self.gt = np.asarray(sorted(gt_items), dtype=np.int64)
+        gt_set = set(self.gt.tolist())
+        self.other = np.asarray([i for i in range(n_items) if i not in gt_set], dtype=np.int64)
+        self.prior_steps = prior_steps if len(self.gt) else 0
+        self.real_fraction = real_fraction if len(self.gt) and len(self.other) else 0.0
+
+    def is_prior(self, step: int) -> bool:
+        """Whether optimiser step `step` trains the supervised prior alone."""
+        return step < self.prior_steps
 
     def batch(self, step: int) -> list[tuple[int, int]]:
         """Keys of the batch at optimiser step `step` (deterministic in seed and step)."""
+        if self.is_prior(step) or self.real_fraction > 0:
+            rng = np.random.default_rng([self.seed, step, 7])
+            n_real = 0 if self.is_prior(step) else int(round(self.b * self.real_fraction))
+            idx = list(rng.choice(self.other, n_real)) + list(rng.choice(self.gt, self.b - n_real))
+            return [(int(i), step) for i in idx]
         epoch, pos = divmod(step, self.steps_per_epoch)
         perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
         idx = [int(perm[(pos * self.b + j) % self.n]) for j in range(self.b)]
@@ -275,7 +337,7 @@ def save_checkpoint(path: Path, nets: Mapping[str, nn.Module], optimizer: torch.
     """Write the checkpoint dict (docs/ARCHITECTURE.md "Checkpoint") atomically."""
     state = {"format": CHECKPOINT_FORMAT, "config": model_cfg.to_dict(), "train_config": train_cfg.to_dict(),
              "step": int(step), "optimizer": optimizer.state_dict(), "intrinsics_norm": k_norm,
-             "rng": {"torch": torch.get_rng_state(), "numpy": np.random.get_state()}, "data": data}
+             "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state()}, "data": data}
     if torch.cuda.is_available():
         state["rng"]["cuda"] = torch.cuda.get_rng_state_all()
     for name, net in nets.items():
@@ -284,13 +346,30 @@ def save_checkpoint(path: Path, nets: Mapping[str, nn.Module], optimizer: torch.
         torch.save(state, tmp)
 
 
+def _numpy_rng_state() -> dict[str, Any]:
+    """NumPy's legacy global generator state as tensors and plain numbers (loadable with weights_only=True)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"name": str(name), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached": float(cached)}
+
+
+def _set_numpy_rng_state(state: Mapping[str, Any]) -> None:
+    """Inverse of `_numpy_rng_state`."""
+    np.random.set_state((state["name"], state["keys"].numpy().astype(np.uint32), state["pos"],
+                         state["has_gauss"], state["cached"]))
+
+
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict[str, Any]:
-    """Read a checkpoint dict and check its format; DimdeError naming the file otherwise."""
+    """Read a checkpoint dict with torch's weights-only unpickler (no code runs) and check its format;
+    DimdeError naming the file otherwise."""
     path = Path(path)
     if not path.is_file():
         raise DimdeError(f"{path}: checkpoint not found")
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=False)
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except pickle.UnpicklingError:
+        raise DimdeError(f"{path}: holds objects other than tensors, numbers and strings; refusing to load it "
+                         f"(only weights-only checkpoints are read)") from None
     except Exception as exc:  # torch raises many types for a corrupt file
         raise DimdeError(f"{path}: cannot read checkpoint ({type(exc).__name__})") from None
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
@@ -332,10 +411,21 @@ def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: 
     if "torch" in rng:
         torch.set_rng_state(rng["torch"].cpu())
     if "numpy" in rng:
-        np.random.set_state(rng["numpy"])
+        _set_numpy_rng_state(rng["numpy"])
     if "cuda" in rng and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(rng["cuda"])
     return int(ckpt["step"])
+
+
+def _init_weights(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], model_cfg: ModelConfig, where: str) -> None:
+    """Load a checkpoint's net weights into a new run's nets (the model configs must agree but for the size)."""
+    theirs = ModelConfig.from_dict(ckpt["config"]).replace(height=model_cfg.height, width=model_cfg.width)
+    if theirs != model_cfg:
+        raise DimdeError(f"{where}: --init checkpoint's model config differs from this run's preset/config")
+    for name, net in nets.items():
+        if name not in ckpt:
+            raise DimdeError(f"{where}: --init checkpoint has no {name} weights")
+        net.load_state_dict(ckpt[name])
 
 
 def _trim_log(log_path: Path, step: int) -> None:
@@ -388,25 +478,27 @@ def _progress(total: int, start: int, enabled: bool) -> Any:
 def train(data_paths: Sequence[str | Path], out_dir: str | Path, model_cfg: ModelConfig | None = None,
           train_cfg: TrainConfig | None = None, steps: int | None = None, resume: bool = False,
           device: str = "cpu", progress: bool = True,
-          intrinsics: tuple[float, ...] | None = None) -> TrainResult:
+          intrinsics: tuple[float, ...] | None = None, init: str | Path | None = None) -> TrainResult:
     """Train on the clips of data_paths, writing log.jsonl and ckpt_last.pt into out_dir.
 
     steps: total optimiser steps of the run (a resumed run continues up to it); None = epochs of the
     config. The net size is the training size (model_cfg.height/width are set from train_cfg).
+    init: a checkpoint whose net weights a new run starts from (same model config; optimiser and step fresh).
     """
     train_cfg = train_cfg or TrainConfig()
     threads = torch.get_num_threads()
     if train_cfg.num_threads:
         torch.set_num_threads(train_cfg.num_threads)
     try:
-        return _train(data_paths, Path(out_dir), model_cfg, train_cfg, steps, resume, device, progress, intrinsics)
+        return _train(data_paths, Path(out_dir), model_cfg, train_cfg, steps, resume, device, progress, intrinsics,
+                      init)
     finally:
         torch.set_num_threads(threads)
 
 
 def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig | None, train_cfg: TrainConfig,
            steps: int | None, resume: bool, device: str, progress: bool,
-           intrinsics: tuple[float, ...] | None) -> TrainResult:
+           intrinsics: tuple[float, ...] | None, init: str | Path | None = None) -> TrainResult:
     """The body of `train` (thread count already set)."""
     model_cfg = (model_cfg or ModelConfig()).replace(height=train_cfg.height, width=train_cfg.width)
     if device.startswith("cuda") and not torch.cuda.is_available():
@@ -424,6 +516,10 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
               for p in net.parameters()]
     optimizer = torch.optim.Adam(params, lr=train_cfg.lr, betas=(0.9, 0.999), weight_decay=train_cfg.weight_decay)
     start = 0
+    if init is not None and resume:
+        raise DimdeError("--init starts a new run; --resume continues one: give only one")
+    if init is not None:
+        _init_weights(load_checkpoint(init, device), nets, model_cfg, str(init))
     if resume:
         start = _restore(load_checkpoint(ckpt_path, device), nets, optimizer, model_cfg)
         _trim_log(log_path, start)
@@ -435,7 +531,8 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
     k_norm = intrinsics_norm(dataset.clips[0].k, train_cfg.height, train_cfg.width)
     run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev,
                describe_data(data_paths, dataset))
-    plan = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total))
+    plan = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total),
+                     dataset.gt_items, train_cfg.prior_steps, train_cfg.real_fraction)
     # own generator: creating the loader must not draw from the global RNG restored on resume
     loader = DataLoader(dataset, batch_sampler=plan, num_workers=train_cfg.num_workers,
                         generator=torch.Generator().manual_seed(train_cfg.seed + start))
@@ -457,13 +554,13 @@ class _Run:
         save_checkpoint(self.ckpt_path, self.nets, self.optimizer, step, self.model_cfg, self.train_cfg, self.k_norm,
                         self.data)
 
-    def step(self, batch: Mapping[str, torch.Tensor], lr: float) -> dict[str, float]:
-        """One optimiser step; returns the loss terms as floats."""
+    def step(self, batch: Mapping[str, torch.Tensor], lr: float, prior: bool = False) -> dict[str, float]:
+        """One optimiser step (prior: the supervised prior alone); returns the loss terms as floats."""
         for g in self.optimizer.param_groups:
             g["lr"] = lr
         for net in self.nets.values():
             net.train()
-        terms = forward_losses(self.nets, _to_device(batch, self.device), self.model_cfg, self.train_cfg)
+        terms = forward_losses(self.nets, _to_device(batch, self.device), self.model_cfg, self.train_cfg, prior)
         if not torch.isfinite(terms["total"]):
             raise DimdeError("training diverged (non-finite loss); lower --lr")
         self.optimizer.zero_grad(set_to_none=True)
@@ -491,7 +588,7 @@ class _Run:
                 tick = time.perf_counter()
                 for batch in loader:
                     lr = learning_rate(step, plan.steps_per_epoch, self.train_cfg)
-                    last = self.step(batch, lr)
+                    last = self.step(batch, lr, plan.is_prior(step))
                     step += 1
                     now = time.perf_counter()
                     n = int(batch["target"].shape[0])
@@ -507,8 +604,8 @@ class _Run:
                         self.save(step)
                     if bar is not None:
                         bar.update(1)
-                        bar.set_postfix(loss=f"{last['total']:.4f}", photo=f"{last['photo']:.4f}",
-                                        fps=f"{fps:.1f}")
+                        shown = {"loss": last["total"], **{k: last[k] for k in ("photo", "sup") if k in last}}
+                        bar.set_postfix(**{k: f"{v:.4f}" for k, v in shown.items()}, fps=f"{fps:.1f}")
         except KeyboardInterrupt:
             self.save(step)
             if bar is not None:

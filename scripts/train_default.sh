@@ -1,59 +1,51 @@
 #!/usr/bin/env bash
-# Recipe for the shipped default model: render generator sequences (many seeds and scenarios) with
-# dimde-synth, then train on all of them with dimde-train at a fixed seed.
+# Recipe for the shipped default model, in two runs (both seeded, both resumable):
+#   A "prior": the static net, the IEBins head (T = 5, as the runtime runs it) and the dynamic net learn
+#     depth from the generator's exact ground truth (scale-invariant log loss), on N_SEQ sequences with
+#     randomised cameras (scripts/render_training_set.sh);
+#   B "mixed": from A's weights, the self-supervised losses (photometric, smoothness, dynamic, DSA scale,
+#     IEBins) on generator and real video together (half of each batch real), plus the supervised terms
+#     on the generator items.
 #
-#   scripts/train_default.sh STEPS [WORK_DIR]
+#   scripts/train_default.sh [WORK_DIR]
 #
-# Rerunnable: finished sequences are kept (a sequence is finished once its meta.json exists, which
-# dimde-synth writes last), and an existing run in WORK_DIR/run is resumed up to STEPS.
-# Environment overrides: N_SEQ (sequences, default 24), FRAMES (per sequence, 40), GEN_SIZE (rendered
-# size WxH, 640x192), TRAIN_SIZE (training = net size WxH, 320x96), PRESET (cpu), DEVICE (cpu),
-# SEED (training seed, 42), SEED0 (first generator seed, 1000), THREADS (torch CPU threads, torch's default),
-# LR_DECAY_EPOCHS (11).
+# Environment: STEPS_A (2400), STEPS_B (800), N_SEQ (480), THREADS (2), SHARED (../shared/data),
+# SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
+# $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
-
-if [ $# -lt 1 ] || ! [[ "$1" =~ ^[0-9]+$ ]]; then
-  echo "usage: $0 STEPS [WORK_DIR]" >&2
-  exit 2
-fi
-STEPS="$1"
-WORK="${2:-work_data/default_model}"
-N_SEQ="${N_SEQ:-24}"
-FRAMES="${FRAMES:-40}"
-GEN_SIZE="${GEN_SIZE:-640x192}"
-TRAIN_SIZE="${TRAIN_SIZE:-320x96}"
-PRESET="${PRESET:-cpu}"
-DEVICE="${DEVICE:-cpu}"
-SEED="${SEED:-42}"
-SEED0="${SEED0:-1000}"
-SCENARIOS=(mixed static targets3 targets5 speed-low speed-medium speed-high vehicle pedestrian animal
-           targets10 same-speed)
-
-mkdir -p "$WORK/sequences"
-data_args=()
-for ((i = 0; i < N_SEQ; i++)); do
-  scenario="${SCENARIOS[$((i % ${#SCENARIOS[@]}))]}"
-  seed=$((SEED0 + i))
-  dir="$WORK/sequences/${scenario}_${seed}"
-  if [ ! -f "$dir/meta.json" ]; then
-    dimde-synth --out "$dir" --scenario "$scenario" --seed "$seed" --frames "$FRAMES" --size "$GEN_SIZE" \
-      --force --no-progress
-  fi
-  data_args+=(--data "$dir")
+WORK="${1:-work_data/default_model}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-800}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
+here="$(cd "$(dirname "$0")" && pwd)"
+mkdir -p "$WORK"
+N_SEQ="$N_SEQ" "$here/render_training_set.sh" "$WORK/sequences" >/dev/null
+synth=()
+for d in "$WORK"/sequences/*/; do synth+=(--data "${d%/}"); done
+real=()
+for r in "$SHARED/real_video/kitti_raw_2011_09_26_sfnd" "$SHARED/udacity_carnd_lanelines/solidWhiteRight.mp4"; do
+  [ -e "$r" ] && real+=(--data "$r")
 done
 
-# The training seed and schedule are fixed in a config file kept beside the run (the recipe's record):
-# lr 3e-4, x0.1 after LR_DECAY_EPOCHS epochs (default 11: step 1672 with 24 sequences of 40 frames).
-LR_DECAY_EPOCHS="${LR_DECAY_EPOCHS:-11}"
-printf '{"train": {"seed": %d, "lr_decay_epochs": %d}}\n' "$SEED" "$LR_DECAY_EPOCHS" > "$WORK/train_config.json"
-resume=()
-threads=()
-if [ -n "${THREADS:-}" ]; then
-  threads=(--threads "$THREADS")
+cat > "$WORK/config_a.json" <<JSON
+{"train": {"seed": $SEED, "batch_size": 8, "lr": 3e-4, "lr_decay_epochs": 3, "prior_steps": $STEPS_A,
+           "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10,
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0}}}
+JSON
+cat > "$WORK/config_b.json" <<JSON
+{"train": {"seed": $((SEED + 1)), "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
+           "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
+           "ckpt_every": 50, "log_every": 10,
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0}}}
+JSON
+
+run() {  # run NAME CONFIG STEPS [extra args]
+  local name="$1" cfg="$2" steps="$3"; shift 3
+  local args=(--out "$WORK/$name" --config "$cfg" --steps "$steps" --device "$DEVICE" --threads "$THREADS" --quiet)
+  if [ -f "$WORK/$name/ckpt_last.pt" ]; then args+=(--resume); else args+=("$@"); fi
+  dimde-train "${synth[@]}" "${real[@]}" "${args[@]}"
+}
+run prior "$WORK/config_a.json" "$STEPS_A"
+if [ "$STEPS_B" -gt 0 ]; then
+  run mixed "$WORK/config_b.json" "$STEPS_B" --init "$WORK/prior/ckpt_last.pt"
 fi
-if [ -f "$WORK/run/ckpt_last.pt" ]; then
-  resume=(--resume)
-fi
-dimde-train "${data_args[@]}" --out "$WORK/run" --preset "$PRESET" --config "$WORK/train_config.json" \
-  --size "$TRAIN_SIZE" --steps "$STEPS" --device "$DEVICE" "${threads[@]}" "${resume[@]}"
-echo "checkpoint: $WORK/run/ckpt_last.pt (export with dimde-export)"
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt (export with dimde-export)"

@@ -72,9 +72,18 @@ def test_folder_reader_natural_order_size_and_default_k(tmp_path):
     clip = read_folder(tmp_path, size=(32, 96))
     assert clip.frames.shape == (11, 32, 96, 3) and clip.frames.dtype == np.uint8
     assert [int(round(clip.frame(i)[..., 0].mean())) for i in range(11)] == [10 * i + 5 for i in range(11)]
-    np.testing.assert_allclose(clip.k, _default_k(32, 96))
+    # no intrinsics: square pixels at the default FOV; the 64x40 source is cropped (centred) to the 3:1
+    # training aspect (64x21 from row 9), so no pixel is squashed
+    assert clip.crop == (9, 0, 21, 64)
+    fov = 2 * np.degrees(np.arctan(0.5 * 96 / clip.k[0, 0]))
+    assert fov == pytest.approx(70.0, rel=1e-6)
+    sy = 32 / 21
+    assert clip.k[1, 1] == pytest.approx(clip.k[0, 0], rel=0.02)       # 21 -> 32 rows vs 64 -> 96 columns
+    # pixel centres at integers: c -> (c + 0.5) s - 0.5 after the crop (centre row 19.5 of the source)
+    assert clip.k[0, 2] == pytest.approx(47.5) and clip.k[1, 2] == pytest.approx((19.5 - 9 + 0.5) * sy - 0.5)
     clip = read_folder(tmp_path, size=(32, 96), intrinsics=(50.0, 60.0, 32.0, 20.0))
-    np.testing.assert_allclose(clip.k, [[50 * 1.5, 0, 32 * 1.5], [0, 60 * 0.8, 20 * 0.8], [0, 0, 1]])
+    np.testing.assert_allclose(clip.k, [[50 * 1.5, 0, 32.5 * 1.5 - 0.5], [0, 60 * sy, (20 - 9 + 0.5) * sy - 0.5],
+                                        [0, 0, 1]])
 
 
 def test_video_reader(tmp_path):
@@ -85,7 +94,8 @@ def test_video_reader(tmp_path):
     writer.release()
     clip = read_video(path, size=(32, 64))
     assert clip.frames.shape == (6, 32, 64, 3)
-    np.testing.assert_allclose(clip.k, _default_k(32, 64))
+    f = 32 / np.tan(np.radians(35.0))          # 70 degrees over 64 columns, square pixels
+    np.testing.assert_allclose(clip.k, [[f, 0, 31.5], [0, f, 19.5 - 4], [0, 0, 1]])  # rows 4..35 kept
     assert abs(float(clip.frames[5][..., 0].mean()) - 55) < 4   # frames in order
 
 
@@ -94,8 +104,9 @@ def test_gt_sequence_reader_uses_frames_and_k(gt_seq):
     clip = read_gt_sequence(path, size=(32, 96))
     assert clip.frames.shape == (16, 32, 96, 3)
     expected = seq.K.copy()
-    expected[0] *= 0.5
-    expected[1] *= 0.5
+    expected[0, 0] *= 0.5
+    expected[1, 1] *= 0.5
+    expected[:2, 2] = (expected[:2, 2] + 0.5) * 0.5 - 0.5
     np.testing.assert_allclose(clip.k, expected)
     full = open_clips(path)[0]
     np.testing.assert_array_equal(full.frames, seq.frames)
@@ -122,7 +133,7 @@ def test_kitti_reader_k_from_p_rect_02(tmp_path):
     for path in (tmp_path, date, date / "2011_09_26_drive_0001_sync"):
         clips = open_clips(path, size=(25, 75))
         assert len(clips) == 1 and clips[0].frames.shape == (4, 25, 75, 3)
-        np.testing.assert_allclose(clips[0].k, [[36.0, 0, 37.0], [0, 35.5, 12.0], [0, 0, 1]])
+        np.testing.assert_allclose(clips[0].k, [[36.0, 0, 74.5 / 2 - 0.5], [0, 35.5, 24.5 / 2 - 0.5], [0, 0, 1]])
 
 
 @pytest.mark.parametrize("case", ["missing", "bad_video", "two_frames", "kitti_no_calib", "gt_no_k", "empty"])
@@ -291,11 +302,11 @@ def test_ctrl_c_saves_a_checkpoint(gt_seq, tmp_path, monkeypatch):
     real_step = _Run.step
     calls = {"n": 0}
 
-    def step_then_interrupt(self, batch, lr):
+    def step_then_interrupt(self, batch, lr, prior=False):
         calls["n"] += 1
         if calls["n"] == 3:
             raise KeyboardInterrupt
-        return real_step(self, batch, lr)
+        return real_step(self, batch, lr, prior)
 
     monkeypatch.setattr(_Run, "step", step_then_interrupt)
     model_cfg = ModelConfig().replace(height=H, width=W)

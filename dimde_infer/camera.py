@@ -1,0 +1,84 @@
+"""Pinhole intrinsics: one home for K (3x3, pixels) that the runtime, the trainer and the exporter call.
+
+Convention: pixel centres sit at integer coordinates (OpenCV's), so resizing an image by s maps a
+coordinate x to (x + 0.5) s - 0.5, and the exact centre of a W-pixel row is (W - 1) / 2.
+A camera with no calibration gets square pixels (fx = fy) from a stated horizontal field of view and
+the principal point at the image centre.
+"""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .errors import InputError
+
+# Horizontal field of view (degrees) assumed for a video that comes without intrinsics: a typical
+# dash-cam / phone main camera at 16:9 (KITTI's colour camera is about 81 degrees, DDAD's front one 48).
+DEFAULT_FOV_DEG = 70.0
+
+
+def from_params(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
+    """K float64 [3, 3] (pixels) from focal lengths and principal point (pixels)."""
+    return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def from_fov(height: int, width: int, fov_deg: float = DEFAULT_FOV_DEG) -> np.ndarray:
+    """K float64 [3, 3] for an image (height, width) in pixels: square pixels, horizontal FOV in degrees,
+    principal point at the centre."""
+    if not 1.0 <= fov_deg <= 179.0:
+        raise InputError(f"field of view must be in 1..179 degrees, got {fov_deg}")
+    f = 0.5 * width / math.tan(math.radians(fov_deg) / 2.0)
+    return from_params(f, f, (width - 1) / 2.0, (height - 1) / 2.0)
+
+
+def check(k: object, where: str) -> np.ndarray:
+    """Validated K float64 [3, 3]: finite, positive focal lengths, last row (0, 0, 1); InputError naming `where`."""
+    try:
+        k = np.asarray(k, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise InputError(f"{where}: intrinsics must be a 3x3 matrix of numbers") from None
+    if k.shape != (3, 3) or not np.all(np.isfinite(k)) or k[0, 0] <= 0 or k[1, 1] <= 0:
+        raise InputError(f"{where}: intrinsics must be a finite 3x3 matrix with positive focal lengths")
+    if not np.allclose(k[2], (0.0, 0.0, 1.0)):
+        raise InputError(f"{where}: intrinsics' last row must be 0 0 1")
+    return k
+
+
+def scale(k: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
+    """K of an image src_hw (height, width) resized to dst_hw: f times s, c -> (c + 0.5) s - 0.5."""
+    sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
+    out = np.array(k, dtype=np.float64)
+    out[0, 0] *= sx
+    out[0, 1] *= sx
+    out[1, 1] *= sy
+    out[0, 2] = (out[0, 2] + 0.5) * sx - 0.5
+    out[1, 2] = (out[1, 2] + 0.5) * sy - 0.5
+    return out
+
+
+def crop(k: np.ndarray, x0: int, y0: int) -> np.ndarray:
+    """K of the crop whose top-left pixel is (x0, y0) of the original image."""
+    out = np.array(k, dtype=np.float64)
+    out[0, 2] -= x0
+    out[1, 2] -= y0
+    return out
+
+
+def aspect_crop(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> tuple[int, int, int, int]:
+    """The centred crop (y0, x0, h, w) of an image src_hw with the aspect ratio of dst_hw (pixels)."""
+    h, w = src_hw
+    target = dst_hw[1] / dst_hw[0]
+    if w / h > target:                       # too wide: trim the sides
+        cw = max(1, int(round(h * target)))
+        return 0, (w - cw) // 2, h, cw
+    ch = max(1, int(round(w / target)))      # too tall: trim top and bottom
+    return (h - ch) // 2, 0, ch, w
+
+
+def normalised(k: np.ndarray, height: int, width: int) -> list[list[float]]:
+    """K (pixels of an image height x width) as normalised K (row 0 / W, row 1 / H), nested lists."""
+    kn = np.array(k, dtype=np.float64)
+    kn[0] /= width
+    kn[1] /= height
+    return kn.tolist()

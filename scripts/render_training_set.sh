@@ -1,0 +1,24 @@
+#!/usr/bin/env bash
+# Render the generator part of the default model's training data: N_SEQ sequences, each with its own
+# randomised camera (height, field of view, pitch, speed, lighting: dimde_infer.synth.CameraRanges) and a
+# scenario cycling through all of them. Finished sequences (meta.json written last) are kept on a rerun.
+#
+#   scripts/render_training_set.sh OUT_DIR
+# Environment: N_SEQ (default 480), FRAMES (12), GEN_SIZE (640x192), SEED0 (20000; the evaluation seeds
+# 10000-10099 and this project's own held-out seeds 30000-30099 stay out of training), JOBS (1).
+set -euo pipefail
+if [ $# -lt 1 ]; then echo "usage: $0 OUT_DIR" >&2; exit 2; fi
+OUT="$1"
+N_SEQ="${N_SEQ:-480}"; FRAMES="${FRAMES:-12}"; GEN_SIZE="${GEN_SIZE:-640x192}"; SEED0="${SEED0:-20000}"
+JOBS="${JOBS:-1}"
+SCENARIOS=(mixed static targets3 targets5 speed-low speed-medium speed-high vehicle pedestrian animal
+           targets10 same-speed)
+mkdir -p "$OUT"
+for ((i = 0; i < N_SEQ; i++)); do
+  scenario="${SCENARIOS[$((i % ${#SCENARIOS[@]}))]}"
+  seed=$((SEED0 + i))
+  dir="$OUT/${scenario}_${seed}"
+  [ -f "$dir/meta.json" ] && continue
+  echo "dimde-synth --out $dir --scenario $scenario --seed $seed --frames $FRAMES --size $GEN_SIZE --random-camera --force --no-progress"
+done | xargs -P "$JOBS" -I{} sh -c '{} >/dev/null'
+ls "$OUT" | wc -l
