@@ -78,6 +78,31 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
                    f"OMP_WAIT_POLICY={os.environ.get('OMP_WAIT_POLICY')}")
     return runner
 
+def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: int, warmup: int, workers: int,
+                 threads: int | None, iterations: int | None, json_path: str | None) -> None:
+    """dimde-bench --train: time the trainer (dimde_models.train_bench) and print / write the result."""
+    if importlib.util.find_spec("torch") is None:
+        raise DimdeError("--train needs torch: pip install '.[train]'")
+    from dimde_models.config import ModelConfig
+    from dimde_models.train_bench import TrainBenchConfig, run_train_bench, text_summary
+    from dimde_models.trainer import TrainConfig
+
+    changes: dict[str, Any] = {"batch_size": batch, "num_workers": workers, "num_threads": threads,
+                               "iebins_steps": 5 if iterations is None else iterations, "iebins_photo_stages": 1}
+    if size:
+        changes["height"], changes["width"] = parse_size(size)
+    base = TrainConfig.preset(preset)
+    if preset == "cpu" and not size:
+        changes["height"], changes["width"] = base.height, base.width
+    cfg = TrainBenchConfig(train=base.replace(**changes), model=ModelConfig.preset(preset), phase=phase,
+                           steps=steps, warmup=min(warmup, 2))
+    res = run_train_bench(cfg)
+    if json_path:
+        from dimde_infer.atomic import atomic_write_text
+        import json
+        atomic_write_text(json_path, json.dumps({"format": "dimde-bench-train/1", "train": res}, indent=2) + "\n")
+    click.echo(text_summary(res), nl=False)
+
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--bundle", "bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
@@ -100,14 +125,28 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
 @click.option("--checkpoint", default=None, type=click.Path(dir_okay=False),
               help="Checkpoint the bundle was exported from: time the same nets in PyTorch (needs torch).")
 @click.option("--no-pytorch", is_flag=True, help="Skip the PyTorch comparison.")
+@click.option("--train", "train_mode", is_flag=True,
+              help="Time training instead (needs torch): a few real optimiser steps of a recipe phase, per part.")
+@click.option("--preset", type=click.Choice(["cpu", "paper"]), default="cpu", show_default=True,
+              help="--train: model and training preset.")
+@click.option("--phase", type=click.Choice(["prior", "mixed", "self"]), default="prior", show_default=True,
+              help="--train: supervised prior, self-supervised + supervised, or self-supervised only.")
+@click.option("--batch", type=int, default=8, show_default=True, help="--train: batch size.")
+@click.option("--steps", type=int, default=8, show_default=True, help="--train: timed optimiser steps.")
+@click.option("--workers", type=int, default=0, show_default=True, help="--train: data loader worker processes.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 @debug_option
 @handle_errors
 def main(bundle: str | None, provider: str, threads: int | None, size: str | None, frames: int, warmup: int,
          iterations: int | None, input_video: str | None, scenario: str, seed: int, target: str,
          efficiency: float | None, json_path: str | None, as_markdown: bool, sweep: str | None,
-         checkpoint: str | None, no_pytorch: bool, progress: bool, debug: bool) -> None:
-    """Benchmark a model bundle on this machine and project its latency to other devices."""
+         checkpoint: str | None, no_pytorch: bool, train_mode: bool, preset: str, phase: str, batch: int,
+         steps: int, workers: int, progress: bool, debug: bool) -> None:
+    """Benchmark a model bundle on this machine and project its latency to other devices (or, with
+    --train, the trainer's throughput)."""
+    if train_mode:
+        _train_bench(preset, phase, size, batch, steps, warmup, workers, threads, iterations, json_path)
+        return
     if efficiency is not None and not 0 < efficiency <= 1:
         raise DimdeError(f"efficiency must be in (0, 1] (got {efficiency})")
     eff = Efficiency() if efficiency is None else Efficiency(compute=efficiency, source="given with --efficiency")

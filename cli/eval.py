@@ -13,6 +13,8 @@ import click
 from dimde_cli.common import debug_option, handle_errors, parse_size
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
+from dimde_infer.engine import FITS, EngineConfig
+from dimde_infer.ground import GroundConfig
 from dimde_infer.errors import DimdeError
 from dimde_infer.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
                                   markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
@@ -36,6 +38,15 @@ def _headline(name: str, metrics: dict[str, Any]) -> str:
     return _row_line(name, summarise(metrics))
 
 
+def _metric_line(name: str, metrics: dict[str, Any]) -> str:
+    """The no-scaling figures of a metric run (--camera-height): Abs Rel and the per-frame GT / prediction scale."""
+    r = summarise(metrics, "none")
+    scales = [s for s in metrics["scale_drift"]["frame_scales"] if s == s]
+    med = sorted(scales)[len(scales) // 2] if scales else float("nan")
+    return (f"{name} (metric, no scaling): AbsRel {r['abs_rel']:.4f}  RMSE {r['rmse']:.3f}  d1 {r['a1']:.3f}  | "
+            f"median GT/pred scale {med:.3f} (1 = metric)")
+
+
 def _row_line(name: str, r: dict[str, Any]) -> str:
     """One line of a summary row (see dimde_infer.evaluate.summarise)."""
     return (f"{name}: AbsRel {r['abs_rel']:.4f}  SqRel {r['sq_rel']:.4f}  RMSE {r['rmse']:.3f}  "
@@ -53,6 +64,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--gt", "gt_dir", default=None, help="... against this ground truth (gt.npz or depth files, same names).")
 @click.option("--max-depth", type=float, default=None, help="GT cap in metres for --pred/--gt (default 80).")
 @click.option("--crop", type=click.Choice(CROPS), default=None, help="Crop for --pred/--gt (default none).")
+@click.option("--flicker", "flicker_dirs", multiple=True, type=click.Path(file_okay=False),
+              help="dimde-infer output folder(s): road and pixel flicker of their depth PNGs (repeatable).")
 @click.option("--ablation", is_flag=True, help="Full / no IEBins / no DSA / neither on generator scenarios (paper Table 2).")
 @click.option("--scenarios", is_flag=True, help="Moving-target tables on generator scenarios (paper Tables 6-8).")
 @click.option("--seed", "seed_text", default=None, help=f"Generator seeds, comma separated (default {','.join(map(str, EVAL_SEEDS))}).")
@@ -67,6 +80,10 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,
               help="Moving-object masks: the engine's own (flow), or the generator's labels (gt: an oracle "
                    "that separates mask errors from depth and DSA errors; generator data only).")
+@click.option("--camera-height", type=float, default=None,
+              help="Metres from the road to the camera: metric depth from the road plane; also scores without scaling.")
+@click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
+              help="Net input for frames whose aspect ratio differs from the model's (as dimde-infer --fit).")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads per session.")
 @click.option("--json", "json_path", default=None, help="Write all results to FILE (JSON).")
@@ -75,19 +92,21 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @debug_option
 @handle_errors
 def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | None, gt_dir: str | None,
+         flicker_dirs: tuple[str, ...],
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool, motion_scale: int, masks: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
-    if not (data or pred_dir or ablation or scenarios):
-        raise DimdeError("nothing to do: pass --data DIR, --pred DIR --gt DIR, --ablation or --scenarios")
+    if not (data or pred_dir or ablation or scenarios or flicker_dirs):
+        raise DimdeError("nothing to do: pass --data DIR, --pred DIR --gt DIR, --flicker DIR, --ablation or --scenarios")
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
-    cfg = EvalConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
-                     threads=threads, progress=progress, masks=masks, motion_depth=motion_depth,
-                     motion_scale=motion_scale)
+    engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
+                          threads=threads, motion_depth=motion_depth, motion_scale=motion_scale, fit=fit,
+                          ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None))
+    cfg = EvalConfig(engine=engine, progress=progress, masks=masks)
     out: dict[str, Any] = {}
     text: list[str] = []
     if pred_dir is not None:
@@ -101,6 +120,13 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         out.update(res)
         for name, r in res["results"].items():
             text.append(markdown_results({name: r}) if as_markdown else _headline(name, r["metrics"]))
+            if camera_height is not None and not r.get("baseline"):
+                text.append(_metric_line(name, r["metrics"]))
+    if flicker_dirs:
+        from dimde_infer.flicker import flicker_of_run
+        out["flicker"] = [flicker_of_run(d) for d in flicker_dirs]
+        text.extend(f"{r['source']}: road flicker {r['road_flicker']:.4f} (p90 {r['road_flicker_p90']:.4f}), pixel "
+                    f"flicker {r['pixel_flicker']:.4f} over {r['pairs']} frame pairs" for r in out["flicker"])
     gen_size = parse_size(size) if size else None
     if ablation or scenarios:
         b = load_bundle(bundle)

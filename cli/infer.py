@@ -18,9 +18,11 @@ import click
 from tqdm import tqdm
 
 from dimde_cli.common import EXIT_INTERRUPTED, debug_option, handle_errors
-from dimde_infer.engine import DepthEngine, EngineConfig
+from dimde_infer.engine import FITS, DepthEngine, EngineConfig
+from dimde_infer.ground import GroundConfig
 from dimde_infer.errors import DimdeError
-from dimde_infer.pipeline import SAVE_KINDS, InferOptions, parse_intrinsics, run_video
+from dimde_infer.camera import DEFAULT_FOV_DEG
+from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, parse_intrinsics, run_video
 from dimde_infer.sources import SourceOptions, open_source
 
 
@@ -68,6 +70,14 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
             f"provider {summary['provider'].get('static_net', '?')}{status}")
 
 
+def _ground_config(base: GroundConfig, camera_height: float | None, on: bool | None) -> GroundConfig:
+    """The engine's road-plane settings from --camera-height and --ground-scale/--no-ground-scale."""
+    if camera_height is not None and on is False:
+        raise DimdeError("--camera-height needs the road-plane fit; drop --no-ground-scale")
+    enabled = True if camera_height is not None else base.enabled if on is None else on
+    return dataclasses.replace(base, camera_height=camera_height, enabled=enabled)
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
@@ -88,7 +98,20 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
 @click.option("--save", default=None, help=f"Extra outputs, comma-separated: {','.join(SAVE_KINDS)}.")
 @click.option("--side-by-side", is_flag=True, help="Colour outputs show the input beside the depth.")
 @click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, or a JSON file.")
+@click.option("--fov", type=click.FloatRange(5.0, 170.0), default=DEFAULT_FOV_DEG, show_default=True,
+              help="Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
+                   "principal point at the centre).")
+@click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
+              help="Net input for a frame whose aspect ratio differs from the model's: keep the aspect at the "
+                   "model's pixel count (aspect), or resize to the model's size (squash).")
+@click.option("--camera-height", type=float, default=None,
+              help="Metres from the road to the camera: fit the road plane in every frame and make the depth "
+                   "metric (frames.jsonl / summary.json record the fits).")
+@click.option("--ground-scale/--no-ground-scale", default=None,
+              help="Steady the depth scale with the road plane (on with --camera-height; default: the engine's).")
 @click.option("--max-frames", type=int, default=None, help="Stop after N frames.")
+@click.option("--start", "start_s", type=float, default=None, help="Begin at this time of the video, seconds.")
+@click.option("--end", "end_s", type=float, default=None, help="Stop before this time of the video, seconds.")
 @click.option("--stride", type=int, default=1, show_default=True, help="Use every N-th source frame.")
 @click.option("--resume", is_flag=True, help="Skip frames whose outputs are all complete.")
 @click.option("--overwrite", is_flag=True, help="Replace an earlier run in --out.")
@@ -97,7 +120,9 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
 @handle_errors
 def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | None, no_dsa: bool,
          no_dynamic: bool, temporal: bool | None, motion_depth: bool | None, motion_scale: int, provider: str,
-         threads: int | None, save: str | None, side_by_side: bool, intrinsics: str | None, max_frames: int | None, stride: int, resume: bool,
+         threads: int | None, save: str | None, side_by_side: bool, intrinsics: str | None, fov: float, fit: str,
+         camera_height: float | None, ground_scale: bool | None, max_frames: int | None, start_s: float | None,
+         end_s: float | None, stride: int, resume: bool,
          overwrite: bool, quiet: bool, debug: bool) -> None:
     """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image)."""
     if not debug:
@@ -106,16 +131,17 @@ def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | No
         os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
         os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
     opts = InferOptions(save=parse_save(save), side_by_side=side_by_side, stride=stride,
-                        max_frames=max_frames, resume=resume, overwrite=overwrite)
+                        max_frames=max_frames, resume=resume, overwrite=overwrite, fov=fov)
     if intrinsics:
         k, k_src = parse_intrinsics(intrinsics)
         opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
-    source = open_source(input_path, SourceOptions(stride=stride, max_frames=max_frames))
+    source = open_source(input_path, SourceOptions(stride=stride, max_frames=max_frames, start_s=start_s, end_s=end_s))
     defaults = EngineConfig()
     cfg = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic,
                        temporal=defaults.temporal if temporal is None else temporal,
                        motion_depth=defaults.motion_depth if motion_depth is None else motion_depth,
-                       motion_scale=motion_scale, provider=provider, threads=threads)
+                       motion_scale=motion_scale, provider=provider, threads=threads, fit=fit,
+                       ground=_ground_config(defaults.ground, camera_height, ground_scale))
     engine = DepthEngine(bundle, cfg)
     show = not quiet and sys.stderr.isatty()
     stop = threading.Event()
@@ -124,6 +150,8 @@ def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | No
         summary = run_video(source, out_dir, engine, opts, on_frame=bar.update, stop=stop)
     if not quiet:
         click.echo(_end_report(summary, out_dir), err=True)
+        if not intrinsics:
+            click.echo(f"intrinsics {assumed_intrinsics_text(fov)}", err=True)
     if summary["status"] == "interrupted":
         sys.exit(EXIT_INTERRUPTED)
 

@@ -27,7 +27,9 @@ import cv2
 import numpy as np
 
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
+from . import camera
 from .dsa import DSAConfig, align_objects, resize_labels
+from .ground import GroundConfig, GroundScale, fit_ground
 from .errors import DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
@@ -63,6 +65,12 @@ class EngineConfig:
     # generator streets at 640x192, 320x96 net: mask IoU 0.093 at 2x against 0.049 at 1x, dimde-eval
     # --ablation --size 640x192 [--motion-scale 1])
     motion_scale: int = 2
+    # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
+    # "aspect" keeps the source's aspect at about the bundle's pixel count (multiples of 32, so square
+    # pixels stay nearly square); "squash" resizes to the bundle's size whatever the aspect
+    fit: str = "aspect"
+    # road-plane scale (dimde_infer.ground): metric depth from a camera height, a steady scale without one
+    ground: GroundConfig = field(default_factory=lambda: GroundConfig(enabled=False))
 
 
 @dataclass(frozen=True)
@@ -102,6 +110,7 @@ class FrameResult:
     iterations: int
     scale: float
     K: np.ndarray
+    ground: Mapping[str, Any] | None = None   # road-plane fit (GroundFit.to_dict + used, scale, camera_height)
 
     def mean_sigma(self) -> float | None:
         """Mean uncertainty over valid pixels (metres), None when T = 0 or nothing is valid."""
@@ -125,13 +134,30 @@ class NetGeometry:
         return self.height // self.stride, self.width // self.stride
 
 
+FITS = ("aspect", "squash")
+MIN_NET_SIDE = 64
+
+
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
-    """K 3x3 (pixels of an image src_hw) -> K for the same camera resized to dst_hw (pixel-centre aligned)."""
-    sy, sx = dst_hw[0] / src_hw[0], dst_hw[1] / src_hw[1]
-    out = np.array(K, dtype=np.float64)
-    out[0, 0], out[0, 2] = K[0, 0] * sx, (K[0, 2] + 0.5) * sx - 0.5
-    out[1, 1], out[1, 2] = K[1, 1] * sy, (K[1, 2] + 0.5) * sy - 0.5
-    return out
+    """K 3x3 (pixels of an image src_hw) -> K for the same camera resized to dst_hw (dimde_infer.camera.scale)."""
+    return camera.scale(K, src_hw, dst_hw)
+
+
+def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, multiple: int = 32) -> tuple[int, int]:
+    """Net input size (h, w) pixels for a source of src_hw: base_hw ("squash"), or the source's aspect at
+    about base_hw's pixel count, both sides multiples of `multiple` ("aspect")."""
+    if fit == "squash":
+        return base_hw
+    if fit != "aspect":
+        raise DimdeError(f"unknown fit {fit!r} (choose from {', '.join(FITS)})")
+    aspect = src_hw[1] / src_hw[0]
+    budget = base_hw[0] * base_hw[1]
+
+    def r(v: float) -> int:
+        return max(MIN_NET_SIDE, int(round(v / multiple)) * multiple)
+
+    h = r(math.sqrt(budget / aspect))
+    return h, r(h * aspect)
 
 
 def intrinsics_from_normalised(K_norm: Any, height: int, width: int) -> np.ndarray:
@@ -271,6 +297,7 @@ class DepthEngine:
         self._flow = FlowEstimator(self.cfg.motion.dis_preset)
         self._prev_motion: np.ndarray | None = None
         self._log_scale: float | None = None
+        self._ground = GroundScale(self.cfg.ground)
 
     # ------------------------------------------------------------------ state
 
@@ -278,10 +305,19 @@ class DepthEngine:
         """Forget the previous frame and the running scale (start of a new video)."""
         self._prev_motion = None
         self._log_scale = None
+        self._ground.reset()
 
     def default_intrinsics(self, height: int, width: int) -> np.ndarray:
-        """The bundle's normalised K scaled to an image of height x width pixels: float64 3x3."""
-        return intrinsics_from_normalised(self.bundle.manifest.intrinsics_norm, height, width)
+        """K float64 3x3 assumed for an image of height x width pixels without calibration: square pixels,
+        dimde_infer.camera.DEFAULT_FOV_DEG horizontally, principal point at the centre."""
+        return camera.from_fov(height, width, camera.DEFAULT_FOV_DEG)
+
+    def geometry_for(self, src_hw: tuple[int, int]) -> NetGeometry:
+        """Net geometry for a source of src_hw pixels (EngineConfig.fit; the bundle's size when fixed-size)."""
+        m = self.bundle.manifest
+        base = (m.input_size.height, m.input_size.width)
+        hw = fit_net_size(src_hw, base, self.cfg.fit, 32) if m.dynamic_size else base
+        return NetGeometry(hw[0], hw[1], m.iebins.stride)
 
     # ------------------------------------------------------------------ stages
 
@@ -417,7 +453,9 @@ class DepthEngine:
         clock = _Clock()
         frame = _as_frame(frame_bgr, "frame")
         src_hw = frame.shape[:2]
-        g = self.geometry
+        g = self.geometry_for(src_hw)
+        if g != self.geometry:           # a new source size (frames of one video keep theirs)
+            self.geometry = g
         K_src = self.default_intrinsics(*src_hw) if K is None else _as_K(K)
         m_hw = self.motion_size(src_hw)
         K_motion = scale_intrinsics(K_src, src_hw, m_hw)
@@ -453,8 +491,27 @@ class DepthEngine:
             depth_net = depth_net * np.float32(scale)
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
             clock.lap("temporal")
+        ground = None
+        if self.cfg.ground.enabled and depth_net is not None:
+            ground, g_scale = self._road_scale(depth_net, p.K_src, p.frame.shape[:2], motion, flags)
+            depth_net = depth_net * np.float32(g_scale)
+            sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(g_scale)
+            scale *= g_scale
+            clock.lap("ground")
         return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
-                            flags, clock)
+                            flags, clock, ground)
+
+    def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
+                    motion: MotionResult | None, flags: list[str]) -> tuple[dict[str, Any], float]:
+        """Fit the road plane in net-size depth [H, W] (metres, model scale); (record, scale to apply)."""
+        K_net = scale_intrinsics(K_src, src_hw, depth.shape)
+        fit = fit_ground(depth, K_net, None if motion is None else motion.mask, self.cfg.ground)
+        scale, used = self._ground.update(fit)
+        if fit is None:
+            flags.append("no_ground_plane")
+            return {"found": False, "scale": scale}, scale
+        return {"found": True, **fit.to_dict(), "used": used, "scale": round(scale, 6),
+                "camera_height": round(fit.height * scale, 4)}, scale
 
     def _static(self, x: np.ndarray, clock: _Clock, flags: list[str]) -> list[np.ndarray] | None:
         """Static net outputs (disp, depth, depth_lr, context, hidden) for x [1, 3, H, W]; None (flagged) on NaN."""
@@ -507,7 +564,8 @@ class DepthEngine:
 
     def _finish(self, frame: np.ndarray, K_src: np.ndarray, depth_net: np.ndarray | None,
                 sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,
-                scales: list[Any], scale: float, flags: list[str], clock: _Clock) -> FrameResult:
+                scales: list[Any], scale: float, flags: list[str], clock: _Clock,
+                ground: Mapping[str, Any] | None = None) -> FrameResult:
         """Upsample the net-size maps to the source size and package the FrameResult."""
         src_hw = frame.shape[:2]
         size_wh = (src_hw[1], src_hw[0])
@@ -533,7 +591,7 @@ class DepthEngine:
         timings["total"] = clock.busy_ms()
         return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
                            objects=objects, timings_ms=timings, flags=tuple(flags),
-                           iterations=self.iterations, scale=scale, K=K_src)
+                           iterations=self.iterations, scale=scale, K=K_src, ground=ground)
 
 
 def _object_infos(motion: MotionResult | None, scales: list[Any], g: NetGeometry,

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import os
 import sys
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Iterable
 
@@ -61,35 +61,26 @@ MASK_SOURCES = ("flow", "gt")
 
 @dataclass(frozen=True)
 class EvalConfig:
-    """Engine settings for evaluation (steps T, DSA, dynamic net, provider, threads) and a progress bar."""
+    """Evaluation settings: the engine's own (EngineConfig), where the masks come from, a progress bar."""
 
-    iterations: int | None = None
-    use_dsa: bool = True
-    use_dynamic: bool = True
-    provider: str = "auto"
-    threads: int | None = None
+    engine: EngineConfig = field(default_factory=EngineConfig)
     progress: bool = False
     # "flow": the engine's own motion masks; "gt": the generator's moving-object labels replace them
     # (an oracle, to tell mask errors from depth/DSA errors; never a figure of the product)
     masks: str = "flow"
-    motion_depth: bool = False
-    motion_scale: int = 2
 
     def __post_init__(self) -> None:
         """Check the mask source."""
         if self.masks not in MASK_SOURCES:
             raise DimdeError(f"masks must be one of {', '.join(MASK_SOURCES)}, got {self.masks!r}")
-        if self.masks == "gt" and self.motion_depth:
+        if self.masks == "gt" and self.engine.motion_depth:
             raise DimdeError("--masks gt replaces the motion masks; --motion-depth (a way to compute them) "
                              "does not combine with it")
 
 
 def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
     """A DepthEngine for the bundle with the evaluation settings."""
-    return DepthEngine(bundle, EngineConfig(iterations=cfg.iterations, use_dsa=cfg.use_dsa,
-                                            use_dynamic=cfg.use_dynamic, provider=cfg.provider,
-                                            threads=cfg.threads, motion_depth=cfg.motion_depth,
-                                            motion_scale=cfg.motion_scale))
+    return DepthEngine(bundle, cfg.engine)
 
 
 def _bar(total: int, desc: str, enabled: bool) -> Any:
@@ -163,6 +154,7 @@ def evaluate_synthetic(bundle: Bundle, folder: str | os.PathLike, cfg: EvalConfi
             "scenario": seq.meta.get("scenario"), "seed": seq.meta.get("seed"), "metrics": scorer.result()}
 
 
+DRIVING_FORMATS = ("kitti", "dgp")   # formats whose frames come from a road vehicle: the prior applies
 PRIOR_CAMERA_HEIGHT = 1.65   # metres (KITTI's); with median scaling the prior's score does not depend on it
 PRIOR_FAR = 80.0             # metres, the prior's depth at and above the horizon row
 
@@ -198,12 +190,15 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
             res = engine.run(frame.image_bgr, K=frame.K)
             gt = frame.depth
             scorer.add(_fit(res.depth, gt.shape), gt, None, sequence=k)  # independent images
-            prior.add(ground_plane_prior(frame.K, *gt.shape), gt, None, sequence=k)
+            if f in DRIVING_FORMATS:
+                prior.add(ground_plane_prior(frame.K, *gt.shape), gt, None, sequence=k)
             names.append(src.name)
             bar.update(1)
         bar.close()
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
                   "protocol": "single image, no motion; " + _protocol_text(scorer.cfg), "metrics": scorer.result()}
+        if f not in DRIVING_FORMATS:
+            continue
         out[f"{f} ground-plane prior"] = {
             "source": str(folder), "format": f, "frames": len(names), "names": names, "baseline": True,
             "protocol": (f"baseline that looks at no pixel: flat road at {PRIOR_CAMERA_HEIGHT:g} m below a level "
@@ -282,7 +277,7 @@ def _render(scenario: str, seed: int, size: tuple[int, int], frames: int) -> Any
 
 def _variant_engines(bundle: Bundle, cfg: EvalConfig, variants: Iterable[str]) -> dict[str, DepthEngine]:
     """One engine per ablation variant (sessions built once each)."""
-    return {v: make_engine(bundle, replace(cfg, **VARIANTS[v])) for v in variants}
+    return {v: make_engine(bundle, replace(cfg, engine=replace(cfg.engine, **VARIANTS[v]))) for v in variants}
 
 
 def summarise(result: dict[str, Any], scaling: str = "median") -> dict[str, float]:
@@ -325,7 +320,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
                     for v in variants} for s in sc} for g, sc in groups.items()}
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
-            "masks": cfg.masks, "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale,
+            "masks": cfg.masks, "motion_depth": cfg.engine.motion_depth, "motion_scale": cfg.engine.motion_scale,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
@@ -380,9 +375,10 @@ def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt
     bundle = load_bundle(bundle_path)
     header = {"format": "dimde-eval/1", "bundle": {"name": bundle.name, "path": str(bundle.path),
                                                    "manifest_sha256": bundle.manifest_sha256},
-              "engine": {"iterations": cfg.iterations, "use_dsa": cfg.use_dsa, "use_dynamic": cfg.use_dynamic,
-                         "provider": cfg.provider, "masks": cfg.masks, "motion_depth": cfg.motion_depth,
-                         "motion_scale": cfg.motion_scale}}
+              "engine": {"iterations": cfg.engine.iterations, "use_dsa": cfg.engine.use_dsa,
+                         "use_dynamic": cfg.engine.use_dynamic, "provider": cfg.engine.provider, "masks": cfg.masks,
+                         "motion_depth": cfg.engine.motion_depth, "motion_scale": cfg.engine.motion_scale,
+                         "fit": cfg.engine.fit}}
     if fmt == "synthetic" or (fmt is None and (data / "gt.npz").is_file()):
         return {**header, "results": {"synthetic": evaluate_synthetic(bundle, data, cfg)}}
     return {**header, "results": evaluate_real(bundle, data, fmt, cfg)}

@@ -27,12 +27,14 @@ import numpy as np
 
 from . import writers
 from .atomic import atomic_write_text
+from . import camera
 from .engine import DepthEngine, FrameResult
 from .errors import DimdeError
 from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, open_source
 
-SAVE_KINDS = ("npy", "color", "video", "mask", "ply")
-PER_FRAME_DIRS = {"depth": ".png", "npy": ".npy", "color": ".png", "mask": ".png", "ply": ".ply"}
+SAVE_KINDS = ("npy", "color", "video", "mask", "overlay", "ply")
+PER_FRAME_DIRS = {"depth": ".png", "npy": ".npy", "color": ".png", "mask": ".png", "overlay": ".png",
+                  "ply": ".ply"}
 RUN_FORMAT = "dimde-run/1"
 
 
@@ -44,6 +46,7 @@ class InferOptions:
     side_by_side: bool = False
     intrinsics: tuple[float, float, float, float] | None = None
     intrinsics_source: str | None = None
+    fov: float = camera.DEFAULT_FOV_DEG   # degrees, horizontal: the assumed camera when intrinsics is None
     stride: int = 1
     max_frames: int | None = None
     resume: bool = False
@@ -236,6 +239,7 @@ class _RunState:
     colour: writers.ColourRange | None = None
     writer_error: BaseException | None = None
     last_written_at: float | None = None
+    ground: list = field(default_factory=list)   # per written frame: the engine's road-plane record
 
 
 _END = object()
@@ -334,6 +338,8 @@ class _Writer:
                 self._video_frame(colour)
         if "mask" in save:
             writers.write_mask_png(frame_path(out, "mask", frame.index), result.labels)
+        if "overlay" in save:
+            writers.write_colour_png(frame_path(out, "overlay", frame.index), writers.overlay(frame.image, result.labels))
         if "ply" in save:
             writers.write_ply(frame_path(out, "ply", frame.index), result.depth, frame.image, result.K,
                               st.opts.ply_step)
@@ -347,11 +353,15 @@ class _Writer:
         ms = {k: round(v, 3) for k, v in {**result.timings_ms, **extra_ms}.items()}
         sigma = result.mean_sigma()
         rec = {"index": frame.index, "time_s": None if frame.time_s is None else round(frame.time_s, 6),
-               "source": frame.name, "objects": [o.to_dict() for o in result.objects],
+               "source": frame.name,
+               "objects": [{**o.to_dict(), "mask_value": writers.mask_value(o.label)} for o in result.objects],
                "beta": [o.beta for o in result.objects],
                "mean_sigma": None if sigma is None else round(sigma, 6),
                "scale": round(result.scale, 6), "iterations": result.iterations,
                "ms": ms, "flags": list(result.flags)}
+        if result.ground is not None:
+            rec["ground"] = dict(result.ground)
+            st.ground.append(result.ground)
         self.jsonl.write(json.dumps(rec) + "\n")
         self.jsonl.flush()
         for stage, v in ms.items():
@@ -416,7 +426,8 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
             "engine": {"iterations": engine.iterations, "use_dsa": cfg.use_dsa,
                        "use_dynamic": cfg.use_dynamic, "temporal": cfg.temporal,
                        "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale,
-                       "dynamic_crop": cfg.dynamic_crop},
+                       "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
+                       "net_size": list(_net_hw(engine, tuple(source.size)))},
             "intrinsics": {"K": K.tolist(), "source": k_source},
             "stride": opts.stride, "save": list(opts.save), "side_by_side": opts.side_by_side,
             "colour_range": None}
@@ -457,12 +468,24 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
     return done, colour
 
 
+def _net_hw(engine: DepthEngine, src_hw: tuple[int, int]) -> tuple[int, int]:
+    """(height, width) of the net input the engine uses for a source of src_hw pixels."""
+    g = engine.geometry_for(src_hw)
+    return g.height, g.width
+
+
+def assumed_intrinsics_text(fov: float) -> str:
+    """How K is made when none is given (stderr and summary.json)."""
+    return (f"assumed: square pixels, horizontal field of view {fov:g} degrees, principal point at the image "
+            f"centre (set --intrinsics fx,fy,cx,cy or --fov DEGREES)")
+
+
 def resolve_intrinsics(engine: DepthEngine, source: FrameSource, opts: InferOptions) -> tuple[np.ndarray, str]:
-    """K (source pixels) and where it came from: the user's values, else the bundle's normalised K scaled."""
+    """K (source pixels) and where it came from: the user's values, else square pixels at opts.fov."""
     h, w = source.size
     if opts.intrinsics is not None:
         return intrinsics_matrix(opts.intrinsics), opts.intrinsics_source or "user"
-    return engine.default_intrinsics(h, w), f"bundle manifest intrinsics_norm scaled to {w}x{h}"
+    return camera.from_fov(h, w, opts.fov), assumed_intrinsics_text(opts.fov)
 
 
 def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: DepthEngine,
@@ -652,4 +675,21 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
                        "(waits between the prepare and graph threads included, the decode queue excluded)",
         "latency_ms": state.stats.summary(),
         "colour_range": None if state.colour is None else state.colour.to_dict(),
+        "ground": _ground_summary(engine, state.ground),
     }
+
+
+def _ground_summary(engine: DepthEngine, records: list) -> dict[str, Any] | None:
+    """Road-plane scale over the run (this session's frames): camera height asked for, frames with a plane,
+    median fitted height and inlier share; None when the road-plane scale is off."""
+    g = engine.cfg.ground
+    if not g.enabled:
+        return None
+    found = [r for r in records if r.get("found")]
+    med = (lambda k: round(float(np.median([r[k] for r in found])), 4) if found else None)
+    return {"camera_height_m": g.camera_height, "metric": g.camera_height is not None,
+            "frames": len(records), "frames_with_plane": len(found), "frames_without_plane": len(records) - len(found),
+            "median_camera_height": med("camera_height"), "median_inlier_share": med("inlier_share"),
+            "median_plane_height_model_units": med("height"),
+            "note": ("depth scaled so the fitted road plane lies camera_height_m below the camera" if g.camera_height
+                     else "depth scaled to the clip's first road-plane height (steady scale, not metric)")}

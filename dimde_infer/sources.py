@@ -33,10 +33,13 @@ class StreamBrokenError(InputError):
 
 @dataclass(frozen=True)
 class SourceOptions:
-    """Which frames to read: every `stride`-th source frame, at most `max_frames` of them."""
+    """Which frames to read: every `stride`-th source frame from `start_s` to `end_s` (seconds of a video),
+    at most `max_frames` of them."""
 
     stride: int = 1
     max_frames: int | None = None
+    start_s: float | None = None
+    end_s: float | None = None
 
 
 @dataclass(frozen=True)
@@ -224,11 +227,21 @@ class VideoSource:
             raise InputError(f"{self.path}: not a video or image that OpenCV/FFmpeg can decode")
         return cap
 
+    def frame_range(self) -> tuple[int, int | None]:
+        """Source frame indices [first, stop) from --start/--end (seconds x fps); stop None = to the end."""
+        fps = self.fps or 0.0
+        first = int(round(self.opts.start_s * fps)) if self.opts.start_s is not None else 0
+        stop = int(round(self.opts.end_s * fps)) if self.opts.end_s is not None else None
+        if self.declared_frames is not None:
+            stop = self.declared_frames if stop is None else min(stop, self.declared_frames)
+        return first, stop
+
     def frame_count(self) -> int | None:
-        """Frames this source should yield after stride and max_frames (None if unknown)."""
-        if self.declared_frames is None:
+        """Frames this source should yield after start/end, stride and max_frames (None if unknown)."""
+        first, stop = self.frame_range()
+        if stop is None:
             return self.opts.max_frames
-        return _count_after(self.declared_frames, self.opts)
+        return _count_after(max(0, stop - first), self.opts)
 
     def _time_s(self, cap: cv2.VideoCapture, index: int) -> float | None:
         """Time stamp of the frame just read, seconds (container clock, else index / fps)."""
@@ -247,8 +260,11 @@ class VideoSource:
     def _frames(self, cap: cv2.VideoCapture) -> Iterator[Frame]:
         """Decode, skipping by stride with grab(); StreamBrokenError if the stream ends early."""
         index, yielded = 0, 0
+        first, stop = self.frame_range()
         while self.opts.max_frames is None or yielded < self.opts.max_frames:
-            if index % self.opts.stride:
+            if stop is not None and index >= stop:
+                return
+            if index < first or (index - first) % self.opts.stride:
                 ok = cap.grab()
                 image = None
             else:
@@ -289,13 +305,24 @@ def open_source(path: str | Path, opts: SourceOptions | None = None) -> FrameSou
         raise InputError(f"stride must be >= 1 (got {opts.stride})")
     if opts.max_frames is not None and opts.max_frames < 1:
         raise InputError(f"max-frames must be >= 1 (got {opts.max_frames})")
+    if (opts.start_s is not None and not opts.start_s >= 0) or (opts.end_s is not None and not opts.end_s > 0):
+        raise InputError("--start must be >= 0 and --end > 0 seconds")
+    if opts.start_s is not None and opts.end_s is not None and opts.end_s <= opts.start_s:
+        raise InputError(f"--end ({opts.end_s:g} s) must come after --start ({opts.start_s:g} s)")
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
-    if path.is_dir():
-        return ImageFolderSource(path, opts)
+    timed = opts.start_s is not None or opts.end_s is not None
+    if path.is_dir() or path.suffix.lower() in IMAGE_EXTENSIONS:
+        if timed:
+            raise InputError(f"{path}: --start/--end need a video (image frames carry no time stamps)")
+        if path.is_dir():
+            return ImageFolderSource(path, opts)
     if path.stat().st_size == 0:
         raise InputError(f"{path}: file is empty")
     if path.suffix.lower() in IMAGE_EXTENSIONS:
         return SingleImageSource(path, opts)
-    return VideoSource(path, opts)
+    source = VideoSource(path, opts)
+    if timed and source.fps is None:
+        raise InputError(f"{path}: --start/--end need the video's frame rate, which the file does not declare")
+    return source

@@ -118,9 +118,38 @@ def write_colour_png(path: Path, image: np.ndarray) -> None:
     _write_bytes(path, _encode_png(image))
 
 
+MASK_LEVELS = 224   # distinct object values in a mask PNG (then they repeat)
+
+
+def mask_value(label: int | np.ndarray) -> int | np.ndarray:
+    """8-bit PNG value of object label k >= 1: 255 - ((k - 1) * 73 mod 224), so object 1 is white and
+    neighbouring ids differ by 73 grey levels; 0 stays 0 (static)."""
+    k = np.asarray(label, dtype=np.int64)
+    v = np.where(k > 0, 255 - ((k - 1) * 73) % MASK_LEVELS, 0)
+    return int(v) if v.ndim == 0 else v.astype(np.uint8)
+
+
 def write_mask_png(path: Path, labels: np.ndarray) -> None:
-    """Write object labels int [H, W] as 8-bit PNG: 0 = static, k = moving object k (capped at 255)."""
-    _write_bytes(path, _encode_png(np.clip(labels, 0, 255).astype(np.uint8)))
+    """Write object labels int [H, W] as a single-channel 8-bit PNG that a viewer shows: 0 (black) = static,
+    mask_value(k) = moving object k."""
+    _write_bytes(path, _encode_png(mask_value(labels)))
+
+
+def overlay(frame_bgr: np.ndarray, labels: np.ndarray, alpha: float = 0.45) -> np.ndarray:
+    """The frame BGR uint8 [H, W, 3] with each moving object (labels int [H, W], k > 0) tinted in its own
+    colour and outlined: BGR uint8 [H, W, 3]."""
+    out = frame_bgr.copy()
+    ids = np.unique(labels[labels > 0])
+    if ids.size == 0:
+        return out
+    lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_HSV)[:, 0]
+    for k in ids:
+        m = labels == k
+        colour = lut[int(mask_value(int(k)))].astype(np.float32)
+        out[m] = (out[m].astype(np.float32) * (1 - alpha) + colour * alpha + 0.5).astype(np.uint8)
+        contours, _ = cv2.findContours(m.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        cv2.drawContours(out, contours, -1, tuple(int(c) for c in colour), 2)
+    return out
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, step: int = 1) -> tuple[np.ndarray, np.ndarray]:

@@ -19,7 +19,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Mapping, Sequence
+from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 import torch
@@ -200,48 +200,61 @@ def _dynamic_depth(nets: Mapping[str, nn.Module], target_n: torch.Tensor, batch:
     return depth, disp
 
 
+def _no_timer(_part: str) -> contextlib.AbstractContextManager:
+    """The default `forward_losses` timer: times nothing."""
+    return contextlib.nullcontext()
+
+
 def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tensor], model_cfg: ModelConfig,
-                   train_cfg: TrainConfig, prior: bool = False) -> dict[str, torch.Tensor]:
+                   train_cfg: TrainConfig, prior: bool = False,
+                   timer: Callable[[str], contextlib.AbstractContextManager] = _no_timer) -> dict[str, torch.Tensor]:
     """One forward pass of all nets on a batch and every loss term (see losses.total_loss).
 
     prior: the supervised prior alone (static, IEBins and dynamic nets against the GT depth; no pose net,
     no photometric terms). Otherwise the self-supervised terms plus, with train_cfg.supervised_weight, the
-    supervised ones on the items that have GT depth.
+    supervised ones on the items that have GT depth. timer(part) wraps each part ("static", "dynamic",
+    "iebins", "pose", "losses") for dimde-bench --train.
     """
-    target_n = normalise(batch["target_aug"])
-    static = nets["static_net"](target_n)
-    _, _, h, w = target_n.shape
-    # Paper "Multi-Scale Depth Prediction": every scale upsampled to full resolution before the loss
-    depths = [disp_to_depth(F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
-                            model_cfg.d_min, model_cfg.d_max) for d in static["disp"]]
+    with timer("static"):
+        target_n = normalise(batch["target_aug"])
+        static = nets["static_net"](target_n)
+        _, _, h, w = target_n.shape
+        # Paper "Multi-Scale Depth Prediction": every scale upsampled to full resolution before the loss
+        depths = [disp_to_depth(F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
+                                model_cfg.d_min, model_cfg.d_max) for d in static["disp"]]
     dyn_depth = dyn_disp = None
     if train_cfg.train_dynamic:
-        found = _dynamic_depth(nets, target_n, batch, depths[0])
+        with timer("dynamic"):
+            found = _dynamic_depth(nets, target_n, batch, depths[0])
         if found is not None:
             dyn_depth, dyn_disp = found
     stages: list[torch.Tensor] = []
     if train_cfg.iebins_steps > 0:
-        ie = run_iebins(nets["iebins_head"], static["context"], static["hidden0"], static["depth_lr"],
-                        static["depth"], train_cfg.iebins_steps, model_cfg)
-        # docs/ARCHITECTURE.md IEBins rule 3: D_final(t) = depth * upsample(D_t / depth_lr), per stage
-        stages = [static["depth"] * F.interpolate(d / static["depth_lr"], size=(h, w), mode="bilinear",
-                                                  align_corners=False) for d in ie["depths"]]
+        with timer("iebins"):
+            ie = run_iebins(nets["iebins_head"], static["context"], static["hidden0"], static["depth_lr"],
+                            static["depth"], train_cfg.iebins_steps, model_cfg)
+            # docs/ARCHITECTURE.md IEBins rule 3: D_final(t) = depth * upsample(D_t / depth_lr), per stage
+            stages = [static["depth"] * F.interpolate(d / static["depth_lr"], size=(h, w), mode="bilinear",
+                                                      align_corners=False) for d in ie["depths"]]
     sup_weight = 1.0 if prior else train_cfg.supervised_weight
     if prior:
-        terms = supervised_terms(depths, stages, dyn_depth, batch["depth_gt"], batch["mask"], train_cfg.loss)
-        terms["total"] = terms["sup"]
+        with timer("losses"):
+            terms = supervised_terms(depths, stages, dyn_depth, batch["depth_gt"], batch["mask"], train_cfg.loss)
+            terms["total"] = terms["sup"]
     else:
-        poses = predict_poses(nets["pose_net"], target_n,
-                              [normalise(batch["prev_aug"]), normalise(batch["next_aug"])])
-        views = Views(target=batch["target"], sources=[batch["prev"], batch["next"]], poses=poses,
-                      k=batch["K"], k_inv=batch["K_inv"], mask=batch["mask"], labels=batch["labels"])
-        photo_stages = stages[-train_cfg.iebins_photo_stages:] if train_cfg.iebins_photo_stages else stages
-        terms = total_loss(views, depths, static["disp"], dyn_depth, dyn_disp, photo_stages, train_cfg.loss)
-        terms["t_norm"] = torch.linalg.vector_norm(poses[0].detach()[:, :3, 3], dim=1).mean()
-        if sup_weight > 0:
-            sup = supervised_terms(depths, stages, dyn_depth, batch["depth_gt"], batch["mask"], train_cfg.loss)
-            terms.update(sup)
-            terms["total"] = terms["total"] + sup_weight * sup["sup"]
+        with timer("pose"):
+            poses = predict_poses(nets["pose_net"], target_n,
+                                  [normalise(batch["prev_aug"]), normalise(batch["next_aug"])])
+        with timer("losses"):
+            views = Views(target=batch["target"], sources=[batch["prev"], batch["next"]], poses=poses,
+                          k=batch["K"], k_inv=batch["K_inv"], mask=batch["mask"], labels=batch["labels"])
+            photo_stages = stages[-train_cfg.iebins_photo_stages:] if train_cfg.iebins_photo_stages else stages
+            terms = total_loss(views, depths, static["disp"], dyn_depth, dyn_disp, photo_stages, train_cfg.loss)
+            terms["t_norm"] = torch.linalg.vector_norm(poses[0].detach()[:, :3, 3], dim=1).mean()
+            if sup_weight > 0:
+                sup = supervised_terms(depths, stages, dyn_depth, batch["depth_gt"], batch["mask"], train_cfg.loss)
+                terms.update(sup)
+                terms["total"] = terms["total"] + sup_weight * sup["sup"]
     # monitor, not a loss: the model's depth scale (median metres)
     terms["depth_p50"] = static["depth"].detach().median()
     return terms

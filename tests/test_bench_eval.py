@@ -13,6 +13,7 @@ from click.testing import CliRunner
 from dimde_cli.bench import main as bench_main
 from dimde_cli.eval import main as eval_main
 from dimde_infer.bench import parse_sweep
+from dimde_infer.engine import EngineConfig
 from dimde_infer.errors import DimdeError, InputError
 from dimde_infer.gt_formats import (decode_nyu, decode_sun, detect_formats, find_frames, load, read_pgm16_le,
                                     velodyne_depth)
@@ -183,7 +184,7 @@ def test_scenario_tables_library(tiny_bundle: Path) -> None:
     from dimde_infer.bundle import load_bundle
     from dimde_infer.evaluate import EvalConfig, markdown_scenarios, run_scenarios
 
-    r = run_scenarios(load_bundle(tiny_bundle), EvalConfig(iterations=1, threads=1), seeds=(10_000,),
+    r = run_scenarios(load_bundle(tiny_bundle), EvalConfig(engine=EngineConfig(iterations=1, threads=1)), seeds=(10_000,),
                       frames=2, variants=("full",), tables=("table8",))
     rows = r["rows"]["table8"]
     assert list(rows) == ["vehicle", "pedestrian", "animal"]
@@ -211,7 +212,7 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     with pytest.raises(DimdeError, match="masks"):
         EvalConfig(masks="oracle")
     with pytest.raises(DimdeError, match="motion-depth"):
-        EvalConfig(masks="gt", motion_depth=True)
+        EvalConfig(masks="gt", engine=EngineConfig(motion_depth=True))
 
 
 # ------------------------------------------------------------------------------------ real data

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from dimde_infer import DepthEngine, DimdeError, EngineConfig
+from dimde_infer.camera import DEFAULT_FOV_DEG
 from dimde_infer.dsa import DSAConfig, align_objects
 from dimde_infer.iebins import elastic_update, initial_bins
 from dimde_infer.motion import MotionConfig, estimate_motion, motion_channels
@@ -54,10 +55,11 @@ def test_first_frame_without_previous_has_no_motion(tiny_bundle: Path, synth_seq
     r = _engine(tiny_bundle).run(seq.frames[0])
     assert "no_previous_frame" in r.flags and r.mask.sum() == 0 and r.objects == ()
     assert "flow" not in r.timings_ms
-    # default intrinsics: the manifest's normalised K scaled to the source size
+    # default intrinsics: square pixels at the stated horizontal FOV, principal point at the centre
     h, w = seq.frames.shape[1:3]
-    assert r.K[0, 0] == pytest.approx(0.58 * w) and r.K[1, 1] == pytest.approx(1.92 * h)
-    assert r.K[0, 2] == pytest.approx(0.5 * w) and r.K[1, 2] == pytest.approx(0.5 * h)
+    f = 0.5 * w / np.tan(np.radians(DEFAULT_FOV_DEG / 2))
+    assert r.K[0, 0] == pytest.approx(f) and r.K[1, 1] == pytest.approx(f)
+    assert r.K[0, 2] == pytest.approx((w - 1) / 2) and r.K[1, 2] == pytest.approx((h - 1) / 2)
 
 
 def test_iterations_zero_is_the_static_depth(tiny_bundle: Path, synth_seq: Path) -> None:
@@ -441,8 +443,8 @@ def test_dynamic_net_runs_on_the_objects_box_with_a_dynamic_size_bundle(moving_f
     assert bundle.manifest.dynamic_size
     prev, cur = moving_frames[1], moving_frames[2]
     eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False))
-    H, W = eng.geometry.height, eng.geometry.width
     p = eng.prepare(cur, prev_bgr=prev)
+    H, W = eng.geometry.height, eng.geometry.width        # the net size for this source's aspect
     (obj,) = p.motion.objects
     rec = _Recorder(eng.sessions["dynamic_net"])
     eng.sessions["dynamic_net"] = rec

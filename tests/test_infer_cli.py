@@ -53,7 +53,9 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     res = _cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--threads", "1",
                "--save", "npy,color,video,mask,ply", "--side-by-side")
     assert res.exit_code == 0, res.stderr
-    assert res.stderr.strip().startswith("wrote 6 frames to") and len(res.stderr.strip().splitlines()) == 1
+    lines = res.stderr.strip().splitlines()
+    assert lines[0].startswith("wrote 6 frames to") and len(lines) == 2
+    assert lines[1].startswith("intrinsics assumed: square pixels, horizontal field of view 70 degrees")
     gt = np.load(synth_seq / "gt.npz")
     n, h, w = gt["depth"].shape
     pngs = sorted((out / "depth").glob("*.png"))
@@ -90,8 +92,10 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     for stage in ("static", "total", "end_to_end"):
         lat = s["latency_ms"][stage]
         assert lat["n"] == n and 0 < lat["p50"] <= lat["p90"] <= lat["p99"] <= lat["max"] * 1.0001
-    assert s["intrinsics"]["source"].startswith("bundle manifest")
-    assert s["intrinsics"]["K"][0][0] == pytest.approx(0.58 * w)
+    assert s["intrinsics"]["source"].startswith("assumed: square pixels, horizontal field of view 70 degrees")
+    K = s["intrinsics"]["K"]
+    assert K[0][0] == K[1][1] == pytest.approx(0.5 * w / np.tan(np.radians(35.0)))   # fx = fy
+    assert s["engine"]["fit"] == "aspect" and s["engine"]["net_size"][0] % 32 == 0
     assert _temp_leftovers(out) == []
 
 

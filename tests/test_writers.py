@@ -42,7 +42,10 @@ def test_npy_and_mask(tmp_path: Path) -> None:
     labels[4, 6] = 300
     writers.write_mask_png(tmp_path / "m.png", labels)
     m = cv2.imread(str(tmp_path / "m.png"), cv2.IMREAD_UNCHANGED)
-    assert m.dtype == np.uint8 and m[1, 2] == 2 and m[0, 0] == 0 and m[4, 6] == 255
+    # one channel, black for static, ids spread over the 8-bit range (object 1 white, 2 at 182, ...)
+    assert m.dtype == np.uint8 and m.ndim == 2 and m[0, 0] == 0
+    assert m[1, 2] == writers.mask_value(2) == 255 - 73 and m[4, 6] == writers.mask_value(300)
+    assert len({writers.mask_value(k) for k in range(1, writers.MASK_LEVELS + 1)}) == writers.MASK_LEVELS
 
 
 def test_colourise_fixed_range_near_is_warm() -> None:

@@ -1,0 +1,158 @@
+"""Road plane from a depth map: metric scale from a known camera height, and a steady scale over time.
+
+A monocular net's depth has an unknown global scale that also wobbles from frame to frame. The road
+just ahead of a driving camera is a plane at a fixed distance below it, so fitting that plane in each
+frame's depth (RANSAC over the back-projected pixels of the lower image, moving objects left out) gives
+the camera's height in the depth's own units, h_fit. Rescaling by camera_height / h_fit makes the depth
+metric (`--camera-height`); without a known height, rescaling to the clip's running height removes the
+frame-to-frame scale wobble. The scale is smoothed in log space over time; a frame with no plane keeps
+the running scale and is flagged, not guessed.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from .errors import DimdeError
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    """Road-plane fit settings; rows as shares of the image height, angles in degrees, depths relative."""
+
+    camera_height: float | None = None   # metres; None: keep the clip's own scale, only steadied
+    enabled: bool = True                 # False: no plane fit (scale 1, nothing recorded)
+    top: float = 0.55                    # rows below top * H (and below the principal point) are candidates
+    max_samples: int = 2000              # pixels sampled for RANSAC
+    iterations: int = 150                # RANSAC hypotheses
+    inlier_tol: float = 0.04             # point-to-plane distance over the plane's height that counts as in
+    max_tilt: float = 25.0               # degrees between the plane's normal and the camera's down axis
+    min_inliers: float = 0.25            # share of the candidates the plane must explain
+    momentum: float = 0.7                # log-scale EMA over frames (0: no smoothing)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        """One-line errors for values that cannot work."""
+        if self.camera_height is not None and not (0.05 <= self.camera_height <= 50.0):
+            raise DimdeError(f"camera height must be in 0.05..50 m, got {self.camera_height}")
+        if not 0.0 <= self.momentum < 1.0:
+            raise DimdeError(f"ground momentum must be in [0, 1), got {self.momentum}")
+        if not 0.0 < self.top < 1.0 or not 0.0 < self.min_inliers < 1.0 or self.inlier_tol <= 0:
+            raise DimdeError("ground config: top and min_inliers must be in (0, 1), inlier_tol > 0")
+
+
+@dataclass(frozen=True)
+class GroundFit:
+    """A fitted road plane n . X = h in camera coordinates (X right, Y down, Z forward; n unit, pointing
+    down), h in the depth's units; inlier share of the candidate pixels; candidate count."""
+
+    normal: tuple[float, float, float]
+    height: float
+    inlier_share: float
+    candidates: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict."""
+        return {"normal": [round(v, 5) for v in self.normal], "height": round(self.height, 5),
+                "inlier_share": round(self.inlier_share, 4), "candidates": self.candidates}
+
+
+def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Camera-frame points float64 [N, 3] of pixels (rows, cols) with depth [H, W] (z) and K 3x3 (pixels)."""
+    z = depth[rows, cols].astype(np.float64)
+    x = (cols - K[0, 2]) / K[0, 0] * z
+    y = (rows - K[1, 2]) / K[1, 1] * z
+    return np.stack([x, y, z], axis=1)
+
+
+def _plane(p: np.ndarray) -> tuple[np.ndarray, float] | None:
+    """Plane (unit normal pointing down (+Y), offset h >= 0 with n . X = h) through 3 points [3, 3]."""
+    n = np.cross(p[1] - p[0], p[2] - p[0])
+    norm = np.linalg.norm(n)
+    if norm < 1e-12:
+        return None
+    n = n / norm
+    if n[1] < 0:
+        n = -n
+    h = float(n @ p[0])
+    return (n, h) if h > 0 else None
+
+
+def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig) -> GroundFit | None:
+    """RANSAC road plane in depth float32 [H, W] (any scale; 0 / non-finite invalid) with K 3x3 (pixels of
+    depth's size); mask [H, W] (nonzero = moving object) is left out. None when no plane explains enough."""
+    h, w = depth.shape
+    row0 = int(max(cfg.top * h, K[1, 2] + 0.02 * h))
+    valid = np.isfinite(depth) & (depth > 0)
+    valid[:row0] = False
+    if mask is not None:
+        valid &= mask == 0
+    rows, cols = np.nonzero(valid)
+    if rows.size < 50:
+        return None
+    rng = np.random.default_rng(cfg.seed)
+    if rows.size > cfg.max_samples:
+        pick = rng.choice(rows.size, cfg.max_samples, replace=False)
+        rows, cols = rows[pick], cols[pick]
+    pts = backproject(depth, K, rows, cols)
+    cos_tilt = math.cos(math.radians(cfg.max_tilt))
+    best, best_n = None, 0
+    for _ in range(cfg.iterations):
+        plane = _plane(pts[rng.choice(len(pts), 3, replace=False)])
+        if plane is None or plane[0][1] < cos_tilt:
+            continue
+        n, off = plane
+        inl = np.abs(pts @ n - off) < cfg.inlier_tol * off
+        count = int(inl.sum())
+        if count > best_n:
+            best, best_n = inl, count
+    if best is None or best_n < cfg.min_inliers * len(pts):
+        return None
+    # refit on the inliers: least squares plane through their centroid
+    q = pts[best]
+    c = q.mean(0)
+    _, _, vt = np.linalg.svd(q - c, full_matrices=False)
+    n = vt[-1]
+    if n[1] < 0:
+        n = -n
+    off = float(n @ c)
+    if off <= 0 or n[1] < cos_tilt:
+        return None
+    share = float((np.abs(pts @ n - off) < cfg.inlier_tol * off).mean())
+    return GroundFit(normal=(float(n[0]), float(n[1]), float(n[2])), height=off, inlier_share=share,
+                     candidates=int(len(pts)))
+
+
+class GroundScale:
+    """Per-clip running scale from the road plane: metric with a camera height, else the clip's own."""
+
+    def __init__(self, cfg: GroundConfig) -> None:
+        self.cfg = cfg
+        self._log_scale: float | None = None
+        self._ref_height: float | None = None
+
+    def reset(self) -> None:
+        """Start of a new clip."""
+        self._log_scale = None
+        self._ref_height = None
+
+    def update(self, fit: GroundFit | None) -> tuple[float, bool]:
+        """(scale to multiply this frame's depth by, whether this frame's plane was used)."""
+        if fit is None:
+            return (1.0 if self._log_scale is None else math.exp(self._log_scale)), False
+        if self.cfg.camera_height is not None:
+            target = self.cfg.camera_height
+        else:
+            if self._ref_height is None:
+                self._ref_height = fit.height
+            target = self._ref_height
+        log_s = math.log(target / fit.height)
+        if self._log_scale is None:
+            self._log_scale = log_s
+        else:
+            m = self.cfg.momentum
+            self._log_scale = m * self._log_scale + (1 - m) * log_s
+        return math.exp(self._log_scale), True

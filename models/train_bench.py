@@ -1,0 +1,172 @@
+"""Training throughput (`dimde-bench --train`): a few real optimiser steps of a recipe phase, timed per part.
+
+Data: generator sequences rendered into a temporary folder at twice the training size (as the default
+recipe renders them), with randomised cameras. Reported: samples per second over the timed steps (data
+included), milliseconds per part (data, static, dynamic, IEBins, pose, losses, backward, optimiser), the
+training FLOPs of one step (torch's FlopCounterMode, forward + backward) and their rate as a share of
+this CPU's fp32 matrix-multiply peak, measured in the same run with the same thread count.
+"""
+from __future__ import annotations
+
+import contextlib
+import platform
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterator
+
+import torch
+from torch.utils.data import DataLoader
+from torch.utils.flop_counter import FlopCounterMode
+
+from dimde_infer.errors import DimdeError
+from dimde_infer.synth import SynthConfig, random_camera, write_sequence
+
+from . import build_models
+from .config import ModelConfig
+from .trainer import BatchPlan, TrainConfig, build_dataset, forward_losses, seed_everything
+
+PHASES = ("prior", "mixed", "self")
+PARTS = ("data", "static", "dynamic", "iebins", "pose", "losses", "backward", "optimiser")
+
+
+@dataclass(frozen=True)
+class TrainBenchConfig:
+    """What to time: a recipe phase ("prior": supervised only; "mixed": self-supervised + supervised;
+    "self": self-supervised only) of `train` (size, batch, threads, IEBins T) for `steps` after `warmup`."""
+
+    train: TrainConfig = field(default_factory=lambda: TrainConfig(batch_size=8, iebins_steps=5,
+                                                                   iebins_photo_stages=1))
+    model: ModelConfig = field(default_factory=ModelConfig)
+    phase: str = "prior"
+    steps: int = 8
+    warmup: int = 2
+    sequences: int = 3
+    seed: int = 30_000
+
+    def __post_init__(self) -> None:
+        """One-line errors for values that cannot run."""
+        if self.phase not in PHASES:
+            raise DimdeError(f"unknown phase {self.phase!r} (choose from {', '.join(PHASES)})")
+        if self.steps < 1 or self.warmup < 0 or self.sequences < 1:
+            raise DimdeError("--steps must be >= 1, warmup >= 0 and sequences >= 1")
+
+
+class PartTimer:
+    """Wall-clock milliseconds per named part, summed over the steps it is active in."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {p: 0.0 for p in PARTS}
+        self.active = True
+
+    @contextlib.contextmanager
+    def __call__(self, part: str) -> Iterator[None]:
+        t0 = time.perf_counter()
+        try:
+            yield
+        finally:
+            if self.active:
+                self.ms[part] = self.ms.get(part, 0.0) + 1e3 * (time.perf_counter() - t0)
+
+
+def matmul_peak_flops(threads: int, size: int = 1024, seconds: float = 1.0) -> float:
+    """fp32 FLOP/s of a square matrix multiply (size x size) on this CPU with torch at `threads` threads."""
+    a, b = torch.randn(size, size), torch.randn(size, size)
+    for _ in range(3):
+        a @ b
+    n, t0 = 0, time.perf_counter()
+    while time.perf_counter() - t0 < seconds:
+        a @ b
+        n += 1
+    return 2.0 * size ** 3 * n / (time.perf_counter() - t0)
+
+
+def _render(folder: Path, cfg: TrainBenchConfig) -> list[Path]:
+    """Generator sequences (12 frames, 2x the training size, random cameras) for the benchmark's data."""
+    out = []
+    for i in range(cfg.sequences):
+        seed = cfg.seed + i
+        sc = SynthConfig(height=2 * cfg.train.height, width=2 * cfg.train.width, frames=12, seed=seed,
+                         scenario=("mixed", "vehicle", "targets5")[i % 3], **random_camera(seed))
+        path = folder / f"seq{i}"
+        write_sequence(sc, path)
+        out.append(path)
+    return out
+
+
+def run_train_bench(cfg: TrainBenchConfig) -> dict[str, Any]:
+    """Time cfg.steps optimiser steps (after cfg.warmup) and return the `train` section of the bench JSON."""
+    tc = cfg.train
+    threads = tc.num_threads or torch.get_num_threads()
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        with tempfile.TemporaryDirectory(prefix="dimde_train_bench_") as tmp:
+            return _run(cfg, _render(Path(tmp), cfg), threads)
+    finally:
+        torch.set_num_threads(old_threads)
+
+
+def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, Any]:
+    """The timed loop of `run_train_bench` over generator sequences at paths."""
+    tc = cfg.train
+    seed_everything(tc.seed)
+    model_cfg = cfg.model.replace(height=tc.height, width=tc.width)
+    dataset = build_dataset(paths, tc, model_cfg.flow_scale)
+    nets = build_models(model_cfg)
+    params = [p for n, net in nets.items() if n != "dynamic_net" or tc.train_dynamic for p in net.parameters()]
+    optimizer = torch.optim.Adam(params, lr=tc.lr)
+    prior = cfg.phase == "prior"
+    run_cfg = tc.replace(supervised_weight=0.0 if cfg.phase == "self" else max(tc.supervised_weight, 0.5))
+    total = cfg.warmup + cfg.steps
+    plan = BatchPlan(len(dataset), tc.batch_size, tc.seed, 0, total, dataset.gt_items,
+                     total if prior else 0, 0.0)
+    loader = DataLoader(dataset, batch_sampler=plan, num_workers=tc.num_workers,
+                        generator=torch.Generator().manual_seed(tc.seed))
+    timer = PartTimer()
+    flops = 0.0
+    t_start = 0.0
+    for net in nets.values():
+        net.train()
+    it = iter(loader)
+    for step in range(total):
+        timer.active = step >= cfg.warmup
+        if step == cfg.warmup:
+            t_start = time.perf_counter()
+        with timer("data"):
+            batch = next(it)
+        counter = FlopCounterMode(display=False) if step == 0 else contextlib.nullcontext()
+        with counter:
+            terms = forward_losses(nets, batch, model_cfg, run_cfg, prior, timer)
+            with timer("backward"):
+                optimizer.zero_grad(set_to_none=True)
+                terms["total"].backward()
+        with timer("optimiser"):
+            optimizer.step()
+        if step == 0:
+            flops = float(counter.get_total_flops())  # type: ignore[union-attr]
+    elapsed = time.perf_counter() - t_start
+    samples = cfg.steps * tc.batch_size
+    peak = matmul_peak_flops(threads)
+    achieved = flops * cfg.steps / elapsed
+    return {"phase": cfg.phase, "height": tc.height, "width": tc.width, "batch": tc.batch_size,
+            "steps": cfg.steps, "warmup": cfg.warmup, "threads": threads, "num_workers": tc.num_workers,
+            "iebins_steps": tc.iebins_steps, "encoder": model_cfg.encoder,
+            "samples_per_s": samples / elapsed, "step_ms": 1e3 * elapsed / cfg.steps,
+            "ms_per_step": {p: timer.ms.get(p, 0.0) / cfg.steps for p in PARTS},
+            "flops_per_step": flops, "achieved_flops_per_s": achieved, "matmul_peak_flops_per_s": peak,
+            "peak_share": achieved / peak,
+            "machine": {"processor": platform.processor() or platform.machine(), "torch": torch.__version__},
+            "note": ("peak_share = training FLOPs per step (forward + backward, torch FlopCounterMode on step 0) "
+                     "x steps / time, over a 1024^2 fp32 matmul's FLOP/s on the same threads")}
+
+
+def text_summary(res: dict[str, Any]) -> str:
+    """Human-readable lines for the terminal."""
+    parts = ", ".join(f"{p} {v:.0f}" for p, v in res["ms_per_step"].items() if v > 0)
+    return (f"train ({res['phase']}, {res['width']}x{res['height']}, batch {res['batch']}, T {res['iebins_steps']}, "
+            f"{res['threads']} threads): {res['samples_per_s']:.2f} samples/s, {res['step_ms']:.0f} ms/step\n"
+            f"  ms per step: {parts}\n"
+            f"  {res['flops_per_step'] / 1e9:.1f} GFLOP/step, {res['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s = "
+            f"{100 * res['peak_share']:.1f}% of the fp32 matmul peak ({res['matmul_peak_flops_per_s'] / 1e9:.0f} GFLOP/s)\n")
