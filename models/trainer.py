@@ -517,6 +517,8 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise DimdeError("--device cuda requested but CUDA is not available")
     ckpt_path, log_path = out / CHECKPOINT_NAME, out / LOG_NAME
+    if init is not None and resume:
+        raise DimdeError("--init starts a new run; --resume continues one: give only one")
     if ckpt_path.exists() and not resume:
         raise DimdeError(f"{out} already holds {CHECKPOINT_NAME}: pass --resume or choose another --out")
     if resume and not ckpt_path.exists():
@@ -529,8 +531,6 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
               for p in net.parameters()]
     optimizer = torch.optim.Adam(params, lr=train_cfg.lr, betas=(0.9, 0.999), weight_decay=train_cfg.weight_decay)
     start = 0
-    if init is not None and resume:
-        raise DimdeError("--init starts a new run; --resume continues one: give only one")
     if init is not None:
         _init_weights(load_checkpoint(init, device), nets, model_cfg, str(init))
     if resume:

@@ -1,0 +1,111 @@
+"""The learned prior: SILog terms, the batch plan's phases, the prior step, weights-only checkpoints, --init."""
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from dimde_infer.errors import DimdeError  # noqa: E402
+from dimde_infer.synth import SynthConfig, write_sequence  # noqa: E402
+from dimde_models.config import ModelConfig  # noqa: E402
+from dimde_models.losses import LossConfig, silog, supervised_terms  # noqa: E402
+from dimde_models.trainer import (BatchPlan, TrainConfig, build_dataset, forward_losses, load_checkpoint,  # noqa: E402
+                                  train)
+
+pytestmark = pytest.mark.torch
+
+
+def test_silog_is_zero_on_truth_and_scale_invariant_at_lambda_one() -> None:
+    gt = torch.rand(2, 1, 8, 8) * 20 + 1
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    assert float(silog(gt, gt, valid, 0.85)) == pytest.approx(0.0, abs=1e-3)
+    assert float(silog(gt * 3.0, gt, valid, 1.0)) == pytest.approx(0.0, abs=1e-3)
+    assert float(silog(gt * 3.0, gt, valid, 0.0)) == pytest.approx(np.log(3.0), rel=1e-4)
+    noisy = gt * torch.exp(0.3 * torch.randn_like(gt))
+    assert float(silog(noisy, gt, valid, 0.85)) > 0.1
+
+
+def test_supervised_terms_skip_images_without_gt_and_fill_the_sky() -> None:
+    pred = torch.full((2, 1, 8, 8), 10.0, requires_grad=True)
+    gt = torch.zeros(2, 1, 8, 8)
+    gt[0, :, 4:] = 10.0                                  # image 0: ground truth below, sky (0) above
+    cfg = LossConfig(sky_depth=80.0)
+    out = supervised_terms([pred], [], None, gt, torch.zeros_like(gt), cfg)
+    assert float(out["sup_static"]) > 0.5                # the sky rows at 80 m disagree with 10 m
+    no_sky = supervised_terms([pred], [], None, gt, torch.zeros_like(gt), LossConfig(sky_depth=0.0))
+    assert float(no_sky["sup_static"]) == pytest.approx(0.0, abs=1e-3)
+    out["sup"].backward()
+    assert pred.grad[1].abs().sum() == 0                 # image 1 has no GT: no gradient
+
+
+def test_batch_plan_prior_draws_gt_items_then_mixes_real() -> None:
+    gt_items = list(range(0, 40))
+    plan = BatchPlan(60, 8, seed=1, start=0, stop=20, gt_items=gt_items, prior_steps=5, real_fraction=0.5)
+    for step in range(5):
+        assert plan.is_prior(step) and all(i < 40 for i, _ in plan.batch(step))
+    later = [i for i, _ in plan.batch(7)]
+    assert not plan.is_prior(7) and sum(i >= 40 for i in later) == 4
+    assert plan.batch(7) == BatchPlan(60, 8, 1, 0, 20, gt_items, 5, 0.5).batch(7)   # deterministic
+
+
+@pytest.fixture(scope="module")
+def tiny_gt(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("prior") / "seq"
+    write_sequence(SynthConfig(height=64, width=192, frames=5, seed=3, scenario="vehicle"), out)
+    return out
+
+
+def test_prior_step_trains_depth_without_the_pose_net(tiny_gt: Path) -> None:
+    tc = TrainConfig(height=32, width=96, batch_size=2, iebins_steps=2)
+    mc = ModelConfig().replace(height=32, width=96)
+    ds = build_dataset([tiny_gt], tc, mc.flow_scale)
+    assert ds.gt_items == list(range(len(ds)))
+    item = ds[0]
+    assert item["depth_gt"].shape == (1, 32, 96) and float(item["depth_gt"].max()) > 1.0
+    from torch.utils.data import default_collate
+
+    from dimde_models import build_models
+    nets = build_models(mc)
+    batch = default_collate([ds[0], ds[1]])
+    terms = forward_losses(nets, batch, mc, tc, prior=True)
+    assert "photo" not in terms and float(terms["total"]) == pytest.approx(float(terms["sup"]))
+    terms["total"].backward()
+    assert all(p.grad is None for p in nets["pose_net"].parameters())
+    assert any(p.grad is not None and p.grad.abs().sum() > 0 for p in nets["static_net"].parameters())
+    assert any(p.grad is not None for p in nets["iebins_head"].parameters())
+
+
+class _Evil:
+    """Unpickling this runs code (the fault a weights_only loader must refuse)."""
+
+    def __init__(self, marker: str) -> None:
+        self.marker = marker
+
+    def __reduce__(self):  # noqa: ANN204
+        return (os.mkdir, (self.marker,))
+
+
+def test_checkpoint_with_code_is_refused_and_nothing_runs(tmp_path: Path) -> None:
+    marker = tmp_path / "ran"
+    path = tmp_path / "evil.pt"
+    torch.save({"format": "dimde-checkpoint/1", "config": {}, "x": _Evil(str(marker))}, path)
+    with pytest.raises(DimdeError, match="objects other than tensors"):
+        load_checkpoint(path)
+    assert not marker.exists()
+
+
+def test_init_starts_from_a_checkpoint(tiny_gt: Path, tmp_path: Path) -> None:
+    tc = TrainConfig(height=32, width=96, batch_size=2, iebins_steps=1, prior_steps=2, ckpt_every=10)
+    first = train([tiny_gt], tmp_path / "a", None, tc, steps=2, progress=False)
+    ck = load_checkpoint(first.checkpoint)
+    second = train([tiny_gt], tmp_path / "b", None, tc, steps=0, progress=False, init=first.checkpoint)
+    ck2 = load_checkpoint(second.checkpoint)
+    for name in ("static_net", "iebins_head"):
+        for k, v in ck[name].items():
+            assert torch.equal(v, ck2[name][k])
+    with pytest.raises(DimdeError, match="--init"):
+        train([tiny_gt], tmp_path / "c", None, tc, steps=1, progress=False, init=first.checkpoint, resume=True)

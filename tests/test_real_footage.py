@@ -1,0 +1,133 @@
+"""Real-footage helpers: one camera convention, aspect-keeping net sizes, the road plane, flicker,
+--start/--end, the DGP LiDAR reader and the ground-plane baseline."""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from dimde_infer import camera
+from dimde_infer.engine import fit_net_size
+from dimde_infer.errors import InputError
+from dimde_infer.evaluate import ground_plane_prior
+from dimde_infer.flicker import flicker
+from dimde_infer.ground import GroundConfig, GroundScale, fit_ground
+from dimde_infer.sources import SourceOptions, open_source
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def test_from_fov_square_pixels_centred() -> None:
+    K = camera.from_fov(720, 1280, 90.0)
+    assert K[0, 0] == pytest.approx(640.0) and K[1, 1] == K[0, 0]
+    assert K[0, 2] == pytest.approx(639.5) and K[1, 2] == pytest.approx(359.5)
+    with pytest.raises(InputError):
+        camera.from_fov(10, 10, 0.0)
+
+
+def test_scale_keeps_pixel_centres() -> None:
+    K = camera.from_params(100.0, 100.0, 49.5, 24.5)        # exact centre of a 100 x 50 image
+    K2 = camera.scale(K, (50, 100), (25, 50))
+    assert K2[0, 0] == pytest.approx(50.0) and K2[0, 2] == pytest.approx(24.5) and K2[1, 2] == pytest.approx(12.0)
+    # a scale and its inverse give K back
+    np.testing.assert_allclose(camera.scale(K2, (25, 50), (50, 100)), K)
+
+
+def test_aspect_crop_is_centred_and_keeps_the_target_aspect() -> None:
+    assert camera.aspect_crop((720, 1280), (96, 320)) == (168, 0, 384, 1280)
+    assert camera.aspect_crop((100, 1000), (96, 320)) == (0, 333, 100, 333)
+
+
+@pytest.mark.parametrize("src, expect", [((375, 1242), (96, 320)), ((720, 1280), (128, 224)),
+                                         ((1216, 1936), (128, 192))])
+def test_fit_net_size_aspect_keeps_budget(src: tuple[int, int], expect: tuple[int, int]) -> None:
+    h, w = fit_net_size(src, (96, 320), "aspect")
+    assert (h, w) == expect and h % 32 == 0 and w % 32 == 0
+    assert abs(math.log((w / h) / (src[1] / src[0]))) < 0.2           # within 20 % of the source aspect
+    assert fit_net_size(src, (96, 320), "squash") == (96, 320)
+
+
+def _road_depth(h: int, w: int, K: np.ndarray, height: float) -> np.ndarray:
+    """Depth of a flat road `height` below a level camera, 80 m above the horizon."""
+    return ground_plane_prior(K, h, w, camera_height=height, far=80.0).copy()
+
+
+def test_fit_ground_recovers_the_camera_height_at_any_scale() -> None:
+    K = camera.from_fov(96, 320, 80.0)
+    depth = _road_depth(96, 320, K, 1.65)
+    rng = np.random.default_rng(0)
+    depth *= np.float32(0.37) * (1 + rng.normal(0, 0.005, depth.shape)).astype(np.float32)
+    fit = fit_ground(depth, K, None, GroundConfig())
+    assert fit is not None and fit.height == pytest.approx(1.65 * 0.37, rel=0.03)
+    assert fit.normal[1] > 0.99 and fit.inlier_share > 0.8
+    scaler = GroundScale(GroundConfig(camera_height=1.65, momentum=0.0))
+    scale, used = scaler.update(fit)
+    assert used and scale == pytest.approx(1 / 0.37, rel=0.03)
+
+
+def test_fit_ground_refuses_a_scene_without_a_road() -> None:
+    K = camera.from_fov(96, 320, 80.0)
+    wall = np.full((96, 320), 5.0, np.float32)               # a fronto-parallel wall fills the view
+    assert fit_ground(wall, K, None, GroundConfig()) is None
+    scaler = GroundScale(GroundConfig(camera_height=1.65))
+    assert scaler.update(None) == (1.0, False)               # no plane: flagged by the engine, not guessed
+
+
+def test_ground_scale_steadies_a_wobbling_scale() -> None:
+    K = camera.from_fov(96, 320, 80.0)
+    base = _road_depth(96, 320, K, 1.5)
+    scaler = GroundScale(GroundConfig(momentum=0.0))
+    outs = []
+    for s in (1.0, 1.1, 0.9, 1.05):
+        d = base * np.float32(s)
+        scale, _ = scaler.update(fit_ground(d, K, None, GroundConfig()))
+        outs.append(d * scale)
+    assert flicker(outs)["road_flicker"] < 0.01 < flicker([base * s for s in (1.0, 1.1, 0.9, 1.05)])["road_flicker"]
+
+
+def test_flicker_measures_relative_change_on_the_road() -> None:
+    d = np.full((100, 200), 10.0, np.float32)
+    res = flicker([d, d * 1.05, d * 1.05])
+    assert res["pairs"] == 2 and res["road_flicker"] == pytest.approx(0.025, abs=1e-6)
+
+
+def test_start_end_select_video_frames(tmp_path: Path) -> None:
+    path = tmp_path / "v.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (32, 16))
+    for i in range(20):
+        writer.write(np.full((16, 32, 3), 10 * i, np.uint8))
+    writer.release()
+    src = open_source(path, SourceOptions(start_s=0.5, end_s=1.2))
+    assert [f.index for f in src] == list(range(5, 12)) and src.frame_count() == 7
+    with pytest.raises(InputError):
+        open_source(path, SourceOptions(start_s=1.0, end_s=0.5))
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    cv2.imwrite(str(frames / "a.png"), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(InputError, match="need a video"):
+        open_source(frames, SourceOptions(start_s=1.0))
+
+
+def test_ground_plane_prior_is_the_flat_road() -> None:
+    K = camera.from_params(100.0, 100.0, 50.0, 20.0)
+    d = ground_plane_prior(K, 40, 100, camera_height=2.0, far=80.0)
+    assert d[30, 7] == pytest.approx(2.0 * 100 / 10) and d[10, 3] == 80.0 and d[20, 0] == 80.0
+
+
+@pytest.mark.skipif(not (SHARED / "tri_dgp").is_dir(), reason="needs ../shared/data/tri_dgp")
+def test_dgp_lidar_projects_into_the_front_camera() -> None:
+    from dimde_infer.gt_formats import find_frames, load
+
+    srcs = find_frames(SHARED / "tri_dgp", "dgp")
+    assert len(srcs) == 3
+    f = load(srcs[0])
+    valid = f.depth > 0
+    assert f.depth.shape == f.image_bgr.shape[:2] == (1216, 1936)
+    assert 3000 < valid.sum() < 6000                         # README: about 4.8k points in view
+    assert 4.0 < f.depth[valid].min() and np.median(f.depth[valid]) < 40
+    # the car ahead at about 8 m (README) covers the image centre
+    centre = f.depth[500:800, 800:1150]
+    assert 6.0 < np.median(centre[centre > 0]) < 11.0
