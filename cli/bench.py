@@ -45,12 +45,9 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
 
     from dimde_models import ExportAdapter, ModelConfig, build_models
 
-    try:
-        ckpt = torch.load(str(checkpoint), map_location="cpu", weights_only=False)
-    except Exception as exc:  # torch raises many types for unreadable files
-        raise DimdeError(f"cannot read checkpoint {checkpoint}: {exc}") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != "dimde-checkpoint/1":
-        raise DimdeError(f"{checkpoint}: not a dimde-checkpoint/1 file")
+    from dimde_models.trainer import load_checkpoint
+
+    ckpt = load_checkpoint(checkpoint)
     cfg = ModelConfig.from_dict(ckpt["config"])
     _check_origin(checkpoint, bundle, cfg)
     nets = build_models(cfg)

@@ -30,11 +30,11 @@ from .atomic import atomic_write_text
 from . import camera
 from .engine import DepthEngine, FrameResult
 from .errors import DimdeError
+from .runfolder import (PER_FRAME_DIRS, RunLock, check_out_dir, fingerprint, foreign_files, frame_path, new_run_id,
+                        remove_outputs, same_input, write_marker)
 from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, open_source
 
 SAVE_KINDS = ("npy", "color", "video", "mask", "overlay", "ply")
-PER_FRAME_DIRS = {"depth": ".png", "npy": ".npy", "color": ".png", "mask": ".png", "overlay": ".png",
-                  "ply": ".ply"}
 RUN_FORMAT = "dimde-run/1"
 
 
@@ -160,11 +160,6 @@ class LatencyStats:
 
 # ------------------------------------------------------------------------------- output folder
 
-def frame_path(out_dir: Path, kind: str, index: int) -> Path:
-    """Path of one per-frame output: DIR/<kind>/NNNNNN<ext> (index = source frame index)."""
-    return out_dir / kind / f"{index:06d}{PER_FRAME_DIRS[kind]}"
-
-
 def prepare_output_dir(out_dir: Path) -> None:
     """Create the output folder; DimdeError (one line) if it is a file or not writable."""
     if out_dir.exists() and not out_dir.is_dir():
@@ -197,31 +192,6 @@ def _sort_jsonl(path: Path) -> None:
     """Rewrite frames.jsonl in frame order, one line per frame (after a resume mixed old and new lines)."""
     records = {r["index"]: r for r in _read_jsonl(path)}
     atomic_write_text(path, "".join(json.dumps(records[k]) + "\n" for k in sorted(records)))
-
-
-RUN_FILES = ("frames.jsonl", "summary.json", "run.json", "preview.mp4")
-_STALE = re.compile(r"^\d{6}\.(png|npy|ply)$")
-# temp files of an atomic write that was killed (dimde_infer.atomic: .NAME.XXXX.tmp...)
-_STALE_TMP = re.compile(r"^\.(\d{6}\.(png|npy|ply)|" + "|".join(re.escape(n) for n in RUN_FILES) + r")\..*\.tmp")
-
-
-def _remove_stale(out_dir: Path, outputs: bool) -> None:
-    """Remove temp files left by a killed run; with outputs=True also every file a run writes (names this tool uses)."""
-    for folder in [out_dir] + [out_dir / kind for kind in PER_FRAME_DIRS]:
-        if folder.is_dir():
-            for p in folder.iterdir():
-                output = outputs and folder != out_dir and _STALE.match(p.name)
-                if p.is_file() and (output or _STALE_TMP.match(p.name)):
-                    p.unlink()
-    if outputs:
-        for name in RUN_FILES:
-            (out_dir / name).unlink(missing_ok=True)
-
-
-def _has_previous_run(out_dir: Path) -> bool:
-    """True if out_dir holds another run's records or depth maps."""
-    return any((out_dir / n).exists() for n in RUN_FILES[:3]) or \
-        ((out_dir / "depth").is_dir() and any((out_dir / "depth").iterdir()))
 
 
 # ----------------------------------------------------------------------------------- run state
@@ -419,7 +389,8 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                 k_source: str) -> dict[str, Any]:
     """What this run is (input, bundle, settings): the content of run.json."""
     cfg = engine.cfg
-    return {"format": RUN_FORMAT, "input": str(Path(source.path).resolve()), "input_kind": source.kind,
+    return {"format": RUN_FORMAT, "run_id": new_run_id(), "input": str(Path(source.path).resolve()),
+            "input_kind": source.kind, "input_fingerprint": fingerprint(source.path),
             "source_size": {"height": int(source.size[0]), "width": int(source.size[1])},
             "bundle": {"name": engine.bundle.name, "path": str(engine.bundle.path),
                        "manifest_sha256": engine.bundle.manifest_sha256},
@@ -434,35 +405,47 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
 
 
 def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[set[int], writers.ColourRange | None]:
-    """Check/prepare the folder for a fresh or resumed run; returns (complete frames, colour range)."""
-    prepare_output_dir(out_dir)
+    """Check/prepare the (locked) folder for a fresh or resumed run; returns (complete frames, colour range).
+
+    The folder must be new, empty, or a dimde-infer run's own (run.json); nothing else in it is touched."""
     done: set[int] = set()
     colour = None
-    if opts.resume and (out_dir / "run.json").is_file():
+    marker = out_dir / "run.json"
+    owned = marker.is_file()
+    foreign = foreign_files(out_dir, owned)
+    if foreign:
+        what = "a dimde-infer run's outputs" if owned else "dimde-infer outputs (no run.json)"
+        raise DimdeError(f"--out {out_dir} holds {len(foreign)} file(s) besides {what}, e.g. {foreign[0].name}; "
+                         f"choose a new or empty folder (nothing was changed)")
+    if opts.resume and not owned:
+        raise DimdeError(f"--resume: {out_dir} has no run.json (not a dimde-infer run folder); "
+                         f"use another --out or --overwrite")
+    if opts.resume:
         try:
-            old = json.loads((out_dir / "run.json").read_text(encoding="utf-8"))
+            old = json.loads(marker.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):
-            raise DimdeError(f"--resume: {out_dir / 'run.json'} is unreadable; rerun with --overwrite") from None
+            raise DimdeError(f"--resume: {marker} is unreadable; rerun with --overwrite") from None
         for key in ("input", "bundle", "engine", "intrinsics", "stride", "side_by_side"):
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
                                  f"({old.get(key)!r}); use another --out or --overwrite")
-        _remove_stale(out_dir, outputs=False)
+        if "input_fingerprint" in old and not same_input(old["input_fingerprint"], run["input_fingerprint"]):
+            raise DimdeError(f"--resume: the input {run['input']} is not the same file or folder as when this run started "
+                             f"(its size or content changed); use another --out or --overwrite")
+        run["run_id"] = old.get("run_id", run["run_id"])
+        remove_outputs(out_dir, everything=False)
         done, keep = _complete_frames(out_dir, opts.save)
         atomic_write_text(out_dir / "frames.jsonl", "".join(json.dumps(r) + "\n" for r in keep))
         if old.get("colour_range"):
             colour = writers.ColourRange(**old["colour_range"])
             run["colour_range"] = old["colour_range"]
-    elif _has_previous_run(out_dir):
-        if opts.resume:
-            raise DimdeError(f"--resume: {out_dir} has no run.json (not a dimde-infer run folder); "
-                             f"use another --out or --overwrite")
+    elif owned:
         if not opts.overwrite:
             raise DimdeError(f"--out {out_dir} already holds a dimde-infer run; pass --resume to "
                              f"continue it or --overwrite to replace it")
-        _remove_stale(out_dir, outputs=True)
+        remove_outputs(out_dir, everything=True)
     (out_dir / "summary.json").unlink(missing_ok=True)
-    atomic_write_text(out_dir / "run.json", json.dumps(run, indent=2) + "\n")
+    write_marker(out_dir, run)
     if not opts.resume:
         atomic_write_text(out_dir / "frames.jsonl", "")
     return done, colour
@@ -508,6 +491,21 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
     out_dir = Path(out_dir)
     K, k_source = resolve_intrinsics(engine, source, opts)
     run = _run_record(source, engine, opts, K, k_source)
+    check_out_dir(out_dir, source.path)
+    prepare_output_dir(out_dir)
+    lock = RunLock(out_dir)
+    lock.acquire()
+    try:
+        return _run_locked(source, out_dir, engine, opts, run, K, on_frame, stop)
+    except OSError as exc:
+        raise DimdeError(f"cannot write to {out_dir}: {exc.strerror or exc} (frames written so far are kept)") from None
+    finally:
+        lock.release()
+
+
+def _run_locked(source: FrameSource, out_dir: Path, engine: DepthEngine, opts: InferOptions, run: dict[str, Any],
+                K: np.ndarray, on_frame: Callable[[int], None] | None, stop: threading.Event | None) -> dict[str, Any]:
+    """The body of `run_video` once the folder is checked and locked."""
     done, colour = _start_run(out_dir, run, opts)
     state = _RunState(out_dir=out_dir, opts=opts, colour=colour)
     stop = stop or threading.Event()

@@ -39,11 +39,12 @@ from dimde_infer.bundle import (FORMAT_VERSION, GRAPH_IO, GRAPH_NAMES, MANIFEST_
                                 IEBinsInfo, InputSize, Manifest, Normalize, TensorSpec, create_sessions,
                                 load_bundle, sha256_file)
 from dimde_infer.errors import DimdeError
+from dimde_models.checkpoint import CHECKPOINT_FORMAT
+from dimde_models.checkpoint import read_checkpoint as _read_checkpoint
 
 from . import parity as par
 from . import quantize as qz
 
-CHECKPOINT_FORMAT = "dimde-checkpoint/1"
 NET_KEYS = {"static_net": "static_net", "dynamic_net": "dynamic_net", "iebins_step": "iebins_head"}
 PRECISIONS = ("fp32", "fp16", "int8")
 OPSETS = range(13, 21)
@@ -117,34 +118,9 @@ def check_options(opts: ExportOptions) -> None:
         raise DimdeError(f"parity iterations must be in 0..8 (got {opts.iterations})")
 
 
-def _safe_globals() -> list[Any]:
-    """Non-tensor types a dimde checkpoint may hold (NumPy RNG state) for torch.load(weights_only=True)."""
-    core = getattr(np, "_core", None) or np.core
-    items: list[Any] = [core.multiarray._reconstruct, core.multiarray.scalar, np.ndarray, np.dtype]
-    items += [getattr(np.dtypes, n) for n in dir(np.dtypes) if n.endswith("DType")]
-    return items
-
-
 def read_checkpoint(path: Path) -> dict[str, Any]:
-    """torch.load a checkpoint without running pickled code; DimdeError if it is not one."""
-    if not path.exists():
-        raise DimdeError(f"{path}: no such file")
-    if not path.is_file():
-        raise DimdeError(f"{path}: not a file")
-    try:
-        with torch.serialization.safe_globals(_safe_globals()):
-            ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except PermissionError:
-        raise DimdeError(f"{path}: permission denied") from None
-    except Exception as exc:  # torch raises many types for a non-checkpoint file
-        kind = "holds objects other than tensors and plain data" if "Unsupported global" in str(exc) \
-            else "is not a torch checkpoint"
-        raise DimdeError(f"{path}: {kind} ({type(exc).__name__})") from None
-    if not isinstance(ckpt, dict):
-        raise DimdeError(f"{path}: not a dimde checkpoint (top level is a {type(ckpt).__name__}, not a dict)")
-    fmt = ckpt.get("format", CHECKPOINT_FORMAT)
-    if fmt != CHECKPOINT_FORMAT:
-        raise DimdeError(f"{path}: checkpoint format {fmt!r} is not {CHECKPOINT_FORMAT!r}")
+    """The checkpoint (dimde_models.checkpoint.read_checkpoint: no pickled code runs) with every net present."""
+    ckpt = _read_checkpoint(path)
     missing = [k for k in ("config", *NET_KEYS.values()) if k not in ckpt]
     if missing:
         raise DimdeError(f"{path}: checkpoint is missing {', '.join(missing)}")

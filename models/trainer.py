@@ -11,7 +11,6 @@ from __future__ import annotations
 import dataclasses
 import contextlib
 import json
-import pickle
 import signal
 import threading
 import math
@@ -32,6 +31,7 @@ from dimde_infer.errors import DimdeError
 from dimde_infer.motion import MotionConfig
 
 from . import build_models
+from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint
 from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
 from .iebins_head import run_iebins
@@ -39,7 +39,6 @@ from .layers import disp_to_depth, pose_to_matrix
 from .losses import LossConfig, Views, supervised_terms, total_loss
 from .pose_net import split_pose
 
-CHECKPOINT_FORMAT = "dimde-checkpoint/1"
 CHECKPOINT_NAME = "ckpt_last.pt"
 LOG_NAME = "log.jsonl"
 NORM_MEAN, NORM_STD = 0.45, 0.225  # docs/ARCHITECTURE.md: (x / 255 - mean) / std
@@ -373,19 +372,9 @@ def _set_numpy_rng_state(state: Mapping[str, Any]) -> None:
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict[str, Any]:
-    """Read a checkpoint dict with torch's weights-only unpickler (no code runs) and check its format;
-    DimdeError naming the file otherwise."""
-    path = Path(path)
-    if not path.is_file():
-        raise DimdeError(f"{path}: checkpoint not found")
-    try:
-        ckpt = torch.load(path, map_location=device, weights_only=True)
-    except pickle.UnpicklingError:
-        raise DimdeError(f"{path}: holds objects other than tensors, numbers and strings; refusing to load it "
-                         f"(only weights-only checkpoints are read)") from None
-    except Exception as exc:  # torch raises many types for a corrupt file
-        raise DimdeError(f"{path}: cannot read checkpoint ({type(exc).__name__})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+    """Read a checkpoint dict (dimde_models.checkpoint: weights-only, no code runs) and check its format."""
+    ckpt = read_checkpoint(path, device)
+    if ckpt.get("format") != CHECKPOINT_FORMAT:
         raise DimdeError(f"{path}: not a {CHECKPOINT_FORMAT} checkpoint")
     return ckpt
 

@@ -214,11 +214,17 @@ def test_existing_run_needs_resume_or_overwrite(tiny_bundle: Path, synth_seq: Pa
                            "already holds a dimde-infer run")
     (out / "depth" / ".000009.png.k1ll3d.tmp.png").write_bytes(b"half")   # a killed run's temp file
     (out / "notes.txt").write_text("mine")                                 # the user's own file
+    before = sorted(p.name for p in (out / "depth").iterdir())
+    # a file the run did not write: refused, nothing deleted
+    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--overwrite",
+                                "--max-frames", "2"), "besides a dimde-infer run's outputs, e.g. notes.txt")
+    assert sorted(p.name for p in (out / "depth").iterdir()) == before and (out / "notes.txt").read_text() == "mine"
+    (out / "notes.txt").unlink()
     res = _cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--quiet", "--overwrite",
                "--max-frames", "2")
     assert res.exit_code == 0
     assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.png", "000001.png"]
-    assert len(_jsonl(out / "frames.jsonl")) == 2 and (out / "notes.txt").read_text() == "mine"
+    assert len(_jsonl(out / "frames.jsonl")) == 2
     _assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--resume"),
                            "different input")
 
