@@ -71,6 +71,10 @@ class EngineConfig:
     fit: str = "aspect"
     # road-plane scale (dimde_infer.ground): metric depth from a camera height, a steady scale without one
     ground: GroundConfig = field(default_factory=lambda: GroundConfig(enabled=False))
+    # [1, 2, 1] / 4 smoothing of the net-size log depth before upsampling: removes the 2-pixel grid that
+    # the decoder's 2x2 sub-pixel output and nearest upsampling leave (seen as fine streaks at the source
+    # size), with no effect on structures wider than a few net pixels
+    deblock: bool = True
 
 
 @dataclass(frozen=True)
@@ -166,6 +170,17 @@ def intrinsics_from_normalised(K_norm: Any, height: int, width: int) -> np.ndarr
     K[0] *= width
     K[1] *= height
     return K
+
+
+def deblock(depth: np.ndarray) -> np.ndarray:
+    """Separable [1, 2, 1] / 4 filter of log depth float32 [H, W] (metres, > 0), borders replicated: zero
+    response at the 2-pixel period, so a sub-pixel grid vanishes; 0 / non-finite pixels are kept as they are."""
+    good = np.isfinite(depth) & (depth > 0)
+    if not good.all():
+        return depth
+    k = np.array([0.25, 0.5, 0.25], np.float32)
+    logd = cv2.sepFilter2D(np.log(depth), cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
+    return np.exp(logd).astype(np.float32)
 
 
 def _resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_AREA) -> np.ndarray:
@@ -491,6 +506,9 @@ class DepthEngine:
             depth_net = depth_net * np.float32(scale)
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
             clock.lap("temporal")
+        if self.cfg.deblock and depth_net is not None:
+            depth_net = deblock(depth_net)
+            clock.lap("deblock")
         ground = None
         if self.cfg.ground.enabled and depth_net is not None:
             ground, g_scale = self._road_scale(depth_net, p.K_src, p.frame.shape[:2], motion, flags)

@@ -131,3 +131,18 @@ def test_dgp_lidar_projects_into_the_front_camera() -> None:
     # the car ahead at about 8 m (README) covers the image centre
     centre = f.depth[500:800, 800:1150]
     assert 6.0 < np.median(centre[centre > 0]) < 11.0
+
+
+def test_deblock_removes_the_sub_pixel_grid_and_keeps_the_scene() -> None:
+    from dimde_infer.engine import deblock
+
+    h, w = 48, 160
+    ramp = np.linspace(5.0, 40.0, h, dtype=np.float32)[:, None] * np.ones((1, w), np.float32)
+    grid = np.where((np.arange(h)[:, None] % 2) ^ (np.arange(w)[None, :] % 2), 1.08, 1 / 1.08).astype(np.float32)
+    out = deblock(ramp * grid)
+    inner = (slice(2, -2), slice(2, -2))
+    assert np.abs(np.log(out[inner] / ramp[inner])).max() < 0.01          # the grid is gone
+    assert np.abs(np.log(deblock(ramp)[inner] / ramp[inner])).max() < 0.005   # a smooth scene is kept
+    holes = ramp.copy()
+    holes[3, 3] = 0.0
+    assert deblock(holes) is holes                                          # invalid pixels: left alone
