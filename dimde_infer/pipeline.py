@@ -210,6 +210,7 @@ class _RunState:
     writer_error: BaseException | None = None
     last_written_at: float | None = None
     ground: list = field(default_factory=list)   # per written frame: the engine's road-plane record
+    preview_codec: str | None = None
 
 
 _END = object()
@@ -283,6 +284,7 @@ class _Writer:
         if self.video is None:
             self.video = writers.PreviewVideoWriter(self.state.out_dir / "preview.mp4", self.fps or 10.0,
                                                     (image.shape[1], image.shape[0]))
+            self.state.preview_codec = self.video.codec
         self.video.write(image)
 
     def write(self, frame: Frame, result: FrameResult | None, t_started: float, decode_ms: float) -> None:
@@ -674,6 +676,11 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
         "latency_ms": state.stats.summary(),
         "colour_range": None if state.colour is None else state.colour.to_dict(),
         "ground": _ground_summary(engine, state.ground),
+        "preview": None if state.preview_codec is None else {
+            "codec": state.preview_codec, "format": writers.CODEC_NAMES.get(state.preview_codec, state.preview_codec),
+            "note": ("H.264" if state.preview_codec == "avc1" else
+                     "this OpenCV build has no H.264 encoder; MPEG-4 Part 2 fallback (plays in VLC, mpv, ffplay; "
+                     "re-encode with ffmpeg -i preview.mp4 -c:v libx264 for browsers)")},
     }
 
 

@@ -191,6 +191,10 @@ def write_ply(path: Path, depth: np.ndarray, frame_bgr: np.ndarray, K: np.ndarra
     return int(xyz.shape[0])
 
 
+PREVIEW_CODECS = ("avc1", "mp4v")   # H.264 first; MPEG-4 Part 2 when OpenCV's FFmpeg has no H.264 encoder
+CODEC_NAMES = {"avc1": "H.264", "mp4v": "MPEG-4 Part 2"}
+
+
 class PreviewVideoWriter:
     """Preview MP4 of colour frames, written to a temp file and renamed onto `path` by `close()`."""
 
@@ -202,10 +206,16 @@ class PreviewVideoWriter:
         self._open = True
         self._writer: cv2.VideoWriter | None = None
         tmp = self._ctx.__enter__()
-        self._writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), float(fps), size_wh)
-        if not self._writer.isOpened():
+        self.codec = ""
+        for codec in PREVIEW_CODECS:      # H.264 where this OpenCV build has an encoder, else MPEG-4 Part 2
+            self._writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*codec), float(fps), size_wh)
+            if self._writer.isOpened():
+                self.codec = codec
+                break
+            self._writer.release()
+        if not self.codec:
             self.abort()
-            raise DimdeError(f"{self.path}: cannot open an MP4 writer (OpenCV/FFmpeg mp4v)")
+            raise DimdeError(f"{self.path}: cannot open an MP4 writer (OpenCV/FFmpeg {', '.join(PREVIEW_CODECS)})")
 
     def write(self, image: np.ndarray) -> None:
         """Append one BGR uint8 frame [H, W, 3], resized to the size given at open if needed."""
