@@ -250,9 +250,3 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
             put = obj & dyn_ok
             out[put] = (s.beta * dd[put]).astype(np.float32)
     return out.reshape(np.shape(depth_static)), scales
-
-
-def resize_labels(labels: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Object labels int32 [H, W] resampled to [height, width] by nearest neighbour (e.g. to 1/8 of the net size)."""
-    return cv2.resize(np.ascontiguousarray(labels, dtype=np.int32), (width, height),
-                      interpolation=cv2.INTER_NEAREST_EXACT)

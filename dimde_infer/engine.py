@@ -28,12 +28,12 @@ import numpy as np
 
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from . import camera
-from .dsa import DSAConfig, align_objects, resize_labels
+from .dsa import DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale, fit_ground
 from .errors import DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
-                     objects_from_labels)
+                     objects_from_labels, resize_labels, resize_motion)
 from .sources import to_bgr_uint8
 
 MAX_ITERATIONS = 8
@@ -215,22 +215,6 @@ def crop_box(mask: np.ndarray, margin: int, multiple: int = 32) -> tuple[int, in
     return y0, y1, x0, x1
 
 
-def resize_motion(res: MotionResult, hw: tuple[int, int]) -> MotionResult:
-    """A MotionResult computed on another grid, at (h, w): flow and residual resampled and rescaled to
-    pixels of the new grid, labels by nearest neighbour, objects' areas and boxes recounted."""
-    H, W = res.mask.shape
-    if (H, W) == hw:
-        return res
-    sy, sx = hw[0] / H, hw[1] / W
-    flow = cv2.resize(res.flow, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.array([sx, sy], np.float32)
-    residual = cv2.resize(res.residual, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.float32(sx)
-    labels = resize_labels(res.labels, hw[0], hw[1])
-    objects = objects_from_labels(labels, [o.label for o in res.objects])
-    return MotionResult(flow=flow.astype(np.float32), residual=residual.astype(np.float32),
-                        mask=(labels > 0).astype(np.uint8), labels=labels, objects=objects,
-                        ego=res.ego, timings=res.timings)
-
-
 def _finite(*arrays: np.ndarray) -> bool:
     """True if every array is all finite."""
     return all(bool(np.isfinite(a).all()) for a in arrays)
@@ -309,7 +293,7 @@ class DepthEngine:
         self.flow_scale = float(m.flow_scale)
         self.sessions = create_sessions(self.bundle, self.cfg.provider, self.cfg.threads)
         self.providers = session_providers(self.sessions)
-        self._flow = FlowEstimator(self.cfg.motion.dis_preset)
+        self._flow = FlowEstimator.for_config(self.cfg.motion)
         self._prev_motion: np.ndarray | None = None
         self._log_scale: float | None = None
         self._ground = GroundScale(self.cfg.ground)

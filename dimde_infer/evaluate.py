@@ -28,12 +28,11 @@ import cv2
 import numpy as np
 
 from .bundle import Bundle, load_bundle
-from .dsa import resize_labels
 from .engine import DepthEngine, EngineConfig, PreparedFrame
 from .errors import DimdeError, InputError
 from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
-from .motion import MotionResult, objects_from_labels, reference_index
+from .motion import MotionResult, objects_from_labels, reference_index, resize_labels
 from .sources import natural_key
 from .writers import read_depth_png
 
@@ -54,6 +53,7 @@ SCENARIO_TABLES: dict[str, tuple[str, tuple[str, ...]]] = {
     "table6": ("Moving targets (paper Table 6)", ("targets3", "targets5", "targets10")),
     "table7": ("Motion complexity (paper Table 7)", ("speed-low", "speed-medium", "speed-high")),
     "table8": ("Object types (paper Table 8)", ("vehicle", "pedestrian", "animal")),
+    "same_speed": ("Objects moving with the camera (ours)", ("same-speed",)),
 }
 ABLATION_SCENARIOS = ("mixed", "targets5")
 MASK_SOURCES = ("flow", "gt")
@@ -300,7 +300,8 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
     engines = _variant_engines(bundle, cfg, variants)
     scenarios = sorted({s for g in groups.values() for s in g})
     scorers = {(s, v): DepthScorer(SYNTH_METRICS) for s in scenarios for v in variants}
-    overlap = {(s, v): [0, 0] for s in scenarios for v in variants}   # mask intersection, union (pixels)
+    # mask pixels: intersection, union, predicted, ground truth
+    overlap = {(s, v): [0, 0, 0, 0] for s in scenarios for v in variants}
     bar = _bar(len(scenarios) * len(seeds) * len(variants), "sequences", cfg.progress)
     for s in scenarios:
         for k, seed in enumerate(seeds):
@@ -310,18 +311,28 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
                 preds = predict_sequence(engines[v], seq.frames, seq.K,
                                          gt_labels=seq.dynamic if cfg.masks == "gt" else None, masks_out=masks)
                 for m, gt in zip(masks, seq.dynamic):
-                    overlap[(s, v)][0] += int(((m > 0) & (gt > 0)).sum())
-                    overlap[(s, v)][1] += int(((m > 0) | (gt > 0)).sum())
+                    o = overlap[(s, v)]
+                    o[0] += int(((m > 0) & (gt > 0)).sum())
+                    o[1] += int(((m > 0) | (gt > 0)).sum())
+                    o[2] += int((m > 0).sum())
+                    o[3] += int((gt > 0).sum())
                 score_sequence(scorers[(s, v)], preds, seq.depth,
                                seq.dynamic, sequence=k)
                 bar.update(1)
     bar.close()
-    rows = {g: {s: {v: {**summarise(scorers[(s, v)].result()), "mask_iou": _iou(*overlap[(s, v)])}
+    rows = {g: {s: {v: {**summarise(scorers[(s, v)].result()), **_mask_scores(overlap[(s, v)])}
                     for v in variants} for s in sc} for g, sc in groups.items()}
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": cfg.engine.motion_depth, "motion_scale": cfg.engine.motion_scale,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
+
+
+def _mask_scores(o: list[int]) -> dict[str, float]:
+    """Pooled mask IoU, precision and recall from (intersection, union, predicted, GT) pixel counts (NaN if empty)."""
+    inter, union, pred, gt = o
+    return {"mask_iou": _iou(inter, union), "mask_precision": inter / pred if pred else float("nan"),
+            "mask_recall": inter / gt if gt else float("nan")}
 
 
 def _iou(inter: int, union: int) -> float:
@@ -428,13 +439,13 @@ def markdown_ablation(res: dict[str, Any]) -> str:
              f"{res['frames']} frames at {res['size']['width']}x{res['size']['height']} ({res['scaling']}); "
              f"{_mask_text(res)}.", "",
              "| variant | Abs Rel | RMSE | d<1.25 | d<1.25^2 | d<1.25^3 | static Abs Rel | dynamic Abs Rel | "
-             "error bias % | mask IoU |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+             "error bias % | mask IoU | mask precision | mask recall |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for v, row in res["table"].items():
         lines.append(f"| {VARIANT_LABELS[v]} | {_c(row['abs_rel'])} | {_c(row['rmse'])} | {_c(row['a1'])} | "
                      f"{_c(row['a2'])} | {_c(row['a3'])} | {_c(row.get('static_abs_rel'))} | {_c(row['dyn_abs_rel'])} | "
                      f"{_c(row['error_bias_pct'], 1)} | "
-                     f"{_c(row.get('mask_iou'))} |")
+                     f"{_c(row.get('mask_iou'))} | {_c(row.get('mask_precision'))} | {_c(row.get('mask_recall'))} |")
     return "\n".join(lines) + "\n"
 
 
@@ -444,12 +455,14 @@ def markdown_scenarios(res: dict[str, Any]) -> str:
     for t, rows in res["rows"].items():
         lines += [f"{res['titles'][t]}: seeds {res['seeds']}, {res['frames']} frames at "
                   f"{res['size']['width']}x{res['size']['height']} ({res['scaling']}); {_mask_text(res)}.", "",
-                  "| scenario | variant | Abs Rel | RMSE | d<1.25 (%) | dynamic Abs Rel | error bias (%) | object-frames | mask IoU |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|"]
+                  "| scenario | variant | Abs Rel | RMSE | d<1.25 (%) | dynamic Abs Rel | error bias (%) | object-frames "
+                  "| mask IoU | mask precision | mask recall |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for s, per in rows.items():
             for v, row in per.items():
                 lines.append(f"| {s} | {VARIANT_LABELS[v]} | {_c(row['abs_rel'])} | {_c(row['rmse'])} | "
                              f"{_c(100 * row['a1'], 1)} | {_c(row['dyn_abs_rel'])} | "
-                             f"{_c(row['error_bias_pct'], 1)} | {row['objects']} | {_c(row.get('mask_iou'))} |")
+                             f"{_c(row['error_bias_pct'], 1)} | {row['objects']} | {_c(row.get('mask_iou'))} | "
+                             f"{_c(row.get('mask_precision'))} | {_c(row.get('mask_recall'))} |")
         lines.append("")
     return "\n".join(lines)

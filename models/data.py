@@ -417,7 +417,7 @@ class TripletDataset(Dataset):
         c, t = self.items[index]
         clip = self.clips[c]
         if self._flow is None:
-            self._flow = FlowEstimator(self.cfg.motion.dis_preset)
+            self._flow = FlowEstimator.for_config(self.cfg.motion)
         res = estimate_motion(clip.frame(t - 1), clip.frame(t), clip.k, self.cfg.motion, self._flow)
         sample = MotionSample(flow=res.flow.astype(np.float32), labels=res.labels.astype(np.int32))
         if self.cfg.cache_motion:

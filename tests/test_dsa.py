@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from dimde_infer.dsa import (DSAConfig, ObjectScale, align_objects, border_band, contact_log_ratios, fit_beta,
-                             resize_labels, support_ring)
+                             support_ring)
+from dimde_infer.motion import resize_labels
 
 H, W = 96, 320
 # DSA's ground-contact samples lie 2-4 rows below an object's lowest row; for the box 31 rows below

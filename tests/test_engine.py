@@ -21,6 +21,8 @@ STAGES = {"preprocess", "flow", "mask", "static", "upsample", "total"}
 
 
 def _engine(bundle: Path, **kw: Any) -> DepthEngine:
+    """An engine whose outputs the tests recompute by hand: the post-filter (deblock) off unless asked."""
+    kw.setdefault("deblock", False)
     return DepthEngine(bundle, EngineConfig(threads=1, **kw))
 
 
@@ -64,11 +66,12 @@ def test_first_frame_without_previous_has_no_motion(tiny_bundle: Path, synth_seq
 
 def test_iterations_zero_is_the_static_depth(tiny_bundle: Path, synth_seq: Path) -> None:
     seq = read_sequence(synth_seq)
-    eng = _engine(tiny_bundle, iterations=0)
+    eng = _engine(tiny_bundle, iterations=0, deblock=True)
     r = eng.run(seq.frames[2])
     g = eng.geometry
     small = cv2.resize(seq.frames[2], (g.width, g.height), interpolation=cv2.INTER_LINEAR)
-    depth = _static(eng, small)[1][0, 0]
+    from dimde_infer.engine import deblock
+    depth = deblock(_static(eng, small)[1][0, 0])      # the net's depth, its 2-pixel grid filtered
     h, w = seq.frames.shape[1:3]
     expected = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
     assert r.sigma is None and r.iterations == 0 and r.mean_sigma() is None
@@ -312,7 +315,7 @@ def _net_pair(eng: DepthEngine, seq: Any, i: int) -> tuple[np.ndarray, np.ndarra
 
 def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
         tiny_bundle: Path, synth_seq: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    from dimde_infer.dsa import resize_labels
+    from dimde_infer.motion import resize_labels
 
     seq = read_sequence(synth_seq)
     eng = _engine(tiny_bundle, iterations=2, motion_depth=True)
@@ -483,7 +486,7 @@ def test_prepare_then_infer_equals_run(tiny_bundle: Path, moving_frames: list) -
 
 
 def test_resize_motion_rescales_flow_labels_and_objects() -> None:
-    from dimde_infer.engine import resize_motion
+    from dimde_infer.motion import resize_motion
     from dimde_infer.motion import MotionObject, MotionResult
 
     labels = np.zeros((40, 80), np.int32)

@@ -1,0 +1,100 @@
+"""Motion-mask settings and results (lengths in pixels of the image the masks are computed on)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from dimde_infer.errors import InputError
+
+
+_DIS_PRESETS = {
+    "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
+    "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
+    "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM,
+}
+
+
+@dataclass(frozen=True)
+class MotionConfig:
+    """Motion-mask settings; all lengths in pixels of the image passed in (the net size at run time)."""
+
+    dis_preset: str = "fast"          # OpenCV DIS preset: "ultrafast" | "fast" | "medium"
+    dis_finest_scale: int | None = None  # override the preset's finest pyramid level (0 = full size)
+    t_motion: float = 1.0             # threshold on the ego-compensated residual (px) ...
+    t_rel: float = 0.15               # ... plus this fraction of the static parallax |d| (flow error grows with |d|)
+    max_parallax_frac: float = 0.04   # static parallax above this fraction of the width is not judged
+                                      # (DIS loses such large motions, e.g. the road at the image bottom)
+    open_px: int = 3                  # morphological opening kernel (px), removes speckles; 0 = off
+    close_px: int = 7                 # morphological closing kernel (px), fills holes; 0 = off
+    min_area_px: int = 48             # smallest object kept (px) ...
+    min_area_frac: float = 0.001      # ... or this fraction of the image, whichever is larger
+    ransac_px: float = 1.0            # RANSAC inlier threshold (px, point to epipolar line)
+    ransac_prob: float = 0.999        # RANSAC confidence
+    ransac_max_iters: int = 500       # RANSAC iteration cap
+    ransac_method: str = "usac"       # "usac" (OpenCV USAC: RANSAC with local optimisation) or "ransac"
+    max_vote_points: int = 64         # inliers used for the cheirality vote among E's four poses
+    grid_step: int = 16               # spacing of the flow correspondences used for the pose (px)
+    border_px: int = 8                # margin left out of the correspondence grid (px)
+    min_points: int = 24              # fewest correspondences for an essential matrix
+    min_inlier_ratio: float = 0.35    # below this the pose is rejected (fallback: raw magnitude)
+    min_parallax: float = 0.5         # median flow / parallax (px) below which the camera is "not moving"
+    residual_step: int = 4            # residual and mask are computed on step x step blocks (DIS "fast"
+                                      # estimates flow at 1/4 size anyway), then upsampled
+    aperture: bool = True             # count only the residual across image edges (structure tensor)
+    min_texture: float = 1.0          # gradient strength (grey levels / px) below which flow is not
+                                      # trusted (sky, blank walls); 0 = off (needs aperture)
+    connectivity: int = 8             # connected-component connectivity (4 or 8)
+    # --- with a depth map (estimate_motion(..., depth=...)) ---
+    t_motion_depth: float = 2.0       # photometric=False only: threshold on the DIS-vs-rigid flow residual
+    t_rel_depth: float = 0.15         # (px) plus this fraction of the rigid parallax (or the depth's error)
+    fit_max_points: int = 1000        # blocks used for the translation-scale fit
+    fit_iters: int = 4                # its Gauss-Newton iterations (0 = scale along the E translation only)
+    fit_cauchy_px: float = 1.0        # Cauchy scale (px) of its robust weights
+    depth_tol_min: float = 0.03       # relative depth error tolerated at least (photometric test) ...
+    depth_tol_gain: float = 1.5       # ... or this multiple of the error measured on the static scene
+    depth_tol_max: float = 0.3        # ... at most
+    photometric: bool = True          # the rigid-warp photometric test (needs depth)
+    t_photo: float = 1.0              # its threshold: block-mean error (grey levels) ...
+    photo_noise_gain: float = 3.0     # ... or this multiple of the median block error (image noise)
+    photo_scale: int = 2              # first pass: every photo_scale-th pixel (tolerates photo_scale / 2 px)
+    photo_screen: float = 0.7         # second pass at full size where the first exceeds this x the threshold
+    photo_screen_blocks: int = 6      # ... in at least this many blocks close together
+    occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion (z-buffer) test
+    depth_refine: bool = True         # snap each object to its depth-consistent pixels ...
+    refine_grow_px: int = 8           # ... within this margin (px) of its box
+    refine_tol: float = 0.05          # ... and this relative inverse-depth tolerance
+
+    def __post_init__(self) -> None:
+        """Reject settings the block and grid arithmetic cannot use, with a one-line message."""
+        if self.residual_step < 1 or self.photo_scale < 1 or self.residual_step % self.photo_scale:
+            raise InputError(f"photo_scale ({self.photo_scale}) must be >= 1 and divide residual_step "
+                             f"({self.residual_step})")
+
+    def min_area(self, height: int, width: int) -> int:
+        """Smallest kept object area (pixels) for an image of height x width pixels."""
+        return int(max(self.min_area_px, round(self.min_area_frac * height * width)))
+
+
+@dataclass(frozen=True)
+class MotionObject:
+    """One moving object: its label in `labels`, area (pixels) and bbox (x0, y0, x1, y1) inclusive (pixels)."""
+
+    label: int
+    area: int
+    bbox: tuple[int, int, int, int]
+
+
+@dataclass
+class MotionResult:
+    """Output of `estimate_motion` (all arrays on the current frame's H x W grid)."""
+
+    flow: np.ndarray          # float32 [H, W, 2], pixels, cur(x) ~ prev(x + flow(x))
+    residual: np.ndarray      # float32 [H, W], pixels, ego-motion compensated (flow test)
+    mask: np.ndarray          # uint8 [H, W], 0/1, after morphology and the area filter
+    labels: np.ndarray        # int32 [H, W], 0 = static, 1..k = objects
+    objects: list[MotionObject]
+    ego: dict = field(default_factory=dict)     # mode, used, inlier_ratio, median_flow_px, parallax_px, R, t,
+                                                # depth_scale, t_depth, depth_rel_err, depth_tol, photo_threshold
+    timings: dict = field(default_factory=dict)  # milliseconds per stage and "total"

@@ -1,0 +1,178 @@
+"""Ego-compensated flow residual on blocks: rotation removed, distance to the static half-line, aperture."""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from .config import MotionConfig
+from .photometric import photometric_residual
+from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
+
+
+class _Blocks(NamedTuple):
+    """Per-block geometry (float32 [h/step, w/step]): centres, flow end points, structure tensor, texture."""
+
+    x: np.ndarray
+    y: np.ndarray
+    x2: np.ndarray
+    y2: np.ndarray
+    tensor: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None   # Sxx, Sxy, Syy, lambda_max
+    texture: np.ndarray | None                                            # sqrt(lambda_max), grey levels / px
+
+
+def _blocks(flow: np.ndarray, gray: np.ndarray | None, step: int) -> _Blocks:
+    """Block means of the flow (end points, px) and of the grey image's structure tensor."""
+    h, w = flow.shape[:2]
+    small = (-(-w // step), -(-h // step))
+    f = flow if step == 1 else cv2.resize(flow, small, interpolation=cv2.INTER_AREA)
+    x, y = _block_coords(h, w, step)
+    tensor = texture = None
+    if gray is not None:
+        g = gray if step == 1 else cv2.resize(gray, small, interpolation=cv2.INTER_AREA)
+        sxx, sxy, syy = _structure_tensor(g, step)
+        lam = 0.5 * (sxx + syy + np.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
+        tensor, texture = (sxx, sxy, syy, lam), np.sqrt(lam).astype(np.float32)
+    return _Blocks(x, y, x + f[..., 0], y + f[..., 1], tensor, texture)
+
+
+def _aperture_norm(rx: np.ndarray, ry: np.ndarray, tensor: tuple[np.ndarray, ...] | None) -> np.ndarray:
+    """Length (px) of offsets (rx, ry), counting only their part across image edges when `tensor` is given."""
+    if tensor is None:
+        return np.sqrt(rx * rx + ry * ry).astype(np.float32)
+    sxx, sxy, syy, lam = tensor
+    quad = (sxx * rx * rx + 2.0 * sxy * rx * ry + syy * ry * ry) / np.maximum(lam, 1e-6)
+    return np.sqrt(np.maximum(quad, 0.0)).astype(np.float32)
+
+
+class _Residual(NamedTuple):
+    """Block maps (float32 [h/step, w/step]): flow residual (px), parallax (px), texture, photometric error."""
+
+    residual: np.ndarray
+    parallax: np.ndarray
+    texture: np.ndarray | None
+    photo: np.ndarray | None        # grey levels (block mean), only with depth
+    judged: np.ndarray | None       # fraction of each block the photometric test judged
+
+
+def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig, gray: np.ndarray | None,
+                     depth: np.ndarray | None = None,
+                     images: tuple[np.ndarray, np.ndarray] | None = None) -> _Residual:
+    """Residual, static parallax (px), texture and (with depth and images) photometric error on blocks.
+
+    images: (previous, current) uint8 BGR or grey frames for the photometric test. Sets ego["depth_scale"]
+    (None unless `depth`, float [H, W] of any scale, <= 0 or NaN = unknown, was used) and its companions.
+    """
+    h, w = flow.shape[:2]
+    step = max(1, cfg.residual_step)
+    b = _blocks(flow, gray, step)
+    ego["depth_scale"] = None
+    photo = judged = None
+    if ego["mode"] == "magnitude":
+        rx, ry = b.x2 - b.x, b.y2 - b.y
+        par = np.sqrt(rx * rx + ry * ry)
+    else:
+        H = K @ ego["R"] @ np.linalg.inv(K)
+        m = _rotated_rays(H, b.x, b.y)
+        qx, qy = m[0] / m[2], m[1] / m[2]
+        dx, dy = b.x2 - qx, b.y2 - qy            # translational parallax (px): flow minus the rotation's flow
+        par = np.sqrt(dx * dx + dy * dy)
+        rigid = None
+        if ego["mode"] == "essential" and depth is not None:
+            rigid = _rigid_residual(b, m, (qx, qy), par, K, H, ego, cfg, depth, images, (h, w, step))
+        if rigid is not None:
+            rx, ry, par, photo, judged = rigid
+        elif ego["mode"] == "rotation":
+            rx, ry = dx, dy
+        else:
+            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego["t"])
+    res = _aperture_norm(rx, ry, b.tensor)
+    res[(b.x2 < 0) | (b.x2 > w - 1) | (b.y2 < 0) | (b.y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
+    if judged is not None:
+        res[judged < 0.75] = 0.0     # mostly uncovered since the previous frame: the flow there is a guess
+    return _Residual(res, par.astype(np.float32), b.texture, photo, judged)
+
+
+def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
+                    K: np.ndarray, H: np.ndarray, ego: dict, cfg: MotionConfig, depth: np.ndarray,
+                    images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int]) -> tuple | None:
+    """Depth path: fit the translation scale, then (rx, ry, rigid parallax, photo, judged) on blocks; None if no fit."""
+    h, w, step = size
+    inv_full = inverse_depth(depth)
+    small = (-(-w // step), -(-h // step))
+    inv = inv_full if step == 1 else cv2.resize(inv_full, small, interpolation=cv2.INTER_AREA)
+    ok = _fit_mask(inv, par, b.texture, b.x2, b.y2, w, h, cfg)
+    kt = fit_translation(b.x2, b.y2, m, inv, K @ ego["t"], ok, b.tensor, cfg)
+    if kt is None:
+        return None
+    px, py = _rigid_points(m, inv, kt)
+    rel = depth_error_ratio(b.x2, b.y2, px, py, q[0], q[1], ok)
+    tol = float(np.clip(cfg.depth_tol_gain * rel, cfg.depth_tol_min, cfg.depth_tol_max))
+    t_depth = np.linalg.solve(K, kt)
+    ego.update(depth_scale=float(np.linalg.norm(t_depth)), t_depth=t_depth, depth_rel_err=rel, depth_tol=tol)
+    rx, ry = b.x2 - px, b.y2 - py
+    rigid_par = np.sqrt((px - q[0]) ** 2 + (py - q[1]) ** 2)
+    photo = judged = None
+    if images is not None and cfg.photometric:
+        prev_img, cur_img = images
+        photo, judged = photometric_residual(prev_img, cur_img, inv_full, H, kt, step, cfg, tol)
+    return rx, ry, rigid_par, photo, judged
+
+
+def _upsample(a: np.ndarray, h: int, w: int) -> np.ndarray:
+    """Bilinear resize of a float32 block map to [h, w] (a no-op at full size)."""
+    return a if a.shape == (h, w) else cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
+
+
+def ego_residual(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig,
+                 gray: np.ndarray | None = None,
+                 depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """Ego-compensated residual, static parallax |d| and texture, float32 [H, W] (pixels; grey levels / px).
+
+    With `gray` (the current frame, uint8 [H, W]) the residual vector r is measured through the local
+    structure tensor S: sqrt(r^T S r / lambda_max(S)), so only the flow component across image edges
+    counts (along a straight edge the flow is not observable: the aperture problem); texture is
+    sqrt(lambda_max) (grey levels per pixel), the gradient strength used by the texture gate. With
+    `depth` the residual is the flow's offset from the rigid flow of that depth (no photometric test).
+    """
+    h, w = flow.shape[:2]
+    r = _residual_blocks(flow, K, ego, cfg, gray, depth)
+    tex = None if r.texture is None else _upsample(r.texture, h, w)
+    return _upsample(r.residual, h, w), _upsample(r.parallax, h, w), tex
+
+
+def _structure_tensor(gray: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Structure tensor (Sxx, Sxy, Syy) float32 [h, w] of uint8 `gray`, in (grey levels per image pixel)^2."""
+    # 3x3 Sobel = 8 x the gradient per (block) pixel; a block pixel is `step` image pixels
+    gx = cv2.Sobel(gray, cv2.CV_32F, 1, 0, ksize=3, scale=1.0 / (8 * step))
+    gy = cv2.Sobel(gray, cv2.CV_32F, 0, 1, ksize=3, scale=1.0 / (8 * step))
+    box = (5, 5)
+    return cv2.blur(gx * gx, box), cv2.blur(gx * gy, box), cv2.blur(gy * gy, box)
+
+
+def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray,
+                      K: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vector (px) from the nearest static position to the observed parallax (dx, dy): (rx, ry).
+
+    Static positions form the half-line from q (the point at infinity) along s = (K t)_xy - (K t)_z q:
+    towards the epipole for forward motion (t_z > 0, where they also stop at the epipole), away from
+    it for backward motion, along (fx tx, fy ty) for sideways motion. The offset's component across
+    the line is the epipolar distance in the previous image; along the line, flow of the wrong sign
+    (towards where no static point can go) is the cue for pure forward translation.
+    """
+    kt = (K @ t).astype(np.float32)
+    sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
+    norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
+    ex, ey = sx / norm, sy / norm
+    along = dx * ex + dy * ey                # + towards where static points go
+    hi = norm / kt[2] if kt[2] > 1e-6 else np.float32(np.inf)
+    nearest = np.clip(along, 0.0, hi)        # nearest feasible static position on the half-line
+    return dx - nearest * ex, dy - nearest * ey
+
+
+def half_line_distance(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray,
+                       K: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Distance (px) from parallax (dx, dy) to the static half-line from q (see `_half_line_offset`)."""
+    rx, ry = _half_line_offset(dx, dy, qx, qy, K, t)
+    return np.sqrt(rx * rx + ry * ry)
