@@ -1,6 +1,6 @@
 """`dimde-bench`: latency per stage and end to end, graph FLOPs, projections to other devices.
 
-Thin wrapper over `dimde_infer.bench`. The optional PyTorch comparison (`--checkpoint`) is the only
+Thin wrapper over `dimde_measure.bench`. The optional PyTorch comparison (`--checkpoint`) is the only
 part that imports torch, and only when that flag is given and torch is installed.
 """
 from __future__ import annotations
@@ -14,10 +14,10 @@ import click
 import numpy as np
 
 from dimde_cli.common import debug_option, handle_errors
-from dimde_infer.bench import BenchConfig, TorchRunner, markdown, parse_size, parse_sweep, run_bench, text_summary, write_json
+from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_size, parse_sweep, run_bench, text_summary, write_json
 from dimde_infer.bundle import GRAPH_IO, load_bundle, sha256_file
 from dimde_infer.errors import DimdeError
-from dimde_infer.projection import TARGETS, Efficiency
+from dimde_measure.projection import TARGETS, Efficiency
 
 
 def _check_origin(checkpoint: Path, bundle: str | None, cfg: Any) -> None:
@@ -116,7 +116,7 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
               help="Device to project latency to.")
 @click.option("--efficiency", type=float, default=None,
               help="Fraction of the target's peak reached (default 0.20, the FastDepth figure on a TX2).")
-@click.option("--json", "json_path", default=None, help="Write the results (schema: dimde_infer.bench) to FILE.")
+@click.option("--json", "json_path", default=None, help="Write the results (schema: dimde_measure.bench) to FILE.")
 @click.option("--markdown", "as_markdown", is_flag=True, help="Print README-ready markdown tables.")
 @click.option("--sweep", default=None, help="iterations=1,3,5,8 or size=320x96,640x192,1024x320.")
 @click.option("--checkpoint", default=None, type=click.Path(dir_okay=False),

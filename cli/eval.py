@@ -1,6 +1,6 @@
 """`dimde-eval`: depth accuracy on generator sequences, real RGB-D / KITTI frames, or written outputs.
 
-Thin wrapper over `dimde_infer.evaluate` and `dimde_infer.metrics`; never imports torch.
+Thin wrapper over `dimde_measure.evaluate` and `dimde_measure.metrics`; never imports torch.
 """
 from __future__ import annotations
 
@@ -16,11 +16,11 @@ from dimde_infer.bundle import load_bundle
 from dimde_infer.engine import FITS, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.errors import DimdeError
-from dimde_infer.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
+from dimde_measure.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
                                   markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
                                   summarise)
-from dimde_infer.gt_formats import protocol_for
-from dimde_infer.metrics import CROPS, json_safe
+from dimde_measure.gt_formats import protocol_for
+from dimde_measure.metrics import CROPS, json_safe
 
 
 def _seeds(text: str | None) -> tuple[int, ...]:
@@ -48,7 +48,7 @@ def _metric_line(name: str, metrics: dict[str, Any]) -> str:
 
 
 def _row_line(name: str, r: dict[str, Any]) -> str:
-    """One line of a summary row (see dimde_infer.evaluate.summarise)."""
+    """One line of a summary row (see dimde_measure.evaluate.summarise)."""
     return (f"{name}: AbsRel {r['abs_rel']:.4f}  SqRel {r['sq_rel']:.4f}  RMSE {r['rmse']:.3f}  "
             f"RMSElog {r['rmse_log']:.4f}  d1 {r['a1']:.3f}  d2 {r['a2']:.3f}  d3 {r['a3']:.3f}  | "
             f"dynamic AbsRel {r['dyn_abs_rel']:.4f}  B-RMSE {r['b_rmse']:.3f}  error bias {r['error_bias_pct']:.1f}% "
@@ -123,7 +123,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
             if camera_height is not None and not r.get("baseline"):
                 text.append(_metric_line(name, r["metrics"]))
     if flicker_dirs:
-        from dimde_infer.flicker import flicker_of_run
+        from dimde_measure.flicker import flicker_of_run
         out["flicker"] = [flicker_of_run(d) for d in flicker_dirs]
         text.extend(f"{r['source']}: road flicker {r['road_flicker']:.4f} (p90 {r['road_flicker_p90']:.4f}), pixel "
                     f"flicker {r['pixel_flicker']:.4f} over {r['pairs']} frame pairs" for r in out["flicker"])

@@ -1,4 +1,4 @@
-"""`dimde-synth`: render a synthetic driving sequence with exact ground truth (thin wrapper of dimde_infer.synth)."""
+"""`dimde-synth`: render a synthetic driving sequence with exact ground truth (thin wrapper of dimde_synth)."""
 from __future__ import annotations
 
 import sys
@@ -7,7 +7,7 @@ from pathlib import Path
 import click
 
 from dimde_infer.errors import DimdeError
-from dimde_infer.synth import (SCENARIOS, SPEEDS, SynthConfig, fx_ratio_for_fov, random_camera, scenario_descriptions,
+from dimde_synth import (SCENARIOS, SPEEDS, SynthConfig, fx_ratio_for_fov, random_camera, scenario_descriptions,
                                write_sequence)
 
 

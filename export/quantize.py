@@ -93,7 +93,7 @@ def resize_to(frame_bgr: np.ndarray, height: int, width: int) -> np.ndarray:
 
 def generator_frames(height: int, width: int, count: int, seed: int) -> tuple[list[np.ndarray], np.ndarray]:
     """`count` (at least 2) consecutive generator frames, BGR uint8 [height, width, 3], and their K (pixels)."""
-    from dimde_infer.synth import SynthConfig, generate
+    from dimde_synth import SynthConfig, generate
 
     seq = generate(SynthConfig(height=height, width=width, frames=max(2, count), seed=seed))
     return [np.ascontiguousarray(f) for f in seq.frames], np.asarray(seq.K, np.float64)

@@ -21,7 +21,7 @@ from torch.utils.data import DataLoader
 from torch.utils.flop_counter import FlopCounterMode
 
 from dimde_infer.errors import DimdeError
-from dimde_infer.synth import SynthConfig, random_camera, write_sequence
+from dimde_synth import SynthConfig, random_camera, write_sequence
 
 from . import build_models
 from .config import ModelConfig

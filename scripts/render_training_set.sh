@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Render the generator part of the default model's training data: N_SEQ sequences, each with its own
-# randomised camera (height, field of view, pitch, speed, lighting: dimde_infer.synth.CameraRanges) and a
+# randomised camera (height, field of view, pitch, speed, lighting: dimde_synth.CameraRanges) and a
 # scenario cycling through all of them. Finished sequences (meta.json written last) are kept on a rerun.
 #
 #   scripts/render_training_set.sh OUT_DIR

@@ -49,7 +49,7 @@ def tiny_bundle(tmp_path_factory: pytest.TempPathFactory) -> Path:
 @pytest.fixture(scope="session")
 def synth_seq(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A 6-frame 200x60 generator sequence (video.mp4, frames/, gt.npz, meta.json) with moving objects."""
-    from dimde_infer.synth import SynthConfig, generate, write_sequence
+    from dimde_synth import SynthConfig, generate, write_sequence
 
     out = tmp_path_factory.mktemp("synth") / "seq"
     seq = generate(SynthConfig(height=SEQ_H, width=SEQ_W, frames=SEQ_FRAMES, seed=3, scenario="mixed",

@@ -12,10 +12,10 @@ from click.testing import CliRunner
 
 from dimde_cli.bench import main as bench_main
 from dimde_cli.eval import main as eval_main
-from dimde_infer.bench import parse_sweep
+from dimde_measure.bench import parse_sweep
 from dimde_infer.engine import EngineConfig
 from dimde_infer.errors import DimdeError, InputError
-from dimde_infer.gt_formats import (decode_nyu, decode_sun, detect_formats, find_frames, load, read_pgm16_le,
+from dimde_measure.gt_formats import (decode_nyu, decode_sun, detect_formats, find_frames, load, read_pgm16_le,
                                     velodyne_depth)
 from dimde_infer.writers import write_depth_png
 
@@ -134,7 +134,7 @@ def test_eval_synthetic_sequence_cli(tiny_bundle: Path, synth_seq: Path, tmp_pat
 
 
 def test_eval_scores_written_outputs(synth_seq: Path, tmp_path: Path) -> None:
-    from dimde_infer.synth import read_sequence
+    from dimde_synth import read_sequence
 
     seq = read_sequence(synth_seq)
     npy, png = tmp_path / "npy", tmp_path / "run"
@@ -182,7 +182,7 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
 
 def test_scenario_tables_library(tiny_bundle: Path) -> None:
     from dimde_infer.bundle import load_bundle
-    from dimde_infer.evaluate import EvalConfig, markdown_scenarios, run_scenarios
+    from dimde_measure.evaluate import EvalConfig, markdown_scenarios, run_scenarios
 
     r = run_scenarios(load_bundle(tiny_bundle), EvalConfig(engine=EngineConfig(iterations=1, threads=1)), seeds=(10_000,),
                       frames=2, variants=("full",), tables=("table8",))
@@ -195,8 +195,8 @@ def test_scenario_tables_library(tiny_bundle: Path) -> None:
 def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     from dimde_infer import DepthEngine, EngineConfig
     from dimde_infer.bundle import load_bundle
-    from dimde_infer.evaluate import EvalConfig, oracle_motion, predict_sequence
-    from dimde_infer.synth import SynthConfig, generate
+    from dimde_measure.evaluate import EvalConfig, oracle_motion, predict_sequence
+    from dimde_synth import SynthConfig, generate
 
     seq = generate(SynthConfig(height=64, width=192, frames=3, seed=5, scenario="vehicle"))
     eng = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0, use_dsa=False))
@@ -280,7 +280,7 @@ def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path) -> None:
 
 
 def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    import dimde_infer.bench as bench
+    import dimde_measure.bench as bench
 
     monkeypatch.setattr(bench, "onnx_available", lambda: False)   # a runtime-only install
     r = bench.run_bench(tiny_bundle, bench.BenchConfig(frames=1, warmup=0, iterations=0, threads=1))

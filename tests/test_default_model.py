@@ -10,7 +10,7 @@ from scipy.stats import spearmanr
 
 from dimde_infer import DepthEngine, EngineConfig, load_bundle
 from dimde_infer.bundle import default_bundle_path
-from dimde_infer.synth import SynthConfig, generate
+from dimde_synth import SynthConfig, generate
 
 pytestmark = pytest.mark.skipif(not (default_bundle_path() / "manifest.json").is_file(),
                                 reason="no default bundle in dimde_infer/default_bundle")

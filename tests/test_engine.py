@@ -15,7 +15,7 @@ from dimde_infer.camera import DEFAULT_FOV_DEG
 from dimde_infer.dsa import DSAConfig, align_objects
 from dimde_infer.iebins import elastic_update, initial_bins
 from dimde_infer.motion import MotionConfig, estimate_motion, motion_channels
-from dimde_infer.synth import read_sequence
+from dimde_synth import read_sequence
 
 STAGES = {"preprocess", "flow", "mask", "static", "upsample", "total"}
 

@@ -229,7 +229,7 @@ def test_fp16_bundle(checkpoint: Path, tmp_path: Path) -> None:
 
 
 def test_int8_bundle_calibrated_on_a_folder(checkpoint: Path, tmp_path: Path) -> None:
-    from dimde_infer.synth import SynthConfig, generate
+    from dimde_synth import SynthConfig, generate
 
     frames = tmp_path / "frames"
     frames.mkdir()

@@ -8,7 +8,7 @@ onnx = pytest.importorskip("onnx")
 from onnx import TensorProto, helper, numpy_helper  # noqa: E402
 
 from dimde_infer.errors import DimdeError  # noqa: E402
-from dimde_infer.flops import count_graph, count_model  # noqa: E402
+from dimde_measure.flops import count_graph, count_model  # noqa: E402
 
 
 def _init(name: str, arr: np.ndarray) -> TensorProto:

@@ -7,7 +7,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from dimde_infer.synth import SynthConfig, generate  # noqa: E402
+from dimde_synth import SynthConfig, generate  # noqa: E402
 from dimde_models.geometry import (BackprojectDepth, Project3D, invert_transform, relative_pose,  # noqa: E402
                                    warp)
 from dimde_models.layers import pose_to_matrix  # noqa: E402

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from dimde_infer.errors import DimdeError
-from dimde_infer.metrics import (DepthScorer, MetricsConfig, boundary_mask, crop_mask, depth_edges,
+from dimde_measure.metrics import (DepthScorer, MetricsConfig, boundary_mask, crop_mask, depth_edges,
                                  eigen_metrics, score_frames, valid_mask)
 
 

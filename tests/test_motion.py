@@ -10,7 +10,7 @@ from dimde_infer.errors import DimdeError, InputError
 from dimde_infer.motion import (FlowEstimator, MotionConfig, MotionObject, compute_flow, estimate_motion,
                                 fit_translation, half_line_distance, motion_channels, occluded_in_previous,
                                 photometric_residual, reference_index, refine_with_depth, segment_objects)
-from dimde_infer.synth import SynthConfig, generate
+from dimde_synth import SynthConfig, generate
 
 H, W = 128, 416
 

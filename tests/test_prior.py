@@ -10,7 +10,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dimde_infer.errors import DimdeError  # noqa: E402
-from dimde_infer.synth import SynthConfig, write_sequence  # noqa: E402
+from dimde_synth import SynthConfig, write_sequence  # noqa: E402
 from dimde_models.config import ModelConfig  # noqa: E402
 from dimde_models.losses import LossConfig, silog, supervised_terms  # noqa: E402
 from dimde_models.trainer import (BatchPlan, TrainConfig, build_dataset, forward_losses, load_checkpoint,  # noqa: E402

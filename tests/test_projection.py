@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from dimde_infer.flops import GraphCost
-from dimde_infer.projection import (TARGETS, Efficiency, calibrate_cpu, measure_bandwidth, measure_cpu_peak,
+from dimde_measure.flops import GraphCost
+from dimde_measure.projection import (TARGETS, Efficiency, calibrate_cpu, measure_bandwidth, measure_cpu_peak,
                                     project_all, project_end_to_end, project_graph, roofline_ms)
 
 

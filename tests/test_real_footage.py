@@ -12,8 +12,8 @@ import pytest
 from dimde_infer import camera
 from dimde_infer.engine import fit_net_size
 from dimde_infer.errors import InputError
-from dimde_infer.evaluate import ground_plane_prior
-from dimde_infer.flicker import flicker
+from dimde_measure.evaluate import ground_plane_prior
+from dimde_measure.flicker import flicker
 from dimde_infer.ground import GroundConfig, GroundScale, fit_ground
 from dimde_infer.sources import SourceOptions, open_source
 
@@ -119,7 +119,7 @@ def test_ground_plane_prior_is_the_flat_road() -> None:
 
 @pytest.mark.skipif(not (SHARED / "tri_dgp").is_dir(), reason="needs ../shared/data/tri_dgp")
 def test_dgp_lidar_projects_into_the_front_camera() -> None:
-    from dimde_infer.gt_formats import find_frames, load
+    from dimde_measure.gt_formats import find_frames, load
 
     srcs = find_frames(SHARED / "tri_dgp", "dgp")
     assert len(srcs) == 3

@@ -9,7 +9,7 @@ from click.testing import CliRunner
 
 from dimde_cli.synth import main as synth_main
 from dimde_infer.errors import DimdeError, InputError
-from dimde_infer.synth import (SCENARIOS, Sequence, SynthConfig, generate, iter_frames, read_sequence,
+from dimde_synth import (SCENARIOS, Sequence, SynthConfig, generate, iter_frames, read_sequence,
                                write_sequence)
 
 H, W = 64, 192

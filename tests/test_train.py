@@ -14,7 +14,7 @@ from click.testing import CliRunner  # noqa: E402
 
 from dimde_cli.train import main as train_cli  # noqa: E402
 from dimde_infer.errors import DimdeError, InputError  # noqa: E402
-from dimde_infer.synth import SynthConfig, generate, write_sequence  # noqa: E402
+from dimde_synth import SynthConfig, generate, write_sequence  # noqa: E402
 from dimde_models.config import ModelConfig  # noqa: E402
 from dimde_models.data import (DEFAULT_K_NORM, AugmentConfig, DataConfig, TripletDataset, open_clips,  # noqa: E402
                                read_folder, read_gt_sequence, read_kitti, read_video)

@@ -4,7 +4,7 @@ Sources of ground truth:
   * a generator sequence folder (gt.npz + frames/ or video.mp4, docs/ARCHITECTURE.md): every frame
     is run in order with motion against the previous frame (frame 0 against frame 1); scored on all /
     static / dynamic / boundary pixels with per-object scale errors (GT depth capped at 80 m);
-  * real RGB-D frames (TUM / NYU / SUN pairs, KITTI object + Velodyne; `dimde_infer.gt_formats`):
+  * real RGB-D frames (TUM / NYU / SUN pairs, KITTI object + Velodyne; `dimde_measure.gt_formats`):
     single-image evaluation (no previous frame, so no motion mask), with the dataset's protocol
     (KITTI: 80 m cap + Garg crop; NYU: 10 m + Eigen crop; TUM / SUN: 10 m);
   * already written predictions (`score_dirs`): 16-bit PNGs (depth x 256) or .npy against gt.npz or a
@@ -27,14 +27,14 @@ from typing import Any, Iterable
 import cv2
 import numpy as np
 
-from .bundle import Bundle, load_bundle
-from .engine import DepthEngine, EngineConfig, PreparedFrame
-from .errors import DimdeError, InputError
+from dimde_infer.bundle import Bundle, load_bundle
+from dimde_infer.engine import DepthEngine, EngineConfig, PreparedFrame
+from dimde_infer.errors import DimdeError, InputError
 from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
-from .motion import MotionResult, objects_from_labels, reference_index, resize_labels
-from .sources import natural_key
-from .writers import read_depth_png
+from dimde_infer.motion import MotionResult, objects_from_labels, reference_index, resize_labels
+from dimde_infer.sources import natural_key
+from dimde_infer.writers import read_depth_png
 
 EVAL_SEEDS = (10_000, 10_001)
 SYNTH_METRICS = MetricsConfig(min_depth=1e-3, max_depth=80.0, crop="none")
@@ -142,7 +142,7 @@ def _fit(pred: np.ndarray, hw: tuple[int, ...]) -> np.ndarray:
 def evaluate_synthetic(bundle: Bundle, folder: str | os.PathLike, cfg: EvalConfig,
                        mcfg: MetricsConfig = SYNTH_METRICS) -> dict[str, Any]:
     """Run the bundle over a generator sequence folder and score it (all / static / dynamic / boundary)."""
-    from .synth import read_sequence
+    from dimde_synth import read_sequence
 
     seq = read_sequence(folder)
     engine = make_engine(bundle, cfg)
@@ -250,7 +250,7 @@ def score_dirs(pred_dir: str | os.PathLike, gt_dir: str | os.PathLike,
     preds = _depth_files(pred_dir)
     scorer = DepthScorer(mcfg)
     if (gt_dir / "gt.npz").is_file():
-        from .synth import read_sequence
+        from dimde_synth import read_sequence
 
         seq = read_sequence(gt_dir)
         if len(preds) != seq.depth.shape[0]:
@@ -270,7 +270,7 @@ def score_dirs(pred_dir: str | os.PathLike, gt_dir: str | os.PathLike,
 
 def _render(scenario: str, seed: int, size: tuple[int, int], frames: int) -> Any:
     """Render a generator sequence in memory (frames, depth, dynamic, K)."""
-    from .synth import SynthConfig, generate
+    from dimde_synth import SynthConfig, generate
 
     return generate(SynthConfig(height=size[0], width=size[1], frames=frames, seed=seed, scenario=scenario))
 

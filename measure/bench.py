@@ -48,17 +48,17 @@ from typing import Any, Callable, Iterator
 import cv2
 import numpy as np
 
-from .atomic import atomic_write_text
-from .bundle import Bundle, load_bundle
-from .engine import DepthEngine, EngineConfig, NetGeometry
-from .errors import DimdeError
+from dimde_infer.atomic import atomic_write_text
+from dimde_infer.bundle import Bundle, load_bundle
+from dimde_infer.engine import DepthEngine, EngineConfig, NetGeometry
+from dimde_infer.errors import DimdeError
 from .flops import ONNX_MISSING, GraphCost, bundle_input_shapes, count_graph, onnx_available
-from .iebins import initial_bins
+from dimde_infer.iebins import initial_bins
 from .metrics import json_safe
 from .projection import (PAPER, TARGETS, Efficiency, calibrate_cpu, measure_bandwidth, measure_cpu_peak,
                          project_all)
-from .sources import open_source
-from .writers import write_depth_png
+from dimde_infer.sources import open_source
+from dimde_infer.writers import write_depth_png
 
 FORMAT = "dimde-bench/1"
 NET_STAGES = ("static", "dynamic")  # plus iebins_<t>
@@ -176,7 +176,7 @@ def _engine(bundle: Bundle, cfg: BenchConfig, size: tuple[int, int]) -> DepthEng
 
 def _generator_video(folder: Path, size: tuple[int, int], frames: int, scenario: str, seed: int) -> Path:
     """Write a generator sequence of `frames` frames at (H, W) into folder; return its video path."""
-    from .synth import SynthConfig, write_sequence
+    from dimde_synth import SynthConfig, write_sequence
 
     write_sequence(SynthConfig(height=size[0], width=size[1], frames=frames, seed=seed, scenario=scenario), folder)
     video = folder / "video.mp4"
@@ -229,8 +229,8 @@ def time_frames(engine: DepthEngine, video: Path, frames: int, warmup: int, out_
 def time_pipeline(engine: DepthEngine, video: Path, frames: int, out_dir: Path) -> dict[str, Any]:
     """Throughput of the threaded dimde-infer pipeline (decode -> prepare -> nets -> 16-bit PNG) on
     the first `frames` frames of video: {frames, wall_s, fps, note}."""
-    from .pipeline import InferOptions, run_video
-    from .sources import SourceOptions
+    from dimde_infer.pipeline import InferOptions, run_video
+    from dimde_infer.sources import SourceOptions
 
     source = open_source(video, SourceOptions(max_frames=frames))
     summary = run_video(source, out_dir, engine, InferOptions(overwrite=True))

@@ -27,7 +27,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from dimde_infer.flops import GraphCost
+from dimde_measure.flops import GraphCost
 
 PRECISIONS = ("fp32", "fp16")
 NET_GRAPHS = ("static_net", "dynamic_net", "iebins_step")

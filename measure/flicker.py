@@ -12,9 +12,9 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .errors import InputError
-from .sources import natural_key
-from .writers import read_depth_png
+from dimde_infer.errors import InputError
+from dimde_infer.sources import natural_key
+from dimde_infer.writers import read_depth_png
 
 ROAD_ROWS = (0.72, 0.92)
 ROAD_COLS = (0.35, 0.65)

@@ -29,7 +29,7 @@ import cv2
 import numpy as np
 
 from dimde_infer.errors import InputError
-from dimde_infer.metrics import MetricsConfig
+from dimde_measure.metrics import MetricsConfig
 
 RGBD_FORMATS = ("tum", "nyu", "sun")
 REAL_FORMATS = RGBD_FORMATS + ("kitti", "dgp")
