@@ -15,6 +15,7 @@ import numpy as np
 
 from dimde_cli.common import debug_option, handle_errors
 from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_size, parse_sweep, run_bench, text_summary, write_json
+from dimde_infer.engine import EngineConfig
 from dimde_infer.bundle import GRAPH_IO, load_bundle, sha256_file
 from dimde_infer.errors import DimdeError
 from dimde_measure.projection import TARGETS, Efficiency
@@ -147,8 +148,8 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
     if efficiency is not None and not 0 < efficiency <= 1:
         raise DimdeError(f"efficiency must be in (0, 1] (got {efficiency})")
     eff = Efficiency() if efficiency is None else Efficiency(compute=efficiency, source="given with --efficiency")
-    cfg = BenchConfig(frames=frames, warmup=warmup, iterations=iterations,
-                      size=parse_size(size) if size else None, provider=provider, threads=threads,
+    cfg = BenchConfig(engine=EngineConfig(iterations=iterations, provider=provider, threads=threads),
+                      frames=frames, warmup=warmup, size=parse_size(size) if size else None,
                       input_video=input_video, scenario=scenario, seed=seed,
                       targets=tuple(sorted(TARGETS)) if target == "all" else (target,),
                       efficiency=eff, progress=progress)

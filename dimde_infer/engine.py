@@ -69,6 +69,9 @@ class EngineConfig:
     # "aspect" keeps the source's aspect at about the bundle's pixel count (multiples of 32, so square
     # pixels stay nearly square); "squash" resizes to the bundle's size whatever the aspect
     fit: str = "aspect"
+    # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles;
+    # dimde-bench --size)
+    net_size: tuple[int, int] | None = None
     # road-plane scale (dimde_infer.ground): metric depth from a camera height, a steady scale without one
     ground: GroundConfig = field(default_factory=lambda: GroundConfig(enabled=False))
     # [1, 2, 1] / 4 smoothing of the net-size log depth before upsampling: removes the 2-pixel grid that
@@ -282,6 +285,15 @@ class DepthEngine:
         if not 0.0 <= self.cfg.temporal_momentum < 1.0:
             raise DimdeError(f"temporal momentum must be in [0, 1) (got {self.cfg.temporal_momentum})")
         self.geometry = NetGeometry(m.input_size.height, m.input_size.width, m.iebins.stride)
+        if self.cfg.fit not in FITS:
+            raise DimdeError(f"unknown fit {self.cfg.fit!r} (choose from {', '.join(FITS)})")
+        if self.cfg.net_size is not None:
+            nh, nw = self.cfg.net_size
+            if not m.dynamic_size and (nh, nw) != (m.input_size.height, m.input_size.width):
+                raise DimdeError(f"net size {nw}x{nh} needs a bundle exported with --dynamic-size")
+            if nh % 32 or nw % 32 or nh <= 0 or nw <= 0:
+                raise DimdeError(f"net size {nw}x{nh}: width and height must be positive multiples of 32")
+            self.geometry = NetGeometry(nh, nw, m.iebins.stride)
         self.ieb_cfg: IEBinsConfig = self.bundle.iebins_config()
         # DSA between IEBins steps works at 1/r: ring, gap and band widths shrink with the grid
         self.dsa_low = self.cfg.dsa.scaled(1.0 / self.geometry.stride)
@@ -315,7 +327,12 @@ class DepthEngine:
         """Net geometry for a source of src_hw pixels (EngineConfig.fit; the bundle's size when fixed-size)."""
         m = self.bundle.manifest
         base = (m.input_size.height, m.input_size.width)
-        hw = fit_net_size(src_hw, base, self.cfg.fit, 32) if m.dynamic_size else base
+        if not m.dynamic_size:
+            hw = base
+        elif self.cfg.net_size is not None:
+            hw = tuple(self.cfg.net_size)
+        else:
+            hw = fit_net_size(src_hw, base, self.cfg.fit, 32)
         return NetGeometry(hw[0], hw[1], m.iebins.stride)
 
     # ------------------------------------------------------------------ stages

@@ -50,7 +50,7 @@ import numpy as np
 
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import Bundle, load_bundle
-from dimde_infer.engine import DepthEngine, EngineConfig, NetGeometry
+from dimde_infer.engine import DepthEngine, EngineConfig
 from dimde_infer.errors import DimdeError
 from .flops import ONNX_MISSING, GraphCost, bundle_input_shapes, count_graph, onnx_available
 from dimde_infer.iebins import initial_bins
@@ -73,14 +73,13 @@ TorchRunner = Callable[[str, dict[str, np.ndarray], str], Callable[[], Any] | No
 
 @dataclass(frozen=True)
 class BenchConfig:
-    """What to benchmark: frames, warm-up, steps T, net size (H, W pixels), provider, source, targets."""
+    """What to benchmark: the engine's settings (EngineConfig: T, provider, threads, motion), frames,
+    warm-up, net size (H, W pixels; None: the bundle's), source, targets."""
 
+    engine: EngineConfig = field(default_factory=EngineConfig)
     frames: int = 30
     warmup: int = 5
-    iterations: int | None = None
     size: tuple[int, int] | None = None
-    provider: str = "auto"
-    threads: int | None = None
     input_video: str | None = None
     scenario: str = "mixed"
     seed: int = 10_000
@@ -164,14 +163,9 @@ def _engine(bundle: Bundle, cfg: BenchConfig, size: tuple[int, int]) -> DepthEng
     if size != own and not m.dynamic_size:
         raise DimdeError(f"size {size[1]}x{size[0]} needs a bundle exported with --dynamic-size "
                          f"(this one is fixed at {own[1]}x{own[0]})")
-    stride = m.iebins.stride
     if size[0] % 32 or size[1] % 32:
         raise DimdeError(f"size {size[1]}x{size[0]}: width and height must be multiples of 32")
-    engine = DepthEngine(bundle, EngineConfig(iterations=cfg.iterations, provider=cfg.provider,
-                                              threads=cfg.threads))
-    if size != own:
-        engine.geometry = NetGeometry(size[0], size[1], stride)
-    return engine
+    return DepthEngine(bundle, replace(cfg.engine, net_size=None if size == own else size))
 
 
 def _generator_video(folder: Path, size: tuple[int, int], frames: int, scenario: str, seed: int) -> Path:
@@ -385,7 +379,7 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
                        "dynamic_size": m.dynamic_size,
                        "input_size": {"height": m.input_size.height, "width": m.input_size.width}},
             "machine": machine,
-            "provider": cfg.provider,
+            "provider": cfg.engine.provider,
             "providers": dict(engine.providers),
             "size": {"height": size[0], "width": size[1]},
             "source_size": list(frame.shape[:2]) if frame is not None else None,
@@ -423,7 +417,7 @@ def _sweep(bundle: Bundle, cfg: BenchConfig, sweep: tuple[str, list[Any]], size:
     key, values = sweep
     runs = []
     for v in values:
-        run_cfg = replace(cfg, iterations=v) if key == "iterations" else cfg
+        run_cfg = replace(cfg, engine=replace(cfg.engine, iterations=v)) if key == "iterations" else cfg
         run_size = v if key == "size" else size
         if key == "size" and v != size and not cfg.input_video:
             vid = _generator_video(work / f"gen_{v[1]}x{v[0]}", v, min(cfg.frames + cfg.warmup, 60),

@@ -283,7 +283,7 @@ def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.Monke
     import dimde_measure.bench as bench
 
     monkeypatch.setattr(bench, "onnx_available", lambda: False)   # a runtime-only install
-    r = bench.run_bench(tiny_bundle, bench.BenchConfig(frames=1, warmup=0, iterations=0, threads=1))
+    r = bench.run_bench(tiny_bundle, bench.BenchConfig(engine=EngineConfig(iterations=0, threads=1), frames=1, warmup=0))
     assert r["graphs"] == {"note": "FLOPs need `pip install onnx`"}
     assert r["projections"]["note"] == r["graphs"]["note"]
     assert "FLOPs need `pip install onnx`" in bench.text_summary(r) and "FLOPs need" in bench.markdown(r)
