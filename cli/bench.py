@@ -14,7 +14,8 @@ import click
 import numpy as np
 
 from dimde_cli.common import debug_option, handle_errors
-from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_size, parse_sweep, run_bench, text_summary, write_json
+from dimde_cli.common import parse_size
+from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_sweep, run_bench, text_summary, write_json
 from dimde_infer.engine import EngineConfig
 from dimde_infer.bundle import GRAPH_IO, load_bundle, sha256_file
 from dimde_infer.errors import DimdeError

@@ -20,6 +20,7 @@ from typing import Any, Callable, TypeVar
 import click
 
 from dimde_infer.errors import DimdeError
+from dimde_infer.imaging import parse_size  # noqa: F401 (the one parser, re-exported for the CLIs)
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -67,17 +68,6 @@ debug_option = click.option(
     "--debug", is_flag=True, default=False,
     help="Show full tracebacks instead of one-line errors.")
 """Click option `--debug` (a flag passed as the `debug` keyword); pair it with @handle_errors."""
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """Parse `WxH` (pixels) into (height, width); raise DimdeError on bad text."""
-    parts = text.lower().replace(" ", "").split("x")
-    if len(parts) != 2 or not all(p.isdigit() for p in parts):
-        raise DimdeError(f"bad size {text!r}: expected WxH, e.g. 640x192")
-    w, h = int(parts[0]), int(parts[1])
-    if w <= 0 or h <= 0:
-        raise DimdeError(f"bad size {text!r}: width and height must be positive")
-    return h, w
 
 
 def parse_floats(text: str, count: int, what: str) -> tuple[float, ...]:

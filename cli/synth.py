@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from dimde_infer.errors import DimdeError
+from dimde_infer.imaging import parse_size
 from dimde_synth import (SCENARIOS, SPEEDS, SynthConfig, fx_ratio_for_fov, random_camera, scenario_descriptions,
                                write_sequence)
 
@@ -16,15 +17,12 @@ def _scenario_help() -> str:
     return "; ".join(f"{k}: {v}" for k, v in scenario_descriptions().items())
 
 
-def parse_size(text: str) -> tuple[int, int]:
-    """'WxH' (pixels) -> (width, height); raises DimdeError on anything else."""
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts):
-        raise DimdeError(f"bad --size {text!r}: expected WxH in pixels, e.g. 640x192")
-    w, h = int(parts[0]), int(parts[1])
+def _synth_size(text: str) -> tuple[int, int]:
+    """--size WxH -> (height, width) (dimde_infer.imaging.parse_size), even and >= 8 pixels (the video codec)."""
+    h, w = parse_size(text)
     if w < 8 or h < 8 or w % 2 or h % 2:
         raise DimdeError(f"bad --size {text!r}: width and height must be even and >= 8 pixels")
-    return w, h
+    return h, w
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]}, help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
@@ -67,7 +65,7 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
             raise DimdeError("--out DIR is required (or --list-scenarios)")
         if scenario not in SCENARIOS:
             raise DimdeError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
-        width, height = parse_size(size)
+        height, width = _synth_size(size)
         if fov is not None and not 5.0 <= fov <= 170.0:
             raise DimdeError(f"--fov must be in 5..170 degrees, got {fov}")
         camera = {"camera_speed": camera_speed, "lighting": lighting, "camera_height": camera_height,

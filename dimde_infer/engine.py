@@ -28,6 +28,7 @@ import numpy as np
 
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from . import camera
+from .imaging import resize as _resize
 from .dsa import DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale, fit_ground
 from .errors import DimdeError, InputError
@@ -184,14 +185,6 @@ def deblock(depth: np.ndarray) -> np.ndarray:
     k = np.array([0.25, 0.5, 0.25], np.float32)
     logd = cv2.sepFilter2D(np.log(depth), cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
     return np.exp(logd).astype(np.float32)
-
-
-def _resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_AREA) -> np.ndarray:
-    """Resize an image to (h, w) pixels: area filter when shrinking, bilinear when enlarging."""
-    if image.shape[:2] == hw:
-        return image
-    shrink = hw[0] < image.shape[0] and hw[1] < image.shape[1]
-    return cv2.resize(image, (hw[1], hw[0]), interpolation=interp_down if shrink else cv2.INTER_LINEAR)
 
 
 def _resize_labels(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:

@@ -22,12 +22,12 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
 
-import cv2
 import numpy as np
 import onnx
 import torch
 from torch import nn
 
+from dimde_infer import imaging
 from dimde_infer.errors import DimdeError
 
 
@@ -84,11 +84,8 @@ def normalise_bgr(frame_bgr: np.ndarray, mean: Sequence[float], std: Sequence[fl
 
 
 def resize_to(frame_bgr: np.ndarray, height: int, width: int) -> np.ndarray:
-    """Resize a BGR uint8 frame to height x width pixels (area when shrinking, linear when growing)."""
-    if frame_bgr.shape[:2] == (height, width):
-        return frame_bgr
-    shrink = frame_bgr.shape[0] > height and frame_bgr.shape[1] > width
-    return cv2.resize(frame_bgr, (width, height), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    """Resize a BGR uint8 frame to height x width pixels (dimde_infer.imaging.resize)."""
+    return imaging.resize(frame_bgr, (height, width))
 
 
 def generator_frames(height: int, width: int, count: int, seed: int) -> tuple[list[np.ndarray], np.ndarray]:

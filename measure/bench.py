@@ -51,6 +51,7 @@ import numpy as np
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import Bundle, load_bundle
 from dimde_infer.engine import DepthEngine, EngineConfig
+from dimde_infer.imaging import parse_size
 from dimde_infer.errors import DimdeError
 from .flops import ONNX_MISSING, GraphCost, bundle_input_shapes, count_graph, onnx_available
 from dimde_infer.iebins import initial_bins
@@ -146,14 +147,6 @@ def parse_sweep(text: str) -> tuple[str, list[Any]]:
         except ValueError:
             raise DimdeError(f"bad sweep {text!r}: iterations must be integers") from None
     return key, [parse_size(v) for v in items]
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """`WxH` (pixels) -> (height, width); DimdeError on bad text."""
-    parts = text.lower().split("x")
-    if len(parts) != 2 or not all(p.strip().isdigit() for p in parts) or min(int(p) for p in parts) <= 0:
-        raise DimdeError(f"bad size {text!r}: expected WxH, e.g. 640x192")
-    return int(parts[1]), int(parts[0])
 
 
 def _engine(bundle: Bundle, cfg: BenchConfig, size: tuple[int, int]) -> DepthEngine:

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from dimde_infer import camera
+from dimde_infer import camera, imaging
 from dimde_infer.errors import InputError
 from dimde_infer.motion import FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels
 from dimde_infer.sources import (IMAGE_EXTENSIONS, ImageFolderSource, SourceOptions, StreamBrokenError,
@@ -59,12 +59,8 @@ class Clip:
 
 
 def resize_frame(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Resize BGR uint8 [h, w, 3] to size (height, width): area when shrinking, linear when growing."""
-    h, w = size
-    if image.shape[:2] == (h, w):
-        return image
-    shrink = h < image.shape[0] and w < image.shape[1]
-    return cv2.resize(image, (w, h), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    """Resize BGR uint8 [h, w, 3] to size (height, width) (dimde_infer.imaging.resize)."""
+    return imaging.resize(image, size)
 
 
 def fit_frame(image: np.ndarray, size: tuple[int, int], box: tuple[int, int, int, int] | None) -> np.ndarray:
