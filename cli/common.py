@@ -35,7 +35,7 @@ def error_line(exc: BaseException) -> str:
 
 
 def run_cli(fn: Callable[[], Any], debug: bool = False) -> Any:
-    """Call fn(); turn DimdeError into `error: <msg>` + exit 2 and Ctrl-C into exit 130.
+    """Call fn(); turn DimdeError and OSError into `error: <msg>` + exit 2 and Ctrl-C into exit 130.
 
     With debug=True exceptions are re-raised (full traceback).
     """
@@ -45,6 +45,12 @@ def run_cli(fn: Callable[[], Any], debug: bool = False) -> Any:
         if debug:
             raise
         click.echo(error_line(exc), err=True)
+        sys.exit(EXIT_USER_ERROR)
+    except OSError as exc:   # the file system said no (disk full, read-only, a folder where a file goes)
+        if debug:
+            raise
+        where = f"{exc.filename}: " if getattr(exc, "filename", None) else ""
+        click.echo(f"error: {where}{exc.strerror or type(exc).__name__} (files already written are kept)", err=True)
         sys.exit(EXIT_USER_ERROR)
     except KeyboardInterrupt:
         if debug:

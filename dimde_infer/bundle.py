@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from importlib import resources
@@ -172,28 +173,72 @@ def _graph_info(d: Mapping[str, Any], where: str) -> GraphInfo:
 def manifest_from_dict(d: Mapping[str, Any]) -> Manifest:
     """Build a Manifest from parsed JSON; BundleError naming the first missing or bad field."""
     try:
-        size, norm = _get(d, "input_size", ""), _get(d, "normalize", "")
-        rng, ieb = _get(d, "depth_range", ""), _get(d, "iebins", "")
-        graphs = _get(d, "graphs", "")
-        if not isinstance(graphs, Mapping):
-            raise BundleError(f"{MANIFEST_NAME}: field 'graphs' must be an object")
-        return Manifest(
-            format=str(_get(d, "format", "")), name=str(_get(d, "name", "")),
-            input_size=InputSize(int(_get(size, "height", "input_size.")), int(_get(size, "width", "input_size."))),
-            dynamic_size=bool(_get(d, "dynamic_size", "")),
-            normalize=Normalize(tuple(float(v) for v in _get(norm, "mean", "normalize.")),
-                                tuple(float(v) for v in _get(norm, "std", "normalize."))),
-            depth_range=DepthRange(float(_get(rng, "d_min", "depth_range.")), float(_get(rng, "d_max", "depth_range."))),
-            iebins=IEBinsInfo(**{k: type_(_get(ieb, k, "iebins.")) for k, type_ in _IEBINS_FIELDS.items()}),
-            flow_scale=float(_get(d, "flow_scale", "")),
-            intrinsics_norm=tuple(tuple(float(v) for v in row) for row in _get(d, "intrinsics_norm", "")),
-            opset=int(_get(d, "opset", "")),
-            precision={str(k): str(v) for k, v in _get(d, "precision", "").items()},
-            graphs={str(k): _graph_info(v, f"graphs.{k}.") for k, v in graphs.items()},
-            training=dict(d.get("training", {})), parity=dict(d.get("parity", {})),
-            export=dict(d.get("export", {})))
+        m = _parse_manifest(d)
     except (TypeError, ValueError, AttributeError) as exc:
         raise BundleError(f"{MANIFEST_NAME}: malformed field ({exc})") from None
+    check_manifest(m)
+    return m
+
+
+def check_manifest(m: Manifest) -> None:
+    """Ranges, shapes and finiteness of the values the runtime computes with; BundleError naming the field."""
+    def bad(field_: str, why: str) -> BundleError:
+        return BundleError(f"{MANIFEST_NAME}: {field_} {why}")
+
+    h, w = m.input_size.height, m.input_size.width
+    if h <= 0 or w <= 0 or h % 32 or w % 32:
+        raise bad("input_size", f"must be positive multiples of 32, got {w}x{h}")
+    for name, vals in (("normalize.mean", m.normalize.mean), ("normalize.std", m.normalize.std)):
+        if len(vals) != 3 or not all(math.isfinite(v) for v in vals):
+            raise bad(name, f"must be 3 finite numbers, got {list(vals)}")
+    if min(m.normalize.std) <= 0:
+        raise bad("normalize.std", "must be positive")
+    dr = m.depth_range
+    if not (math.isfinite(dr.d_min) and math.isfinite(dr.d_max) and 0 < dr.d_min < dr.d_max):
+        raise bad("depth_range", f"needs 0 < d_min < d_max (finite), got {dr.d_min}, {dr.d_max}")
+    ie = m.iebins
+    if ie.n_bins < 2:
+        raise bad("iebins.n_bins", f"must be >= 2, got {ie.n_bins}")
+    if ie.stride not in (4, 8) or h % ie.stride or w % ie.stride:
+        raise bad("iebins.stride", f"must be 4 or 8 and divide the input size, got {ie.stride}")
+    if not 0 <= ie.default_iterations <= 8:
+        raise bad("iebins.default_iterations", f"must be in 0..8, got {ie.default_iterations}")
+    for name in ("kappa", "init_width_ratio", "min_width_ratio"):
+        v = getattr(ie, name)
+        if not (math.isfinite(v) and v > 0):
+            raise bad(f"iebins.{name}", f"must be a positive finite number, got {v}")
+    if ie.context_channels < 1 or ie.hidden_channels < 1:
+        raise bad("iebins", "context_channels and hidden_channels must be >= 1")
+    if not (math.isfinite(m.flow_scale) and m.flow_scale > 0):
+        raise bad("flow_scale", f"must be a positive finite number, got {m.flow_scale}")
+    k = m.intrinsics_norm
+    if len(k) != 3 or any(len(r) != 3 for r in k) or not all(math.isfinite(v) for r in k for v in r) \
+            or k[0][0] <= 0 or k[1][1] <= 0:
+        raise bad("intrinsics_norm", "must be a finite 3x3 matrix with positive focal lengths")
+
+
+def _parse_manifest(d: Mapping[str, Any]) -> Manifest:
+    """The Manifest of parsed JSON, without range checks (check_manifest)."""
+    size, norm = _get(d, "input_size", ""), _get(d, "normalize", "")
+    rng, ieb = _get(d, "depth_range", ""), _get(d, "iebins", "")
+    graphs = _get(d, "graphs", "")
+    if not isinstance(graphs, Mapping):
+        raise BundleError(f"{MANIFEST_NAME}: field 'graphs' must be an object")
+    return Manifest(
+        format=str(_get(d, "format", "")), name=str(_get(d, "name", "")),
+        input_size=InputSize(int(_get(size, "height", "input_size.")), int(_get(size, "width", "input_size."))),
+        dynamic_size=bool(_get(d, "dynamic_size", "")),
+        normalize=Normalize(tuple(float(v) for v in _get(norm, "mean", "normalize.")),
+                            tuple(float(v) for v in _get(norm, "std", "normalize."))),
+        depth_range=DepthRange(float(_get(rng, "d_min", "depth_range.")), float(_get(rng, "d_max", "depth_range."))),
+        iebins=IEBinsInfo(**{k: type_(_get(ieb, k, "iebins.")) for k, type_ in _IEBINS_FIELDS.items()}),
+        flow_scale=float(_get(d, "flow_scale", "")),
+        intrinsics_norm=tuple(tuple(float(v) for v in row) for row in _get(d, "intrinsics_norm", "")),
+        opset=int(_get(d, "opset", "")),
+        precision={str(k): str(v) for k, v in _get(d, "precision", "").items()},
+        graphs={str(k): _graph_info(v, f"graphs.{k}.") for k, v in graphs.items()},
+        training=dict(d.get("training", {})), parity=dict(d.get("parity", {})),
+        export=dict(d.get("export", {})))
 
 
 _IEBINS_FIELDS = {"n_bins": int, "default_iterations": int, "kappa": float, "init_width_ratio": float,

@@ -31,7 +31,7 @@ from . import camera
 from .imaging import resize as _resize
 from .dsa import DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale, fit_ground
-from .errors import DimdeError, InputError
+from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
                      objects_from_labels, resize_labels, resize_motion)
@@ -435,16 +435,24 @@ class DepthEngine:
 
     # ------------------------------------------------------------------ public
 
-    def warmup(self) -> None:
-        """Run every graph once on zeros (first-call allocations out of the timed frames); keeps no state."""
-        g = self.geometry
+    def warmup(self, src_hw: tuple[int, int] | None = None) -> None:
+        """Run every graph once on zeros at the net size for a source of src_hw (first-call allocations out
+        of the timed frames, and a smoke test of the bundle: BundleError if a graph fails); keeps no state."""
+        g = self.geometry if src_hw is None else self.geometry_for(src_hw)
         x = np.zeros((1, 3, g.height, g.width), np.float32)
-        _disp, _depth, depth_lr, context, hidden = self._run("static_net", {"image": x})
-        if self.iterations:
-            centres, _ = initial_bins(np.clip(depth_lr, self.ieb_cfg.d_min, self.ieb_cfg.d_max), self.ieb_cfg)
-            self._run("iebins_step", {"context": context, "hidden": hidden, "centres": centres})
-        if self.cfg.use_dynamic:
-            self._run("dynamic_net", {"image": x, "motion": np.zeros_like(x)})
+        try:
+            outs = self._run("static_net", {"image": x})
+            if len(outs) != 5:
+                raise ValueError(f"static_net gave {len(outs)} outputs, the contract has 5")
+            _disp, _depth, depth_lr, context, hidden = outs
+            if self.iterations:
+                centres, _ = initial_bins(np.clip(depth_lr, self.ieb_cfg.d_min, self.ieb_cfg.d_max), self.ieb_cfg)
+                self._run("iebins_step", {"context": context, "hidden": hidden, "centres": centres})
+            if self.cfg.use_dynamic:
+                self._run("dynamic_net", {"image": x, "motion": np.zeros_like(x)})
+        except Exception as exc:  # onnxruntime raises its own types for a graph that does not fit the contract
+            raise BundleError(f"bundle {self.bundle.path}: smoke test failed ({type(exc).__name__}: "
+                              f"{' '.join(str(exc).split())[:200]})") from None
 
     def run(self, frame_bgr: np.ndarray, prev_bgr: np.ndarray | None = None,
             K: np.ndarray | None = None) -> FrameResult:

@@ -494,6 +494,8 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
     K, k_source = resolve_intrinsics(engine, source, opts)
     run = _run_record(source, engine, opts, K, k_source)
     check_out_dir(out_dir, source.path)
+    engine.reset()
+    engine.warmup(tuple(source.size))        # smoke-tests the bundle before any output exists
     prepare_output_dir(out_dir)
     lock = RunLock(out_dir)
     lock.acquire()
@@ -512,7 +514,6 @@ def _run_locked(source: FrameSource, out_dir: Path, engine: DepthEngine, opts: I
     state = _RunState(out_dir=out_dir, opts=opts, colour=colour)
     stop = stop or threading.Event()
     engine.reset()
-    engine.warmup()
     t_start = time.perf_counter()
     status, error = _pipeline(source, engine, state, K, done, on_frame, stop)
     wall = time.perf_counter() - t_start
