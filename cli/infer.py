@@ -12,7 +12,7 @@ import signal
 import sys
 import threading
 from contextlib import contextmanager
-from typing import Any, Iterator
+from typing import Any, Callable, Iterator
 
 import click
 from tqdm import tqdm
@@ -78,70 +78,96 @@ def _ground_config(base: GroundConfig, camera_height: float | None, on: bool | N
     return dataclasses.replace(base, camera_height=camera_height, enabled=enabled)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
-@click.argument("input_path", metavar="INPUT", type=click.Path())
-@click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
-@click.option("--bundle", default=None, type=click.Path(), help="Model bundle folder (default: the shipped one).")
-@click.option("--iterations", type=int, default=None, help="IEBins steps T (0..8; default: the bundle's).")
-@click.option("--no-dsa", is_flag=True, help="Paste the dynamic depth without scale alignment.")
-@click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere).")
-@click.option("--temporal/--no-temporal", default=None, help="Temporal scale consistency (default: the engine's).")
-@click.option("--motion-depth/--no-motion-depth", default=None,
-              help="Motion masks from flow plus the static net's depth (finds objects moving along "
-                   "epipolar lines; default: the engine's).")
-@click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale, show_default=True,
-              help="Motion masks at this multiple of the net size when the source is that large "
-                   "(1 = at the net size: faster, misses small and slow objects).")
-@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",
-              show_default=True, help="onnxruntime execution provider.")
-@click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's).")
-@click.option("--save", default=None, help=f"Extra outputs, comma-separated: {','.join(SAVE_KINDS)}.")
-@click.option("--side-by-side", is_flag=True, help="Colour outputs show the input beside the depth.")
-@click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, or a JSON file.")
-@click.option("--fov", type=click.FloatRange(5.0, 170.0), default=DEFAULT_FOV_DEG, show_default=True,
-              help="Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
-                   "principal point at the centre).")
-@click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
-              help="Net input for a frame whose aspect ratio differs from the model's: keep the aspect at the "
-                   "model's pixel count (aspect), or resize to the model's size (squash).")
-@click.option("--camera-height", type=float, default=None,
-              help="Metres from the road to the camera: fit the road plane in every frame and make the depth "
-                   "metric (frames.jsonl / summary.json record the fits).")
-@click.option("--ground-scale/--no-ground-scale", default=None,
-              help="Steady the depth scale with the road plane (on with --camera-height; default: the engine's).")
-@click.option("--max-frames", type=int, default=None, help="Stop after N frames.")
-@click.option("--start", "start_s", type=float, default=None, help="Begin at this time of the video, seconds.")
-@click.option("--end", "end_s", type=float, default=None, help="Stop before this time of the video, seconds.")
-@click.option("--stride", type=int, default=1, show_default=True, help="Use every N-th source frame.")
-@click.option("--resume", is_flag=True, help="Skip frames whose outputs are all complete.")
-@click.option("--overwrite", is_flag=True, help="Replace an earlier run in --out.")
-@click.option("--quiet", is_flag=True, help="No progress bar and no end report.")
-@debug_option
-@handle_errors
-def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | None, no_dsa: bool,
-         no_dynamic: bool, temporal: bool | None, motion_depth: bool | None, motion_scale: int, provider: str,
-         threads: int | None, save: str | None, side_by_side: bool, intrinsics: str | None, fov: float, fit: str,
-         camera_height: float | None, ground_scale: bool | None, max_frames: int | None, start_s: float | None,
-         end_s: float | None, stride: int, resume: bool,
-         overwrite: bool, quiet: bool, debug: bool) -> None:
-    """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image)."""
-    if not debug:
-        # FFmpeg prints decoder complaints (e.g. on a truncated file) straight to stderr; the error
-        # line says what matters. Read by OpenCV when it opens its first capture in this process.
-        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-    opts = InferOptions(save=parse_save(save), side_by_side=side_by_side, stride=stride,
-                        max_frames=max_frames, resume=resume, overwrite=overwrite, fov=fov)
+def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """The engine and output options dimde-infer and dimde-batch share (see `settings_from`)."""
+    opts = [
+        click.option("--bundle", default=None, type=click.Path(), help="Model bundle folder (default: the shipped one)."),
+        click.option("--iterations", type=int, default=None, help="IEBins steps T (0..8; default: the bundle's)."),
+        click.option("--no-dsa", is_flag=True, help="Paste the dynamic depth without scale alignment."),
+        click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere)."),
+        click.option("--temporal/--no-temporal", default=None, help="Temporal scale consistency (default: the engine's)."),
+        click.option("--motion-depth/--no-motion-depth", default=None,
+                     help="Motion masks from flow plus the static net's depth (finds objects moving along "
+                          "epipolar lines; default: the engine's)."),
+        click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale,
+                     show_default=True, help="Motion masks at this multiple of the net size when the source is "
+                                             "that large (1 = at the net size: faster, misses small and slow objects)."),
+        click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",
+                     show_default=True, help="onnxruntime execution provider."),
+        click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's)."),
+        click.option("--save", default=None, help=f"Extra outputs, comma-separated: {','.join(SAVE_KINDS)}."),
+        click.option("--side-by-side", is_flag=True, help="Colour outputs show the input beside the depth."),
+        click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, or a JSON file."),
+        click.option("--fov", type=click.FloatRange(5.0, 170.0), default=DEFAULT_FOV_DEG, show_default=True,
+                     help="Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
+                          "principal point at the centre)."),
+        click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
+                     help="Net input for a frame whose aspect ratio differs from the model's: keep the aspect at "
+                          "the model's pixel count (aspect), or resize to the model's size (squash)."),
+        click.option("--camera-height", type=float, default=None,
+                     help="Metres from the road to the camera: fit the road plane in every frame and make the "
+                          "depth metric (frames.jsonl / summary.json record the fits)."),
+        click.option("--ground-scale/--no-ground-scale", default=None,
+                     help="Steady the depth scale with the road plane (on with --camera-height; default: the "
+                          "engine's)."),
+        click.option("--max-frames", type=int, default=None, help="Stop after N frames."),
+        click.option("--stride", type=int, default=1, show_default=True, help="Use every N-th source frame."),
+        click.option("--resume", is_flag=True, help="Skip frames whose outputs are all complete."),
+        click.option("--overwrite", is_flag=True, help="Replace an earlier run in --out."),
+        click.option("--quiet", is_flag=True, help="No progress bar and no end report."),
+    ]
+    for o in reversed(opts):
+        fn = o(fn)
+    return fn
+
+
+def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
+    """EngineConfig and InferOptions from the `run_options` values (consumed from kw)."""
+    opts = InferOptions(save=parse_save(kw.pop("save")), side_by_side=kw.pop("side_by_side"), stride=kw.pop("stride"),
+                        max_frames=kw.pop("max_frames"), resume=kw.pop("resume"), overwrite=kw.pop("overwrite"),
+                        fov=kw.pop("fov"))
+    intrinsics = kw.pop("intrinsics")
     if intrinsics:
         k, k_src = parse_intrinsics(intrinsics)
         opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
-    source = open_source(input_path, SourceOptions(stride=stride, max_frames=max_frames, start_s=start_s, end_s=end_s))
     defaults = EngineConfig()
-    cfg = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic,
+    temporal, motion_depth = kw.pop("temporal"), kw.pop("motion_depth")
+    cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
+                       use_dynamic=not kw.pop("no_dynamic"),
                        temporal=defaults.temporal if temporal is None else temporal,
                        motion_depth=defaults.motion_depth if motion_depth is None else motion_depth,
-                       motion_scale=motion_scale, provider=provider, threads=threads, fit=fit,
-                       ground=_ground_config(defaults.ground, camera_height, ground_scale))
+                       motion_scale=kw.pop("motion_scale"), provider=kw.pop("provider"), threads=kw.pop("threads"),
+                       fit=kw.pop("fit"),
+                       ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")))
+    return cfg, opts
+
+
+def quiet_ffmpeg(debug: bool) -> None:
+    """Keep FFmpeg's decoder complaints (e.g. on a truncated file) off stderr: the error line says what
+    matters. Read by OpenCV when it opens its first capture in this process."""
+    if not debug:
+        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
+        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("input_path", metavar="INPUT", type=click.Path())
+@click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
+@run_options
+@click.option("--start", "start_s", type=float, default=None, help="Begin at this time of the video, seconds.")
+@click.option("--end", "end_s", type=float, default=None, help="Stop before this time of the video, seconds.")
+@debug_option
+@handle_errors
+def main(input_path: str, out_dir: str, start_s: float | None, end_s: float | None, debug: bool, **kw: Any) -> None:
+    """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image).
+
+    Many inputs (or a folder of videos): dimde-batch."""
+    quiet_ffmpeg(debug)
+    bundle, quiet, has_k = kw.pop("bundle"), kw["quiet"], bool(kw["intrinsics"])
+    kw.pop("quiet")
+    cfg, opts = settings_from(kw)
+    source = open_source(input_path, SourceOptions(stride=opts.stride, max_frames=opts.max_frames, start_s=start_s,
+                                                   end_s=end_s))
     engine = DepthEngine(bundle, cfg)
     show = not quiet and sys.stderr.isatty()
     stop = threading.Event()
@@ -150,8 +176,8 @@ def main(input_path: str, out_dir: str, bundle: str | None, iterations: int | No
         summary = run_video(source, out_dir, engine, opts, on_frame=bar.update, stop=stop)
     if not quiet:
         click.echo(_end_report(summary, out_dir), err=True)
-        if not intrinsics:
-            click.echo(f"intrinsics {assumed_intrinsics_text(fov)}", err=True)
+        if not has_k:
+            click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
     if summary["status"] == "interrupted":
         sys.exit(EXIT_INTERRUPTED)
 
