@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -55,6 +56,9 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @click.option("--init", "init", type=click.Path(dir_okay=False), default=None,
               help="Start a new run from this checkpoint's net weights (e.g. the shipped weights-only checkpoint).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--nproc", type=int, default=1, show_default=True,
+              help="Data-parallel processes on this machine (gloo on CPU, NCCL on CUDA); the batch is split "
+                   "between them. Or launch with torchrun --nproc-per-node N -m dimde_cli.train.")
 @click.option("--intrinsics", default=None,
               help="fx,fy,cx,cy in pixels of the source frames (videos and folders; default KITTI-like).")
 @click.option("--size", default=None, help="Training size WxH, multiples of 32 (cpu preset 320x96).")
@@ -67,7 +71,7 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @debug_option
 @handle_errors
 def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str, steps: int | None,
-         resume: bool, init: str | None, device: str, intrinsics: str | None, size: str | None, batch_size: int | None,
+         resume: bool, init: str | None, device: str, nproc: int, intrinsics: str | None, size: str | None, batch_size: int | None,
          lr: float | None, threads: int | None, summary: bool, quiet: bool, debug: bool) -> None:
     """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
     from dimde_models.trainer import TrainConfig, train
@@ -96,7 +100,13 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
     train_cfg = train_cfg.replace(**changes) if changes else train_cfg
     k = parse_floats(intrinsics, 4, "--intrinsics") if intrinsics else None
     result = train(list(data), out, model_cfg, train_cfg, steps=steps, resume=resume, device=device,
-                   progress=not quiet, intrinsics=k, init=init)
+                   progress=not quiet, intrinsics=k, init=init, nproc=nproc)
     losses = ", ".join(f"{n} {result.losses[n]:.4f}" for n in ("total", "photo", "sup") if n in result.losses)
+    if int(os.environ.get("RANK", "0")) != 0:
+        return
     click.echo(f"step {result.step}: {losses}; {result.frames_per_s:.1f} frames/s; "
                f"checkpoint {result.checkpoint}")
+
+
+if __name__ == "__main__":
+    main()

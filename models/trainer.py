@@ -11,6 +11,7 @@ from __future__ import annotations
 import dataclasses
 import contextlib
 import json
+import os
 import signal
 import threading
 import math
@@ -30,7 +31,7 @@ from dimde_infer.atomic import atomic_path, atomic_write_text
 from dimde_infer.errors import DimdeError
 from dimde_infer.motion import MotionConfig
 
-from . import build_models
+from . import build_models, distributed
 from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint
 from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
@@ -345,11 +346,12 @@ def learning_rate(step: int, steps_per_epoch: int, cfg: TrainConfig) -> float:
 
 def save_checkpoint(path: Path, nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer, step: int,
                     model_cfg: ModelConfig, train_cfg: TrainConfig, k_norm: list[list[float]],
-                    data: list[dict[str, Any]] | None = None) -> None:
+                    data: list[dict[str, Any]] | None = None, world_size: int = 1) -> None:
     """Write the checkpoint dict (docs/ARCHITECTURE.md "Checkpoint") atomically."""
     state = {"format": CHECKPOINT_FORMAT, "config": model_cfg.to_dict(), "train_config": train_cfg.to_dict(),
              "step": int(step), "optimizer": optimizer.state_dict(), "intrinsics_norm": k_norm,
-             "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state()}, "data": data}
+             "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state()}, "data": data,
+             "world_size": int(world_size)}
     if torch.cuda.is_available():
         state["rng"]["cuda"] = torch.cuda.get_rng_state_all()
     for name, net in nets.items():
@@ -480,14 +482,25 @@ def _progress(total: int, start: int, enabled: bool) -> Any:
 def train(data_paths: Sequence[str | Path], out_dir: str | Path, model_cfg: ModelConfig | None = None,
           train_cfg: TrainConfig | None = None, steps: int | None = None, resume: bool = False,
           device: str = "cpu", progress: bool = True,
-          intrinsics: tuple[float, ...] | None = None, init: str | Path | None = None) -> TrainResult:
+          intrinsics: tuple[float, ...] | None = None, init: str | Path | None = None, nproc: int = 1) -> TrainResult:
     """Train on the clips of data_paths, writing log.jsonl and ckpt_last.pt into out_dir.
 
     steps: total optimiser steps of the run (a resumed run continues up to it); None = epochs of the
     config. The net size is the training size (model_cfg.height/width are set from train_cfg).
     init: a checkpoint whose net weights a new run starts from (same model config; optimiser and step fresh).
+    nproc > 1: data-parallel over that many spawned processes (dimde_models.distributed); under torchrun
+    (WORLD_SIZE set) this process is one rank.
     """
     train_cfg = train_cfg or TrainConfig()
+    if nproc < 1:
+        raise DimdeError(f"--nproc must be >= 1, got {nproc}")
+    if nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) <= 1:
+        if train_cfg.batch_size % nproc:
+            raise DimdeError(f"batch size {train_cfg.batch_size} must be a multiple of --nproc {nproc}")
+        t0 = time.perf_counter()
+        distributed.spawn(train, nproc, data_paths, out_dir, model_cfg, train_cfg, steps, resume, device, progress,
+                          intrinsics, init, 1)
+        return _result_from_run(Path(out_dir), time.perf_counter() - t0)
     threads = torch.get_num_threads()
     if train_cfg.num_threads:
         torch.set_num_threads(train_cfg.num_threads)
@@ -498,10 +511,22 @@ def train(data_paths: Sequence[str | Path], out_dir: str | Path, model_cfg: Mode
         torch.set_num_threads(threads)
 
 
+def _result_from_run(out: Path, elapsed: float) -> TrainResult:
+    """The TrainResult of a finished (multi-process) run, from its checkpoint and last log line."""
+    ckpt = load_checkpoint(out / CHECKPOINT_NAME)
+    last: dict[str, float] = {}
+    if (out / LOG_NAME).is_file():
+        lines = [ln for ln in (out / LOG_NAME).read_text().splitlines() if ln.strip()]
+        last = {k: v for k, v in json.loads(lines[-1]).items() if isinstance(v, float)} if lines else {}
+    return TrainResult(step=int(ckpt["step"]), checkpoint=out / CHECKPOINT_NAME, losses=last,
+                       frames_per_s=float(last.get("frames_per_s", 0.0)), elapsed_s=elapsed)
+
+
 def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig | None, train_cfg: TrainConfig,
            steps: int | None, resume: bool, device: str, progress: bool,
            intrinsics: tuple[float, ...] | None, init: str | Path | None = None) -> TrainResult:
-    """The body of `train` (thread count already set)."""
+    """The body of `train` (thread count already set; one rank of a multi-process run)."""
+    info = distributed.from_env(device)
     model_cfg = (model_cfg or ModelConfig()).replace(height=train_cfg.height, width=train_cfg.width)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise DimdeError("--device cuda requested but CUDA is not available")
@@ -524,17 +549,22 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
         _init_weights(load_checkpoint(init, device), nets, model_cfg, str(init))
     if resume:
         start = _restore(load_checkpoint(ckpt_path, device), nets, optimizer, model_cfg)
-        _trim_log(log_path, start)
+        if info.main:
+            _trim_log(log_path, start)
     plan_probe = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, 0, 0)
     total = steps if steps is not None else train_cfg.epochs * plan_probe.steps_per_epoch
     if total < 0:
         raise DimdeError(f"--steps must be >= 0, got {total}")
-    out.mkdir(parents=True, exist_ok=True)
+    if info.main:
+        out.mkdir(parents=True, exist_ok=True)
     k_norm = intrinsics_norm(dataset.clips[0].k, train_cfg.height, train_cfg.width)
     run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev,
-               describe_data(data_paths, dataset))
-    plan = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total),
-                     dataset.gt_items, train_cfg.prior_steps, train_cfg.real_fraction)
+               describe_data(data_paths, dataset), info)
+    plan: Any = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total),
+                          dataset.gt_items, train_cfg.prior_steps, train_cfg.real_fraction)
+    if info.world > 1:
+        plan = distributed.ShardedPlan(plan, info)
+        progress = progress and info.main
     # own generator: creating the loader must not draw from the global RNG restored on resume
     loader = DataLoader(dataset, batch_sampler=plan, num_workers=train_cfg.num_workers,
                         generator=torch.Generator().manual_seed(train_cfg.seed + start))
@@ -546,15 +576,17 @@ class _Run:
 
     def __init__(self, nets: dict[str, nn.Module], optimizer: torch.optim.Optimizer, model_cfg: ModelConfig,
                  train_cfg: TrainConfig, ckpt_path: Path, log_path: Path, k_norm: list[list[float]],
-                 device: torch.device, data: list[dict[str, Any]] | None = None) -> None:
+                 device: torch.device, data: list[dict[str, Any]] | None = None,
+                 info: distributed.DistInfo = distributed.DistInfo()) -> None:
         self.nets, self.optimizer, self.model_cfg, self.train_cfg = nets, optimizer, model_cfg, train_cfg
         self.ckpt_path, self.log_path, self.k_norm, self.device = ckpt_path, log_path, k_norm, device
-        self.data = data
+        self.data, self.info = data, info
 
     def save(self, step: int) -> None:
-        """Checkpoint at `step` completed optimiser steps."""
-        save_checkpoint(self.ckpt_path, self.nets, self.optimizer, step, self.model_cfg, self.train_cfg, self.k_norm,
-                        self.data)
+        """Checkpoint at `step` completed optimiser steps (rank 0 only)."""
+        if self.info.main:
+            save_checkpoint(self.ckpt_path, self.nets, self.optimizer, step, self.model_cfg, self.train_cfg,
+                            self.k_norm, self.data, self.info.world)
 
     def step(self, batch: Mapping[str, torch.Tensor], lr: float, prior: bool = False) -> dict[str, float]:
         """One optimiser step (prior: the supervised prior alone); returns the loss terms as floats."""
@@ -567,11 +599,12 @@ class _Run:
             raise DimdeError("training diverged (non-finite loss); lower --lr")
         self.optimizer.zero_grad(set_to_none=True)
         terms["total"].backward()
+        params = [p for grp in self.optimizer.param_groups for p in grp["params"]]
+        distributed.average_gradients(params, self.info)
         if self.train_cfg.grad_clip:
-            params = [p for grp in self.optimizer.param_groups for p in grp["params"]]
             torch.nn.utils.clip_grad_norm_(params, self.train_cfg.grad_clip)
         self.optimizer.step()
-        return {k: float(v.detach()) for k, v in terms.items()}
+        return distributed.average_terms({k: float(v.detach()) for k, v in terms.items()}, self.info)
 
     def loop(self, loader: DataLoader, plan: BatchPlan, start: int, stop: int, progress: bool) -> TrainResult:
         """Run steps start..stop, logging and checkpointing; Ctrl-C or SIGTERM saves, then re-raises."""
@@ -586,20 +619,21 @@ class _Run:
         fps, step = 0.0, start
         frames = 0
         try:
-            with self.log_path.open("a") as log:
+            with (self.log_path.open("a") if self.info.main else contextlib.nullcontext()) as log:
                 tick = time.perf_counter()
                 for batch in loader:
                     lr = learning_rate(step, plan.steps_per_epoch, self.train_cfg)
                     last = self.step(batch, lr, plan.is_prior(step))
                     step += 1
                     now = time.perf_counter()
-                    n = int(batch["target"].shape[0])
+                    n = int(batch["target"].shape[0]) * self.info.world
                     frames += n
                     fps = n / max(now - tick, 1e-9) if fps == 0 else 0.9 * fps + 0.1 * n / max(now - tick, 1e-9)
                     tick = now
-                    if step % self.train_cfg.log_every == 0 or step == stop:
+                    if log is not None and (step % self.train_cfg.log_every == 0 or step == stop):
                         entry = {"step": step, **{k: round(v, 6) for k, v in last.items()}, "lr": lr,
-                                 "frames_per_s": round(fps, 3), "elapsed_s": round(now - t0, 3)}
+                                 "frames_per_s": round(fps, 3), "elapsed_s": round(now - t0, 3),
+                                 "world_size": self.info.world}
                         log.write(json.dumps(entry) + "\n")
                         log.flush()
                     if step % self.train_cfg.ckpt_every == 0:

@@ -1,6 +1,7 @@
 """The learned prior: SILog terms, the batch plan's phases, the prior step, weights-only checkpoints, --init."""
 from __future__ import annotations
 
+import json
 import os
 from pathlib import Path
 
@@ -109,3 +110,41 @@ def test_init_starts_from_a_checkpoint(tiny_gt: Path, tmp_path: Path) -> None:
             assert torch.equal(v, ck2[name][k])
     with pytest.raises(DimdeError, match="--init"):
         train([tiny_gt], tmp_path / "c", None, tc, steps=1, progress=False, init=first.checkpoint, resume=True)
+
+
+@pytest.mark.slow
+def test_two_gloo_processes_match_one_process_on_the_same_global_batch(tiny_gt: Path, tmp_path: Path) -> None:
+    from torch.utils.data import default_collate
+
+    from dimde_models import build_models
+    from dimde_models.trainer import seed_everything
+
+    tc = TrainConfig(height=32, width=96, batch_size=4, iebins_steps=1, prior_steps=3, ckpt_every=10,
+                     num_threads=1, train_dynamic=False, grad_clip=None)
+    two = train([tiny_gt], tmp_path / "two", None, tc, steps=1, progress=False, nproc=2)
+    ck2 = load_checkpoint(two.checkpoint)
+    log = [json.loads(x) for x in (tmp_path / "two" / "log.jsonl").read_text().splitlines()]
+    assert ck2["world_size"] == 2 and ck2["step"] == 1 and log[-1]["world_size"] == 2
+    # one process doing what the two ranks do: the same global batch, each rank's half through the nets
+    # (batch-norm statistics per half, as per rank), the gradients averaged, one Adam step
+    seed_everything(tc.seed)
+    mc = ModelConfig().replace(height=32, width=96)
+    ds = build_dataset([tiny_gt], tc, mc.flow_scale)
+    nets = build_models(mc)
+    params = [p for n, net in nets.items() if n != "dynamic_net" for p in net.parameters()]
+    opt = torch.optim.Adam(params, lr=tc.lr)
+    keys = BatchPlan(len(ds), 4, tc.seed, 0, 1, ds.gt_items, 3, 0.0).batch(0)
+    total = 0.0
+    for net in nets.values():
+        net.train()
+    for half in (keys[0::2], keys[1::2]):
+        terms = forward_losses(nets, default_collate([ds[k] for k in half]), mc, tc, prior=True)
+        (terms["total"] / 2).backward()
+        total += float(terms["total"]) / 2
+    opt.step()
+    assert log[-1]["total"] == pytest.approx(total, rel=1e-4)     # the log holds the global batch's loss
+    # weights (batch-norm running stats stay per rank). Adam's first step is lr * sign(g) where g is near 0,
+    # so float rounding of the all-reduce may flip a few: all within 2 lr, 99.9 % within 1e-5
+    diffs = torch.cat([(ck2[name][k] - v.detach()).abs().flatten() for name in ("static_net", "iebins_head")
+                       for k, v in nets[name].named_parameters()])
+    assert float(diffs.max()) <= 2 * tc.lr + 1e-6 and float((diffs > 1e-5).float().mean()) < 1e-3
