@@ -1,4 +1,5 @@
-"""The one checkpoint reader every command uses: torch's weights-only unpickler, so no pickled code runs."""
+"""Checkpoints: the one reader every command uses (torch's weights-only unpickler, so no pickled code
+runs) and the weights-only copy that is committed (`python -m dimde_models.checkpoint IN.pt OUT.pt`)."""
 from __future__ import annotations
 
 import pickle
@@ -43,4 +44,48 @@ def read_checkpoint(path: str | Path, device: str = "cpu") -> dict[str, Any]:
     fmt = ckpt.get("format", CHECKPOINT_FORMAT)
     if fmt != CHECKPOINT_FORMAT:
         raise DimdeError(f"{path}: checkpoint format {fmt!r} is not {CHECKPOINT_FORMAT!r}")
+    return _widen(ckpt)
+
+
+NETS = ("static_net", "dynamic_net", "iebins_head", "pose_net")
+SLIM_DROP = ("optimizer", "rng")
+
+
+def slim(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """A weights-only copy of a checkpoint for the repository: the four nets' weights in float16 (read
+    back as float32 by `read_checkpoint`), config, training record; no optimiser state, no RNG."""
+    out = {k: v for k, v in ckpt.items() if k not in SLIM_DROP and k not in NETS}
+    for name in NETS:
+        if name in ckpt:
+            out[name] = {k: v.half() if v.is_floating_point() else v for k, v in ckpt[name].items()}
+    out["weights_dtype"] = "float16"
+    return out
+
+
+def _widen(ckpt: dict[str, Any]) -> dict[str, Any]:
+    """Float16 weights of a slim checkpoint back to float32 (in place)."""
+    if ckpt.get("weights_dtype") == "float16":
+        for name in NETS:
+            if isinstance(ckpt.get(name), dict):
+                ckpt[name] = {k: v.float() if v.is_floating_point() else v for k, v in ckpt[name].items()}
     return ckpt
+
+
+def write_slim(src: str | Path, dst: str | Path) -> int:
+    """Write the weights-only copy of checkpoint src to dst (atomically); returns its size in bytes."""
+    from dimde_infer.atomic import atomic_path
+
+    with atomic_path(Path(dst), suffix=".pt") as tmp:
+        torch.save(slim(read_checkpoint(src)), tmp)
+    return Path(dst).stat().st_size
+
+
+if __name__ == "__main__":  # python -m dimde_models.checkpoint IN.pt OUT.pt
+    import sys
+
+    if len(sys.argv) != 3:
+        sys.exit("usage: python -m dimde_models.checkpoint IN.pt OUT.pt  (weights-only float16 copy)")
+    try:
+        print(f"wrote {sys.argv[2]} ({write_slim(sys.argv[1], sys.argv[2]) / 1e6:.1f} MB)")
+    except DimdeError as exc:
+        sys.exit(f"error: {exc}")

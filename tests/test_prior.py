@@ -148,3 +148,22 @@ def test_two_gloo_processes_match_one_process_on_the_same_global_batch(tiny_gt: 
     diffs = torch.cat([(ck2[name][k] - v.detach()).abs().flatten() for name in ("static_net", "iebins_head")
                        for k, v in nets[name].named_parameters()])
     assert float(diffs.max()) <= 2 * tc.lr + 1e-6 and float((diffs > 1e-5).float().mean()) < 1e-3
+
+
+def test_slim_checkpoint_is_weights_only_and_starts_a_run(tiny_gt: Path, tmp_path: Path) -> None:
+    from dimde_models.checkpoint import read_checkpoint, write_slim
+
+    tc = TrainConfig(height=32, width=96, batch_size=2, iebins_steps=1, prior_steps=1, ckpt_every=10)
+    full = train([tiny_gt], tmp_path / "a", None, tc, steps=1, progress=False).checkpoint
+    size = write_slim(full, tmp_path / "slim.pt")
+    assert size < 0.6 * full.stat().st_size
+    raw = torch.load(tmp_path / "slim.pt", weights_only=True)
+    assert "optimizer" not in raw and raw["weights_dtype"] == "float16"
+    assert all(v.dtype == torch.float16 for v in raw["static_net"].values() if v.is_floating_point())
+    back, orig = read_checkpoint(tmp_path / "slim.pt"), read_checkpoint(full)
+    for k, v in orig["static_net"].items():
+        if v.is_floating_point():
+            assert back["static_net"][k].dtype == torch.float32
+            torch.testing.assert_close(back["static_net"][k], v, rtol=2e-3, atol=1e-4)
+    res = train([tiny_gt], tmp_path / "b", None, tc, steps=1, progress=False, init=tmp_path / "slim.pt")
+    assert res.step == 1
