@@ -1,7 +1,12 @@
 #!/usr/bin/env bash
-# Export the default model from a checkpoint into the package, then measure it: accuracy
-# (dimde-eval on held-out generator seeds >= 10000 and on the real RGB-D frames of ../shared/data),
-# latency (dimde-bench) and a preview of the sample clip. Every figure in the README comes from here.
+# Export the default model from a checkpoint into the package, then measure it. Every figure in the
+# README comes from here (outputs in FIG_DIR):
+#   accuracy  dimde-eval on held-out generator seeds (ablation, scenario tables with mask precision /
+#             recall) and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
+#             prior; metric depth from --camera-height 1.65 on the KITTI frames;
+#   flicker   road flicker of real clips with and without the road-plane scale;
+#   speed     dimde-bench at the net sizes and on a 1280x720 clip with --save color,video;
+#             dimde-bench --train for the two recipe phases.
 #
 #   scripts/measure_default.sh CHECKPOINT [FIG_DIR]
 set -euo pipefail
@@ -11,52 +16,70 @@ FIG="${2:-docs/figures}"
 SHARED="${SHARED:-../shared/data}"
 SEEDS="${SEEDS:-10000,10001,10002}"
 BUNDLE=dimde_infer/default_bundle
-mkdir -p "$FIG"
+TMP="${TMPDIR:-/tmp}/dimde_measure"
+mkdir -p "$FIG" "$TMP"
 
-dimde-export "$CKPT" --out "$BUNDLE" --height "${NET_H:-96}" --width "${NET_W:-320}" --dynamic-size --name dimde-default-cpu --force \
-  | tee "$FIG/export.txt"
+dimde-export "$CKPT" --out "$BUNDLE" --height "${NET_H:-96}" --width "${NET_W:-320}" --dynamic-size \
+  --name dimde-default-cpu --force | tee "$FIG/export.txt"
+cp docs/MODEL_CARD.md "$BUNDLE/MODEL_CARD.md"
 
-# held-out generator sequences rendered at 640x192 (the net runs at its 320x96 and motion masks at 2x):
-# a source larger than the net, as with any real video
-EVAL=(--bundle "$BUNDLE" --seed "$SEEDS" --frames 8 --size "${EVAL_SIZE:-640x192}" --markdown --no-progress)
+EVAL=(--bundle "$BUNDLE" --seed "$SEEDS" --frames 8 --size 640x192 --markdown --no-progress)
 dimde-eval "${EVAL[@]}" --ablation --json "$FIG/ablation.json" | tee "$FIG/ablation.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_depth.json" | tee "$FIG/ablation_motion_depth.md"
-# oracle masks (the generator's moving-object labels): separates mask errors from depth / DSA errors
 dimde-eval "${EVAL[@]}" --ablation --masks gt --json "$FIG/ablation_oracle_masks.json" | tee "$FIG/ablation_oracle_masks.md"
-dimde-eval "${EVAL[@]}" --ablation --motion-scale 1 --json "$FIG/ablation_motion_scale1.json" \
-  | tee "$FIG/ablation_motion_scale1.md"
 dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/scenarios.md"
-# the same held-out seeds rendered at the net size (motion masks at 320x96)
-dimde-eval --bundle "$BUNDLE" --seed "$SEEDS" --frames 8 --markdown --no-progress --ablation \
-  --json "$FIG/ablation_320x96.json" | tee "$FIG/ablation_320x96.md"
-for fmt in kitti:kitti_object tum:open3d_rgbd nyu:open3d_rgbd sun:open3d_rgbd; do
+
+for fmt in kitti:kitti_object dgp:tri_dgp; do
   f="${fmt%%:*}"; d="${fmt#*:}"
   if [ -d "$SHARED/$d" ]; then
     dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --markdown --json "$FIG/real_$f.json" \
       --no-progress | tee "$FIG/real_$f.md"
+    dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --camera-height 1.65 --no-progress \
+      --json "$FIG/real_${f}_metric.json" | tee "$FIG/real_${f}_metric.txt"
+    dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit squash --no-progress \
+      | tee "$FIG/real_${f}_squash.txt"
   fi
 done
 
-dimde-bench --bundle "$BUNDLE" --frames 40 --warmup 5 --threads 1 --checkpoint "$CKPT" --markdown \
-  --json "$FIG/bench.json" --no-progress | tee "$FIG/bench.md"
-dimde-bench --bundle "$BUNDLE" --size 640x192 --frames 40 --warmup 5 --threads 1 --checkpoint "$CKPT" --markdown \
-  --json "$FIG/bench_640x192.json" --no-progress | tee "$FIG/bench_640x192.md"
-dimde-bench --bundle "$BUNDLE" --input samples/udacity_solidWhiteRight_48f.mp4 --frames 40 --warmup 5 --threads 1 \
-  --no-pytorch --markdown --json "$FIG/bench_sample.json" --no-progress | tee "$FIG/bench_sample.md"
-dimde-bench --bundle "$BUNDLE" --frames 20 --warmup 3 --threads 1 --no-pytorch --sweep iterations=0,1,3,5,8 \
-  --markdown --no-progress | tee "$FIG/sweep_iterations.md"
-dimde-bench --bundle "$BUNDLE" --frames 20 --warmup 3 --threads 1 --no-pytorch --sweep size=320x96,640x192,1024x320 \
-  --markdown --no-progress | tee "$FIG/sweep_size.md"
+# flicker on real clips: the road-plane scale on and off
+KITTI_RAW="$SHARED/real_video/kitti_raw_2011_09_26_sfnd/image_02/data"
+UDACITY="$SHARED/udacity_carnd_lanelines/solidWhiteRight.mp4"
+: > "$FIG/flicker.txt"
+for clip in "$KITTI_RAW" "$UDACITY"; do
+  [ -e "$clip" ] || continue
+  name="$(basename "$(dirname "$(dirname "$clip")")")"; [ -f "$clip" ] && name="$(basename "$clip" .mp4)"
+  k=(); [ -d "$clip" ] && k=(--intrinsics 721.5377,721.5377,609.5593,172.854)
+  for g in no-ground-scale ground-scale; do
+    rm -rf "$TMP/$name-$g"
+    dimde-infer "$clip" --out "$TMP/$name-$g" --$g "${k[@]}" --threads 1 --quiet
+    echo "$name --$g: $(dimde-eval --flicker "$TMP/$name-$g")" | tee -a "$FIG/flicker.txt"
+  done
+done
 
-cp docs/MODEL_CARD.md "$BUNDLE/MODEL_CARD.md"
-rm -rf /tmp/dimde_sample_out
-dimde-infer samples/udacity_solidWhiteRight_48f.mp4 --out /tmp/dimde_sample_out --save color,video --side-by-side \
-  --threads 1 --quiet
-python - "$FIG" <<'PY'
-import json, shutil, sys
-fig = sys.argv[1]
-shutil.copy("/tmp/dimde_sample_out/color/000024.png", f"{fig}/sample_preview.png")
-s = json.load(open("/tmp/dimde_sample_out/summary.json"))
-json.dump(s, open(f"{fig}/sample_summary.json", "w"), indent=2)
-print("sample:", s["frames"]["written"], "frames,", s["fps"], "fps")
+# speed: the net sizes, a 1280x720 clip with colour previews and the preview video
+dimde-bench --bundle "$BUNDLE" --frames 40 --warmup 5 --threads 1 --no-pytorch --markdown \
+  --json "$FIG/bench.json" --no-progress | tee "$FIG/bench.md"
+dimde-bench --bundle "$BUNDLE" --size 640x192 --frames 40 --warmup 5 --threads 1 --no-pytorch --markdown \
+  --json "$FIG/bench_640x192.json" --no-progress | tee "$FIG/bench_640x192.md"
+python - "$UDACITY" "$TMP/clip720.mp4" <<'PY'
+import sys, cv2
+cap = cv2.VideoCapture(sys.argv[1]); fps = cap.get(cv2.CAP_PROP_FPS) or 25.0
+out = cv2.VideoWriter(sys.argv[2], cv2.VideoWriter_fourcc(*"mp4v"), fps, (1280, 720))
+n = 0
+while n < 120:
+    ok, f = cap.read()
+    if not ok:
+        break
+    out.write(cv2.resize(f, (1280, 720), interpolation=cv2.INTER_LINEAR)); n += 1
+out.release(); print("wrote", n, "frames at 1280x720")
 PY
+rm -rf "$TMP/out720"
+dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720" --save color,video --quiet
+python -c "import json; s=json.load(open('$TMP/out720/summary.json')); print('1280x720 --save color,video:', s['fps'], 'frames/s;', 'write p50', s['latency_ms']['write']['p50'], 'ms; K', s['intrinsics']['K'][0][0], s['intrinsics']['K'][1][1])" | tee "$FIG/speed_720p.txt"
+dimde-bench --train --phase prior --steps 8 --json "$FIG/train_bench_prior.json" | tee "$FIG/train_bench.txt"
+dimde-bench --train --phase mixed --steps 6 --json "$FIG/train_bench_mixed.json" | tee -a "$FIG/train_bench.txt"
+
+rm -rf "$TMP/sample"
+dimde-infer samples/udacity_solidWhiteRight_48f.mp4 --out "$TMP/sample" --save color,video --side-by-side --quiet
+cp "$TMP/sample/color/000024.png" "$FIG/sample_preview.png"
+cp "$TMP/sample/summary.json" "$FIG/sample_summary.json"
