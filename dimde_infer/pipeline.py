@@ -19,6 +19,7 @@ import queue
 import re
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
@@ -262,6 +263,7 @@ class _Writer:
         self.fps = fps
         self.on_frame = on_frame
         self.video: writers.PreviewVideoWriter | None = None
+        self.pool = ThreadPoolExecutor(max_workers=2, thread_name_prefix="dimde-png")
         self.jsonl = open(state.out_dir / "frames.jsonl", "a", encoding="utf-8")
 
     def _colour_range(self, depth: np.ndarray) -> writers.ColourRange:
@@ -299,15 +301,20 @@ class _Writer:
                 self.on_frame(1)
             return
         t0 = time.perf_counter()
-        writers.write_depth_png(frame_path(out, "depth", frame.index), result.depth)
-        if "npy" in save:
-            writers.write_depth_npy(frame_path(out, "npy", frame.index), result.depth)
+        # the two PNG encodes (the writer's cost at 720p) run side by side: OpenCV releases the GIL
+        depth_png = self.pool.submit(writers.encode_depth_png, result.depth)
+        colour_png = None
         if "color" in save or "video" in save:
             colour = self._colour_image(frame, result.depth)
             if "color" in save:
-                writers.write_colour_png(frame_path(out, "color", frame.index), colour)
+                colour_png = self.pool.submit(writers.encode_colour_png, colour)
             if "video" in save:
                 self._video_frame(colour)
+        writers.write_bytes(frame_path(out, "depth", frame.index), depth_png.result())
+        if colour_png is not None:
+            writers.write_bytes(frame_path(out, "color", frame.index), colour_png.result())
+        if "npy" in save:
+            writers.write_depth_npy(frame_path(out, "npy", frame.index), result.depth)
         if "mask" in save:
             writers.write_mask_png(frame_path(out, "mask", frame.index), result.labels)
         if "overlay" in save:
@@ -346,6 +353,7 @@ class _Writer:
 
     def close(self, keep_video: bool) -> None:
         """Close frames.jsonl and finish (or drop) the preview video."""
+        self.pool.shutdown(wait=True)
         self.jsonl.close()
         if self.video is None:
             return

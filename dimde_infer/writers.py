@@ -24,9 +24,19 @@ def _write_bytes(target: Path, data: bytes) -> None:
     atomic_write_with(target, lambda tmp: tmp.write_bytes(data))
 
 
-def _encode_png(image: np.ndarray, compression: int = 1) -> bytes:
-    """PNG bytes of a uint8/uint16 image (grey [H, W] or BGR [H, W, 3])."""
-    ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, compression])
+# PNG row filter per content (OpenCV >= 4.10 exposes it; else libpng's adaptive choice): "sub" suits smooth
+# 16-bit depth, "none" colour previews (both several times faster than the adaptive search at 1280x720,
+# files about as small)
+_PNG_FILTERS = {"sub": "IMWRITE_PNG_FILTER_SUB", "none": "IMWRITE_PNG_FILTER_NONE"}
+
+
+def _encode_png(image: np.ndarray, compression: int = 1, png_filter: str | None = None) -> bytes:
+    """PNG bytes of a uint8/uint16 image (grey [H, W] or BGR [H, W, 3]); png_filter "sub" / "none" / None."""
+    params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
+    flag = getattr(cv2, _PNG_FILTERS.get(png_filter or "", ""), None) if png_filter else None
+    if flag is not None and hasattr(cv2, "IMWRITE_PNG_FILTER"):
+        params += [cv2.IMWRITE_PNG_FILTER, flag]
+    ok, buf = cv2.imencode(".png", image, params)
     if not ok:
         raise OSError("PNG encoding failed")
     return buf.tobytes()
@@ -53,7 +63,17 @@ def kitti_u16_to_depth(png: np.ndarray) -> np.ndarray:
 
 def write_depth_png(path: Path, depth: np.ndarray) -> None:
     """Write depth float32 [H, W] metres as a 16-bit PNG, value = depth x 256 (KITTI), 0 = invalid."""
-    _write_bytes(path, _encode_png(depth_to_kitti_u16(depth)))
+    _write_bytes(path, encode_depth_png(depth))
+
+
+def encode_depth_png(depth: np.ndarray) -> bytes:
+    """16-bit KITTI PNG bytes (depth x 256) of depth float32 [H, W] metres."""
+    return _encode_png(depth_to_kitti_u16(depth), png_filter="sub")
+
+
+def encode_colour_png(image: np.ndarray) -> bytes:
+    """PNG bytes of a BGR uint8 preview image."""
+    return _encode_png(image, png_filter="none")
 
 
 def read_depth_png(path: Path) -> np.ndarray | None:
@@ -115,7 +135,12 @@ def side_by_side(frame_bgr: np.ndarray, colour: np.ndarray) -> np.ndarray:
 
 def write_colour_png(path: Path, image: np.ndarray) -> None:
     """Write a BGR uint8 image as PNG."""
-    _write_bytes(path, _encode_png(image))
+    _write_bytes(path, encode_colour_png(image))
+
+
+def write_bytes(path: Path, data: bytes) -> None:
+    """Write encoded bytes to path whole or not at all (temp file + rename)."""
+    _write_bytes(path, data)
 
 
 MASK_LEVELS = 224   # distinct object values in a mask PNG (then they repeat)
