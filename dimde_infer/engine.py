@@ -34,7 +34,7 @@ from .ground import GroundConfig, GroundScale, fit_ground
 from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
-                     objects_from_labels, resize_labels, resize_motion)
+                     resize_labels, resize_motion)
 from .sources import to_bgr_uint8
 
 MAX_ITERATIONS = 8

@@ -16,7 +16,6 @@ from __future__ import annotations
 import json
 import math
 import queue
-import re
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor

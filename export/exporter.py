@@ -39,7 +39,6 @@ from dimde_infer.bundle import (FORMAT_VERSION, GRAPH_IO, GRAPH_NAMES, MANIFEST_
                                 IEBinsInfo, InputSize, Manifest, Normalize, TensorSpec, create_sessions,
                                 load_bundle, sha256_file)
 from dimde_infer.errors import DimdeError
-from dimde_models.checkpoint import CHECKPOINT_FORMAT
 from dimde_models.checkpoint import read_checkpoint as _read_checkpoint
 
 from . import parity as par
