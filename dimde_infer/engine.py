@@ -79,6 +79,11 @@ class EngineConfig:
     # the decoder's 2x2 sub-pixel output and nearest upsampling leave (seen as fine streaks at the source
     # size), with no effect on structures wider than a few net pixels
     deblock: bool = True
+    # DSA between IEBins steps (the paper's placement). Off: the head runs on the static depth alone and
+    # DSA composites the aligned objects once, at the end, at the source size: static pixels are then
+    # exactly what they are without DSA (between steps, the aligned cells feed the GRU and the ratio
+    # upsampling, a head never trained so, and moved 7-19% of static pixels by over 1%)
+    dsa_between_steps: bool = False
 
 
 @dataclass(frozen=True)
@@ -302,6 +307,7 @@ class DepthEngine:
         self._prev_motion: np.ndarray | None = None
         self._log_scale: float | None = None
         self._ground = GroundScale(self.cfg.ground)
+        self._static_only: np.ndarray | None = None
 
     # ------------------------------------------------------------------ state
 
@@ -411,7 +417,7 @@ class DepthEngine:
             if not _finite(depth_t, sigma_t, hidden):
                 flags.append(f"nonfinite:iebins_step:{t}")
                 return None
-            if dyn_lr is not None and labels_lr is not None and self.cfg.use_dsa:
+            if dyn_lr is not None and labels_lr is not None and self.cfg.use_dsa and self.cfg.dsa_between_steps:
                 aligned, _ = align_objects(depth_t[0, 0], dyn_lr, labels_lr, self.dsa_low)
                 depth_t = aligned.astype(np.float32)[None, None]
                 clock.lap("dsa")
@@ -501,25 +507,29 @@ class DepthEngine:
                                   None if static is None else static[1][0, 0])
         else:
             static = self._static(x, clock, flags)
+        self._static_only = None
         depth_net, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
+        background = self._static_only if labels_net is not None and depth_net is not None else None
         scale = 1.0
         if self.cfg.temporal and depth_net is not None:
             scale = self._temporal(depth_net, None if motion is None else motion.mask)
-            depth_net = depth_net * np.float32(scale)
-            sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
             clock.lap("temporal")
         if self.cfg.deblock and depth_net is not None:
             depth_net = deblock(depth_net)
+            background = None if background is None else deblock(background)
             clock.lap("deblock")
         ground = None
         if self.cfg.ground.enabled and depth_net is not None:
-            ground, g_scale = self._road_scale(depth_net, p.K_src, p.frame.shape[:2], motion, flags)
-            depth_net = depth_net * np.float32(g_scale)
-            sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(g_scale)
+            ground, g_scale = self._road_scale(depth_net * np.float32(scale), p.K_src, p.frame.shape[:2],
+                                               motion, flags)
             scale *= g_scale
             clock.lap("ground")
+        if scale != 1.0 and depth_net is not None:
+            depth_net = depth_net * np.float32(scale)
+            background = None if background is None else background * np.float32(scale)
+            sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
         return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
-                            flags, clock, ground)
+                            flags, clock, ground, background)
 
     def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
                     motion: MotionResult | None, flags: list[str]) -> tuple[dict[str, Any], float]:
@@ -577,6 +587,7 @@ class DepthEngine:
                 sigma_lr = sigma_t[0, 0]
                 clock.lap("upsample")
         scales: list[Any] = []
+        self._static_only = depth2.astype(np.float32)     # the depth before objects are composited
         if dyn is not None and labels is not None:
             depth2, scales = self._composite(depth2, dyn, labels)
             clock.lap("dsa")
@@ -585,14 +596,23 @@ class DepthEngine:
     def _finish(self, frame: np.ndarray, K_src: np.ndarray, depth_net: np.ndarray | None,
                 sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,
                 scales: list[Any], scale: float, flags: list[str], clock: _Clock,
-                ground: Mapping[str, Any] | None = None) -> FrameResult:
-        """Upsample the net-size maps to the source size and package the FrameResult."""
+                ground: Mapping[str, Any] | None = None, background: np.ndarray | None = None) -> FrameResult:
+        """Upsample the net-size maps to the source size and package the FrameResult.
+
+        background: the net-size depth before the objects were composited; then the objects are
+        composited again at the source size (depth_net inside the bilinearly upsampled mask, background
+        outside), so static pixels keep exactly their own depth and object edges are smooth, not blocks."""
         src_hw = frame.shape[:2]
         size_wh = (src_hw[1], src_hw[0])
+        inside = None
         if depth_net is None:
             depth = np.zeros(src_hw, np.float32)
         else:
             depth = cv2.resize(depth_net, size_wh, interpolation=cv2.INTER_LINEAR)
+            if background is not None and labels_net is not None:
+                soft = cv2.resize((labels_net > 0).astype(np.float32), size_wh, interpolation=cv2.INTER_LINEAR)
+                inside = soft >= 0.5
+                depth = np.where(inside, depth, cv2.resize(background, size_wh, interpolation=cv2.INTER_LINEAR))
             bad = ~np.isfinite(depth) | (depth <= 0)
             if bad.any():
                 flags.append("nonfinite:depth")
@@ -604,6 +624,8 @@ class DepthEngine:
             labels = np.zeros(src_hw, np.int32)
         else:
             labels = _resize_labels(motion.labels, src_hw)
+            if inside is not None:           # the mask written is the one the depth was composited with
+                labels = np.where(inside, labels, 0).astype(np.int32)
             mask = (labels > 0).astype(np.uint8)
         clock.lap("upsample")
         objects = _object_infos(motion, scales, self.geometry, src_hw, labels_net is not None)

@@ -168,11 +168,26 @@ def test_no_dsa_pastes_raw_dynamic_depth_and_no_dynamic_keeps_static(tiny_bundle
     np.testing.assert_allclose(r.depth, ref.depth, rtol=1e-5)
 
 
-def test_dsa_runs_between_iebins_steps(tiny_bundle: Path, moving_frames: list) -> None:
+def test_dsa_leaves_static_pixels_exactly_as_without_it(tiny_bundle: Path, moving_frames: list) -> None:
     prev, cur = moving_frames[0], moving_frames[1]
-    with_dsa = _engine(tiny_bundle, iterations=3).run(cur, prev_bgr=prev)
+    with_dsa = _engine(tiny_bundle, iterations=3, deblock=True).run(cur, prev_bgr=prev)
+    without = _engine(tiny_bundle, iterations=3, deblock=True, use_dsa=False).run(cur, prev_bgr=prev)
     assert with_dsa.objects and with_dsa.objects[0].beta is not None
     assert with_dsa.timings_ms["dsa"] > 0 and with_dsa.flags == ()
+    static = with_dsa.labels == 0
+    assert np.array_equal(static, without.labels == 0) and static.any() and (~static).any()
+    np.testing.assert_array_equal(with_dsa.depth[static], without.depth[static])   # no leak, bitwise
+    assert not np.allclose(with_dsa.depth[~static], without.depth[~static])      # the objects did move
+
+
+def test_dsa_between_iebins_steps_is_what_the_option_says(tiny_bundle: Path, moving_frames: list) -> None:
+    """The paper's placement (EngineConfig.dsa_between_steps): the aligned cells feed the next step, so
+    the static pixels move too; with it off they do not (test above)."""
+    prev, cur = moving_frames[0], moving_frames[1]
+    between = _engine(tiny_bundle, iterations=3, dsa_between_steps=True).run(cur, prev_bgr=prev)
+    end_only = _engine(tiny_bundle, iterations=3).run(cur, prev_bgr=prev)
+    static = (between.labels == 0) & (end_only.labels == 0)
+    assert not np.array_equal(between.depth[static], end_only.depth[static])
 
 
 class _Poisoned:
@@ -345,7 +360,12 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
         with_depth = estimate_motion(prev, cur, K, MotionConfig(), depth=depth)
         flow_only = estimate_motion(prev, cur, K, MotionConfig())
         assert with_depth.ego["depth_scale"] is not None
-        np.testing.assert_array_equal(r.labels, resize_labels(with_depth.labels, h, w))
+        full = resize_labels(with_depth.labels, h, w)
+        if r.objects and any(o.beta is not None or o.fallback for o in r.objects):
+            # composited at the source size: labels where the bilinear mask is >= 0.5 (edges trimmed)
+            soft = cv2.resize((with_depth.labels > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+            full = np.where(soft >= 0.5, full, 0)
+        np.testing.assert_array_equal(r.labels, full)
         assert len(r.objects) == len(with_depth.objects)
         changed |= not np.array_equal(with_depth.labels, flow_only.labels)
     assert changed, "the depth-aware path should change the masks on this sequence"
