@@ -36,6 +36,10 @@ import numpy as np
 _MAD_TO_SIGMA = 1.4826
 
 
+# DSAConfig's widths are pixels of an image this wide; training and run time scale them to the array's width
+DSA_REFERENCE_WIDTH = 640
+
+
 @dataclass(frozen=True)
 class DSAConfig:
     """DSA settings; widths and areas in pixels of the working resolution (net size by default)."""

@@ -29,7 +29,7 @@ import numpy as np
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from . import camera
 from .imaging import resize as _resize
-from .dsa import DSAConfig, align_objects
+from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale, fit_ground
 from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
@@ -293,8 +293,6 @@ class DepthEngine:
                 raise DimdeError(f"net size {nw}x{nh}: width and height must be positive multiples of 32")
             self.geometry = NetGeometry(nh, nw, m.iebins.stride)
         self.ieb_cfg: IEBinsConfig = self.bundle.iebins_config()
-        # DSA between IEBins steps works at 1/r: ring, gap and band widths shrink with the grid
-        self.dsa_low = self.cfg.dsa.scaled(1.0 / self.geometry.stride)
         mean = np.array(m.normalize.mean, dtype=np.float64)
         std = np.array(m.normalize.std, dtype=np.float64)
         # (x / 255 - mean) / std = x * gain - offset, constants in BGR order to match the frame
@@ -399,7 +397,8 @@ class DepthEngine:
         """Objects' depth into `depth` [h, w]: DSA-aligned (beta D_dyn) or, with DSA off, D_dyn as is."""
         if self.cfg.use_dsa:
             # Paper Sec. 3.4: D_aligned(o) = beta_o D_dyn(o) replaces the static depth inside o
-            out, scales = align_objects(depth, dyn, labels, self.cfg.dsa)
+            # widths are pixels of a 640-wide image, scaled to this net width as in training (L_scale)
+            out, scales = align_objects(depth, dyn, labels, self.cfg.dsa.scaled(depth.shape[1] / DSA_REFERENCE_WIDTH))
             return out.astype(np.float32), list(scales)
         inside = labels > 0
         return np.where(inside, dyn, depth).astype(np.float32), []
@@ -418,7 +417,8 @@ class DepthEngine:
                 flags.append(f"nonfinite:iebins_step:{t}")
                 return None
             if dyn_lr is not None and labels_lr is not None and self.cfg.use_dsa and self.cfg.dsa_between_steps:
-                aligned, _ = align_objects(depth_t[0, 0], dyn_lr, labels_lr, self.dsa_low)
+                low = self.cfg.dsa.scaled(depth_t.shape[-1] / DSA_REFERENCE_WIDTH)
+                aligned, _ = align_objects(depth_t[0, 0], dyn_lr, labels_lr, low)
                 depth_t = aligned.astype(np.float32)[None, None]
                 clock.lap("dsa")
             # IEBins rule 2: next bins centred on D_t, w' = min(w, max(kappa sigma, r_min D))

@@ -13,10 +13,9 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dimde_infer.dsa import DSAConfig, fit_beta, ground_contact, support_ring
+from dimde_infer.dsa import DSA_REFERENCE_WIDTH, DSAConfig, fit_beta, ground_contact, support_ring
 from dimde_models.geometry import warp
 
-DSA_REFERENCE_WIDTH = 640  # LossConfig.scale_align widths are pixels of a 640 px wide image
 
 
 @dataclass(frozen=True)
