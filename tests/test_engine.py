@@ -135,7 +135,8 @@ def test_dsa_composites_aligned_object_depth(tiny_bundle: Path, moving_frames: l
     motion, dyn = _motion_and_dyn(eng, prev, cur)
     assert len(motion.objects) == 1 and len(r.objects) == 1
     static = _static(eng, cur)[1][0, 0]
-    expected, scales = align_objects(static, dyn, motion.labels, DSAConfig())
+    # DSA widths are pixels of a 640-wide image, scaled to the net width (as the training loss does)
+    expected, scales = align_objects(static, dyn, motion.labels, DSAConfig().scaled(static.shape[1] / 640))
     np.testing.assert_allclose(r.depth, expected, rtol=1e-5)
     obj = r.objects[0]
     assert obj.beta == pytest.approx(scales[0].beta) and obj.beta is not None and obj.fallback is None
