@@ -66,6 +66,10 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--crop", type=click.Choice(CROPS), default=None, help="Crop for --pred/--gt (default none).")
 @click.option("--flicker", "flicker_dirs", multiple=True, type=click.Path(file_okay=False),
               help="dimde-infer output folder(s): road and pixel flicker of their depth PNGs (repeatable).")
+@click.option("--boxes", "boxes", default=None, type=click.Path(dir_okay=False),
+              help="Hand-labelled boxes (JSON) to score the masks of the run folder given with --run against.")
+@click.option("--run", "run_dir", default=None, type=click.Path(file_okay=False),
+              help="A dimde-infer output folder made with --save mask (for --boxes).")
 @click.option("--ablation", is_flag=True, help="Full / no IEBins / no DSA / neither on generator scenarios (paper Table 2).")
 @click.option("--scenarios", is_flag=True, help="Moving-target tables on generator scenarios (paper Tables 6-8).")
 @click.option("--seed", "seed_text", default=None, help=f"Generator seeds, comma separated (default {','.join(map(str, EVAL_SEEDS))}).")
@@ -92,14 +96,16 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @debug_option
 @handle_errors
 def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | None, gt_dir: str | None,
-         flicker_dirs: tuple[str, ...],
+         flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
          motion_depth: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
-    if not (data or pred_dir or ablation or scenarios or flicker_dirs):
+    if (boxes is None) != (run_dir is None):
+        raise DimdeError("--boxes and --run go together")
+    if not (data or pred_dir or ablation or scenarios or flicker_dirs or boxes):
         raise DimdeError("nothing to do: pass --data DIR, --pred DIR --gt DIR, --flicker DIR, --ablation or --scenarios")
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
@@ -127,6 +133,12 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         out["flicker"] = [flicker_of_run(d) for d in flicker_dirs]
         text.extend(f"{r['source']}: road flicker {r['road_flicker']:.4f} (p90 {r['road_flicker_p90']:.4f}), pixel "
                     f"flicker {r['pixel_flicker']:.4f} over {r['pairs']} frame pairs" for r in out["flicker"])
+    if boxes:
+        from dimde_measure.boxes import score_run
+        r = out["boxes"] = score_run(run_dir, boxes)
+        text.append(f"{run_dir}: {r['found_rate']:.2f} of {r['boxes']} labelled cars found (>= "
+                    f"{100 * r['found_share']:.0f}% of the box masked), main cars {r['main_found_rate']:.2f}; "
+                    f"mask outside the boxes {100 * r['outside_share']:.2f}% of the frame ({r['frames']} frames)")
     gen_size = parse_size(size) if size else None
     if ablation or scenarios:
         b = load_bundle(bundle)

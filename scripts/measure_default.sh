@@ -51,10 +51,20 @@ for clip in "$KITTI_RAW" "$UDACITY"; do
   k=(); [ -d "$clip" ] && k=(--intrinsics 721.5377,721.5377,609.5593,172.854)
   for g in no-ground-scale ground-scale; do
     rm -rf "$TMP/$name-$g"
-    dimde-infer "$clip" --out "$TMP/$name-$g" --$g "${k[@]}" --threads 1 --quiet
+    dimde-infer "$clip" --out "$TMP/$name-$g" --$g "${k[@]}" --save mask --threads 1 --quiet
     echo "$name --$g: $(dimde-eval --flicker "$TMP/$name-$g")" | tee -a "$FIG/flicker.txt"
   done
 done
+# moving cars on the Udacity clip against the hand-labelled boxes shipped with the tests
+if [ -e "$UDACITY" ]; then
+  dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-ground-scale" \
+    --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
+  for md in motion-depth; do
+    rm -rf "$TMP/ud-$md"
+    dimde-infer "$UDACITY" --out "$TMP/ud-$md" --$md --save mask --threads 1 --quiet
+    dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-$md" | tee -a "$FIG/udacity_boxes.txt"
+  done
+fi
 
 # speed: the net sizes, a 1280x720 clip with colour previews and the preview video
 dimde-bench --bundle "$BUNDLE" --frames 40 --warmup 5 --threads 1 --no-pytorch --markdown \

@@ -146,3 +146,22 @@ def test_deblock_removes_the_sub_pixel_grid_and_keeps_the_scene() -> None:
     holes = ramp.copy()
     holes[3, 3] = 0.0
     assert deblock(holes) is holes                                          # invalid pixels: left alone
+
+
+def test_box_scores_count_found_cars_and_false_area(tmp_path: Path) -> None:
+    from dimde_measure.boxes import score_mask
+
+    mask = np.zeros((100, 200), np.uint8)
+    mask[10:30, 10:50] = 255          # covers the first box fully
+    mask[60:62, 100:110] = 255        # 20 px outside every box
+    res = score_mask(mask, [{"box": [10, 10, 50, 30], "main": True}, {"box": [120, 50, 160, 90]}])
+    assert [b["found"] for b in res["boxes"]] == [True, False]
+    assert res["outside_share"] == pytest.approx(20 / 20000)
+
+
+def test_shipped_box_labels_are_well_formed() -> None:
+    import json as _json
+    labels = _json.loads((Path(__file__).parent / "data" / "udacity_solidWhiteRight_boxes.json").read_text())
+    boxes = [b for f in labels["frames"].values() for b in f]
+    assert len(labels["frames"]) == 4 and sum(b.get("main", False) for b in boxes) == 8
+    assert all(0 <= b["box"][0] < b["box"][2] <= 960 and 0 <= b["box"][1] < b["box"][3] <= 540 for b in boxes)
