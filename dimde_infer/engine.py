@@ -67,9 +67,11 @@ class EngineConfig:
     # --ablation --size 640x192 [--motion-scale 1])
     motion_scale: int = 2
     # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
-    # "aspect" keeps the source's aspect at about the bundle's pixel count (multiples of 32, so square
-    # pixels stay nearly square); "squash" resizes to the bundle's size whatever the aspect
-    fit: str = "aspect"
+    # "squash" resizes to the bundle's size whatever the aspect; "aspect" keeps the source's aspect at
+    # about the bundle's pixel count (multiples of 32, pixels stay nearly square). The default model was
+    # trained at one aspect (10:3) and scores better squashed: DGP frames (1.6:1) Abs Rel 0.414 squashed
+    # against 0.512 aspect-kept (scripts/measure_default.sh, docs/figures/real_dgp*.txt)
+    fit: str = "squash"
     # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles;
     # dimde-bench --size)
     net_size: tuple[int, int] | None = None

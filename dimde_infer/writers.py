@@ -5,9 +5,12 @@ Depth arrays are float32 [H, W] metres at the source size with 0 = invalid.
 """
 from __future__ import annotations
 
+import contextlib
+
 import io
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Iterator
 
 import cv2
 import numpy as np
@@ -216,6 +219,21 @@ def write_ply(path: Path, depth: np.ndarray, frame_bgr: np.ndarray, K: np.ndarra
     return int(xyz.shape[0])
 
 
+@contextlib.contextmanager
+def _quiet_opencv() -> Iterator[None]:
+    """OpenCV's own log silenced for the block (its error lines when an encoder is missing)."""
+    log = getattr(getattr(cv2, "utils", None), "logging", None)
+    if log is None:
+        yield
+        return
+    old = log.getLogLevel()
+    log.setLogLevel(log.LOG_LEVEL_SILENT)
+    try:
+        yield
+    finally:
+        log.setLogLevel(old)
+
+
 PREVIEW_CODECS = ("avc1", "mp4v")   # H.264 first; MPEG-4 Part 2 when OpenCV's FFmpeg has no H.264 encoder
 CODEC_NAMES = {"avc1": "H.264", "mp4v": "MPEG-4 Part 2"}
 
@@ -233,7 +251,8 @@ class PreviewVideoWriter:
         tmp = self._ctx.__enter__()
         self.codec = ""
         for codec in PREVIEW_CODECS:      # H.264 where this OpenCV build has an encoder, else MPEG-4 Part 2
-            self._writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*codec), float(fps), size_wh)
+            with _quiet_opencv():         # a missing encoder is expected here, not an error to print
+                self._writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*codec), float(fps), size_wh)
             if self._writer.isOpened():
                 self.codec = codec
                 break

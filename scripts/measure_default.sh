@@ -36,8 +36,8 @@ for fmt in kitti:kitti_object dgp:tri_dgp; do
       --no-progress | tee "$FIG/real_$f.md"
     dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --camera-height 1.65 --no-progress \
       --json "$FIG/real_${f}_metric.json" | tee "$FIG/real_${f}_metric.txt"
-    dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit squash --no-progress \
-      | tee "$FIG/real_${f}_squash.txt"
+    dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit aspect --no-progress \
+      | tee "$FIG/real_${f}_aspect.txt"
   fi
 done
 

@@ -95,7 +95,7 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     assert s["intrinsics"]["source"].startswith("assumed: square pixels, horizontal field of view 70 degrees")
     K = s["intrinsics"]["K"]
     assert K[0][0] == K[1][1] == pytest.approx(0.5 * w / np.tan(np.radians(35.0)))   # fx = fy
-    assert s["engine"]["fit"] == "aspect" and s["engine"]["net_size"][0] % 32 == 0
+    assert s["engine"]["fit"] == "squash" and s["engine"]["net_size"][0] % 32 == 0
     assert _temp_leftovers(out) == []
 
 
