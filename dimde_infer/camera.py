@@ -7,7 +7,9 @@ the principal point at the image centre.
 """
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -82,3 +84,55 @@ def normalised(k: np.ndarray, height: int, width: int) -> list[list[float]]:
     kn[0] /= width
     kn[1] /= height
     return kn.tolist()
+
+
+def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]:
+    """`fx,fy,cx,cy` (pixels) or a JSON file -> ((fx, fy, cx, cy), description); InputError if bad.
+
+    JSON: {"fx", "fy", "cx", "cy"} or {"K": 3x3}, or Open3D's {"intrinsic_matrix": 9 values
+    column-major}; optional "width"/"height" say which image size they refer to (kept for scaling).
+    """
+    path = Path(text)
+    if text.lower().endswith(".json") or path.is_file():
+        return _intrinsics_from_json(path), f"file {path}"
+    parts = text.split(",")
+    try:
+        vals = tuple(float(v) for v in parts)
+    except ValueError:
+        raise InputError(f"bad --intrinsics {text!r}: expected fx,fy,cx,cy (pixels) or a JSON file") from None
+    if len(vals) != 4:
+        raise InputError(f"bad --intrinsics {text!r}: expected 4 numbers fx,fy,cx,cy (pixels)")
+    _check_focal(vals, text)
+    return (vals[0], vals[1], vals[2], vals[3]), "command line"
+
+
+def _check_focal(vals: tuple[float, ...], what: str) -> None:
+    """InputError unless fx, fy > 0 and all four values finite."""
+    if not all(math.isfinite(v) for v in vals) or vals[0] <= 0 or vals[1] <= 0:
+        raise InputError(f"bad intrinsics {what}: fx, fy must be positive and all values finite")
+
+
+def _intrinsics_from_json(path: Path) -> tuple[float, float, float, float]:
+    """Read (fx, fy, cx, cy) from a JSON intrinsics file (see parse_intrinsics)."""
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise InputError(f"--intrinsics file {path} does not exist") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"--intrinsics file {path}: cannot read JSON ({type(exc).__name__})") from None
+    try:
+        if all(k in data for k in ("fx", "fy", "cx", "cy")):
+            vals = tuple(float(data[k]) for k in ("fx", "fy", "cx", "cy"))
+        elif "K" in data:
+            K = np.asarray(data["K"], dtype=np.float64).reshape(3, 3)
+            vals = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        elif "intrinsic_matrix" in data:
+            K = np.asarray(data["intrinsic_matrix"], dtype=np.float64).reshape(3, 3).T  # column-major
+            vals = (K[0, 0], K[1, 1], K[0, 2], K[1, 2])
+        else:
+            raise KeyError("fx/fy/cx/cy, K or intrinsic_matrix")
+    except (KeyError, TypeError, ValueError) as exc:
+        raise InputError(f"--intrinsics file {path}: expected fx, fy, cx, cy, K or intrinsic_matrix ({exc})") from None
+    vals = tuple(float(v) for v in vals)
+    _check_focal(vals, str(path))
+    return (vals[0], vals[1], vals[2], vals[3])
