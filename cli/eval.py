@@ -47,12 +47,18 @@ def _metric_line(name: str, metrics: dict[str, Any]) -> str:
             f"median GT/pred scale {med:.3f} (1 = metric)")
 
 
+def _f(v: Any, spec: str) -> str:
+    """A figure for the one-line summary: '-' where there is none (NaN: no such pixels in the data)."""
+    return "-" if v is None or (isinstance(v, float) and v != v) else format(v, spec)
+
+
 def _row_line(name: str, r: dict[str, Any]) -> str:
-    """One line of a summary row (see dimde_measure.evaluate.summarise)."""
-    return (f"{name}: AbsRel {r['abs_rel']:.4f}  SqRel {r['sq_rel']:.4f}  RMSE {r['rmse']:.3f}  "
-            f"RMSElog {r['rmse_log']:.4f}  d1 {r['a1']:.3f}  d2 {r['a2']:.3f}  d3 {r['a3']:.3f}  | "
-            f"dynamic AbsRel {r['dyn_abs_rel']:.4f}  B-RMSE {r['b_rmse']:.3f}  error bias {r['error_bias_pct']:.1f}% "
-            f"({r['objects']} object-frames)  [median scaling; global-scale AbsRel {r['global_abs_rel']:.4f}]")
+    """One line of a summary row (see dimde_measure.evaluate.summarise); '-' for figures the data cannot give."""
+    dyn = (f"dynamic AbsRel {_f(r['dyn_abs_rel'], '.4f')}  B-RMSE {_f(r['b_rmse'], '.3f')}  error bias "
+           f"{_f(r['error_bias_pct'], '.1f')}% ({r['objects']} object-frames)") if r["objects"] else "no moving objects"
+    return (f"{name}: AbsRel {_f(r['abs_rel'], '.4f')}  SqRel {_f(r['sq_rel'], '.4f')}  RMSE {_f(r['rmse'], '.3f')}  "
+            f"RMSElog {_f(r['rmse_log'], '.4f')}  d1 {_f(r['a1'], '.3f')}  d2 {_f(r['a2'], '.3f')}  d3 {_f(r['a3'], '.3f')}  | "
+            f"{dyn}  [median scaling; global-scale AbsRel {_f(r['global_abs_rel'], '.4f')}]")
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

@@ -1,6 +1,6 @@
 """DepthEngine: one frame in, depth (metres), uncertainty, motion mask and object scales out.
 
-Data flow per frame (shared/DESIGN.md "Data flow per frame", docs/ARCHITECTURE.md):
+Data flow per frame (docs/ARCHITECTURE.md):
 resize to the net size and normalise -> motion (flow, ego-compensated mask, objects) at the net
 size -> static net (with `EngineConfig.motion_depth` the static net runs first and its net-size depth
 feeds the depth-aware motion test) -> dynamic net on M * I + motion channels (only when objects exist) -> T IEBins

@@ -4,7 +4,7 @@ Memory stays flat however long the video: at most `queue_size` decoded frames an
 results wait between the threads, latency statistics are fixed-size histograms, and per-frame
 records go straight to `frames.jsonl`.
 
-Output contract (shared/DESIGN.md): `depth/NNNNNN.png` always (NNNNNN = source frame index), optional
+Output contract (docs/ARCHITECTURE.md, "Run folder"): `depth/NNNNNN.png` always (NNNNNN = source frame index), optional
 `npy/`, `color/`, `mask/`, `ply/`, `preview.mp4`; `frames.jsonl` (a line per frame, appended only once
 all of that frame's files are renamed into place, so a line means "complete"); `run.json` (what the
 run is, written at start: lets `--resume` check it continues the same job); `summary.json` at the end.

@@ -1,6 +1,6 @@
 """Readers for real RGB + ground-truth depth frames: TUM / NYU / SUN RGB-D pairs and KITTI object + Velodyne.
 
-Decoding (see shared/data/README.md; all depths returned in metres, 0 = invalid):
+Decoding (the data sets' own conventions; all depths returned in metres, 0 = invalid):
   * TUM RGB-D: uint16 PNG / 5000;
   * NYU Depth v2 raw: 16-bit PGM whose samples are LITTLE-endian despite the format, raw Kinect
     disparity: depth = 351.3 / (1092.5 - raw), raw = 2047 invalid;

@@ -4,9 +4,7 @@ from __future__ import annotations
 
 import json
 
-import numpy as np
 import pytest
-from scipy.stats import spearmanr
 
 from dimde_infer import DepthEngine, EngineConfig, load_bundle
 from dimde_infer.bundle import default_bundle_path
@@ -27,18 +25,19 @@ def test_default_bundle_verifies_and_records_its_recipe() -> None:
     assert gflops < 10.0
 
 
-def test_default_model_depth_tracks_ground_truth_on_held_out_sequence() -> None:
-    seq = generate(SynthConfig(height=192, width=640, frames=4, seed=10_007, scenario="static"))
+def test_default_model_beats_the_picture_independent_prior_on_held_out_sequence() -> None:
+    """Median-scaled Abs Rel on a held-out street, against the flat-road prior that looks at no pixel:
+    an image-independent model (a row prior) cannot pass; the shipped model scores ~0.08 (README)."""
+    from dimde_measure.evaluate import ground_plane_prior
+    from dimde_measure.metrics import DepthScorer, MetricsConfig
+
+    seq = generate(SynthConfig(height=192, width=640, frames=4, seed=10_007, scenario="mixed"))
     engine = DepthEngine(None, EngineConfig(iterations=None, threads=1))
-    rhos = []
+    model, prior = DepthScorer(MetricsConfig()), DepthScorer(MetricsConfig())
     for i, frame in enumerate(seq.frames):
         res = engine.run(frame)
-        gt = seq.depth[i]
-        valid = (gt > 0.1) & (gt < 80) & (res.depth > 0)
-        if i == 0:
-            continue  # frame 0 has no previous frame
-        rhos.append(spearmanr(res.depth[valid], gt[valid]).correlation)
-    # Rank correlation with ground truth: ~0.05 for freshly initialised nets (tests/test_train.py),
-    # 0.79 measured for the shipped model here. Abs Rel is not asserted: the shipped model is
-    # undertrained and saturates far regions (README), so its Abs Rel on this long street is > 1.
-    assert np.mean(rhos) > 0.6, rhos
+        model.add(res.depth, seq.depth[i])
+        prior.add(ground_plane_prior(seq.K, *seq.depth[i].shape), seq.depth[i])
+    ours = model.result()["scalings"]["median"]["all"]["frame_mean"]["abs_rel"]
+    flat = prior.result()["scalings"]["median"]["all"]["frame_mean"]["abs_rel"]
+    assert ours < 0.2 and ours < 0.5 * flat, (ours, flat)
