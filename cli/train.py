@@ -66,13 +66,15 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @click.option("--lr", type=float, default=None, help="Adam learning rate.")
 @click.option("--threads", type=int, default=None,
               help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).")
+@click.option("--minutes", type=float, default=None,
+              help="Stop after this many minutes of training (checkpoint saved; --resume continues).")
 @click.option("--summary", is_flag=True, help="Print params/GFLOPs of the preset's nets at 640x192 and exit.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @debug_option
 @handle_errors
 def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str, steps: int | None,
          resume: bool, init: str | None, device: str, nproc: int, intrinsics: str | None, size: str | None, batch_size: int | None,
-         lr: float | None, threads: int | None, summary: bool, quiet: bool, debug: bool) -> None:
+         lr: float | None, threads: int | None, minutes: float | None, summary: bool, quiet: bool, debug: bool) -> None:
     """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
     from dimde_models.trainer import TrainConfig, train
 
@@ -97,6 +99,10 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
         changes["lr"] = lr
     if threads is not None:
         changes["num_threads"] = threads
+    if minutes is not None:
+        if not minutes > 0:
+            raise DimdeError(f"--minutes must be > 0, got {minutes}")
+        changes["max_minutes"] = minutes
     train_cfg = train_cfg.replace(**changes) if changes else train_cfg
     k = parse_floats(intrinsics, 4, "--intrinsics") if intrinsics else None
     result = train(list(data), out, model_cfg, train_cfg, steps=steps, resume=resume, device=device,

@@ -70,6 +70,7 @@ class TrainConfig:
     supervised_weight: float = 0.0    # weight of the supervised terms after prior_steps (0: self-supervised only)
     real_fraction: float = 0.0        # share of each later batch drawn from clips without GT (0: uniform)
     iebins_photo_stages: int = 0      # photometric loss on the last k IEBins stages only (0: every stage)
+    max_minutes: float | None = None  # stop (checkpoint saved) after this much wall time, whatever the steps
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -638,6 +639,8 @@ class _Run:
                         log.flush()
                     if step % self.train_cfg.ckpt_every == 0:
                         self.save(step)
+                    if self.train_cfg.max_minutes is not None and now - t0 > 60.0 * self.train_cfg.max_minutes:
+                        break                      # the time budget: saved below like a finished run
                     if bar is not None:
                         bar.update(1)
                         shown = {"loss": last["total"], **{k: last[k] for k in ("photo", "sup") if k in last}}

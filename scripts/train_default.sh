@@ -41,11 +41,20 @@ JSON
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
   local args=(--out "$WORK/$name" --config "$cfg" --steps "$steps" --device "$DEVICE" --threads "$THREADS" --quiet)
-  if [ -f "$WORK/$name/ckpt_last.pt" ]; then args+=(--resume); else args+=("$@"); fi
+  local resuming=0 skip=0 a
+  if [ -f "$WORK/$name/ckpt_last.pt" ]; then args+=(--resume); resuming=1; fi
+  for a in "$@"; do          # a resumed run keeps its own weights: drop --init PATH
+    if [ "$skip" -eq 1 ]; then skip=0; continue; fi
+    if [ "$resuming" -eq 1 ] && [ "$a" = "--init" ]; then skip=1; continue; fi
+    args+=("$a")
+  done
   dimde-train "${synth[@]}" "${real[@]}" "${args[@]}"
 }
-run prior "$WORK/config_a.json" "$STEPS_A"
+# EXTRA_A / EXTRA_B: more dimde-train options per run (scripts/train_gpu.sh passes --minutes)
+if [ "$STEPS_A" -gt 0 ]; then
+  run prior "$WORK/config_a.json" "$STEPS_A" ${EXTRA_A:-}
+fi
 if [ "$STEPS_B" -gt 0 ]; then
-  run mixed "$WORK/config_b.json" "$STEPS_B" --init "$WORK/prior/ckpt_last.pt"
+  run mixed "$WORK/config_b.json" "$STEPS_B" --init "$WORK/prior/ckpt_last.pt" ${EXTRA_B:-}
 fi
 echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt (export with dimde-export)"

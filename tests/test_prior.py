@@ -167,3 +167,10 @@ def test_slim_checkpoint_is_weights_only_and_starts_a_run(tiny_gt: Path, tmp_pat
             torch.testing.assert_close(back["static_net"][k], v, rtol=2e-3, atol=1e-4)
     res = train([tiny_gt], tmp_path / "b", None, tc, steps=1, progress=False, init=tmp_path / "slim.pt")
     assert res.step == 1
+
+
+def test_a_time_budget_stops_training_with_a_checkpoint(tiny_gt: Path, tmp_path: Path) -> None:
+    tc = TrainConfig(height=32, width=96, batch_size=2, iebins_steps=1, prior_steps=100, ckpt_every=1000,
+                     max_minutes=1e-6)
+    res = train([tiny_gt], tmp_path / "t", None, tc, steps=100, progress=False)
+    assert res.step == 1 and load_checkpoint(res.checkpoint)["step"] == 1
