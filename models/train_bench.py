@@ -25,7 +25,7 @@ from dimde_synth import SynthConfig, random_camera, write_sequence
 
 from . import build_models
 from .config import ModelConfig
-from .trainer import BatchPlan, TrainConfig, build_dataset, forward_losses, seed_everything
+from .trainer import BatchPlan, TrainConfig, build_dataset, forward_losses, seed_everything, to_layout
 
 PHASES = ("prior", "mixed", "self")
 PARTS = ("data", "static", "dynamic", "iebins", "pose", "losses", "backward", "optimiser")
@@ -115,6 +115,7 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
     model_cfg = cfg.model.replace(height=tc.height, width=tc.width)
     dataset = build_dataset(paths, tc, model_cfg.flow_scale)
     nets = build_models(model_cfg)
+    to_layout(nets, tc)
     params = [p for n, net in nets.items() if n != "dynamic_net" or tc.train_dynamic for p in net.parameters()]
     optimizer = torch.optim.Adam(params, lr=tc.lr)
     prior = cfg.phase == "prior"

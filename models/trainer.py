@@ -71,6 +71,7 @@ class TrainConfig:
     real_fraction: float = 0.0        # share of each later batch drawn from clips without GT (0: uniform)
     iebins_photo_stages: int = 0      # photometric loss on the last k IEBins stages only (0: every stage)
     max_minutes: float | None = None  # stop (checkpoint saved) after this much wall time, whatever the steps
+    channels_last: bool = True        # NHWC nets and inputs: oneDNN's fast path on CPU (static net fwd+bwd ~25% faster)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -201,6 +202,18 @@ def _dynamic_depth(nets: Mapping[str, nn.Module], target_n: torch.Tensor, batch:
     return depth, disp
 
 
+def _layout(x: torch.Tensor, cfg: TrainConfig) -> torch.Tensor:
+    """A net input [B, C, H, W] in the memory layout the nets use (channels_last or contiguous)."""
+    return x.contiguous(memory_format=torch.channels_last) if cfg.channels_last else x
+
+
+def to_layout(nets: Mapping[str, nn.Module], cfg: TrainConfig) -> None:
+    """Put every net's weights in the training memory layout (in place)."""
+    if cfg.channels_last:
+        for net in nets.values():
+            net.to(memory_format=torch.channels_last)
+
+
 def _no_timer(_part: str) -> contextlib.AbstractContextManager:
     """The default `forward_losses` timer: times nothing."""
     return contextlib.nullcontext()
@@ -217,7 +230,7 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
     "iebins", "pose", "losses") for dimde-bench --train.
     """
     with timer("static"):
-        target_n = normalise(batch["target_aug"])
+        target_n = _layout(normalise(batch["target_aug"]), train_cfg)
         static = nets["static_net"](target_n)
         _, _, h, w = target_n.shape
         # Paper "Multi-Scale Depth Prediction": every scale upsampled to full resolution before the loss
@@ -245,7 +258,8 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
     else:
         with timer("pose"):
             poses = predict_poses(nets["pose_net"], target_n,
-                                  [normalise(batch["prev_aug"]), normalise(batch["next_aug"])])
+                                  [_layout(normalise(batch["prev_aug"]), train_cfg),
+                                   _layout(normalise(batch["next_aug"]), train_cfg)])
         with timer("losses"):
             views = Views(target=batch["target"], sources=[batch["prev"], batch["next"]], poses=poses,
                           k=batch["K"], k_inv=batch["K_inv"], mask=batch["mask"], labels=batch["labels"])
@@ -546,6 +560,7 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
               for p in net.parameters()]
     optimizer = torch.optim.Adam(params, lr=train_cfg.lr, betas=(0.9, 0.999), weight_decay=train_cfg.weight_decay)
     start = 0
+    to_layout(nets, train_cfg)
     if init is not None:
         _init_weights(load_checkpoint(init, device), nets, model_cfg, str(init))
     if resume:
