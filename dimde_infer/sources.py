@@ -198,6 +198,17 @@ class SingleImageSource:
             yield Frame(index=0, time_s=None, image=self.image, name=self.path.name)
 
 
+# FFmpeg's "tty" demuxer decodes any text file as a video of rendered characters (codec "ansi")
+TEXT_CODECS = ("ansi", "tty")
+
+
+def _looks_like_text(path: Path) -> bool:
+    """Whether a file's first 4 KiB are printable text (no video container starts so)."""
+    with open(path, "rb") as f:
+        head = f.read(4096)
+    return bool(head) and all(b in b"\t\n\r\f" or 32 <= b < 127 for b in head)
+
+
 class VideoSource:
     """Frames of a video file decoded by cv2 (FFmpeg); time stamps from the container."""
 
@@ -208,6 +219,9 @@ class VideoSource:
         self.opts = opts
         cap = self._open()
         try:
+            codec = int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little").decode("latin-1").strip("\x00 ")
+            if codec.lower() in TEXT_CODECS or _looks_like_text(path):
+                raise InputError(f"{path}: a text file, not a video (FFmpeg would render its characters as frames)")
             ok, first = cap.read()
             if not ok or first is None:
                 raise InputError(f"{path}: video has no decodable frames")

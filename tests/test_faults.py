@@ -210,3 +210,11 @@ def test_a_fake_static_net_fails_the_smoke_test_before_any_output(tiny_bundle: P
     out = tmp_path / "out"
     _one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", bundle))
     assert not out.exists()
+
+
+def test_a_text_file_is_not_a_video(tiny_bundle: Path, tmp_path: Path) -> None:
+    text = tmp_path / "LICENSE.txt"
+    text.write_text("Permission is hereby granted, free of charge, to any person obtaining a copy\n" * 40)
+    out = tmp_path / "out"
+    _one_line_error(_infer(text, "--out", out, "--bundle", tiny_bundle), "a text file, not a video")
+    assert not out.exists()
