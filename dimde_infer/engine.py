@@ -307,7 +307,6 @@ class DepthEngine:
         self._prev_motion: np.ndarray | None = None
         self._log_scale: float | None = None
         self._ground = GroundScale(self.cfg.ground)
-        self._static_only: np.ndarray | None = None
 
     # ------------------------------------------------------------------ state
 
@@ -509,9 +508,7 @@ class DepthEngine:
                                   None if static is None else static[1][0, 0])
         else:
             static = self._static(x, clock, flags)
-        self._static_only = None
-        depth_net, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
-        background = self._static_only if labels_net is not None and depth_net is not None else None
+        depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
         scale = 1.0
         if self.cfg.temporal and depth_net is not None:
             scale = self._temporal(depth_net, None if motion is None else motion.mask)
@@ -557,14 +554,15 @@ class DepthEngine:
 
     def _net_depth(self, x: np.ndarray, static: list[np.ndarray] | None, motion: MotionResult | None,
                    clock: _Clock, flags: list[str],
-                   ) -> tuple[np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
-        """Depth [H, W] and sigma [h, w] at the net size (metres), object scales, labels used; None on NaN.
+                   ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
+        """Depth [H, W], the depth before objects were composited (None without objects), sigma [h, w] at
+        the net size (metres), object scales, labels used; None on NaN.
 
         static: this frame's static net outputs (`_static`), None when they were not finite.
         """
         g = self.geometry
         if static is None:
-            return None, None, [], None
+            return None, None, None, [], None
         _disp, depth, depth_lr, context, hidden = static
         depth2 = depth[0, 0]
         dyn = labels = None
@@ -589,11 +587,12 @@ class DepthEngine:
                 sigma_lr = sigma_t[0, 0]
                 clock.lap("upsample")
         scales: list[Any] = []
-        self._static_only = depth2.astype(np.float32)     # the depth before objects are composited
+        background = None
         if dyn is not None and labels is not None:
+            background = depth2.astype(np.float32)
             depth2, scales = self._composite(depth2, dyn, labels)
             clock.lap("dsa")
-        return depth2.astype(np.float32), sigma_lr, scales, labels
+        return depth2.astype(np.float32), background, sigma_lr, scales, labels
 
     def _finish(self, frame: np.ndarray, K_src: np.ndarray, depth_net: np.ndarray | None,
                 sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,

@@ -36,7 +36,7 @@ _PNG_FILTERS = {"sub": "IMWRITE_PNG_FILTER_SUB", "none": "IMWRITE_PNG_FILTER_NON
 def _encode_png(image: np.ndarray, compression: int = 1, png_filter: str | None = None) -> bytes:
     """PNG bytes of a uint8/uint16 image (grey [H, W] or BGR [H, W, 3]); png_filter "sub" / "none" / None."""
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
-    flag = getattr(cv2, _PNG_FILTERS.get(png_filter or "", ""), None) if png_filter else None
+    flag = getattr(cv2, _PNG_FILTERS[png_filter], None) if png_filter else None
     if flag is not None and hasattr(cv2, "IMWRITE_PNG_FILTER"):
         params += [cv2.IMWRITE_PNG_FILTER, flag]
     ok, buf = cv2.imencode(".png", image, params)

@@ -21,9 +21,6 @@ from dimde_infer.motion import FlowEstimator, MotionConfig, MotionResult, estima
 from dimde_infer.sources import (IMAGE_EXTENSIONS, ImageFolderSource, SourceOptions, StreamBrokenError,
                                  VideoSource, natural_key, read_image)
 
-# KITTI-like normalised intrinsics (ManyDepth's), kept for old checkpoints and tests; clips without
-# intrinsics now get square pixels at dimde_infer.camera.DEFAULT_FOV_DEG.
-DEFAULT_K_NORM = ((0.58, 0.0, 0.5), (0.0, 1.92, 0.5), (0.0, 0.0, 1.0))
 MIN_FRAMES = 3
 
 

@@ -27,6 +27,7 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import DataLoader
 
+from dimde_infer import camera
 from dimde_infer.atomic import atomic_path, atomic_write_text
 from dimde_infer.errors import DimdeError
 from dimde_infer.motion import MotionConfig
@@ -164,14 +165,6 @@ def seed_everything(seed: int) -> None:
 def normalise(rgb: torch.Tensor) -> torch.Tensor:
     """RGB [B, 3, H, W] in [0, 1] -> net input (x - mean) / std."""
     return (rgb - NORM_MEAN) / NORM_STD
-
-
-def intrinsics_norm(k: np.ndarray, height: int, width: int) -> list[list[float]]:
-    """K 3x3 (pixels) -> normalised K (row 0 / W, row 1 / H) as nested lists."""
-    kn = np.array(k, dtype=np.float64)
-    kn[0] /= width
-    kn[1] /= height
-    return kn.tolist()
 
 
 def predict_poses(pose_net: nn.Module, target_n: torch.Tensor,
@@ -573,7 +566,7 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
         raise DimdeError(f"--steps must be >= 0, got {total}")
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
-    k_norm = intrinsics_norm(dataset.clips[0].k, train_cfg.height, train_cfg.width)
+    k_norm = camera.normalised(dataset.clips[0].k, train_cfg.height, train_cfg.width)
     run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev,
                describe_data(data_paths, dataset), info)
     plan: Any = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total),

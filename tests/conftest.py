@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -86,3 +87,13 @@ def moving_frames() -> list:
         f[y0:y0 + block.shape[0], x0:x0 + block.shape[1]] = block
         frames.append(f)
     return frames
+
+
+def assert_one_line_error(result: Any, *needles: str) -> None:
+    """Exit code 2, a single `error: ...` line on stderr that contains every needle, no traceback."""
+    assert result.exit_code == 2, (result.exit_code, result.stderr)
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
+    assert "Traceback" not in result.stderr + result.stdout
+    for n in needles:
+        assert n in lines[0], lines[0]

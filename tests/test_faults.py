@@ -17,18 +17,11 @@ from click.testing import CliRunner
 from dimde_cli.infer import main as infer_main
 from dimde_infer.runfolder import RunLock
 
+from conftest import assert_one_line_error
+
 
 def _infer(*args: Any) -> Any:
     return CliRunner().invoke(infer_main, [str(a) for a in args], catch_exceptions=False)
-
-
-def _one_line_error(res: Any, *needles: str) -> None:
-    assert res.exit_code == 2, (res.exit_code, res.stderr)
-    lines = res.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), res.stderr
-    assert "Traceback" not in res.stderr + res.stdout
-    for n in needles:
-        assert n in lines[0], lines[0]
 
 
 def _hashes(folder: Path) -> dict[str, str]:
@@ -52,7 +45,7 @@ def rgbd(tmp_path: Path) -> Path:
 @pytest.mark.parametrize("extra", [[], ["--overwrite"], ["--save", "color"]])
 def test_input_inside_out_is_refused_and_nothing_changes(tiny_bundle: Path, rgbd: Path, extra: list) -> None:
     before = _hashes(rgbd)
-    _one_line_error(_infer(rgbd / "color", "--out", rgbd, "--bundle", tiny_bundle, *extra), "lies inside --out")
+    assert_one_line_error(_infer(rgbd / "color", "--out", rgbd, "--bundle", tiny_bundle, *extra), "lies inside --out")
     assert _hashes(rgbd) == before and not (rgbd / "run.json").exists()
 
 
@@ -73,11 +66,11 @@ def test_symlinked_output_folder_is_refused(tiny_bundle: Path, rgbd: Path, tmp_p
     out = tmp_path / "out"
     out.mkdir()
     os.symlink(victim, out / "depth")
-    _one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", tiny_bundle, "--overwrite"), "symbolic link")
+    assert_one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", tiny_bundle, "--overwrite"), "symbolic link")
     assert (victim / "000000.png").read_bytes() == b"precious" and sorted(os.listdir(victim)) == ["000000.png"]
     link = tmp_path / "linked_out"
     os.symlink(victim, link)
-    _one_line_error(_infer(rgbd / "color", "--out", link, "--bundle", tiny_bundle), "symbolic link")
+    assert_one_line_error(_infer(rgbd / "color", "--out", link, "--bundle", tiny_bundle), "symbolic link")
 
 
 def test_a_locked_folder_is_refused_and_a_stale_lock_taken_over(tiny_bundle: Path, rgbd: Path, tmp_path: Path) -> None:
@@ -86,7 +79,7 @@ def test_a_locked_folder_is_refused_and_a_stale_lock_taken_over(tiny_bundle: Pat
     lock = RunLock(out)
     lock.acquire()
     try:
-        _one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", tiny_bundle, "--quiet"), "in use")
+        assert_one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", tiny_bundle, "--quiet"), "in use")
     finally:
         lock.release()
     (out / ".dimde.lock").write_text("12345\n")      # left by a killed run: no process holds it
@@ -112,7 +105,7 @@ def test_resume_refuses_a_replaced_input(tiny_bundle: Path, tmp_path: Path) -> N
     assert len(run["run_id"]) == 32 and run["input_fingerprint"]["kind"] == "file"
     before = _hashes(out)
     write(1)                                          # same path, other content
-    _one_line_error(_infer(video, "--out", out, "--bundle", tiny_bundle, "--resume"), "not the same file")
+    assert_one_line_error(_infer(video, "--out", out, "--bundle", tiny_bundle, "--resume"), "not the same file")
     assert _hashes(out) == before
 
 
@@ -134,7 +127,7 @@ def test_bad_manifest_values_are_one_line_errors(tiny_bundle: Path, rgbd: Path, 
     node[path[-1]] = value
     (bundle / "manifest.json").write_text(json.dumps(m))
     out = tmp_path / "out"
-    _one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", bundle), needle)
+    assert_one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", bundle), needle)
     assert not out.exists()                           # refused before any output
 
 
@@ -167,7 +160,7 @@ def test_no_command_runs_code_from_a_checkpoint(tmp_path: Path, tiny_bundle: Pat
                       (bench_main, ["--bundle", tiny_bundle, "--checkpoint", evil, "--frames", "1"]),
                       (train_main, ["--data", seq, "--out", run_dir, "--resume", "--steps", "1", "--quiet"])):
         res = CliRunner().invoke(cmd, [str(a) for a in args], catch_exceptions=False)
-        _one_line_error(res, "objects other than tensors")
+        assert_one_line_error(res, "objects other than tensors")
         assert not marker.exists()
 
 
@@ -183,7 +176,7 @@ def test_os_errors_are_one_line(tmp_path: Path, tiny_bundle: Path) -> None:
     depth.mkdir()
     for i in range(2):
         cv2.imwrite(str(depth / f"{i:06d}.png"), np.full((8, 8), 2560, np.uint16))
-    _one_line_error(CliRunner().invoke(eval_main, ["--flicker", str(tmp_path), "--json", str(folder)],
+    assert_one_line_error(CliRunner().invoke(eval_main, ["--flicker", str(tmp_path), "--json", str(folder)],
                                        catch_exceptions=False), "a_folder.json")
 
 
@@ -208,7 +201,7 @@ def test_a_fake_static_net_fails_the_smoke_test_before_any_output(tiny_bundle: P
     m["graphs"]["static_net"]["size_bytes"] = (bundle / "static_net.onnx").stat().st_size
     (bundle / "manifest.json").write_text(json.dumps(m))
     out = tmp_path / "out"
-    _one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", bundle))
+    assert_one_line_error(_infer(rgbd / "color", "--out", out, "--bundle", bundle))
     assert not out.exists()
 
 
@@ -216,5 +209,5 @@ def test_a_text_file_is_not_a_video(tiny_bundle: Path, tmp_path: Path) -> None:
     text = tmp_path / "LICENSE.txt"
     text.write_text("Permission is hereby granted, free of charge, to any person obtaining a copy\n" * 40)
     out = tmp_path / "out"
-    _one_line_error(_infer(text, "--out", out, "--bundle", tiny_bundle), "a text file, not a video")
+    assert_one_line_error(_infer(text, "--out", out, "--bundle", tiny_bundle), "a text file, not a video")
     assert not out.exists()

@@ -20,6 +20,8 @@ from click.testing import CliRunner
 from dimde_cli.infer import main
 from dimde_infer import DepthEngine, EngineConfig, InferOptions, run_video
 
+from conftest import assert_one_line_error
+
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 
@@ -32,16 +34,6 @@ def _cli(*args: Any) -> Any:
 def _temp_leftovers(folder: Path) -> list[str]:
     """Temp files of atomic writes (hidden .NAME.xxx.tmp*) left anywhere under folder."""
     return [str(p) for p in folder.rglob(".*") if ".tmp" in p.name]
-
-
-def _assert_one_line_error(result: Any, *needles: str) -> None:
-    """Exit code 2, a single `error: ...` line on stderr that contains every needle, no traceback."""
-    assert result.exit_code == 2, (result.exit_code, result.stderr)
-    lines = result.stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), result.stderr
-    assert "Traceback" not in result.stderr + result.stdout
-    for n in needles:
-        assert n in lines[0], lines[0]
 
 
 def _jsonl(path: Path) -> list[dict]:
@@ -161,35 +153,35 @@ def _bad_input(tmp_path: Path, case: str, synth_seq: Path) -> Path:
 def test_bad_inputs(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, case: str, needle: str) -> None:
     out = tmp_path / "out"
     res = _cli(_bad_input(tmp_path, case, synth_seq), "--out", out, "--bundle", tiny_bundle)
-    _assert_one_line_error(res, needle)
+    assert_one_line_error(res, needle)
     assert not out.exists()          # nothing written for an input that cannot be read
 
 
 def test_bad_output_paths(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
     a_file = tmp_path / "file.txt"
     a_file.write_text("x")
-    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", a_file, "--bundle", tiny_bundle), "is a file")
-    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", a_file / "sub", "--bundle", tiny_bundle),
+    assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", a_file, "--bundle", tiny_bundle), "is a file")
+    assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", a_file / "sub", "--bundle", tiny_bundle),
                            "not writable")
     assert a_file.read_text() == "x"
     if os.geteuid() != 0:            # root ignores permission bits
         ro = tmp_path / "ro"
         ro.mkdir()
         ro.chmod(0o500)
-        _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", ro / "x", "--bundle", tiny_bundle),
+        assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", ro / "x", "--bundle", tiny_bundle),
                                "not writable")
 
 
 def test_missing_and_tampered_bundle(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
-    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tmp_path / "nobundle"),
+    assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tmp_path / "nobundle"),
                            "nobundle")
     bad = tmp_path / "tampered"
     shutil.copytree(tiny_bundle, bad)
     blob = bytearray((bad / "iebins_step.onnx").read_bytes())
     blob[-10] ^= 0xFF
     (bad / "iebins_step.onnx").write_bytes(bytes(blob))
-    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", bad), "iebins_step.onnx", "sha256")
+    assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", bad), "iebins_step.onnx", "sha256")
     assert not out.exists()
 
 
@@ -203,20 +195,20 @@ def test_missing_and_tampered_bundle(tiny_bundle: Path, synth_seq: Path, tmp_pat
 ])
 def test_bad_options(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, args: list, needle: str) -> None:
     res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "out", "--bundle", tiny_bundle, *args)
-    _assert_one_line_error(res, needle)
+    assert_one_line_error(res, needle)
 
 
 def test_existing_run_needs_resume_or_overwrite(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     assert _cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--quiet",
                 "--max-frames", "4").exit_code == 0
-    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle),
+    assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle),
                            "already holds a dimde-infer run")
     (out / "depth" / ".000009.png.k1ll3d.tmp.png").write_bytes(b"half")   # a killed run's temp file
     (out / "notes.txt").write_text("mine")                                 # the user's own file
     before = sorted(p.name for p in (out / "depth").iterdir())
     # a file the run did not write: refused, nothing deleted
-    _assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--overwrite",
+    assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--overwrite",
                                 "--max-frames", "2"), "besides a dimde-infer run's outputs, e.g. notes.txt")
     assert sorted(p.name for p in (out / "depth").iterdir()) == before and (out / "notes.txt").read_text() == "mine"
     (out / "notes.txt").unlink()
@@ -225,7 +217,7 @@ def test_existing_run_needs_resume_or_overwrite(tiny_bundle: Path, synth_seq: Pa
     assert res.exit_code == 0
     assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.png", "000001.png"]
     assert len(_jsonl(out / "frames.jsonl")) == 2
-    _assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--resume"),
+    assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--resume"),
                            "different input")
 
 
@@ -290,7 +282,7 @@ def test_broken_stream_writes_good_frames(tiny_bundle: Path, synth_seq: Path, tm
                            "--bundle", str(tiny_bundle), "--save", "npy", "--threads", "1"],
                           capture_output=True, text=True, timeout=120)
     res = type("R", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})
-    _assert_one_line_error(res, f"stream broke at source frame {good} of 10")
+    assert_one_line_error(res, f"stream broke at source frame {good} of 10")
     assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{k:06d}.png" for k in range(good)]
     for p in (out / "depth").iterdir():
         assert cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape == (60, 200)
@@ -373,5 +365,5 @@ def test_unavailable_provider_is_a_user_error(tiny_bundle: Path, synth_seq: Path
     if "CUDAExecutionProvider" in ort.get_available_providers():
         pytest.skip("this onnxruntime has CUDA")
     res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "o", "--bundle", tiny_bundle, "--provider", "cuda")
-    _assert_one_line_error(res, "provider 'cuda' is not available")
+    assert_one_line_error(res, "provider 'cuda' is not available")
     assert not (tmp_path / "o").exists()

@@ -16,7 +16,7 @@ from dimde_cli.train import main as train_cli  # noqa: E402
 from dimde_infer.errors import DimdeError, InputError  # noqa: E402
 from dimde_synth import SynthConfig, generate, write_sequence  # noqa: E402
 from dimde_models.config import ModelConfig  # noqa: E402
-from dimde_models.data import (DEFAULT_K_NORM, AugmentConfig, DataConfig, TripletDataset, open_clips,  # noqa: E402
+from dimde_models.data import (AugmentConfig, DataConfig, TripletDataset, open_clips,  # noqa: E402
                                read_folder, read_gt_sequence, read_kitti, read_video)
 from dimde_models.trainer import (CHECKPOINT_FORMAT, TrainConfig, _Run, forward_losses, load_checkpoint,  # noqa: E402
                                   nets_from_checkpoint, predict_depth, train)
@@ -53,16 +53,6 @@ def _frames(n: int, h: int = 40, w: int = 64) -> list[np.ndarray]:
         f[..., 1] = np.arange(w, dtype=np.uint8)[None, :]
         out.append(f)
     return out
-
-
-def _default_k(h: int, w: int) -> np.ndarray:
-    k = np.array(DEFAULT_K_NORM, dtype=np.float64)
-    k[0] *= w
-    k[1] *= h
-    return k
-
-
-# ---------------------------------------------------------------- readers
 
 
 def test_folder_reader_natural_order_size_and_default_k(tmp_path):
