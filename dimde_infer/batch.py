@@ -21,7 +21,6 @@ from .errors import DimdeError, InputError
 from .sources import IMAGE_EXTENSIONS, natural_key
 
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".gif")
-BACKENDS = ("none", "local", "auto")
 
 
 @dataclass(frozen=True)
