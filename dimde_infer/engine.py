@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import cv2
@@ -35,6 +35,7 @@ from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
                      resize_labels, resize_motion)
+from .motion.screen import ScreenConfig, screen_objects, snap_to_road
 from .sources import to_bgr_uint8
 
 MAX_ITERATIONS = 8
@@ -86,6 +87,9 @@ class EngineConfig:
     # exactly what they are without DSA (between steps, the aligned cells feed the GRU and the ratio
     # upsampling, a head never trained so, and moved 7-19% of static pixels by over 1%)
     dsa_between_steps: bool = False
+    # objects screened against the road plane fitted in the static depth (motion.screen): blobs above
+    # the horizon (sky, tree tops) and flat on the road (markings, shadows) are dropped
+    screen: ScreenConfig = field(default_factory=ScreenConfig)
 
 
 @dataclass(frozen=True)
@@ -504,10 +508,18 @@ class DepthEngine:
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             static = self._static(x, clock, flags)
-            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock,
-                                  None if static is None else static[1][0, 0])
+            depth_m = None if static is None else static[1][0, 0]
+            if depth_m is not None and self.cfg.screen.snap_road > 0:
+                K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], depth_m.shape)
+                fit = fit_ground(depth_m, K_net, None, self.cfg.screen.ground)
+                if fit is not None:
+                    depth_m = snap_to_road(depth_m, K_net, fit, self.cfg.screen.snap_road)
+            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m)
         else:
             static = self._static(x, clock, flags)
+        if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
+            motion = self._screen(motion, static[1][0, 0], p.K_src, p.frame.shape[:2])
+            clock.lap("screen")
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
         scale = 1.0
         if self.cfg.temporal and depth_net is not None:
@@ -529,6 +541,16 @@ class DepthEngine:
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
         return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
                             flags, clock, ground, background)
+
+    def _screen(self, motion: MotionResult, depth: np.ndarray, K_src: np.ndarray,
+                src_hw: tuple[int, int]) -> MotionResult:
+        """Motion (net size) without the objects that float above the horizon or lie flat on the road
+        of the static net-size depth [H, W] (metres, model scale)."""
+        K_net = scale_intrinsics(K_src, src_hw, depth.shape)
+        res = screen_objects(motion.labels, motion.objects, depth, K_net, self.cfg.screen)
+        if res.objects is motion.objects:
+            return motion
+        return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8))
 
     def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
                     motion: MotionResult | None, flags: list[str]) -> tuple[dict[str, Any], float]:

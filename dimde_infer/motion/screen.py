@@ -1,0 +1,127 @@
+"""Screening detected objects against the road plane: markings, shadows and sky are not movers.
+
+The motion tests flag pixels whose image motion the static depth does not explain. Where that depth is
+slightly wrong on flat, weakly textured ground, lane markings and shadows light up (they sit on the road
+and move fast in the image); where it is wrong in the sky or the tree tops, blobs appear there. Two
+facts of driving scenes sort them out, once the road plane n . X = h is fitted in the static depth
+(`dimde_infer.ground.fit_ground`, camera frame X right, Y down, Z forward):
+
+- a mover stands on the ground: the lowest row of its blob lies below the horizon, the image of the
+  plane's vanishing line (row v_h(u) where n . K^-1 [u, v, 1] = 0);
+- a mover rises above the ground: the height of its pixels above the road, (h - n . X) / h in units
+  of the camera height, reaches more than a marking's or a shadow's (about 0) at its upper pixels.
+
+Without a fitted plane the horizon of a level camera (the principal point's row) is used and the
+height test is skipped. Everything is computed at the size of the labels (the net size at run time).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from dimde_infer.ground import GroundConfig, GroundFit, backproject, fit_ground
+
+from .config import MotionObject
+from .segment import objects_from_labels
+
+
+@dataclass(frozen=True)
+class ScreenConfig:
+    """Object screening settings: margins as shares of the image height, heights in camera heights."""
+
+    enabled: bool = True
+    horizon_margin: float = 0.03   # a blob whose lowest row is above horizon - margin x H is not a mover
+    flat_height: float = 0.0       # a blob whose pixels rise less than this above the road lies on it ...
+    flat_percentile: float = 90.0  # ... measured at this percentile of its pixels' heights
+    snap_road: float = 0.08        # depth-aware masks: road pixels (within this many camera heights of the
+                                   # plane) take the plane's exact depth for the rigid test; 0 = off
+    # the road-plane fit (its camera_height / momentum are not used here: only the plane is)
+    ground: GroundConfig = field(default_factory=GroundConfig)
+
+
+@dataclass(frozen=True)
+class ScreenResult:
+    """Labels int32 [H, W] relabelled 1..k after screening, the kept objects, the plane, and what was
+    dropped: {"sky": n, "flat": n}."""
+
+    labels: np.ndarray
+    objects: list[MotionObject]
+    plane: GroundFit | None
+    dropped: dict[str, int]
+
+
+def horizon_rows(fit: GroundFit | None, K: np.ndarray, cols: np.ndarray) -> np.ndarray:
+    """Row (pixels, float64) of the road plane's vanishing line at columns `cols`; cy without a plane."""
+    cols = np.asarray(cols, dtype=np.float64)
+    if fit is None or abs(fit.normal[1]) < 1e-6:
+        return np.full(cols.shape, K[1, 2])
+    n0, n1, n2 = fit.normal
+    # n . [(u - cx) / fx, (v - cy) / fy, 1] = 0, solved for v
+    return K[1, 2] - K[1, 1] * (n2 + n0 * (cols - K[0, 2]) / K[0, 0]) / n1
+
+
+def height_above_road(depth: np.ndarray, K: np.ndarray, fit: GroundFit, rows: np.ndarray,
+                      cols: np.ndarray) -> np.ndarray:
+    """Height of pixels (rows, cols) above the road plane, float64 [N], in camera heights (road = 0)."""
+    pts = backproject(depth, K, rows, cols)
+    n = np.asarray(fit.normal, dtype=np.float64)
+    return (fit.height - pts @ n) / fit.height
+
+
+def plane_depth(fit: GroundFit, K: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Depth (z, the fit's units) of the road plane at every pixel, float32 [H, W]; 0 at and above the horizon."""
+    h, w = hw
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    n0, n1, n2 = fit.normal
+    denom = n0 * (u - K[0, 2]) / K[0, 0] + n1 * (v - K[1, 2]) / K[1, 1] + n2   # n . K^-1 [u, v, 1]
+    z = np.where(denom > 1e-6, fit.height / np.maximum(denom, 1e-6), 0.0)
+    return z.astype(np.float32)
+
+
+def snap_to_road(depth: np.ndarray, K: np.ndarray, fit: GroundFit, tol: float) -> np.ndarray:
+    """depth float32 [H, W] with the pixels within tol camera heights of the road plane set to the plane's
+    exact depth (the road's depth without the net's noise); other pixels unchanged."""
+    z = plane_depth(fit, K, depth.shape)
+    rows, cols = np.nonzero((z > 0) & np.isfinite(depth) & (depth > 0))
+    out = np.array(depth, dtype=np.float32, copy=True)
+    above = height_above_road(depth, K, fit, rows, cols)
+    near = np.abs(above) < tol
+    out[rows[near], cols[near]] = z[rows[near], cols[near]]
+    return out
+
+
+def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray, K: np.ndarray,
+                   cfg: ScreenConfig, plane: GroundFit | None = None) -> ScreenResult:
+    """Drop objects that float above the horizon or lie flat on the road.
+
+    labels int [H, W] (0 = static), depth float32 [H, W] (the static depth, any global scale), K 3x3 in
+    pixels of that size; `plane` a road plane already fitted to this depth (else it is fitted here,
+    leaving the objects out).
+    """
+    h = labels.shape[0]
+    if plane is None:
+        plane = fit_ground(depth, K, labels > 0, cfg.ground)
+    keep: list[int] = []
+    dropped = {"sky": 0, "flat": 0}
+    for ob in objects:
+        x0, _, x1, y1 = ob.bbox
+        if y1 < horizon_rows(plane, K, np.array([0.5 * (x0 + x1)]))[0] - cfg.horizon_margin * h:
+            dropped["sky"] += 1
+            continue
+        if plane is not None:
+            rows, cols = np.nonzero(labels == ob.label)
+            ok = np.isfinite(depth[rows, cols]) & (depth[rows, cols] > 0)
+            if ok.any():
+                above = height_above_road(depth, K, plane, rows[ok], cols[ok])
+                if abs(float(np.percentile(above, cfg.flat_percentile))) < cfg.flat_height:
+                    dropped["flat"] += 1
+                    continue
+        keep.append(ob.label)
+    if len(keep) == len(objects):
+        return ScreenResult(labels, objects, plane, dropped)
+    lut = np.zeros(int(labels.max()) + 1, dtype=np.int32)
+    for k, lab in enumerate(keep):
+        lut[lab] = k + 1
+    new = lut[labels]
+    return ScreenResult(new, objects_from_labels(new, list(range(1, len(keep) + 1))), plane, dropped)
