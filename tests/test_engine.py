@@ -360,7 +360,7 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
         np.testing.assert_array_equal(depths[i - 1], depth)
         with_depth = estimate_motion(prev, cur, K, MotionConfig(), depth=depth)
         flow_only = estimate_motion(prev, cur, K, MotionConfig())
-        assert with_depth.ego["depth_scale"] is not None
+        assert with_depth.ego.depth_scale is not None
         full = resize_labels(with_depth.labels, h, w)
         if r.objects and any(o.beta is not None or o.fallback for o in r.objects):
             # composited at the source size: labels where the bilinear mask is >= 0.5 (edges trimmed)

@@ -110,8 +110,8 @@ def test_half_line_distance_forward_cue() -> None:
 def test_crossing_object_with_moving_camera() -> None:
     prev, cur, truth, K, _ = street_pair(0.5, (2.0, 8.0), (-0.25, 0.0))
     res = estimate_motion(prev, cur, K, MotionConfig())
-    assert res.ego["mode"] == "essential" and res.ego["inlier_ratio"] > 0.7
-    assert np.degrees(np.arccos(abs(res.ego["t"][2]))) < 10.0   # the camera drives along +Z
+    assert res.ego.mode == "essential" and res.ego.inlier_ratio > 0.7
+    assert np.degrees(np.arccos(abs(res.ego.t[2]))) < 10.0   # the camera drives along +Z
     assert iou(res.mask > 0, truth > 0) >= 0.5
     assert background_fp(res.mask > 0, truth > 0) < 0.01
     assert res.mask.dtype == np.uint8 and set(np.unique(res.mask)) <= {0, 1}
@@ -132,7 +132,7 @@ def test_receding_object_found_by_the_forward_cue() -> None:
     distance); only the wrong-sign test finds it."""
     prev, cur, truth, K, _ = street_pair(0.5, (1.5, 10.0), (0.0, 1.5))
     res = estimate_motion(prev, cur, K, MotionConfig())
-    assert res.ego["mode"] == "essential"
+    assert res.ego.mode == "essential"
     assert iou(res.mask > 0, truth > 0) >= 0.4
     assert background_fp(res.mask > 0, truth > 0) < 0.01
 
@@ -143,7 +143,7 @@ def test_same_speed_object_needs_depth() -> None:
     alone = estimate_motion(prev, cur, K, MotionConfig())
     assert (alone.mask[truth > 0] > 0).mean() < 0.1
     with_depth = estimate_motion(prev, cur, K, MotionConfig(), depth=depth * 0.3)  # depth of any scale
-    assert with_depth.ego["depth_scale"] is not None
+    assert with_depth.ego.depth_scale is not None
     assert (with_depth.mask[truth > 0] > 0).mean() > 0.6
     assert iou(with_depth.mask > 0, truth > 0) >= 0.5
     assert background_fp(with_depth.mask > 0, truth > 0) < 0.01
@@ -160,7 +160,7 @@ def test_static_street_has_no_objects() -> None:
 def test_still_camera_falls_back_to_magnitude() -> None:
     prev, cur, truth, K, _ = street_pair(0.0, (2.0, 8.0), (-0.2, 0.0))
     res = estimate_motion(prev, cur, K, MotionConfig())
-    assert res.ego["mode"] == "magnitude" and not res.ego["used"]
+    assert res.ego.mode == "magnitude" and not res.ego.used
     assert iou(res.mask > 0, truth > 0) >= 0.5
 
 
@@ -184,7 +184,7 @@ def test_generator_static_scenario() -> None:
         for t in range(1, 4):
             res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est)
             assert res.mask.mean() < 0.02
-            assert _ego_angle(res.ego["t"], seq.poses, t) < 5.0
+            assert _ego_angle(res.ego.t, seq.poses, t) < 5.0
             frames_with_objects += bool(res.objects)
             n += 1
     assert frames_with_objects <= n // 3
@@ -369,7 +369,7 @@ def test_generator_static_scenario_with_depth() -> None:
             noisy = cv2.GaussianBlur(noisy, (0, 0), 1.5) * np.exp(0.1 * field_ / field_.std()) * 1.7
             for dep in (depth, depth * 1.7, noisy):
                 res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est, depth=dep)
-                assert res.ego["depth_scale"] is not None
+                assert res.ego.depth_scale is not None
                 assert res.mask.mean() < 0.02
                 if dep is not noisy:
                     with_objects += bool(res.objects)
@@ -385,7 +385,7 @@ def test_depth_path_tolerates_noise_and_a_brightness_change() -> None:
              for i, f in enumerate(seq.frames)]
     for t in (1, 2):
         res = estimate_motion(noisy[t - 1], noisy[t], seq.K, MotionConfig(), depth=seq.depth[t])
-        assert res.mask.mean() < 0.01 and res.ego["photo_threshold"] is not None
+        assert res.mask.mean() < 0.01 and res.ego.photo_threshold is not None
 
 
 # ------------------------------------------------------------------ helpers and errors

@@ -67,7 +67,7 @@ import time
 import numpy as np
 from dimde_infer.errors import InputError
 
-from .config import MotionConfig, MotionObject, MotionResult, _DIS_PRESETS  # noqa: F401
+from .config import EgoMotion, MotionConfig, MotionObject, MotionResult, _DIS_PRESETS  # noqa: F401
 from .flow import FlowEstimator, _check_pair, compute_flow, to_gray  # noqa: F401
 from .ego import _apply_homography, _cross, _depth_signs, _grid_correspondences, _pose_from_essential, estimate_ego  # noqa: F401
 from .residual import _Blocks, _Residual, _aperture_norm, _blocks, _half_line_offset, _residual_blocks, _rigid_residual, _structure_tensor, _upsample, ego_residual, half_line_distance  # noqa: F401
@@ -108,17 +108,17 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     t2 = time.perf_counter()
     step = max(1, cfg.residual_step)
     r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr))
-    ego["photo_threshold"] = None
+    ego.photo_threshold = None
     if r.photo is not None:
         # with depth the photometric test decides: the flow test added false alarms at depth edges (where
         # DIS smooths) and no detections on the generator
-        ego["photo_threshold"] = photo_threshold(r.photo, r.judged, cfg)
-        score = r.photo / ego["photo_threshold"]
+        ego.photo_threshold = photo_threshold(r.photo, r.judged, cfg)
+        score = r.photo / ego.photo_threshold
     else:
         score = r.residual / motion_threshold(r.parallax, ego, cfg, w, r.texture)
     t3 = time.perf_counter()
     mask, labels, objects = segment_objects(score, 1.0, cfg, step, (h, w))
-    if depth is not None and cfg.depth_refine and ego["depth_scale"] is not None and objects:
+    if depth is not None and cfg.depth_refine and ego.depth_scale is not None and objects:
         labels, objects = refine_with_depth(labels, objects, depth, cfg)
         mask = (labels > 0).astype(np.uint8)
     residual = _upsample(r.residual, h, w)

@@ -87,6 +87,28 @@ class MotionObject:
 
 
 @dataclass
+class EgoMotion:
+    """Relative camera motion between the two frames and what the depth path measured (pixels of the
+    motion image unless said). X_prev = R X_cur + t with |t| = 1 (scale unknown)."""
+
+    mode: str = "magnitude"            # "essential" (pose used), "rotation" (only rotating), "magnitude"
+    used: bool = False                 # a pose was estimated
+    inlier_ratio: float = 0.0          # RANSAC inliers among the grid correspondences
+    n_points: int = 0                  # grid correspondences inside both images
+    median_flow_px: float = 0.0        # median flow length (px)
+    parallax_px: float = 0.0           # median flow length after removing the rotation (px)
+    R: np.ndarray | None = None        # float64 3x3
+    t: np.ndarray | None = None        # float64 [3], unit
+    reason: str | None = None          # why the pose was not used
+    # --- filled by the depth path (estimate_motion with depth) ---
+    depth_scale: float | None = None   # |t| in the depth's units
+    t_depth: np.ndarray | None = None  # float64 [3], t in the depth's units
+    depth_rel_err: float = 0.0         # the depth's relative error measured on the static scene
+    depth_tol: float | None = None     # relative depth error the photometric test tolerates
+    photo_threshold: float | None = None  # its threshold (grey levels)
+
+
+@dataclass
 class MotionResult:
     """Output of `estimate_motion` (all arrays on the current frame's H x W grid)."""
 
@@ -95,6 +117,5 @@ class MotionResult:
     mask: np.ndarray          # uint8 [H, W], 0/1, after morphology and the area filter
     labels: np.ndarray        # int32 [H, W], 0 = static, 1..k = objects
     objects: list[MotionObject]
-    ego: dict = field(default_factory=dict)     # mode, used, inlier_ratio, median_flow_px, parallax_px, R, t,
-                                                # depth_scale, t_depth, depth_rel_err, depth_tol, photo_threshold
+    ego: EgoMotion = field(default_factory=EgoMotion)
     timings: dict = field(default_factory=dict)  # milliseconds per stage and "total"

@@ -4,7 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .config import MotionConfig
+from .config import EgoMotion, MotionConfig
 
 
 def _grid_correspondences(flow: np.ndarray, cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -54,40 +54,39 @@ def _pose_from_essential(E: np.ndarray, K: np.ndarray, p_cur: np.ndarray,
     return R, (t if front >= behind else -t)
 
 
-def estimate_ego(flow: np.ndarray, K: np.ndarray, cfg: MotionConfig) -> dict:
-    """Relative camera motion from grid flow: dict(mode, used, inlier_ratio, median_flow_px, parallax_px, R, t, reason).
+def estimate_ego(flow: np.ndarray, K: np.ndarray, cfg: MotionConfig) -> EgoMotion:
+    """Relative camera motion from grid flow (pixels of the flow's image).
 
     mode is "essential" (pose used), "rotation" (camera only rotates: rotation-compensated magnitude)
     or "magnitude" (camera still, or pose estimation failed: raw flow magnitude).
     """
     p_cur, p_prev = _grid_correspondences(flow, cfg)
-    info: dict = {"mode": "magnitude", "used": False, "inlier_ratio": 0.0, "n_points": int(len(p_cur)),
-                  "median_flow_px": 0.0, "parallax_px": 0.0, "R": None, "t": None, "reason": None}
+    info = EgoMotion(n_points=int(len(p_cur)))
     if len(p_cur) < cfg.min_points:
-        info["reason"] = "too few correspondences"
+        info.reason = "too few correspondences"
         return info
-    info["median_flow_px"] = float(np.median(np.linalg.norm(p_prev - p_cur, axis=1)))
-    if info["median_flow_px"] < cfg.min_parallax:
-        info["reason"] = "camera still"
+    info.median_flow_px = float(np.median(np.linalg.norm(p_prev - p_cur, axis=1)))
+    if info.median_flow_px < cfg.min_parallax:
+        info.reason = "camera still"
         return info
     method = cv2.USAC_DEFAULT if cfg.ransac_method == "usac" else cv2.RANSAC
     E, inl = cv2.findEssentialMat(p_cur, p_prev, K, method, cfg.ransac_prob, cfg.ransac_px,
                                   cfg.ransac_max_iters)
     if E is None or E.shape[0] < 3 or inl is None:
-        info["reason"] = "RANSAC failed"
+        info.reason = "RANSAC failed"
         return info
     inl = inl.ravel().astype(bool)
-    info["inlier_ratio"] = float(inl.mean())
-    if info["inlier_ratio"] < cfg.min_inlier_ratio or inl.sum() < 8:
-        info["reason"] = "too few inliers"
+    info.inlier_ratio = float(inl.mean())
+    if info.inlier_ratio < cfg.min_inlier_ratio or inl.sum() < 8:
+        info.reason = "too few inliers"
         return info
     vote = np.flatnonzero(inl)[:: max(1, int(inl.sum()) // max(1, cfg.max_vote_points))]
     R, t = _pose_from_essential(E[:3], K, p_cur[vote], p_prev[vote])
     H = K @ R @ np.linalg.inv(K)
     q = _apply_homography(H, p_cur[inl])
-    info["parallax_px"] = float(np.median(np.linalg.norm(p_prev[inl] - q, axis=1)))
-    info.update(R=R, t=t, used=True)
-    info["mode"] = "essential" if info["parallax_px"] >= cfg.min_parallax else "rotation"
+    info.parallax_px = float(np.median(np.linalg.norm(p_prev[inl] - q, axis=1)))
+    info.R, info.t, info.used = R, t, True
+    info.mode = "essential" if info.parallax_px >= cfg.min_parallax else "rotation"
     return info
 
 

@@ -6,7 +6,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from .config import MotionConfig
+from .config import EgoMotion, MotionConfig
 from .photometric import photometric_residual
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
 
@@ -56,37 +56,37 @@ class _Residual(NamedTuple):
     judged: np.ndarray | None       # fraction of each block the photometric test judged
 
 
-def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig, gray: np.ndarray | None,
+def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
                      depth: np.ndarray | None = None,
                      images: tuple[np.ndarray, np.ndarray] | None = None) -> _Residual:
     """Residual, static parallax (px), texture and (with depth and images) photometric error on blocks.
 
-    images: (previous, current) uint8 BGR or grey frames for the photometric test. Sets ego["depth_scale"]
+    images: (previous, current) uint8 BGR or grey frames for the photometric test. Sets ego.depth_scale
     (None unless `depth`, float [H, W] of any scale, <= 0 or NaN = unknown, was used) and its companions.
     """
     h, w = flow.shape[:2]
     step = max(1, cfg.residual_step)
     b = _blocks(flow, gray, step)
-    ego["depth_scale"] = None
+    ego.depth_scale = None
     photo = judged = None
-    if ego["mode"] == "magnitude":
+    if ego.mode == "magnitude":
         rx, ry = b.x2 - b.x, b.y2 - b.y
         par = np.sqrt(rx * rx + ry * ry)
     else:
-        H = K @ ego["R"] @ np.linalg.inv(K)
+        H = K @ ego.R @ np.linalg.inv(K)
         m = _rotated_rays(H, b.x, b.y)
         qx, qy = m[0] / m[2], m[1] / m[2]
         dx, dy = b.x2 - qx, b.y2 - qy            # translational parallax (px): flow minus the rotation's flow
         par = np.sqrt(dx * dx + dy * dy)
         rigid = None
-        if ego["mode"] == "essential" and depth is not None:
+        if ego.mode == "essential" and depth is not None:
             rigid = _rigid_residual(b, m, (qx, qy), par, K, H, ego, cfg, depth, images, (h, w, step))
         if rigid is not None:
             rx, ry, par, photo, judged = rigid
-        elif ego["mode"] == "rotation":
+        elif ego.mode == "rotation":
             rx, ry = dx, dy
         else:
-            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego["t"])
+            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t)
     res = _aperture_norm(rx, ry, b.tensor)
     res[(b.x2 < 0) | (b.x2 > w - 1) | (b.y2 < 0) | (b.y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
     if judged is not None:
@@ -95,7 +95,7 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConf
 
 
 def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
-                    K: np.ndarray, H: np.ndarray, ego: dict, cfg: MotionConfig, depth: np.ndarray,
+                    K: np.ndarray, H: np.ndarray, ego: EgoMotion, cfg: MotionConfig, depth: np.ndarray,
                     images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int]) -> tuple | None:
     """Depth path: fit the translation scale, then (rx, ry, rigid parallax, photo, judged) on blocks; None if no fit."""
     h, w, step = size
@@ -103,14 +103,15 @@ def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, 
     small = (-(-w // step), -(-h // step))
     inv = inv_full if step == 1 else cv2.resize(inv_full, small, interpolation=cv2.INTER_AREA)
     ok = _fit_mask(inv, par, b.texture, b.x2, b.y2, w, h, cfg)
-    kt = fit_translation(b.x2, b.y2, m, inv, K @ ego["t"], ok, b.tensor, cfg)
+    kt = fit_translation(b.x2, b.y2, m, inv, K @ ego.t, ok, b.tensor, cfg)
     if kt is None:
         return None
     px, py = _rigid_points(m, inv, kt)
     rel = depth_error_ratio(b.x2, b.y2, px, py, q[0], q[1], ok)
     tol = float(np.clip(cfg.depth_tol_gain * rel, cfg.depth_tol_min, cfg.depth_tol_max))
     t_depth = np.linalg.solve(K, kt)
-    ego.update(depth_scale=float(np.linalg.norm(t_depth)), t_depth=t_depth, depth_rel_err=rel, depth_tol=tol)
+    ego.depth_scale, ego.t_depth = float(np.linalg.norm(t_depth)), t_depth
+    ego.depth_rel_err, ego.depth_tol = rel, tol
     rx, ry = b.x2 - px, b.y2 - py
     rigid_par = np.sqrt((px - q[0]) ** 2 + (py - q[1]) ** 2)
     photo = judged = None
@@ -125,7 +126,7 @@ def _upsample(a: np.ndarray, h: int, w: int) -> np.ndarray:
     return a if a.shape == (h, w) else cv2.resize(a, (w, h), interpolation=cv2.INTER_LINEAR)
 
 
-def ego_residual(flow: np.ndarray, K: np.ndarray, ego: dict, cfg: MotionConfig,
+def ego_residual(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig,
                  gray: np.ndarray | None = None,
                  depth: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Ego-compensated residual, static parallax |d| and texture, float32 [H, W] (pixels; grey levels / px).

@@ -6,7 +6,7 @@ import numpy as np
 
 from dimde_infer.errors import InputError
 
-from .config import MotionConfig, MotionObject, MotionResult
+from .config import EgoMotion, MotionConfig, MotionObject, MotionResult
 from .rigid import inverse_depth
 
 
@@ -15,16 +15,16 @@ def _kernel(size: int) -> np.ndarray:
     return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (size, size))
 
 
-def motion_threshold(parallax: np.ndarray | None, ego: dict, cfg: MotionConfig, width: int,
+def motion_threshold(parallax: np.ndarray | None, ego: EgoMotion, cfg: MotionConfig, width: int,
                      texture: np.ndarray | None = None) -> np.ndarray | float:
     """Per-pixel threshold (px) on the flow residual: t_motion + t_rel |d| where the pose is used (with depth:
     t_motion_depth + max(t_rel_depth, measured depth error) |d|); infinite where untextured or where the
     static parallax |d| exceeds max_parallax_frac * width (image pixels)."""
     thr: np.ndarray | float = cfg.t_motion
-    if parallax is not None and ego["mode"] != "magnitude":
-        with_depth = ego.get("depth_scale") is not None
+    if parallax is not None and ego.mode != "magnitude":
+        with_depth = ego.depth_scale is not None
         if with_depth:
-            rel = max(cfg.t_rel_depth, cfg.depth_tol_gain * ego.get("depth_rel_err", 0.0))
+            rel = max(cfg.t_rel_depth, cfg.depth_tol_gain * ego.depth_rel_err)
             thr = cfg.t_motion_depth + rel * parallax
         else:
             thr = cfg.t_motion + cfg.t_rel * parallax
