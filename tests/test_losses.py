@@ -161,17 +161,25 @@ def test_total_loss_terms_are_named_finite_and_weighted():
     views, depth = _shift_views()
     views.mask[..., 8:16, 20:30] = 1.0
     views.labels[..., 8:16, 20:30] = 1
-    disp = [torch.full((1, 1, 24 // 2 ** s, 48 // 2 ** s), 0.1, requires_grad=True) for s in range(4)]
+    # a disparity with a ramp (non-zero smoothness term)
+    disp = [(0.1 + 0.01 * torch.linspace(0, 1, 48 // 2 ** s).expand(1, 1, 24 // 2 ** s, 48 // 2 ** s)).clone()
+            .requires_grad_(True) for s in range(4)]
     depths = [torch.full((1, 1, 24 // 2 ** s, 48 // 2 ** s), 10.0) * (1 + 0 * d) for s, d in enumerate(disp)]
-    dyn = depth.clone().requires_grad_(True)
+    dyn = (depth * 20.0).requires_grad_(True)   # beyond what the DSA scale bounds absorb: L_scale > 0
     stage = [depth.clone(), depth * 1.1]
     cfg = LossConfig()
     terms = total_loss(views, depths, disp, dyn, disp[0], stage, cfg)
     for name in ("photo", "smooth", "multiscale", "photo_dyn", "smooth_dyn", "scale", "iebins", "total"):
         assert name in terms and torch.isfinite(terms[name])
-    expected = (terms["photo"] + terms["smooth"] + terms["multiscale"] + terms["photo_dyn"]
-                + terms["smooth_dyn"] + cfg.scale_weight * terms["scale"] + terms["iebins"])
-    assert terms["total"].item() == pytest.approx(expected.item(), rel=1e-5)
+    # each weight scales its own terms and no other: one weight on (2.5), the others off
+    weights = {"photo_weight": ("photo",), "smooth_weight": ("smooth",), "multiscale_weight": ("multiscale",),
+               "dyn_weight": ("photo_dyn", "smooth_dyn"), "scale_weight": ("scale",), "iebins_weight": ("iebins",)}
+    for on, names in weights.items():
+        one = LossConfig(**{k: (2.5 if k == on else 0.0) for k in weights})
+        t = total_loss(views, depths, disp, dyn, disp[0], stage, one)
+        part = sum(float(terms[n]) for n in names)
+        assert part > 0, on
+        assert t["total"].item() == pytest.approx(2.5 * part, rel=1e-4), on
     terms["total"].backward()
     assert dyn.grad is not None and float(dyn.grad.abs().sum()) > 0
     zeroed = total_loss(views, depths, disp, dyn, disp[0], stage,

@@ -219,8 +219,20 @@ def _spearman(a: np.ndarray, b: np.ndarray) -> float:
     return float(spearmanr(a, b).correlation)
 
 
+def _within_rows(depth: np.ndarray, gt: np.ndarray, valid: np.ndarray) -> float:
+    """Mean Spearman of depth vs GT inside each image row ([F, H, W]): zero for any prior that depends on
+    the row alone (a flat-road prior ranks every pixel of the whole image well, rho 0.69 on this data)."""
+    rhos = []
+    for f in range(depth.shape[0]):
+        for r in range(depth.shape[1]):
+            v = valid[f, r]
+            if v.sum() >= 16 and np.ptp(gt[f, r][v]) > 0:
+                rhos.append(_spearman(depth[f, r][v], gt[f, r][v]))
+    return float(np.nanmean(rhos))
+
+
 def _evaluate(nets, model_cfg, train_cfg, gt_path, seq) -> tuple[float, float]:
-    """(photometric loss on every triplet, un-augmented; Spearman of static depth vs GT on valid pixels)."""
+    """(photometric loss on every triplet, un-augmented; within-row Spearman of static depth vs GT)."""
     from torch.utils.data import default_collate
     ds = TripletDataset(open_clips(gt_path, size=(H, W)), DataConfig(height=H, width=W, augment=AugmentConfig.off()))
     batch = default_collate([ds[i] for i in range(len(ds))])
@@ -231,7 +243,7 @@ def _evaluate(nets, model_cfg, train_cfg, gt_path, seq) -> tuple[float, float]:
         rgb = torch.from_numpy(seq.frames[..., ::-1].copy()).permute(0, 3, 1, 2).float() / 255
         depth = predict_depth(nets, model_cfg, rgb)[:, 0].numpy()
     valid = seq.depth > 0
-    return photo, _spearman(depth[valid], seq.depth[valid])
+    return photo, _within_rows(depth, seq.depth, valid)
 
 
 def _cfg(**kw) -> TrainConfig:
@@ -258,7 +270,8 @@ def test_short_training_lowers_photometric_loss_and_learns_depth(gt_seq, tmp_pat
     nets, cfg = nets_from_checkpoint(ckpt)
     photo1, rho1 = _evaluate(nets, cfg, _cfg(), path, seq)
     assert photo1 <= 0.7 * photo0, (photo0, photo1)
-    assert rho1 > rho0 + 0.2 and rho1 > 0.5, (rho0, rho1)
+    # within-row ranking: initial weights -0.01, after 80 steps 0.54; any row-only prior scores none
+    assert rho1 > rho0 + 0.2 and rho1 > 0.35, (rho0, rho1)
     log = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     assert [e["step"] for e in log] == list(range(5, 81, 5))
     for key in ("photo", "smooth", "multiscale", "photo_dyn", "scale", "iebins", "total", "lr",
