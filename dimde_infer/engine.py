@@ -35,7 +35,8 @@ from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
                      resize_labels, resize_motion)
-from .motion.screen import ScreenConfig, screen_objects, snap_to_road
+from .motion.persist import PersistConfig, Persistence
+from .motion.screen import ScreenConfig, road_snapped, screen_objects
 from .sources import to_bgr_uint8
 
 MAX_ITERATIONS = 8
@@ -90,6 +91,8 @@ class EngineConfig:
     # objects screened against the road plane fitted in the static depth (motion.screen): blobs above
     # the horizon (sky, tree tops) and flat on the road (markings, shadows) are dropped
     screen: ScreenConfig = field(default_factory=ScreenConfig)
+    # an object is declared only where the previous frame also saw motion (motion.persist)
+    persist: PersistConfig = field(default_factory=PersistConfig)
 
 
 @dataclass(frozen=True)
@@ -311,6 +314,7 @@ class DepthEngine:
         self._prev_motion: np.ndarray | None = None
         self._log_scale: float | None = None
         self._ground = GroundScale(self.cfg.ground)
+        self._persist = Persistence(self.cfg.persist)
 
     # ------------------------------------------------------------------ state
 
@@ -319,6 +323,7 @@ class DepthEngine:
         self._prev_motion = None
         self._log_scale = None
         self._ground.reset()
+        self._persist.reset()
 
     def default_intrinsics(self, height: int, width: int) -> np.ndarray:
         """K float64 3x3 assumed for an image of height x width pixels without calibration: square pixels,
@@ -508,18 +513,16 @@ class DepthEngine:
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             static = self._static(x, clock, flags)
-            depth_m = None if static is None else static[1][0, 0]
-            if depth_m is not None and self.cfg.screen.snap_road > 0:
-                K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], depth_m.shape)
-                fit = fit_ground(depth_m, K_net, None, self.cfg.screen.ground)
-                if fit is not None:
-                    depth_m = snap_to_road(depth_m, K_net, fit, self.cfg.screen.snap_road)
+            depth_m = None if static is None else road_snapped(
+                static[1][0, 0], scale_intrinsics(p.K_src, p.frame.shape[:2], static[1].shape[2:]), self.cfg.screen)
             motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m)
         else:
             static = self._static(x, clock, flags)
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
             motion = self._screen(motion, static[1][0, 0], p.K_src, p.frame.shape[:2])
             clock.lap("screen")
+        if motion is not None and self.cfg.persist.enabled:
+            motion = self._persist.update(motion)
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
         scale = 1.0
         if self.cfg.temporal and depth_net is not None:

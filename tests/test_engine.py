@@ -14,7 +14,10 @@ from dimde_infer import DepthEngine, DimdeError, EngineConfig
 from dimde_infer.camera import DEFAULT_FOV_DEG
 from dimde_infer.dsa import DSAConfig, align_objects
 from dimde_infer.iebins import elastic_update, initial_bins
-from dimde_infer.motion import MotionConfig, estimate_motion, motion_channels
+from dimde_infer.motion import MotionConfig, MotionResult, estimate_motion, motion_channels
+from dimde_infer.motion.persist import PersistConfig
+from dimde_infer.motion.screen import ScreenConfig
+from dimde_infer.motion.segment import objects_from_labels
 from dimde_synth import read_sequence
 
 STAGES = {"preprocess", "flow", "mask", "static", "upsample", "total"}
@@ -334,7 +337,9 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
     from dimde_infer.motion import resize_labels
 
     seq = read_sequence(synth_seq)
-    eng = _engine(tiny_bundle, iterations=2, motion_depth=True)
+    # the plumbing alone: no road-plane screening or persistence between estimate_motion and the output
+    eng = _engine(tiny_bundle, iterations=2, motion_depth=True, screen=ScreenConfig(enabled=False),
+                  persist=PersistConfig(enabled=False))
     log: list = []
     depths: list = []
     static = eng.sessions["static_net"] = _Counted(eng.sessions["static_net"], "static", log)
@@ -562,3 +567,44 @@ def test_cli_motion_scale_reaches_engine_and_run_record(tiny_bundle: Path, synth
         assert json.loads((out / "run.json").read_text())["engine"]["motion_scale"] == expected
     res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "bad"), "--motion-scale", "9"])
     assert res.exit_code == 2 and not (tmp_path / "bad").exists()
+
+
+def _blob_motion(monkeypatch: pytest.MonkeyPatch, blobs: list[tuple[slice, slice]]) -> None:
+    """Make the engine's estimate_motion report one object per call, in (rows, cols) of the motion
+    image taken from `blobs` in turn (the last one repeats), with zero flow."""
+    import dimde_infer.engine as engine_mod
+
+    real = engine_mod.estimate_motion
+    calls = [0]
+
+    def fake(*args: Any, **kw: Any) -> Any:
+        r = real(*args, **kw)
+        rows, cols = blobs[min(calls[0], len(blobs) - 1)]
+        calls[0] += 1
+        labels = np.zeros(r.mask.shape, np.int32)
+        labels[rows, cols] = 1
+        return MotionResult(flow=np.zeros_like(r.flow), residual=r.residual, mask=(labels > 0).astype(np.uint8),
+                            labels=labels, objects=objects_from_labels(labels), ego=r.ego, timings=r.timings)
+
+    monkeypatch.setattr(engine_mod, "estimate_motion", fake)
+
+
+def test_engine_screens_sky_blobs_and_needs_two_frames(tiny_bundle: Path, synth_seq: Path,
+                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    seq = read_sequence(synth_seq)
+    h, w = seq.frames.shape[1:3]
+    frames = [(seq.frames[i], seq.frames[i - 1]) for i in (1, 2, 3)]
+    # a blob in the top twentieth of the image: far above any horizon
+    _blob_motion(monkeypatch, [(slice(0, max(2, h // 20)), slice(8, 40))])
+    assert len(_engine(tiny_bundle, iterations=0, screen=ScreenConfig(enabled=False)).run(
+        *frames[0], K=seq.K).objects) == 1
+    dropped = _engine(tiny_bundle, iterations=0).run(*frames[0], K=seq.K)
+    assert not dropped.objects and not dropped.mask.any()
+    # below the horizon: kept on the first motion frame; a blob elsewhere the next frame is not declared
+    # (it was not there a frame ago), and is once it has been seen twice
+    low = slice(int(0.7 * h), int(0.9 * h))
+    _blob_motion(monkeypatch, [(low, slice(8, 40)), (low, slice(w - 40, w - 8))])
+    eng = _engine(tiny_bundle, iterations=0, persist=PersistConfig(coast_frames=0))
+    assert [len(eng.run(*f, K=seq.K).objects) for f in frames] == [1, 0, 1]
+    eng = _engine(tiny_bundle, iterations=0, persist=PersistConfig(enabled=False))
+    assert [len(eng.run(*f, K=seq.K).objects) for f in frames] == [1, 1, 1]

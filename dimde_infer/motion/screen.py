@@ -23,7 +23,7 @@ import numpy as np
 from dimde_infer.ground import GroundConfig, GroundFit, backproject, fit_ground
 
 from .config import MotionObject
-from .segment import objects_from_labels
+from .segment import keep_objects
 
 
 @dataclass(frozen=True)
@@ -32,7 +32,7 @@ class ScreenConfig:
 
     enabled: bool = True
     horizon_margin: float = 0.03   # a blob whose lowest row is above horizon - margin x H is not a mover
-    flat_height: float = 0.0       # a blob whose pixels rise less than this above the road lies on it ...
+    flat_height: float = 0.0   # a blob whose pixels rise less than this above the road lies on it ...
     flat_percentile: float = 90.0  # ... measured at this percentile of its pixels' heights
     snap_road: float = 0.08        # depth-aware masks: road pixels (within this many camera heights of the
                                    # plane) take the plane's exact depth for the rigid test; 0 = off
@@ -91,6 +91,15 @@ def snap_to_road(depth: np.ndarray, K: np.ndarray, fit: GroundFit, tol: float) -
     return out
 
 
+def road_snapped(depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> np.ndarray:
+    """The depth the depth-aware motion test uses: road pixels on the plane fitted in depth float32
+    [H, W] (K 3x3 in its pixels), per cfg.snap_road; depth itself when off or when no plane is found."""
+    if not cfg.enabled or cfg.snap_road <= 0:
+        return depth
+    fit = fit_ground(depth, K, None, cfg.ground)
+    return depth if fit is None else snap_to_road(depth, K, fit, cfg.snap_road)
+
+
 def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray, K: np.ndarray,
                    cfg: ScreenConfig, plane: GroundFit | None = None) -> ScreenResult:
     """Drop objects that float above the horizon or lie flat on the road.
@@ -118,10 +127,5 @@ def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.nd
                     dropped["flat"] += 1
                     continue
         keep.append(ob.label)
-    if len(keep) == len(objects):
-        return ScreenResult(labels, objects, plane, dropped)
-    lut = np.zeros(int(labels.max()) + 1, dtype=np.int32)
-    for k, lab in enumerate(keep):
-        lut[lab] = k + 1
-    new = lut[labels]
-    return ScreenResult(new, objects_from_labels(new, list(range(1, len(keep) + 1))), plane, dropped)
+    new, kept = keep_objects(labels, objects, keep)
+    return ScreenResult(new, kept, plane, dropped)

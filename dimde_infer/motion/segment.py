@@ -85,6 +85,18 @@ def objects_from_labels(labels: np.ndarray, keep: list[int] | None = None) -> li
     return out
 
 
+def keep_objects(labels: np.ndarray, objects: list[MotionObject],
+                 keep: list[int]) -> tuple[np.ndarray, list[MotionObject]]:
+    """Labels int32 [H, W] and objects with only the labels in `keep`, relabelled 1..k in their order."""
+    if len(keep) == len(objects):
+        return labels, objects
+    lut = np.zeros(int(labels.max()) + 1, dtype=np.int32)
+    for k, lab in enumerate(keep):
+        lut[lab] = k + 1
+    new = lut[labels]
+    return new, objects_from_labels(new, list(range(1, len(keep) + 1)))
+
+
 def refine_with_depth(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray,
                       cfg: MotionConfig) -> tuple[np.ndarray, list[MotionObject]]:
     """Snap each object to the depth-consistent pixels connected to its detection: (labels int32 [H, W], objects).
