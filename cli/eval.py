@@ -15,6 +15,7 @@ from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
 from dimde_infer.engine import FITS, EngineConfig
 from dimde_infer.ground import GroundConfig
+from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.errors import DimdeError
 from dimde_measure.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
                                   markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
@@ -85,6 +86,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
 @click.option("--motion-depth", is_flag=True, help="Depth-aware motion masks (static net first), as dimde-infer --motion-depth.")
+@click.option("--no-persist", is_flag=True, help="Masks from two frames alone (no evidence from the previous frame).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
 @click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,
@@ -105,7 +107,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool, no_persist: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
@@ -117,7 +119,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           threads=threads, motion_depth=motion_depth, motion_scale=motion_scale, fit=fit,
-                          ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None))
+                          ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
+                          persist=PersistConfig(enabled=not no_persist))
     cfg = EvalConfig(engine=engine, progress=progress, masks=masks)
     out: dict[str, Any] = {}
     text: list[str] = []

@@ -89,6 +89,9 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--motion-depth/--no-motion-depth", default=None,
                      help="Motion masks from flow plus the static net's depth (finds objects moving along "
                           "epipolar lines; default: the engine's)."),
+        click.option("--persist/--no-persist", default=None,
+                     help="Declare a moving object only where the previous frame also saw motion, and carry "
+                          "it through one missed frame (default: the engine's, on)."),
         click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale,
                      show_default=True, help="Motion masks at this multiple of the net size when the source is "
                                              "that large (1 = at the net size: faster, misses small and slow objects)."),
@@ -131,14 +134,16 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
         k, k_src = parse_intrinsics(intrinsics)
         opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
     defaults = EngineConfig()
-    temporal, motion_depth = kw.pop("temporal"), kw.pop("motion_depth")
+    temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        use_dynamic=not kw.pop("no_dynamic"),
                        temporal=defaults.temporal if temporal is None else temporal,
                        motion_depth=defaults.motion_depth if motion_depth is None else motion_depth,
                        motion_scale=kw.pop("motion_scale"), provider=kw.pop("provider"), threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
-                       ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")))
+                       ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),
+                       persist=defaults.persist if persist is None else
+                       dataclasses.replace(defaults.persist, enabled=persist))
     return cfg, opts
 
 

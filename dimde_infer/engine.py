@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 import os
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import cv2
@@ -36,7 +36,7 @@ from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
                      resize_labels, resize_motion)
 from .motion.persist import PersistConfig, Persistence
-from .motion.screen import ScreenConfig, road_snapped, screen_objects
+from .motion.screen import ScreenConfig, road_snapped, screen_motion
 from .sources import to_bgr_uint8
 
 MAX_ITERATIONS = 8
@@ -318,6 +318,12 @@ class DepthEngine:
 
     # ------------------------------------------------------------------ state
 
+    @property
+    def history_frames(self) -> int:
+        """Earlier frames that decide this frame's result (mask persistence: 2 + coast_frames); the
+        temporal and road-plane scales, when on, depend on the whole clip and are not counted."""
+        return 2 + self.cfg.persist.coast_frames if self.cfg.persist.enabled else 0
+
     def reset(self) -> None:
         """Forget the previous frame and the running scale (start of a new video)."""
         self._prev_motion = None
@@ -519,10 +525,11 @@ class DepthEngine:
         else:
             static = self._static(x, clock, flags)
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
-            motion = self._screen(motion, static[1][0, 0], p.K_src, p.frame.shape[:2])
+            motion = screen_motion(motion, static[1][0, 0], scale_intrinsics(
+                p.K_src, p.frame.shape[:2], static[1].shape[2:]), self.cfg.screen)
             clock.lap("screen")
         if motion is not None and self.cfg.persist.enabled:
-            motion = self._persist.update(motion)
+            motion = self._persist.update(motion, p.prev_motion_image, p.motion_image)
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
         scale = 1.0
         if self.cfg.temporal and depth_net is not None:
@@ -544,16 +551,6 @@ class DepthEngine:
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
         return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
                             flags, clock, ground, background)
-
-    def _screen(self, motion: MotionResult, depth: np.ndarray, K_src: np.ndarray,
-                src_hw: tuple[int, int]) -> MotionResult:
-        """Motion (net size) without the objects that float above the horizon or lie flat on the road
-        of the static net-size depth [H, W] (metres, model scale)."""
-        K_net = scale_intrinsics(K_src, src_hw, depth.shape)
-        res = screen_objects(motion.labels, motion.objects, depth, K_net, self.cfg.screen)
-        if res.objects is motion.objects:
-            return motion
-        return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8))
 
     def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
                     motion: MotionResult | None, flags: list[str]) -> tuple[dict[str, Any], float]:

@@ -19,7 +19,7 @@ import queue
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterator
 
@@ -345,6 +345,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
             "bundle": {"name": engine.bundle.name, "path": str(engine.bundle.path),
                        "manifest_sha256": engine.bundle.manifest_sha256},
             "engine": {"iterations": engine.iterations, "use_dsa": cfg.use_dsa,
+                       "screen": cfg.screen.enabled, "persist": asdict(cfg.persist),
                        "use_dynamic": cfg.use_dynamic, "temporal": cfg.temporal,
                        "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale,
                        "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
@@ -495,8 +496,9 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
     failures: list[BaseException] = []
     decoder = threading.Thread(target=_decode_worker, args=(source, q_in, decode_stop), daemon=True,
                                name="dimde-decode")
+    replay = _replay_frames(done, engine.history_frames, state.opts.stride)
     preparing = threading.Thread(target=_prepare_worker,
-                                 args=(q_in, engine, K, done, q_mid, decode_stop, failures), daemon=True,
+                                 args=(q_in, engine, K, done - replay, q_mid, decode_stop, failures), daemon=True,
                                  name="dimde-prepare")
     writing = threading.Thread(target=_writer_worker, args=(writer, q_out, stop), daemon=True,
                                name="dimde-write")
@@ -506,7 +508,7 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
     status = "complete"
     engine_error: BaseException | None = None
     try:
-        status = _engine_loop(q_mid, engine, q_out, state, stop)
+        status = _engine_loop(q_mid, engine, q_out, state, stop, replay)
     except KeyboardInterrupt:
         status = "interrupted"
     except Exception as exc:  # noqa: BLE001 - finish the files, write the summary, then re-raise
@@ -547,6 +549,12 @@ def _decoded(q: "queue.Queue[Any]", failures: list[BaseException],
         yield item
 
 
+def _replay_frames(done: set[int], history: int, stride: int) -> set[int]:
+    """Complete frames to run again, unwritten, on --resume: the `history` frames before each frame
+    still to do, so the engine's state across frames (mask persistence) is what the first run had."""
+    return {i for i in done if history and any(i + k * stride not in done for k in range(1, history + 1))}
+
+
 def _prepare_worker(q_in: "queue.Queue[Any]", engine: DepthEngine, K: np.ndarray, done: set[int],
                     q_mid: "queue.Queue[Any]", stop: threading.Event, failures: list[BaseException]) -> None:
     """Prepare thread: peek one frame (frame 0 pairs with frame 1), `engine.prepare` each frame not
@@ -577,8 +585,9 @@ def _prepare_worker(q_in: "queue.Queue[Any]", engine: DepthEngine, K: np.ndarray
 
 
 def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Queue[Any]", state: _RunState,
-                 stop: threading.Event) -> str:
-    """Main-thread loop: run the graphs on each prepared frame, hand results to the writer."""
+                 stop: threading.Event, replay: set[int]) -> str:
+    """Main-thread loop: run the graphs on each prepared frame, hand results to the writer (a replayed
+    complete frame only updates the engine's state and goes on as skipped)."""
     while True:
         item = _get(q_mid, stop)
         if item is _END:
@@ -591,6 +600,9 @@ def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Q
             _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
             continue
         result = engine.infer(prepared)
+        if frame.index in replay:
+            state.skipped += 1
+            result = None
         _put(q_out, (frame, result, t_started, decode_ms), threading.Event())
     return "interrupted" if stop.is_set() and state.writer_error is None else "complete"
 

@@ -79,8 +79,13 @@ class EvalConfig:
 
 
 def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
-    """A DepthEngine for the bundle with the evaluation settings."""
-    return DepthEngine(bundle, cfg.engine)
+    """A DepthEngine for the bundle with the evaluation settings; with oracle masks no screening or
+    persistence stands between the generator's labels and DSA."""
+    engine = cfg.engine
+    if cfg.masks == "gt":
+        engine = replace(engine, screen=replace(engine.screen, enabled=False),
+                         persist=replace(engine.persist, enabled=False))
+    return DepthEngine(bundle, engine)
 
 
 def _bar(total: int, desc: str, enabled: bool) -> Any:

@@ -209,6 +209,12 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     gt_pred = predict_sequence(eng, seq.frames, seq.K, gt_labels=seq.dynamic)
     inside = seq.dynamic[1] > 0
     assert inside.any() and not np.allclose(flow_pred[1][inside], gt_pred[1][inside])
+    # oracle labels reach DSA as they are: no screening or persistence in between
+    from dimde_measure.evaluate import make_engine
+    oracle = make_engine(load_bundle(tiny_bundle), EvalConfig(masks="gt", engine=EngineConfig(threads=1)))
+    assert not oracle.cfg.screen.enabled and not oracle.cfg.persist.enabled
+    own = make_engine(load_bundle(tiny_bundle), EvalConfig(engine=EngineConfig(threads=1)))
+    assert own.cfg.screen.enabled and own.cfg.persist.enabled
     with pytest.raises(DimdeError, match="masks"):
         EvalConfig(masks="oracle")
     with pytest.raises(DimdeError, match="motion-depth"):

@@ -591,6 +591,12 @@ def _blob_motion(monkeypatch: pytest.MonkeyPatch, blobs: list[tuple[slice, slice
 
 def test_engine_screens_sky_blobs_and_needs_two_frames(tiny_bundle: Path, synth_seq: Path,
                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    import dimde_infer.motion.screen as screen_mod
+    from dimde_infer.ground import GroundFit
+
+    # a level road plane whatever the random-weight net's depth says (the wiring is under test here)
+    level = GroundFit(normal=(0.0, 1.0, 0.0), height=1.5, inlier_share=1.0, candidates=100)
+    monkeypatch.setattr(screen_mod, "fit_ground", lambda *a, **k: level)
     seq = read_sequence(synth_seq)
     h, w = seq.frames.shape[1:3]
     frames = [(seq.frames[i], seq.frames[i - 1]) for i in (1, 2, 3)]

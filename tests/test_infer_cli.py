@@ -367,3 +367,34 @@ def test_unavailable_provider_is_a_user_error(tiny_bundle: Path, synth_seq: Path
     res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "o", "--bundle", tiny_bundle, "--provider", "cuda")
     assert_one_line_error(res, "provider 'cuda' is not available")
     assert not (tmp_path / "o").exists()
+
+
+def _masks_and_depths(out: Path) -> dict[str, bytes]:
+    """Bytes of every depth and mask PNG of a run folder, by relative path."""
+    return {f"{d}/{p.name}": p.read_bytes() for d in ("depth", "mask") for p in sorted((out / d).glob("*.png"))}
+
+
+def test_resume_with_mask_persistence_is_byte_identical(tiny_bundle: Path, tmp_path: Path) -> None:
+    from dimde_synth import SynthConfig, generate, write_sequence
+
+    seq_dir = tmp_path / "seq"
+    write_sequence(generate(SynthConfig(height=96, width=320, frames=12, seed=7, scenario="targets10")), seq_dir)
+    args = [seq_dir / "frames", "--bundle", tiny_bundle, "--quiet", "--threads", "1", "--save", "mask"]
+    full = tmp_path / "full"
+    assert _cli(*args, "--out", full).exit_code == 0
+    ref = _masks_and_depths(full)
+    # persistence changes this clip's masks (else the test would prove nothing)
+    assert _cli(*args, "--out", tmp_path / "nop", "--no-persist").exit_code == 0
+    assert _masks_and_depths(tmp_path / "nop") != ref
+    for cut in (6, 7, 10):
+        out = tmp_path / f"cut{cut}"
+        shutil.copytree(full, out)
+        for d in ("depth", "mask"):
+            for p in (out / d).glob("*.png"):
+                if int(p.stem) >= cut:
+                    p.unlink()
+        lines = (out / "frames.jsonl").read_text().splitlines()[:cut]
+        (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
+        res = _cli(*args, "--out", out, "--resume")
+        assert res.exit_code == 0, res.stderr
+        assert _masks_and_depths(out) == ref, f"resumed at frame {cut}"

@@ -37,10 +37,14 @@ def test_object_seen_twice_is_kept_and_a_blip_is_dropped() -> None:
     p = Persistence(PersistConfig(coast_frames=0))
     first = p.update(_motion([(10, 20, 10, 20)]))
     assert len(first.objects) == 1                       # the first frame has nothing to compare with
-    # frame 2: the object moved 4 px right (flow -4), and a blip appeared elsewhere
-    second = p.update(_motion([(10, 20, 14, 24), (30, 40, 60, 70)], dx=-4.0))
-    assert len(second.objects) == 1 and second.labels[15, 18] == 1 and second.labels[35, 65] == 0
+    # frame 2: the object moved 12 px right (flow -12), and a blip appeared elsewhere
+    second = p.update(_motion([(10, 20, 22, 32), (30, 40, 60, 70)], dx=-12.0))
+    assert len(second.objects) == 1 and second.labels[15, 25] == 1 and second.labels[35, 65] == 0
     assert second.mask.sum() == 100
+    # carried the wrong way (+12 px) the evidence would miss it: the flow's direction matters
+    q = Persistence(PersistConfig(coast_frames=0))
+    q.update(_motion([(10, 20, 10, 20)]))
+    assert not q.update(_motion([(10, 20, 22, 32)], dx=12.0)).objects
 
 
 def test_declared_object_coasts_through_one_miss() -> None:
@@ -53,3 +57,20 @@ def test_declared_object_coasts_through_one_miss() -> None:
     assert not gone.objects and gone.mask.sum() == 0
     p.reset()
     assert len(p.update(_motion([(0, 5, 0, 5)])).objects) == 1
+
+
+def test_an_object_back_after_a_coasted_frame_stays_declared() -> None:
+    p = Persistence(PersistConfig(coast_frames=1))
+    box = [(10, 20, 10, 20)]
+    hits = [box, box, [], box, box, [], box]
+    assert [len(p.update(_motion(h)).objects) for h in hits] == [1] * 7
+
+
+def test_a_jump_in_the_video_carries_nothing_over() -> None:
+    p = Persistence(PersistConfig(coast_frames=1))
+    a, b, c = (np.full((4, 4, 3), v, np.uint8) for v in (0, 1, 2))
+    p.update(_motion([(10, 20, 10, 20)]), None, a)
+    assert len(p.update(_motion([(10, 20, 10, 20)]), a, b).objects) == 1      # b follows a: persists
+    # the next pair does not start at b: a new object there is kept (first frame), nothing coasts
+    fresh = p.update(_motion([(30, 40, 60, 70)]), c, a)
+    assert len(fresh.objects) == 1 and fresh.labels[15, 15] == 0

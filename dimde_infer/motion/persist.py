@@ -2,8 +2,8 @@
 
 Two-frame tests fire on noise that does not repeat (a flow glitch, a compression block, a depth error
 the next frame does not share); a moving object keeps moving. `Persistence` keeps the previous frame's
-candidate mask (all detections, before this filter), carries it into the current frame along the
-current flow (cur(x) ~ prev(x + flow(x))), grows it by `grow_px` for the flow's error, and keeps an
+candidate mask (all its detections, before this filter, and the objects it declared), carries it into
+the current frame along the current flow (cur(x) ~ prev(x + flow(x))), grows it by `grow_px` for the flow's error, and keeps an
 object only if at least `min_overlap` of its pixels fall inside. The first frame of a video has no
 previous candidates: its objects are all kept. A declared object that the current frame misses is
 carried along the flow for up to `coast_frames` frames (a track kept alive through a frame where the
@@ -47,23 +47,36 @@ class Persistence:
 
     def __init__(self, cfg: PersistConfig) -> None:
         self.cfg = cfg
+        self._image: np.ndarray | None = None    # the motion image of the frame seen last
         self._prev: np.ndarray | None = None     # uint8 [H, W] candidates of the previous frame
         self._tracks: np.ndarray | None = None   # int32 [H, W] declared objects of the previous frame
         self._misses: dict[int, int] = {}        # their label -> frames in a row carried unseen
 
     def reset(self) -> None:
         """Start of a new video."""
-        self._prev, self._tracks, self._misses = None, None, {}
+        self._image, self._prev, self._tracks, self._misses = None, None, None, {}
 
-    def update(self, motion: MotionResult) -> MotionResult:
+    def update(self, motion: MotionResult, prev_image: np.ndarray | None = None,
+               image: np.ndarray | None = None) -> MotionResult:
         """This frame's motion (net size): the objects the previous frame also saw, plus the declared
-        objects of the previous frame that this one missed, carried along the flow."""
+        objects of the previous frame that this one missed, carried along the flow.
+
+        prev_image / image: the frames the motion was computed from (any size); when prev_image is not
+        the image of the last update (a jump in the video), nothing is carried over.
+        """
+        if image is not None:
+            if self._image is None or prev_image is None or not np.array_equal(prev_image, self._image):
+                self.reset()
+            self._image = image
         candidates = motion.mask.astype(np.uint8)
         prev, self._prev = self._prev, candidates
         tracks, misses = self._tracks, self._misses
         if prev is None or prev.shape != candidates.shape:
             self._tracks, self._misses = motion.labels.astype(np.int32), {o.label: 0 for o in motion.objects}
             return motion
+        # evidence: last frame's detections and its declared objects (a track that coasted counts)
+        if tracks is not None and tracks.shape == prev.shape:
+            prev = prev | (tracks > 0).astype(np.uint8)
         seen = carry_mask(prev, motion.flow)
         if self.cfg.grow_px > 0:
             k = 2 * self.cfg.grow_px + 1

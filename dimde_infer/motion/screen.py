@@ -11,18 +11,17 @@ facts of driving scenes sort them out, once the road plane n . X = h is fitted i
 - a mover rises above the ground: the height of its pixels above the road, (h - n . X) / h in units
   of the camera height, reaches more than a marking's or a shadow's (about 0) at its upper pixels.
 
-Without a fitted plane the horizon of a level camera (the principal point's row) is used and the
-height test is skipped. Everything is computed at the size of the labels (the net size at run time).
+Without a fitted plane (no road in view, or a depth the fit does not trust) nothing is dropped. Everything is computed at the size of the labels (the net size at run time).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from dimde_infer.ground import GroundConfig, GroundFit, backproject, fit_ground
 
-from .config import MotionObject
+from .config import MotionObject, MotionResult
 from .segment import keep_objects
 
 
@@ -115,7 +114,7 @@ def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.nd
     dropped = {"sky": 0, "flat": 0}
     for ob in objects:
         x0, _, x1, y1 = ob.bbox
-        if y1 < horizon_rows(plane, K, np.array([0.5 * (x0 + x1)]))[0] - cfg.horizon_margin * h:
+        if plane is not None and y1 < horizon_rows(plane, K, np.array([0.5 * (x0 + x1)]))[0] - cfg.horizon_margin * h:
             dropped["sky"] += 1
             continue
         if plane is not None:
@@ -129,3 +128,11 @@ def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.nd
         keep.append(ob.label)
     new, kept = keep_objects(labels, objects, keep)
     return ScreenResult(new, kept, plane, dropped)
+
+
+def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> MotionResult:
+    """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) without the screened objects."""
+    res = screen_objects(motion.labels, motion.objects, depth, K, cfg)
+    if res.objects is motion.objects:
+        return motion
+    return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8))
