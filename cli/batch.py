@@ -12,14 +12,14 @@ from typing import Any
 import click
 from tqdm import tqdm
 
-from dimde_cli.common import debug_option, handle_errors
+from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors
 from dimde_cli.infer import quiet_ffmpeg, run_options, settings_from
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.batch import plan_jobs, run_batch, summary_table
 from dimde_infer.errors import DimdeError
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(**COMMAND_SETTINGS)
 @click.argument("inputs", metavar="INPUT...", nargs=-1, required=True, type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder: one dimde-infer run folder per input, OUT/<name>/.")

@@ -13,7 +13,7 @@ from typing import Any, Callable
 import click
 import numpy as np
 
-from dimde_cli.common import debug_option, handle_errors
+from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors
 from dimde_cli.common import parse_size
 from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_sweep, run_bench, text_summary, write_json
 from dimde_infer.engine import EngineConfig
@@ -103,7 +103,7 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
     click.echo(text_summary(res), nl=False)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(**COMMAND_SETTINGS)
 @click.option("--bundle", "bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
 @click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's).")

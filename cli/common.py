@@ -34,6 +34,33 @@ def error_line(exc: BaseException) -> str:
     return f"error: {msg}"
 
 
+class Command(click.Command):
+    """A click command whose usage errors (unknown option, bad value) are one line, `error: ...`, exit 2."""
+
+    def main(self, args: Any = None, prog_name: str | None = None, complete_var: str | None = None,
+             standalone_mode: bool = True, **extra: Any) -> Any:
+        """click's main; in standalone mode usage errors print one line instead of usage + hint + error."""
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        try:
+            rv = super().main(args, prog_name, complete_var, False, **extra)
+        except click.UsageError as exc:
+            name = exc.ctx.command_path if exc.ctx is not None else (prog_name or self.name)
+            msg = " ".join(exc.format_message().split())
+            click.echo(f"error: {msg} (see {name} --help)", err=True)
+            sys.exit(EXIT_USER_ERROR)
+        except click.ClickException as exc:
+            click.echo(f"error: {' '.join(exc.format_message().split())}", err=True)
+            sys.exit(exc.exit_code)
+        except click.Abort:
+            click.echo("interrupted", err=True)
+            sys.exit(EXIT_INTERRUPTED)
+        sys.exit(rv if isinstance(rv, int) else 0)
+
+
+COMMAND_SETTINGS: dict[str, Any] = {"cls": Command, "context_settings": {"help_option_names": ["-h", "--help"]}}
+
+
 def run_cli(fn: Callable[[], Any], debug: bool = False) -> Any:
     """Call fn(); turn DimdeError and OSError into `error: <msg>` + exit 2 and Ctrl-C into exit 130.
 

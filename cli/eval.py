@@ -10,7 +10,7 @@ from typing import Any
 
 import click
 
-from dimde_cli.common import debug_option, handle_errors, parse_size
+from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors, parse_size
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
 from dimde_infer.engine import FITS, EngineConfig
@@ -62,7 +62,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
             f"{dyn}  [median scaling; global-scale AbsRel {_f(r['global_abs_rel'], '.4f')}]")
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(**COMMAND_SETTINGS)
 @click.option("--bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
 @click.option("--data", default=None, help="Ground truth: a generator sequence (gt.npz) or real RGB-D / KITTI frames.")
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default=None,
@@ -86,7 +86,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
 @click.option("--motion-depth", is_flag=True, help="Depth-aware motion masks (static net first), as dimde-infer --motion-depth.")
-@click.option("--no-persist", is_flag=True, help="Masks from two frames alone (no evidence from the previous frame).")
+@click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
 @click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,

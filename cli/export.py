@@ -5,7 +5,7 @@ from pathlib import Path
 
 import click
 
-from dimde_cli.common import debug_option, handle_errors
+from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors
 from dimde_infer.errors import DimdeError
 
 
@@ -28,7 +28,7 @@ def _summary(out: Path) -> str:
     return "\n".join(lines)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(**COMMAND_SETTINGS)
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Bundle folder (default: <checkpoint stem>_bundle next to the checkpoint).")

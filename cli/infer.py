@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterator
 import click
 from tqdm import tqdm
 
-from dimde_cli.common import EXIT_INTERRUPTED, debug_option, handle_errors
+from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors
 from dimde_infer.engine import FITS, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.errors import DimdeError
@@ -155,7 +155,7 @@ def quiet_ffmpeg(debug: bool) -> None:
         os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(**COMMAND_SETTINGS)
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
 @run_options

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import click
 
+from dimde_cli.common import COMMAND_SETTINGS
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import parse_size
 from dimde_synth import (SCENARIOS, SPEEDS, SynthConfig, fx_ratio_for_fov, random_camera, scenario_descriptions,
@@ -25,7 +26,7 @@ def _synth_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]}, help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
+@click.command(**COMMAND_SETTINGS, help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
                     "dynamic ids, K and poses, meta.json) into --out. Scenarios: " + _scenario_help())
 @click.option("--out", "out", type=click.Path(path_type=Path), help="Output folder (created; must be empty "
               "unless --force).")

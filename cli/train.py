@@ -8,7 +8,7 @@ from typing import TYPE_CHECKING
 
 import click
 
-from dimde_cli.common import debug_option, handle_errors, parse_floats, parse_size
+from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors, parse_floats, parse_size
 from dimde_infer.errors import DimdeError
 
 if TYPE_CHECKING:  # torch-side types; imported lazily at run time
@@ -43,7 +43,7 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
     return ModelConfig.from_dict({**base, **changes})
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(**COMMAND_SETTINGS)
 @click.option("--data", "data", multiple=True, type=click.Path(),
               help="Video file, frame folder, KITTI raw drive/date folder or dimde-synth sequence (repeatable).")
 @click.option("--out", "out", type=click.Path(file_okay=False), help="Run folder (log.jsonl, ckpt_last.pt).")

@@ -72,14 +72,6 @@ def plan_jobs(paths: Iterable[str | Path], out_dir: str | Path) -> list[BatchJob
     return [BatchJob(str(p), n, str(Path(out_dir) / n)) for p, n in zip(inputs, job_names(inputs))]
 
 
-def is_complete(job: BatchJob) -> bool:
-    """Whether a job's folder already holds a finished run (summary.json status "complete")."""
-    try:
-        return json.loads((Path(job.out_dir) / "summary.json").read_text()).get("status") == "complete"
-    except (OSError, ValueError):
-        return False
-
-
 class VideoWorker:
     """Runs whole videos in order with one engine (built on first use, reset per video)."""
 
@@ -99,7 +91,11 @@ class VideoWorker:
                 self._engine = DepthEngine(self.bundle, self.engine_cfg)
             source = open_source(job.input, SourceOptions(stride=self.opts.stride, max_frames=self.opts.max_frames))
             summary = run_video(source, job.out_dir, self._engine, self.opts)
-            row.update(status=summary["status"], frames=summary["frames"]["written"], fps=summary["fps"])
+            f = summary["frames"]
+            status = summary["status"]
+            if status == "complete" and self.opts.resume and f["written"] == 0:
+                status = "skipped (complete)"      # every frame was there, made with these settings
+            row.update(status=status, frames=f["written"], fps=summary["fps"])
         except (DimdeError, OSError) as exc:
             row.update(status="failed", frames=0, fps=None, error=" ".join(str(exc).split()))
         return row
@@ -156,17 +152,15 @@ def _run_ray(jobs: list[BatchJob], bundle: str | None, engine_cfg: Any, opts: An
 def run_batch(jobs: list[BatchJob], bundle: str | None, engine_cfg: Any, opts: Any, backend: str = "none",
               workers: int = 2, num_gpus: float = 0.0, on_done: Callable[[dict[str, Any]], None] | None = None
               ) -> list[dict[str, Any]]:
-    """Run every job (skipping complete ones with opts.resume); rows in job order. backend: "none" (process
+    """Run every job (with opts.resume, each resumes: complete ones write nothing); rows in job order. backend: "none" (process
     pool), "local" (a Ray cluster started here), "auto" (RAY_ADDRESS or a running cluster) or a Ray address."""
     if workers < 1:
         raise DimdeError(f"--workers must be >= 1, got {workers}")
     done = on_done or (lambda _row: None)
-    skipped = [j for j in jobs if opts.resume and is_complete(j)]
-    todo = [j for j in jobs if j not in skipped]
-    rows = [{"name": j.name, "input": j.input, "out": j.out_dir, "status": "skipped (complete)"} for j in skipped]
-    for r in rows:
-        done(r)
-    # a job's folder that is complete is left alone; others resume frame by frame when asked
+    # with opts.resume every folder goes through dimde-infer's own resume: it refuses a folder made with
+    # other settings or from another input, redoes missing or damaged frames, and writes nothing when
+    # every frame is there (the video is then reported "skipped (complete)")
+    todo, rows = list(jobs), []
     if todo:
         if backend == "none":
             rows += _run_pool(todo, bundle, engine_cfg, opts, min(workers, len(todo)), done)

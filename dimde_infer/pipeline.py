@@ -355,6 +355,15 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
             "colour_range": None}
 
 
+def _difference(then: Any, now: Any, where: str = "") -> str:
+    """The first setting that differs between two run.json values: 'key: then (folder) vs now (this run)'."""
+    if isinstance(then, dict) and isinstance(now, dict):
+        for k in sorted(set(then) | set(now)):
+            if then.get(k) != now.get(k):
+                return _difference(then.get(k), now.get(k), f"{where}{k}.")
+    return f"{where.rstrip('.') or 'value'}: {then!r} in the folder, {now!r} now"
+
+
 def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[set[int], writers.ColourRange | None]:
     """Check/prepare the (locked) folder for a fresh or resumed run; returns (complete frames, colour range).
 
@@ -379,7 +388,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
         for key in ("input", "bundle", "engine", "intrinsics", "stride", "side_by_side"):
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
-                                 f"({old.get(key)!r}); use another --out or --overwrite")
+                                 f"({_difference(old.get(key), run[key])}); use another --out or --overwrite")
         if "input_fingerprint" in old and not same_input(old["input_fingerprint"], run["input_fingerprint"]):
             raise DimdeError(f"--resume: the input {run['input']} is not the same file or folder as when this run started "
                              f"(its size or content changed); use another --out or --overwrite")

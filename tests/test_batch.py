@@ -61,3 +61,10 @@ def test_batch_is_byte_identical_to_infer_and_reports_failures(videos: Path, tin
         assert again.exit_code == 0
         rows2 = json.loads((out / "batch.json").read_text())["videos"]
         assert [r["status"] for r in rows2] == ["skipped (complete)", "skipped (complete)"]
+        # a complete folder made with other settings is refused, not reported complete
+        changed = CliRunner().invoke(batch_main, args[:2] + args[3:] + ["--resume", "--no-persist"],
+                                     catch_exceptions=False)
+        assert changed.exit_code == 2
+        rows3 = json.loads((out / "batch.json").read_text())["videos"]
+        assert [r["status"] for r in rows3] == ["failed", "failed"]
+        assert "persist.enabled: True in the folder, False now" in rows3[0]["error"]

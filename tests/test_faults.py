@@ -211,3 +211,16 @@ def test_a_text_file_is_not_a_video(tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "out"
     assert_one_line_error(_infer(text, "--out", out, "--bundle", tiny_bundle), "a text file, not a video")
     assert not out.exists()
+
+
+@pytest.mark.parametrize("module", ["infer", "eval", "batch", "bench", "export", "synth", "train"])
+def test_usage_errors_are_one_line(module: str) -> None:
+    import importlib
+
+    if module in ("train", "export"):
+        pytest.importorskip("torch")
+    main = importlib.import_module(f"dimde_cli.{module}").main
+    runner = CliRunner()
+    assert_one_line_error(runner.invoke(main, ["--no-such-option"]), "No such option", "--help")
+    ok = runner.invoke(main, ["-h"])
+    assert ok.exit_code == 0 and "Usage:" in ok.output

@@ -59,11 +59,13 @@ def test_declared_object_coasts_through_one_miss() -> None:
     assert len(p.update(_motion([(0, 5, 0, 5)])).objects) == 1
 
 
-def test_an_object_back_after_a_coasted_frame_stays_declared() -> None:
+def test_evidence_is_the_previous_frames_detections_only() -> None:
+    # bounded memory (a frame's result depends on the last 2 + coast_frames frames): an object back after
+    # a coasted frame needs a second sighting again
     p = Persistence(PersistConfig(coast_frames=1))
     box = [(10, 20, 10, 20)]
     hits = [box, box, [], box, box, [], box]
-    assert [len(p.update(_motion(h)).objects) for h in hits] == [1] * 7
+    assert [len(p.update(_motion(h)).objects) for h in hits] == [1, 1, 1, 0, 1, 1, 0]
 
 
 def test_a_jump_in_the_video_carries_nothing_over() -> None:

@@ -2,8 +2,8 @@
 
 Two-frame tests fire on noise that does not repeat (a flow glitch, a compression block, a depth error
 the next frame does not share); a moving object keeps moving. `Persistence` keeps the previous frame's
-candidate mask (all its detections, before this filter, and the objects it declared), carries it into
-the current frame along the current flow (cur(x) ~ prev(x + flow(x))), grows it by `grow_px` for the flow's error, and keeps an
+candidate mask (all its detections, before this filter), carries it into the current frame along the
+current flow (cur(x) ~ prev(x + flow(x))), grows it by `grow_px` for the flow's error, and keeps an
 object only if at least `min_overlap` of its pixels fall inside. The first frame of a video has no
 previous candidates: its objects are all kept. A declared object that the current frame misses is
 carried along the flow for up to `coast_frames` frames (a track kept alive through a frame where the
@@ -74,9 +74,10 @@ class Persistence:
         if prev is None or prev.shape != candidates.shape:
             self._tracks, self._misses = motion.labels.astype(np.int32), {o.label: 0 for o in motion.objects}
             return motion
-        # evidence: last frame's detections and its declared objects (a track that coasted counts)
-        if tracks is not None and tracks.shape == prev.shape:
-            prev = prev | (tracks > 0).astype(np.uint8)
+        # evidence: last frame's detections only. Counting its declared objects too would let an object
+        # that coasted through a miss be confirmed when it is seen again, but would make every frame's
+        # result depend on the whole clip; as it is, a frame depends on the last 2 + coast_frames frames
+        # (DepthEngine.history_frames), which is what lets --resume be byte-identical
         seen = carry_mask(prev, motion.flow)
         if self.cfg.grow_px > 0:
             k = 2 * self.cfg.grow_px + 1
