@@ -398,3 +398,17 @@ def test_resume_with_mask_persistence_is_byte_identical(tiny_bundle: Path, tmp_p
         res = _cli(*args, "--out", out, "--resume")
         assert res.exit_code == 0, res.stderr
         assert _masks_and_depths(out) == ref, f"resumed at frame {cut}"
+    # the same with every other frame (source indices 0, 2, ...: the replay steps by the stride)
+    strided = [*args, "--stride", "2"]
+    assert _cli(*strided, "--out", tmp_path / "s_full").exit_code == 0
+    ref = _masks_and_depths(tmp_path / "s_full")
+    out = tmp_path / "s_cut"
+    shutil.copytree(tmp_path / "s_full", out)
+    for d in ("depth", "mask"):
+        for p in (out / d).glob("*.png"):
+            if int(p.stem) >= 6:
+                p.unlink()
+    lines = (out / "frames.jsonl").read_text().splitlines()[:3]
+    (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    assert _cli(*strided, "--out", out, "--resume").exit_code == 0
+    assert _masks_and_depths(out) == ref
