@@ -80,12 +80,51 @@ def write_slim(src: str | Path, dst: str | Path) -> int:
     return Path(dst).stat().st_size
 
 
-if __name__ == "__main__":  # python -m dimde_models.checkpoint IN.pt OUT.pt
+def average(paths: list[str | Path]) -> dict[str, Any]:
+    """Weight average of checkpoints of one run (Izmailov et al. 2018, "Averaging weights leads to wider
+    optima": snapshots of a constant-learning-rate run, averaged): float tensors (BN running statistics
+    included) averaged in float32, integer ones (BN step counts) taken from the last; the last's
+    config, step and data record, with `averaged_steps` listing the steps that went in."""
+    if len(paths) < 2:
+        raise DimdeError("averaging needs at least two checkpoints")
+    ckpts = [_widen(read_checkpoint(p)) for p in paths]
+    out = dict(ckpts[-1])
+    for name in NETS:
+        dicts = [c.get(name) for c in ckpts]
+        if not all(isinstance(d, dict) for d in dicts):
+            continue
+        if any(d.keys() != dicts[0].keys() for d in dicts):
+            raise DimdeError(f"{name}: the checkpoints hold different nets; average snapshots of one run only")
+        out[name] = {k: (torch.stack([d[k].float() for d in dicts]).mean(0) if v.is_floating_point() else v)
+                     for k, v in dicts[-1].items()}
+    out.pop("weights_dtype", None)
+    out["averaged_steps"] = [int(c.get("step", -1)) for c in ckpts]
+    return out
+
+
+def write_average(srcs: list[str | Path], dst: str | Path) -> int:
+    """Write the weights-only float16 average of checkpoints srcs to dst (atomically); its size in bytes."""
+    from dimde_infer.atomic import atomic_path
+
+    avg = slim(average(srcs))
+    with atomic_path(Path(dst), suffix=".pt") as tmp:
+        torch.save(avg, tmp)
+    return Path(dst).stat().st_size
+
+
+if __name__ == "__main__":
+    # python -m dimde_models.checkpoint IN.pt OUT.pt                     weights-only float16 copy
+    # python -m dimde_models.checkpoint --average A.pt B.pt ... OUT.pt   their weight average, as above
     import sys
 
-    if len(sys.argv) != 3:
-        sys.exit("usage: python -m dimde_models.checkpoint IN.pt OUT.pt  (weights-only float16 copy)")
+    args = sys.argv[1:]
     try:
-        print(f"wrote {sys.argv[2]} ({write_slim(sys.argv[1], sys.argv[2]) / 1e6:.1f} MB)")
+        if len(args) >= 4 and args[0] == "--average":
+            print(f"wrote {args[-1]} ({write_average(args[1:-1], args[-1]) / 1e6:.1f} MB)")
+        elif len(args) == 2:
+            print(f"wrote {args[1]} ({write_slim(args[0], args[1]) / 1e6:.1f} MB)")
+        else:
+            sys.exit("usage: python -m dimde_models.checkpoint IN.pt OUT.pt  (weights-only float16 copy)\n"
+                     "       python -m dimde_models.checkpoint --average A.pt B.pt [...] OUT.pt")
     except DimdeError as exc:
         sys.exit(f"error: {exc}")

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -168,6 +169,31 @@ def test_slim_checkpoint_is_weights_only_and_starts_a_run(tiny_gt: Path, tmp_pat
             torch.testing.assert_close(back["static_net"][k], v, rtol=2e-3, atol=1e-4)
     res = train([tiny_gt], tmp_path / "b", None, tc, steps=1, progress=False, init=tmp_path / "slim.pt")
     assert res.step == 1
+
+
+def test_weight_average_of_snapshots(tiny_gt: Path, tmp_path: Path) -> None:
+    from dimde_models.checkpoint import average, read_checkpoint, write_average
+
+    tc = TrainConfig(height=32, width=96, batch_size=2, iebins_steps=1, prior_steps=4, ckpt_every=10)
+    a = train([tiny_gt], tmp_path / "a", None, tc, steps=1, progress=False).checkpoint
+    shutil.copy(a, tmp_path / "s1.pt")
+    b = train([tiny_gt], tmp_path / "a", None, tc, steps=3, progress=False, resume=True).checkpoint
+    ca, cb = read_checkpoint(tmp_path / "s1.pt"), read_checkpoint(b)
+    avg = average([tmp_path / "s1.pt", b])
+    assert avg["averaged_steps"] == [1, 3] and avg["step"] == 3
+    moved = 0
+    for k, v in cb["static_net"].items():
+        if v.is_floating_point():
+            torch.testing.assert_close(avg["static_net"][k], (ca["static_net"][k] + v) / 2)
+            moved += int(not torch.equal(ca["static_net"][k], v))
+        else:
+            assert torch.equal(avg["static_net"][k], v)          # BN step counts: the last snapshot's
+    assert moved > 0                                              # the two snapshots differ
+    write_average([tmp_path / "s1.pt", b], tmp_path / "avg.pt")
+    back = read_checkpoint(tmp_path / "avg.pt")
+    assert back["averaged_steps"] == [1, 3] and "optimizer" not in back
+    with pytest.raises(DimdeError, match="at least two"):
+        average([b])
 
 
 def test_a_time_budget_stops_training_with_a_checkpoint(tiny_gt: Path, tmp_path: Path) -> None:
