@@ -33,7 +33,7 @@ from dimde_infer.errors import DimdeError
 from dimde_infer.motion import MotionConfig
 
 from . import build_models, distributed
-from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint
+from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint, write_slim
 from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
 from .iebins_head import run_iebins
@@ -62,6 +62,8 @@ class TrainConfig:
     iebins_steps: int = 2             # T_train
     train_dynamic: bool = True
     ckpt_every: int = 500             # steps
+    snapshot_every: int = 0           # steps between weights-only snap_STEP.pt copies kept for weight
+                                      # averaging (python -m dimde_models.checkpoint --average); 0 = none
     log_every: int = 10               # steps
     num_workers: int = 0
     num_threads: int | None = None    # torch CPU threads (None: torch's default; 1 on a busy machine)
@@ -87,8 +89,8 @@ class TrainConfig:
             raise DimdeError(f"learning rate must be positive, got {self.lr}")
         if self.iebins_steps < 0:
             raise DimdeError(f"iebins_steps must be >= 0, got {self.iebins_steps}")
-        if self.ckpt_every < 1 or self.log_every < 1:
-            raise DimdeError("ckpt_every and log_every must be >= 1")
+        if self.ckpt_every < 1 or self.log_every < 1 or self.snapshot_every < 0:
+            raise DimdeError("ckpt_every and log_every must be >= 1, snapshot_every >= 0")
         if self.num_threads is not None and self.num_threads < 1:
             raise DimdeError(f"num_threads must be >= 1, got {self.num_threads}")
         if self.prior_steps < 0 or self.supervised_weight < 0 or self.iebins_photo_stages < 0:
@@ -597,6 +599,13 @@ class _Run:
             save_checkpoint(self.ckpt_path, self.nets, self.optimizer, step, self.model_cfg, self.train_cfg,
                             self.k_norm, self.data, self.info.world)
 
+    def snapshot(self, step: int) -> None:
+        """A weights-only float16 copy of the nets at `step` beside the checkpoint (rank 0 only)."""
+        if self.info.main:
+            if step % self.train_cfg.ckpt_every:
+                self.save(step)
+            write_slim(self.ckpt_path, self.ckpt_path.with_name(f"snap_{step:06d}.pt"))
+
     def step(self, batch: Mapping[str, torch.Tensor], lr: float, prior: bool = False) -> dict[str, float]:
         """One optimiser step (prior: the supervised prior alone); returns the loss terms as floats."""
         for g in self.optimizer.param_groups:
@@ -647,6 +656,8 @@ class _Run:
                         log.flush()
                     if step % self.train_cfg.ckpt_every == 0:
                         self.save(step)
+                    if self.train_cfg.snapshot_every and step % self.train_cfg.snapshot_every == 0:
+                        self.snapshot(step)
                     if self.train_cfg.max_minutes is not None and now - t0 > 60.0 * self.train_cfg.max_minutes:
                         break                      # the time budget: saved below like a finished run
                     if bar is not None:

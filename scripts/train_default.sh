@@ -5,16 +5,17 @@
 #     randomised cameras (scripts/render_training_set.sh);
 #   B "mixed": from A's weights, the self-supervised losses (photometric, smoothness, dynamic, DSA scale,
 #     IEBins) on generator and real video together (half of each batch real), plus the supervised terms
-#     on the generator items.
+#     on the generator items; a weights-only snapshot every 200 steps;
+#   the shipped weights: the average of B's snapshots from step SNAP_FROM to the end (SWA).
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
-# Environment: STEPS_A (2400), STEPS_B (800), N_SEQ (480), THREADS (2), SHARED (../shared/data),
-# SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
+# Environment: STEPS_A (2400), STEPS_B (1600), SNAP_FROM (600), N_SEQ (480), THREADS (2),
+# SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-800}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -34,7 +35,7 @@ JSON
 cat > "$WORK/config_b.json" <<JSON
 {"train": {"seed": $((SEED + 1)), "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
-           "ckpt_every": 50, "log_every": 10,
+           "ckpt_every": 50, "snapshot_every": 200, "log_every": 10,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0}}}
 JSON
 
@@ -57,4 +58,14 @@ fi
 if [ "$STEPS_B" -gt 0 ]; then
   run mixed "$WORK/config_b.json" "$STEPS_B" --init "$WORK/prior/ckpt_last.pt" ${EXTRA_B:-}
 fi
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt (export with dimde-export)"
+snaps=()
+for f in "$WORK"/mixed/snap_*.pt; do
+  [ -e "$f" ] || continue
+  n="$(basename "$f" .pt)"; n="$((10#${n#snap_}))"
+  [ "$n" -ge "$SNAP_FROM" ] && snaps+=("$f")
+done
+if [ "${#snaps[@]}" -ge 2 ]; then
+  python -m dimde_models.checkpoint --average "${snaps[@]}" "$WORK/averaged.pt"
+  echo "weights to ship: $WORK/averaged.pt (average of ${#snaps[@]} snapshots; export with dimde-export)"
+fi
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt"

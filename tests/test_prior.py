@@ -174,10 +174,12 @@ def test_slim_checkpoint_is_weights_only_and_starts_a_run(tiny_gt: Path, tmp_pat
 def test_weight_average_of_snapshots(tiny_gt: Path, tmp_path: Path) -> None:
     from dimde_models.checkpoint import average, read_checkpoint, write_average
 
-    tc = TrainConfig(height=32, width=96, batch_size=2, iebins_steps=1, prior_steps=4, ckpt_every=10)
-    a = train([tiny_gt], tmp_path / "a", None, tc, steps=1, progress=False).checkpoint
-    shutil.copy(a, tmp_path / "s1.pt")
-    b = train([tiny_gt], tmp_path / "a", None, tc, steps=3, progress=False, resume=True).checkpoint
+    tc = TrainConfig(height=32, width=96, batch_size=2, iebins_steps=1, prior_steps=4, ckpt_every=10,
+                     snapshot_every=1)
+    b = train([tiny_gt], tmp_path / "a", None, tc, steps=3, progress=False).checkpoint
+    snaps = sorted((tmp_path / "a").glob("snap_*.pt"))
+    assert [p.name for p in snaps] == ["snap_000001.pt", "snap_000002.pt", "snap_000003.pt"]
+    shutil.copy(snaps[0], tmp_path / "s1.pt")
     ca, cb = read_checkpoint(tmp_path / "s1.pt"), read_checkpoint(b)
     avg = average([tmp_path / "s1.pt", b])
     assert avg["averaged_steps"] == [1, 3] and avg["step"] == 3
