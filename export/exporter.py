@@ -92,6 +92,7 @@ class LoadedCheckpoint:
     intrinsics_source: str
     normalize: Normalize
     data: Any = None  # what the run trained on (dimde_models.trainer.describe_data), if recorded
+    averaged_steps: list[int] | None = None  # a weight average: the snapshots' steps
 
 
 # ------------------------------------------------------------------------------------ validation
@@ -183,7 +184,8 @@ def load_checkpoint(path: str | os.PathLike) -> LoadedCheckpoint:
                             step=int(step) if isinstance(step, (int, np.integer)) else None,
                             intrinsics_norm=k_norm or DEFAULT_K_NORM,
                             intrinsics_source="checkpoint" if k_norm else "default (KITTI-like)",
-                            normalize=Normalize(mean, std), data=ckpt.get("data"))
+                            normalize=Normalize(mean, std), data=ckpt.get("data"),
+                            averaged_steps=ckpt.get("averaged_steps"))
 
 
 # -------------------------------------------------------------------------------- output folder
@@ -529,7 +531,7 @@ def build_manifest(folder: Path, data: Mapping[str, bytes], ckpt: LoadedCheckpoi
         flow_scale=float(cfg.flow_scale), intrinsics_norm=ckpt.intrinsics_norm, opset=opts.opset,
         precision={g: opts.precision for g in GRAPH_NAMES}, graphs=graphs,
         training={"config": cfg.to_dict(), "recipe": dict(ckpt.train_config), "step": ckpt.step,
-                  "data": ckpt.data,
+                  "data": ckpt.data, **({"averaged_steps": ckpt.averaged_steps} if ckpt.averaged_steps else {}),
                   "intrinsics_source": ckpt.intrinsics_source,
                   "checkpoint": {"file": ckpt.path.name, "sha256": ckpt.sha256}},
         parity=parity, export=export_info)
