@@ -68,17 +68,24 @@ def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.nda
     return np.stack([x, y, z], axis=1)
 
 
-def _plane(p: np.ndarray) -> tuple[np.ndarray, float] | None:
-    """Plane (unit normal pointing down (+Y), offset h >= 0 with n . X = h) through 3 points [3, 3]."""
-    n = np.cross(p[1] - p[0], p[2] - p[0])
-    norm = np.linalg.norm(n)
-    if norm < 1e-12:
+def _ransac_inliers(pts: np.ndarray, rng: np.random.Generator, iterations: int, cos_tilt: float,
+                    tol: float) -> np.ndarray | None:
+    """Inlier mask [N] of the best of `iterations` planes through random point triplets of pts [N, 3]
+    (normals within the tilt limit of the down axis; inlier: distance < tol x the plane's offset);
+    all hypotheses scored at once. None if no triplet gives a usable plane."""
+    tri = pts[rng.integers(0, len(pts), size=(iterations, 3))]          # [I, 3 points, 3]
+    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    norm = np.linalg.norm(n, axis=1)
+    ok = norm > 1e-12                                                  # repeated or collinear points: none
+    n = n[ok] / norm[ok, None]
+    n *= np.where(n[:, 1] < 0, -1.0, 1.0)[:, None]                     # normals point down (+Y)
+    off = np.einsum("ij,ij->i", n, tri[ok, 0])
+    keep = n[:, 1] >= cos_tilt
+    n, off = n[keep], off[keep]
+    if len(n) == 0:
         return None
-    n = n / norm
-    if n[1] < 0:
-        n = -n
-    h = float(n @ p[0])
-    return (n, h) if h > 0 else None
+    inl = np.abs(pts @ n.T - off) < tol * off                          # [N, I]
+    return inl[:, int(np.argmax(inl.sum(0)))]
 
 
 def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig) -> GroundFit | None:
@@ -99,17 +106,8 @@ def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: G
         rows, cols = rows[pick], cols[pick]
     pts = backproject(depth, K, rows, cols)
     cos_tilt = math.cos(math.radians(cfg.max_tilt))
-    best, best_n = None, 0
-    for _ in range(cfg.iterations):
-        plane = _plane(pts[rng.choice(len(pts), 3, replace=False)])
-        if plane is None or plane[0][1] < cos_tilt:
-            continue
-        n, off = plane
-        inl = np.abs(pts @ n - off) < cfg.inlier_tol * off
-        count = int(inl.sum())
-        if count > best_n:
-            best, best_n = inl, count
-    if best is None or best_n < cfg.min_inliers * len(pts):
+    best = _ransac_inliers(pts, rng, cfg.iterations, cos_tilt, cfg.inlier_tol)
+    if best is None or int(best.sum()) < cfg.min_inliers * len(pts):
         return None
     # refit on the inliers: least squares plane through their centroid
     q = pts[best]

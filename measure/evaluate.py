@@ -330,6 +330,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": cfg.engine.motion_depth, "motion_scale": cfg.engine.motion_scale,
+            "persist": cfg.engine.persist.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
@@ -434,8 +435,8 @@ def _mask_text(res: dict[str, Any]) -> str:
     """Which moving-object masks a table used."""
     if res.get("masks") == "gt":
         return "ORACLE masks: the generator's moving-object labels, not the engine's"
-    return "the engine's own motion masks" + (" (depth-aware, --motion-depth)" if res.get("motion_depth") else
-                                              " (flow only)")
+    kind = " (depth-aware, --motion-depth" if res.get("motion_depth") else " (flow only"
+    return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")
 
 
 def markdown_ablation(res: dict[str, Any]) -> str:
