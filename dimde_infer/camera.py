@@ -20,6 +20,9 @@ from .errors import InputError
 DEFAULT_FOV_DEG = 70.0
 
 
+MAX_PIXELS = 1e6   # no camera has focal lengths or a principal point beyond a million pixels
+
+
 def from_params(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     """K float64 [3, 3] (pixels) from focal lengths and principal point (pixels)."""
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]], dtype=np.float64)
@@ -44,6 +47,19 @@ def check(k: object, where: str) -> np.ndarray:
         raise InputError(f"{where}: intrinsics must be a finite 3x3 matrix with positive focal lengths")
     if not np.allclose(k[2], (0.0, 0.0, 1.0)):
         raise InputError(f"{where}: intrinsics' last row must be 0 0 1")
+    if np.abs(k).max() > MAX_PIXELS:
+        raise InputError(f"{where}: intrinsics beyond {MAX_PIXELS:.0e} pixels")
+    return k
+
+
+def check_principal_point(k: np.ndarray, hw: tuple[int, int], where: str) -> np.ndarray:
+    """K with its principal point within one image size of the image (height, width) (pixels); InputError
+    otherwise (a principal point far outside the frame is a typo, and sends back-projected rays to
+    infinity)."""
+    h, w = hw
+    if not (-w <= k[0, 2] <= 2 * w and -h <= k[1, 2] <= 2 * h):
+        raise InputError(f"{where}: principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies far outside the "
+                         f"{w}x{h} frame")
     return k
 
 

@@ -385,6 +385,8 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
             old = json.loads(marker.read_text(encoding="utf-8"))
         except (OSError, json.JSONDecodeError):
             raise DimdeError(f"--resume: {marker} is unreadable; rerun with --overwrite") from None
+        if not isinstance(old, dict):
+            raise DimdeError(f"--resume: {marker} is not a dimde-infer run record; rerun with --overwrite")
         for key in ("input", "bundle", "engine", "intrinsics", "stride", "side_by_side"):
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
@@ -393,12 +395,15 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
             raise DimdeError(f"--resume: the input {run['input']} is not the same file or folder as when this run started "
                              f"(its size or content changed); use another --out or --overwrite")
         run["run_id"] = old.get("run_id", run["run_id"])
+        if old.get("colour_range"):
+            try:
+                colour = writers.ColourRange(**old["colour_range"])
+            except (TypeError, ValueError):
+                raise DimdeError(f"--resume: {marker} holds a malformed colour range; rerun with --overwrite") from None
+            run["colour_range"] = old["colour_range"]
         remove_outputs(out_dir, everything=False)
         done, keep = _complete_frames(out_dir, opts.save)
         atomic_write_text(out_dir / "frames.jsonl", "".join(json.dumps(r) + "\n" for r in keep))
-        if old.get("colour_range"):
-            colour = writers.ColourRange(**old["colour_range"])
-            run["colour_range"] = old["colour_range"]
     elif owned:
         if not opts.overwrite:
             raise DimdeError(f"--out {out_dir} already holds a dimde-infer run; pass --resume to "
@@ -427,7 +432,8 @@ def resolve_intrinsics(engine: DepthEngine, source: FrameSource, opts: InferOpti
     """K (source pixels) and where it came from: the user's values, else square pixels at opts.fov."""
     h, w = source.size
     if opts.intrinsics is not None:
-        return camera.from_params(*opts.intrinsics), opts.intrinsics_source or "user"
+        k = camera.check(camera.from_params(*opts.intrinsics), "--intrinsics")
+        return camera.check_principal_point(k, (h, w), "--intrinsics"), opts.intrinsics_source or "user"
     return camera.from_fov(h, w, opts.fov), assumed_intrinsics_text(opts.fov)
 
 

@@ -224,3 +224,29 @@ def test_usage_errors_are_one_line(module: str) -> None:
     assert_one_line_error(runner.invoke(main, ["--no-such-option"]), "No such option", "--help")
     ok = runner.invoke(main, ["-h"])
     assert ok.exit_code == 0 and "Usage:" in ok.output
+
+
+@pytest.mark.parametrize("k, needle", [("100,100,-5000,1e300", "beyond"), ("100,100,-5000,20", "far outside")])
+def test_wild_intrinsics_are_refused_before_any_output(tiny_bundle: Path, rgbd: Path, tmp_path: Path,
+                                                       k: str, needle: str) -> None:
+    out = tmp_path / "out"
+    res = _infer(rgbd / "color", "--out", out, "--bundle", tiny_bundle, "--intrinsics", k, "--save", "ply")
+    assert_one_line_error(res, needle)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("record", ["[]", '{"colour_range": {"lo": 1, "hi": 2, "extra": 3}}'])
+def test_a_malformed_run_record_on_resume_is_one_line(tiny_bundle: Path, rgbd: Path, tmp_path: Path,
+                                                      record: str) -> None:
+    out = tmp_path / "out"
+    args = [rgbd / "color", "--out", out, "--bundle", tiny_bundle, "--threads", "1", "--save", "color"]
+    assert _infer(*args).exit_code == 0
+    run = json.loads((out / "run.json").read_text())
+    if record.startswith("{"):
+        run["colour_range"] = json.loads(record)["colour_range"]
+        (out / "run.json").write_text(json.dumps(run))
+    else:
+        (out / "run.json").write_text(record)
+    before = _hashes(out)
+    assert_one_line_error(_infer(*args, "--resume"), "--resume")
+    assert _hashes(out) == before                        # nothing touched
