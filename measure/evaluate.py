@@ -269,8 +269,12 @@ def score_dirs(pred_dir: str | os.PathLike, gt_dir: str | os.PathLike,
         for p, g in pairs:
             gt = read_prediction(g)
             scorer.add(_fit(read_prediction(p), gt.shape), gt)
+    metrics = scorer.result()
+    if not metrics["scalings"]["median"]["all"]["pixels"]:
+        raise InputError(f"no valid ground-truth pixel in {gt_dir} (depth in ({mcfg.min_depth:g}, "
+                         f"{mcfg.max_depth:g}) m after the crop; check the units or --max-depth)")
     return {"source": str(pred_dir), "gt": str(gt_dir), "format": "files", "frames": len(scorer),
-            "metrics": scorer.result()}
+            "metrics": metrics}
 
 
 def _render(scenario: str, seed: int, size: tuple[int, int], frames: int) -> Any:

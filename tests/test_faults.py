@@ -250,3 +250,14 @@ def test_a_malformed_run_record_on_resume_is_one_line(tiny_bundle: Path, rgbd: P
     before = _hashes(out)
     assert_one_line_error(_infer(*args, "--resume"), "--resume")
     assert _hashes(out) == before                        # nothing touched
+
+
+def test_eval_without_a_valid_ground_truth_pixel_is_an_error(tmp_path: Path) -> None:
+    from dimde_cli.eval import main as eval_main
+
+    for d, v in (("pred", 2560), ("gt", 0)):
+        (tmp_path / d).mkdir()
+        cv2.imwrite(str(tmp_path / d / "000000.png"), np.full((20, 30), v, np.uint16))
+    res = CliRunner().invoke(eval_main, ["--pred", str(tmp_path / "pred"), "--gt", str(tmp_path / "gt"),
+                                         "--no-progress"])
+    assert_one_line_error(res, "no valid ground-truth pixel")
