@@ -4,11 +4,13 @@ Each input (a video, a frame folder, or a folder of videos, expanded) gets `OUT/
 dimde-infer layout, written by the worker with the same atomic writes. The engine is stateful (a video's
 frames run in order), so one worker takes a whole video at a time: a Ray actor (or a pool process) builds
 its DepthEngine once and reuses it, reset between videos. A video that fails is reported and the others
-go on; with `resume` a video whose summary.json says "complete" is skipped. Ray is imported only for the
+go on; with `resume` each video resumes through dimde-infer's own checks (a video not started yet starts,
+a complete one writes nothing and is reported "skipped (complete)"). Ray is imported only for the
 Ray backends (`pip install '.[cluster]'`).
 """
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -90,7 +92,10 @@ class VideoWorker:
             if self._engine is None:
                 self._engine = DepthEngine(self.bundle, self.engine_cfg)
             source = open_source(job.input, SourceOptions(stride=self.opts.stride, max_frames=self.opts.max_frames))
-            summary = run_video(source, job.out_dir, self._engine, self.opts)
+            opts = self.opts
+            if opts.resume and not (Path(job.out_dir) / "run.json").is_file():
+                opts = dataclasses.replace(opts, resume=False)   # never started: a fresh run
+            summary = run_video(source, job.out_dir, self._engine, opts)
             f = summary["frames"]
             status = summary["status"]
             if status == "complete" and self.opts.resume and f["written"] == 0:

@@ -61,6 +61,12 @@ def test_batch_is_byte_identical_to_infer_and_reports_failures(videos: Path, tin
         assert again.exit_code == 0
         rows2 = json.loads((out / "batch.json").read_text())["videos"]
         assert [r["status"] for r in rows2] == ["skipped (complete)", "skipped (complete)"]
+        # --resume over a new input too: the new one starts, the complete one is skipped
+        fresh = CliRunner().invoke(batch_main, args[:2] + [str(videos / "c.mp4")] + args[3:] + ["--resume"],
+                                   catch_exceptions=False)
+        assert fresh.exit_code == 0, fresh.stderr
+        rows_f = json.loads((out / "batch.json").read_text())["videos"]
+        assert [r["status"] for r in rows_f] == ["skipped (complete)", "skipped (complete)", "complete"]
         # a complete folder made with other settings is refused, not reported complete
         changed = CliRunner().invoke(batch_main, args[:2] + args[3:] + ["--resume", "--no-persist"],
                                      catch_exceptions=False)
