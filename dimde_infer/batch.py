@@ -98,7 +98,7 @@ class VideoWorker:
             summary = run_video(source, job.out_dir, self._engine, opts)
             f = summary["frames"]
             status = summary["status"]
-            if status == "complete" and self.opts.resume and f["written"] == 0:
+            if status == "complete" and opts.resume and f["written"] == 0:
                 status = "skipped (complete)"      # every frame was there, made with these settings
             row.update(status=status, frames=f["written"], fps=summary["fps"])
         except (DimdeError, OSError) as exc:

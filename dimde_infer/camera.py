@@ -59,7 +59,7 @@ def check_principal_point(k: np.ndarray, hw: tuple[int, int], where: str) -> np.
     h, w = hw
     if not (-w <= k[0, 2] <= 2 * w and -h <= k[1, 2] <= 2 * h):
         raise InputError(f"{where}: principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies far outside the "
-                         f"{w}x{h} frame")
+                         f"{w}x{h} frame (intrinsics for another image size? give them in this video's pixels)")
     return k
 
 
@@ -106,7 +106,8 @@ def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]
     """`fx,fy,cx,cy` (pixels) or a JSON file -> ((fx, fy, cx, cy), description); InputError if bad.
 
     JSON: {"fx", "fy", "cx", "cy"} or {"K": 3x3}, or Open3D's {"intrinsic_matrix": 9 values
-    column-major}; optional "width"/"height" say which image size they refer to (kept for scaling).
+    column-major}; the values must be for the video's own image size ("width"/"height" keys are not
+    used to rescale them).
     """
     path = Path(text)
     if text.lower().endswith(".json") or path.is_file():

@@ -88,12 +88,14 @@ def average(paths: list[str | Path]) -> dict[str, Any]:
     if len(paths) < 2:
         raise DimdeError("averaging needs at least two checkpoints")
     ckpts = [_widen(read_checkpoint(p)) for p in paths]
+    if any(c.get("config") != ckpts[0].get("config") for c in ckpts):
+        raise DimdeError("the checkpoints have different model configs; average snapshots of one run only")
     out = dict(ckpts[-1])
     for name in NETS:
         dicts = [c.get(name) for c in ckpts]
         if not all(isinstance(d, dict) for d in dicts):
             continue
-        if any(d.keys() != dicts[0].keys() for d in dicts):
+        if any(d.keys() != dicts[0].keys() or any(d[k].shape != dicts[0][k].shape for k in d) for d in dicts):
             raise DimdeError(f"{name}: the checkpoints hold different nets; average snapshots of one run only")
         out[name] = {k: (torch.stack([d[k].float() for d in dicts]).mean(0) if v.is_floating_point() else v)
                      for k, v in dicts[-1].items()}
