@@ -165,12 +165,12 @@ def run_batch(jobs: list[BatchJob], bundle: str | None, engine_cfg: Any, opts: A
     # with opts.resume every folder goes through dimde-infer's own resume: it refuses a folder made with
     # other settings or from another input, redoes missing or damaged frames, and writes nothing when
     # every frame is there (the video is then reported "skipped (complete)")
-    todo, rows = list(jobs), []
-    if todo:
+    rows: list[dict[str, Any]] = []
+    if jobs:
         if backend == "none":
-            rows += _run_pool(todo, bundle, engine_cfg, opts, min(workers, len(todo)), done)
+            rows = _run_pool(jobs, bundle, engine_cfg, opts, min(workers, len(jobs)), done)
         else:
-            rows += _run_ray(todo, bundle, engine_cfg, opts, min(workers, len(todo)), backend, num_gpus, done)
+            rows = _run_ray(jobs, bundle, engine_cfg, opts, min(workers, len(jobs)), backend, num_gpus, done)
     order = {j.name: i for i, j in enumerate(jobs)}
     return sorted(rows, key=lambda r: order[r["name"]])
 

@@ -516,17 +516,14 @@ class DepthEngine:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
         clock, flags, x, motion = p.clock, list(p.flags), p.x, p.motion
         clock.resume()
+        static = self._static(x, clock, flags)
+        K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], x.shape[2:])
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
-            static = self._static(x, clock, flags)
-            depth_m = None if static is None else road_snapped(
-                static[1][0, 0], scale_intrinsics(p.K_src, p.frame.shape[:2], static[1].shape[2:]), self.cfg.screen)
+            depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
             motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m)
-        else:
-            static = self._static(x, clock, flags)
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
-            motion = screen_motion(motion, static[1][0, 0], scale_intrinsics(
-                p.K_src, p.frame.shape[:2], static[1].shape[2:]), self.cfg.screen)
+            motion = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
             clock.lap("screen")
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion, p.prev_motion_image, p.motion_image)
