@@ -87,6 +87,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
 @click.option("--motion-depth", is_flag=True, help="Depth-aware motion masks (static net first), as dimde-infer --motion-depth.")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
+@click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
 @click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,
@@ -107,7 +108,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool, no_persist: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool, no_persist: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
@@ -120,7 +121,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           threads=threads, motion_depth=motion_depth, motion_scale=motion_scale, fit=fit,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
-                          persist=PersistConfig(enabled=not no_persist))
+                          persist=PersistConfig(enabled=not no_persist),
+                          temporal=replace(EngineConfig().temporal, enabled=not no_temporal))
     cfg = EvalConfig(engine=engine, progress=progress, masks=masks)
     out: dict[str, Any] = {}
     text: list[str] = []

@@ -85,7 +85,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--iterations", type=int, default=None, help="IEBins steps T (0..8; default: the bundle's)."),
         click.option("--no-dsa", is_flag=True, help="Paste the dynamic depth without scale alignment."),
         click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere)."),
-        click.option("--temporal/--no-temporal", default=None, help="Temporal scale consistency (default: the engine's)."),
+        click.option("--temporal/--no-temporal", default=None, help="Fuse each frame's depth with the last 3 frames' depths carried along the "
+                     "flow and ego-motion (steadier depth; default: on)."),
         click.option("--motion-depth/--no-motion-depth", default=None,
                      help="Motion masks from flow plus the static net's depth (finds objects moving along "
                           "epipolar lines; default: the engine's)."),
@@ -137,7 +138,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        use_dynamic=not kw.pop("no_dynamic"),
-                       temporal=defaults.temporal if temporal is None else temporal,
+                       temporal=defaults.temporal if temporal is None else
+                       dataclasses.replace(defaults.temporal, enabled=temporal),
                        motion_depth=defaults.motion_depth if motion_depth is None else motion_depth,
                        motion_scale=kw.pop("motion_scale"), provider=kw.pop("provider"), threads=kw.pop("threads"),
                        fit=kw.pop("fit"),

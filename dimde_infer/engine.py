@@ -5,9 +5,9 @@ resize to the net size and normalise -> motion (flow, ego-compensated mask, obje
 size -> static net (with `EngineConfig.motion_depth` the static net runs first and its net-size depth
 feeds the depth-aware motion test) -> dynamic net on M * I + motion channels (only when objects exist) -> T IEBins
 steps with DSA between steps at 1/r -> D_final = depth * up(D_T / depth_lr) -> final DSA compositing
-at the net size -> optional temporal scale consistency -> upsample to the source size.
+at the net size -> temporal fusion with the last frames (temporal.py) -> upsample to the source size.
 
-The engine is stateful: it keeps the previous frame (for flow) and the running scale (temporal).
+The engine is stateful: the previous frame (flow), the last frames' depths (temporal), mask evidence.
 Sessions are created once. This module never imports torch.
 
 Temporal scale consistency is off by default: measured on 6 held-out generator sequences (20 frames,
@@ -28,7 +28,7 @@ import numpy as np
 
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from . import camera
-from .imaging import resize as _resize
+from .imaging import deblock, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale, fit_ground
 from .errors import BundleError, DimdeError, InputError
@@ -38,6 +38,7 @@ from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion,
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, road_snapped, screen_motion
 from .sources import to_bgr_uint8
+from .temporal import TemporalConfig, TemporalFusion
 
 MAX_ITERATIONS = 8
 
@@ -49,8 +50,8 @@ class EngineConfig:
     iterations: int | None = None
     use_dsa: bool = True
     use_dynamic: bool = True
-    temporal: bool = False
-    temporal_momentum: float = 0.9
+    # per-pixel fusion with the last frames' depths carried along the flow and ego-motion (temporal.py)
+    temporal: TemporalConfig = field(default_factory=TemporalConfig)
     provider: str = "auto"
     threads: int | None = None
     motion: MotionConfig = field(default_factory=MotionConfig)
@@ -133,6 +134,7 @@ class FrameResult:
     scale: float
     K: np.ndarray
     ground: Mapping[str, Any] | None = None   # road-plane fit (GroundFit.to_dict + used, scale, camera_height)
+    temporal: Mapping[str, Any] | None = None  # temporal fusion: share of pixels fused, frames, translation
 
     def mean_sigma(self) -> float | None:
         """Mean uncertainty over valid pixels (metres), None when T = 0 or nothing is valid."""
@@ -188,17 +190,6 @@ def intrinsics_from_normalised(K_norm: Any, height: int, width: int) -> np.ndarr
     K[0] *= width
     K[1] *= height
     return K
-
-
-def deblock(depth: np.ndarray) -> np.ndarray:
-    """Separable [1, 2, 1] / 4 filter of log depth float32 [H, W] (metres, > 0), borders replicated: zero
-    response at the 2-pixel period, so a sub-pixel grid vanishes; 0 / non-finite pixels are kept as they are."""
-    good = np.isfinite(depth) & (depth > 0)
-    if not good.all():
-        return depth
-    k = np.array([0.25, 0.5, 0.25], np.float32)
-    logd = cv2.sepFilter2D(np.log(depth), cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
-    return np.exp(logd).astype(np.float32)
 
 
 def _resize_labels(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -289,8 +280,6 @@ class DepthEngine:
         self.iterations = m.iebins.default_iterations if self.cfg.iterations is None else int(self.cfg.iterations)
         if not 0 <= self.iterations <= MAX_ITERATIONS:
             raise DimdeError(f"iterations must be in 0..{MAX_ITERATIONS} (got {self.iterations})")
-        if not 0.0 <= self.cfg.temporal_momentum < 1.0:
-            raise DimdeError(f"temporal momentum must be in [0, 1) (got {self.cfg.temporal_momentum})")
         self.geometry = NetGeometry(m.input_size.height, m.input_size.width, m.iebins.stride)
         if self.cfg.fit not in FITS:
             raise DimdeError(f"unknown fit {self.cfg.fit!r} (choose from {', '.join(FITS)})")
@@ -312,7 +301,8 @@ class DepthEngine:
         self.providers = session_providers(self.sessions)
         self._flow = FlowEstimator.for_config(self.cfg.motion)
         self._prev_motion: np.ndarray | None = None
-        self._log_scale: float | None = None
+        self._fusion = TemporalFusion(self.cfg.temporal)
+        self._fusion_image: np.ndarray | None = None
         self._ground = GroundScale(self.cfg.ground)
         self._persist = Persistence(self.cfg.persist)
 
@@ -320,14 +310,18 @@ class DepthEngine:
 
     @property
     def history_frames(self) -> int:
-        """Earlier frames that decide this frame's result (mask persistence: 2 + coast_frames); the
-        temporal and road-plane scales, when on, depend on the whole clip and are not counted."""
-        return 2 + self.cfg.persist.coast_frames if self.cfg.persist.enabled else 0
+        """Earlier frames that decide this frame's result: mask persistence (2 + coast_frames) before
+        each of the temporal fusion's frames; the road-plane scale, when on, is restored from the record
+        of the last frame written instead (`clip_state`)."""
+        persist = 2 + self.cfg.persist.coast_frames if self.cfg.persist.enabled else 0
+        fused = self.cfg.temporal.frames if self.cfg.temporal.enabled else 0
+        return persist + fused
 
     def reset(self) -> None:
         """Forget the previous frame and the running scale (start of a new video)."""
         self._prev_motion = None
-        self._log_scale = None
+        self._fusion.reset()
+        self._fusion_image = None
         self._ground.reset()
         self._persist.reset()
 
@@ -441,20 +435,6 @@ class DepthEngine:
             centres, width = elastic_update(depth_t, sigma_t, width, self.ieb_cfg)
         return depth_t, sigma_t
 
-    def _temporal(self, depth: np.ndarray, mask: np.ndarray | None) -> float:
-        """Scale factor that moves this frame's median static depth (metres) onto the running value."""
-        static = depth if mask is None else depth[mask == 0]
-        static = static[np.isfinite(static) & (static > 0)]
-        if static.size == 0:
-            return 1.0
-        log_s = math.log(float(np.median(static)))
-        if self._log_scale is None:
-            self._log_scale = log_s
-            return 1.0
-        # ours: log-scale EMA, s_run <- m s_run + (1 - m) log median(D_static); D <- D exp(s_run - log median)
-        self._log_scale = self.cfg.temporal_momentum * self._log_scale + (1 - self.cfg.temporal_momentum) * log_s
-        return float(math.exp(self._log_scale - log_s))
-
     # ------------------------------------------------------------------ public
 
     def warmup(self, src_hw: tuple[int, int] | None = None) -> None:
@@ -528,9 +508,9 @@ class DepthEngine:
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion, p.prev_motion_image, p.motion_image)
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
-        scale = 1.0
-        if self.cfg.temporal and depth_net is not None:
-            scale = self._temporal(depth_net, None if motion is None else motion.mask)
+        scale, temporal = 1.0, None
+        if self.cfg.temporal.enabled and depth_net is not None:
+            depth_net, background, temporal = self._fuse(depth_net, background, motion, K_net, p)
             clock.lap("temporal")
         if self.cfg.deblock and depth_net is not None:
             depth_net = deblock(depth_net)
@@ -547,7 +527,22 @@ class DepthEngine:
             background = None if background is None else background * np.float32(scale)
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
         return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
-                            flags, clock, ground, background)
+                            flags, clock, ground, background, temporal)
+
+    def _fuse(self, depth: np.ndarray, background: np.ndarray | None, motion: MotionResult | None,
+              K_net: np.ndarray, p: "PreparedFrame") -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+        """Temporal fusion of net-size depth [H, W] (metres): (fused depth, background moved alike, record).
+        A previous frame other than the one seen last (a jump in the video) starts the history again."""
+        if self._fusion_image is None or p.prev_motion_image is None or \
+                not np.array_equal(p.prev_motion_image, self._fusion_image):
+            self._fusion.reset()
+        self._fusion_image = p.motion_image
+        fused, record = self._fusion.update(depth, None if motion is None else motion.flow,
+                                            None if motion is None else motion.mask,
+                                            None if motion is None else motion.ego, K_net)
+        if background is not None:
+            background = (background * np.where(depth > 0, fused / np.where(depth > 0, depth, 1), 1)).astype(np.float32)
+        return fused, background, record
 
     def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
                     motion: MotionResult | None, flags: list[str]) -> tuple[dict[str, Any], float]:
@@ -616,7 +611,8 @@ class DepthEngine:
     def _finish(self, frame: np.ndarray, K_src: np.ndarray, depth_net: np.ndarray | None,
                 sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,
                 scales: list[Any], scale: float, flags: list[str], clock: _Clock,
-                ground: Mapping[str, Any] | None = None, background: np.ndarray | None = None) -> FrameResult:
+                ground: Mapping[str, Any] | None = None, background: np.ndarray | None = None,
+                temporal: Mapping[str, Any] | None = None) -> FrameResult:
         """Upsample the net-size maps to the source size and package the FrameResult.
 
         background: the net-size depth before the objects were composited; then the objects are
@@ -653,7 +649,7 @@ class DepthEngine:
         timings["total"] = clock.busy_ms()
         return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
                            objects=objects, timings_ms=timings, flags=tuple(flags),
-                           iterations=self.iterations, scale=scale, K=K_src, ground=ground)
+                           iterations=self.iterations, scale=scale, K=K_src, ground=ground, temporal=temporal)
 
 
 def _object_infos(motion: MotionResult | None, scales: list[Any], g: NetGeometry,

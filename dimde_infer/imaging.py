@@ -25,3 +25,14 @@ def resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_
         return image
     shrink = hw[0] < image.shape[0] and hw[1] < image.shape[1]
     return cv2.resize(image, (hw[1], hw[0]), interpolation=interp_down if shrink else cv2.INTER_LINEAR)
+
+
+def deblock(depth: np.ndarray) -> np.ndarray:
+    """Separable [1, 2, 1] / 4 filter of log depth float32 [H, W] (metres, > 0), borders replicated: zero
+    response at the 2-pixel period, so a sub-pixel grid vanishes; 0 / non-finite pixels are kept as they are."""
+    good = np.isfinite(depth) & (depth > 0)
+    if not good.all():
+        return depth
+    k = np.array([0.25, 0.5, 0.25], np.float32)
+    logd = cv2.sepFilter2D(np.log(depth), cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
+    return np.exp(logd).astype(np.float32)

@@ -281,6 +281,8 @@ class _Writer:
         if result.ground is not None:
             rec["ground"] = dict(result.ground)
             st.ground.append(result.ground)
+        if result.temporal is not None:
+            rec["temporal"] = dict(result.temporal)
         self.jsonl.write(json.dumps(rec) + "\n")
         self.jsonl.flush()
         for stage, v in ms.items():
@@ -346,7 +348,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "manifest_sha256": engine.bundle.manifest_sha256},
             "engine": {"iterations": engine.iterations, "use_dsa": cfg.use_dsa,
                        "screen": cfg.screen.enabled, "persist": asdict(cfg.persist),
-                       "use_dynamic": cfg.use_dynamic, "temporal": cfg.temporal,
+                       "use_dynamic": cfg.use_dynamic, "temporal": asdict(cfg.temporal),
                        "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale,
                        "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
                        "net_size": list(_net_hw(engine, tuple(source.size)))},

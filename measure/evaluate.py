@@ -97,11 +97,13 @@ def _bar(total: int, desc: str, enabled: bool) -> Any:
 
 def oracle_motion(prepared: PreparedFrame, labels: np.ndarray, hw: tuple[int, int]) -> MotionResult:
     """The prepared frame's motion with its mask and objects replaced by GT labels int [H0, W0] resized
-    (nearest) to the net size hw; flow kept (zeros on a first frame)."""
+    (nearest) to the net size hw; flow and ego-motion kept (zero flow on a first frame)."""
     lab = resize_labels(labels.astype(np.int32), hw[0], hw[1])
-    flow = prepared.motion.flow if prepared.motion is not None else np.zeros(hw + (2,), np.float32)
-    return MotionResult(flow=flow, residual=np.zeros(hw, np.float32), mask=(lab > 0).astype(np.uint8),
-                        labels=lab, objects=objects_from_labels(lab))
+    if prepared.motion is None:
+        return MotionResult(flow=np.zeros(hw + (2,), np.float32), residual=np.zeros(hw, np.float32),
+                            mask=(lab > 0).astype(np.uint8), labels=lab, objects=objects_from_labels(lab))
+    return MotionResult(flow=prepared.motion.flow, residual=np.zeros(hw, np.float32), mask=(lab > 0).astype(np.uint8),
+                        labels=lab, objects=objects_from_labels(lab), ego=prepared.motion.ego)
 
 
 def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | None,

@@ -4,7 +4,7 @@
 #   accuracy  dimde-eval on held-out generator seeds (ablation, scenario tables with mask precision /
 #             recall) and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
 #             prior; metric depth from --camera-height 1.65 on the KITTI frames;
-#   flicker   road flicker of real clips with and without the road-plane scale;
+#   flicker   road flicker of real clips with and without the temporal fusion and the road-plane scale;
 #   speed     dimde-bench at the net sizes and on a 1280x720 clip with --save color,video;
 #             dimde-bench --train for the two recipe phases.
 #
@@ -29,6 +29,7 @@ dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_d
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/ablation_motion_depth_no_persist.json" \
   | tee "$FIG/ablation_motion_depth_no_persist.md"
+dimde-eval "${EVAL[@]}" --ablation --no-temporal --json "$FIG/ablation_no_temporal.json" | tee "$FIG/ablation_no_temporal.md"
 dimde-eval "${EVAL[@]}" --ablation --masks gt --json "$FIG/ablation_oracle_masks.json" | tee "$FIG/ablation_oracle_masks.md"
 dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/scenarios.md"
 
@@ -44,7 +45,7 @@ for fmt in kitti:kitti_object dgp:tri_dgp; do
   fi
 done
 
-# flicker on real clips: the road-plane scale on and off
+# flicker on real clips: the temporal fusion (default) and the road-plane scale on and off
 KITTI_RAW="$SHARED/real_video/kitti_raw_2011_09_26_sfnd/image_02/data"
 UDACITY="$SHARED/udacity_carnd_lanelines/solidWhiteRight.mp4"
 : > "$FIG/flicker.txt"
@@ -52,7 +53,7 @@ for clip in "$KITTI_RAW" "$UDACITY"; do
   [ -e "$clip" ] || continue
   name="$(basename "$(dirname "$(dirname "$clip")")")"; [ -f "$clip" ] && name="$(basename "$clip" .mp4)"
   k=(); [ -d "$clip" ] && k=(--intrinsics 721.5377,721.5377,609.5593,172.854)
-  for g in no-ground-scale ground-scale; do
+  for g in no-temporal no-ground-scale ground-scale; do
     rm -rf "$TMP/$name-$g"
     dimde-infer "$clip" --out "$TMP/$name-$g" --$g "${k[@]}" --save mask --threads 1 --quiet
     echo "$name --$g: $(dimde-eval --flicker "$TMP/$name-$g")" | tee -a "$FIG/flicker.txt"

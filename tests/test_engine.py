@@ -1,4 +1,4 @@
-"""DepthEngine: fields of FrameResult, the IEBins rule, DSA compositing, NaN handling, temporal scale, no torch."""
+"""DepthEngine: fields of FrameResult, the IEBins rule, DSA compositing, NaN handling, temporal fusion, no torch."""
 from __future__ import annotations
 
 import subprocess
@@ -18,14 +18,17 @@ from dimde_infer.motion import MotionConfig, MotionResult, estimate_motion, moti
 from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.motion.screen import ScreenConfig
 from dimde_infer.motion.segment import objects_from_labels
+from dimde_infer.temporal import TemporalConfig
 from dimde_synth import read_sequence
 
 STAGES = {"preprocess", "flow", "mask", "static", "upsample", "total"}
 
 
 def _engine(bundle: Path, **kw: Any) -> DepthEngine:
-    """An engine whose outputs the tests recompute by hand: the post-filter (deblock) off unless asked."""
+    """An engine whose outputs the tests recompute by hand: the post-filter (deblock) and the temporal
+    fusion off unless asked."""
     kw.setdefault("deblock", False)
+    kw.setdefault("temporal", TemporalConfig(enabled=False))
     return DepthEngine(bundle, EngineConfig(threads=1, **kw))
 
 
@@ -73,7 +76,7 @@ def test_iterations_zero_is_the_static_depth(tiny_bundle: Path, synth_seq: Path)
     r = eng.run(seq.frames[2])
     g = eng.geometry
     small = cv2.resize(seq.frames[2], (g.width, g.height), interpolation=cv2.INTER_LINEAR)
-    from dimde_infer.engine import deblock
+    from dimde_infer.imaging import deblock
     depth = deblock(_static(eng, small)[1][0, 0])      # the net's depth, its 2-pixel grid filtered
     h, w = seq.frames.shape[1:3]
     expected = cv2.resize(depth, (w, h), interpolation=cv2.INTER_LINEAR)
@@ -235,19 +238,18 @@ def test_nonfinite_dynamic_output_drops_objects_depth(tiny_bundle: Path, moving_
     np.testing.assert_allclose(r.depth, static, rtol=1e-5)
 
 
-def test_temporal_scale_follows_running_log_median(tiny_bundle: Path, moving_frames: list) -> None:
-    m = 0.8
-    eng_t = _engine(tiny_bundle, iterations=1, use_dynamic=False, temporal=True, temporal_momentum=m)
-    eng_n = _engine(tiny_bundle, iterations=1, use_dynamic=False)
-    frames = [moving_frames[0], cv2.convertScaleAbs(moving_frames[1], alpha=0.6), moving_frames[2]]
-    running = None
-    for k, f in enumerate(frames):
+def test_temporal_fusion_moves_static_pixels_never_moving_ones(tiny_bundle: Path, moving_frames: list) -> None:
+    eng_t = _engine(tiny_bundle, iterations=1, temporal=TemporalConfig())
+    eng_n = _engine(tiny_bundle, iterations=1)
+    changed = []
+    for k, f in enumerate(moving_frames):
         rt, rn = eng_t.run(f), eng_n.run(f)
-        log_med = np.log(np.median(rn.depth[rn.mask == 0]))
-        running = log_med if running is None else m * running + (1 - m) * log_med
-        assert rt.scale == pytest.approx(np.exp(running - log_med), rel=1e-4)
-        np.testing.assert_allclose(rt.depth, rn.depth * rt.scale, rtol=1e-4)
-        assert (rt.scale == 1.0) == (k == 0)
+        np.testing.assert_array_equal(rt.mask, rn.mask)
+        inside = rn.mask > 0
+        np.testing.assert_array_equal(rt.depth[inside], rn.depth[inside])
+        changed.append(float(np.mean(rt.depth[~inside] != rn.depth[~inside])))
+        assert rt.temporal is not None and rt.temporal["frames"] == min(k, 3)
+    assert changed[0] == 0.0 and min(changed[2:]) > 0.5, changed
 
 
 @pytest.mark.parametrize("iterations", [-1, 9])

@@ -111,7 +111,8 @@ def test_intrinsics_option_and_json(tiny_bundle: Path, synth_seq: Path, tmp_path
     (["--no-dsa"], lambda e: e["use_dsa"] is False),
     (["--no-dynamic"], lambda e: e["use_dynamic"] is False),
     (["--iterations", "0"], lambda e: e["iterations"] == 0),
-    (["--temporal", "--stride", "2"], lambda e: e["temporal"] is True),
+    (["--no-temporal", "--stride", "2"], lambda e: e["temporal"]["enabled"] is False),
+    (["--stride", "2"], lambda e: e["temporal"]["enabled"] is True and e["temporal"]["frames"] == 3),
 ])
 def test_engine_switches_run(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, flags: list, check: Any) -> None:
     res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "o", "--bundle", tiny_bundle, "--quiet", *flags)
@@ -374,7 +375,7 @@ def _masks_and_depths(out: Path) -> dict[str, bytes]:
     return {f"{d}/{p.name}": p.read_bytes() for d in ("depth", "mask") for p in sorted((out / d).glob("*.png"))}
 
 
-def test_resume_with_mask_persistence_is_byte_identical(tiny_bundle: Path, tmp_path: Path) -> None:
+def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny_bundle: Path, tmp_path: Path) -> None:
     from dimde_synth import SynthConfig, generate, write_sequence
 
     seq_dir = tmp_path / "seq"
@@ -386,6 +387,9 @@ def test_resume_with_mask_persistence_is_byte_identical(tiny_bundle: Path, tmp_p
     # persistence changes this clip's masks (else the test would prove nothing)
     assert _cli(*args, "--out", tmp_path / "nop", "--no-persist").exit_code == 0
     assert _masks_and_depths(tmp_path / "nop") != ref
+    # and so does the temporal fusion (on by default) change its depths
+    assert _cli(*args, "--out", tmp_path / "not", "--no-temporal").exit_code == 0
+    assert _masks_and_depths(tmp_path / "not") != ref
     for cut in (6, 7, 10):
         out = tmp_path / f"cut{cut}"
         shutil.copytree(full, out)

@@ -134,7 +134,7 @@ def test_dgp_lidar_projects_into_the_front_camera() -> None:
 
 
 def test_deblock_removes_the_sub_pixel_grid_and_keeps_the_scene() -> None:
-    from dimde_infer.engine import deblock
+    from dimde_infer.imaging import deblock
 
     h, w = 48, 160
     ramp = np.linspace(5.0, 40.0, h, dtype=np.float32)[:, None] * np.ones((1, w), np.float32)
