@@ -312,7 +312,7 @@ class DepthEngine:
     def history_frames(self) -> int:
         """Earlier frames that decide this frame's result: mask persistence (2 + coast_frames) before
         each of the temporal fusion's frames; the road-plane scale, when on, is restored from the record
-        of the last frame written instead (`clip_state`)."""
+        of the frame before instead (`restore_clip`)."""
         persist = 2 + self.cfg.persist.coast_frames if self.cfg.persist.enabled else 0
         fused = self.cfg.temporal.frames if self.cfg.temporal.enabled else 0
         return persist + fused
@@ -550,11 +550,19 @@ class DepthEngine:
         K_net = scale_intrinsics(K_src, src_hw, depth.shape)
         fit = fit_ground(depth, K_net, None if motion is None else motion.mask, self.cfg.ground)
         scale, used = self._ground.update(fit)
+        state = self._ground.state()     # exact: --resume restores it from frames.jsonl (`restore_clip`)
         if fit is None:
             flags.append("no_ground_plane")
-            return {"found": False, "scale": scale}, scale
+            return {"found": False, "scale": scale, "state": state}, scale
         return {"found": True, **fit.to_dict(), "used": used, "scale": round(scale, 6),
-                "camera_height": round(fit.height * scale, 4)}, scale
+                "camera_height": round(fit.height * scale, 4), "state": state}, scale
+
+    def restore_clip(self, record: Mapping[str, Any]) -> None:
+        """Continue a clip after the frame whose frames.jsonl record this is: the road-plane scale's
+        running state (the one cross-frame state that the replayed frames cannot rebuild)."""
+        state = (record.get("ground") or {}).get("state")
+        if isinstance(state, Mapping):
+            self._ground.restore(state)
 
     def _static(self, x: np.ndarray, clock: _Clock, flags: list[str]) -> list[np.ndarray] | None:
         """Static net outputs (disp, depth, depth_lr, context, hidden) for x [1, 3, H, W]; None (flagged) on NaN."""

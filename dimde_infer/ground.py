@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 
@@ -136,6 +136,15 @@ class GroundScale:
         """Start of a new clip."""
         self._log_scale = None
         self._ref_height = None
+
+    def state(self) -> dict[str, float | None]:
+        """The running values, exact (JSON floats round-trip): what a resumed run restores."""
+        return {"log_scale": self._log_scale, "ref_height": self._ref_height}
+
+    def restore(self, state: Mapping[str, Any]) -> None:
+        """Continue from `state()` of the frame before (e.g. read back from frames.jsonl on --resume)."""
+        self._log_scale = None if state.get("log_scale") is None else float(state["log_scale"])
+        self._ref_height = None if state.get("ref_height") is None else float(state["ref_height"])
 
     def update(self, fit: GroundFit | None) -> tuple[float, bool]:
         """(scale to multiply this frame's depth by, whether this frame's plane was used)."""

@@ -152,6 +152,7 @@ class _RunState:
     last_written_at: float | None = None
     ground: list = field(default_factory=list)   # per written frame: the engine's road-plane record
     preview_codec: str | None = None
+    resumed: dict = field(default_factory=dict)  # --resume: the complete frames' frames.jsonl records by index
 
 
 _END = object()
@@ -366,11 +367,14 @@ def _difference(then: Any, now: Any, where: str = "") -> str:
     return f"{where.rstrip('.') or 'value'}: {then!r} in the folder, {now!r} now"
 
 
-def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[set[int], writers.ColourRange | None]:
-    """Check/prepare the (locked) folder for a fresh or resumed run; returns (complete frames, colour range).
+def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
+               ) -> tuple[dict[int, dict[str, Any]], writers.ColourRange | None]:
+    """Check/prepare the (locked) folder for a fresh or resumed run; returns (complete frames' frames.jsonl
+    records by index, colour range).
 
     The folder must be new, empty, or a dimde-infer run's own (run.json); nothing else in it is touched."""
     done: set[int] = set()
+    keep: list[dict[str, Any]] = []
     colour = None
     marker = out_dir / "run.json"
     owned = marker.is_file()
@@ -415,7 +419,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions) -> tuple[
     write_marker(out_dir, run)
     if not opts.resume:
         atomic_write_text(out_dir / "frames.jsonl", "")
-    return done, colour
+    return {r["index"]: r for r in keep if r["index"] in done}, colour
 
 
 def _net_hw(engine: DepthEngine, src_hw: tuple[int, int]) -> tuple[int, int]:
@@ -476,8 +480,9 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
 def _run_locked(source: FrameSource, out_dir: Path, engine: DepthEngine, opts: InferOptions, run: dict[str, Any],
                 K: np.ndarray, on_frame: Callable[[int], None] | None, stop: threading.Event | None) -> dict[str, Any]:
     """The body of `run_video` once the folder is checked and locked."""
-    done, colour = _start_run(out_dir, run, opts)
-    state = _RunState(out_dir=out_dir, opts=opts, colour=colour)
+    resumed, colour = _start_run(out_dir, run, opts)
+    done = set(resumed)
+    state = _RunState(out_dir=out_dir, opts=opts, colour=colour, resumed=resumed)
     stop = stop or threading.Event()
     engine.reset()
     t_start = time.perf_counter()
@@ -616,6 +621,9 @@ def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Q
             state.skipped += 1
             _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
             continue
+        previous = state.resumed.get(frame.index - state.opts.stride)
+        if previous is not None and frame.index not in state.resumed:
+            engine.restore_clip(previous)    # the first frame after complete ones: the scale it had
         result = engine.infer(prepared)
         if frame.index in replay:
             state.skipped += 1

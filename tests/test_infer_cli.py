@@ -416,3 +416,27 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
     assert _cli(*strided, "--out", out, "--resume").exit_code == 0
     assert _masks_and_depths(out) == ref
+
+
+def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path) -> None:
+    """--camera-height keeps a running scale over the clip: a resumed run continues from the scale the
+    frame before had (frames.jsonl), so it writes the same bytes as an uninterrupted one."""
+    clip = REPO / "samples" / "udacity_solidWhiteRight_48f.mp4"
+    args = [clip, "--quiet", "--threads", "1", "--max-frames", "14", "--camera-height", "1.4"]
+    full = tmp_path / "full"
+    assert _cli(*args, "--out", full).exit_code == 0
+    ref = _masks_and_depths(full)
+    records = _jsonl(full / "frames.jsonl")
+    scales = [r["ground"]["scale"] for r in records]
+    assert sum(r["ground"]["found"] for r in records) >= 5 and len(set(scales)) >= 5, scales  # a moving scale
+    cut = 11                 # later than the frames a resume replays (persistence + temporal fusion: 6)
+    out = tmp_path / "cut"
+    shutil.copytree(full, out)
+    for p in (out / "depth").glob("*.png"):
+        if int(p.stem) >= cut:
+            p.unlink()
+    (out / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records[:cut]))
+    res = _cli(*args, "--out", out, "--resume")
+    assert res.exit_code == 0, res.stderr
+    assert _masks_and_depths(out) == ref
+    assert [r["ground"]["scale"] for r in _jsonl(out / "frames.jsonl")] == scales
