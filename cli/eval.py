@@ -39,13 +39,15 @@ def _headline(name: str, metrics: dict[str, Any]) -> str:
     return _row_line(name, summarise(metrics))
 
 
-def _metric_line(name: str, metrics: dict[str, Any]) -> str:
-    """The no-scaling figures of a metric run (--camera-height): Abs Rel and the per-frame GT / prediction scale."""
+def _metric_line(name: str, metrics: dict[str, Any], plane: dict[str, int] | None = None) -> str:
+    """The no-scaling figures of a metric run (--camera-height): Abs Rel, the per-frame GT / prediction
+    scale and in how many frames a road plane was found (the others keep the model's own scale)."""
     r = summarise(metrics, "none")
     scales = [s for s in metrics["scale_drift"]["frame_scales"] if s == s]
     med = sorted(scales)[len(scales) // 2] if scales else float("nan")
     return (f"{name} (metric, no scaling): AbsRel {r['abs_rel']:.4f}  RMSE {r['rmse']:.3f}  d1 {r['a1']:.3f}  | "
-            f"median GT/pred scale {med:.3f} (1 = metric)")
+            f"median GT/pred scale {med:.3f} (1 = metric)"
+            + ("" if plane is None else f"; road plane found in {plane['found']} of {plane['frames']} frames"))
 
 
 def _f(v: Any, spec: str) -> str:
@@ -138,7 +140,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         for name, r in res["results"].items():
             text.append(markdown_results({name: r}) if as_markdown else _headline(name, r["metrics"]))
             if camera_height is not None and not r.get("baseline"):
-                text.append(_metric_line(name, r["metrics"]))
+                text.append(_metric_line(name, r["metrics"], r.get("road_plane")))
     if flicker_dirs:
         from dimde_measure.flicker import flicker_of_run
         out["flicker"] = [flicker_of_run(d) for d in flicker_dirs]

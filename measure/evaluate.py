@@ -190,11 +190,13 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
         scorer = DepthScorer(protocol_for(f))
         prior = DepthScorer(protocol_for(f))
         names = []
+        planes = 0
         bar = _bar(len(sources), f, cfg.progress)
         for k, src in enumerate(sources):
             frame = load(src)
             engine.reset()
             res = engine.run(frame.image_bgr, K=frame.K)
+            planes += bool(res.ground and res.ground.get("found"))
             gt = frame.depth
             scorer.add(_fit(res.depth, gt.shape), gt, None, sequence=k)  # independent images
             if f in DRIVING_FORMATS:
@@ -204,6 +206,8 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
         bar.close()
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
                   "protocol": "single image, no motion; " + _protocol_text(scorer.cfg), "metrics": scorer.result()}
+        if cfg.engine.ground.enabled:
+            out[f]["road_plane"] = {"found": planes, "frames": len(names)}
         if f not in DRIVING_FORMATS:
             continue
         out[f"{f} ground-plane prior"] = {

@@ -283,6 +283,22 @@ def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path) -> None:
     k = json.loads(out.read_text())["results"]["kitti"]
     assert k["frames"] == 2 and k["metrics"]["scalings"]["median"]["all"]["pixels"] > 10_000
     assert k["metrics"]["scalings"]["median"]["boundary"]["frames"] == 0   # sparse LiDAR: no boundary band
+    # --camera-height: the metric row says in how many frames a road plane set the scale
+    res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--data", str(DATA / "kitti_object"), "--iterations", "1",
+                              "--camera-height", "1.65", "--json", str(out), "--no-progress"])
+    assert res.exit_code == 0, res.output
+    plane = json.loads(out.read_text())["results"]["kitti"]["road_plane"]
+    from dimde_infer import DepthEngine, EngineConfig
+    from dimde_infer.ground import GroundConfig
+    from dimde_measure.gt_formats import find_frames, load
+    engine = DepthEngine(tiny_bundle, EngineConfig(iterations=1, ground=GroundConfig(camera_height=1.65)))
+    found = 0
+    for src in find_frames(DATA / "kitti_object", "kitti"):
+        frame = load(src)
+        engine.reset()
+        found += bool(engine.run(frame.image_bgr, K=frame.K).ground["found"])
+    assert plane == {"found": found, "frames": 2}
+    assert f"road plane found in {found} of 2 frames" in res.output
 
 
 def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:
