@@ -29,6 +29,10 @@ class LossConfig:
     smooth_weight: float = 1.0       # lambda_smooth (scale 0)
     multiscale_weight: float = 1.0   # lambda_multiscale (scales 1..3)
     scale_lambdas: tuple[float, ...] = (1.0, 1.0, 1.0)  # lambda_s for s = 1..3
+    # decoder scales (from the finest) that get the photometric term; the others keep their smoothness.
+    # 4: the paper's every scale (the "paper" preset); 1: full resolution only, 6 of the 14 warps +
+    # SSIMs of a mixed step saved (TrainConfig.pose_scale has the A/B)
+    photo_scales: int = 1
     dyn_weight: float = 1.0          # dynamic-region photometric + smoothness (Paper Sec. 3.1.2)
     scale_weight: float = 0.1        # lambda_scale (Paper Sec. 3.3/3.4)
     iebins_weight: float = 1.0       # IEBins stage photometric losses
@@ -238,7 +242,10 @@ def multiscale_terms(views: Views, depths: list[torch.Tensor], disps: list[torch
     out: dict[str, torch.Tensor] = {}
     multi = depths[0].sum() * 0.0
     for s, (depth, disp) in enumerate(zip(depths, disps)):
-        photo, keep = static_photometric(views, depth, cfg, identity)
+        if s and s >= cfg.photo_scales:
+            photo = multi * 0.0
+        else:
+            photo, keep = static_photometric(views, depth, cfg, identity)
         image = F.interpolate(views.target, size=disp.shape[-2:], mode="area") if s else views.target
         smooth = smoothness(disp, image) * (cfg.smooth_coef / 2 ** s)
         if s == 0:

@@ -186,3 +186,23 @@ def test_total_loss_terms_are_named_finite_and_weighted():
                         LossConfig(photo_weight=0, smooth_weight=0, multiscale_weight=0, dyn_weight=0,
                                    scale_weight=0, iebins_weight=0))
     assert zeroed["total"].item() == 0.0
+
+
+def test_photo_scales_limits_the_photometric_term_to_the_finest_scales():
+    """photo_scales = k: the decoder scales 1..k-1 get a photometric term, the coarser ones smoothness only."""
+    from dimde_models.losses import identity_errors, multiscale_terms, smoothness, static_photometric
+
+    views, depth = _shift_views()
+    disps = [torch.full((1, 1, 24 // 2 ** s, 48 // 2 ** s), 0.1) + 0.01 * torch.rand(1, 1, 24 // 2 ** s, 48 // 2 ** s)
+             for s in range(4)]
+    wrong = [depth * (1.0 + 0.3 * s) for s in range(4)]       # coarser scales further off: photometric > 0
+    ident = identity_errors(views, 0.85)
+    cfg = LossConfig(automask=False)
+    smooth = [smoothness(d, torch.nn.functional.interpolate(views.target, size=d.shape[-2:], mode="area") if s
+                         else views.target) * (cfg.smooth_coef / 2 ** s) for s, d in enumerate(disps)]
+    photo = [static_photometric(views, d, cfg, None)[0] for d in wrong]
+    for k in (1, 2, 4):
+        got = multiscale_terms(views, wrong, disps, LossConfig(automask=False, photo_scales=k), ident)["multiscale"]
+        want = sum(smooth[s] + (photo[s] if s < k else 0.0) for s in range(1, 4))
+        assert float(got) == pytest.approx(float(want), rel=1e-5), k
+    assert float(photo[1]) > 0

@@ -366,3 +366,21 @@ def test_sigterm_becomes_keyboard_interrupt_so_the_run_saves() -> None:
             import time
             time.sleep(1.0)
     assert signal.getsignal(signal.SIGTERM) == before
+
+
+def test_pose_net_runs_at_pose_scale() -> None:
+    """TrainConfig.pose_scale: the pose net sees the pairs area-resized to that share of the size."""
+    from dimde_models.trainer import predict_poses
+
+    seen = []
+
+    class Probe(torch.nn.Module):
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            seen.append(tuple(x.shape))
+            return torch.zeros(x.shape[0], 6)
+
+    t, s = torch.rand(2, 3, 96, 320), torch.rand(2, 3, 96, 320)
+    full = predict_poses(Probe(), t, [s, s])
+    half = predict_poses(Probe(), t, [s, s], scale=0.5)
+    assert seen == [(4, 6, 96, 320), (4, 6, 48, 160)]
+    assert len(full) == len(half) == 2 and half[0].shape == (2, 4, 4)
