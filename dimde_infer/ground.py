@@ -10,6 +10,7 @@ the running scale and is flagged, not guessed.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -31,6 +32,12 @@ class GroundConfig:
     inlier_tol: float = 0.04             # point-to-plane distance over the plane's height that counts as in
     max_tilt: float = 25.0               # degrees between the plane's normal and the camera's down axis
     min_inliers: float = 0.25            # share of the candidates the plane must explain
+    # when no plane passes: one more fit at a looser tolerance / share (a net's road is noisier than 4%
+    # of the height, and cars fill the lower image in traffic). Tuned on the KITTI raw drive (a plane in
+    # 0 of 14 frames strict, 14 of 14 with the fallback), the KITTI odometry stereo frame (strict: SGBM
+    # depth / ours 0.98) and generator tune seeds; None: strict only
+    fallback_tol: float | None = 0.08
+    fallback_min_inliers: float = 0.15
     momentum: float = 0.7                # log-scale EMA over frames (0: no smoothing)
     seed: int = 0
 
@@ -42,6 +49,8 @@ class GroundConfig:
             raise DimdeError(f"ground momentum must be in [0, 1), got {self.momentum}")
         if not 0.0 < self.top < 1.0 or not 0.0 < self.min_inliers < 1.0 or self.inlier_tol <= 0:
             raise DimdeError("ground config: top and min_inliers must be in (0, 1), inlier_tol > 0")
+        if self.fallback_tol is not None and not (self.fallback_tol > 0 and 0.0 < self.fallback_min_inliers < 1.0):
+            raise DimdeError("ground config: fallback_tol must be > 0 and fallback_min_inliers in (0, 1)")
 
 
 @dataclass(frozen=True)
@@ -53,11 +62,13 @@ class GroundFit:
     height: float
     inlier_share: float
     candidates: int
+    fallback: bool = False               # found by the looser fallback fit
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
         return {"normal": [round(v, 5) for v in self.normal], "height": round(self.height, 5),
-                "inlier_share": round(self.inlier_share, 4), "candidates": self.candidates}
+                "inlier_share": round(self.inlier_share, 4), "candidates": self.candidates,
+                "fallback": self.fallback}
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -90,7 +101,20 @@ def _ransac_inliers(pts: np.ndarray, rng: np.random.Generator, iterations: int, 
 
 def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig) -> GroundFit | None:
     """RANSAC road plane in depth float32 [H, W] (any scale; 0 / non-finite invalid) with K 3x3 (pixels of
-    depth's size); mask [H, W] (nonzero = moving object) is left out. None when no plane explains enough."""
+    depth's size); mask [H, W] (nonzero = moving object) is left out. None when no plane explains enough,
+    at the strict tolerance nor at the fallback one."""
+    fit = _fit_plane(depth, K, mask, cfg, cfg.inlier_tol, cfg.min_inliers)
+    if fit is None and cfg.fallback_tol is not None:
+        fit = _fit_plane(depth, K, mask, cfg, cfg.fallback_tol, cfg.fallback_min_inliers)
+        if fit is not None:
+            fit = dataclasses.replace(fit, fallback=True)
+    return fit
+
+
+def _fit_plane(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig, tol: float,
+               min_inliers: float) -> GroundFit | None:
+    """One RANSAC + least-squares plane fit at inlier tolerance `tol` (share of the height) needing a
+    `min_inliers` share of the candidates (see `fit_ground`)."""
     h, w = depth.shape
     row0 = int(max(cfg.top * h, K[1, 2] + 0.02 * h))
     valid = np.isfinite(depth) & (depth > 0)
@@ -106,8 +130,8 @@ def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: G
         rows, cols = rows[pick], cols[pick]
     pts = backproject(depth, K, rows, cols)
     cos_tilt = math.cos(math.radians(cfg.max_tilt))
-    best = _ransac_inliers(pts, rng, cfg.iterations, cos_tilt, cfg.inlier_tol)
-    if best is None or int(best.sum()) < cfg.min_inliers * len(pts):
+    best = _ransac_inliers(pts, rng, cfg.iterations, cos_tilt, tol)
+    if best is None or int(best.sum()) < min_inliers * len(pts):
         return None
     # refit on the inliers: least squares plane through their centroid
     q = pts[best]
@@ -119,7 +143,7 @@ def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: G
     off = float(n @ c)
     if off <= 0 or n[1] < cos_tilt:
         return None
-    share = float((np.abs(pts @ n - off) < cfg.inlier_tol * off).mean())
+    share = float((np.abs(pts @ n - off) < tol * off).mean())
     return GroundFit(normal=(float(n[0]), float(n[1]), float(n[2])), height=off, inlier_share=share,
                      candidates=int(len(pts)))
 

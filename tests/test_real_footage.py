@@ -68,6 +68,22 @@ def test_fit_ground_recovers_the_camera_height_at_any_scale() -> None:
     assert used and scale == pytest.approx(1 / 0.37, rel=0.03)
 
 
+def test_fit_ground_falls_back_to_a_looser_fit_on_a_noisy_road() -> None:
+    """Traffic fills most of the lower image and a net's road is noisier than the strict 4% tolerance:
+    the fallback fit finds the road, says so, and still recovers the height; without it, no plane."""
+    K = camera.from_fov(96, 320, 80.0)
+    depth = _road_depth(96, 320, K, 1.65)
+    rng = np.random.default_rng(1)
+    depth *= (1 + rng.normal(0, 0.06, depth.shape)).astype(np.float32)
+    depth[:, :190] = rng.uniform(3, 30, (96, 190)).astype(np.float32)     # clutter: cars, barriers
+    assert fit_ground(depth, K, None, GroundConfig(fallback_tol=None)) is None
+    fit = fit_ground(depth, K, None, GroundConfig())
+    assert fit is not None and fit.fallback and fit.to_dict()["fallback"] is True
+    assert fit.height == pytest.approx(1.65, rel=0.05)
+    clean = fit_ground(_road_depth(96, 320, K, 1.65), K, None, GroundConfig())
+    assert clean is not None and not clean.fallback           # the strict fit decides when it can
+
+
 def test_fit_ground_refuses_a_scene_without_a_road() -> None:
     K = camera.from_fov(96, 320, 80.0)
     wall = np.full((96, 320), 5.0, np.float32)               # a fronto-parallel wall fills the view

@@ -35,8 +35,9 @@ class ScreenConfig:
     flat_percentile: float = 90.0  # ... measured at this percentile of its pixels' heights
     snap_road: float = 0.08        # depth-aware masks: road pixels (within this many camera heights of the
                                    # plane) take the plane's exact depth for the rigid test; 0 = off
-    # the road-plane fit (its camera_height / momentum are not used here: only the plane is)
-    ground: GroundConfig = field(default_factory=GroundConfig)
+    # the road-plane fit (its camera_height / momentum are not used here: only the plane is); strict
+    # only: screening was tuned on strict planes, and no plane means nothing is dropped
+    ground: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=None))
 
 
 @dataclass(frozen=True)
