@@ -85,8 +85,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--iterations", type=int, default=None, help="IEBins steps T (0..8; default: the bundle's)."),
         click.option("--no-dsa", is_flag=True, help="Paste the dynamic depth without scale alignment."),
         click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere)."),
-        click.option("--temporal/--no-temporal", default=None, help="Fuse each frame's depth with the last 3 frames' depths carried along the "
-                     "flow and ego-motion (steadier depth; default: on)."),
+        click.option("--temporal/--no-temporal", default=None, help="Fuse each frame's depth with the last frames' depths carried along the "
+                     "flow and ego-motion (steadier depth; default: on, 3 frames)."),
         click.option("--motion-depth/--no-motion-depth", default=None,
                      help="Motion masks from flow plus the static net's depth (finds objects moving along "
                           "epipolar lines; default: the engine's)."),

@@ -541,7 +541,8 @@ class DepthEngine:
                                             None if motion is None else motion.mask,
                                             None if motion is None else motion.ego, K_net)
         if background is not None:
-            background = (background * np.where(depth > 0, fused / np.where(depth > 0, depth, 1), 1)).astype(np.float32)
+            good = np.isfinite(depth) & (depth > 0)
+            background = (background * np.where(good, fused / np.where(good, depth, 1), 1)).astype(np.float32)
         return fused, background, record
 
     def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],

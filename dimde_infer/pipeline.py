@@ -606,6 +606,17 @@ def _prepare_worker(q_in: "queue.Queue[Any]", engine: DepthEngine, K: np.ndarray
         _put(q_mid, _Failure(exc), stop)
 
 
+def _clip_record(resumed: dict[int, dict[str, Any]], index: int, stride: int) -> dict[str, Any] | None:
+    """The latest complete frame's record before `index` that holds the road-plane state (a frame whose
+    net gave NaN has none and did not move the scale), walking back over the complete frames."""
+    i = index - stride
+    while i in resumed:
+        if isinstance((resumed[i].get("ground") or {}).get("state"), dict):
+            return resumed[i]
+        i -= stride
+    return None
+
+
 def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Queue[Any]", state: _RunState,
                  stop: threading.Event, replay: set[int]) -> str:
     """Main-thread loop: run the graphs on each prepared frame, hand results to the writer (a replayed
@@ -621,9 +632,10 @@ def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Q
             state.skipped += 1
             _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
             continue
-        previous = state.resumed.get(frame.index - state.opts.stride)
-        if previous is not None and frame.index not in state.resumed:
-            engine.restore_clip(previous)    # the first frame after complete ones: the scale it had
+        if frame.index not in state.resumed and frame.index - state.opts.stride in state.resumed:
+            previous = _clip_record(state.resumed, frame.index, state.opts.stride)
+            if previous is not None:         # the first frame after complete ones: the scale it had
+                engine.restore_clip(previous)
         result = engine.infer(prepared)
         if frame.index in replay:
             state.skipped += 1

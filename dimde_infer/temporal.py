@@ -6,7 +6,8 @@ remove that. Each earlier frame's depth is carried into the current frame along 
 ego-motion: for a static pixel x of depth d_t(x), X = d_t K^-1 x sits at depth
 z(x) = d_t(x) (R K^-1 x)_z + s t_z in the previous camera (X_prev = R X + s t, t the essential
 matrix's unit translation, s its length in the depth's units, fitted here), and lands at x + flow(x)
-there. An earlier map that says the point was at depth D there says the point is at d_t(x) D / z(x) now.
+there. An earlier map that says the point was at depth D there says it is at (D - s t_z) / (R K^-1 x)_z
+now (independent of d_t's own error).
 The fused depth is the mean, in log depth, of d_t and each carried opinion that agrees with it within
 `gate` (occlusions, moving objects and depth edges disagree and are left out; moving-object pixels
 are never fused).
@@ -61,17 +62,19 @@ def _weighted_median(v: np.ndarray, w: np.ndarray) -> float:
 
 
 def translation_length(depth: np.ndarray, z_rot: np.ndarray, carried: np.ndarray, t_z: float,
-                       ok: np.ndarray) -> float:
+                       ok: np.ndarray) -> float | None:
     """Length s of the translation in the depth's units (metres, model scale) from static pixels.
 
     depth: d_t float32 [H, W]; z_rot: d_t (R K^-1 x)_z [H, W] (the previous-camera depth without the
     translation); carried: the previous frame's depth at x + flow(x) [H, W]; ok: bool [H, W] pixels to
     use. z_prev = z_rot + s t_z, so each pixel votes (carried - z_rot) / t_z, weighted by 1 / d^2 (the
     depth's error grows with it). 0 when the camera moves sideways (|t_z| < 0.1: the depth barely
-    changes) or too few pixels vote.
+    changes); None when fewer than 50 pixels vote (then nothing can be carried over).
     """
-    if abs(t_z) < 0.1 or int(ok.sum()) < 50:
+    if abs(t_z) < 0.1:
         return 0.0
+    if int(ok.sum()) < 50:
+        return None
     votes = (carried[ok] - z_rot[ok]) / t_z
     return max(0.0, _weighted_median(votes.astype(np.float64), 1.0 / np.square(depth[ok].astype(np.float64))))
 
@@ -124,15 +127,20 @@ class TemporalFusion:
         prev = np.exp(sampled[0]) if sampled else np.zeros_like(d)
         s = translation_length(d, z_rot, prev, float(t[2]), static & np.isfinite(prev) &
                                (np.abs(np.log(np.maximum(prev, 1e-6) / np.maximum(z_rot, 1e-6))) < 4 * self.cfg.gate))
-        z_prev = z_rot + np.float32(s * t[2])
-        ok_z = static & (z_prev > 0.1 * d)
-        log_z = np.log(np.where(ok_z, z_prev, 1.0)).astype(np.float32)
+        if s is None:                      # the translation cannot be sized: start again from this frame
+            self._maps = [logd]
+            return depth, {"fused": 0.0, "frames": 0, "t_length": None}
+        m_z = np.where(static, z_rot / np.where(valid, d, 1.0), 1.0)   # (R K^-1 x)_z
+        shift = np.float32(s * t[2])
         total = np.zeros_like(d)
         count = np.zeros_like(d)
         carried = []
         for m in sampled:
-            gap = m - log_z
-            ok = ok_z & np.isfinite(gap) & (np.abs(gap) < self.cfg.gate)
+            # an earlier depth D of this point in the previous camera says it is (D - s t_z) / (R K^-1 x)_z now
+            now = (np.exp(m) - shift) / m_z
+            good = static & np.isfinite(now) & (now > 0.05 * d) & (m_z > 0.1)
+            gap = np.log(np.where(good, now, 1.0)).astype(np.float32) - np.where(good, logd, 0.0)
+            ok = good & (np.abs(gap) < self.cfg.gate)
             total += np.where(ok, gap, 0.0)
             count += ok
             carried.append(np.where(ok, logd + gap, np.nan).astype(np.float32))

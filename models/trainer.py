@@ -99,6 +99,8 @@ class TrainConfig:
             raise DimdeError(f"num_threads must be >= 1, got {self.num_threads}")
         if self.prior_steps < 0 or self.supervised_weight < 0 or self.iebins_photo_stages < 0:
             raise DimdeError("prior_steps, supervised_weight and iebins_photo_stages must be >= 0")
+        if self.loss.photo_scales < 1:
+            raise DimdeError(f"loss.photo_scales must be >= 1 (1 = full resolution only), got {self.loss.photo_scales}")
         if not 0.1 <= self.pose_scale <= 1.0:
             raise DimdeError(f"pose_scale must be in [0.1, 1], got {self.pose_scale}")
         if not 0.0 <= self.real_fraction <= 1.0:
@@ -423,11 +425,46 @@ def predict_depth(nets: Mapping[str, nn.Module], model_cfg: ModelConfig, rgb: to
     return ie["depth"]
 
 
+# TrainConfig keys that steer the run, not what it learns: a resumed run may change them
+RUN_CONTROL = {"epochs", "ckpt_every", "snapshot_every", "log_every", "num_workers", "num_threads", "max_minutes"}
+# what a checkpoint written before a key existed did (keys are dotted paths into TrainConfig.to_dict)
+LEGACY = {"pose_scale": 1.0, "loss.photo_scales": 4}
+
+
+def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dict -> {"a.b": value}."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def recipe_difference(saved: Mapping[str, Any], now: TrainConfig) -> str | None:
+    """The first training setting (not a run-control one) in which a checkpoint's train_config differs
+    from `now`: 'key: saved vs now', or None; keys the checkpoint predates count as their LEGACY value."""
+    then, cur = _flat(saved), _flat(now.to_dict())
+    for key in sorted(cur):
+        if key.split(".")[0] in RUN_CONTROL:
+            continue
+        old = then.get(key, LEGACY.get(key, cur[key]))
+        if old != cur[key]:
+            return f"{key}: {old} (checkpoint) vs {cur[key]} (this run)"
+    return None
+
+
 def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
-             model_cfg: ModelConfig) -> int:
-    """Load weights, optimiser and RNG from a checkpoint into a run; returns its step."""
+             model_cfg: ModelConfig, train_cfg: TrainConfig) -> int:
+    """Load weights, optimiser and RNG from a checkpoint into a run; returns its step. A checkpoint
+    trained with other settings is refused (a resumed run must continue the same recipe)."""
     if ModelConfig.from_dict(ckpt["config"]) != model_cfg:
         raise DimdeError("checkpoint's model config differs from this run's; resume with the same settings")
+    diff = recipe_difference(ckpt.get("train_config") or {}, train_cfg)
+    if diff is not None:
+        raise DimdeError(f"--resume: the checkpoint was trained with other settings ({diff}); "
+                         f"pass the run's --config")
     for name, net in nets.items():
         net.load_state_dict(ckpt[name])
     optimizer.load_state_dict(ckpt["optimizer"])
@@ -569,7 +606,7 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
     if init is not None:
         _init_weights(load_checkpoint(init, device), nets, model_cfg, str(init))
     if resume:
-        start = _restore(load_checkpoint(ckpt_path, device), nets, optimizer, model_cfg)
+        start = _restore(load_checkpoint(ckpt_path, device), nets, optimizer, model_cfg, train_cfg)
         if info.main:
             _trim_log(log_path, start)
     plan_probe = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, 0, 0)

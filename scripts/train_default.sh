@@ -29,14 +29,14 @@ done
 
 cat > "$WORK/config_a.json" <<JSON
 {"train": {"seed": $SEED, "batch_size": 8, "lr": 3e-4, "lr_decay_epochs": 3, "prior_steps": $STEPS_A,
-           "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0}}}
+           "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
 JSON
 cat > "$WORK/config_b.json" <<JSON
 {"train": {"seed": $((SEED + 1)), "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
-           "ckpt_every": 50, "snapshot_every": 200, "log_every": 10,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0}}}
+           "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": 1.0,
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
 JSON
 
 run() {  # run NAME CONFIG STEPS [extra args]

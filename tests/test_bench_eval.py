@@ -5,6 +5,7 @@ import importlib.util
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -269,7 +270,7 @@ def test_real_frames_decode_with_sane_depths() -> None:
 
 
 @pytest.mark.skipif(not DATA.is_dir(), reason="shared/data not present")
-def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path) -> None:
+def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     out = tmp_path / "real.json"
     res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--data", str(DATA / "open3d_rgbd"), "--iterations", "1",
                               "--json", str(out), "--no-progress"])
@@ -283,22 +284,23 @@ def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path) -> None:
     k = json.loads(out.read_text())["results"]["kitti"]
     assert k["frames"] == 2 and k["metrics"]["scalings"]["median"]["all"]["pixels"] > 10_000
     assert k["metrics"]["scalings"]["median"]["boundary"]["frames"] == 0   # sparse LiDAR: no boundary band
-    # --camera-height: the metric row says in how many frames a road plane set the scale
+    # --camera-height: the metric row says in how many frames a road plane set the scale (here: the
+    # first frame's fit is replaced by a plane, the second finds none)
+    import dimde_infer.engine as engine_mod
+    from dimde_infer.ground import GroundFit
+
+    calls = []
+
+    def one_plane(*args: Any, **kw: Any) -> GroundFit | None:
+        calls.append(1)
+        return GroundFit(normal=(0.0, 1.0, 0.0), height=2.0, inlier_share=0.5, candidates=100) if len(calls) == 1 else None
+
+    monkeypatch.setattr(engine_mod, "fit_ground", one_plane)
     res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--data", str(DATA / "kitti_object"), "--iterations", "1",
                               "--camera-height", "1.65", "--json", str(out), "--no-progress"])
     assert res.exit_code == 0, res.output
-    plane = json.loads(out.read_text())["results"]["kitti"]["road_plane"]
-    from dimde_infer import DepthEngine, EngineConfig
-    from dimde_infer.ground import GroundConfig
-    from dimde_measure.gt_formats import find_frames, load
-    engine = DepthEngine(tiny_bundle, EngineConfig(iterations=1, ground=GroundConfig(camera_height=1.65)))
-    found = 0
-    for src in find_frames(DATA / "kitti_object", "kitti"):
-        frame = load(src)
-        engine.reset()
-        found += bool(engine.run(frame.image_bgr, K=frame.K).ground["found"])
-    assert plane == {"found": found, "frames": 2}
-    assert f"road plane found in {found} of 2 frames" in res.output
+    assert json.loads(out.read_text())["results"]["kitti"]["road_plane"] == {"found": 1, "frames": 2}
+    assert "road plane found in 1 of 2 frames" in res.output and len(calls) == 2
 
 
 def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:

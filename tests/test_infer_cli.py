@@ -379,7 +379,7 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     from dimde_synth import SynthConfig, generate, write_sequence
 
     seq_dir = tmp_path / "seq"
-    write_sequence(generate(SynthConfig(height=96, width=320, frames=12, seed=7, scenario="targets10")), seq_dir)
+    write_sequence(generate(SynthConfig(height=96, width=320, frames=24, seed=7, scenario="targets10")), seq_dir)
     args = [seq_dir / "frames", "--bundle", tiny_bundle, "--quiet", "--threads", "1", "--save", "mask"]
     full = tmp_path / "full"
     assert _cli(*args, "--out", full).exit_code == 0
@@ -390,7 +390,7 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     # and so does the temporal fusion (on by default) change its depths
     assert _cli(*args, "--out", tmp_path / "not", "--no-temporal").exit_code == 0
     assert _masks_and_depths(tmp_path / "not") != ref
-    for cut in (6, 7, 10):
+    for cut in (7, 17):      # 17: frames before the replayed ones (history 6) are not run again
         out = tmp_path / f"cut{cut}"
         shutil.copytree(full, out)
         for d in ("depth", "mask"):
@@ -410,19 +410,20 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     shutil.copytree(tmp_path / "s_full", out)
     for d in ("depth", "mask"):
         for p in (out / d).glob("*.png"):
-            if int(p.stem) >= 6:
+            if int(p.stem) >= 18:      # 9 of 12 outputs kept: the replay (6 strides back) starts at frame 6
                 p.unlink()
-    lines = (out / "frames.jsonl").read_text().splitlines()[:3]
+    lines = (out / "frames.jsonl").read_text().splitlines()[:9]
     (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
     assert _cli(*strided, "--out", out, "--resume").exit_code == 0
     assert _masks_and_depths(out) == ref
 
 
-def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path) -> None:
+@pytest.mark.parametrize("stride", [1, 2])
+def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path, stride: int) -> None:
     """--camera-height keeps a running scale over the clip: a resumed run continues from the scale the
     frame before had (frames.jsonl), so it writes the same bytes as an uninterrupted one."""
     clip = REPO / "samples" / "udacity_solidWhiteRight_48f.mp4"
-    args = [clip, "--quiet", "--threads", "1", "--max-frames", "14", "--camera-height", "1.4"]
+    args = [clip, "--quiet", "--threads", "1", "--max-frames", "14", "--camera-height", "1.4", "--stride", str(stride)]
     full = tmp_path / "full"
     assert _cli(*args, "--out", full).exit_code == 0
     ref = _masks_and_depths(full)
@@ -433,10 +434,21 @@ def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path) -> N
     out = tmp_path / "cut"
     shutil.copytree(full, out)
     for p in (out / "depth").glob("*.png"):
-        if int(p.stem) >= cut:
+        if int(p.stem) >= cut * stride:
             p.unlink()
     (out / "frames.jsonl").write_text("".join(json.dumps(r) + "\n" for r in records[:cut]))
     res = _cli(*args, "--out", out, "--resume")
     assert res.exit_code == 0, res.stderr
     assert _masks_and_depths(out) == ref
     assert [r["ground"]["scale"] for r in _jsonl(out / "frames.jsonl")] == scales
+
+
+def test_the_scale_state_comes_from_the_last_frame_that_has_one() -> None:
+    """A frame whose net gave NaN wrote no road-plane record and did not move the scale: the resume
+    walks back over it; without complete frames before, nothing is restored."""
+    from dimde_infer.pipeline import _clip_record
+
+    state = {"ground": {"found": True, "state": {"log_scale": 0.1, "ref_height": None}}}
+    resumed = {0: state, 2: {"flags": ["nonfinite:static_net"]}, 4: {"ground": {"found": False}}}
+    assert _clip_record(resumed, 6, 2) is state
+    assert _clip_record(resumed, 1, 2) is None and _clip_record({}, 6, 2) is None

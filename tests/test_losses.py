@@ -205,4 +205,4 @@ def test_photo_scales_limits_the_photometric_term_to_the_finest_scales():
         got = multiscale_terms(views, wrong, disps, LossConfig(automask=False, photo_scales=k), ident)["multiscale"]
         want = sum(smooth[s] + (photo[s] if s < k else 0.0) for s in range(1, 4))
         assert float(got) == pytest.approx(float(want), rel=1e-5), k
-    assert float(photo[1]) > 0
+    assert min(float(photo[1]), float(photo[2]), float(photo[3])) > 0   # every k above differs

@@ -79,9 +79,6 @@ def test_output_depends_on_the_last_frames_only() -> None:
     raw = [_noisy(k, rng) for k in range(9)]
     cfg = TemporalConfig(frames=3)
     full, _ = _run(TemporalFusion(cfg), raw)
-    fusion = TemporalFusion(cfg)
-    for k in range(5, 9):
-        f, _ = fusion.update(raw[k], None if k == 5 else _flow(_truth(k)), None, None if k == 5 else _ego(), K)
     restart = TemporalFusion(cfg)
     late = [restart.update(raw[k], None if k == 5 else _flow(_truth(k)), None, None if k == 5 else _ego(), K)[0]
             for k in range(5, 9)]

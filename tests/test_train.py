@@ -384,3 +384,27 @@ def test_pose_net_runs_at_pose_scale() -> None:
     half = predict_poses(Probe(), t, [s, s], scale=0.5)
     assert seen == [(4, 6, 96, 320), (4, 6, 48, 160)]
     assert len(full) == len(half) == 2 and half[0].shape == (2, 4, 4)
+
+
+def test_presets_choose_the_pose_size_and_photometric_scales() -> None:
+    """cpu: half-size pose net, photometric term at full resolution only; paper: both as the paper has them."""
+    from dimde_models.trainer import TrainConfig
+
+    cpu, paper = TrainConfig.preset("cpu"), TrainConfig.preset("paper")
+    assert (cpu.pose_scale, cpu.loss.photo_scales) == (0.5, 1)
+    assert (paper.pose_scale, paper.loss.photo_scales) == (1.0, 4)
+
+
+def test_resume_refuses_a_checkpoint_trained_with_other_settings() -> None:
+    """A checkpoint from before pose_scale / photo_scales existed trained at 1.0 / 4: resuming it with
+    today's defaults would silently change the recipe."""
+    from dimde_models.trainer import TrainConfig, recipe_difference
+
+    legacy = TrainConfig.preset("cpu").to_dict()
+    del legacy["pose_scale"]
+    del legacy["loss"]["photo_scales"]
+    assert recipe_difference(legacy, TrainConfig.preset("cpu")) == "loss.photo_scales: 4 (checkpoint) vs 1 (this run)"
+    assert recipe_difference(legacy, TrainConfig.preset("cpu").replace(
+        pose_scale=1.0, loss=TrainConfig().loss.__class__(photo_scales=4))) is None
+    assert recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(ckpt_every=7, num_workers=3)) is None
+    assert "lr: 0.0003" in recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(lr=1e-3))
