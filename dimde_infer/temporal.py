@@ -120,7 +120,8 @@ class TemporalFusion:
         t = ego.t if ego.mode == "essential" and ego.t is not None else np.zeros(3)
         x2, y2 = x + flow[..., 0], y + flow[..., 1]
         d = np.where(valid, depth, 0.0).astype(np.float32)
-        z_rot = d * np.tensordot(R[2].astype(np.float32), rays, axes=1)
+        m_z = np.tensordot(R[2].astype(np.float32), rays, axes=1)      # (R K^-1 x)_z
+        z_rot = d * m_z
         static = valid & ((mask == 0) if mask is not None else True)
         sampled = [cv2.remap(m, x2, y2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=np.nan)
                    for m in self._maps]
@@ -130,7 +131,6 @@ class TemporalFusion:
         if s is None:                      # the translation cannot be sized: start again from this frame
             self._maps = [logd]
             return depth, {"fused": 0.0, "frames": 0, "t_length": None}
-        m_z = np.where(static, z_rot / np.where(valid, d, 1.0), 1.0)   # (R K^-1 x)_z
         shift = np.float32(s * t[2])
         total = np.zeros_like(d)
         count = np.zeros_like(d)
