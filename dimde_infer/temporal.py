@@ -27,6 +27,8 @@ import numpy as np
 from .errors import DimdeError
 from .motion import EgoMotion
 
+MAX_VOTES = 8000   # pixels voting for the translation's length
+
 
 @dataclass(frozen=True)
 class TemporalConfig:
@@ -73,10 +75,12 @@ def translation_length(depth: np.ndarray, z_rot: np.ndarray, carried: np.ndarray
     """
     if abs(t_z) < 0.1:
         return 0.0
-    if int(ok.sum()) < 50:
+    idx = np.flatnonzero(ok)
+    if len(idx) < 50:
         return None
-    votes = (carried[ok] - z_rot[ok]) / t_z
-    return max(0.0, _weighted_median(votes.astype(np.float64), 1.0 / np.square(depth[ok].astype(np.float64))))
+    idx = idx[:: -(-len(idx) // MAX_VOTES)]                 # a regular subsample: the median needs no more
+    votes = (carried.flat[idx] - z_rot.flat[idx]) / t_z
+    return max(0.0, _weighted_median(votes.astype(np.float64), 1.0 / np.square(depth.flat[idx].astype(np.float64))))
 
 
 class TemporalFusion:
