@@ -349,7 +349,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "manifest_sha256": engine.bundle.manifest_sha256},
             "engine": {"iterations": engine.iterations, "use_dsa": cfg.use_dsa,
                        "screen": cfg.screen.enabled, "persist": asdict(cfg.persist),
-                       "use_dynamic": cfg.use_dynamic, "temporal": asdict(cfg.temporal),
+                       "use_dynamic": cfg.use_dynamic, "temporal": asdict(cfg.temporal), "ground": asdict(cfg.ground),
                        "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale,
                        "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
                        "net_size": list(_net_hw(engine, tuple(source.size)))},
@@ -692,6 +692,7 @@ def _ground_summary(engine: DepthEngine, records: list) -> dict[str, Any] | None
     med = (lambda k: round(float(np.median([r[k] for r in found])), 4) if found else None)
     return {"camera_height_m": g.camera_height, "metric": g.camera_height is not None,
             "frames": len(records), "frames_with_plane": len(found), "frames_without_plane": len(records) - len(found),
+            "frames_with_fallback_plane": sum(bool(r.get("fallback")) for r in found),
             "median_camera_height": med("camera_height"), "median_inlier_share": med("inlier_share"),
             "median_plane_height_model_units": med("height"),
             "note": ("depth scaled so the fitted road plane lies camera_height_m below the camera" if g.camera_height

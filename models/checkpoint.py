@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pickle
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 import torch
@@ -130,3 +130,34 @@ if __name__ == "__main__":
                      "       python -m dimde_models.checkpoint --average A.pt B.pt [...] OUT.pt")
     except DimdeError as exc:
         sys.exit(f"error: {exc}")
+
+
+# TrainConfig keys that steer the run, not what it learns: a resumed run may change them
+RUN_CONTROL = {"epochs", "ckpt_every", "snapshot_every", "log_every", "num_workers", "num_threads", "max_minutes"}
+# what a checkpoint written before a key existed did (keys are dotted paths into TrainConfig.to_dict)
+LEGACY = {"pose_scale": 1.0, "loss.photo_scales": 4}
+
+
+def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Nested dict -> {"a.b": value}."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        if isinstance(v, Mapping):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
+def recipe_difference(saved: Mapping[str, Any], now: Mapping[str, Any]) -> str | None:
+    """The first training setting (not a run-control one) in which a checkpoint's train_config differs
+    from `now` (TrainConfig.to_dict()): 'key: saved vs now', or None; keys the checkpoint predates count
+    as their LEGACY value."""
+    then, cur = _flat(saved), _flat(now)
+    for key in sorted(cur):
+        if key.split(".")[0] in RUN_CONTROL:
+            continue
+        old = then.get(key, LEGACY.get(key, cur[key]))
+        if old != cur[key]:
+            return f"{key}: {old} (checkpoint) vs {cur[key]} (this run)"
+    return None

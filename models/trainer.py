@@ -33,7 +33,7 @@ from dimde_infer.errors import DimdeError
 from dimde_infer.motion import MotionConfig
 
 from . import build_models, distributed
-from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint, write_slim
+from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint, recipe_difference, write_slim
 from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
 from .iebins_head import run_iebins
@@ -425,43 +425,13 @@ def predict_depth(nets: Mapping[str, nn.Module], model_cfg: ModelConfig, rgb: to
     return ie["depth"]
 
 
-# TrainConfig keys that steer the run, not what it learns: a resumed run may change them
-RUN_CONTROL = {"epochs", "ckpt_every", "snapshot_every", "log_every", "num_workers", "num_threads", "max_minutes"}
-# what a checkpoint written before a key existed did (keys are dotted paths into TrainConfig.to_dict)
-LEGACY = {"pose_scale": 1.0, "loss.photo_scales": 4}
-
-
-def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    """Nested dict -> {"a.b": value}."""
-    out: dict[str, Any] = {}
-    for k, v in d.items():
-        if isinstance(v, Mapping):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
-def recipe_difference(saved: Mapping[str, Any], now: TrainConfig) -> str | None:
-    """The first training setting (not a run-control one) in which a checkpoint's train_config differs
-    from `now`: 'key: saved vs now', or None; keys the checkpoint predates count as their LEGACY value."""
-    then, cur = _flat(saved), _flat(now.to_dict())
-    for key in sorted(cur):
-        if key.split(".")[0] in RUN_CONTROL:
-            continue
-        old = then.get(key, LEGACY.get(key, cur[key]))
-        if old != cur[key]:
-            return f"{key}: {old} (checkpoint) vs {cur[key]} (this run)"
-    return None
-
-
 def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
              model_cfg: ModelConfig, train_cfg: TrainConfig) -> int:
     """Load weights, optimiser and RNG from a checkpoint into a run; returns its step. A checkpoint
     trained with other settings is refused (a resumed run must continue the same recipe)."""
     if ModelConfig.from_dict(ckpt["config"]) != model_cfg:
         raise DimdeError("checkpoint's model config differs from this run's; resume with the same settings")
-    diff = recipe_difference(ckpt.get("train_config") or {}, train_cfg)
+    diff = recipe_difference(ckpt.get("train_config") or {}, train_cfg.to_dict())
     if diff is not None:
         raise DimdeError(f"--resume: the checkpoint was trained with other settings ({diff}); "
                          f"pass the run's --config")

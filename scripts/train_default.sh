@@ -6,16 +6,19 @@
 #   B "mixed": from A's weights, the self-supervised losses (photometric, smoothness, dynamic, DSA scale,
 #     IEBins) on generator and real video together (half of each batch real), plus the supervised terms
 #     on the generator items; a weights-only snapshot every 200 steps;
-#   the shipped weights: the average of B's snapshots from step SNAP_FROM to the end (SWA).
+#   then the average of B's snapshots from step SNAP_FROM to the end (SWA);
+#   C "mixed2": from that average, the same mixed recipe with the trainer's faster settings (pose net at
+#     half size, photometric term at full resolution only; 1.5-1.75x the step rate) and a new seed;
+#   the shipped weights: the average of C's snapshots from step SNAP_FROM to STEPS_C.
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
-# Environment: STEPS_A (2400), STEPS_B (1600), SNAP_FROM (600), N_SEQ (480), THREADS (2),
+# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), SNAP_FROM (600), N_SEQ (480), THREADS (2),
 # SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -38,6 +41,12 @@ cat > "$WORK/config_b.json" <<JSON
            "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": 1.0,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
 JSON
+cat > "$WORK/config_c.json" <<JSON
+{"train": {"seed": $((SEED + 2)), "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
+           "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
+           "pose_scale": 0.5, "ckpt_every": 50, "snapshot_every": 200, "log_every": 10,
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 1}}}
+JSON
 
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
@@ -58,14 +67,23 @@ fi
 if [ "$STEPS_B" -gt 0 ]; then
   run mixed "$WORK/config_b.json" "$STEPS_B" --init "$WORK/prior/ckpt_last.pt" ${EXTRA_B:-}
 fi
-snaps=()
-for f in "$WORK"/mixed/snap_*.pt; do
-  [ -e "$f" ] || continue
-  n="$(basename "$f" .pt)"; n="$((10#${n#snap_}))"
-  [ "$n" -ge "$SNAP_FROM" ] && snaps+=("$f")
-done
-if [ "${#snaps[@]}" -ge 2 ]; then
-  python -m dimde_models.checkpoint --average "${snaps[@]}" "$WORK/averaged.pt"
-  echo "weights to ship: $WORK/averaged.pt (average of ${#snaps[@]} snapshots; export with dimde-export)"
+average() {  # average RUN OUT: the SWA of RUN's snapshots from SNAP_FROM on (at least two)
+  local snaps=() f n
+  for f in "$WORK/$1"/snap_*.pt; do
+    [ -e "$f" ] || continue
+    n="$(basename "$f" .pt)"; n="$((10#${n#snap_}))"
+    [ "$n" -ge "$SNAP_FROM" ] && snaps+=("$f")
+  done
+  if [ "${#snaps[@]}" -ge 2 ]; then
+    python -m dimde_models.checkpoint --average "${snaps[@]}" "$2"
+  fi
+}
+average mixed "$WORK/averaged.pt"
+if [ "$STEPS_C" -gt 0 ] && [ -f "$WORK/averaged.pt" ]; then
+  run mixed2 "$WORK/config_c.json" "$STEPS_C" --init "$WORK/averaged.pt" ${EXTRA_C:-}
+  average mixed2 "$WORK/averaged2.pt"
 fi
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt"
+for f in "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
+  if [ -f "$f" ]; then echo "weights to ship: $f (export with dimde-export)"; break; fi
+done
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt"

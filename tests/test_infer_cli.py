@@ -220,6 +220,13 @@ def test_existing_run_needs_resume_or_overwrite(tiny_bundle: Path, synth_seq: Pa
     assert len(_jsonl(out / "frames.jsonl")) == 2
     assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--resume"),
                            "different input")
+    # a setting that changes the depth: --camera-height (metric from here on) and the temporal fusion
+    for flag, setting in ((["--camera-height", "1.65"], "ground.camera_height: None"),
+                          (["--no-temporal"], "temporal.enabled: True")):
+        before = _masks_and_depths(out)
+        assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--resume",
+                                   *flag), setting)
+        assert _masks_and_depths(out) == before
 
 
 def test_resume_skips_complete_frames(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
@@ -430,6 +437,8 @@ def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path, stri
     records = _jsonl(full / "frames.jsonl")
     scales = [r["ground"]["scale"] for r in records]
     assert sum(r["ground"]["found"] for r in records) >= 5 and len(set(scales)) >= 5, scales  # a moving scale
+    summary = json.loads((full / "summary.json").read_text())["ground"]
+    assert summary["frames_with_fallback_plane"] == sum(bool(r["ground"].get("fallback")) for r in records)
     cut = 11                 # later than the frames a resume replays (persistence + temporal fusion: 6)
     out = tmp_path / "cut"
     shutil.copytree(full, out)

@@ -398,13 +398,15 @@ def test_presets_choose_the_pose_size_and_photometric_scales() -> None:
 def test_resume_refuses_a_checkpoint_trained_with_other_settings() -> None:
     """A checkpoint from before pose_scale / photo_scales existed trained at 1.0 / 4: resuming it with
     today's defaults would silently change the recipe."""
-    from dimde_models.trainer import TrainConfig, recipe_difference
+    from dimde_models.checkpoint import recipe_difference
+    from dimde_models.trainer import TrainConfig
 
     legacy = TrainConfig.preset("cpu").to_dict()
     del legacy["pose_scale"]
     del legacy["loss"]["photo_scales"]
-    assert recipe_difference(legacy, TrainConfig.preset("cpu")) == "loss.photo_scales: 4 (checkpoint) vs 1 (this run)"
+    assert recipe_difference(legacy, TrainConfig.preset("cpu").to_dict()) == \
+        "loss.photo_scales: 4 (checkpoint) vs 1 (this run)"
     assert recipe_difference(legacy, TrainConfig.preset("cpu").replace(
-        pose_scale=1.0, loss=TrainConfig().loss.__class__(photo_scales=4))) is None
-    assert recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(ckpt_every=7, num_workers=3)) is None
-    assert "lr: 0.0003" in recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(lr=1e-3))
+        pose_scale=1.0, loss=TrainConfig().loss.__class__(photo_scales=4)).to_dict()) is None
+    assert recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(ckpt_every=7, num_workers=3).to_dict()) is None
+    assert "lr: 0.0003" in recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(lr=1e-3).to_dict())
