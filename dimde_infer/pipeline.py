@@ -364,7 +364,12 @@ def _difference(then: Any, now: Any, where: str = "") -> str:
         for k in sorted(set(then) | set(now)):
             if then.get(k) != now.get(k):
                 return _difference(then.get(k), now.get(k), f"{where}{k}.")
-    return f"{where.rstrip('.') or 'value'}: {then!r} in the folder, {now!r} now"
+    if isinstance(then, list) and isinstance(now, list) and len(then) == len(now):
+        for i, (a, b) in enumerate(zip(then, now)):   # e.g. intrinsics.K.0.0, not two whole matrices
+            if a != b:
+                return _difference(a, b, f"{where}{i}.")
+    shown = (lambda v: f"{v:.6g}" if isinstance(v, float) else repr(v))
+    return f"{where.rstrip('.') or 'value'}: {shown(then)} in the folder, {shown(now)} now"
 
 
 def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
