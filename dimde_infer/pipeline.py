@@ -32,7 +32,7 @@ from .camera import parse_intrinsics  # noqa: F401 (public here since the first 
 from .engine import DepthEngine, FrameResult
 from .errors import DimdeError
 from .runfolder import (PER_FRAME_DIRS, RunLock, check_out_dir, fingerprint, foreign_files, frame_path, new_run_id,
-                        remove_outputs, same_input, write_marker)
+                        remove_outputs, same_input, setting_difference, write_marker)
 from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, open_source
 
 SAVE_KINDS = ("npy", "color", "video", "mask", "overlay", "ply")
@@ -358,20 +358,6 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
             "colour_range": None}
 
 
-def _difference(then: Any, now: Any, where: str = "") -> str:
-    """The first setting that differs between two run.json values: 'key: then (folder) vs now (this run)'."""
-    if isinstance(then, dict) and isinstance(now, dict):
-        for k in sorted(set(then) | set(now)):
-            if then.get(k) != now.get(k):
-                return _difference(then.get(k), now.get(k), f"{where}{k}.")
-    if isinstance(then, list) and isinstance(now, list) and len(then) == len(now):
-        for i, (a, b) in enumerate(zip(then, now)):   # e.g. intrinsics.K.0.0, not two whole matrices
-            if a != b:
-                return _difference(a, b, f"{where}{i}.")
-    shown = (lambda v: f"{v:.6g}" if isinstance(v, float) else repr(v))
-    return f"{where.rstrip('.') or 'value'}: {shown(then)} in the folder, {shown(now)} now"
-
-
 def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
                ) -> tuple[dict[int, dict[str, Any]], writers.ColourRange | None]:
     """Check/prepare the (locked) folder for a fresh or resumed run; returns (complete frames' frames.jsonl
@@ -401,7 +387,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
         for key in ("input", "bundle", "engine", "intrinsics", "stride", "side_by_side"):
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
-                                 f"({_difference(old.get(key), run[key])}); use another --out or --overwrite")
+                                 f"({setting_difference(old.get(key), run[key])}); use another --out or --overwrite")
         if "input_fingerprint" in old and not same_input(old["input_fingerprint"], run["input_fingerprint"]):
             raise DimdeError(f"--resume: the input {run['input']} is not the same file or folder as when this run started "
                              f"(its size or content changed); use another --out or --overwrite")

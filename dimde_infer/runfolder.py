@@ -186,3 +186,17 @@ class RunLock:
 def write_marker(out_dir: Path, run: dict[str, Any]) -> None:
     """Write run.json (the folder's ownership marker) atomically."""
     atomic_write_text(out_dir / "run.json", json.dumps(run, indent=2) + "\n")
+
+
+def setting_difference(then: Any, now: Any, where: str = "") -> str:
+    """The first setting that differs between two run.json values: 'key: then (folder) vs now (this run)'."""
+    if isinstance(then, dict) and isinstance(now, dict):
+        for k in sorted(set(then) | set(now)):
+            if then.get(k) != now.get(k):
+                return setting_difference(then.get(k), now.get(k), f"{where}{k}.")
+    if isinstance(then, list) and isinstance(now, list) and len(then) == len(now):
+        for i, (a, b) in enumerate(zip(then, now)):   # e.g. intrinsics.K.0.0, not two whole matrices
+            if a != b:
+                return setting_difference(a, b, f"{where}{i}.")
+    shown = (lambda v: f"{v:.6g}" if isinstance(v, float) else repr(v))
+    return f"{where.rstrip('.') or 'value'}: {shown(then)} in the folder, {shown(now)} now"

@@ -453,11 +453,11 @@ def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path, stri
 
 
 def test_a_refused_resume_names_one_number_not_two_matrices() -> None:
-    from dimde_infer.pipeline import _difference
+    from dimde_infer.runfolder import setting_difference
 
     then = {"intrinsics": {"K": [[480.00000000000006, 0.0, 160.0], [0.0, 480.0, 48.0], [0.0, 0.0, 1.0]]}}
     now = {"intrinsics": {"K": [[320.0, 0.0, 160.0], [0.0, 320.0, 48.0], [0.0, 0.0, 1.0]]}}
-    assert _difference(then, now) == "intrinsics.K.0.0: 480 in the folder, 320 now"
+    assert setting_difference(then, now) == "intrinsics.K.0.0: 480 in the folder, 320 now"
 
 
 def test_the_scale_state_comes_from_the_last_frame_that_has_one() -> None:
