@@ -9,11 +9,6 @@ at the net size -> temporal fusion with the last frames (temporal.py) -> upsampl
 
 The engine is stateful: the previous frame (flow), the last frames' depths (temporal), mask evidence.
 Sessions are created once. This module never imports torch.
-
-Temporal scale consistency is off by default: measured on 6 held-out generator sequences (20 frames,
-64x192, a briefly trained "cpu" bundle) it cut the frame-to-frame scale jitter (std of log per-frame
-median scale) from 0.094 to 0.072 but moved global-scale Abs Rel only from 0.807 to 0.806 (median-
-scaled Abs Rel is unchanged by construction). Re-measure with a trained bundle before switching it on.
 """
 from __future__ import annotations
 
@@ -302,7 +297,7 @@ class DepthEngine:
         self._flow = FlowEstimator.for_config(self.cfg.motion)
         self._prev_motion: np.ndarray | None = None
         self._fusion = TemporalFusion(self.cfg.temporal)
-        self._fusion_image: np.ndarray | None = None
+        self._last_image: np.ndarray | None = None   # motion image of the frame seen last (jump test)
         self._ground = GroundScale(self.cfg.ground)
         self._persist = Persistence(self.cfg.persist)
 
@@ -321,7 +316,7 @@ class DepthEngine:
         """Forget the previous frame and the running scale (start of a new video)."""
         self._prev_motion = None
         self._fusion.reset()
-        self._fusion_image = None
+        self._last_image = None
         self._ground.reset()
         self._persist.reset()
 
@@ -505,12 +500,19 @@ class DepthEngine:
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
             motion = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
             clock.lap("screen")
+        if self._last_image is None or p.prev_motion_image is None or \
+                not np.array_equal(p.prev_motion_image, self._last_image):
+            self._persist.reset()        # a jump in the video (or its start): nothing carried over
+            self._fusion.reset()
+        self._last_image = p.motion_image
         if motion is not None and self.cfg.persist.enabled:
-            motion = self._persist.update(motion, p.prev_motion_image, p.motion_image)
+            motion = self._persist.update(motion)
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
         scale, temporal = 1.0, None
-        if self.cfg.temporal.enabled and depth_net is not None:
-            depth_net, background, temporal = self._fuse(depth_net, background, motion, K_net, p)
+        if depth_net is None:
+            self._fusion.reset()         # the carried depths would skip this frame
+        elif self.cfg.temporal.enabled:
+            depth_net, background, temporal = self._fuse(depth_net, background, motion, K_net)
             clock.lap("temporal")
         if self.cfg.deblock and depth_net is not None:
             depth_net = deblock(depth_net)
@@ -530,13 +532,8 @@ class DepthEngine:
                             flags, clock, ground, background, temporal)
 
     def _fuse(self, depth: np.ndarray, background: np.ndarray | None, motion: MotionResult | None,
-              K_net: np.ndarray, p: "PreparedFrame") -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
-        """Temporal fusion of net-size depth [H, W] (metres): (fused depth, background moved alike, record).
-        A previous frame other than the one seen last (a jump in the video) starts the history again."""
-        if self._fusion_image is None or p.prev_motion_image is None or \
-                not np.array_equal(p.prev_motion_image, self._fusion_image):
-            self._fusion.reset()
-        self._fusion_image = p.motion_image
+              K_net: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+        """Temporal fusion of net-size depth [H, W] (metres): (fused depth, background moved alike, record)."""
         fused, record = self._fusion.update(depth, None if motion is None else motion.flow,
                                             None if motion is None else motion.mask,
                                             None if motion is None else motion.ego, K_net)

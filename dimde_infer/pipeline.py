@@ -364,7 +364,6 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
     records by index, colour range).
 
     The folder must be new, empty, or a dimde-infer run's own (run.json); nothing else in it is touched."""
-    done: set[int] = set()
     keep: list[dict[str, Any]] = []
     colour = None
     marker = out_dir / "run.json"
@@ -399,7 +398,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
                 raise DimdeError(f"--resume: {marker} holds a malformed colour range; rerun with --overwrite") from None
             run["colour_range"] = old["colour_range"]
         remove_outputs(out_dir, everything=False)
-        done, keep = _complete_frames(out_dir, opts.save)
+        _, keep = _complete_frames(out_dir, opts.save)
         atomic_write_text(out_dir / "frames.jsonl", "".join(json.dumps(r) + "\n" for r in keep))
     elif owned:
         if not opts.overwrite:
@@ -410,7 +409,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
     write_marker(out_dir, run)
     if not opts.resume:
         atomic_write_text(out_dir / "frames.jsonl", "")
-    return {r["index"]: r for r in keep if r["index"] in done}, colour
+    return {r["index"]: r for r in keep}, colour
 
 
 def _net_hw(engine: DepthEngine, src_hw: tuple[int, int]) -> tuple[int, int]:
