@@ -35,18 +35,16 @@ cat > "$WORK/config_a.json" <<JSON
            "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
 JSON
-cat > "$WORK/config_b.json" <<JSON
-{"train": {"seed": $((SEED + 1)), "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
+mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES: the mixed recipe (phases B and C)
+  cat > "$1" <<JSON
+{"train": {"seed": $2, "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
-           "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": 1.0,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
+           "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": $3,
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": $4}}}
 JSON
-cat > "$WORK/config_c.json" <<JSON
-{"train": {"seed": $((SEED + 2)), "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
-           "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
-           "pose_scale": 0.5, "ckpt_every": 50, "snapshot_every": 200, "log_every": 10,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 1}}}
-JSON
+}
+mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales
+mixed_config "$WORK/config_c.json" $((SEED + 2)) 0.5 1      # the faster trainer settings
 
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
