@@ -7,7 +7,7 @@ nets' sigmoid output. `M_dyn` is a float mask [B, 1, H, W] (1 = moving), `labels
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import torch
@@ -60,6 +60,11 @@ class Views:
     k_inv: torch.Tensor               # [B, 3, 3]
     mask: torch.Tensor                # [B, 1, H, W] float M_dyn
     labels: torch.Tensor              # [B, H, W] int object labels
+    target_ssim: SsimTarget | None = None  # the target's SSIM moments (total_loss computes them once)
+
+    def reference(self) -> torch.Tensor | SsimTarget:
+        """What photometric errors compare against: the target's SSIM moments when computed, else the image."""
+        return self.target if self.target_ssim is None else self.target_ssim
 
 
 def box3(x: torch.Tensor) -> torch.Tensor:
@@ -69,24 +74,49 @@ def box3(x: torch.Tensor) -> torch.Tensor:
     return F.conv2d(x, kernel, groups=c)
 
 
-def ssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Per-pixel SSIM of x, y [B, C, H, W] in [0, 1] with 3x3 average pooling: [B, C, H, W] in [-1, 1]."""
+@dataclass(frozen=True)
+class SsimTarget:
+    """The target's side of SSIM, computed once per batch and shared by every image compared with it."""
+
+    image: torch.Tensor    # [B, C, H, W] in [0, 1]
+    padded: torch.Tensor   # [B, C, H + 2, W + 2], reflection at the border
+    mu: torch.Tensor       # [B, C, H, W] 3x3 mean
+    var: torch.Tensor      # [B, C, H, W] 3x3 variance
+
+
+def ssim_target(y: torch.Tensor) -> SsimTarget:
+    """The 3x3 mean and variance of y [B, C, H, W] in [0, 1], reflection at the border (see ssim)."""
+    yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
+    mu, e_yy = box3(torch.cat([yp, yp * yp], 1)).chunk(2, 1)
+    return SsimTarget(image=y, padded=yp, mu=mu, var=e_yy - mu ** 2)
+
+
+def ssim(x: torch.Tensor, y: torch.Tensor | SsimTarget) -> torch.Tensor:
+    """Per-pixel SSIM of x, y [B, C, H, W] in [0, 1] with 3x3 average pooling: [B, C, H, W] in [-1, 1].
+
+    y may be an `ssim_target` computed once for many x (the warped sources of one target): only x's
+    moments (x, x^2, xy) are pooled here, and only x's 3 padded channels carry a gradient.
+    """
     c1, c2 = 0.01 ** 2, 0.03 ** 2
-    # 3x3 average pooling of the five stacked moments (x, y, x^2, y^2, xy), reflection at the border
-    stacked = torch.cat([x, y, x * x, y * y, x * y], 1)
-    pooled = box3(F.pad(stacked, (1, 1, 1, 1), mode="reflect"))
-    mu_x, mu_y, e_xx, e_yy, e_xy = pooled.chunk(5, 1)
+    ref = y if isinstance(y, SsimTarget) else ssim_target(y)
+    # reflection padding commutes with pointwise products: pad(x) * pad(y) = pad(x * y)
+    xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
+    mu_x, e_xx, e_xy = box3(torch.cat([xp, xp * xp, xp * ref.padded], 1)).chunk(3, 1)
+    mu_y = ref.mu
     sig_x = e_xx - mu_x ** 2
-    sig_y = e_yy - mu_y ** 2
     sig_xy = e_xy - mu_x * mu_y
     num = (2 * mu_x * mu_y + c1) * (2 * sig_xy + c2)
-    den = (mu_x ** 2 + mu_y ** 2 + c1) * (sig_x + sig_y + c2)
+    den = (mu_x ** 2 + mu_y ** 2 + c1) * (sig_x + ref.var + c2)
     return num / den
 
 
-def photometric_error(pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85) -> torch.Tensor:
-    """Paper Sec. 3.3: pe = alpha (1 - SSIM)/2 + (1 - alpha) |I - I'|, mean over channels: [B, 1, H, W]."""
-    l1 = (pred - target).abs().mean(1, keepdim=True)
+def photometric_error(pred: torch.Tensor, target: torch.Tensor | SsimTarget, alpha: float = 0.85) -> torch.Tensor:
+    """Paper Sec. 3.3: pe = alpha (1 - SSIM)/2 + (1 - alpha) |I - I'|, mean over channels: [B, 1, H, W].
+
+    target: the image [B, 3, H, W] or its `ssim_target` (the same result, the target's moments reused).
+    """
+    image = target.image if isinstance(target, SsimTarget) else target
+    l1 = (pred - image).abs().mean(1, keepdim=True)
     dssim = ((1.0 - ssim(pred, target)) / 2.0).clamp(0.0, 1.0).mean(1, keepdim=True)
     return alpha * dssim + (1.0 - alpha) * l1
 
@@ -103,14 +133,14 @@ def reprojection_errors(views: Views, depth: torch.Tensor, alpha: float) -> tupl
     errs, valids = [], []
     for src, pose in zip(views.sources, views.poses):
         warped, valid = warp(src, depth, pose, views.k, views.k_inv)
-        errs.append(photometric_error(warped, views.target, alpha))
+        errs.append(photometric_error(warped, views.reference(), alpha))
         valids.append(valid)
     return torch.cat(errs, 1), torch.cat(valids, 1)
 
 
 def identity_errors(views: Views, alpha: float) -> torch.Tensor:
     """Errors of the unwarped sources against the target (auto-masking): [B, S, H, W]."""
-    return torch.cat([photometric_error(src, views.target, alpha) for src in views.sources], 1)
+    return torch.cat([photometric_error(src, views.reference(), alpha) for src in views.sources], 1)
 
 
 def min_reprojection(errors: torch.Tensor, valid: torch.Tensor, identity: torch.Tensor | None,
@@ -278,6 +308,8 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
     own resolution; dyn_depth / dyn_disp [B, 1, H, W] or None; stage_depths: IEBins full-res depths.
     """
     _, _, h, w = views.target.shape
+    if views.target_ssim is None:   # every photometric error of the step compares against one target
+        views = replace(views, target_ssim=ssim_target(views.target))
     identity = identity_errors(views, cfg.alpha)
     depths = [upsample_to(d, h, w) for d in static_depths]
     terms = multiscale_terms(views, depths, static_disps, cfg, identity)

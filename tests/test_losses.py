@@ -9,7 +9,7 @@ from dimde_infer.dsa import DSAConfig  # noqa: E402
 from dimde_models.layers import pose_to_matrix  # noqa: E402
 from dimde_models.losses import (LossConfig, Views, box3, identity_errors, min_reprojection,  # noqa: E402
                                  photometric_error, reprojection_errors, scale_alignment_loss, smoothness,
-                                 ssim, static_photometric, total_loss)
+                                 ssim, ssim_target, static_photometric, total_loss)
 
 pytestmark = pytest.mark.torch
 
@@ -49,6 +49,28 @@ def test_ssim_of_identical_images_is_one_and_photometric_error_zero():
 def test_box3_is_a_3x3_average_pool():
     x = torch.rand(2, 5, 9, 11)
     assert torch.allclose(box3(x), torch.nn.functional.avg_pool2d(x, 3, 1), atol=1e-6)
+
+
+def _ssim_reference(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """SSIM written out from its definition: 3x3 means by avg_pool2d over the reflection-padded images."""
+    pad = lambda t: torch.nn.functional.pad(t, (1, 1, 1, 1), mode="reflect")  # noqa: E731
+    mean = lambda t: torch.nn.functional.avg_pool2d(pad(t), 3, 1)  # noqa: E731
+    mx, my = mean(x), mean(y)
+    vx, vy, cxy = mean(x * x) - mx ** 2, mean(y * y) - my ** 2, mean(x * y) - mx * my
+    c1, c2 = 0.01 ** 2, 0.03 ** 2
+    return (2 * mx * my + c1) * (2 * cxy + c2) / ((mx ** 2 + my ** 2 + c1) * (vx + vy + c2))
+
+
+def test_ssim_against_a_precomputed_target_matches_the_definition_with_its_gradient():
+    x = torch.rand(2, 3, 10, 14, dtype=torch.float64, requires_grad=True)  # float64: SSIM's ratio is
+    y = torch.rand(2, 3, 10, 14, dtype=torch.float64)                      # sensitive to rounding
+    want = _ssim_reference(x, y)
+    (g_want,) = torch.autograd.grad(want.sum(), x)
+    for target in (y, ssim_target(y)):
+        got = ssim(x, target)
+        (g_got,) = torch.autograd.grad(got.sum(), x)
+        assert torch.allclose(got, want, atol=1e-10) and torch.allclose(g_got, g_want, atol=1e-8)
+    assert torch.allclose(photometric_error(x, ssim_target(y)), photometric_error(x, y), atol=1e-12)
 
 
 def test_photometric_error_mixes_ssim_and_l1_with_alpha():
