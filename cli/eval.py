@@ -87,7 +87,9 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--iterations", type=int, default=None, help="IEBins steps T (default: the bundle's).")
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
-@click.option("--motion-depth", is_flag=True, help="Depth-aware motion masks (static net first), as dimde-infer --motion-depth.")
+@click.option("--motion-depth/--no-motion-depth", default=None,
+              help="Depth-aware motion masks (static net first; default, except with --masks gt) or flow-only "
+                   "ones, as dimde-infer.")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
@@ -110,7 +112,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool, no_persist: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_persist: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
@@ -118,10 +120,13 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError("--boxes and --run go together")
     if not (data or pred_dir or ablation or scenarios or flicker_dirs or boxes):
         raise DimdeError("nothing to do: pass --data DIR, --pred DIR --gt DIR, --flicker DIR, --ablation or --scenarios")
+    if masks == "gt" and motion_depth:
+        raise DimdeError("--masks gt replaces the motion masks; --motion-depth (a way to compute them) "
+                         "does not combine with it")
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
-                          threads=threads, motion_depth=motion_depth, motion_scale=motion_scale, fit=fit,
+                          threads=threads, motion_depth=motion_depth is not False, motion_scale=motion_scale, fit=fit,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
                           persist=PersistConfig(enabled=not no_persist),
                           temporal=replace(EngineConfig().temporal, enabled=not no_temporal))

@@ -73,18 +73,16 @@ class EvalConfig:
         """Check the mask source."""
         if self.masks not in MASK_SOURCES:
             raise DimdeError(f"masks must be one of {', '.join(MASK_SOURCES)}, got {self.masks!r}")
-        if self.masks == "gt" and self.engine.motion_depth:
-            raise DimdeError("--masks gt replaces the motion masks; --motion-depth (a way to compute them) "
-                             "does not combine with it")
 
 
 def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
     """A DepthEngine for the bundle with the evaluation settings; with oracle masks no screening or
-    persistence stands between the generator's labels and DSA."""
+    persistence stands between the generator's labels and DSA, and the flow comes from the flow-only
+    path (the labels replace its mask)."""
     engine = cfg.engine
     if cfg.masks == "gt":
         engine = replace(engine, screen=replace(engine.screen, enabled=False),
-                         persist=replace(engine.persist, enabled=False))
+                         persist=replace(engine.persist, enabled=False), motion_depth=False)
     return DepthEngine(bundle, engine)
 
 

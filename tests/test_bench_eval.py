@@ -171,7 +171,7 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     for row in r["table"].values():
         assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1
         assert row["mask_iou"] is None or math.isnan(row["mask_iou"]) or 0 <= row["mask_iou"] <= 1
-    assert "| mask IoU |" in res.output and "flow only" in res.output
+    assert "| mask IoU |" in res.output and "depth-aware" in res.output
     assert _invoke(eval_main, ["--no-progress"]).exit_code == 2
     # oracle masks: the engine's mask is the GT mask, so the IoU is 1 wherever an object moves
     res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--frames", "2", "--seed", "10000",
@@ -179,6 +179,9 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     iou = json.loads(out.read_text())["ablation"]["table"]["full"]["mask_iou"]
     assert iou == pytest.approx(1.0, abs=0.02)
+    bad = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--no-progress", "--masks", "gt",
+                              "--motion-depth"])
+    assert bad.exit_code == 2 and "does not combine" in bad.output
 
 
 def test_scenario_tables_library(tiny_bundle: Path) -> None:
@@ -200,7 +203,8 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     from dimde_synth import SynthConfig, generate
 
     seq = generate(SynthConfig(height=64, width=192, frames=3, seed=5, scenario="vehicle"))
-    eng = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0, use_dsa=False))
+    eng = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0, use_dsa=False,
+                                                              motion_depth=False))
     p = eng.prepare(seq.frames[1], prev_bgr=seq.frames[0], K=seq.K)
     m = oracle_motion(p, seq.dynamic[1], (64, 192))
     assert np.array_equal(m.labels, seq.dynamic[1].astype(np.int32)) and np.array_equal(m.flow, p.motion.flow)
@@ -213,13 +217,11 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     # oracle labels reach DSA as they are: no screening or persistence in between
     from dimde_measure.evaluate import make_engine
     oracle = make_engine(load_bundle(tiny_bundle), EvalConfig(masks="gt", engine=EngineConfig(threads=1)))
-    assert not oracle.cfg.screen.enabled and not oracle.cfg.persist.enabled
+    assert not oracle.cfg.screen.enabled and not oracle.cfg.persist.enabled and not oracle.cfg.motion_depth
     own = make_engine(load_bundle(tiny_bundle), EvalConfig(engine=EngineConfig(threads=1)))
-    assert own.cfg.screen.enabled and own.cfg.persist.enabled
+    assert own.cfg.screen.enabled and own.cfg.persist.enabled and own.cfg.motion_depth
     with pytest.raises(DimdeError, match="masks"):
         EvalConfig(masks="oracle")
-    with pytest.raises(DimdeError, match="motion-depth"):
-        EvalConfig(masks="gt", engine=EngineConfig(motion_depth=True))
 
 
 # ------------------------------------------------------------------------------------ real data

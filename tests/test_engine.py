@@ -380,24 +380,19 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
     assert any(r.objects for r in results[1:])
 
 
-def test_default_path_runs_motion_first_without_depth(
+def test_flow_only_path_runs_motion_first_without_depth(
         tiny_bundle: Path, moving_frames: list, monkeypatch: pytest.MonkeyPatch) -> None:
     log: list = []
     depths: list = []
     _spy_motion(monkeypatch, log, depths)
-    default = _engine(tiny_bundle, iterations=2)
-    assert default.cfg.motion_depth is False
-    static = default.sessions["static_net"] = _Counted(default.sessions["static_net"], "static", log)
-    explicit = _engine(tiny_bundle, iterations=2, motion_depth=False)
+    assert EngineConfig().motion_depth is True     # the default is the depth-aware path
+    flow_only = _engine(tiny_bundle, iterations=2, motion_depth=False)
+    static = flow_only.sessions["static_net"] = _Counted(flow_only.sessions["static_net"], "static", log)
     for k in (1, 2, 3):
-        a = default.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
-        b = explicit.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
-        np.testing.assert_array_equal(a.depth, b.depth)
-        np.testing.assert_array_equal(a.sigma, b.sigma)
-        np.testing.assert_array_equal(a.labels, b.labels)
-        assert a.objects == b.objects and a.flags == b.flags == ()
+        a = flow_only.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
+        assert a.flags == ()
         # the flow-only mask, exactly as estimate_motion gives it
-        K = default.default_intrinsics(*moving_frames[k].shape[:2])
+        K = flow_only.default_intrinsics(*moving_frames[k].shape[:2])
         ref = estimate_motion(moving_frames[k - 1], moving_frames[k], K, MotionConfig())
         np.testing.assert_array_equal(a.labels, ref.labels)
     assert static.calls == 3 and log[:2] == ["motion", "static"]
@@ -416,7 +411,7 @@ def test_motion_depth_with_nonfinite_static_uses_flow_only_mask(tiny_bundle: Pat
     assert first.flags == ("no_previous_frame",) and first.mask.sum() == 0 and (first.depth > 0).all()
 
 
-@pytest.mark.parametrize("flag,expected", [("--motion-depth", True), ("--no-motion-depth", False), (None, False)])
+@pytest.mark.parametrize("flag,expected", [("--motion-depth", True), ("--no-motion-depth", False), (None, True)])
 def test_cli_motion_depth_flag_reaches_engine_and_run_record(
         tiny_bundle: Path, synth_seq: Path, tmp_path: Path, flag: str | None, expected: bool) -> None:
     import json
@@ -473,8 +468,8 @@ def test_dynamic_net_runs_on_the_objects_box_with_a_dynamic_size_bundle(moving_f
     bundle = load_bundle(None)                  # the shipped default: exported with --dynamic-size
     assert bundle.manifest.dynamic_size
     prev, cur = moving_frames[1], moving_frames[2]
-    eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False))
-    p = eng.prepare(cur, prev_bgr=prev)
+    eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False, motion_depth=False))
+    p = eng.prepare(cur, prev_bgr=prev)       # the flow-only path computes the mask in prepare
     H, W = eng.geometry.height, eng.geometry.width        # the net size for this source's aspect
     (obj,) = p.motion.objects
     rec = _Recorder(eng.sessions["dynamic_net"])
@@ -535,7 +530,7 @@ def test_resize_motion_rescales_flow_labels_and_objects() -> None:
 
 def test_motion_runs_at_twice_the_net_size_for_large_sources(tiny_bundle: Path, moving_frames: list) -> None:
     big = [cv2.resize(f, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR) for f in moving_frames]
-    eng = _engine(tiny_bundle, iterations=0)
+    eng = _engine(tiny_bundle, iterations=0, motion_depth=False)   # the mask comes with prepare
     g = eng.geometry
     assert eng.motion_size(big[0].shape[:2]) == (2 * g.height, 2 * g.width)
     assert eng.motion_size(moving_frames[0].shape[:2]) == (g.height, g.width)

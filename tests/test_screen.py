@@ -55,16 +55,17 @@ def test_sky_blob_dropped_and_standing_object_kept() -> None:
     assert res.dropped["sky"] == 1 and len(res.objects) == 1
 
 
-def test_flat_rule_drops_a_marking_when_asked() -> None:
+def test_flat_rule_drops_a_marking() -> None:
     depth = _street()
     labels = np.zeros((H, W), np.int32)
     labels[80:86, 20:60] = 1         # a patch of road: a marking or a shadow
     labels[40:70, 145:175] = 2       # the box
     objects = objects_from_labels(labels)
-    off = screen_objects(labels, objects, depth, K, ScreenConfig(), plane=LEVEL)
-    assert len(off.objects) == 2     # default: the flat rule is off (it cost same-speed recall)
-    on = screen_objects(labels, objects, depth, K, ScreenConfig(flat_height=0.1), plane=LEVEL)
+    off = screen_objects(labels, objects, depth, K, ScreenConfig(flat_height=0.0), plane=LEVEL)
+    assert len(off.objects) == 2     # flat_height 0: the rule is off
+    on = screen_objects(labels, objects, depth, K, ScreenConfig(), plane=LEVEL)
     assert on.dropped["flat"] == 1 and len(on.objects) == 1 and on.labels[82, 30] == 0
+    assert on.labels[55, 160] > 0    # the box rises above the road and stays
 
 
 def test_snap_to_road_replaces_only_road_pixels() -> None:

@@ -31,7 +31,7 @@ class ScreenConfig:
 
     enabled: bool = True
     horizon_margin: float = 0.03   # a blob whose lowest row is above horizon - margin x H is not a mover
-    flat_height: float = 0.0   # a blob whose pixels rise less than this above the road lies on it ...
+    flat_height: float = 0.15  # a blob whose pixels rise less than this above the road lies on it ...
     flat_percentile: float = 90.0  # ... measured at this percentile of its pixels' heights
     snap_road: float = 0.08        # depth-aware masks: road pixels (within this many camera heights of the
                                    # plane) take the plane's exact depth for the rigid test; 0 = off
