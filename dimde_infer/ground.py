@@ -30,7 +30,10 @@ class GroundConfig:
     max_samples: int = 2000              # pixels sampled for RANSAC
     iterations: int = 150                # RANSAC hypotheses
     inlier_tol: float = 0.04             # point-to-plane distance over the plane's height that counts as in
-    max_tilt: float = 25.0               # degrees between the plane's normal and the camera's down axis
+    # degrees between the plane's normal and the camera's down axis: a car's camera is mounted level
+    # (roll ~0, pitch a few degrees) and roads climb under ~6 degrees, so a steeper plane is the net's
+    # depth leaning, not the road (25 admitted a 17-degree roll on a KITTI frame and doubled its height)
+    max_tilt: float = 10.0
     min_inliers: float = 0.25            # share of the candidates the plane must explain
     # when no plane passes: one more fit at a looser tolerance / share (a net's road is noisier than 4%
     # of the height, and cars fill the lower image in traffic). Tuned on the KITTI raw drive (a plane in

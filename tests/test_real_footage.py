@@ -84,6 +84,23 @@ def test_fit_ground_falls_back_to_a_looser_fit_on_a_noisy_road() -> None:
     assert clean is not None and not clean.fallback           # the strict fit decides when it can
 
 
+def test_fit_ground_refuses_a_plane_leaning_more_than_a_road_can() -> None:
+    """A level camera sees no road rolled by 17 degrees: such a plane in a net's depth is the depth
+    leaning (its height is wrong), so the default 10-degree bound refuses it; 25 degrees takes it."""
+    K = camera.from_fov(96, 320, 80.0)
+    v, u = np.mgrid[0:96, 0:320].astype(np.float64)
+    roll = np.radians(17.0)
+    n_dot_ray = np.sin(roll) * (u - K[0, 2]) / K[0, 0] + np.cos(roll) * (v - K[1, 2]) / K[1, 1]
+    depth = np.where(n_dot_ray > 1e-3, 1.65 / np.maximum(n_dot_ray, 1e-3), 80.0).astype(np.float32)
+    depth = np.minimum(depth, 80.0)
+    assert GroundConfig().max_tilt == 10.0
+    assert fit_ground(depth, K, None, GroundConfig(fallback_tol=None)) is None
+    loose = fit_ground(depth, K, None, GroundConfig())   # the fallback may find a strip of it, level enough
+    assert loose is None or (loose.fallback and loose.normal[1] >= np.cos(np.radians(10.0)))
+    leaning = fit_ground(depth, K, None, GroundConfig(max_tilt=25.0))
+    assert leaning is not None and leaning.normal[0] == pytest.approx(np.sin(roll), abs=0.02)
+
+
 def test_fit_ground_refuses_a_scene_without_a_road() -> None:
     K = camera.from_fov(96, 320, 80.0)
     wall = np.full((96, 320), 5.0, np.float32)               # a fronto-parallel wall fills the view

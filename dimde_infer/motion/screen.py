@@ -36,8 +36,9 @@ class ScreenConfig:
     snap_road: float = 0.08        # depth-aware masks: road pixels (within this many camera heights of the
                                    # plane) take the plane's exact depth for the rigid test; 0 = off
     # the road-plane fit (its camera_height / momentum are not used here: only the plane is); strict
-    # only: screening was tuned on strict planes, and no plane means nothing is dropped
-    ground: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=None))
+    # only and up to 25 degrees of tilt: screening was tuned on those planes (Udacity clip: outside-the-
+    # cars mask 0.38% with them, 1.21% at the metric fit's 10 degrees), and no plane means nothing is dropped
+    ground: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=None, max_tilt=25.0))
 
 
 @dataclass(frozen=True)
