@@ -89,14 +89,15 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
 @click.option("--motion-depth/--no-motion-depth", default=None,
               help="Depth-aware motion masks (static net first; default, except with --masks gt) or flow-only "
-                   "ones, as dimde-infer.")
+                   "ones, as dimde-infer (both drop objects flat on the road).")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
 @click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,
-              help="Moving-object masks: the engine's own (flow), or the generator's labels (gt: an oracle "
-                   "that separates mask errors from depth and DSA errors; generator data only).")
+              help="Moving-object masks: the engine's own (flow: depth-aware unless --no-motion-depth), or the "
+                   "generator's labels (gt: an oracle that separates mask errors from depth and DSA errors; "
+                   "generator data only).")
 @click.option("--camera-height", type=float, default=None,
               help="Metres from the road to the camera: metric depth from the road plane; also scores without scaling.")
 @click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,

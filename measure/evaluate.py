@@ -75,15 +75,20 @@ class EvalConfig:
             raise DimdeError(f"masks must be one of {', '.join(MASK_SOURCES)}, got {self.masks!r}")
 
 
-def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
-    """A DepthEngine for the bundle with the evaluation settings; with oracle masks no screening or
-    persistence stands between the generator's labels and DSA, and the flow comes from the flow-only
-    path (the labels replace its mask)."""
+def engine_config(cfg: EvalConfig) -> EngineConfig:
+    """The engine settings an evaluation runs with: with oracle masks no screening or persistence stands
+    between the generator's labels and DSA, and the flow comes from the flow-only path (the labels
+    replace its mask, which `prepare` computes only there)."""
     engine = cfg.engine
     if cfg.masks == "gt":
         engine = replace(engine, screen=replace(engine.screen, enabled=False),
                          persist=replace(engine.persist, enabled=False), motion_depth=False)
-    return DepthEngine(bundle, engine)
+    return engine
+
+
+def make_engine(bundle: Bundle, cfg: EvalConfig) -> DepthEngine:
+    """A DepthEngine for the bundle with the evaluation settings (`engine_config`)."""
+    return DepthEngine(bundle, engine_config(cfg))
 
 
 def _bar(total: int, desc: str, enabled: bool) -> Any:
@@ -110,6 +115,9 @@ def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | No
     """Depth (metres, float32 [H, W]) of every frame of uint8 [F, H, W, 3], motion against the reference
     frame; gt_labels int [F, H, W] (oracle) replace the engine's motion masks; the engine's moving-object
     masks (uint8 [H, W]) are appended to masks_out when given."""
+    if gt_labels is not None and engine.cfg.motion_depth:
+        raise DimdeError("oracle labels need the flow-only path (motion_depth=False): the depth-aware one "
+                         "computes its masks in infer and would replace them")
     engine.reset()
     out = []
     bar = _bar(len(frames), "frames", progress)
@@ -337,7 +345,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
                     for v in variants} for s in sc} for g, sc in groups.items()}
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
-            "masks": cfg.masks, "motion_depth": cfg.engine.motion_depth, "motion_scale": cfg.engine.motion_scale,
+            "masks": cfg.masks, "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": cfg.engine.persist.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
@@ -402,7 +410,7 @@ def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt
                                                    "manifest_sha256": bundle.manifest_sha256},
               "engine": {"iterations": cfg.engine.iterations, "use_dsa": cfg.engine.use_dsa,
                          "use_dynamic": cfg.engine.use_dynamic, "provider": cfg.engine.provider, "masks": cfg.masks,
-                         "motion_depth": cfg.engine.motion_depth, "motion_scale": cfg.engine.motion_scale,
+                         "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
                          "fit": cfg.engine.fit}}
     if fmt == "synthetic" or (fmt is None and (data / "gt.npz").is_file()):
         return {**header, "results": {"synthetic": evaluate_synthetic(bundle, data, cfg)}}
@@ -443,7 +451,7 @@ def _mask_text(res: dict[str, Any]) -> str:
     """Which moving-object masks a table used."""
     if res.get("masks") == "gt":
         return "ORACLE masks: the generator's moving-object labels, not the engine's"
-    kind = " (depth-aware, --motion-depth" if res.get("motion_depth") else " (flow only"
+    kind = " (depth-aware" if res.get("motion_depth") else " (flow only, --no-motion-depth"
     return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")
 
 

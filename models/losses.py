@@ -64,7 +64,8 @@ class Views:
 
     def reference(self) -> torch.Tensor | SsimTarget:
         """What photometric errors compare against: the target's SSIM moments when computed, else the image."""
-        return self.target if self.target_ssim is None else self.target_ssim
+        fresh = self.target_ssim is not None and self.target_ssim.image is self.target
+        return self.target_ssim if fresh else self.target
 
 
 def box3(x: torch.Tensor) -> torch.Tensor:
@@ -308,7 +309,8 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
     own resolution; dyn_depth / dyn_disp [B, 1, H, W] or None; stage_depths: IEBins full-res depths.
     """
     _, _, h, w = views.target.shape
-    if views.target_ssim is None:   # every photometric error of the step compares against one target
+    if views.target_ssim is None or views.target_ssim.image is not views.target:
+        # every photometric error of the step compares against one target (recomputed if stale)
         views = replace(views, target_ssim=ssim_target(views.target))
     identity = identity_errors(views, cfg.alpha)
     depths = [upsample_to(d, h, w) for d in static_depths]

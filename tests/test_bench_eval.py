@@ -222,6 +222,9 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     assert own.cfg.screen.enabled and own.cfg.persist.enabled and own.cfg.motion_depth
     with pytest.raises(DimdeError, match="masks"):
         EvalConfig(masks="oracle")
+    depth_aware = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0))
+    with pytest.raises(DimdeError, match="flow-only"):     # it would drop the oracle labels silently
+        predict_sequence(depth_aware, seq.frames, seq.K, gt_labels=seq.dynamic)
 
 
 # ------------------------------------------------------------------------------------ real data

@@ -135,7 +135,7 @@ def _motion_and_dyn(eng: DepthEngine, prev: np.ndarray, cur: np.ndarray) -> tupl
 
 
 def test_dsa_composites_aligned_object_depth(tiny_bundle: Path, moving_frames: list) -> None:
-    eng = _engine(tiny_bundle, iterations=0)
+    eng = _engine(tiny_bundle, iterations=0, motion_depth=False)     # masks as _motion_and_dyn computes them
     prev, cur = moving_frames[1], moving_frames[2]
     r = eng.run(cur, prev_bgr=prev)
     motion, dyn = _motion_and_dyn(eng, prev, cur)
@@ -158,7 +158,7 @@ def test_dsa_composites_aligned_object_depth(tiny_bundle: Path, moving_frames: l
 
 def test_no_dsa_pastes_raw_dynamic_depth_and_no_dynamic_keeps_static(tiny_bundle: Path, moving_frames: list) -> None:
     prev, cur = moving_frames[2], moving_frames[3]
-    eng = _engine(tiny_bundle, iterations=0, use_dsa=False)
+    eng = _engine(tiny_bundle, iterations=0, use_dsa=False, motion_depth=False)
     r = eng.run(cur, prev_bgr=prev)
     motion, dyn = _motion_and_dyn(eng, prev, cur)
     static = _static(eng, cur)[1][0, 0]
@@ -167,7 +167,7 @@ def test_no_dsa_pastes_raw_dynamic_depth_and_no_dynamic_keeps_static(tiny_bundle
     np.testing.assert_allclose(r.depth[~inside], static[~inside], rtol=1e-5)
     assert r.objects[0].beta is None and r.objects[0].fallback == "dsa off"
 
-    eng = _engine(tiny_bundle, iterations=2, use_dynamic=False)
+    eng = _engine(tiny_bundle, iterations=2, use_dynamic=False, motion_depth=False)
     r = eng.run(cur, prev_bgr=prev)
     assert "dynamic" not in r.timings_ms and r.mask.sum() > 0
     assert r.objects[0].beta is None and r.objects[0].fallback == "dynamic net not run"

@@ -73,6 +73,19 @@ def test_ssim_against_a_precomputed_target_matches_the_definition_with_its_gradi
     assert torch.allclose(photometric_error(x, ssim_target(y)), photometric_error(x, y), atol=1e-12)
 
 
+def test_total_loss_recomputes_a_stale_target_cache():
+    """A Views copied with a new target (dataclasses.replace keeps target_ssim) must not score against
+    the old target's moments: total_loss and Views.reference notice the cache is another image's."""
+    from dataclasses import replace
+
+    views, depth = _shift_views()
+    fresh = total_loss(views, [depth], [1.0 / depth], None, None, [], LossConfig())["photo"]
+    stale = replace(views, target_ssim=ssim_target(torch.rand_like(views.target)))
+    assert stale.reference() is stale.target
+    again = total_loss(stale, [depth], [1.0 / depth], None, None, [], LossConfig())["photo"]
+    assert float(again) == pytest.approx(float(fresh), abs=1e-7)
+
+
 def test_photometric_error_mixes_ssim_and_l1_with_alpha():
     x = torch.rand(1, 3, 12, 12)
     y = torch.rand(1, 3, 12, 12)
