@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import math
 import os
-import time
 from dataclasses import dataclass, field
 from typing import Any, Mapping
 
@@ -22,14 +21,15 @@ import cv2
 import numpy as np
 
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
+from .clock import StageClock
 from . import camera
 from .imaging import deblock, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale, fit_ground
 from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
-from .motion import (FlowEstimator, MotionConfig, MotionResult, estimate_motion, motion_channels,
-                     resize_labels, resize_motion)
+from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
+                     motion_front, resize_labels, resize_motion)
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, road_snapped, screen_motion
 from .sources import to_bgr_uint8
@@ -218,41 +218,13 @@ def _finite(*arrays: np.ndarray) -> bool:
     return all(bool(np.isfinite(a).all()) for a in arrays)
 
 
-class _Clock:
-    """Collects per-stage wall times in milliseconds (the wait before each `resume` excluded)."""
-
-    def __init__(self) -> None:
-        self.ms: dict[str, float] = {}
-        self.start = self._t = time.perf_counter()
-        self.idle = 0.0
-
-    def resume(self) -> None:
-        """Start timing again after a wait (e.g. in a queue between pipeline threads)."""
-        now = time.perf_counter()
-        self.idle += now - self._t
-        self._t = now
-
-    def busy_ms(self) -> float:
-        """Milliseconds since creation, less the waits."""
-        return 1e3 * (time.perf_counter() - self.start - self.idle)
-
-    def lap(self, stage: str) -> None:
-        """Add the time since the last lap to `stage`."""
-        now = time.perf_counter()
-        self.ms[stage] = self.ms.get(stage, 0.0) + 1e3 * (now - self._t)
-        self._t = now
-
-    def add(self, stage: str, ms: float) -> None:
-        """Add `ms` to `stage` (does not move the lap mark)."""
-        self.ms[stage] = self.ms.get(stage, 0.0) + ms
-
-
 @dataclass(frozen=True)
 class PreparedFrame:
     """A frame after `DepthEngine.prepare`: source frame BGR uint8 [H, W, 3], K (source pixels and
     motion-image pixels), the net-size BGR frame, the motion-size BGR frames (this and previous), net
     input float32 [1, 3, H, W], motion at the net size (None without a previous frame or with
-    motion_depth), flags so far, and the frame's clock."""
+    motion_depth), with motion_depth the pair's flow and ego-motion (`motion_front`, else None), flags
+    so far, and the frame's clock."""
 
     frame: np.ndarray
     K_src: np.ndarray
@@ -262,8 +234,9 @@ class PreparedFrame:
     prev_motion_image: np.ndarray | None
     x: np.ndarray
     motion: MotionResult | None
+    front: MotionFront | None
     flags: list[str]
-    clock: _Clock
+    clock: StageClock
 
 
 class DepthEngine:
@@ -363,20 +336,22 @@ class DepthEngine:
             return s * g.height, s * g.width
         return g.height, g.width
 
-    def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray,
-                clock: _Clock, depth: np.ndarray | None = None) -> MotionResult | None:
+    def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray, clock: StageClock,
+                depth: np.ndarray | None = None, front: MotionFront | None = None) -> MotionResult | None:
         """Flow and moving objects from motion-size BGR frames, returned at the net size (None without
         a previous frame); depth float32 [H, W] (net size, metres, any global scale) turns on the
-        depth-aware motion path."""
+        depth-aware motion path; front: the pair's flow and ego-motion, timed where they were computed."""
         if prev_img is None:
             return None
         hw = img.shape[:2]
         if depth is not None and depth.shape != hw:
             depth = cv2.resize(depth, (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
-        res = estimate_motion(prev_img, img, K_motion, self.cfg.motion, self._flow, depth=depth)
+        res = estimate_motion(prev_img, img, K_motion, self.cfg.motion, self._flow, depth=depth, front=front)
         res = resize_motion(res, (self.geometry.height, self.geometry.width))
-        clock.add("flow", res.timings.get("flow", 0.0))
-        clock.add("mask", res.timings.get("total", 0.0) - res.timings.get("flow", 0.0))
+        front_ms = res.timings.get("flow", 0.0) + (res.timings.get("ego", 0.0) if front is not None else 0.0)
+        if front is None:
+            clock.add("flow", front_ms)
+        clock.add("mask", res.timings.get("total", 0.0) - front_ms)
         clock.lap("_motion")
         return res
 
@@ -412,7 +387,7 @@ class DepthEngine:
 
     def _iebins(self, context: np.ndarray, hidden: np.ndarray, depth_lr: np.ndarray,
                 dyn_lr: np.ndarray | None, labels_lr: np.ndarray | None,
-                clock: _Clock, flags: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
+                clock: StageClock, flags: list[str]) -> tuple[np.ndarray, np.ndarray] | None:
         """T refinement steps at 1/r with DSA between steps: (D_T, sigma_T) float32 [1, 1, h, w], or None on NaN."""
         centres, width = initial_bins(depth_lr, self.ieb_cfg)
         depth_t = sigma_t = None
@@ -466,7 +441,7 @@ class DepthEngine:
                 K: np.ndarray | None = None) -> "PreparedFrame":
         """The CPU front half of `run` (resize, normalise, flow and motion masks; no graph runs):
         call it in frame order, e.g. in a thread ahead of `infer`. Arguments as for `run`."""
-        clock = _Clock()
+        clock = StageClock()
         frame = _as_frame(frame_bgr, "frame")
         src_hw = frame.shape[:2]
         g = self.geometry_for(src_hw)
@@ -485,9 +460,16 @@ class DepthEngine:
         flags: list[str] = []
         if prev_img is None:
             flags.append("no_previous_frame")
-        # with motion_depth the motion test needs the static net's depth, so it waits for `infer`
-        motion = None if self.cfg.motion_depth else self._motion(prev_img, motion_img, K_motion, clock)
-        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, flags, clock)
+        # with motion_depth the motion test needs the static net's depth, so only the flow and the
+        # ego-motion run here (in the pipeline's prepare thread) and the rest waits for `infer`
+        motion = front = None
+        if not self.cfg.motion_depth:
+            motion = self._motion(prev_img, motion_img, K_motion, clock)
+        elif prev_img is not None:
+            front = motion_front(prev_img, motion_img, K_motion, self.cfg.motion, self._flow)
+            clock.add("flow", front.flow_ms + front.ego_ms)
+            clock.lap("_motion")
+        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, front, flags, clock)
 
     def infer(self, p: "PreparedFrame") -> FrameResult:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
@@ -498,7 +480,7 @@ class DepthEngine:
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
-            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m)
+            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front)
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
             motion = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
             clock.lap("screen")
@@ -564,7 +546,7 @@ class DepthEngine:
         if isinstance(state, Mapping):
             self._ground.restore(state)
 
-    def _static(self, x: np.ndarray, clock: _Clock, flags: list[str]) -> list[np.ndarray] | None:
+    def _static(self, x: np.ndarray, clock: StageClock, flags: list[str]) -> list[np.ndarray] | None:
         """Static net outputs (disp, depth, depth_lr, context, hidden) for x [1, 3, H, W]; None (flagged) on NaN."""
         outs = self._run("static_net", {"image": x})
         clock.lap("static")
@@ -575,7 +557,7 @@ class DepthEngine:
         return outs
 
     def _net_depth(self, x: np.ndarray, static: list[np.ndarray] | None, motion: MotionResult | None,
-                   clock: _Clock, flags: list[str],
+                   clock: StageClock, flags: list[str],
                    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
         """Depth [H, W], the depth before objects were composited (None without objects), sigma [h, w] at
         the net size (metres), object scales, labels used; None on NaN.
@@ -618,7 +600,7 @@ class DepthEngine:
 
     def _finish(self, frame: np.ndarray, K_src: np.ndarray, depth_net: np.ndarray | None,
                 sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,
-                scales: list[Any], scale: float, flags: list[str], clock: _Clock,
+                scales: list[Any], scale: float, flags: list[str], clock: StageClock,
                 ground: Mapping[str, Any] | None = None, background: np.ndarray | None = None,
                 temporal: Mapping[str, Any] | None = None) -> FrameResult:
         """Upsample the net-size maps to the source size and package the FrameResult.

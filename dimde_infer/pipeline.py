@@ -496,9 +496,10 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
               stop: threading.Event) -> tuple[str, BaseException | None]:
     """Run decode -> prepare -> engine -> writer until the end, a stop request or an error: (status, error).
 
-    Four threads: decode, prepare (resize, normalise, flow, masks: `DepthEngine.prepare`), the main
-    thread (graphs, IEBins, DSA: `DepthEngine.infer`) and the writer, so on two cores the OpenCV work of
-    frame n + 1 and the writing of frame n - 1 overlap the nets of frame n.
+    Four threads: decode, prepare (resize, normalise, flow and ego-motion; with --no-motion-depth the
+    masks too: `DepthEngine.prepare`), the main thread (graphs, the depth-aware mask test, IEBins, DSA:
+    `DepthEngine.infer`) and the writer, so on two cores the OpenCV work of frame n + 1 and the writing
+    of frame n - 1 overlap the nets of frame n.
     """
     q_in: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)
     q_mid: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, state.opts.queue_size // 2))

@@ -394,7 +394,7 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
             result["calibration"] = (calibrate_cpu(costs, measured_graph_ms(samples), measure_cpu_peak(),
                                                    measure_bandwidth()) if cfg.calibrate else {"note": "skipped"})
             result["projections"] = project_all(costs, engine.iterations, cpu_stage_means(samples, cfg.frames),
-                                                list(cfg.targets), cfg.efficiency)
+                                                list(cfg.targets), cfg.efficiency, engine.cfg.motion_depth)
         if torch_runner is not None and frame is not None:
             result["pytorch"] = compare_pytorch(engine, frame, torch_runner)
         else:

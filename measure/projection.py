@@ -6,10 +6,11 @@ End to end per frame: static_net + dynamic_net (assumed to run on every frame: t
 T x iebins_step, plus the non-net stages (decode, preprocess, flow, mask, DSA, upsample, write) measured on this CPU and multiplied by the target's assumed CPU slowdown, or "not projected"
 when the target has none. Launch overheads, host-device copies and engine build are not modelled.
 That sum is the latency of one frame. `dimde-infer` runs four threads (decode; prepare = preprocess,
-flow, mask; nets + IEBins + DSA + upsample; write), so on a target with at least four CPU cores (the
-TX2 has six) frames leave at the pace of the slowest thread: the "pipelined" interval = max over
-threads of that thread's projected ms; the per-thread figures are in the result. The thread map is
-that of the default path: with `--motion-depth`, flow and masks run on the nets thread instead.
+flow and ego-motion; nets + masks + IEBins + DSA + upsample; write), so on a target with at least four
+CPU cores (the TX2 has six) frames leave at the pace of the slowest thread: the "pipelined" interval =
+max over threads of that thread's projected ms; the per-thread figures are in the result. The thread
+map is that of the default, depth-aware path (the mask test needs the static net's depth); with
+`--no-motion-depth` the mask stage runs in the prepare thread (`pipelined_ms(..., motion_depth=False)`).
 The IEBins bin arithmetic (NumPy, between steps) is timed inside each `iebins_<t>` stage and so is
 replaced by the projected graph time, not scaled by the CPU slowdown (an optimistic simplification).
 
@@ -32,15 +33,17 @@ from dimde_measure.flops import GraphCost
 PRECISIONS = ("fp32", "fp16")
 NET_GRAPHS = ("static_net", "dynamic_net", "iebins_step")
 # which dimde-infer thread runs each non-net stage (any other stage runs beside the nets)
-STAGE_THREAD = {"decode": "decode", "preprocess": "prepare", "flow": "prepare", "mask": "prepare",
-                "write": "write"}
+# (the default, depth-aware path: "mask" runs beside the nets; flow-only, it runs in "prepare")
+STAGE_THREAD = {"decode": "decode", "preprocess": "prepare", "flow": "prepare", "write": "write"}
 
 
-def pipelined_ms(net_ms: float, scaled_stage_ms: dict[str, float]) -> tuple[float, dict[str, float]]:
+def pipelined_ms(net_ms: float, scaled_stage_ms: dict[str, float],
+                 motion_depth: bool = True) -> tuple[float, dict[str, float]]:
     """Frame interval (ms) of the threaded pipeline = its slowest thread; and every thread's ms."""
     threads = {"decode": 0.0, "prepare": 0.0, "nets": net_ms, "write": 0.0}
+    where = STAGE_THREAD if motion_depth else {**STAGE_THREAD, "mask": "prepare"}
     for stage, ms in scaled_stage_ms.items():
-        threads[STAGE_THREAD.get(stage, "nets")] += ms
+        threads[where.get(stage, "nets")] += ms
     return max(threads.values()), threads
 
 
@@ -111,7 +114,7 @@ def project_graph(cost: GraphCost, target: Target, precision: str, eff: Efficien
 
 
 def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_ms: dict[str, float],
-                       target: Target, precision: str, eff: Efficiency) -> dict:
+                       target: Target, precision: str, eff: Efficiency, motion_depth: bool = True) -> dict:
     """Projected ms per frame: nets (static + dynamic + T x iebins_step) + non-net stages x CPU slowdown."""
     calls = {"static_net": 1, "dynamic_net": 1, "iebins_step": iterations}
     per_graph = {n: project_graph(costs[n], target, precision, eff) for n in NET_GRAPHS if n in costs}
@@ -125,7 +128,7 @@ def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_m
         cpu = {"ms": sum(scaled.values()), "per_stage_ms": scaled,
                "measured_here_ms": dict(cpu_stage_ms), "slowdown": target.cpu_slowdown}
         total = net_ms + cpu["ms"]
-        interval, threads = pipelined_ms(net_ms, scaled)
+        interval, threads = pipelined_ms(net_ms, scaled, motion_depth)
     return {
         "ms": total, "net_ms": net_ms, "fps": (1e3 / total) if total else None,
         "pipelined": {"ms": interval, "fps": (1e3 / interval) if interval else None, "threads_ms": threads,
@@ -146,9 +149,9 @@ def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_m
 
 
 def project_all(costs: dict[str, GraphCost], iterations: int, cpu_stage_ms: dict[str, float],
-                targets: list[str], eff: Efficiency) -> dict:
+                targets: list[str], eff: Efficiency, motion_depth: bool = True) -> dict:
     """projections.<target>.<precision> for every named target and both precisions."""
-    return {t: {p: project_end_to_end(costs, iterations, cpu_stage_ms, TARGETS[t], p, eff)
+    return {t: {p: project_end_to_end(costs, iterations, cpu_stage_ms, TARGETS[t], p, eff, motion_depth)
                 for p in PRECISIONS} for t in targets}
 
 

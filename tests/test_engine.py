@@ -349,6 +349,9 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
     _spy_motion(monkeypatch, log, depths)
     h, w = seq.frames.shape[1:3]
     results = [eng.run(seq.frames[i], K=seq.K) for i in range(4)]
+    prepared = eng.prepare(seq.frames[2], prev_bgr=seq.frames[1], K=seq.K)
+    assert prepared.motion is None and prepared.front is not None     # flow + ego in the prepare half
+    assert prepared.clock.ms["flow"] > 0
     assert static.calls == 4                                    # once per frame, not twice
     assert log[:3] == ["static", "static", "motion"]            # frame 0 has no motion; then static first
     assert len(depths) == 3 and dynamic.calls == sum(bool(r.objects) for r in results)

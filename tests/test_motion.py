@@ -8,7 +8,7 @@ import pytest
 
 from dimde_infer.errors import DimdeError, InputError
 from dimde_infer.motion import (FlowEstimator, MotionConfig, MotionObject, compute_flow, estimate_motion,
-                                fit_translation, half_line_distance, motion_channels, occluded_in_previous,
+                                fit_translation, half_line_distance, motion_channels, motion_front, occluded_in_previous,
                                 photometric_residual, reference_index, refine_with_depth, segment_objects)
 from dimde_synth import SynthConfig, generate
 
@@ -386,6 +386,24 @@ def test_depth_path_tolerates_noise_and_a_brightness_change() -> None:
     for t in (1, 2):
         res = estimate_motion(noisy[t - 1], noisy[t], seq.K, MotionConfig(), depth=seq.depth[t])
         assert res.mask.mean() < 0.01 and res.ego.photo_threshold is not None
+
+
+def test_a_front_computed_earlier_gives_the_same_masks_and_stays_unchanged() -> None:
+    """The runtime computes flow + ego-motion in its prepare thread and the depth test later: the split
+    must give exactly the one-call result, and the depth path must not write into the shared front."""
+    seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=3, scenario="vehicle"))
+    prev, cur, K = seq.frames[1], seq.frames[2], seq.K
+    front = motion_front(prev, cur, K, MotionConfig())
+    assert front.ego.used and front.ego.depth_scale is None and front.flow_ms > 0
+    whole = estimate_motion(prev, cur, K, MotionConfig(), depth=seq.depth[2])
+    split = estimate_motion(prev, cur, K, MotionConfig(), depth=seq.depth[2], front=front)
+    np.testing.assert_array_equal(split.labels, whole.labels)
+    np.testing.assert_array_equal(split.flow, whole.flow)
+    assert split.objects == whole.objects and split.ego.depth_scale == whole.ego.depth_scale
+    assert front.ego.depth_scale is None and front.ego.photo_threshold is None
+    assert split.timings["total"] >= split.timings["flow"] + split.timings["ego"]
+    with pytest.raises(InputError, match="front"):
+        estimate_motion(prev[:, :-8], cur[:, :-8], K, MotionConfig(), front=front)
 
 
 # ------------------------------------------------------------------ helpers and errors

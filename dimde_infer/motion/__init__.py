@@ -59,11 +59,14 @@ DIS also loses large displacements near the image bottom.
 
 Modules (one idea each): config (settings, results), flow (DIS), ego (essential matrix, pose),
 residual (ego-compensated residual on blocks), rigid (depth path: scale fit, depth error, z-buffer),
-photometric (rigid-warp test), segment (objects, resizing, net channels); `estimate_motion` runs them.
+photometric (rigid-warp test), segment (objects, resizing, net channels); `estimate_motion` runs them
+(`motion_front` alone gives steps 1-2, for a caller whose depth comes later).
 """
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, replace
+
 import numpy as np
 from dimde_infer.errors import InputError
 
@@ -76,8 +79,39 @@ from .photometric import _brightness_offset, _channel_max, _half_sample_error, _
 from .segment import _kernel, motion_channels, resize_labels, resize_motion, motion_threshold, objects_from_labels, reference_index, refine_with_depth, segment_objects  # noqa: F401
 
 
+@dataclass(frozen=True)
+class MotionFront:
+    """The depth-free first half of `estimate_motion` (steps 1-2): flow float32 [H, W, 2] (pixels) and
+    the ego-motion of a frame pair, with their milliseconds. The runtime computes it in its prepare
+    thread while the static net's depth, which the second half needs, is still to come."""
+
+    flow: np.ndarray
+    ego: EgoMotion
+    flow_ms: float
+    ego_ms: float
+
+
+def _check_intrinsics(K: np.ndarray) -> np.ndarray:
+    """K as float64 3x3, or a one-line InputError."""
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise InputError("intrinsics K must be a finite 3x3 matrix with positive focal lengths")
+    return K
+
+
+def motion_front(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
+                 estimator: FlowEstimator | None = None) -> MotionFront:
+    """DIS flow and essential-matrix ego-motion of (previous, current) uint8 BGR [H, W, 3], K 3x3 (pixels)."""
+    t0 = time.perf_counter()
+    flow = compute_flow(to_gray(prev_bgr), to_gray(cur_bgr), cfg, estimator)
+    t1 = time.perf_counter()
+    ego = estimate_ego(flow, _check_intrinsics(K), cfg)
+    return MotionFront(flow=flow, ego=ego, flow_ms=1e3 * (t1 - t0), ego_ms=1e3 * (time.perf_counter() - t1))
+
+
 def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
-                    estimator: FlowEstimator | None = None, depth: np.ndarray | None = None) -> MotionResult:
+                    estimator: FlowEstimator | None = None, depth: np.ndarray | None = None,
+                    front: MotionFront | None = None) -> MotionResult:
     """Moving objects of the current frame from (previous, current) uint8 BGR [H, W, 3] and K 3x3 (pixels).
 
     Frame 0 of a video has no previous frame: pass frame 1 as `prev_bgr` (see `reference_index`); the
@@ -93,18 +127,23 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     depth-consistent pixels (`refine_with_depth`). ego gains depth_scale (|t| in depth units), t_depth,
     depth_rel_err, depth_tol and photo_threshold; `residual` is then the DIS flow's offset from the
     rigid flow (px).
+
+    `front`: this pair's `motion_front`, computed earlier (same result; its ego is copied, not changed).
     """
     t0 = time.perf_counter()
     prev_g, cur_g = to_gray(prev_bgr), to_gray(cur_bgr)
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InputError("intrinsics K must be a finite 3x3 matrix with positive focal lengths")
+    K = _check_intrinsics(K)
     h, w = cur_g.shape
     if depth is not None and np.shape(depth) != cur_g.shape:
         raise InputError(f"depth shape {np.shape(depth)} differs from the frame's {cur_g.shape}")
-    flow = compute_flow(prev_g, cur_g, cfg, estimator)
-    t1 = time.perf_counter()
-    ego = estimate_ego(flow, K, cfg)
+    earlier = 0.0                       # ms of a front computed before this call
+    if front is None:
+        front = motion_front(prev_bgr, cur_bgr, K, cfg, estimator)
+    elif front.flow.shape[:2] != cur_g.shape:
+        raise InputError(f"motion front flow shape {front.flow.shape[:2]} differs from the frame's {cur_g.shape}")
+    else:
+        earlier = front.flow_ms + front.ego_ms
+    flow, ego = front.flow, replace(front.ego)
     t2 = time.perf_counter()
     step = max(1, cfg.residual_step)
     r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr))
@@ -123,7 +162,7 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
         mask = (labels > 0).astype(np.uint8)
     residual = _upsample(r.residual, h, w)
     t4 = time.perf_counter()
-    timings = {"flow": 1e3 * (t1 - t0), "ego": 1e3 * (t2 - t1), "residual": 1e3 * (t3 - t2),
-               "segment": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}
+    timings = {"flow": front.flow_ms, "ego": front.ego_ms, "residual": 1e3 * (t3 - t2),
+               "segment": 1e3 * (t4 - t3), "total": earlier + 1e3 * (t4 - t0)}
     return MotionResult(flow=flow, residual=residual, mask=mask, labels=labels, objects=objects,
                         ego=ego, timings=timings)
