@@ -79,9 +79,11 @@ def test_total_loss_recomputes_a_stale_target_cache():
     from dataclasses import replace
 
     views, depth = _shift_views()
+    torch.manual_seed(0)                        # the auto-mask's tie-breaking noise
     fresh = total_loss(views, [depth], [1.0 / depth], None, None, [], LossConfig())["photo"]
     stale = replace(views, target_ssim=ssim_target(torch.rand_like(views.target)))
     assert stale.reference() is stale.target
+    torch.manual_seed(0)
     again = total_loss(stale, [depth], [1.0 / depth], None, None, [], LossConfig())["photo"]
     assert float(again) == pytest.approx(float(fresh), abs=1e-7)
 
