@@ -30,6 +30,7 @@ from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
                      motion_front, resize_labels, resize_motion)
+from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, road_snapped, screen_motion
 from .sources import to_bgr_uint8
@@ -91,6 +92,8 @@ class EngineConfig:
     screen: ScreenConfig = field(default_factory=ScreenConfig)
     # an object is declared only where the previous frame also saw motion (motion.persist)
     persist: PersistConfig = field(default_factory=PersistConfig)
+    # the ego vehicle's bonnet (still at the image bottom while the scene flows) is never a mover
+    bonnet: BonnetConfig = field(default_factory=BonnetConfig)
 
 
 @dataclass(frozen=True)
@@ -275,17 +278,19 @@ class DepthEngine:
         self._last_image: np.ndarray | None = None   # motion image of the frame seen last (jump test)
         self._ground = GroundScale(self.cfg.ground)
         self._persist = Persistence(self.cfg.persist)
+        self._ego_vehicle = EgoVehicle(self.cfg.bonnet)
 
     # ------------------------------------------------------------------ state
 
     @property
     def history_frames(self) -> int:
-        """Earlier frames that decide this frame's result: mask persistence (2 + coast_frames) before
-        each of the temporal fusion's frames; the road-plane scale, when on, is restored from the record
-        of the frame before instead (`restore_clip`)."""
+        """Earlier frames that decide this frame's result: the ego-vehicle window before mask persistence
+        (2 + coast_frames) before each of the temporal fusion's frames; the road-plane scale, when on, is
+        restored from the record of the frame before instead (`restore_clip`)."""
+        bonnet = self.cfg.bonnet.window - 1 if self.cfg.bonnet.enabled else 0
         persist = 2 + self.cfg.persist.coast_frames if self.cfg.persist.enabled else 0
         fused = self.cfg.temporal.frames if self.cfg.temporal.enabled else 0
-        return persist + fused
+        return bonnet + persist + fused
 
     def reset(self) -> None:
         """Forget the previous frame and the running scale (start of a new video)."""
@@ -294,6 +299,7 @@ class DepthEngine:
         self._last_image = None
         self._ground.reset()
         self._persist.reset()
+        self._ego_vehicle.reset()
 
     def default_intrinsics(self, height: int, width: int) -> np.ndarray:
         """K float64 3x3 assumed for an image of height x width pixels without calibration: square pixels,
@@ -488,7 +494,13 @@ class DepthEngine:
                 not np.array_equal(p.prev_motion_image, self._last_image):
             self._persist.reset()        # a jump in the video (or its start): nothing carried over
             self._fusion.reset()
+            self._ego_vehicle.reset()
         self._last_image = p.motion_image
+        if motion is not None and self.cfg.bonnet.enabled:
+            hw = motion.flow.shape[1::-1]
+            vehicle = self._ego_vehicle.update(motion.flow, cv2.resize(p.prev_motion_image, hw, interpolation=cv2.INTER_AREA),
+                                               p.small)
+            motion = motion if vehicle is None else cut_out(motion, vehicle)
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion)
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
