@@ -88,14 +88,14 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
 @click.option("--motion-depth/--no-motion-depth", default=None,
-              help="Depth-aware motion masks (static net first; default, except with --masks gt) or flow-only "
-                   "ones, as dimde-infer (both drop objects flat on the road).")
+              help="Depth-aware motion masks (static net first) or flow-only ones (default), as dimde-infer "
+                   "(both drop objects flat on the road).")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
 @click.option("--masks", type=click.Choice(MASK_SOURCES), default="flow", show_default=True,
-              help="Moving-object masks: the engine's own (flow: depth-aware unless --no-motion-depth), or the "
+              help="Moving-object masks: the engine's own (flow: flow-only, depth-aware with --motion-depth), or the "
                    "generator's labels (gt: an oracle that separates mask errors from depth and DSA errors; "
                    "generator data only).")
 @click.option("--camera-height", type=float, default=None,
@@ -127,7 +127,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
-                          threads=threads, motion_depth=motion_depth is not False, motion_scale=motion_scale, fit=fit,
+                          threads=threads, motion_depth=bool(motion_depth), motion_scale=motion_scale, fit=fit,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
                           persist=PersistConfig(enabled=not no_persist),
                           temporal=replace(EngineConfig().temporal, enabled=not no_temporal))

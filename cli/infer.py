@@ -89,8 +89,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      "flow and ego-motion (steadier depth; default: on, 3 frames)."),
         click.option("--motion-depth/--no-motion-depth", default=None,
                      help="Motion masks from flow plus the static net's depth (finds objects moving along "
-                          "epipolar lines, cars at the camera's speed; default: on). --no-motion-depth: flow alone "
-                          "(both drop objects flat on the road)."),
+                          "epipolar lines, cars at the camera's speed, and more false objects on real footage; "
+                          "default: off, flow alone; both drop objects flat on the road)."),
         click.option("--persist/--no-persist", default=None,
                      help="Declare a moving object only where the previous frame also saw motion, and carry "
                           "it through one missed frame (default: the engine's, on)."),

@@ -53,10 +53,10 @@ class EngineConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     dsa: DSAConfig = field(default_factory=DSAConfig)
     # True: run the static net first and give its net-size depth to estimate_motion (depth-aware path:
-    # objects moving along epipolar lines, cars at the camera's speed); False: motion from flow alone,
-    # before the static net (finds only objects crossing the flow: held-out generator streets mask IoU
-    # 0.08 against 0.18, docs/figures/ablation*.md)
-    motion_depth: bool = True
+    # objects moving along epipolar lines, cars at the camera's speed; held-out generator streets mask
+    # IoU 0.18 against 0.08); False (default): motion from flow alone. On real clips the depth path's
+    # false objects cover ~10x the frame area (Udacity clip, mean mask share 1.09% against 0.10%)
+    motion_depth: bool = False
     # True: the dynamic net runs on the bounding box of the moving pixels (grown by dynamic_margin net
     # pixels, rounded to multiples of 32) instead of the whole frame; needs a dynamic-size bundle
     # (a fixed-size bundle always runs the whole frame). Its input is M * I, zero outside the objects.

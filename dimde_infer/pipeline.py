@@ -496,9 +496,9 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
               stop: threading.Event) -> tuple[str, BaseException | None]:
     """Run decode -> prepare -> engine -> writer until the end, a stop request or an error: (status, error).
 
-    Four threads: decode, prepare (resize, normalise, flow and ego-motion; with --no-motion-depth the
-    masks too: `DepthEngine.prepare`), the main thread (graphs, the depth-aware mask test, IEBins, DSA:
-    `DepthEngine.infer`) and the writer, so on two cores the OpenCV work of frame n + 1 and the writing
+    Four threads: decode, prepare (resize, normalise, flow, ego-motion and masks; with --motion-depth
+    the mask test waits for the static depth in the main thread: `DepthEngine.prepare`), the main thread
+    (graphs, IEBins, DSA: `DepthEngine.infer`) and the writer, so on two cores the OpenCV work of frame n + 1 and the writing
     of frame n - 1 overlap the nets of frame n.
     """
     q_in: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)

@@ -451,7 +451,7 @@ def _mask_text(res: dict[str, Any]) -> str:
     """Which moving-object masks a table used."""
     if res.get("masks") == "gt":
         return "ORACLE masks: the generator's moving-object labels, not the engine's"
-    kind = " (depth-aware" if res.get("motion_depth") else " (flow only, --no-motion-depth"
+    kind = " (depth-aware, --motion-depth" if res.get("motion_depth") else " (flow only"
     return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")
 
 

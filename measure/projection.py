@@ -9,8 +9,8 @@ That sum is the latency of one frame. `dimde-infer` runs four threads (decode; p
 flow and ego-motion; nets + masks + IEBins + DSA + upsample; write), so on a target with at least four
 CPU cores (the TX2 has six) frames leave at the pace of the slowest thread: the "pipelined" interval =
 max over threads of that thread's projected ms; the per-thread figures are in the result. The thread
-map is that of the default, depth-aware path (the mask test needs the static net's depth); with
-`--no-motion-depth` the mask stage runs in the prepare thread (`pipelined_ms(..., motion_depth=False)`).
+map follows the mask path: flow-only (the default), masks in the prepare thread; with `--motion-depth`
+the mask test needs the static net's depth and runs on the nets thread (`motion_depth=True`).
 The IEBins bin arithmetic (NumPy, between steps) is timed inside each `iebins_<t>` stage and so is
 replaced by the projected graph time, not scaled by the CPU slowdown (an optimistic simplification).
 
@@ -33,12 +33,12 @@ from dimde_measure.flops import GraphCost
 PRECISIONS = ("fp32", "fp16")
 NET_GRAPHS = ("static_net", "dynamic_net", "iebins_step")
 # which dimde-infer thread runs each non-net stage (any other stage runs beside the nets)
-# (the default, depth-aware path: "mask" runs beside the nets; flow-only, it runs in "prepare")
+# ("mask" runs in "prepare" on the flow-only path, beside the nets on the depth-aware one)
 STAGE_THREAD = {"decode": "decode", "preprocess": "prepare", "flow": "prepare", "write": "write"}
 
 
 def pipelined_ms(net_ms: float, scaled_stage_ms: dict[str, float],
-                 motion_depth: bool = True) -> tuple[float, dict[str, float]]:
+                 motion_depth: bool = False) -> tuple[float, dict[str, float]]:
     """Frame interval (ms) of the threaded pipeline = its slowest thread; and every thread's ms."""
     threads = {"decode": 0.0, "prepare": 0.0, "nets": net_ms, "write": 0.0}
     where = STAGE_THREAD if motion_depth else {**STAGE_THREAD, "mask": "prepare"}
@@ -114,7 +114,7 @@ def project_graph(cost: GraphCost, target: Target, precision: str, eff: Efficien
 
 
 def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_ms: dict[str, float],
-                       target: Target, precision: str, eff: Efficiency, motion_depth: bool = True) -> dict:
+                       target: Target, precision: str, eff: Efficiency, motion_depth: bool = False) -> dict:
     """Projected ms per frame: nets (static + dynamic + T x iebins_step) + non-net stages x CPU slowdown."""
     calls = {"static_net": 1, "dynamic_net": 1, "iebins_step": iterations}
     per_graph = {n: project_graph(costs[n], target, precision, eff) for n in NET_GRAPHS if n in costs}
@@ -149,7 +149,7 @@ def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_m
 
 
 def project_all(costs: dict[str, GraphCost], iterations: int, cpu_stage_ms: dict[str, float],
-                targets: list[str], eff: Efficiency, motion_depth: bool = True) -> dict:
+                targets: list[str], eff: Efficiency, motion_depth: bool = False) -> dict:
     """projections.<target>.<precision> for every named target and both precisions."""
     return {t: {p: project_end_to_end(costs, iterations, cpu_stage_ms, TARGETS[t], p, eff, motion_depth)
                 for p in PRECISIONS} for t in targets}

@@ -25,10 +25,10 @@ cp docs/MODEL_CARD.md "$BUNDLE/MODEL_CARD.md"
 
 EVAL=(--bundle "$BUNDLE" --seed "$SEEDS" --frames 8 --size 640x192 --markdown --no-progress)
 dimde-eval "${EVAL[@]}" --ablation --json "$FIG/ablation.json" | tee "$FIG/ablation.md"
-dimde-eval "${EVAL[@]}" --ablation --no-motion-depth --json "$FIG/ablation_flow_masks.json" | tee "$FIG/ablation_flow_masks.md"
+dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_depth.json" | tee "$FIG/ablation_motion_depth.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
-dimde-eval "${EVAL[@]}" --ablation --no-motion-depth --no-persist --json "$FIG/ablation_flow_masks_no_persist.json" \
-  | tee "$FIG/ablation_flow_masks_no_persist.md"
+dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/ablation_motion_depth_no_persist.json" \
+  | tee "$FIG/ablation_motion_depth_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-temporal --json "$FIG/ablation_no_temporal.json" | tee "$FIG/ablation_no_temporal.md"
 dimde-eval "${EVAL[@]}" --ablation --masks gt --json "$FIG/ablation_oracle_masks.json" | tee "$FIG/ablation_oracle_masks.md"
 dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/scenarios.md"
@@ -63,7 +63,7 @@ done
 if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
-  for v in "no-persist" "no-motion-depth" "no-motion-depth no-persist"; do
+  for v in "no-persist" "motion-depth" "motion-depth no-persist"; do
     name="ud-${v// /-}"; flags=(); for f in $v; do flags+=("--$f"); done
     rm -rf "$TMP/$name"
     dimde-infer "$UDACITY" --out "$TMP/$name" "${flags[@]}" --save mask --threads 1 --quiet

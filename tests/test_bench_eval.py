@@ -171,7 +171,7 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     for row in r["table"].values():
         assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1
         assert row["mask_iou"] is None or math.isnan(row["mask_iou"]) or 0 <= row["mask_iou"] <= 1
-    assert "| mask IoU |" in res.output and "depth-aware" in res.output
+    assert "| mask IoU |" in res.output and "flow only" in res.output
     assert _invoke(eval_main, ["--no-progress"]).exit_code == 2
     # oracle masks: the engine's mask is the GT mask, so the IoU is 1 wherever an object moves
     res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--frames", "2", "--seed", "10000",
@@ -218,11 +218,11 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     from dimde_measure.evaluate import make_engine
     oracle = make_engine(load_bundle(tiny_bundle), EvalConfig(masks="gt", engine=EngineConfig(threads=1)))
     assert not oracle.cfg.screen.enabled and not oracle.cfg.persist.enabled and not oracle.cfg.motion_depth
-    own = make_engine(load_bundle(tiny_bundle), EvalConfig(engine=EngineConfig(threads=1)))
+    own = make_engine(load_bundle(tiny_bundle), EvalConfig(engine=EngineConfig(threads=1, motion_depth=True)))
     assert own.cfg.screen.enabled and own.cfg.persist.enabled and own.cfg.motion_depth
     with pytest.raises(DimdeError, match="masks"):
         EvalConfig(masks="oracle")
-    depth_aware = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0))
+    depth_aware = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0, motion_depth=True))
     with pytest.raises(DimdeError, match="flow-only"):     # it would drop the oracle labels silently
         predict_sequence(depth_aware, seq.frames, seq.K, gt_labels=seq.dynamic)
 

@@ -73,7 +73,7 @@ def test_cut_out_removes_the_vehicle_from_labels_and_recounts_objects() -> None:
 
 def test_the_engine_leaves_a_still_bonnet_out_of_its_masks() -> None:
     """Generator street with a bonnet painted into every frame: masked without the detector, not with it
-    once its window holds the evidence (the default model and the default depth-aware path)."""
+    once its window holds the evidence (the default model, the depth-aware path)."""
     seq = generate(SynthConfig(height=96, width=320, frames=9, seed=12000, scenario="static"))
     yy, xx = np.mgrid[0:96, 0:320]
     bonnet = (yy > 78) & (((xx - 160) / 170.0) ** 2 + ((yy - 118) / 38.0) ** 2 < 1)
@@ -85,7 +85,7 @@ def test_the_engine_leaves_a_still_bonnet_out_of_its_masks() -> None:
         frames.append(f)
     shares = {}
     for on in (False, True):
-        cfg = EngineConfig(threads=1)
+        cfg = EngineConfig(threads=1, motion_depth=True)   # the depth path sees it most (flow-only too)
         eng = DepthEngine(None, replace(cfg, bonnet=replace(cfg.bonnet, enabled=on)))
         shares[on] = [float((eng.run(frames[i], prev_bgr=frames[i - 1], K=seq.K).mask > 0)[bonnet].mean())
                       for i in range(1, len(frames))]

@@ -388,7 +388,7 @@ def test_flow_only_path_runs_motion_first_without_depth(
     log: list = []
     depths: list = []
     _spy_motion(monkeypatch, log, depths)
-    assert EngineConfig().motion_depth is True     # the default is the depth-aware path
+    assert EngineConfig().motion_depth is False    # the default is the flow-only path
     flow_only = _engine(tiny_bundle, iterations=2, motion_depth=False)
     static = flow_only.sessions["static_net"] = _Counted(flow_only.sessions["static_net"], "static", log)
     for k in (1, 2, 3):
@@ -414,7 +414,7 @@ def test_motion_depth_with_nonfinite_static_uses_flow_only_mask(tiny_bundle: Pat
     assert first.flags == ("no_previous_frame",) and first.mask.sum() == 0 and (first.depth > 0).all()
 
 
-@pytest.mark.parametrize("flag,expected", [("--motion-depth", True), ("--no-motion-depth", False), (None, True)])
+@pytest.mark.parametrize("flag,expected", [("--motion-depth", True), ("--no-motion-depth", False), (None, False)])
 def test_cli_motion_depth_flag_reaches_engine_and_run_record(
         tiny_bundle: Path, synth_seq: Path, tmp_path: Path, flag: str | None, expected: bool) -> None:
     import json

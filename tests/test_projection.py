@@ -50,11 +50,11 @@ def test_end_to_end_counts_iterations_and_cpu_slowdown() -> None:
     pl = res["pipelined"]
     assert pl["threads_ms"] == pytest.approx({"decode": 0.0, "prepare": 8.0, "nets": 22.0, "write": 0.0})
     assert pl["ms"] == pytest.approx(22.0) and pl["fps"] == pytest.approx(1e3 / 22.0)
-    # the depth-aware default tests masks beside the nets; flow-only, in the prepare thread
+    # the depth-aware path tests masks beside the nets; the flow-only default, in the prepare thread
     masks = {"flow": 2.0, "mask": 1.0}
-    beside = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff)["pipelined"]["threads_ms"]
-    ahead = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff,
-                               motion_depth=False)["pipelined"]["threads_ms"]
+    beside = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff,
+                                motion_depth=True)["pipelined"]["threads_ms"]
+    ahead = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff)["pipelined"]["threads_ms"]
     assert (beside["prepare"], beside["nets"]) == pytest.approx((8.0, 24.0))
     assert (ahead["prepare"], ahead["nets"]) == pytest.approx((12.0, 20.0))
     slow = project_end_to_end(costs, 5, {"flow": 9.0, "write": 1.0}, TARGETS["jetson-tx2"], "fp32", eff)
