@@ -99,7 +99,7 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                                              "that large (1 = at the net size: faster, misses small and slow objects)."),
         click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",
                      show_default=True, help="onnxruntime execution provider."),
-        click.option("--threads", type=int, default=None, help="CPU threads per session (default: onnxruntime's)."),
+        click.option("--threads", type=click.IntRange(min=1), default=None, help="CPU threads per session (default: onnxruntime's)."),
         click.option("--save", default=None, help=f"Extra outputs, comma-separated: {','.join(SAVE_KINDS)}."),
         click.option("--side-by-side", is_flag=True, help="Colour outputs show the input beside the depth."),
         click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, or a JSON file."),

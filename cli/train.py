@@ -64,7 +64,7 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @click.option("--size", default=None, help="Training size WxH, multiples of 32 (cpu preset 320x96).")
 @click.option("--batch-size", type=int, default=None)
 @click.option("--lr", type=float, default=None, help="Adam learning rate.")
-@click.option("--threads", type=int, default=None,
+@click.option("--threads", type=click.IntRange(min=1), default=None,
               help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).")
 @click.option("--minutes", type=float, default=None,
               help="Stop after this many minutes of training (checkpoint saved; --resume continues).")

@@ -354,7 +354,8 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
                        "net_size": list(_net_hw(engine, tuple(source.size)))},
             "intrinsics": {"K": K.tolist(), "source": k_source},
-            "stride": opts.stride, "save": list(opts.save), "side_by_side": opts.side_by_side,
+            "stride": opts.stride, "start_s": source.opts.start_s,
+            "save": list(opts.save), "side_by_side": opts.side_by_side,
             "colour_range": None}
 
 
@@ -383,7 +384,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
             raise DimdeError(f"--resume: {marker} is unreadable; rerun with --overwrite") from None
         if not isinstance(old, dict):
             raise DimdeError(f"--resume: {marker} is not a dimde-infer run record; rerun with --overwrite")
-        for key in ("input", "bundle", "engine", "intrinsics", "stride", "side_by_side"):
+        for key in ("input", "bundle", "engine", "intrinsics", "stride", "start_s", "side_by_side"):
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
                                  f"({setting_difference(old.get(key), run[key])}); use another --out or --overwrite")

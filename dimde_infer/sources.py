@@ -339,4 +339,8 @@ def open_source(path: str | Path, opts: SourceOptions | None = None) -> FrameSou
     source = VideoSource(path, opts)
     if timed and source.fps is None:
         raise InputError(f"{path}: --start/--end need the video's frame rate, which the file does not declare")
+    first, _ = source.frame_range()
+    if opts.start_s is not None and source.declared_frames is not None and first >= source.declared_frames:
+        raise InputError(f"{path}: --start {opts.start_s:g} s is past the end of the video "
+                         f"({source.declared_frames / source.fps:.1f} s, {source.declared_frames} frames)")
     return source

@@ -142,6 +142,32 @@ def test_start_end_select_video_frames(tmp_path: Path) -> None:
     cv2.imwrite(str(frames / "a.png"), np.zeros((8, 8, 3), np.uint8))
     with pytest.raises(InputError, match="need a video"):
         open_source(frames, SourceOptions(start_s=1.0))
+    with pytest.raises(InputError, match="past the end of the video"):   # the clip is 2.0 s
+        open_source(path, SourceOptions(start_s=2.5, end_s=4.0))
+
+
+def test_resume_refuses_another_start_and_the_cli_refuses_zero_threads(tmp_path: Path) -> None:
+    """A resumed folder made from --start 0.5 must not be continued from --start 1.0 (its frame
+    indices would mean other frames): one line, exit 2; --threads 0 is refused by the option itself."""
+    from click.testing import CliRunner
+
+    from dimde_cli.infer import main
+
+    path = tmp_path / "v.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (320, 96))
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        writer.write(rng.integers(0, 255, (96, 320, 3), dtype=np.uint8))
+    writer.release()
+    out = tmp_path / "o"
+    base = [str(path), "--out", str(out), "--threads", "1", "--iterations", "0", "--quiet"]
+    assert CliRunner().invoke(main, base + ["--start", "0.5", "--end", "0.8"]).exit_code == 0
+    again = CliRunner().invoke(main, base + ["--start", "0.5", "--end", "1.0", "--resume"])
+    assert again.exit_code == 0, again.output
+    moved = CliRunner().invoke(main, base + ["--start", "1.0", "--end", "1.5", "--resume"])
+    assert moved.exit_code == 2 and "start_s" in moved.output and "Traceback" not in moved.output
+    zero = CliRunner().invoke(main, base[:2] + [str(tmp_path / "z"), "--threads", "0"])
+    assert zero.exit_code == 2 and not (tmp_path / "z").exists()
 
 
 def test_ground_plane_prior_is_the_flat_road() -> None:
