@@ -500,7 +500,9 @@ class DepthEngine:
             hw = motion.flow.shape[1::-1]
             vehicle = self._ego_vehicle.update(motion.flow, cv2.resize(p.prev_motion_image, hw, interpolation=cv2.INTER_AREA),
                                                p.small)
-            motion = motion if vehicle is None else cut_out(motion, vehicle)
+            if vehicle is not None:
+                motion = cut_out(motion, vehicle)
+                flags.append("ego_vehicle")      # frames.jsonl: a bonnet is in view and left out
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion)
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)

@@ -147,6 +147,7 @@ class _RunState:
     written: int = 0
     skipped: int = 0
     flagged: int = 0
+    ego_vehicle: int = 0                 # frames written with the ego vehicle's bonnet left out of the masks
     colour: writers.ColourRange | None = None
     writer_error: BaseException | None = None
     last_written_at: float | None = None
@@ -290,6 +291,7 @@ class _Writer:
             st.stats.add(stage, v)
         st.written += 1
         st.flagged += bool(result.flags and any(f.startswith("nonfinite") for f in result.flags))
+        st.ego_vehicle += "ego_vehicle" in result.flags
         st.last_written_at = time.perf_counter()
         if self.on_frame is not None:
             self.on_frame(1)
@@ -656,7 +658,7 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
                     "side_by_side": state.opts.side_by_side},
         "frames": {"written": state.written, "skipped_complete": state.skipped,
                    "complete_total": state.written + state.skipped, "flagged_nonfinite": state.flagged,
-                   "bad_index": bad_index},
+                   "bad_index": bad_index, "with_ego_vehicle": state.ego_vehicle},
         "wall_s": round(wall, 3), "fps": fps,
         "timing_note": "fps = frames written / wall time of the threaded decode, prepare, graphs and write "
                        "loop after one warm-up pass; latency_ms per engine stage ('total' = prepare + infer "

@@ -91,4 +91,7 @@ def test_the_engine_leaves_a_still_bonnet_out_of_its_masks() -> None:
                       for i in range(1, len(frames))]
     assert max(shares[False]) > 0.2                    # both motion tests see a car at the camera's speed
     assert max(shares[True][4:]) < 0.05                # after the 4 evidence frames it is the ego vehicle
+    flagged = [("ego_vehicle" in eng.run(frames[i], prev_bgr=frames[i - 1], K=seq.K).flags)
+               for i in range(1, len(frames))]
+    assert flagged[-1] and not flagged[0]              # frames.jsonl says when it is left out
     assert EngineConfig().bonnet.enabled and DepthEngine(None, EngineConfig(threads=1)).history_frames >= 5
