@@ -9,16 +9,18 @@
 #   then the average of B's snapshots from step SNAP_FROM to the end (SWA);
 #   C "mixed2": from that average, the same mixed recipe with the trainer's faster settings (pose net at
 #     half size, photometric term at full resolution only; 1.5-1.75x the step rate) and a new seed;
-#   the shipped weights: the average of C's snapshots from step SNAP_FROM to STEPS_C.
+#   D "mixed3": from C's average, the same again with a new seed (each continued round + average lowered
+#     the real LiDAR error: docs/figures/snapshots.md);
+#   the shipped weights: the average of D's snapshots from step SNAP_FROM to STEPS_D.
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
-# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), SNAP_FROM (600), N_SEQ (480), THREADS (2),
+# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), SNAP_FROM (600), N_SEQ (480), THREADS (2),
 # SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -45,6 +47,7 @@ JSON
 }
 mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales
 mixed_config "$WORK/config_c.json" $((SEED + 2)) 0.5 1      # the faster trainer settings
+mixed_config "$WORK/config_d.json" $((SEED + 3)) 0.5 1
 
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
@@ -81,7 +84,11 @@ if [ "$STEPS_C" -gt 0 ] && [ -f "$WORK/averaged.pt" ]; then
   run mixed2 "$WORK/config_c.json" "$STEPS_C" --init "$WORK/averaged.pt" ${EXTRA_C:-}
   average mixed2 "$WORK/averaged2.pt"
 fi
-for f in "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
+if [ "$STEPS_D" -gt 0 ] && [ -f "$WORK/averaged2.pt" ]; then
+  run mixed3 "$WORK/config_d.json" "$STEPS_D" --init "$WORK/averaged2.pt" ${EXTRA_D:-}
+  average mixed3 "$WORK/averaged3.pt"
+fi
+for f in "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
   if [ -f "$f" ]; then echo "weights to ship: $f (export with dimde-export)"; break; fi
 done
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt"
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt"
