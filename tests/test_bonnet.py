@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import replace
 
+import cv2
 import numpy as np
 
 from dimde_infer.engine import DepthEngine, EngineConfig
@@ -71,9 +72,14 @@ def test_cut_out_removes_the_vehicle_from_labels_and_recounts_objects() -> None:
     assert cut_out(motion, np.zeros((H, W), bool)) is motion
 
 
-def test_the_engine_leaves_a_still_bonnet_out_of_its_masks() -> None:
-    """Generator street with a bonnet painted into every frame: masked without the detector, not with it
-    once its window holds the evidence (the default model, the depth-aware path)."""
+def test_the_engine_leaves_a_still_bonnet_out_of_its_masks(monkeypatch) -> None:
+    """Generator street with a bonnet painted into every frame, and a motion test that flags it (as both
+    tests do on a still bonnet; how much of it depends on the model, so it is injected here): the mask
+    covers it without the detector and not with it once the window holds the evidence; frames.jsonl's
+    flag says when."""
+    import dimde_infer.engine as engine_mod
+    from dimde_infer.motion.segment import objects_from_labels as objects_of
+
     seq = generate(SynthConfig(height=96, width=320, frames=9, seed=12000, scenario="static"))
     yy, xx = np.mgrid[0:96, 0:320]
     bonnet = (yy > 78) & (((xx - 160) / 170.0) ** 2 + ((yy - 118) / 38.0) ** 2 < 1)
@@ -83,15 +89,24 @@ def test_the_engine_leaves_a_still_bonnet_out_of_its_masks() -> None:
         f = f.copy()
         f[bonnet] = np.clip(np.array([40, 40, 120]) + noise, 0, 255).astype(np.uint8)
         frames.append(f)
-    shares = {}
+    real = engine_mod.estimate_motion
+
+    def flags_the_bonnet(prev, cur, K, cfg, estimator=None, depth=None, front=None):
+        res = real(prev, cur, K, cfg, estimator, depth=depth, front=front)
+        labels = res.labels.copy()
+        labels[cv2.resize(bonnet.astype(np.uint8), labels.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0] = 99
+        return MotionResult(flow=res.flow, residual=res.residual, mask=(labels > 0).astype(np.uint8),
+                            labels=labels, objects=objects_of(labels), ego=res.ego, timings=res.timings)
+
+    monkeypatch.setattr(engine_mod, "estimate_motion", flags_the_bonnet)
+    shares, flagged = {}, []
     for on in (False, True):
-        cfg = EngineConfig(threads=1, motion_depth=True)   # the depth path sees it most (flow-only too)
+        cfg = EngineConfig(threads=1)
         eng = DepthEngine(None, replace(cfg, bonnet=replace(cfg.bonnet, enabled=on)))
-        shares[on] = [float((eng.run(frames[i], prev_bgr=frames[i - 1], K=seq.K).mask > 0)[bonnet].mean())
-                      for i in range(1, len(frames))]
-    assert max(shares[False]) > 0.2                    # both motion tests see a car at the camera's speed
+        results = [eng.run(frames[i], prev_bgr=frames[i - 1], K=seq.K) for i in range(1, len(frames))]
+        shares[on] = [float((r.mask > 0)[bonnet].mean()) for r in results]
+        flagged = ["ego_vehicle" in r.flags for r in results]
+    assert np.median(shares[False]) > 0.8              # masked on most frames (the road screen may drop one)
     assert max(shares[True][4:]) < 0.05                # after the 4 evidence frames it is the ego vehicle
-    flagged = [("ego_vehicle" in eng.run(frames[i], prev_bgr=frames[i - 1], K=seq.K).flags)
-               for i in range(1, len(frames))]
     assert flagged[-1] and not flagged[0]              # frames.jsonl says when it is left out
     assert EngineConfig().bonnet.enabled and DepthEngine(None, EngineConfig(threads=1)).history_frames >= 5
