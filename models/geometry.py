@@ -13,10 +13,11 @@ import torch.nn.functional as F
 from torch import nn
 
 
-def pixel_grid(height: int, width: int, device: torch.device | None = None) -> torch.Tensor:
-    """Homogeneous pixel coordinates (x, y, 1): float32 [1, 3, H*W] (pixels)."""
-    ys, xs = torch.meshgrid(torch.arange(height, dtype=torch.float32, device=device),
-                            torch.arange(width, dtype=torch.float32, device=device), indexing="ij")
+def pixel_grid(height: int, width: int, device: torch.device | None = None,
+               dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Homogeneous pixel coordinates (x, y, 1): [1, 3, H*W] (pixels), float32 unless dtype says."""
+    ys, xs = torch.meshgrid(torch.arange(height, dtype=dtype, device=device),
+                            torch.arange(width, dtype=dtype, device=device), indexing="ij")
     ones = torch.ones_like(xs)
     return torch.stack([xs, ys, ones], 0).reshape(1, 3, height * width)
 
@@ -55,6 +56,24 @@ class Project3D(nn.Module):
         return xy, z.reshape(b, 1, self.height, self.width)
 
 
+def project_depth(depth: torch.Tensor, t: torch.Tensor, k: torch.Tensor,
+                  k_inv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Where each target pixel lands in the source: (pixels [B, H, W, 2] as (x, y), z [B, 1, H, W] metres).
+
+    Paper Sec. 3.3 (the warp's geometry): p_s ~ K (R D(p) K^-1 p + t) = D(p) (K R K^-1) p + K t, the
+    same as `Project3D(BackprojectDepth(D))` in one [B, 3, H*W] pass (z is the third row, K's being
+    (0, 0, 1)); depth [B, 1, H, W] metres, t [B, 4, 4] target -> source, k / k_inv [B, 3, 3] pixels.
+    """
+    b, _, h, w = depth.shape
+    rot = torch.matmul(torch.matmul(k[:, :3, :3], t[:, :3, :3]), k_inv[:, :3, :3])   # [B, 3, 3]
+    shift = torch.matmul(k[:, :3, :3], t[:, :3, 3:])                                   # [B, 3, 1]
+    pix = pixel_grid(h, w, depth.device, depth.dtype).expand(b, -1, -1)
+    hom = torch.matmul(rot, pix) * depth.reshape(b, 1, -1) + shift                   # [B, 3, H*W]
+    z = hom[:, 2:3]
+    xy = (hom[:, :2] / z.clamp(min=1e-6)).reshape(b, 2, h, w).permute(0, 2, 3, 1)
+    return xy, z.reshape(b, 1, h, w)
+
+
 def pixels_to_grid(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Pixel coordinates [B, H, W, 2] -> grid_sample coordinates in [-1, 1] (align_corners=True)."""
     gx = xy[..., 0] / max(width - 1, 1) * 2.0 - 1.0
@@ -71,8 +90,7 @@ def warp(src: torch.Tensor, depth: torch.Tensor, t: torch.Tensor, k: torch.Tenso
     Zeros padding outside the image.
     """
     _, _, h, w = depth.shape
-    points = BackprojectDepth(h, w).to(depth.device)(depth, k_inv)
-    xy, z = Project3D(h, w).to(depth.device)(points, k, t)
+    xy, z = project_depth(depth, t, k, k_inv)
     tol = 1e-3  # pixels: rounding at the border must not drop pixels that project onto it
     inside = ((xy[..., 0] >= -tol) & (xy[..., 0] <= w - 1 + tol)
               & (xy[..., 1] >= -tol) & (xy[..., 1] <= h - 1 + tol))

@@ -8,7 +8,7 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from dimde_synth import SynthConfig, generate  # noqa: E402
-from dimde_models.geometry import (BackprojectDepth, Project3D, invert_transform, relative_pose,  # noqa: E402
+from dimde_models.geometry import (BackprojectDepth, Project3D, invert_transform, project_depth, relative_pose,  # noqa: E402
                                    warp)
 from dimde_models.layers import pose_to_matrix  # noqa: E402
 
@@ -38,6 +38,24 @@ def test_backproject_then_project_is_identity_on_pixels():
                             indexing="ij")
     assert torch.allclose(xy[0, ..., 0], xs, atol=1e-3) and torch.allclose(xy[0, ..., 1], ys, atol=1e-3)
     assert torch.allclose(z, depth, atol=1e-4)
+
+
+def test_the_one_pass_projection_equals_backproject_then_project_with_gradients():
+    """warp's geometry in one pass (D K R K^-1 p + K t) against the two modules, for a general pose."""
+    from dimde_models.layers import pose_to_matrix
+
+    h, w = 9, 14
+    k = _k(h, w).double().repeat(2, 1, 1)
+    k[1, 0, 0] *= 1.3
+    t = pose_to_matrix(torch.tensor([[0.02, -0.05, 0.01], [0.1, 0.0, -0.03]]),
+                       torch.tensor([[0.3, -0.1, 0.8], [-0.2, 0.05, 1.5]])).double()
+    depth = (torch.rand(2, 1, h, w, dtype=torch.float64) * 30 + 2).requires_grad_()
+    xy, z = project_depth(depth, t, k, torch.inverse(k))
+    ref_xy, ref_z = Project3D(h, w)(BackprojectDepth(h, w).double()(depth, torch.inverse(k)), k, t)
+    assert torch.allclose(xy, ref_xy, atol=1e-9) and torch.allclose(z, ref_z, atol=1e-9)
+    (g,) = torch.autograd.grad((xy.sum() + z.sum()), depth)
+    (g_ref,) = torch.autograd.grad((ref_xy.sum() + ref_z.sum()), depth)
+    assert torch.allclose(g, g_ref, atol=1e-9)
 
 
 def test_warp_with_identity_pose_reproduces_the_frame():
