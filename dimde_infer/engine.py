@@ -30,7 +30,7 @@ from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
                      motion_front, resize_labels, resize_motion)
-from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out
+from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, road_snapped, screen_motion
 from .sources import to_bgr_uint8
@@ -445,8 +445,9 @@ class DepthEngine:
 
     def prepare(self, frame_bgr: np.ndarray, prev_bgr: np.ndarray | None = None,
                 K: np.ndarray | None = None) -> "PreparedFrame":
-        """The CPU front half of `run` (resize, normalise, flow and motion masks; no graph runs):
-        call it in frame order, e.g. in a thread ahead of `infer`. Arguments as for `run`."""
+        """The CPU front half of `run` (resize, normalise, flow, ego-motion and, flow-only, the motion
+        masks; no graph runs): call it in frame order, e.g. in a thread ahead of `infer`. Arguments as
+        for `run`."""
         clock = StageClock()
         frame = _as_frame(frame_bgr, "frame")
         src_hw = frame.shape[:2]
@@ -496,13 +497,15 @@ class DepthEngine:
             self._fusion.reset()
             self._ego_vehicle.reset()
         self._last_image = p.motion_image
+        vehicle = None
         if motion is not None and self.cfg.bonnet.enabled:
-            hw = motion.flow.shape[1::-1]
-            vehicle = self._ego_vehicle.update(motion.flow, cv2.resize(p.prev_motion_image, hw, interpolation=cv2.INTER_AREA),
-                                               p.small)
+            hw = motion.flow.shape[1::-1]          # both images resampled alike, from the motion size
+            vehicle = self._ego_vehicle.update(motion.flow, *(cv2.resize(im, hw, interpolation=cv2.INTER_AREA)
+                                                              for im in (p.prev_motion_image, p.motion_image)))
             if vehicle is not None:
                 motion = cut_out(motion, vehicle)
                 flags.append("ego_vehicle")      # frames.jsonl: a bonnet is in view and left out
+            clock.lap("bonnet")
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion)
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
@@ -510,7 +513,7 @@ class DepthEngine:
         if depth_net is None:
             self._fusion.reset()         # the carried depths would skip this frame
         elif self.cfg.temporal.enabled:
-            depth_net, background, temporal = self._fuse(depth_net, background, motion, K_net)
+            depth_net, background, temporal = self._fuse(depth_net, background, motion, K_net, vehicle)
             clock.lap("temporal")
         if self.cfg.deblock and depth_net is not None:
             depth_net = deblock(depth_net)
@@ -519,7 +522,7 @@ class DepthEngine:
         ground = None
         if self.cfg.ground.enabled and depth_net is not None:
             ground, g_scale = self._road_scale(depth_net * np.float32(scale), p.K_src, p.frame.shape[:2],
-                                               motion, flags)
+                                               not_static(motion, vehicle), flags)
             scale *= g_scale
             clock.lap("ground")
         if scale != 1.0 and depth_net is not None:
@@ -530,10 +533,11 @@ class DepthEngine:
                             flags, clock, ground, background, temporal)
 
     def _fuse(self, depth: np.ndarray, background: np.ndarray | None, motion: MotionResult | None,
-              K_net: np.ndarray) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
-        """Temporal fusion of net-size depth [H, W] (metres): (fused depth, background moved alike, record)."""
+              K_net: np.ndarray, vehicle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
+        """Temporal fusion of net-size depth [H, W] (metres), the movers and the ego vehicle (bool [H, W]
+        or None) left as they are: (fused depth, background moved alike, record)."""
         fused, record = self._fusion.update(depth, None if motion is None else motion.flow,
-                                            None if motion is None else motion.mask,
+                                            not_static(motion, vehicle),
                                             None if motion is None else motion.ego, K_net)
         if background is not None:
             good = np.isfinite(depth) & (depth > 0)
@@ -541,10 +545,11 @@ class DepthEngine:
         return fused, background, record
 
     def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
-                    motion: MotionResult | None, flags: list[str]) -> tuple[dict[str, Any], float]:
-        """Fit the road plane in net-size depth [H, W] (metres, model scale); (record, scale to apply)."""
+                    keep_out: np.ndarray | None, flags: list[str]) -> tuple[dict[str, Any], float]:
+        """Fit the road plane in net-size depth [H, W] (metres, model scale) outside keep_out (nonzero:
+        movers, the ego vehicle); (record, scale to apply)."""
         K_net = scale_intrinsics(K_src, src_hw, depth.shape)
-        fit = fit_ground(depth, K_net, None if motion is None else motion.mask, self.cfg.ground)
+        fit = fit_ground(depth, K_net, keep_out, self.cfg.ground)
         scale, used = self._ground.update(fit)
         state = self._ground.state()     # exact: --resume restores it from frames.jsonl (`restore_clip`)
         if fit is None:

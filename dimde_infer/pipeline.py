@@ -33,7 +33,7 @@ from .engine import DepthEngine, FrameResult
 from .errors import DimdeError
 from .runfolder import (PER_FRAME_DIRS, RunLock, check_out_dir, fingerprint, foreign_files, frame_path, new_run_id,
                         remove_outputs, same_input, setting_difference, write_marker)
-from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, open_source
+from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, first_frame, open_source
 
 SAVE_KINDS = ("npy", "color", "video", "mask", "overlay", "ply")
 RUN_FORMAT = "dimde-run/1"
@@ -356,7 +356,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
                        "net_size": list(_net_hw(engine, tuple(source.size)))},
             "intrinsics": {"K": K.tolist(), "source": k_source},
-            "stride": opts.stride, "start_s": source.opts.start_s,
+            "stride": opts.stride, "first_frame": first_frame(source),
             "save": list(opts.save), "side_by_side": opts.side_by_side,
             "colour_range": None}
 
@@ -386,7 +386,7 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
             raise DimdeError(f"--resume: {marker} is unreadable; rerun with --overwrite") from None
         if not isinstance(old, dict):
             raise DimdeError(f"--resume: {marker} is not a dimde-infer run record; rerun with --overwrite")
-        for key in ("input", "bundle", "engine", "intrinsics", "stride", "start_s", "side_by_side"):
+        for key in ("input", "bundle", "engine", "intrinsics", "stride", "first_frame", "side_by_side"):
             if old.get(key) != run[key]:
                 raise DimdeError(f"--resume: {out_dir} was made with a different {key} "
                                  f"({setting_difference(old.get(key), run[key])}); use another --out or --overwrite")

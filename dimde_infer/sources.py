@@ -306,6 +306,11 @@ class VideoSource:
 FrameSource = VideoSource | ImageFolderSource | SingleImageSource
 
 
+def first_frame(source: FrameSource) -> int:
+    """The source frame index a run starts at (--start x fps for a video; 0 otherwise)."""
+    return source.frame_range()[0] if isinstance(source, VideoSource) else 0
+
+
 def _count_after(total: int, opts: SourceOptions) -> int:
     """Frames left of `total` after taking every stride-th and capping at max_frames."""
     count = (total + opts.stride - 1) // opts.stride

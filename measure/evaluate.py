@@ -76,13 +76,14 @@ class EvalConfig:
 
 
 def engine_config(cfg: EvalConfig) -> EngineConfig:
-    """The engine settings an evaluation runs with: with oracle masks no screening or persistence stands
-    between the generator's labels and DSA, and the flow comes from the flow-only path (the labels
-    replace its mask, which `prepare` computes only there)."""
+    """The engine settings an evaluation runs with: with oracle masks no screening, bonnet cut or
+    persistence stands between the generator's labels and DSA, and the flow comes from the flow-only
+    path (the labels replace its mask, which `prepare` computes only there)."""
     engine = cfg.engine
     if cfg.masks == "gt":
         engine = replace(engine, screen=replace(engine.screen, enabled=False),
-                         persist=replace(engine.persist, enabled=False), motion_depth=False)
+                         persist=replace(engine.persist, enabled=False), motion_depth=False,
+                         bonnet=replace(engine.bonnet, enabled=False))
     return engine
 
 
@@ -346,7 +347,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
-            "persist": cfg.engine.persist.enabled,
+            "persist": engine_config(cfg).persist.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 

@@ -6,7 +6,7 @@ End to end per frame: static_net + dynamic_net (assumed to run on every frame: t
 T x iebins_step, plus the non-net stages (decode, preprocess, flow, mask, DSA, upsample, write) measured on this CPU and multiplied by the target's assumed CPU slowdown, or "not projected"
 when the target has none. Launch overheads, host-device copies and engine build are not modelled.
 That sum is the latency of one frame. `dimde-infer` runs four threads (decode; prepare = preprocess,
-flow and ego-motion; nets + masks + IEBins + DSA + upsample; write), so on a target with at least four
+flow, ego-motion and flow-only masks; nets + IEBins + DSA + upsample; write), so on a target with at least four
 CPU cores (the TX2 has six) frames leave at the pace of the slowest thread: the "pipelined" interval =
 max over threads of that thread's projected ms; the per-thread figures are in the result. The thread
 map follows the mask path: flow-only (the default), masks in the prepare thread; with `--motion-depth`

@@ -218,6 +218,7 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     from dimde_measure.evaluate import make_engine
     oracle = make_engine(load_bundle(tiny_bundle), EvalConfig(masks="gt", engine=EngineConfig(threads=1)))
     assert not oracle.cfg.screen.enabled and not oracle.cfg.persist.enabled and not oracle.cfg.motion_depth
+    assert not oracle.cfg.bonnet.enabled
     own = make_engine(load_bundle(tiny_bundle), EvalConfig(engine=EngineConfig(threads=1, motion_depth=True)))
     assert own.cfg.screen.enabled and own.cfg.persist.enabled and own.cfg.motion_depth
     with pytest.raises(DimdeError, match="masks"):

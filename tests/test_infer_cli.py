@@ -386,7 +386,7 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     from dimde_synth import SynthConfig, generate, write_sequence
 
     seq_dir = tmp_path / "seq"
-    write_sequence(generate(SynthConfig(height=96, width=320, frames=24, seed=7, scenario="targets10")), seq_dir)
+    write_sequence(generate(SynthConfig(height=96, width=320, frames=36, seed=7, scenario="targets10")), seq_dir)
     args = [seq_dir / "frames", "--bundle", tiny_bundle, "--quiet", "--threads", "1", "--save", "mask"]
     full = tmp_path / "full"
     assert _cli(*args, "--out", full).exit_code == 0
@@ -397,7 +397,10 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     # and so does the temporal fusion (on by default) change its depths
     assert _cli(*args, "--out", tmp_path / "not", "--no-temporal").exit_code == 0
     assert _masks_and_depths(tmp_path / "not") != ref
-    for cut in (7, 17):      # 17: frames before the replayed ones (history 6) are not run again
+    from dimde_infer import DepthEngine, EngineConfig
+    history = DepthEngine(tiny_bundle, EngineConfig(threads=1)).history_frames
+    assert history == 11                 # bonnet window 6 - 1, persistence 2 + 1, temporal fusion 3
+    for cut in (7, history + 6):         # the second: frames before the replayed ones are not run again
         out = tmp_path / f"cut{cut}"
         shutil.copytree(full, out)
         for d in ("depth", "mask"):
@@ -417,9 +420,9 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     shutil.copytree(tmp_path / "s_full", out)
     for d in ("depth", "mask"):
         for p in (out / d).glob("*.png"):
-            if int(p.stem) >= 18:      # 9 of 12 outputs kept: the replay (6 strides back) starts at frame 6
+            if int(p.stem) >= 30:      # 15 of 18 outputs kept: the replay (11 strides back) starts at frame 8
                 p.unlink()
-    lines = (out / "frames.jsonl").read_text().splitlines()[:9]
+    lines = (out / "frames.jsonl").read_text().splitlines()[:15]
     (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
     assert _cli(*strided, "--out", out, "--resume").exit_code == 0
     assert _masks_and_depths(out) == ref
@@ -430,7 +433,7 @@ def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path, stri
     """--camera-height keeps a running scale over the clip: a resumed run continues from the scale the
     frame before had (frames.jsonl), so it writes the same bytes as an uninterrupted one."""
     clip = REPO / "samples" / "udacity_solidWhiteRight_48f.mp4"
-    args = [clip, "--quiet", "--threads", "1", "--max-frames", "14", "--camera-height", "1.4", "--stride", str(stride)]
+    args = [clip, "--quiet", "--threads", "1", "--max-frames", "20", "--camera-height", "1.4", "--stride", str(stride)]
     full = tmp_path / "full"
     assert _cli(*args, "--out", full).exit_code == 0
     ref = _masks_and_depths(full)
@@ -439,7 +442,7 @@ def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path, stri
     assert sum(r["ground"]["found"] for r in records) >= 5 and len(set(scales)) >= 5, scales  # a moving scale
     summary = json.loads((full / "summary.json").read_text())["ground"]
     assert summary["frames_with_fallback_plane"] == sum(bool(r["ground"].get("fallback")) for r in records)
-    cut = 11                 # later than the frames a resume replays (persistence + temporal fusion: 6)
+    cut = 15                 # later than the frames a resume replays (bonnet, persistence, fusion: 11)
     out = tmp_path / "cut"
     shutil.copytree(full, out)
     for p in (out / "depth").glob("*.png"):

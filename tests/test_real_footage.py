@@ -148,7 +148,8 @@ def test_start_end_select_video_frames(tmp_path: Path) -> None:
 
 def test_resume_refuses_another_start_and_the_cli_refuses_zero_threads(tmp_path: Path) -> None:
     """A resumed folder made from --start 0.5 must not be continued from --start 1.0 (its frame
-    indices would mean other frames): one line, exit 2; --threads 0 is refused by the option itself."""
+    indices would mean other frames): one line, exit 2; no --start and --start 0 are one start; --threads 0
+    is refused by the option itself."""
     from click.testing import CliRunner
 
     from dimde_cli.infer import main
@@ -165,7 +166,11 @@ def test_resume_refuses_another_start_and_the_cli_refuses_zero_threads(tmp_path:
     again = CliRunner().invoke(main, base + ["--start", "0.5", "--end", "1.0", "--resume"])
     assert again.exit_code == 0, again.output
     moved = CliRunner().invoke(main, base + ["--start", "1.0", "--end", "1.5", "--resume"])
-    assert moved.exit_code == 2 and "start_s" in moved.output and "Traceback" not in moved.output
+    assert moved.exit_code == 2 and "first_frame" in moved.output and "Traceback" not in moved.output
+    same = CliRunner().invoke(main, [*base[:2], str(tmp_path / "n"), *base[3:], "--end", "0.5"])
+    assert same.exit_code == 0          # no --start and --start 0 are the same first frame
+    zero_start = CliRunner().invoke(main, [*base[:2], str(tmp_path / "n"), *base[3:], "--start", "0", "--end", "0.8", "--resume"])
+    assert zero_start.exit_code == 0, zero_start.output
     zero = CliRunner().invoke(main, base[:2] + [str(tmp_path / "z"), "--threads", "0"])
     assert zero.exit_code == 2 and not (tmp_path / "z").exists()
 

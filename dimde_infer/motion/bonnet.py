@@ -35,7 +35,8 @@ class BonnetConfig:
     min_scene_flow: float = 1.0  # median flow (px) below which a frame is no evidence (camera still)
     still_grey: float = 6.0      # grey-level change under which a pixel counts as unchanged (compression noise)
     bottom: float = 0.4          # only the bottom share of the image can hold the ego vehicle
-    min_share: float = 0.9       # share of the evidence frames a pixel must be still in
+    min_share: float = 0.8       # share of the evidence frames a pixel must be still in (5 of 6: one
+                                 # glitch frame, a bump or an exposure step, does not un-cut it)
     min_area: float = 0.01       # a still region smaller than this share of the image is not a bonnet
     min_bottom_cover: float = 0.5  # ... nor one covering less than this share of the bottom row
 
@@ -91,3 +92,12 @@ def cut_out(motion: MotionResult, vehicle: np.ndarray) -> MotionResult:
         labels, objects = keep_objects(labels, motion.objects, keep)   # relabelled 1..k
     return MotionResult(flow=motion.flow, residual=motion.residual, mask=(labels > 0).astype(np.uint8),
                         labels=labels, objects=objects, ego=motion.ego, timings=motion.timings)
+
+
+def not_static(motion: MotionResult | None, vehicle: np.ndarray | None) -> np.ndarray | None:
+    """uint8 [H, W] (the labels' size): 1 on moving objects and on the ego vehicle (bool [H, W] or None),
+    which are neither road for the plane fit nor scene for the temporal fusion; None when neither is known."""
+    mask = None if motion is None else motion.mask
+    if vehicle is None:
+        return mask
+    return vehicle.astype(np.uint8) if mask is None else (mask | vehicle).astype(np.uint8)
