@@ -10,17 +10,19 @@
 #   C "mixed2": from that average, the same mixed recipe with the trainer's faster settings (pose net at
 #     half size, photometric term at full resolution only; 1.5-1.75x the step rate) and a new seed;
 #   D "mixed3": from C's average, the same again with a new seed (each continued round + average lowered
-#     the real LiDAR error: docs/figures/snapshots.md);
-#   the shipped weights: the average of D's snapshots from step SNAP_FROM to STEPS_D.
+#     the real LiDAR error: docs/figures/snapshots.md), then its average;
+#   E "mixed4": from D's average, the same at a lower learning rate (3e-5) and a new seed;
+#   the shipped weights: the average of E's snapshots from step SNAP_FROM_E to STEPS_E.
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
-# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), SNAP_FROM (600), N_SEQ (480), THREADS (2),
+# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), STEPS_E (1400), SNAP_FROM (600),
+# SNAP_FROM_E (200), N_SEQ (480), THREADS (2),
 # SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -37,9 +39,9 @@ cat > "$WORK/config_a.json" <<JSON
            "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
 JSON
-mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES: the mixed recipe (phases B and C)
+mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR]: the mixed recipe (phases B to E)
   cat > "$1" <<JSON
-{"train": {"seed": $2, "batch_size": 8, "lr": 1e-4, "prior_steps": 0, "supervised_weight": 0.5,
+{"train": {"seed": $2, "batch_size": 8, "lr": ${5:-1e-4}, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
            "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": $3,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": $4}}}
@@ -48,6 +50,7 @@ JSON
 mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales
 mixed_config "$WORK/config_c.json" $((SEED + 2)) 0.5 1      # the faster trainer settings
 mixed_config "$WORK/config_d.json" $((SEED + 3)) 0.5 1
+mixed_config "$WORK/config_e.json" $((SEED + 4)) 0.5 1 3e-5
 
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
@@ -68,12 +71,12 @@ fi
 if [ "$STEPS_B" -gt 0 ]; then
   run mixed "$WORK/config_b.json" "$STEPS_B" --init "$WORK/prior/ckpt_last.pt" ${EXTRA_B:-}
 fi
-average() {  # average RUN OUT: the SWA of RUN's snapshots from SNAP_FROM on (at least two)
-  local snaps=() f n
+average() {  # average RUN OUT [FROM]: the SWA of RUN's snapshots from FROM (SNAP_FROM) on (at least two)
+  local snaps=() f n from="${3:-$SNAP_FROM}"
   for f in "$WORK/$1"/snap_*.pt; do
     [ -e "$f" ] || continue
     n="$(basename "$f" .pt)"; n="$((10#${n#snap_}))"
-    [ "$n" -ge "$SNAP_FROM" ] && snaps+=("$f")
+    [ "$n" -ge "$from" ] && snaps+=("$f")
   done
   if [ "${#snaps[@]}" -ge 2 ]; then
     python -m dimde_models.checkpoint --average "${snaps[@]}" "$2"
@@ -88,7 +91,11 @@ if [ "$STEPS_D" -gt 0 ] && [ -f "$WORK/averaged2.pt" ]; then
   run mixed3 "$WORK/config_d.json" "$STEPS_D" --init "$WORK/averaged2.pt" ${EXTRA_D:-}
   average mixed3 "$WORK/averaged3.pt"
 fi
-for f in "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
+if [ "$STEPS_E" -gt 0 ] && [ -f "$WORK/averaged3.pt" ]; then
+  run mixed4 "$WORK/config_e.json" "$STEPS_E" --init "$WORK/averaged3.pt" ${EXTRA_E:-}
+  average mixed4 "$WORK/averaged4.pt" "$SNAP_FROM_E"
+fi
+for f in "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
   if [ -f "$f" ]; then echo "weights to ship: $f (export with dimde-export)"; break; fi
 done
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt"
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt"
