@@ -499,8 +499,8 @@ class DepthEngine:
         self._last_image = p.motion_image
         vehicle = None
         if motion is not None and self.cfg.bonnet.enabled:
-            hw = motion.flow.shape[1::-1]          # both images resampled alike, from the motion size
-            vehicle = self._ego_vehicle.update(motion.flow, *(cv2.resize(im, hw, interpolation=cv2.INTER_AREA)
+            hw = motion.flow.shape[:2]             # both images resampled alike, from the motion size
+            vehicle = self._ego_vehicle.update(motion.flow, *(_resize(im, hw)
                                                               for im in (p.prev_motion_image, p.motion_image)))
             if vehicle is not None:
                 motion = cut_out(motion, vehicle)

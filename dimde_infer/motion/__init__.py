@@ -101,7 +101,8 @@ def _check_intrinsics(K: np.ndarray) -> np.ndarray:
 
 def motion_front(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
                  estimator: FlowEstimator | None = None) -> MotionFront:
-    """DIS flow and essential-matrix ego-motion of (previous, current) uint8 BGR [H, W, 3], K 3x3 (pixels)."""
+    """DIS flow and essential-matrix ego-motion of (previous, current) uint8 BGR [H, W, 3] (or grey
+    [H, W]), K 3x3 (pixels)."""
     t0 = time.perf_counter()
     flow = compute_flow(to_gray(prev_bgr), to_gray(cur_bgr), cfg, estimator)
     t1 = time.perf_counter()
@@ -138,7 +139,7 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
         raise InputError(f"depth shape {np.shape(depth)} differs from the frame's {cur_g.shape}")
     earlier = 0.0                       # ms of a front computed before this call
     if front is None:
-        front = motion_front(prev_bgr, cur_bgr, K, cfg, estimator)
+        front = motion_front(prev_g, cur_g, K, cfg, estimator)     # the greys, not converted again
     elif front.flow.shape[:2] != cur_g.shape:
         raise InputError(f"motion front flow shape {front.flow.shape[:2]} differs from the frame's {cur_g.shape}")
     else:
