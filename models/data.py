@@ -266,6 +266,11 @@ class AugmentConfig:
     hue: float = 0.05             # shift in turns of the colour wheel, [-h, h]
     crop_prob: float = 0.5
     max_rescale: float = 1.15     # zoom in by up to this factor, then crop back to the training size
+    # widen by a log-uniform factor in [1, max_stretch] (pixels become non-square, fx / fy = factor), then
+    # crop back: the squash the runtime's default fit gives a taller source (16:9 into a 10:3 net: 1.9,
+    # 4:3: 2.5), which square-pixel training frames never show
+    stretch_prob: float = 0.0
+    max_stretch: float = 2.5
     # camera-like degradations of the nets' inputs (rendered frames are sharper and cleaner than video)
     blur_prob: float = 0.0
     max_blur_sigma: float = 1.2   # pixels of the training size
@@ -339,13 +344,20 @@ def colour_jitter(rgb: np.ndarray, params: tuple[float, float, float, float]) ->
     return np.clip(x, 0.0, 1.0).astype(np.float32)
 
 
-def rescale_crop(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np.ndarray, scale: float,
-                 x0: int, y0: int, depth: np.ndarray
+def zoomed_size(hw: tuple[int, int], scale: tuple[float, float]) -> tuple[int, int]:
+    """(H, W) pixels of an image hw zoomed by scale = (x, y) factors >= 1 (never smaller than hw)."""
+    h, w = hw
+    return max(h, int(round(h * scale[1]))), max(w, int(round(w * scale[0])))
+
+
+def rescale_crop(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np.ndarray,
+                 scale: tuple[float, float], x0: int, y0: int, depth: np.ndarray
                  ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Zoom images [H, W, 3], flow [H, W, 2] (px), labels [H, W], GT depth float32 [H, W] (metres, nearest
-    neighbour: a zoom changes the focal length, not the depth) by scale, crop back at (x0, y0); adjust K."""
+    neighbour: a zoom changes the focal lengths, not the depth) by scale = (x, y) factors, crop back at
+    (x0, y0); adjust K (fx and fy apart: unequal factors make the pixels non-square)."""
     h, w = labels.shape
-    nh, nw = max(h, int(round(h * scale))), max(w, int(round(w * scale)))
+    nh, nw = zoomed_size((h, w), scale)
     sx, sy = nw / w, nh / h
 
     def crop(a: np.ndarray) -> np.ndarray:
@@ -450,14 +462,19 @@ class TripletDataset(Dataset):
     def _geometric(self, rng: np.random.Generator, images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray,
                    k: np.ndarray, depth: np.ndarray
                    ) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Random rescale + crop, then random horizontal flip (same for the triplet, flow, labels and K)."""
+        """Random rescale and stretch + crop, then random horizontal flip (same for the triplet, flow, labels
+        and K)."""
         aug = self.cfg.augment
         h, w = labels.shape
-        if aug.max_rescale > 1.0 and rng.random() < aug.crop_prob:
-            scale = rng.uniform(1.0, aug.max_rescale)
-            nh, nw = max(h, int(round(h * scale))), max(w, int(round(w * scale)))
+        zoom = rng.uniform(1.0, aug.max_rescale) if aug.max_rescale > 1.0 and rng.random() < aug.crop_prob else 1.0
+        stretch = 1.0
+        if aug.stretch_prob > 0.0 and aug.max_stretch > 1.0 and rng.random() < aug.stretch_prob:
+            stretch = float(np.exp(rng.uniform(0.0, np.log(aug.max_stretch))))
+        if zoom > 1.0 or stretch > 1.0:
+            nh, nw = zoomed_size((h, w), (zoom * stretch, zoom))
             x0, y0 = int(rng.integers(0, nw - w + 1)), int(rng.integers(0, nh - h + 1))
-            images, flow, labels, k, depth = rescale_crop(images, flow, labels, k, scale, x0, y0, depth)
+            images, flow, labels, k, depth = rescale_crop(images, flow, labels, k, (zoom * stretch, zoom), x0, y0,
+                                                          depth)
         if rng.random() < aug.flip_prob:
             images, flow, labels, k, depth = hflip(images, flow, labels, k, depth)
         return images, flow, labels, k, depth

@@ -211,6 +211,34 @@ def test_augmentation_flip_and_jitter(gt_seq):
     assert float(d["K"][0, 0]) > float(a["K"][0, 0])              # zoomed in: larger focal length
 
 
+def test_stretch_augmentation_keeps_the_geometry(gt_seq):
+    """A widened sample (non-square pixels, fx / fy > 1) still warps exactly with its own K: the previous
+    frame warped with the true depth and pose matches the target; the square-pixel K does not."""
+    from dimde_models.geometry import relative_pose, warp
+    path, seq = gt_seq
+    clips = open_clips(path, size=(H, W))
+    plain = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig.off()))
+    wide = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig(
+        flip_prob=0.0, jitter_prob=0.0, crop_prob=0.0, stretch_prob=1.0, max_stretch=2.5)))
+    index = 4
+    c, t = wide.items[index]
+    rel = relative_pose(torch.from_numpy(seq.poses[t])[None], torch.from_numpy(seq.poses[t - 1])[None]).float()
+    errors = {}
+    for name, ds in (("plain", plain), ("wide", wide)):
+        s = ds[(index, 3)]
+        depth = s["depth_gt"][None]
+        static = (s["labels"] == 0)[None, None] & (depth > 0)
+        for kname, k in (("own", s["K"]), ("square", plain[index]["K"])):
+            warped, valid = warp(s["prev"][None], depth.clamp(min=1e-3), rel, k[None], torch.inverse(k)[None])
+            keep = static & (valid > 0)
+            errors[name, kname] = float((warped - s["target"][None]).abs().mean(1, keepdim=True)[keep].mean())
+    k_wide = wide[(index, 3)]["K"]
+    assert float(k_wide[0, 0] / k_wide[1, 1]) > 1.05                 # the pixels are no longer square
+    assert float(k_wide[1, 1]) == pytest.approx(float(plain[index]["K"][1, 1]), rel=1e-6)
+    assert errors["wide", "own"] < 1.5 * errors["plain", "own"] + 0.005
+    assert errors["wide", "square"] > 2.0 * errors["wide", "own"]
+
+
 # ---------------------------------------------------------------- training
 
 
