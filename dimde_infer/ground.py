@@ -34,6 +34,11 @@ class GroundConfig:
     # (roll ~0, pitch a few degrees) and roads climb under ~6 degrees, so a steeper plane is the net's
     # depth leaning, not the road (25 admitted a 17-degree roll on a KITTI frame and doubled its height)
     max_tilt: float = 10.0
+    # degrees the normal may lean sideways (about the optical axis): camera roll plus road camber, each a
+    # degree or two on a car, while the pitch (max_tilt) also carries the mount's angle and the grade.
+    # A net's depth leans sideways where a road cannot (KITTI frames: 5-8 degrees, and the camera height
+    # it gives 29-42% too high); None: max_tilt alone bounds it
+    max_roll: float | None = 3.0
     min_inliers: float = 0.25            # share of the candidates the plane must explain
     # when no plane passes: one more fit at a looser tolerance / share (a net's road is noisier than 4%
     # of the height, and cars fill the lower image in traffic). Tuned on the KITTI raw drive (a plane in
@@ -82,10 +87,18 @@ def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.nda
     return np.stack([x, y, z], axis=1)
 
 
-def _ransac_inliers(pts: np.ndarray, rng: np.random.Generator, iterations: int, cos_tilt: float,
+def within_bounds(n: np.ndarray, cfg: GroundConfig) -> np.ndarray:
+    """Whether unit normals n [..., 3] (pointing down, +Y) lie within cfg's tilt and roll bounds (bool [...])."""
+    ok = n[..., 1] >= math.cos(math.radians(cfg.max_tilt))
+    if cfg.max_roll is not None:
+        ok &= np.abs(n[..., 0]) <= math.tan(math.radians(cfg.max_roll)) * n[..., 1]
+    return ok
+
+
+def _ransac_inliers(pts: np.ndarray, rng: np.random.Generator, iterations: int, cfg: GroundConfig,
                     tol: float) -> np.ndarray | None:
     """Inlier mask [N] of the best of `iterations` planes through random point triplets of pts [N, 3]
-    (normals within the tilt limit of the down axis; inlier: distance < tol x the plane's offset);
+    (normals within cfg's tilt and roll bounds; inlier: distance < tol x the plane's offset);
     all hypotheses scored at once. None if no triplet gives a usable plane."""
     tri = pts[rng.integers(0, len(pts), size=(iterations, 3))]          # [I, 3 points, 3]
     n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -94,7 +107,7 @@ def _ransac_inliers(pts: np.ndarray, rng: np.random.Generator, iterations: int, 
     n = n[ok] / norm[ok, None]
     n *= np.where(n[:, 1] < 0, -1.0, 1.0)[:, None]                     # normals point down (+Y)
     off = np.einsum("ij,ij->i", n, tri[ok, 0])
-    keep = n[:, 1] >= cos_tilt
+    keep = within_bounds(n, cfg)
     n, off = n[keep], off[keep]
     if len(n) == 0:
         return None
@@ -132,8 +145,7 @@ def _fit_plane(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: G
         pick = rng.choice(rows.size, cfg.max_samples, replace=False)
         rows, cols = rows[pick], cols[pick]
     pts = backproject(depth, K, rows, cols)
-    cos_tilt = math.cos(math.radians(cfg.max_tilt))
-    best = _ransac_inliers(pts, rng, cfg.iterations, cos_tilt, tol)
+    best = _ransac_inliers(pts, rng, cfg.iterations, cfg, tol)
     if best is None or int(best.sum()) < min_inliers * len(pts):
         return None
     # refit on the inliers: least squares plane through their centroid
@@ -144,7 +156,7 @@ def _fit_plane(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: G
     if n[1] < 0:
         n = -n
     off = float(n @ c)
-    if off <= 0 or n[1] < cos_tilt:
+    if off <= 0 or not within_bounds(n, cfg):
         return None
     share = float((np.abs(pts @ n - off) < tol * off).mean())
     return GroundFit(normal=(float(n[0]), float(n[1]), float(n[2])), height=off, inlier_share=share,

@@ -97,8 +97,30 @@ def test_fit_ground_refuses_a_plane_leaning_more_than_a_road_can() -> None:
     assert fit_ground(depth, K, None, GroundConfig(fallback_tol=None)) is None
     loose = fit_ground(depth, K, None, GroundConfig())   # the fallback may find a strip of it, level enough
     assert loose is None or (loose.fallback and loose.normal[1] >= np.cos(np.radians(10.0)))
-    leaning = fit_ground(depth, K, None, GroundConfig(max_tilt=25.0))
+    leaning = fit_ground(depth, K, None, GroundConfig(max_tilt=25.0, max_roll=None))
     assert leaning is not None and leaning.normal[0] == pytest.approx(np.sin(roll), abs=0.02)
+
+
+def test_fit_ground_bounds_the_roll_apart_from_the_pitch() -> None:
+    """A plane rolled by 6 degrees is within the 10-degree tilt bound but not the 3-degree roll bound (a
+    car's camera and the road's camber lean a degree or two); a plane pitched by 6 degrees passes both."""
+    K = camera.from_fov(96, 320, 80.0)
+    v, u = np.mgrid[0:96, 0:320].astype(np.float64)
+    x, y = (u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]
+    a = np.radians(6.0)
+
+    def plane(n_dot_ray: np.ndarray) -> np.ndarray:
+        return np.minimum(np.where(n_dot_ray > 1e-3, 1.65 / np.maximum(n_dot_ray, 1e-3), 80.0), 80.0).astype(np.float32)
+
+    rolled, pitched = plane(np.sin(a) * x + np.cos(a) * y), plane(np.cos(a) * y + np.sin(a) * 1.0)
+    strict = GroundConfig(fallback_tol=None)
+    assert GroundConfig().max_roll == 3.0
+    assert fit_ground(rolled, K, None, strict) is None
+    free = fit_ground(rolled, K, None, GroundConfig(fallback_tol=None, max_roll=None))
+    assert free is not None and free.normal[0] == pytest.approx(np.sin(a), abs=0.01)
+    fit = fit_ground(pitched, K, None, strict)
+    assert fit is not None and fit.normal[2] == pytest.approx(np.sin(a), abs=0.01)
+    assert fit.height == pytest.approx(1.65, rel=0.01)
 
 
 def test_fit_ground_refuses_a_scene_without_a_road() -> None:

@@ -38,7 +38,7 @@ class ScreenConfig:
     # the road-plane fit (its camera_height / momentum are not used here: only the plane is); strict
     # only and up to 25 degrees of tilt: screening was tuned on those planes (Udacity clip: outside-the-
     # cars mask 0.38% with them, 1.21% at the metric fit's 10 degrees), and no plane means nothing is dropped
-    ground: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=None, max_tilt=25.0))
+    ground: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=None, max_tilt=25.0, max_roll=None))
 
 
 @dataclass(frozen=True)
