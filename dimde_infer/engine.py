@@ -25,7 +25,7 @@ from .clock import StageClock
 from . import camera
 from .imaging import deblock, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
-from .ground import GroundConfig, GroundScale, fit_ground
+from .ground import GroundConfig, GroundScale, fit_ground, travel_direction
 from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
@@ -522,7 +522,7 @@ class DepthEngine:
         ground = None
         if self.cfg.ground.enabled and depth_net is not None:
             ground, g_scale = self._road_scale(depth_net * np.float32(scale), p.K_src, p.frame.shape[:2],
-                                               not_static(motion, vehicle), flags)
+                                               not_static(motion, vehicle), flags, motion)
             scale *= g_scale
             clock.lap("ground")
         if scale != 1.0 and depth_net is not None:
@@ -545,11 +545,12 @@ class DepthEngine:
         return fused, background, record
 
     def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
-                    keep_out: np.ndarray | None, flags: list[str]) -> tuple[dict[str, Any], float]:
+                    keep_out: np.ndarray | None, flags: list[str], motion: MotionResult | None
+                    ) -> tuple[dict[str, Any], float]:
         """Fit the road plane in net-size depth [H, W] (metres, model scale) outside keep_out (nonzero:
-        movers, the ego vehicle); (record, scale to apply)."""
+        movers, the ego vehicle), containing the direction of travel when the pair has a pose; (record, scale)."""
         K_net = scale_intrinsics(K_src, src_hw, depth.shape)
-        fit = fit_ground(depth, K_net, keep_out, self.cfg.ground)
+        fit = fit_ground(depth, K_net, keep_out, self.cfg.ground, None if motion is None else travel_direction(motion.ego))
         scale, used = self._ground.update(fit)
         state = self._ground.state()     # exact: --resume restores it from frames.jsonl (`restore_clip`)
         if fit is None:

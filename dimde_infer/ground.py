@@ -7,6 +7,11 @@ the camera's height in the depth's own units, h_fit. Rescaling by camera_height 
 metric (`--camera-height`); without a known height, rescaling to the clip's running height removes the
 frame-to-frame scale wobble. The scale is smoothed in log space over time; a frame with no plane keeps
 the running scale and is flagged, not guessed.
+
+A car drives along its road, so in a video the direction of travel (from the ego-motion) lies in the
+road plane: given it, the plane's normal is held perpendicular to it and the net's depth decides only
+the sideways lean and the height. A net's road leans forward or back by several degrees where its depth
+drifts with distance, and that lean, extrapolated to the camera, is what made the fitted height wrong.
 """
 from __future__ import annotations
 
@@ -18,6 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .errors import DimdeError
+from .motion.config import EgoMotion
 
 
 @dataclass(frozen=True)
@@ -39,6 +45,8 @@ class GroundConfig:
     # A net's depth leans sideways where a road cannot (KITTI frames: 5-8 degrees, and the camera height
     # it gives 29-42% too high); None: max_tilt alone bounds it
     max_roll: float | None = 3.0
+    # hold the normal perpendicular to the direction of travel when the ego-motion gives one (videos)
+    use_travel: bool = True
     min_inliers: float = 0.25            # share of the candidates the plane must explain
     # when no plane passes: one more fit at a looser tolerance / share (a net's road is noisier than 4%
     # of the height, and cars fill the lower image in traffic). Tuned on the KITTI raw drive (a plane in
@@ -71,12 +79,13 @@ class GroundFit:
     inlier_share: float
     candidates: int
     fallback: bool = False               # found by the looser fallback fit
+    travel: bool = False                 # the normal was held perpendicular to the direction of travel
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready dict."""
         return {"normal": [round(v, 5) for v in self.normal], "height": round(self.height, 5),
                 "inlier_share": round(self.inlier_share, 4), "candidates": self.candidates,
-                "fallback": self.fallback}
+                "fallback": self.fallback, "travel": self.travel}
 
 
 def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
@@ -96,12 +105,14 @@ def within_bounds(n: np.ndarray, cfg: GroundConfig) -> np.ndarray:
 
 
 def _ransac_inliers(pts: np.ndarray, rng: np.random.Generator, iterations: int, cfg: GroundConfig,
-                    tol: float) -> np.ndarray | None:
+                    tol: float, travel: np.ndarray | None = None) -> np.ndarray | None:
     """Inlier mask [N] of the best of `iterations` planes through random point triplets of pts [N, 3]
-    (normals within cfg's tilt and roll bounds; inlier: distance < tol x the plane's offset);
-    all hypotheses scored at once. None if no triplet gives a usable plane."""
+    (through point pairs and containing the unit direction `travel` [3] when given; normals within cfg's
+    tilt and roll bounds; inlier: distance < tol x the plane's offset); all hypotheses scored at once.
+    None if no sample gives a usable plane."""
     tri = pts[rng.integers(0, len(pts), size=(iterations, 3))]          # [I, 3 points, 3]
-    n = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    second = tri[:, 2] - tri[:, 0] if travel is None else np.broadcast_to(travel, tri[:, 0].shape)
+    n = np.cross(tri[:, 1] - tri[:, 0], second)
     norm = np.linalg.norm(n, axis=1)
     ok = norm > 1e-12                                                  # repeated or collinear points: none
     n = n[ok] / norm[ok, None]
@@ -115,20 +126,33 @@ def _ransac_inliers(pts: np.ndarray, rng: np.random.Generator, iterations: int, 
     return inl[:, int(np.argmax(inl.sum(0)))]
 
 
-def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig) -> GroundFit | None:
+def travel_direction(ego: EgoMotion) -> np.ndarray | None:
+    """Unit direction [3] the camera moved in, in the current frame's coordinates, from the pair's
+    ego-motion (X_prev = R X_cur + t); None unless its essential-matrix pose was used."""
+    if ego.mode != "essential" or ego.R is None or ego.t is None:
+        return None
+    d = np.asarray(ego.R, np.float64).T @ np.asarray(ego.t, np.float64)
+    norm = float(np.linalg.norm(d))
+    return None if norm < 1e-9 else d / norm
+
+
+def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig,
+               travel: np.ndarray | None = None) -> GroundFit | None:
     """RANSAC road plane in depth float32 [H, W] (any scale; 0 / non-finite invalid) with K 3x3 (pixels of
-    depth's size); mask [H, W] (nonzero = moving object) is left out. None when no plane explains enough,
-    at the strict tolerance nor at the fallback one."""
-    fit = _fit_plane(depth, K, mask, cfg, cfg.inlier_tol, cfg.min_inliers)
+    depth's size); mask [H, W] (nonzero = moving object) is left out; travel: the unit direction of travel
+    [3] (camera coordinates), which the plane then contains (cfg.use_travel). None when no plane explains
+    enough, at the strict tolerance nor at the fallback one."""
+    travel = travel if cfg.use_travel else None
+    fit = _fit_plane(depth, K, mask, cfg, cfg.inlier_tol, cfg.min_inliers, travel)
     if fit is None and cfg.fallback_tol is not None:
-        fit = _fit_plane(depth, K, mask, cfg, cfg.fallback_tol, cfg.fallback_min_inliers)
+        fit = _fit_plane(depth, K, mask, cfg, cfg.fallback_tol, cfg.fallback_min_inliers, travel)
         if fit is not None:
             fit = dataclasses.replace(fit, fallback=True)
-    return fit
+    return fit if fit is None or travel is None else dataclasses.replace(fit, travel=True)
 
 
 def _fit_plane(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig, tol: float,
-               min_inliers: float) -> GroundFit | None:
+               min_inliers: float, travel: np.ndarray | None = None) -> GroundFit | None:
     """One RANSAC + least-squares plane fit at inlier tolerance `tol` (share of the height) needing a
     `min_inliers` share of the candidates (see `fit_ground`)."""
     h, w = depth.shape
@@ -145,22 +169,32 @@ def _fit_plane(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: G
         pick = rng.choice(rows.size, cfg.max_samples, replace=False)
         rows, cols = rows[pick], cols[pick]
     pts = backproject(depth, K, rows, cols)
-    best = _ransac_inliers(pts, rng, cfg.iterations, cfg, tol)
+    best = _ransac_inliers(pts, rng, cfg.iterations, cfg, tol, travel)
     if best is None or int(best.sum()) < min_inliers * len(pts):
         return None
-    # refit on the inliers: least squares plane through their centroid
-    q = pts[best]
-    c = q.mean(0)
-    _, _, vt = np.linalg.svd(q - c, full_matrices=False)
-    n = vt[-1]
+    n, off = _refit(pts[best], travel)
     if n[1] < 0:
         n = -n
-    off = float(n @ c)
+        off = -off
     if off <= 0 or not within_bounds(n, cfg):
         return None
     share = float((np.abs(pts @ n - off) < tol * off).mean())
     return GroundFit(normal=(float(n[0]), float(n[1]), float(n[2])), height=off, inlier_share=share,
                      candidates=int(len(pts)))
+
+
+def _refit(q: np.ndarray, travel: np.ndarray | None) -> tuple[np.ndarray, float]:
+    """Least-squares plane (unit normal [3], offset) through inlier points q [N, 3]; with a unit travel
+    direction [3], the best plane containing that direction (a line fit in the plane normal to it)."""
+    c = q.mean(0)
+    d = q - c
+    if travel is None:
+        n = np.linalg.svd(d, full_matrices=False)[2][-1]
+    else:
+        basis = np.linalg.svd(travel[None, :])[2][1:]                   # [2, 3] orthonormal, normal to travel
+        v = np.linalg.svd(d @ basis.T, full_matrices=False)[2][-1]      # the line's normal in that plane
+        n = v @ basis
+    return n, float(n @ c)
 
 
 class GroundScale:

@@ -123,6 +123,33 @@ def test_fit_ground_bounds_the_roll_apart_from_the_pitch() -> None:
     assert fit.height == pytest.approx(1.65, rel=0.01)
 
 
+def test_fit_ground_holds_the_normal_perpendicular_to_the_travel() -> None:
+    """Given the direction of travel, the plane contains it: a road pitched by 4 degrees is found with
+    its normal exactly perpendicular to a travel along it; travelling along the optical axis instead,
+    the normal is held level (perpendicular to that axis) whatever the depth's lean."""
+    from dimde_infer.ground import travel_direction
+    from dimde_infer.motion.config import EgoMotion
+    K = camera.from_fov(96, 320, 80.0)
+    v, u = np.mgrid[0:96, 0:320].astype(np.float64)
+    a = np.radians(4.0)
+    n_dot_ray = np.cos(a) * (v - K[1, 2]) / K[1, 1] + np.sin(a)
+    depth = np.minimum(np.where(n_dot_ray > 1e-3, 1.65 / np.maximum(n_dot_ray, 1e-3), 80.0), 80.0).astype(np.float32)
+    along = np.array([0.0, -np.sin(a), np.cos(a)])
+    cfg = GroundConfig(fallback_tol=None)
+    fit = fit_ground(depth, K, None, cfg, along)
+    assert fit is not None and fit.travel and fit.to_dict()["travel"] is True
+    assert abs(np.dot(fit.normal, along)) < 1e-9 and fit.height == pytest.approx(1.65, rel=0.01)
+    axis = np.array([0.0, 0.0, 1.0])
+    held = fit_ground(depth, K, None, GroundConfig(inlier_tol=0.2, fallback_tol=None), axis)
+    assert held is not None and abs(held.normal[2]) < 1e-9
+    free = fit_ground(depth, K, None, cfg)
+    assert free is not None and not free.travel and free.normal[2] == pytest.approx(np.sin(a), abs=0.01)
+    assert fit_ground(depth, K, None, GroundConfig(fallback_tol=None, use_travel=False), axis).travel is False
+    ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, -1.0]))
+    np.testing.assert_allclose(np.abs(travel_direction(ego)), axis)
+    assert travel_direction(EgoMotion(mode="magnitude")) is None
+
+
 def test_fit_ground_refuses_a_scene_without_a_road() -> None:
     K = camera.from_fov(96, 320, 80.0)
     wall = np.full((96, 320), 5.0, np.float32)               # a fronto-parallel wall fills the view
