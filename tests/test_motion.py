@@ -449,3 +449,27 @@ def test_bad_inputs_raise_user_errors() -> None:
         FlowEstimator("slowest")
     with pytest.raises(InputError):
         MotionConfig(photo_scale=3)                   # must divide residual_step (4)
+
+
+def test_ego_motion_keeps_the_corners_and_ignores_blank_sky_flow() -> None:
+    """A road seen while driving 0.5 m forward, under a blank sky whose flow is the smooth spread a
+    flow method leaves there: the pose from the grid's corners is the forward motion; the same grid
+    with every point (corner_texture 0) is pulled sideways by the sky."""
+    from dimde_infer.motion.ego import estimate_ego
+    h, w = 192, 640
+    K = np.array([[320.0, 0, 320], [0, 320, 96], [0, 0, 1]])
+    rng = np.random.default_rng(0)
+    gray = np.full((h, w), 128, np.uint8)
+    gray[h // 2:] = cv2.GaussianBlur((rng.random((h // 2, w)) * 255).astype(np.uint8), (0, 0), 1.0)
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    z = np.where(v > 100, 1.5 * 320 / np.maximum(v - 96, 1), 50.0)       # road 1.5 m below the camera
+    x, y, zp = (u - 320) / 320 * z, (v - 96) / 320 * z, z + 0.5          # X_prev = X_cur + (0, 0, 0.5)
+    flow = np.stack([320 * x / zp + 320 - u, 320 * y / zp + 96 - v], -1).astype(np.float32)
+    flow[: h // 2] = (2.5, 0.4)
+    corners = estimate_ego(flow, K, MotionConfig(), gray)
+    assert corners.mode == "essential"
+    np.testing.assert_allclose(np.abs(corners.t), [0.0, 0.0, 1.0], atol=1e-3)
+    every = estimate_ego(flow, K, MotionConfig(corner_texture=0.0), gray)
+    assert abs(every.t[0]) > 0.05
+    with pytest.raises(InputError, match="corner_texture"):
+        MotionConfig(corner_texture=-1.0)

@@ -104,9 +104,10 @@ def motion_front(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: 
     """DIS flow and essential-matrix ego-motion of (previous, current) uint8 BGR [H, W, 3] (or grey
     [H, W]), K 3x3 (pixels)."""
     t0 = time.perf_counter()
-    flow = compute_flow(to_gray(prev_bgr), to_gray(cur_bgr), cfg, estimator)
+    cur_gray = to_gray(cur_bgr)
+    flow = compute_flow(to_gray(prev_bgr), cur_gray, cfg, estimator)
     t1 = time.perf_counter()
-    ego = estimate_ego(flow, _check_intrinsics(K), cfg)
+    ego = estimate_ego(flow, _check_intrinsics(K), cfg, cur_gray)
     return MotionFront(flow=flow, ego=ego, flow_ms=1e3 * (t1 - t0), ego_ms=1e3 * (time.perf_counter() - t1))
 
 

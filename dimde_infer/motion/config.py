@@ -35,7 +35,13 @@ class MotionConfig:
     ransac_max_iters: int = 500       # RANSAC iteration cap
     ransac_method: str = "usac"       # "usac" (OpenCV USAC: RANSAC with local optimisation) or "ransac"
     max_vote_points: int = 64         # inliers used for the cheirality vote among E's four poses
-    grid_step: int = 16               # spacing of the flow correspondences used for the pose (px)
+    grid_step: int = 8                # spacing of the flow correspondences used for the pose (px) ...
+    corner_texture: float = 1.0       # ... of which only those at corners (the smaller eigenvalue of the
+                                      # grey image's structure tensor, grey levels / px, as min_texture):
+                                      # flow is fixed in both directions only there, and sky or blank road
+                                      # flow made the pose slide sideways (Udacity clip: |t_x| > 0.5 in 132
+                                      # of 220 pairs with every point of a 16-px grid, 44 with these two);
+                                      # 0 = every point
     border_px: int = 8                # margin left out of the correspondence grid (px)
     min_points: int = 24              # fewest correspondences for an essential matrix
     min_inlier_ratio: float = 0.35    # below this the pose is rejected (fallback: raw magnitude)
@@ -71,6 +77,8 @@ class MotionConfig:
         if self.residual_step < 1 or self.photo_scale < 1 or self.residual_step % self.photo_scale:
             raise InputError(f"photo_scale ({self.photo_scale}) must be >= 1 and divide residual_step "
                              f"({self.residual_step})")
+        if self.corner_texture < 0:
+            raise InputError(f"corner_texture must be >= 0, got {self.corner_texture}")
 
     def min_area(self, height: int, width: int) -> int:
         """Smallest kept object area (pixels) for an image of height x width pixels."""

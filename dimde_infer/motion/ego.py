@@ -7,12 +7,27 @@ import numpy as np
 from .config import EgoMotion, MotionConfig
 
 
-def _grid_correspondences(flow: np.ndarray, cfg: MotionConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Grid points in cur and their flow end points in prev: two float64 [N, 2] arrays (pixels)."""
+def corner_strength(gray: np.ndarray, block: int = 5) -> np.ndarray:
+    """Square root of the smaller eigenvalue of the block-mean structure tensor of grey uint8 [H, W]:
+    float32 [H, W], grey levels / px; large only where the image varies in two directions (a corner)."""
+    g = gray.astype(np.float32)
+    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
+    sxx, syy, sxy = (cv2.blur(a, (block, block)) for a in (gx * gx, gy * gy, gx * gy))
+    lam = 0.5 * (sxx + syy - np.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
+    return np.sqrt(np.maximum(lam, 0.0))
+
+
+def _grid_correspondences(flow: np.ndarray, cfg: MotionConfig, gray: np.ndarray | None = None
+                          ) -> tuple[np.ndarray, np.ndarray]:
+    """Grid points in cur and their flow end points in prev: two float64 [N, 2] arrays (pixels); with
+    cur's grey image uint8 [H, W], only the points at corners (cfg.corner_texture)."""
     h, w = flow.shape[:2]
     b, s = cfg.border_px, max(1, cfg.grid_step)
     ys, xs = np.mgrid[b:max(b + 1, h - b):s, b:max(b + 1, w - b):s]
     ys, xs = ys.ravel(), xs.ravel()
+    if gray is not None and cfg.corner_texture > 0 and len(ys) > 0:
+        keep = corner_strength(gray)[ys, xs] >= cfg.corner_texture
+        ys, xs = ys[keep], xs[keep]
     f = flow[ys, xs].astype(np.float64)
     p_cur = np.stack([xs, ys], axis=1).astype(np.float64)
     p_prev = p_cur + f
@@ -54,13 +69,14 @@ def _pose_from_essential(E: np.ndarray, K: np.ndarray, p_cur: np.ndarray,
     return R, (t if front >= behind else -t)
 
 
-def estimate_ego(flow: np.ndarray, K: np.ndarray, cfg: MotionConfig) -> EgoMotion:
-    """Relative camera motion from grid flow (pixels of the flow's image).
+def estimate_ego(flow: np.ndarray, K: np.ndarray, cfg: MotionConfig, gray: np.ndarray | None = None) -> EgoMotion:
+    """Relative camera motion from grid flow (pixels of the flow's image); gray: the current frame's grey
+    image uint8 [H, W] at the flow's size, to keep only the grid points at corners (cfg.corner_texture).
 
     mode is "essential" (pose used), "rotation" (camera only rotates: rotation-compensated magnitude)
     or "magnitude" (camera still, or pose estimation failed: raw flow magnitude).
     """
-    p_cur, p_prev = _grid_correspondences(flow, cfg)
+    p_cur, p_prev = _grid_correspondences(flow, cfg, gray)
     info = EgoMotion(n_points=int(len(p_cur)))
     if len(p_cur) < cfg.min_points:
         info.reason = "too few correspondences"
