@@ -17,6 +17,7 @@ CLASSES = ("vehicle", "pedestrian", "animal")
 
 
 SPEEDS = ("low", "medium", "high")
+LAYOUTS = ("street", "varied")          # SynthConfig.layout
 
 
 # width (X), height (Y), length (Z) in metres of an object whose heading is +Z.
@@ -103,6 +104,10 @@ class SynthConfig:
     lighting: float = 1.0                 # global brightness gain (a random +-15 % per scene on top)
     max_depth: float = 150.0              # metres; farther hits get depth 0 (invalid)
     backdrop_distance: float = 80.0       # metres beyond the last camera position; <= 0: no backdrop
+    # "street": buildings in a near-continuous row on both sides (the scenario tables use it); "varied":
+    # each side is a row, a row set far back or open ground, rows break for cross streets and open lots,
+    # and the backdrop stands 40-200 m away, so far structure (25-80 m) is seen, as on real roads
+    layout: str = "street"
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a sequence, with a one-line message."""
@@ -133,6 +138,8 @@ class SynthConfig:
             raise DimdeError("focal ratios must be > 0")
         if not self.lighting > 0:
             raise DimdeError(f"lighting must be > 0, got {self.lighting}")
+        if self.layout not in LAYOUTS:
+            raise DimdeError(f"unknown layout {self.layout!r}; choose one of: {', '.join(LAYOUTS)}")
         if not self.max_depth > 1:
             raise DimdeError(f"max_depth must be > 1 m, got {self.max_depth}")
 
@@ -294,16 +301,28 @@ def _jitter_colour(rng: np.random.Generator, palette: np.ndarray) -> tuple[float
     return tuple(float(x) for x in np.clip(c, 0.03, 0.97))
 
 
-def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float) -> list[_Box]:
+def _side_style(rng: np.random.Generator, layout: str) -> tuple[bool, tuple[float, float], float]:
+    """One side of a street: (has buildings, setback range beyond the sidewalk in metres, chance of a
+    long break before each building)."""
+    if layout == "street":
+        return True, (0.3, 9.0), 0.0
+    style = rng.choice(3, p=(0.5, 0.25, 0.25))            # a row / a row set far back / open ground
+    return bool(style != 2), ((0.3, 9.0) if style == 0 else (8.0, 40.0)), 0.15
+
+
+def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout: str = "street") -> list[_Box]:
     """Static buildings along both sides of the road between z_min and z_max (metres)."""
     boxes: list[_Box] = []
     for side in (-1.0, 1.0):
-        z = z_min
+        built, setback, long_break = _side_style(rng, layout)
+        z = z_min if built else z_max
         while z < z_max:
             if rng.random() < 0.2:
                 z += float(rng.uniform(2.0, 8.0))            # a gap between buildings
+            if long_break > 0 and rng.random() < long_break:
+                z += float(rng.uniform(12.0, 60.0))          # a cross street or an open lot
             length = float(rng.uniform(6.0, 22.0))
-            inner = SIDEWALK_OUTER + float(rng.uniform(0.3, 9.0))
+            inner = SIDEWALK_OUTER + float(rng.uniform(*setback))
             thick = float(rng.uniform(8.0, 14.0))
             height = float(rng.uniform(4.0, 22.0))
             centre = (side * (inner + 0.5 * thick), -0.5 * height, z + 0.5 * length)
@@ -453,9 +472,12 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
     K = intrinsics(cfg)
     poses = np.stack([_camera_pose(cam, t) for t in range(cfg.frames)])
     z_last = float(poses[-1, 2, 3])
-    backdrop_z = z_last + cfg.backdrop_distance if cfg.backdrop_distance > 0 else None
+    distance = cfg.backdrop_distance
+    if cfg.layout == "varied" and distance > 0:
+        distance = float(rng_bld.uniform(40.0, 200.0))
+    backdrop_z = z_last + distance if distance > 0 else None
     z_far = backdrop_z if backdrop_z is not None else z_last + cfg.max_depth
-    buildings = _make_buildings(rng_bld, -40.0, z_far)
+    buildings = _make_buildings(rng_bld, -40.0, z_far, cfg.layout)
     skyline = tuple((float(a), float(f), float(p)) for a, f, p in zip(
         rng_light.uniform(0.5, 4.0, 3), rng_light.uniform(0.01, 0.08, 3), rng_light.uniform(0, 2 * math.pi, 3)))
     skyline_base = float(rng_light.uniform(4.0, 14.0))

@@ -345,3 +345,32 @@ def test_cli_writes_and_rejects(tmp_path) -> None:
     res = runner.invoke(synth_main, ["--list-scenarios"])
     assert res.exit_code == 0 and all(name in res.output for name in SCENARIOS)
     assert "same-speed" in runner.invoke(synth_main, ["--help"]).output
+
+
+def test_varied_layout_opens_the_street() -> None:
+    """The varied layout shows far structure the street layout rarely has (open sides, buildings set
+    back, a backdrop up to 200 m away), deterministically by seed; street stays the default."""
+    assert SynthConfig().layout == "street"
+
+    def far_share(layout: str) -> float:
+        shares = []
+        for seed in range(6):
+            d = generate(SynthConfig(height=48, width=160, frames=1, seed=seed, scenario="static",
+                                     layout=layout)).depth[0]
+            shares.append(float((d[d > 0] > 40.0).mean()))
+        return float(np.mean(shares))
+
+    assert far_share("varied") > 1.25 * far_share("street")      # 0.26 against 0.18
+    a, b = (generate(SynthConfig(height=48, width=160, frames=1, seed=3, layout="varied")) for _ in range(2))
+    assert np.array_equal(a.frames, b.frames)
+    with pytest.raises(DimdeError, match="unknown layout"):
+        SynthConfig(layout="city")
+
+
+def test_cli_layout_option(tmp_path) -> None:
+    res = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "v"), "--frames", "1", "--size", "96x32",
+                                          "--layout", "varied", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert read_sequence(tmp_path / "v").meta["config"]["layout"] == "varied"
+    res = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "w"), "--layout", "city"])
+    assert res.exit_code == 2 and "Traceback" not in res.output
