@@ -687,6 +687,7 @@ def _ground_summary(engine: DepthEngine, records: list) -> dict[str, Any] | None
     return {"camera_height_m": g.camera_height, "metric": g.camera_height is not None,
             "frames": len(records), "frames_with_plane": len(found), "frames_without_plane": len(records) - len(found),
             "frames_with_fallback_plane": sum(bool(r.get("fallback")) for r in found),
+            "frames_with_travel_plane": sum(bool(r.get("travel")) for r in found),
             "median_camera_height": med("camera_height"), "median_inlier_share": med("inlier_share"),
             "median_plane_height_model_units": med("height"),
             "note": ("depth scaled so the fitted road plane lies camera_height_m below the camera" if g.camera_height
