@@ -25,7 +25,8 @@ from .clock import StageClock
 from . import camera
 from .imaging import deblock, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
-from .ground import GroundConfig, GroundScale, fit_ground, travel_direction
+from .ground import GroundConfig, GroundScale
+from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
@@ -240,6 +241,7 @@ class PreparedFrame:
     front: MotionFront | None
     flags: list[str]
     clock: StageClock
+    road: RoadDirection | None = None    # the road's vanishing point, when the road-plane scale is on
 
 
 class DepthEngine:
@@ -476,7 +478,11 @@ class DepthEngine:
             front = motion_front(prev_img, motion_img, K_motion, self.cfg.motion, self._flow)
             clock.add("flow", front.flow_ms + front.ego_ms)
             clock.lap("_motion")
-        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, front, flags, clock)
+        road = None
+        if self.cfg.ground.enabled and self.cfg.ground.use_travel:
+            road = road_direction(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), K_src, self.cfg.ground.horizon)
+            clock.lap("horizon")
+        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, front, flags, clock, road)
 
     def infer(self, p: "PreparedFrame") -> FrameResult:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
@@ -521,8 +527,10 @@ class DepthEngine:
             clock.lap("deblock")
         ground = None
         if self.cfg.ground.enabled and depth_net is not None:
-            ground, g_scale = self._road_scale(depth_net * np.float32(scale), p.K_src, p.frame.shape[:2],
-                                               not_static(motion, vehicle), flags, motion)
+            K_ground = scale_intrinsics(p.K_src, p.frame.shape[:2], depth_net.shape)
+            ground, g_scale = self._ground.step(depth_net * np.float32(scale), K_ground, not_static(motion, vehicle),
+                                                p.road, None if motion is None else motion.ego)
+            flags.extend([] if ground["found"] else ["no_ground_plane"])
             scale *= g_scale
             clock.lap("ground")
         if scale != 1.0 and depth_net is not None:
@@ -543,21 +551,6 @@ class DepthEngine:
             good = np.isfinite(depth) & (depth > 0)
             background = (background * np.where(good, fused / np.where(good, depth, 1), 1)).astype(np.float32)
         return fused, background, record
-
-    def _road_scale(self, depth: np.ndarray, K_src: np.ndarray, src_hw: tuple[int, int],
-                    keep_out: np.ndarray | None, flags: list[str], motion: MotionResult | None
-                    ) -> tuple[dict[str, Any], float]:
-        """Fit the road plane in net-size depth [H, W] (metres, model scale) outside keep_out (nonzero:
-        movers, the ego vehicle), containing the direction of travel when the pair has a pose; (record, scale)."""
-        K_net = scale_intrinsics(K_src, src_hw, depth.shape)
-        fit = fit_ground(depth, K_net, keep_out, self.cfg.ground, None if motion is None else travel_direction(motion.ego))
-        scale, used = self._ground.update(fit)
-        state = self._ground.state()     # exact: --resume restores it from frames.jsonl (`restore_clip`)
-        if fit is None:
-            flags.append("no_ground_plane")
-            return {"found": False, "scale": scale, "state": state}, scale
-        return {"found": True, **fit.to_dict(), "used": used, "scale": round(scale, 6),
-                "camera_height": round(fit.height * scale, 4), "state": state}, scale
 
     def restore_clip(self, record: Mapping[str, Any]) -> None:
         """Continue a clip after the frame whose frames.jsonl record this is: the road-plane scale's

@@ -17,12 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Mapping
 
 import numpy as np
 
 from .errors import DimdeError
+from .horizon import HorizonConfig, RoadDirection
 from .motion.config import EgoMotion
 
 
@@ -45,8 +46,10 @@ class GroundConfig:
     # A net's depth leans sideways where a road cannot (KITTI frames: 5-8 degrees, and the camera height
     # it gives 29-42% too high); None: max_tilt alone bounds it
     max_roll: float | None = 3.0
-    # hold the normal perpendicular to the direction of travel when the ego-motion gives one (videos)
+    # hold the normal perpendicular to the road's direction: its vanishing point in the frame (horizon.py),
+    # else the ego-motion's direction of travel (videos); False: the net's depth alone sets the pitch
     use_travel: bool = True
+    horizon: HorizonConfig = field(default_factory=HorizonConfig)
     min_inliers: float = 0.25            # share of the candidates the plane must explain
     # when no plane passes: one more fit at a looser tolerance / share (a net's road is noisier than 4%
     # of the height, and cars fill the lower image in traffic). Tuned on the KITTI raw drive (a plane in
@@ -218,6 +221,28 @@ class GroundScale:
         """Continue from `state()` of the frame before (e.g. read back from frames.jsonl on --resume)."""
         self._log_scale = None if state.get("log_scale") is None else float(state["log_scale"])
         self._ref_height = None if state.get("ref_height") is None else float(state["ref_height"])
+
+    def step(self, depth: np.ndarray, K: np.ndarray, keep_out: np.ndarray | None, road: RoadDirection | None,
+             ego: EgoMotion | None) -> tuple[dict[str, Any], float]:
+        """Fit this frame's plane in depth float32 [H, W] with K (pixels of depth's size) outside keep_out,
+        containing the road's direction (its vanishing point, else the ego-motion's travel; when no plane
+        contains it, the free fit), and update the running scale: (the frame's JSON record, the scale)."""
+        tries = [("vanishing_point", None if road is None else road.direction),
+                 ("ego_motion", None if ego is None else travel_direction(ego)), (None, None)]
+        fit, source = None, None
+        for source, travel in [(name, d) for name, d in tries if d is not None or name is None]:
+            fit = fit_ground(depth, K, keep_out, self.cfg, travel)   # no plane along it: the next, then free
+            if fit is not None:
+                break
+        scale, used = self.update(fit)
+        state = self.state()             # exact: --resume restores it from frames.jsonl (`restore`)
+        if fit is None:
+            return {"found": False, "scale": scale, "state": state}, scale
+        extra = {"travel_source": source if fit.travel else None}
+        if road is not None:
+            extra["vanishing_point"] = [round(road.point[0], 2), round(road.point[1], 2)]
+        return {"found": True, **fit.to_dict(), **extra, "used": used, "scale": round(scale, 6),
+                "camera_height": round(fit.height * scale, 4), "state": state}, scale
 
     def update(self, fit: GroundFit | None) -> tuple[float, bool]:
         """(scale to multiply this frame's depth by, whether this frame's plane was used)."""

@@ -292,7 +292,7 @@ def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path, monkeypatch: py
     assert k["metrics"]["scalings"]["median"]["boundary"]["frames"] == 0   # sparse LiDAR: no boundary band
     # --camera-height: the metric row says in how many frames a road plane set the scale (here: the
     # first frame's fit is replaced by a plane, the second finds none)
-    import dimde_infer.engine as engine_mod
+    import dimde_infer.ground as ground_mod
     from dimde_infer.ground import GroundFit
 
     calls = []
@@ -301,12 +301,13 @@ def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path, monkeypatch: py
         calls.append(1)
         return GroundFit(normal=(0.0, 1.0, 0.0), height=2.0, inlier_share=0.5, candidates=100) if len(calls) == 1 else None
 
-    monkeypatch.setattr(engine_mod, "fit_ground", one_plane)
+    monkeypatch.setattr(ground_mod, "fit_ground", one_plane)
     res = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--data", str(DATA / "kitti_object"), "--iterations", "1",
                               "--camera-height", "1.65", "--json", str(out), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert json.loads(out.read_text())["results"]["kitti"]["road_plane"] == {"found": 1, "frames": 2}
-    assert "road plane found in 1 of 2 frames" in res.output and len(calls) == 2
+    # the second frame tries the plane along its road's direction, then the free one: no plane either way
+    assert "road plane found in 1 of 2 frames" in res.output and len(calls) >= 2
 
 
 def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:
