@@ -13,7 +13,7 @@ and the ego-motion's with outliers of tens of degrees.
 Method: line segments (OpenCV's LSD) below the principal point, long and slanted (a road's lines
 converge from the lower corners; horizontal and vertical ones are mostly buildings and cars), then
 RANSAC over segment pairs: the intersection that most segment length points at, within a tolerance
-angle. Accepted only when enough of the length agrees and the direction is within `max_off_axis` of
+angle, with lines reaching it from both sides (one kerb and a fence meet anywhere). Accepted only when enough of the length agrees and the direction is within `max_off_axis` of
 the optical axis and `max_pitch` above or below it (a road ahead, not a wall's or a lorry's edges).
 """
 from __future__ import annotations
@@ -40,7 +40,8 @@ class HorizonConfig:
     iterations: int = 300
     tolerance: float = 1.5            # a segment supports a point its line passes within this angle of
     min_segments: int = 6
-    min_support: float = 0.3          # share of the kept segments' length that must support the point
+    min_support: float = 0.3          # share of the kept segments' length that must support the point ...
+    min_side: float = 0.15            # ... with at least this share of it from either side of the point
     max_off_axis: float = 25.0        # degrees between the road's direction and the optical axis ...
     max_pitch: float = 10.0           # ... and above or below it (a camera's mount and the road's grade)
     seed: int = 0
@@ -108,7 +109,11 @@ def road_direction(gray: np.ndarray, K: np.ndarray, cfg: HorizonConfig) -> RoadD
     vp = vp[ok, :2] / vp[ok, 2:]
     to = vp[:, None, :] - mid[None]                                                     # [I, N, 2]
     cos = np.abs((to * unit[None]).sum(-1)) / (np.linalg.norm(to, axis=-1) + 1e-9)
-    support = ((cos > math.cos(math.radians(cfg.tolerance))) * length[None]).sum(1)
+    agree = (cos > math.cos(math.radians(cfg.tolerance))) * length[None]              # [I, N] supporting length
+    left = (agree * (mid[None, :, 0] < vp[:, None, 0])).sum(1)
+    support = agree.sum(1)
+    # a road's lines reach its vanishing point from both sides (kerbs, markings, edges left and right)
+    support = np.where(np.minimum(left, support - left) >= cfg.min_side * support, support, 0.0)
     best = int(np.argmax(support))
     share = float(support[best] / length.sum())
     if share < cfg.min_support:
