@@ -23,7 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .errors import DimdeError
-from .horizon import HorizonConfig, RoadDirection
+from .horizon import HorizonConfig, RoadDirection, plausible_road
 from .motion.config import EgoMotion
 
 
@@ -70,6 +70,8 @@ class GroundConfig:
             raise DimdeError("ground config: top and min_inliers must be in (0, 1), inlier_tol > 0")
         if self.fallback_tol is not None and not (self.fallback_tol > 0 and 0.0 < self.fallback_min_inliers < 1.0):
             raise DimdeError("ground config: fallback_tol must be > 0 and fallback_min_inliers in (0, 1)")
+        if not 0.0 < self.max_tilt < 90.0 or (self.max_roll is not None and not 0.0 <= self.max_roll < 90.0):
+            raise DimdeError("ground config: max_tilt must be in (0, 90) degrees and max_roll in [0, 90)")
 
 
 @dataclass(frozen=True)
@@ -227,10 +229,12 @@ class GroundScale:
         """Fit this frame's plane in depth float32 [H, W] with K (pixels of depth's size) outside keep_out,
         containing the road's direction (its vanishing point, else the ego-motion's travel; when no plane
         contains it, the free fit), and update the running scale: (the frame's JSON record, the scale)."""
+        travel = None if ego is None else travel_direction(ego)
         tries = [("vanishing_point", None if road is None else road.direction),
-                 ("ego_motion", None if ego is None else travel_direction(ego)), (None, None)]
+                 ("ego_motion", travel if travel is not None and plausible_road(travel, self.cfg.horizon) else None)]
+        tries = [(name, d) for name, d in tries if d is not None and self.cfg.use_travel] + [(None, None)]
         fit, source = None, None
-        for source, travel in [(name, d) for name, d in tries if d is not None or name is None]:
+        for source, travel in tries:
             fit = fit_ground(depth, K, keep_out, self.cfg, travel)   # no plane along it: the next, then free
             if fit is not None:
                 break

@@ -7,8 +7,8 @@ normal perpendicular to it: the net's depth then decides only the plane's sidewa
 not its pitch (a net's road leans forward or back by several degrees where its depth drifts with
 distance, and extrapolated to the camera that lean sets a wrong camera height). Unlike the ego-motion's
 direction of travel it needs one frame; on the KITTI raw drive and the Udacity clip the two agree to
-0.8-0.9 degrees of pitch (median), the vanishing point's varying 0.2-0.5 degrees from frame to frame
-and the ego-motion's with outliers of tens of degrees.
+0.73 and 0.91 degrees of pitch (median), the vanishing point's varying 0.2-0.5 degrees from frame to
+frame and the ego-motion's with outliers of tens of degrees.
 
 Method: line segments (OpenCV's LSD) below the principal point, long and slanted (a road's lines
 converge from the lower corners; horizontal and vertical ones are mostly buildings and cars), then
@@ -48,9 +48,10 @@ class HorizonConfig:
 
     def __post_init__(self) -> None:
         """One-line errors for values that cannot work."""
-        if self.width < 64 or self.iterations < 1 or self.min_segments < 2 or not 0.0 < self.min_support <= 1.0:
-            raise DimdeError("horizon config: width >= 64, iterations >= 1, min_segments >= 2, "
-                             "min_support in (0, 1]")
+        if self.width < 64 or self.iterations < 1 or self.min_segments < 2 or not 0.0 < self.min_support <= 1.0 \
+                or not 0.0 <= self.min_side < 0.5 or self.tolerance <= 0 or not 0 <= self.min_slant < self.max_slant:
+            raise DimdeError("horizon config: width >= 64, iterations >= 1, min_segments >= 2, min_support in "
+                             "(0, 1], min_side in [0, 0.5), tolerance > 0, 0 <= min_slant < max_slant")
 
 
 @dataclass(frozen=True)
@@ -64,7 +65,8 @@ class RoadDirection:
     segments: int
 
     def pitch_deg(self) -> float:
-        """Degrees the road's direction points below the optical axis (+: the camera looks up at it)."""
+        """Degrees the road's direction points below the optical axis (+: the camera is pitched up from the
+        road, e.g. a road descending ahead or a camera tilted up)."""
         return math.degrees(math.atan2(float(self.direction[1]), float(self.direction[2])))
 
 
@@ -73,7 +75,8 @@ def _segments(gray: np.ndarray, K: np.ndarray, cfg: HorizonConfig) -> np.ndarray
     point, from grey uint8 [H, W]."""
     h, w = gray.shape
     s = cfg.width / w
-    g = cv2.resize(gray, (cfg.width, max(8, int(round(h * s)))), interpolation=cv2.INTER_AREA) if w != cfg.width else gray
+    g = gray if w == cfg.width else cv2.resize(gray, (cfg.width, max(8, int(round(h * s)))),
+                                               interpolation=cv2.INTER_AREA)
     found = cv2.createLineSegmentDetector().detect(np.ascontiguousarray(g))[0]
     if found is None:
         return np.zeros((0, 4))
@@ -121,8 +124,15 @@ def road_direction(gray: np.ndarray, K: np.ndarray, cfg: HorizonConfig) -> RoadD
     u, v = float(vp[best, 0]), float(vp[best, 1])
     ray = np.linalg.inv(K) @ np.array([u, v, 1.0])
     ray /= np.linalg.norm(ray)
-    found = RoadDirection(point=(u, v), direction=ray, support=share, segments=int(len(seg)))
-    off_axis = math.degrees(math.acos(min(1.0, abs(float(ray[2])))))
-    if ray[2] <= 0 or off_axis > cfg.max_off_axis or abs(found.pitch_deg()) > cfg.max_pitch:
+    if not plausible_road(ray, cfg):
         return None
-    return found
+    return RoadDirection(point=(u, v), direction=ray, support=share, segments=int(len(seg)))
+
+
+def plausible_road(direction: np.ndarray, cfg: HorizonConfig) -> bool:
+    """Whether a unit direction [3] (camera coordinates, either sign) can be a road ahead or behind: within
+    cfg.max_off_axis of the optical axis and cfg.max_pitch above or below it."""
+    d = np.asarray(direction, np.float64) * (1.0 if direction[2] >= 0 else -1.0)
+    off_axis = math.degrees(math.acos(min(1.0, float(d[2]) / max(float(np.linalg.norm(d)), 1e-12))))
+    pitch = math.degrees(math.atan2(float(d[1]), float(d[2])))
+    return off_axis <= cfg.max_off_axis and abs(pitch) <= cfg.max_pitch

@@ -106,7 +106,8 @@ class SynthConfig:
     backdrop_distance: float = 80.0       # metres beyond the last camera position; <= 0: no backdrop
     # "street": buildings in a near-continuous row on both sides (the scenario tables use it); "varied":
     # each side is a row, a row set far back or open ground, rows break for cross streets and open lots,
-    # and the backdrop stands 40-200 m away, so far structure (25-80 m) is seen, as on real roads
+    # and the backdrop stands 40-200 m away, so far structure (25-80 m) is seen, as on real roads (a
+    # backdrop beyond max_depth gets depth 0, i.e. trains as sky, like a real horizon's)
     layout: str = "street"
 
     def __post_init__(self) -> None:

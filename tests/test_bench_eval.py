@@ -306,8 +306,8 @@ def test_eval_real_frames_cli(tiny_bundle: Path, tmp_path: Path, monkeypatch: py
                               "--camera-height", "1.65", "--json", str(out), "--no-progress"])
     assert res.exit_code == 0, res.output
     assert json.loads(out.read_text())["results"]["kitti"]["road_plane"] == {"found": 1, "frames": 2}
-    # the second frame tries the plane along its road's direction, then the free one: no plane either way
-    assert "road plane found in 1 of 2 frames" in res.output and len(calls) >= 2
+    # frame 1: the plane along its road's vanishing point; frame 2: along its own, then free (no plane)
+    assert "road plane found in 1 of 2 frames" in res.output and len(calls) == 3
 
 
 def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.MonkeyPatch) -> None:

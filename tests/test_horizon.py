@@ -8,6 +8,7 @@ import pytest
 from dimde_infer import camera
 from dimde_infer.errors import DimdeError
 from dimde_infer.ground import GroundConfig, GroundScale
+from dimde_infer.motion.config import EgoMotion
 from dimde_infer.horizon import HorizonConfig, RoadDirection, road_direction
 from dimde_synth import SynthConfig, generate
 
@@ -58,3 +59,21 @@ def test_plane_held_to_the_road_direction_and_free_when_none_contains_it() -> No
     rec, _ = GroundScale(GroundConfig(camera_height=1.65, fallback_tol=None)).step(depth, K, None, steep, None)
     assert rec["found"] and not rec["travel"] and rec["travel_source"] is None
     assert rec["normal"][1] == pytest.approx(1.0, abs=1e-3)
+
+
+def test_a_sideways_ego_travel_is_not_a_road_and_the_fit_goes_free() -> None:
+    """An essential-matrix pose that slid sideways (travel 45 degrees off the axis) is no road direction:
+    the plane is fitted free, not forced to contain it; a travel along the axis is used."""
+    K = camera.from_fov(96, 320, 80.0)
+    depth = _level_road(K, 96, 320)
+    c = np.sqrt(0.5)
+    sideways = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([c, 0.0, c]))
+    rec, _ = GroundScale(GroundConfig(camera_height=1.65)).step(depth, K, None, None, sideways)
+    assert rec["found"] and rec["travel_source"] is None and not rec["travel"]
+    ahead = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, -1.0]))
+    rec, _ = GroundScale(GroundConfig(camera_height=1.65)).step(depth, K, None, None, ahead)
+    assert rec["found"] and rec["travel_source"] == "ego_motion"
+    rec, _ = GroundScale(GroundConfig(camera_height=1.65, use_travel=False)).step(depth, K, None, None, ahead)
+    assert rec["found"] and rec["travel_source"] is None
+    with pytest.raises(DimdeError, match="max_roll"):
+        GroundConfig(max_roll=-1.0)

@@ -443,7 +443,7 @@ def test_resume_with_the_road_plane_scale_is_byte_identical(tmp_path: Path, stri
     summary = json.loads((full / "summary.json").read_text())["ground"]
     assert summary["frames_with_fallback_plane"] == sum(bool(r["ground"].get("fallback")) for r in records)
     travel = sum(bool(r["ground"].get("travel")) for r in records)
-    assert summary["frames_with_travel_plane"] == travel and travel >= 1   # planes held to the ego-motion
+    assert summary["frames_with_travel_plane"] == travel and travel >= 1   # held to the road's direction
     cut = 15                 # later than the frames a resume replays (bonnet, persistence, fusion: 11)
     out = tmp_path / "cut"
     shutil.copytree(full, out)

@@ -147,6 +147,11 @@ def test_fit_ground_holds_the_normal_perpendicular_to_the_travel() -> None:
     assert fit_ground(depth, K, None, GroundConfig(fallback_tol=None, use_travel=False), axis).travel is False
     ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, -1.0]))
     np.testing.assert_allclose(np.abs(travel_direction(ego)), axis)
+    # the camera turned 30 degrees about Y while driving: the travel is R^T t in the current frame
+    c, s = np.cos(np.radians(30.0)), np.sin(np.radians(30.0))
+    R = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+    turned = EgoMotion(mode="essential", used=True, R=R, t=np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(travel_direction(turned), R.T @ [0.0, 0.0, 1.0], atol=1e-12)
     assert travel_direction(EgoMotion(mode="magnitude")) is None
 
 

@@ -36,8 +36,8 @@ class MotionConfig:
     ransac_method: str = "usac"       # "usac" (OpenCV USAC: RANSAC with local optimisation) or "ransac"
     max_vote_points: int = 64         # inliers used for the cheirality vote among E's four poses
     grid_step: int = 8                # spacing of the flow correspondences used for the pose (px) ...
-    corner_texture: float = 1.0       # ... of which only those at corners (the smaller eigenvalue of the
-                                      # grey image's structure tensor, grey levels / px, as min_texture):
+    corner_texture: float = 1.0       # ... of which only those at corners (the square root of the smaller
+                                      # eigenvalue of the grey image's structure tensor, grey levels / px):
                                       # flow is fixed in both directions only there, and sky or blank road
                                       # flow made the pose slide sideways (Udacity clip: |t_x| > 0.5 in 132
                                       # of 220 pairs with every point of a 16-px grid, 44 with these two);

@@ -4,6 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ..errors import InputError
 from .config import EgoMotion, MotionConfig
 
 
@@ -25,6 +26,8 @@ def _grid_correspondences(flow: np.ndarray, cfg: MotionConfig, gray: np.ndarray 
     b, s = cfg.border_px, max(1, cfg.grid_step)
     ys, xs = np.mgrid[b:max(b + 1, h - b):s, b:max(b + 1, w - b):s]
     ys, xs = ys.ravel(), xs.ravel()
+    if gray is not None and gray.shape[:2] != (h, w):
+        raise InputError(f"grey image {gray.shape[:2]} and flow {(h, w)} must have the same size")
     if gray is not None and cfg.corner_texture > 0 and len(ys) > 0:
         keep = corner_strength(gray)[ys, xs] >= cfg.corner_texture
         ys, xs = ys[keep], xs[keep]
