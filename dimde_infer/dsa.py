@@ -28,6 +28,7 @@ end: use `DSAConfig.scaled(1 / 8)` there (ring, gap and band widths in pixels sc
 """
 from __future__ import annotations
 
+
 from dataclasses import dataclass, replace
 
 import cv2
@@ -232,8 +233,8 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
     """Static depth with each object replaced by beta D_dyn: (float32, same shape as depth_static; scales).
 
     depth_static, depth_dyn: float [H, W] or [1, 1, H, W] (metres); labels int [H, W] or [1, 1, H, W]
-    (0 = static, k = object k). Objects that fall back keep the static depth; invalid dynamic depth
-    (NaN, inf, <= 0) inside an object keeps the static depth there too.
+    (0 = static, k = object k). Objects that fall back, or whose scale hits the bounds, keep the static
+    depth; invalid dynamic depth (NaN, inf, <= 0) inside an object keeps the static depth there too.
     """
     ds, dd, lab = _as_2d(depth_static, "depth_static"), _as_2d(depth_dyn, "depth_dyn"), _as_2d(labels, "labels")
     if ds.shape != dd.shape or ds.shape != lab.shape:
@@ -248,6 +249,11 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
         rs, cs = _object_crop(obj, margin)
         o = obj[rs, cs]
         s = fit_beta(ds[rs, cs], dd[rs, cs], o, any_obj[rs, cs] & ~o, cfg, label=int(k))
+        if s.clamped:
+            # the dynamic net's depth of this object is off by more than the bounds allow: the bound would
+            # paste a wrong depth (a lorry alongside at 24 m), so the object keeps the static depth (the
+            # training loss still uses the bounded scale, to pull the dynamic net towards the scene)
+            s = replace(s, beta=None, fallback=f"scale outside [{cfg.beta_min}, {cfg.beta_max}]")
         scales.append(s)
         if s.beta is not None:
             # Paper Sec. 3.4: D_aligned(o) = beta_o D_dyn(o), replacing the static depth inside o

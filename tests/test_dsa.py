@@ -96,10 +96,12 @@ def test_beta_is_bounded(factor: float, bound: float) -> None:
     static, labels, z_true = ground_scene((140, 40, 179, 61))
     dyn = np.full((H, W), z_true * factor, np.float32)
     cfg = DSAConfig()
+    fit = fit_beta(static, dyn, labels == 1, np.zeros((H, W), bool), cfg)
+    assert fit.beta == pytest.approx(bound) and fit.clamped        # training's L_scale uses the bound
     out, scales = align_objects(static, dyn, labels, cfg)
-    assert scales[0].beta == pytest.approx(bound) and scales[0].clamped
-    assert cfg.beta_min <= scales[0].beta <= cfg.beta_max
-    np.testing.assert_allclose(out[labels == 1], bound * z_true * factor, rtol=1e-5)
+    # at run time a scale that hits the bound is no alignment: the object keeps the static depth
+    assert scales[0].beta is None and scales[0].clamped and "outside" in scales[0].fallback
+    np.testing.assert_array_equal(out, static)
 
 
 def test_nan_and_invalid_depth_never_leak() -> None:
