@@ -1,6 +1,7 @@
 """`dimde-export CHECKPOINT`: write a verified ONNX model bundle (thin wrapper over dimde_export)."""
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import click
@@ -43,19 +44,24 @@ def _summary(out: Path) -> str:
 @click.option("--dynamic-size", is_flag=True, help="Height and width as dynamic axes (checked at two sizes).")
 @click.option("--force", is_flag=True, help="Replace an existing output folder (only after the new bundle passed).")
 @click.option("--name", default=None, help="Bundle name in the manifest (default: the checkpoint's stem).")
+@click.option("--parity-tol", type=click.FloatRange(min=0.0, min_open=True), default=None,
+              help="Largest accepted parity error, relative to each output's range (default: 1e-4 fp32, "
+                   "1e-2 fp16). A trained net can round a little worse in onnxruntime than in PyTorch.")
 @debug_option
 @handle_errors
 def main(checkpoint: Path, out_dir: Path | None, height: int, width: int, opset: int, fp16: bool, int8: bool,
          calibration: Path | None, calibration_frames: int, dynamic_size: bool, force: bool, name: str | None,
-         debug: bool) -> None:
+         parity_tol: float | None, debug: bool) -> None:
     """Export CHECKPOINT (a dimde-train .pt) to static_net.onnx, dynamic_net.onnx, iebins_step.onnx + manifest.json."""
-    from dimde_export import ExportOptions, export_bundle
+    from dimde_export import ExportOptions, ParityTolerance, export_bundle
 
     if fp16 and int8:
         raise DimdeError("--fp16 and --int8 exclude each other")
-    opts = ExportOptions(height=height, width=width, opset=opset, precision="fp16" if fp16 else "int8" if int8 else "fp32",
+    precision = "fp16" if fp16 else "int8" if int8 else "fp32"
+    tolerance = ParityTolerance() if parity_tol is None else replace(ParityTolerance(), **{precision: parity_tol})
+    opts = ExportOptions(height=height, width=width, opset=opset, precision=precision,
                          calibration=calibration, calibration_frames=calibration_frames, dynamic_size=dynamic_size,
-                         force=force, name=name)
+                         force=force, name=name, tolerance=tolerance)
     out = export_bundle(checkpoint, out_dir, opts)
     click.echo(_summary(out))
 

@@ -197,7 +197,7 @@ def enforce(report: Mapping[str, Any], precision: str, tol: ParityTolerance) -> 
         if float(entry["max_rel"]) > entry_limit:
             raise DimdeError(f"parity check failed: {where} is off by {float(entry['max_rel']):.2e} relative "
                              f"(max abs {float(entry['max_abs']):.2e}), limit {entry_limit:.0e} for "
-                             f"{precision}; bundle not written")
+                             f"{precision}; bundle not written (--parity-tol accepts more)")
 
 
 def _entries(report: Mapping[str, Any], path: str = "") -> list[tuple[str, Mapping[str, Any]]]:

@@ -304,3 +304,14 @@ def test_no_write_permission(checkpoint: Path, tmp_path: Path) -> None:
     finally:
         if os.geteuid() != 0:
             (tmp_path / "locked").chmod(0o755)
+
+
+def test_parity_tolerance_option(checkpoint: Path, tmp_path: Path) -> None:
+    """--parity-tol sets the gate (recorded in the manifest); a zero or negative one is a usage error."""
+    out = tmp_path / "tol"
+    res = CliRunner().invoke(export_cli, [str(checkpoint), "--out", str(out), "--height", "32", "--width", "64",
+                                          "--parity-tol", "3e-4"])
+    assert res.exit_code == 0, res.output
+    assert load_bundle(out).manifest.parity["tolerance"] == pytest.approx(3e-4)
+    res = CliRunner().invoke(export_cli, [str(checkpoint), "--out", str(tmp_path / "bad"), "--parity-tol", "0"])
+    assert res.exit_code == 2 and not (tmp_path / "bad").exists()
