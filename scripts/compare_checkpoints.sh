@@ -3,7 +3,7 @@
 # with Abs Rel (median scaling) on generator tune seeds (12000,12001: neither training seeds, 20000+, nor
 # the seeds the README reports, 10000-10002) and on the real LiDAR frames of ../shared/data (KITTI, DGP).
 #
-#   scripts/compare_checkpoints.sh CKPT [CKPT...]
+#   scripts/compare_checkpoints.sh CKPT [CKPT...]      (PARITY_TOL: dimde-export --parity-tol, default 1e-4)
 set -euo pipefail
 if [ $# -lt 1 ]; then echo "usage: $0 CKPT [CKPT...]" >&2; exit 2; fi
 SHARED="${SHARED:-../shared/data}"
@@ -14,7 +14,7 @@ absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not 
 printf "| checkpoint | step | generator tune Abs Rel | KITTI | DGP |\n|---|---:|---:|---:|---:|\n"
 for ck in "$@"; do
   b="$TMP/bundle"; rm -rf "$b"
-  dimde-export "$ck" --out "$b" --height 96 --width 320 --dynamic-size --force >/dev/null
+  dimde-export "$ck" --out "$b" --height 96 --width 320 --dynamic-size --force --parity-tol "${PARITY_TOL:-1e-4}" >/dev/null
   step="$(python -c "import torch,sys; print(torch.load(sys.argv[1], map_location='cpu', weights_only=True).get('step', '?'))" "$ck")"
   dimde-eval --bundle "$b" --seed 12000,12001 --frames 8 --size 640x192 --ablation --no-progress --json "$TMP/g.json" >/dev/null
   g="$(python -c "import json,sys; r=json.load(open(sys.argv[1]))['ablation']; rows=r['rows']; v=[rows[gr][s]['full']['abs_rel'] for gr in rows for s in rows[gr]]; print(f'{sum(v)/len(v):.3f}')" "$TMP/g.json")"
