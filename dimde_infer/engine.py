@@ -23,7 +23,7 @@ import numpy as np
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
-from .imaging import deblock, resize as _resize
+from .imaging import deblock, object_region, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
@@ -619,8 +619,9 @@ class DepthEngine:
         """Upsample the net-size maps to the source size and package the FrameResult.
 
         background: the net-size depth before the objects were composited; then the objects are
-        composited again at the source size (depth_net inside the bilinearly upsampled mask, background
-        outside), so static pixels keep exactly their own depth and object edges are smooth, not blocks."""
+        composited again at the source size (depth_net inside the mask upsampled along the frame's own
+        edges, background outside), so static pixels keep exactly their own depth and object edges follow
+        the image, not the net's blocks."""
         src_hw = frame.shape[:2]
         size_wh = (src_hw[1], src_hw[0])
         inside = None
@@ -629,8 +630,7 @@ class DepthEngine:
         else:
             depth = cv2.resize(depth_net, size_wh, interpolation=cv2.INTER_LINEAR)
             if background is not None and labels_net is not None:
-                soft = cv2.resize((labels_net > 0).astype(np.float32), size_wh, interpolation=cv2.INTER_LINEAR)
-                inside = soft >= 0.5
+                inside, radius = object_region(labels_net > 0, frame)    # along the frame's own edges
                 depth = np.where(inside, depth, cv2.resize(background, size_wh, interpolation=cv2.INTER_LINEAR))
             bad = ~np.isfinite(depth) | (depth <= 0)
             if bad.any():
@@ -644,7 +644,8 @@ class DepthEngine:
         else:
             labels = _resize_labels(motion.labels, src_hw)
             if inside is not None:           # the mask written is the one the depth was composited with
-                labels = np.where(inside, labels, 0).astype(np.int32)
+                grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8), iterations=3 * radius)
+                labels = np.where(inside, np.where(labels > 0, labels, grown), 0).astype(np.int32)
             mask = (labels > 0).astype(np.uint8)
         clock.lap("upsample")
         objects = _object_infos(motion, scales, self.geometry, src_hw, labels_net is not None)

@@ -36,3 +36,43 @@ def deblock(depth: np.ndarray) -> np.ndarray:
     k = np.array([0.25, 0.5, 0.25], np.float32)
     logd = cv2.sepFilter2D(np.log(depth), cv2.CV_32F, k, k, borderType=cv2.BORDER_REPLICATE)
     return np.exp(logd).astype(np.float32)
+
+
+def guided_upsample(soft: np.ndarray, guide_bgr: np.ndarray, radius: int, eps: float = 1e-3) -> np.ndarray:
+    """A soft mask float32 [h, w] in [0, 1] upsampled to the guide's size [H, W] and snapped to its edges:
+    He et al.'s guided filter (ECCV 2010) of the bilinear upsampling with the guide's grey levels (BGR
+    uint8 [H, W, 3]) over a (2 radius + 1)-pixel window, computed on the mask's box only; eps in
+    (grey / 255)^2 sets how weak an edge may be and still bound the mask. Returns float32 [H, W]."""
+    h, w = guide_bgr.shape[:2]
+    p = cv2.resize(soft.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
+    out = np.zeros((h, w), np.float32)
+    rows, cols = np.flatnonzero(p.any(axis=1)), np.flatnonzero(p.any(axis=0))
+    if rows.size == 0:
+        return out
+    m = 3 * radius                                      # the filter's reach: two boxes of `radius`
+    y0, y1, x0, x1 = max(0, rows[0] - m), min(h, rows[-1] + m + 1), max(0, cols[0] - m), min(w, cols[-1] + m + 1)
+    pc = p[y0:y1, x0:x1]
+    g = cv2.cvtColor(guide_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
+    k = (2 * radius + 1, 2 * radius + 1)
+
+    def box(x: np.ndarray) -> np.ndarray:
+        return cv2.boxFilter(x, -1, k, borderType=cv2.BORDER_REFLECT)
+
+    mean_g, mean_p = box(g), box(pc)
+    a = (box(g * pc) - mean_g * mean_p) / (box(g * g) - mean_g * mean_g + np.float32(eps))
+    b = mean_p - a * mean_g
+    out[y0:y1, x0:x1] = box(a) * g + box(b)
+    return out
+
+
+def object_region(objects: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, int]:
+    """The source-size region bool [H, W] of net-size object pixels (bool [h, w]) in frame BGR uint8
+    [H, W, 3]: upsampled along the frame's own edges (`guided_upsample`), within two net pixels of the
+    objects; the same pixels when the sizes agree. Also the filter radius (source pixels)."""
+    h, w = frame.shape[:2]
+    radius = 2 * max(1, round(w / objects.shape[1]))
+    if objects.shape == (h, w):
+        return objects.copy(), radius
+    inside = guided_upsample(objects.astype(np.float32), frame, radius) >= 0.5
+    near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)
+    return inside & (cv2.resize(near, (w, h), interpolation=cv2.INTER_NEAREST) > 0), radius

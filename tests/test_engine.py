@@ -373,10 +373,15 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
         assert with_depth.ego.depth_scale is not None
         full = resize_labels(with_depth.labels, h, w)
         if r.objects and any(o.beta is not None or o.fallback for o in r.objects):
-            # composited at the source size: labels where the bilinear mask is >= 0.5 (edges trimmed)
-            soft = cv2.resize((with_depth.labels > 0).astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR)
-            full = np.where(soft >= 0.5, full, 0)
-        np.testing.assert_array_equal(r.labels, full)
+            # composited at the source size along the frame's edges (guided filter): the same objects,
+            # within two net pixels of the net-size mask
+            step = -(-h // eng.geometry.height)                     # source px per net px
+            near = cv2.dilate((full > 0).astype(np.uint8), np.ones((3, 3), np.uint8), iterations=3 * step)
+            assert not (r.labels[near == 0] > 0).any()
+            assert set(np.unique(r.labels)) <= set(np.unique(with_depth.labels))
+            assert ((r.labels > 0) & (full > 0)).sum() >= 0.6 * (full > 0).sum()     # most of them kept
+        else:
+            np.testing.assert_array_equal(r.labels, full)
         assert len(r.objects) == len(with_depth.objects)
         changed |= not np.array_equal(with_depth.labels, flow_only.labels)
     assert changed, "the depth-aware path should change the masks on this sequence"
@@ -614,3 +619,25 @@ def test_engine_screens_sky_blobs_and_needs_two_frames(tiny_bundle: Path, synth_
     assert [len(eng.run(*f, K=seq.K).objects) for f in frames] == [1, 0, 1]
     eng = _engine(tiny_bundle, iterations=0, persist=PersistConfig(enabled=False))
     assert [len(eng.run(*f, K=seq.K).objects) for f in frames] == [1, 1, 1]
+
+
+def test_guided_upsampling_puts_the_mask_edge_on_the_image_edge() -> None:
+    """A net-size mask (1/4 of the frame, its edges on the coarse grid, 3 source px off the object's)
+    upsampled with the frame as the guide follows the object's own sharp edge; bilinear keeps the grid."""
+    from dimde_infer.imaging import guided_upsample
+    h, w = 192, 640
+    frame = np.full((h, w, 3), 40, np.uint8)
+    frame[61:131, 203:357] = 200                          # the object, edges off the 4-px grid
+    truth = np.zeros((h, w), bool)
+    truth[61:131, 203:357] = True
+    soft = np.zeros((h // 4, w // 4), np.float32)
+    soft[16:32, 51:89] = 1.0                               # rows 64-128, columns 204-356 at the source size
+
+    def iou(m: np.ndarray) -> float:
+        return float((m & truth).sum() / (m | truth).sum())
+
+    guided = guided_upsample(soft, frame, radius=8) >= 0.5
+    bilinear = cv2.resize(soft, (w, h), interpolation=cv2.INTER_LINEAR) >= 0.5
+    assert iou(guided) > 0.97 and iou(guided) > iou(bilinear) + 0.03
+    assert not guided[: 40].any() and not guided[:, : 180].any()           # nothing far from the object
+    assert not guided_upsample(np.zeros_like(soft), frame, radius=8).any()
