@@ -105,7 +105,8 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
 
 @click.command(**COMMAND_SETTINGS)
 @click.option("--bundle", "bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
-@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
+@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True,
+              help="onnxruntime execution provider (auto: TensorRT, then CUDA, then CPU, whichever is installed).")
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="CPU threads per session (default: onnxruntime's).")
 @click.option("--size", default=None, help="Net input size WxH (default: the bundle's; others need a --dynamic-size bundle).")
 @click.option("--frames", type=int, default=30, show_default=True, help="Timed frames.")

@@ -102,7 +102,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
               help="Metres from the road to the camera: metric depth from the road plane; also scores without scaling.")
 @click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
               help="Net input for frames whose aspect ratio differs from the model's (as dimde-infer --fit).")
-@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True)
+@click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True,
+              help="onnxruntime execution provider (auto: TensorRT, then CUDA, then CPU, whichever is installed).")
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="CPU threads per session.")
 @click.option("--json", "json_path", default=None, help="Write all results to FILE (JSON).")
 @click.option("--markdown", "as_markdown", is_flag=True, help="Print README-ready markdown tables.")
