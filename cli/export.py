@@ -57,6 +57,8 @@ def main(checkpoint: Path, out_dir: Path | None, height: int, width: int, opset:
 
     if fp16 and int8:
         raise DimdeError("--fp16 and --int8 exclude each other")
+    if int8 and parity_tol is not None:
+        raise DimdeError("--parity-tol gates fp32 and fp16 bundles; int8 parity is reported, not gated")
     precision = "fp16" if fp16 else "int8" if int8 else "fp32"
     tolerance = ParityTolerance() if parity_tol is None else replace(ParityTolerance(), **{precision: parity_tol})
     opts = ExportOptions(height=height, width=width, opset=opset, precision=precision,

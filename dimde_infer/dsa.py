@@ -19,15 +19,15 @@ Ours, closed form per object (NumPy + OpenCV, no torch):
     from them alone (``support`` = "contact"); otherwise from the whole ring as below (the ring above
     and beside an object mostly sees the farther background, which biases beta up);
   * log beta = weighted median of r, refined by a few IRLS iterations with Huber weights, scale from
-    the weighted MAD; beta is clamped to [beta_min, beta_max];
+    the weighted MAD; beta is clamped to [beta_min, beta_max] (the training loss uses the clamped value);
   * fallback (keep the static depth, beta None, a reason): too little support, support too
-    inconsistent (robust spread of r above ``max_support_spread``), or no valid depth.
+    inconsistent (robust spread of r above ``max_support_spread``), no valid depth, or (at run time,
+    `align_objects`) a scale that hit the bounds.
 
 The runtime calls `align_objects` at 1/8 of the net size between IEBins steps and at net size at the
 end: use `DSAConfig.scaled(1 / 8)` there (ring, gap and band widths in pixels scale with the size).
 """
 from __future__ import annotations
-
 
 from dataclasses import dataclass, replace
 

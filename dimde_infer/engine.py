@@ -23,7 +23,7 @@ import numpy as np
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
-from .imaging import deblock, object_region, resize as _resize
+from .imaging import deblock, nearest_labels, object_region, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
@@ -630,7 +630,7 @@ class DepthEngine:
         else:
             depth = cv2.resize(depth_net, size_wh, interpolation=cv2.INTER_LINEAR)
             if background is not None and labels_net is not None:
-                inside, radius = object_region(labels_net > 0, frame)    # along the frame's own edges
+                inside = object_region(labels_net > 0, frame)             # along the frame's own edges
                 depth = np.where(inside, depth, cv2.resize(background, size_wh, interpolation=cv2.INTER_LINEAR))
             bad = ~np.isfinite(depth) | (depth <= 0)
             if bad.any():
@@ -644,8 +644,7 @@ class DepthEngine:
         else:
             labels = _resize_labels(motion.labels, src_hw)
             if inside is not None:           # the mask written is the one the depth was composited with
-                grown = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8), iterations=3 * radius)
-                labels = np.where(inside, np.where(labels > 0, labels, grown), 0).astype(np.int32)
+                labels = nearest_labels(labels, inside)
             mask = (labels > 0).astype(np.uint8)
         clock.lap("upsample")
         objects = _object_infos(motion, scales, self.geometry, src_hw, labels_net is not None)

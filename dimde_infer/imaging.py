@@ -65,14 +65,42 @@ def guided_upsample(soft: np.ndarray, guide_bgr: np.ndarray, radius: int, eps: f
     return out
 
 
-def object_region(objects: np.ndarray, frame: np.ndarray) -> tuple[np.ndarray, int]:
+def object_region(objects: np.ndarray, frame: np.ndarray) -> np.ndarray:
     """The source-size region bool [H, W] of net-size object pixels (bool [h, w]) in frame BGR uint8
     [H, W, 3]: upsampled along the frame's own edges (`guided_upsample`), within two net pixels of the
-    objects; the same pixels when the sizes agree. Also the filter radius (source pixels)."""
+    objects; an object the guided region would lose (thin, no edge to hold it) keeps its bilinear
+    region; the same pixels when the sizes agree."""
     h, w = frame.shape[:2]
-    radius = 2 * max(1, round(w / objects.shape[1]))
     if objects.shape == (h, w):
-        return objects.copy(), radius
-    inside = guided_upsample(objects.astype(np.float32), frame, radius) >= 0.5
+        return objects.copy()
+    radius = 2 * max(1, round(max(w / objects.shape[1], h / objects.shape[0])))
+    guided = guided_upsample(objects.astype(np.float32), frame, radius) >= 0.5
     near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)
-    return inside & (cv2.resize(near, (w, h), interpolation=cv2.INTER_NEAREST) > 0), radius
+    region = guided & (cv2.resize(near, (w, h), interpolation=cv2.INTER_NEAREST) > 0)
+    bilinear = cv2.resize(objects.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) >= 0.5
+    n, comp = cv2.connectedComponents(objects.astype(np.uint8), connectivity=8)
+    comp = cv2.resize(comp.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+    for k in range(1, n):
+        own = bilinear & (comp == k)
+        if (region & own).sum() < 0.5 * own.sum():
+            region |= own
+    return region
+
+
+def nearest_labels(labels: np.ndarray, region: np.ndarray) -> np.ndarray:
+    """Int32 labels [H, W] inside region (bool [H, W]): a pixel's own nonzero label, else the label of the
+    nearest labelled pixel (Euclidean); 0 outside the region or when nothing is labelled."""
+    out = np.zeros(labels.shape, np.int32)
+    both = region | (labels > 0)
+    rows, cols = np.flatnonzero(both.any(axis=1)), np.flatnonzero(both.any(axis=0))
+    if rows.size == 0 or not (labels > 0).any():
+        return out
+    y0, y1, x0, x1 = rows[0], rows[-1] + 1, cols[0], cols[-1] + 1
+    sub = labels[y0:y1, x0:x1]
+    seeds = sub > 0
+    _, index = cv2.distanceTransformWithLabels((~seeds).astype(np.uint8), cv2.DIST_L2, 5,
+                                               labelType=cv2.DIST_LABEL_PIXEL)
+    lut = np.zeros(int(index.max()) + 1, np.int32)
+    lut[index[seeds]] = sub[seeds]                     # each seed pixel's index -> its label
+    out[y0:y1, x0:x1] = np.where(region[y0:y1, x0:x1], lut[index], 0)
+    return out

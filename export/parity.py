@@ -196,7 +196,7 @@ def enforce(report: Mapping[str, Any], precision: str, tol: ParityTolerance) -> 
         entry_limit = max(limit, tol.rounding_factor * float(entry.get("torch_fp32_max_rel", 0.0)))
         if float(entry["max_rel"]) > entry_limit:
             raise DimdeError(f"parity check failed: {where} is off by {float(entry['max_rel']):.2e} relative "
-                             f"(max abs {float(entry['max_abs']):.2e}), limit {entry_limit:.0e} for "
+                             f"(max abs {float(entry['max_abs']):.2e}), limit {entry_limit:.2e} for "
                              f"{precision}; bundle not written (--parity-tol accepts more)")
 
 

@@ -641,3 +641,26 @@ def test_guided_upsampling_puts_the_mask_edge_on_the_image_edge() -> None:
     assert iou(guided) > 0.97 and iou(guided) > iou(bilinear) + 0.03
     assert not guided[: 40].any() and not guided[:, : 180].any()           # nothing far from the object
     assert not guided_upsample(np.zeros_like(soft), frame, radius=8).any()
+
+
+def test_written_labels_take_the_nearest_object_and_thin_objects_stay() -> None:
+    """Inside the composited region each pixel takes its nearest object's id (not the largest id around);
+    a thin low-contrast object that the guided filter cannot hold keeps its bilinear region; the region
+    stays within two net pixels of the net-size mask."""
+    from dimde_infer.imaging import nearest_labels, object_region
+    lab = np.zeros((40, 80), np.int32)
+    lab[10:20, 10:20], lab[10:20, 30:40] = 1, 7
+    region = np.zeros((40, 80), bool)
+    region[8:22, 8:42] = True
+    out = nearest_labels(lab, region)
+    assert (out[15, 8:25] == 1).all() and (out[15, 26:42] == 7).all()        # split at the midpoint
+    assert (out[region] > 0).all() and not out[~region].any()
+    assert not nearest_labels(np.zeros_like(lab), region).any()
+    frame = np.full((192, 640, 3), 90, np.uint8)                             # no edge anywhere
+    objects = np.zeros((48, 160), bool)
+    objects[10:40, 50:52] = True                                             # 2 x 30 net pixels
+    kept = object_region(objects, frame)
+    bilinear = cv2.resize(objects.astype(np.float32), (640, 192), interpolation=cv2.INTER_LINEAR) >= 0.5
+    assert kept.sum() >= 0.5 * bilinear.sum() > 0
+    near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)
+    assert not (kept & ~(cv2.resize(near, (640, 192), interpolation=cv2.INTER_NEAREST) > 0)).any()

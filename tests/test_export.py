@@ -207,7 +207,7 @@ def test_parity_failure_writes_nothing_and_keeps_old_bundle(bundle_dir: Path, ch
     target = Path(shutil.copytree(bundle_dir, tmp_path / "keep"))
     before = {p.name: sha256_file(p) for p in target.iterdir()}
     opts = ExportOptions(height=32, width=64, force=True, tolerance=ParityTolerance(fp32=1e-12, rounding_factor=0.0))
-    with pytest.raises(DimdeError, match=r"parity check failed: 64x32/\w+/.+ is off by .* limit 1e-12 for fp32"):
+    with pytest.raises(DimdeError, match=r"parity check failed: 64x32/\w+/.+ is off by .* limit 1.00e-12 for fp32"):
         export_bundle(checkpoint, target, opts)
     assert {p.name: sha256_file(p) for p in target.iterdir()} == before
     assert listing(tmp_path) == {"keep"}
