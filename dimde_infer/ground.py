@@ -234,8 +234,8 @@ class GroundScale:
                  ("ego_motion", travel if travel is not None and plausible_road(travel, self.cfg.horizon) else None)]
         tries = [(name, d) for name, d in tries if d is not None and self.cfg.use_travel] + [(None, None)]
         fit, source = None, None
-        for source, travel in tries:
-            fit = fit_ground(depth, K, keep_out, self.cfg, travel)   # no plane along it: the next, then free
+        for source, direction in tries:
+            fit = fit_ground(depth, K, keep_out, self.cfg, direction)   # no plane along it: the next, then free
             if fit is not None:
                 break
         scale, used = self.update(fit)

@@ -80,11 +80,11 @@ def object_region(objects: np.ndarray, frame: np.ndarray) -> np.ndarray:
     bilinear = cv2.resize(objects.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) >= 0.5
     n, comp = cv2.connectedComponents(objects.astype(np.uint8), connectivity=8)
     comp = cv2.resize(comp.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
-    for k in range(1, n):
-        own = bilinear & (comp == k)
-        if (region & own).sum() < 0.5 * own.sum():
-            region |= own
-    return region
+    own = np.bincount(comp[bilinear], minlength=n)                   # each object's bilinear area ...
+    kept = np.bincount(comp[bilinear & region], minlength=n)         # ... and what the guided region keeps
+    lost = kept < 0.5 * own
+    lost[0] = False
+    return region | (bilinear & lost[comp])
 
 
 def nearest_labels(labels: np.ndarray, region: np.ndarray) -> np.ndarray:

@@ -6,14 +6,14 @@ import numpy as np
 
 from ..errors import InputError
 from .config import EgoMotion, MotionConfig
+from .residual import _structure_tensor
 
 
-def corner_strength(gray: np.ndarray, block: int = 5) -> np.ndarray:
-    """Square root of the smaller eigenvalue of the block-mean structure tensor of grey uint8 [H, W]:
-    float32 [H, W], grey levels / px; large only where the image varies in two directions (a corner)."""
-    g = gray.astype(np.float32)
-    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3) / 8.0, cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3) / 8.0
-    sxx, syy, sxy = (cv2.blur(a, (block, block)) for a in (gx * gx, gy * gy, gx * gy))
+def corner_strength(gray: np.ndarray) -> np.ndarray:
+    """Square root of the smaller eigenvalue of the block-mean structure tensor of grey uint8 [H, W]
+    (residual.py's): float32 [H, W], grey levels / px; large only where the image varies in two
+    directions (a corner)."""
+    sxx, sxy, syy = _structure_tensor(gray, 1)
     lam = 0.5 * (sxx + syy - np.sqrt((sxx - syy) ** 2 + 4.0 * sxy * sxy))
     return np.sqrt(np.maximum(lam, 0.0))
 
