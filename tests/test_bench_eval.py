@@ -59,7 +59,9 @@ def test_bench_json_has_every_field(tiny_bundle: Path, tmp_path: Path) -> None:
     assert sum(s["mean_ms"] * s["runs"] for s in r["stages"].values()) / 3 <= e["mean_ms"] * 1.001
     assert r["peak_rss_mb"] > 10
     pl = r["pipeline"]                          # the threaded dimde-infer pipeline on the same video
-    assert pl["frames"] == 4 and pl["wall_s"] > 0 and pl["fps"] == pytest.approx(4 / pl["wall_s"], rel=0.01)
+    assert pl["frames"] == 4 and pl["wall_s"] > 0
+    # wall_s is rounded to 1 ms and fps comes from the unrounded wall time
+    assert 4 / (pl["wall_s"] + 5e-4) * 0.999 <= pl["fps"] <= 4 / max(pl["wall_s"] - 5e-4, 1e-9) * 1.001
     assert "Threaded pipeline" in res.output
     if not HAS_ONNX:
         assert r["graphs"]["note"] == "FLOPs need `pip install onnx`"
