@@ -156,6 +156,18 @@ def test_dsa_composites_aligned_object_depth(tiny_bundle: Path, moving_frames: l
     assert (x0, y0, x1, y1) == (xs.min(), ys.min(), xs.max(), ys.max())
 
 
+def test_object_bbox_encloses_the_written_mask_at_the_source_size(tiny_bundle: Path, moving_frames: list) -> None:
+    """At a source size above the net's, the written labels follow the frame's edges (up to 2 net px off
+    the net-size mask): each object's bbox is the exact extent of its written label."""
+    eng = _engine(tiny_bundle, iterations=0, motion_depth=False)
+    up = [cv2.resize(f, (f.shape[1] * 3, f.shape[0] * 3), interpolation=cv2.INTER_CUBIC) for f in moving_frames]
+    r = eng.run(up[2], prev_bgr=up[1])
+    assert r.objects and r.labels.shape == up[2].shape[:2]
+    for obj in r.objects:
+        ys, xs = np.nonzero(r.labels == obj.label)
+        assert obj.bbox == (xs.min(), ys.min(), xs.max(), ys.max())
+
+
 def test_no_dsa_pastes_raw_dynamic_depth_and_no_dynamic_keeps_static(tiny_bundle: Path, moving_frames: list) -> None:
     prev, cur = moving_frames[2], moving_frames[3]
     eng = _engine(tiny_bundle, iterations=0, use_dsa=False, motion_depth=False)
