@@ -1,6 +1,7 @@
 """`dimde-train`: self-supervised training on videos, frame folders, KITTI raw drives or GT sequences."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 from pathlib import Path
@@ -68,13 +69,17 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
               help="torch CPU threads (default: torch's choice; 1 is fastest on a busy machine).")
 @click.option("--minutes", type=float, default=None,
               help="Stop after this many minutes of training (checkpoint saved; --resume continues).")
+@click.option("--stream-synth", "stream_slots", type=click.IntRange(min=0), default=None,
+              help="Render fresh generator sequences while training, one per generator item a batch draws "
+                   "(no sequence seen twice): N virtual items beside the --data ones (a batch's generator share "
+                   "draws among all in proportion; 0 = off). Config: train.stream.")
 @click.option("--summary", is_flag=True, help="Print params/GFLOPs of the preset's nets at 640x192 and exit.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @debug_option
 @handle_errors
 def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str, steps: int | None,
          resume: bool, init: str | None, device: str, nproc: int, intrinsics: str | None, size: str | None, batch_size: int | None,
-         lr: float | None, threads: int | None, minutes: float | None, summary: bool, quiet: bool, debug: bool) -> None:
+         lr: float | None, threads: int | None, minutes: float | None, stream_slots: int | None, summary: bool, quiet: bool, debug: bool) -> None:
     """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
     from dimde_models.trainer import TrainConfig, train
 
@@ -85,8 +90,6 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
         click.echo(f"preset {preset} at 640x192 (batch 1):")
         click.echo(format_summary(summarize(model_cfg, height=192, width=640)))
         return
-    if not data:
-        raise DimdeError("give at least one --data PATH")
     if out is None:
         raise DimdeError("give --out RUN_DIR")
     train_cfg = TrainConfig.from_dict(overrides.get("train", {}), TrainConfig.preset(preset))
@@ -103,7 +106,11 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
         if not minutes > 0:
             raise DimdeError(f"--minutes must be > 0, got {minutes}")
         changes["max_minutes"] = minutes
+    if stream_slots is not None:
+        changes["stream"] = dataclasses.replace(train_cfg.stream, slots=stream_slots)
     train_cfg = train_cfg.replace(**changes) if changes else train_cfg
+    if not data and not train_cfg.stream.slots:
+        raise DimdeError("give at least one --data PATH (or --stream-synth N)")
     k = parse_floats(intrinsics, 4, "--intrinsics") if intrinsics else None
     result = train(list(data), out, model_cfg, train_cfg, steps=steps, resume=resume, device=device,
                    progress=not quiet, intrinsics=k, init=init, nproc=nproc)

@@ -21,6 +21,8 @@ from dimde_infer.motion import FlowEstimator, MotionConfig, MotionResult, estima
 from dimde_infer.sources import (IMAGE_EXTENSIONS, ImageFolderSource, SourceOptions, StreamBrokenError,
                                  VideoSource, natural_key, read_image)
 
+from .stream import StreamConfig, render_triplet, stream_seed
+
 MIN_FRAMES = 3
 
 
@@ -311,6 +313,7 @@ class DataConfig:
     # clips with ground-truth moving-object ids (generator sequences) use them as M_dyn: the dynamic net
     # learns an object's depth from a correct mask (at run time its mask comes from the flow)
     gt_masks: bool = True
+    stream: StreamConfig = field(default_factory=StreamConfig)   # generator items rendered on the fly
 
 
 @dataclass
@@ -397,46 +400,65 @@ class TripletDataset(Dataset):
     """
 
     def __init__(self, clips: list[Clip], cfg: DataConfig, seed: int = 0) -> None:
-        if not clips:
+        if not clips and not cfg.stream.slots:
             raise InputError("no training clips")
         self.clips, self.cfg, self.seed = clips, cfg, seed
         self.items = [(c, t) for c, clip in enumerate(clips) for t in range(1, len(clip) - 1)]
-        if not self.items:
+        if not self.items and not cfg.stream.slots:
             raise InputError(f"no clip has at least {MIN_FRAMES} frames")
-        # items whose clip has ground-truth depth (the supervised prior trains on these)
+        # items with ground-truth depth (the supervised prior trains on these): generator clips, then the
+        # streamed generator's slots (indices after the clips' items)
         self.gt_items = [i for i, (c, _) in enumerate(self.items) if clips[c].depth is not None]
+        self.gt_items += list(range(len(self.items), len(self.items) + cfg.stream.slots))
         self._motion: dict[int, MotionSample] = {}
         self._flow: FlowEstimator | None = None  # created on first use (cv2 objects do not pickle to workers)
 
     def __len__(self) -> int:
-        return len(self.items)
+        return len(self.items) + self.cfg.stream.slots
 
     def __getstate__(self) -> dict:
         """Pickle state for DataLoader workers, without the OpenCV flow object."""
         return {**self.__dict__, "_flow": None}
 
-    def motion(self, index: int) -> MotionSample:
-        """Flow and object labels of I_t against I_{t-1} at the training size (cached if configured)."""
+    def reference_k(self) -> np.ndarray:
+        """K (pixels of the training size, float64 [3, 3]) of the first clip, else of the stream's first item."""
+        if self.clips:
+            return self.clips[0].k
+        return self._clip_at(len(self.items), 0)[0].k
+
+    def _clip_at(self, index: int, step: int) -> tuple[Clip, int]:
+        """The clip of an item and its target frame: a clip's frame t, or the triplet the stream renders for
+        this slot at optimiser step `step` (models.stream)."""
+        if index < len(self.items):
+            c, t = self.items[index]
+            return self.clips[c], t
+        seed = stream_seed(self.cfg.stream, self.seed, step, index - len(self.items))
+        seq = render_triplet(self.cfg.stream, seed)
+        return _make_clip(f"stream_{seed}", list(seq.frames), seq.K, (self.cfg.height, self.cfg.width),
+                          seq.depth, seq.dynamic), 1
+
+    def motion(self, index: int, clip: Clip | None = None, t: int = 0) -> MotionSample:
+        """Flow and object labels of I_t against I_{t-1} at the training size (a clip item's cached if
+        configured; a streamed item passes its clip and t and is never cached)."""
         if index in self._motion:
             return self._motion[index]
-        c, t = self.items[index]
-        clip = self.clips[c]
+        if clip is None:
+            clip, t = self._clip_at(index, 0)
         if self._flow is None:
             self._flow = FlowEstimator.for_config(self.cfg.motion)
         res = estimate_motion(clip.frame(t - 1), clip.frame(t), clip.k, self.cfg.motion, self._flow)
         sample = MotionSample(flow=res.flow.astype(np.float32), labels=res.labels.astype(np.int32))
-        if self.cfg.cache_motion:
+        if self.cfg.cache_motion and index < len(self.items):
             self._motion[index] = sample
         return sample
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:
         index, aug_seed = (key, 0) if isinstance(key, (int, np.integer)) else key
-        c, t = self.items[int(index)]
-        clip = self.clips[c]
+        clip, t = self._clip_at(int(index), int(aug_seed))
         rng = np.random.default_rng([self.seed, int(index), int(aug_seed)])
         images = [cv2.cvtColor(clip.frame(i), cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
                   for i in (t - 1, t, t + 1)]
-        mot = self.motion(int(index))
+        mot = self.motion(int(index), clip, t)
         flow, labels, k = mot.flow, mot.labels, clip.k
         if clip.gt_labels is not None and self.cfg.gt_masks:
             labels = clip.gt_labels[t].astype(np.int32)

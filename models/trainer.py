@@ -36,6 +36,7 @@ from . import build_models, distributed
 from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint, recipe_difference, write_slim
 from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
+from .stream import STEP_SPAN, StreamConfig
 from .iebins_head import run_iebins
 from .layers import disp_to_depth, pose_to_matrix
 from .losses import LossConfig, Views, supervised_terms, total_loss
@@ -82,6 +83,7 @@ class TrainConfig:
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
+    stream: StreamConfig = field(default_factory=StreamConfig)   # generator items rendered while training
 
     def __post_init__(self) -> None:
         """Check sizes and rates; DimdeError with a one-line message on a bad value."""
@@ -285,14 +287,14 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
 def build_dataset(data_paths: Sequence[str | Path], train_cfg: TrainConfig, flow_scale: float = 10.0,
                   intrinsics: tuple[float, ...] | None = None) -> TripletDataset:
     """Triplet dataset over every clip of every data path, at the training size (flow_scale in pixels)."""
-    if not data_paths:
-        raise DimdeError("no --data path given")
+    if not data_paths and not train_cfg.stream.slots:
+        raise DimdeError("no --data path given (and no streamed generator: --stream-synth)")
     size = (train_cfg.height, train_cfg.width)
     clips: list[Clip] = []
     for path in data_paths:
         clips.extend(open_clips(path, size, intrinsics))
     cfg = DataConfig(height=size[0], width=size[1], augment=train_cfg.augment, motion=train_cfg.motion,
-                     flow_scale=flow_scale)
+                     flow_scale=flow_scale, stream=train_cfg.stream)
     return TripletDataset(clips, cfg, seed=train_cfg.seed)
 
 
@@ -356,6 +358,10 @@ def describe_data(data_paths: Sequence[str | Path], dataset: Any) -> list[dict[s
         out.append(entry)
     out.append({"clips": len(dataset.clips), "frames": int(sum(len(c) for c in dataset.clips)),
                 "triplets": len(dataset)})
+    stream = dataset.cfg.stream
+    if stream.slots:
+        out.append({"stream": dataclasses.asdict(stream), "seeds": f"{stream.seed0} + run seed x {STEP_SPAN} + "
+                    f"step x {stream.slots} + slot (models/stream.py)", "licence": "generated (project's own)"})
     return out
 
 
@@ -585,7 +591,7 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
         raise DimdeError(f"--steps must be >= 0, got {total}")
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
-    k_norm = camera.normalised(dataset.clips[0].k, train_cfg.height, train_cfg.width)
+    k_norm = camera.normalised(dataset.reference_k(), train_cfg.height, train_cfg.width)
     run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev,
                describe_data(data_paths, dataset), info)
     plan: Any = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total),

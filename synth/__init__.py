@@ -38,5 +38,5 @@ Modules: scene (config, scenarios, cameras, objects), textures, render (ray cast
 """
 from __future__ import annotations
 
-from .scene import CLASSES, CLASS_SIZE, CLASS_SPEED, CURB, CameraRanges, FORMAT, LANE_WIDTH, LAYOUTS, ROAD_HALF, SCENARIOS, SIDEWALK_OUTER, SPEEDS, Sequence, SynthConfig, SynthFrame, fx_ratio_for_fov, intrinsics, random_camera, scenario_descriptions  # noqa: F401
-from .sequence import generate, iter_frames, read_sequence, sequence_meta, write_sequence  # noqa: F401
+from .scene import CLASSES, CLASS_SIZE, CLASS_SPEED, CURB, CameraRanges, FORMAT, LANE_WIDTH, LAYOUTS, ROAD_HALF, SCENARIOS, SIDEWALK_OUTER, SPEEDS, Sequence, SynthConfig, SynthFrame, TRAINING_SCENARIOS, fx_ratio_for_fov, intrinsics, random_camera, scenario_descriptions, training_config  # noqa: F401
+from .sequence import generate, iter_frames, read_sequence, render_frames, sequence_meta, write_sequence  # noqa: F401

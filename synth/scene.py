@@ -250,6 +250,20 @@ def random_camera(seed: int, ranges: CameraRanges = CameraRanges()) -> dict[str,
             "lighting": float(rng.uniform(*ranges.lighting))}
 
 
+# the scenarios a training set cycles through, in order (scripts/render_training_set.sh, the streamed data)
+TRAINING_SCENARIOS = ("mixed", "static", "targets3", "targets5", "speed-low", "speed-medium", "speed-high",
+                      "vehicle", "pedestrian", "animal", "targets10", "same-speed")
+
+
+def training_config(seed: int, index: int, size: tuple[int, int] = (192, 640), frames: int = 12,
+                    layout: str = "street", ranges: CameraRanges = CameraRanges()) -> SynthConfig:
+    """The training sequence of a seed: the index-th scenario of TRAINING_SCENARIOS (cyclic), a randomised
+    camera (random_camera), size (height, width) in pixels, as `dimde-synth --random-camera` renders it."""
+    scenario = TRAINING_SCENARIOS[index % len(TRAINING_SCENARIOS)]
+    return SynthConfig(height=size[0], width=size[1], frames=frames, seed=seed, scenario=scenario,
+                       layout=layout, **random_camera(seed, ranges))
+
+
 def intrinsics(cfg: SynthConfig) -> np.ndarray:
     """Pinhole K (pixels, float64 [3,3]) with the principal point at the image centre."""
     fx = cfg.fx_ratio * cfg.width

@@ -41,6 +41,20 @@ def iter_frames(cfg: SynthConfig) -> Iterator[SynthFrame]:
         yield SynthFrame(image, depth, dyn, pose)
 
 
+def render_frames(cfg: SynthConfig, times: tuple[int, ...]) -> Sequence:
+    """Render only the frames `times` (indices into the cfg.frames-long camera path) of a sequence, in memory:
+    the same pixels as those frames of `generate(cfg)`; meta describes the whole sequence."""
+    if not times or min(times) < 0 or max(times) >= cfg.frames:
+        raise DimdeError(f"frame indices {list(times)} outside 0..{cfg.frames - 1}")
+    scene = _build_scene(cfg)
+    renderer = _Renderer(scene)
+    poses = np.stack([_camera_pose(scene.camera, t) for t in times])
+    rendered = [renderer.render(t, pose) for t, pose in zip(times, poses)]
+    return Sequence(frames=np.stack([r[0] for r in rendered]), depth=np.stack([r[1] for r in rendered]),
+                    dynamic=np.stack([r[2] for r in rendered]), K=scene.K.copy(), poses=poses,
+                    meta=_meta(cfg, scene))
+
+
 def sequence_meta(cfg: SynthConfig) -> dict:
     """The meta.json content of the sequence a config describes (without rendering it)."""
     return _meta(cfg, _build_scene(cfg))

@@ -1,0 +1,67 @@
+"""Streamed generator data: a fresh `dimde_synth` sequence for every generator item a batch draws, rendered
+in the data-loader workers while training runs, so no sequence is seen twice (Issue #10, "Data that teaches").
+
+A stream item is one of `StreamConfig.slots` virtual items of the dataset with ground truth. The batch plan
+draws it like any other item with the key (index, step); the sequence it renders is a function of the run's
+seed, the step and the slot only (`stream_seed`), so a resumed run gets the same batches. Only the three
+frames of the triplet are rendered (`dimde_synth.render_frames`): the same pixels, depth and object ids as
+those frames of a pre-rendered sequence of that seed (`scripts/render_training_set.sh`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from dimde_infer.errors import DimdeError
+from dimde_synth import LAYOUTS, Sequence, render_frames, training_config
+
+STEP_SPAN = 10 ** 9  # seeds a run's steps use: seed0 + run_seed * STEP_SPAN + step * slots + slot
+
+
+@dataclass(frozen=True)
+class StreamConfig:
+    """Generator items rendered on the fly; `slots` 0 turns the stream off.
+
+    slots: virtual ground-truth items (a batch's generator share draws among them and any rendered sequences
+    given with --data, in proportion); seed0: the first sequence seed (far above the rendered training seeds
+    20000+, the evaluation seeds 10000-10099 and the held-out seeds 30000-30099); frames: the length of the
+    camera path a triplet is cut from; height, width: the render size (pixels), fitted to the training size
+    as a rendered sequence is; layout: dimde_synth's street layout.
+    """
+
+    slots: int = 0
+    seed0: int = 1_000_000
+    frames: int = 12
+    height: int = 192
+    width: int = 640
+    layout: str = "street"
+
+    def __post_init__(self) -> None:
+        """Reject values that cannot make a stream, with a one-line message."""
+        if self.slots < 0:
+            raise DimdeError(f"stream.slots must be >= 0, got {self.slots}")
+        if self.frames < 3:
+            raise DimdeError(f"stream.frames must be >= 3 (a triplet), got {self.frames}")
+        if self.layout not in LAYOUTS:
+            raise DimdeError(f"stream.layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
+        if self.seed0 < 0:
+            raise DimdeError(f"stream.seed0 must be >= 0, got {self.seed0}")
+
+
+def stream_seed(cfg: StreamConfig, run_seed: int, step: int, slot: int) -> int:
+    """The generator seed of stream slot `slot` at optimiser step `step` (distinct for every step and slot)."""
+    if not 0 <= slot < cfg.slots:
+        raise DimdeError(f"stream slot {slot} outside 0..{cfg.slots - 1}")
+    offset = step * cfg.slots + slot
+    if offset >= STEP_SPAN:
+        raise DimdeError(f"step {step} x {cfg.slots} stream slots passes the stream's seed span ({STEP_SPAN})")
+    return cfg.seed0 + run_seed * STEP_SPAN + offset
+
+
+def render_triplet(cfg: StreamConfig, seed: int) -> Sequence:
+    """Frames t-1, t, t+1 of generator sequence `seed` at the render size, t drawn by the seed in
+    1..frames-2; the scenario cycles with the seed (dimde_synth.training_config)."""
+    synth = training_config(seed, seed, (cfg.height, cfg.width), cfg.frames, cfg.layout)
+    t = int(np.random.default_rng([seed, 0x57E4]).integers(1, cfg.frames - 1))
+    return render_frames(synth, (t - 1, t, t + 1))

@@ -1,0 +1,109 @@
+"""The streamed generator: fresh sequences rendered while training, identical to rendered files, resumable."""
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from click.testing import CliRunner  # noqa: E402
+
+from dimde_cli.train import main as train_cli  # noqa: E402
+from dimde_infer.errors import DimdeError  # noqa: E402
+from dimde_synth import TRAINING_SCENARIOS, generate, render_frames, training_config, write_sequence  # noqa: E402
+from dimde_models.data import AugmentConfig, DataConfig, TripletDataset, open_clips  # noqa: E402
+from dimde_models.stream import StreamConfig, render_triplet, stream_seed  # noqa: E402
+from dimde_models.trainer import BatchPlan, load_checkpoint  # noqa: E402
+
+pytestmark = pytest.mark.torch
+
+H, W = 64, 192
+STREAM = StreamConfig(slots=16, frames=8, height=2 * H, width=2 * W)
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _dataset(clips: list, stream: StreamConfig = STREAM, seed: int = 3) -> TripletDataset:
+    """A dataset at H x W without augmentation over clips and the stream."""
+    cfg = DataConfig(height=H, width=W, augment=AugmentConfig.off(), stream=stream)
+    return TripletDataset(clips, cfg, seed=seed)
+
+
+def test_render_frames_are_the_frames_of_the_whole_sequence() -> None:
+    cfg = training_config(20011, 11, (H, W), frames=6)
+    part, whole = render_frames(cfg, (2, 3, 4)), generate(cfg)
+    assert np.array_equal(part.frames, whole.frames[2:5]) and np.array_equal(part.depth, whole.depth[2:5])
+    assert np.array_equal(part.dynamic, whole.dynamic[2:5]) and np.allclose(part.poses, whole.poses[2:5])
+    with pytest.raises(DimdeError, match="outside"):
+        render_frames(cfg, (5, 6))
+
+
+def test_render_script_cycles_the_training_scenarios() -> None:
+    text = (ROOT / "scripts" / "render_training_set.sh").read_text()
+    listed = re.search(r"SCENARIOS=\(([^)]*)\)", text).group(1).split()
+    assert tuple(listed) == TRAINING_SCENARIOS
+
+
+def test_a_streamed_item_equals_the_item_of_its_rendered_sequence(tmp_path: Path) -> None:
+    ds = _dataset([])
+    step, slot = 7, 5
+    seed = stream_seed(STREAM, 3, step, slot)
+    streamed = ds[(slot, step)]
+    # the same sequence written by the generator and read back as a training clip
+    t = int(np.flatnonzero([np.array_equal(render_triplet(STREAM, seed).frames[1], f)
+                            for f in generate(training_config(seed, seed, (2 * H, 2 * W), 8)).frames])[0])
+    write_sequence(generate(training_config(seed, seed, (2 * H, 2 * W), 8)), tmp_path / "seq")
+    rendered = _dataset(open_clips(tmp_path / "seq", (H, W)), StreamConfig())[(t - 1, step)]
+    for name, value in streamed.items():
+        if name != "index":
+            assert torch.equal(value, rendered[name]), name
+    assert float(streamed["depth_gt"].gt(0).float().mean()) > 0.3      # it carries the exact depth
+
+
+def test_every_step_and_slot_renders_a_new_sequence_and_the_same_key_the_same_one() -> None:
+    ds = _dataset([])
+    seeds = {stream_seed(STREAM, 3, step, slot) for step in range(50) for slot in range(STREAM.slots)}
+    assert len(seeds) == 50 * STREAM.slots
+    assert stream_seed(STREAM, 4, 0, 0) not in seeds                 # another run seed, another stream
+    a, b, again = ds[(2, 10)], ds[(2, 11)], ds[(2, 10)]
+    assert not torch.equal(a["target"], b["target"])
+    assert not torch.equal(a["motion"][:2], b["motion"][:2])       # its own flow, not a cached one
+    for name in a:
+        assert torch.equal(a[name], again[name]), name
+
+
+def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> None:
+    video = tmp_path / "clip"
+    write_sequence(generate(training_config(20003, 3, (H, W), 6)), video)
+    clip = open_clips(video, (H, W))[0]
+    clip.depth = None                                               # a clip without GT: stands for real video
+    ds = _dataset([clip])
+    assert len(ds) == 4 + STREAM.slots and ds.gt_items == list(range(4, 4 + STREAM.slots))
+    plan = BatchPlan(len(ds), 4, 0, 0, 3, ds.gt_items, prior_steps=0, real_fraction=0.5)
+    for keys in plan:
+        assert sum(k[0] >= 4 for k in keys) == 2                     # half of each batch streamed
+    assert ds.reference_k() is clip.k
+    assert _dataset([]).reference_k().shape == (3, 3)
+    with pytest.raises(DimdeError, match="slots"):
+        StreamConfig(slots=-1)
+    with pytest.raises(DimdeError, match="seed span"):
+        stream_seed(StreamConfig(slots=10 ** 6), 0, 10 ** 4, 0)
+
+
+def test_cli_trains_on_the_stream_alone_and_records_it(tmp_path: Path) -> None:
+    cfg = tmp_path / "c.json"
+    cfg.write_text(json.dumps({"train": {"stream": {"frames": 6, "height": 2 * H, "width": 2 * W},
+                                         "prior_steps": 2}}))
+    args = ["--out", str(tmp_path / "r"), "--size", f"{W}x{H}", "--batch-size", "2", "--quiet",
+            "--config", str(cfg), "--threads", "1"]
+    res = CliRunner().invoke(train_cli, args + ["--steps", "2"])
+    assert res.exit_code == 2 and "--stream-synth" in res.output        # no data and no stream
+    res = CliRunner().invoke(train_cli, args + ["--steps", "2", "--stream-synth", "64"])
+    assert res.exit_code == 0, res.output
+    ckpt = load_checkpoint(tmp_path / "r" / "ckpt_last.pt")
+    assert ckpt["step"] == 2 and ckpt["train_config"]["stream"]["slots"] == 64
+    stream = [d for d in ckpt["data"] if "stream" in d]
+    assert len(stream) == 1 and stream[0]["stream"]["slots"] == 64
