@@ -5,6 +5,7 @@ part that imports torch, and only when that flag is given and torch is installed
 """
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import os
 from pathlib import Path
@@ -78,7 +79,7 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
     return runner
 
 def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: int, warmup: int, workers: int,
-                 threads: int | None, iterations: int | None, json_path: str | None) -> None:
+                 threads: int | None, iterations: int | None, json_path: str | None, stream_slots: int) -> None:
     """dimde-bench --train: time the trainer (dimde_models.train_bench) and print / write the result."""
     if importlib.util.find_spec("torch") is None:
         raise DimdeError("--train needs torch: pip install '.[train]'")
@@ -91,6 +92,8 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
     if size:
         changes["height"], changes["width"] = parse_size(size)
     base = TrainConfig.preset(preset)
+    if stream_slots:
+        changes["stream"] = dataclasses.replace(base.stream, slots=stream_slots)
     if preset == "cpu" and not size:
         changes["height"], changes["width"] = base.height, base.width
     cfg = TrainBenchConfig(train=base.replace(**changes), model=ModelConfig.preset(preset), phase=phase,
@@ -134,6 +137,9 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
 @click.option("--batch", type=int, default=8, show_default=True, help="--train: batch size.")
 @click.option("--steps", type=int, default=8, show_default=True, help="--train: timed optimiser steps.")
 @click.option("--workers", type=int, default=0, show_default=True, help="--train: data loader worker processes.")
+@click.option("--stream-synth", "stream_slots", type=click.IntRange(min=0), default=0, show_default=True,
+              help="--train: N streamed generator items beside the benchmark's 3 rendered sequences (30 items): "
+                   "their triplets are rendered while training, as dimde-train --stream-synth does.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 @debug_option
 @handle_errors
@@ -141,11 +147,12 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
          iterations: int | None, input_video: str | None, scenario: str, seed: int, target: str,
          efficiency: float | None, json_path: str | None, as_markdown: bool, sweep: str | None,
          checkpoint: str | None, no_pytorch: bool, train_mode: bool, preset: str, phase: str, batch: int,
-         steps: int, workers: int, progress: bool, debug: bool) -> None:
+         steps: int, workers: int, stream_slots: int, progress: bool, debug: bool) -> None:
     """Benchmark a model bundle on this machine and project its latency to other devices (or, with
     --train, the trainer's throughput)."""
     if train_mode:
-        _train_bench(preset, phase, size, batch, steps, warmup, workers, threads, iterations, json_path)
+        _train_bench(preset, phase, size, batch, steps, warmup, workers, threads, iterations, json_path,
+                     stream_slots)
         return
     if efficiency is not None and not 0 < efficiency <= 1:
         raise DimdeError(f"efficiency must be in (0, 1] (got {efficiency})")

@@ -153,7 +153,8 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
     achieved = flops * cfg.steps / elapsed
     return {"phase": cfg.phase, "height": tc.height, "width": tc.width, "batch": tc.batch_size,
             "steps": cfg.steps, "warmup": cfg.warmup, "threads": threads, "num_workers": tc.num_workers,
-            "iebins_steps": tc.iebins_steps, "encoder": model_cfg.encoder,
+            "iebins_steps": tc.iebins_steps, "encoder": model_cfg.encoder, "stream_slots": tc.stream.slots,
+            "streamed_share": _streamed_share(plan, len(dataset) - tc.stream.slots),
             "samples_per_s": samples / elapsed, "step_ms": 1e3 * elapsed / cfg.steps,
             "ms_per_step": {p: timer.ms.get(p, 0.0) / cfg.steps for p in PARTS},
             "flops_per_step": flops, "achieved_flops_per_s": achieved, "matmul_peak_flops_per_s": peak,
@@ -163,11 +164,18 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
                      "x steps / time, over a 1024^2 fp32 matmul's FLOP/s on the same threads")}
 
 
+def _streamed_share(plan: BatchPlan, first_stream: int) -> float:
+    """Share of the items the plan's batches draw that are streamed (index >= first_stream)."""
+    keys = [k for batch in plan for k in batch]
+    return sum(k[0] >= first_stream for k in keys) / max(1, len(keys))
+
+
 def text_summary(res: dict[str, Any]) -> str:
     """Human-readable lines for the terminal."""
     parts = ", ".join(f"{p} {v:.0f}" for p, v in res["ms_per_step"].items() if v > 0)
+    stream = f", {100 * res['streamed_share']:.0f}% streamed" if res.get("stream_slots") else ""
     return (f"train ({res['phase']}, {res['width']}x{res['height']}, batch {res['batch']}, T {res['iebins_steps']}, "
-            f"{res['threads']} threads): {res['samples_per_s']:.2f} samples/s, {res['step_ms']:.0f} ms/step\n"
+            f"{res['threads']} threads, {res['num_workers']} workers{stream}): {res['samples_per_s']:.2f} samples/s, {res['step_ms']:.0f} ms/step\n"
             f"  ms per step: {parts}\n"
             f"  {res['flops_per_step'] / 1e9:.1f} GFLOP/step, {res['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s = "
             f"{100 * res['peak_share']:.1f}% of the fp32 matmul peak ({res['matmul_peak_flops_per_s'] / 1e9:.0f} GFLOP/s)\n")

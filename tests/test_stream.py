@@ -107,3 +107,20 @@ def test_cli_trains_on_the_stream_alone_and_records_it(tmp_path: Path) -> None:
     assert ckpt["step"] == 2 and ckpt["train_config"]["stream"]["slots"] == 64
     stream = [d for d in ckpt["data"] if "stream" in d]
     assert len(stream) == 1 and stream[0]["stream"]["slots"] == 64
+
+
+def test_train_bench_times_the_parts_and_counts_the_streamed_share(tmp_path: Path) -> None:
+    from dimde_cli.bench import main as bench_main
+
+    out = tmp_path / "t.json"
+    args = ["--train", "--phase", "mixed", "--size", "128x64", "--batch", "2", "--steps", "2", "--warmup", "0",
+            "--threads", "1", "--stream-synth", "3000", "--json", str(out)]
+    res = CliRunner().invoke(bench_main, args)
+    assert res.exit_code == 0, res.output
+    train = json.loads(out.read_text())["train"]
+    assert train["stream_slots"] == 3000 and train["streamed_share"] > 0.9      # 30 rendered items beside
+    assert train["samples_per_s"] == pytest.approx(2 * 2 / (2 * train["step_ms"] / 1e3), rel=1e-6)
+    parts = train["ms_per_step"]
+    assert all(parts[p] > 0 for p in ("data", "static", "pose", "losses", "backward", "optimiser")), parts
+    assert sum(parts.values()) <= train["step_ms"] * 1.01
+    assert 0 < train["peak_share"] < 2 and "% streamed" in res.output
