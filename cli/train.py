@@ -57,6 +57,9 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @click.option("--init", "init", type=click.Path(dir_okay=False), default=None,
               help="Start a new run from this checkpoint's net weights (e.g. the shipped weights-only checkpoint).")
 @click.option("--device", type=click.Choice(["cpu", "cuda"]), default="cpu", show_default=True)
+@click.option("--amp", type=click.Choice(["auto", "bf16", "off"]), default=None,
+              help="bf16 autocast of the nets (losses stay float32); auto (the config's default): on for "
+                   "--device cuda, off on CPU, where bf16 convolutions are slower.")
 @click.option("--nproc", type=int, default=1, show_default=True,
               help="Data-parallel processes on this machine (gloo on CPU, NCCL on CUDA); the batch is split "
                    "between them. Or launch with torchrun --nproc-per-node N -m dimde_cli.train.")
@@ -78,7 +81,7 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @debug_option
 @handle_errors
 def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str, steps: int | None,
-         resume: bool, init: str | None, device: str, nproc: int, intrinsics: str | None, size: str | None, batch_size: int | None,
+         resume: bool, init: str | None, device: str, amp: str | None, nproc: int, intrinsics: str | None, size: str | None, batch_size: int | None,
          lr: float | None, threads: int | None, minutes: float | None, stream_slots: int | None, summary: bool, quiet: bool, debug: bool) -> None:
     """Train the DI-MDE nets (static, dynamic, IEBins head, pose) without depth labels."""
     from dimde_models.trainer import TrainConfig, train
@@ -106,6 +109,8 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
         if not minutes > 0:
             raise DimdeError(f"--minutes must be > 0, got {minutes}")
         changes["max_minutes"] = minutes
+    if amp is not None:
+        changes["amp"] = amp
     if stream_slots is not None:
         changes["stream"] = dataclasses.replace(train_cfg.stream, slots=stream_slots)
     train_cfg = train_cfg.replace(**changes) if changes else train_cfg

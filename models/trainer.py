@@ -8,8 +8,9 @@ optimiser, step, RNG) and Ctrl-C saves a checkpoint first.
 """
 from __future__ import annotations
 
-import dataclasses
 import contextlib
+import dataclasses
+import functools
 import json
 import os
 import signal
@@ -44,6 +45,7 @@ from .pose_net import split_pose
 
 CHECKPOINT_NAME = "ckpt_last.pt"
 LOG_NAME = "log.jsonl"
+AMP_MODES = ("auto", "bf16", "off")
 NORM_MEAN, NORM_STD = 0.45, 0.225  # docs/ARCHITECTURE.md: (x / 255 - mean) / std
 
 
@@ -79,6 +81,9 @@ class TrainConfig:
     # loss.photo_scales = 1, makes the mixed step 1.5x faster at no loss of accuracy (120-step A/B from
     # the shipped weights, same batches: tune seeds 0.090 -> 0.088, KITTI 0.390 -> 0.394, DGP 0.392 -> 0.341)
     pose_scale: float = 0.5
+    # bf16 autocast of the nets' forward passes (losses, warps and IEBins bins stay float32): "auto" is on
+    # for CUDA and off on CPU (this CPU runs bf16 convolutions 4x slower than fp32), "bf16" / "off" force it
+    amp: str = "auto"
     channels_last: bool = True        # NHWC nets and inputs: oneDNN's fast path on CPU (static net fwd+bwd ~25% faster)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
     loss: LossConfig = field(default_factory=LossConfig)
@@ -107,6 +112,8 @@ class TrainConfig:
             raise DimdeError(f"pose_scale must be in [0.1, 1], got {self.pose_scale}")
         if not 0.0 <= self.real_fraction <= 1.0:
             raise DimdeError(f"real_fraction must be in [0, 1], got {self.real_fraction}")
+        if self.amp not in AMP_MODES:
+            raise DimdeError(f"amp must be one of {', '.join(AMP_MODES)}, got {self.amp!r}")
 
     @classmethod
     def preset(cls, name: str) -> "TrainConfig":
@@ -179,7 +186,7 @@ def normalise(rgb: torch.Tensor) -> torch.Tensor:
     return (rgb - NORM_MEAN) / NORM_STD
 
 
-def predict_poses(pose_net: nn.Module, target_n: torch.Tensor,
+def predict_poses(pose_net: Callable[[torch.Tensor], torch.Tensor], target_n: torch.Tensor,
                   sources_n: Sequence[torch.Tensor], scale: float = 1.0) -> list[torch.Tensor]:
     """T [B, 4, 4] mapping target-camera points into each source camera (pose net on (target, source)).
 
@@ -194,8 +201,40 @@ def predict_poses(pose_net: nn.Module, target_n: torch.Tensor,
     return list(pose_to_matrix(axisangle, translation).chunk(len(sources_n), 0))
 
 
+def uses_bf16(cfg: TrainConfig, device_type: str) -> bool:
+    """Whether the nets run under bf16 autocast on this device type ("cpu", "cuda")."""
+    return cfg.amp == "bf16" or (cfg.amp == "auto" and device_type == "cuda")
+
+
+def _to_float(out: Any) -> Any:
+    """A net's outputs (tensor, or dict / list / tuple of them) with floating tensors cast to float32."""
+    if isinstance(out, torch.Tensor):
+        return out.float() if out.is_floating_point() else out
+    if isinstance(out, dict):
+        return {k: _to_float(v) for k, v in out.items()}
+    if isinstance(out, (list, tuple)):
+        return type(out)(_to_float(v) for v in out)
+    return out
+
+
+NetRunner = Callable[..., Any]
+
+
+def net_runner(cfg: TrainConfig, device_type: str) -> NetRunner:
+    """run(net, *inputs): the net's forward, under bf16 autocast when `uses_bf16` (outputs back in float32,
+    so the losses and the warps' geometry stay in full precision), else plain."""
+    if not uses_bf16(cfg, device_type):
+        return lambda net, *inputs: net(*inputs)
+
+    def run(net: nn.Module, *inputs: torch.Tensor) -> Any:
+        with torch.autocast(device_type, dtype=torch.bfloat16):
+            out = net(*inputs)
+        return _to_float(out)
+    return run
+
+
 def _dynamic_depth(nets: Mapping[str, nn.Module], target_n: torch.Tensor, batch: Mapping[str, torch.Tensor],
-                   fill: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+                   fill: torch.Tensor, run: NetRunner) -> tuple[torch.Tensor, torch.Tensor] | None:
     """The dynamic net on the items that have a moving object only (depth, disp [B, 1, H, W]; the other
     items get `fill`, detached, where M_dyn is 0 anyway), or None when no item has one."""
     has = batch["mask"].flatten(1).amax(1) > 0
@@ -203,7 +242,7 @@ def _dynamic_depth(nets: Mapping[str, nn.Module], target_n: torch.Tensor, batch:
         return None
     idx = has.nonzero().flatten()
     # Paper Sec. 3.1.1: D_dyn = Theta_dyn(M_dyn * I_r), motion cues as extra channels
-    dyn = nets["dynamic_net"](target_n[idx] * batch["mask"][idx], batch["motion"][idx])
+    dyn = run(nets["dynamic_net"], target_n[idx] * batch["mask"][idx], batch["motion"][idx])
     if len(idx) == len(has):
         return dyn["depth"], dyn["disp"][0]
     depth = fill.detach().clone().index_copy(0, idx, dyn["depth"])
@@ -238,9 +277,10 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
     supervised ones on the items that have GT depth. timer(part) wraps each part ("static", "dynamic",
     "iebins", "pose", "losses") for dimde-bench --train.
     """
+    run = net_runner(train_cfg, batch["target_aug"].device.type)
     with timer("static"):
         target_n = _layout(normalise(batch["target_aug"]), train_cfg)
-        static = nets["static_net"](target_n)
+        static = run(nets["static_net"], target_n)
         _, _, h, w = target_n.shape
         # Paper "Multi-Scale Depth Prediction": every scale upsampled to full resolution before the loss
         depths = [disp_to_depth(F.interpolate(d, size=(h, w), mode="bilinear", align_corners=False),
@@ -248,7 +288,7 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
     dyn_depth = dyn_disp = None
     if train_cfg.train_dynamic:
         with timer("dynamic"):
-            found = _dynamic_depth(nets, target_n, batch, depths[0])
+            found = _dynamic_depth(nets, target_n, batch, depths[0], run)
         if found is not None:
             dyn_depth, dyn_disp = found
     stages: list[torch.Tensor] = []
@@ -266,7 +306,7 @@ def forward_losses(nets: Mapping[str, nn.Module], batch: Mapping[str, torch.Tens
             terms["total"] = terms["sup"]
     else:
         with timer("pose"):
-            poses = predict_poses(nets["pose_net"], target_n,
+            poses = predict_poses(functools.partial(run, nets["pose_net"]), target_n,
                                   [_layout(normalise(batch["prev_aug"]), train_cfg),
                                    _layout(normalise(batch["next_aug"]), train_cfg)], train_cfg.pose_scale)
         with timer("losses"):

@@ -438,3 +438,32 @@ def test_resume_refuses_a_checkpoint_trained_with_other_settings() -> None:
         pose_scale=1.0, loss=TrainConfig().loss.__class__(photo_scales=4)).to_dict()) is None
     assert recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(ckpt_every=7, num_workers=3).to_dict()) is None
     assert "lr: 0.0003" in recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(lr=1e-3).to_dict())
+
+
+def test_bf16_autocast_runs_the_nets_in_bf16_and_keeps_the_losses_in_float32(gt_seq) -> None:
+    """TrainConfig.amp: "bf16" autocasts the nets' convolutions (the losses see float32 outputs within
+    bf16's precision of the fp32 ones); "auto" is off on CPU and on for CUDA."""
+    from torch.utils.data import default_collate
+
+    from dimde_models import build_models
+    from dimde_models.trainer import uses_bf16
+
+    path, _ = gt_seq
+    ds = TripletDataset(open_clips(path, size=(H, W)), DataConfig(height=H, width=W, augment=AugmentConfig.off()))
+    batch = default_collate([ds[i] for i in range(2)])
+    model_cfg = ModelConfig().replace(height=H, width=W)
+    torch.manual_seed(0)
+    nets = build_models(model_cfg)
+    conv_dtypes: list[torch.dtype] = []
+    handles = [m.register_forward_hook(lambda _m, _i, out: conv_dtypes.append(out.dtype))
+               for m in nets["static_net"].modules() if isinstance(m, torch.nn.Conv2d)]
+    terms = {amp: forward_losses(nets, batch, model_cfg, _cfg(amp=amp)) for amp in ("off", "bf16")}
+    for h in handles:
+        h.remove()
+    assert torch.float32 in conv_dtypes and torch.bfloat16 in conv_dtypes
+    for name in ("photo", "total"):
+        a, b = float(terms["off"][name].detach()), float(terms["bf16"][name].detach())
+        assert terms["bf16"][name].dtype == torch.float32 and a != b and b == pytest.approx(a, rel=0.05), name
+    assert not uses_bf16(_cfg(), "cpu") and uses_bf16(_cfg(), "cuda") and not uses_bf16(_cfg(amp="off"), "cuda")
+    with pytest.raises(DimdeError, match="amp"):
+        _cfg(amp="fp8")
