@@ -5,7 +5,6 @@ part that imports torch, and only when that flag is given and torch is installed
 """
 from __future__ import annotations
 
-import dataclasses
 import importlib.util
 import os
 from pathlib import Path
@@ -92,11 +91,9 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
     if size:
         changes["height"], changes["width"] = parse_size(size)
     base = TrainConfig.preset(preset)
-    if stream_slots:
-        changes["stream"] = dataclasses.replace(base.stream, slots=stream_slots)
     if preset == "cpu" and not size:
         changes["height"], changes["width"] = base.height, base.width
-    cfg = TrainBenchConfig(train=base.replace(**changes), model=ModelConfig.preset(preset), phase=phase,
+    cfg = TrainBenchConfig(train=base.replace(**changes).streaming(stream_slots), model=ModelConfig.preset(preset), phase=phase,
                            steps=steps, warmup=min(warmup, 2))
     res = run_train_bench(cfg)
     if json_path:

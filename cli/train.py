@@ -1,7 +1,6 @@
 """`dimde-train`: self-supervised training on videos, frame folders, KITTI raw drives or GT sequences."""
 from __future__ import annotations
 
-import dataclasses
 import json
 import os
 from pathlib import Path
@@ -111,9 +110,9 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
         changes["max_minutes"] = minutes
     if amp is not None:
         changes["amp"] = amp
-    if stream_slots is not None:
-        changes["stream"] = dataclasses.replace(train_cfg.stream, slots=stream_slots)
     train_cfg = train_cfg.replace(**changes) if changes else train_cfg
+    if stream_slots is not None:
+        train_cfg = train_cfg.streaming(stream_slots)
     if not data and not train_cfg.stream.slots:
         raise DimdeError("give at least one --data PATH (or --stream-synth N)")
     k = parse_floats(intrinsics, 4, "--intrinsics") if intrinsics else None

@@ -21,7 +21,7 @@ from dimde_infer.motion import FlowEstimator, MotionConfig, MotionResult, estima
 from dimde_infer.sources import (IMAGE_EXTENSIONS, ImageFolderSource, SourceOptions, StreamBrokenError,
                                  VideoSource, natural_key, read_image)
 
-from .stream import StreamConfig, render_triplet, stream_seed
+from .stream import StreamConfig, nominal_k, render_triplet, stream_seed
 
 MIN_FRAMES = 3
 
@@ -393,7 +393,9 @@ def _to_chw(rgb: np.ndarray) -> torch.Tensor:
 class TripletDataset(Dataset):
     """Samples (I_{t-1}, I_t, I_{t+1}) from clips, with K, motion channels and labels for I_t.
 
-    Item keys: index, or (index, augmentation seed). Sample dict: prev, target, next [3, H, W] RGB in
+    Items: every clip's frames 1..F-2, then `cfg.stream.slots` streamed generator items (models.stream).
+    Item keys: index, or (index, step): the step seeds the augmentation and picks a streamed item's
+    sequence. Sample dict: prev, target, next [3, H, W] RGB in
     [0, 1] (for the losses), prev_aug, target_aug, next_aug (colour-jittered, for the nets), K, K_inv
     [3, 3] (pixels), motion [3, H, W] (u / flow_scale, v / flow_scale, mask), mask [1, H, W],
     labels int64 [H, W], index, depth_gt float32 [1, H, W] (metres; 0 where unknown or no GT).
@@ -421,10 +423,11 @@ class TripletDataset(Dataset):
         return {**self.__dict__, "_flow": None}
 
     def reference_k(self) -> np.ndarray:
-        """K (pixels of the training size, float64 [3, 3]) of the first clip, else of the stream's first item."""
+        """K (pixels of the training size, float64 [3, 3]) of the first clip, else the generator's nominal
+        camera (a streamed item's camera is random)."""
         if self.clips:
             return self.clips[0].k
-        return self._clip_at(len(self.items), 0)[0].k
+        return nominal_k((self.cfg.height, self.cfg.width))
 
     def _clip_at(self, index: int, step: int) -> tuple[Clip, int]:
         """The clip of an item and its target frame: a clip's frame t, or the triplet the stream renders for

@@ -3,9 +3,11 @@ in the data-loader workers while training runs, so no sequence is seen twice (Is
 
 A stream item is one of `StreamConfig.slots` virtual items of the dataset with ground truth. The batch plan
 draws it like any other item with the key (index, step); the sequence it renders is a function of the run's
-seed, the step and the slot only (`stream_seed`), so a resumed run gets the same batches. Only the three
-frames of the triplet are rendered (`dimde_synth.render_frames`): the same pixels, depth and object ids as
-those frames of a pre-rendered sequence of that seed (`scripts/render_training_set.sh`).
+seed, the step and the slot only (`stream_seed`), so a resumed run gets the same batches, and the batch
+plan never puts one slot twice into a batch. Only the three frames of the triplet are rendered
+(`dimde_synth.render_frames`): the same pixels, depth and object ids as those frames of the sequence
+`dimde-synth --random-camera` writes for that seed, scenario and size. The slots count as items of an
+epoch (the default run length and an epoch-based lr decay grow with them: give --steps).
 """
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from dimde_infer.errors import DimdeError
-from dimde_synth import LAYOUTS, Sequence, render_frames, training_config
+from dimde_synth import LAYOUTS, Sequence, SynthConfig, intrinsics, render_frames, training_config
 
 STEP_SPAN = 10 ** 9  # seeds a run's steps use: seed0 + run_seed * STEP_SPAN + step * slots + slot
 
@@ -39,8 +41,13 @@ class StreamConfig:
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a stream, with a one-line message."""
+        for name in ("slots", "seed0", "frames", "height", "width"):
+            if not isinstance(getattr(self, name), int) or isinstance(getattr(self, name), bool):
+                raise DimdeError(f"stream.{name} must be an integer, got {getattr(self, name)!r}")
         if self.slots < 0:
             raise DimdeError(f"stream.slots must be >= 0, got {self.slots}")
+        if not (8 <= self.height <= 8192 and 8 <= self.width <= 8192):
+            raise DimdeError(f"stream render size {self.width}x{self.height} out of range (8..8192 pixels per side)")
         if self.frames < 3:
             raise DimdeError(f"stream.frames must be >= 3 (a triplet), got {self.frames}")
         if self.layout not in LAYOUTS:
@@ -59,8 +66,15 @@ def stream_seed(cfg: StreamConfig, run_seed: int, step: int, slot: int) -> int:
     return cfg.seed0 + run_seed * STEP_SPAN + offset
 
 
+def nominal_k(size: tuple[int, int]) -> np.ndarray:
+    """K (pixels, float64 [3, 3]) of the generator's default camera (fx = 0.58 W, square pixels, centred
+    principal point) at size (height, width): a stream-only run's reference camera, not any one item's."""
+    return intrinsics(SynthConfig(height=size[0], width=size[1]))
+
+
 def render_triplet(cfg: StreamConfig, seed: int) -> Sequence:
-    """Frames t-1, t, t+1 of generator sequence `seed` at the render size, t drawn by the seed in
+    """Frames t-1, t, t+1 of generator sequence `seed` at the render size (frames BGR uint8 [3, H, W, 3],
+    depth float32 [3, H, W] metres, dynamic uint8 [3, H, W] object ids), t drawn by the seed in
     1..frames-2; the scenario cycles with the seed (dimde_synth.training_config)."""
     synth = training_config(seed, seed, (cfg.height, cfg.width), cfg.frames, cfg.layout)
     t = int(np.random.default_rng([seed, 0x57E4]).integers(1, cfg.frames - 1))

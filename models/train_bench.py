@@ -122,7 +122,7 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
     run_cfg = tc.replace(supervised_weight=0.0 if cfg.phase == "self" else max(tc.supervised_weight, 0.5))
     total = cfg.warmup + cfg.steps
     plan = BatchPlan(len(dataset), tc.batch_size, tc.seed, 0, total, dataset.gt_items,
-                     total if prior else 0, 0.0)
+                     total if prior else 0, 0.0, len(dataset.items))
     loader = DataLoader(dataset, batch_sampler=plan, num_workers=tc.num_workers,
                         generator=torch.Generator().manual_seed(tc.seed))
     timer = PartTimer()
@@ -154,7 +154,7 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
     return {"phase": cfg.phase, "height": tc.height, "width": tc.width, "batch": tc.batch_size,
             "steps": cfg.steps, "warmup": cfg.warmup, "threads": threads, "num_workers": tc.num_workers,
             "iebins_steps": tc.iebins_steps, "encoder": model_cfg.encoder, "stream_slots": tc.stream.slots,
-            "streamed_share": _streamed_share(plan, len(dataset) - tc.stream.slots),
+            "streamed_share": _streamed_share(plan, len(dataset.items)),
             "samples_per_s": samples / elapsed, "step_ms": 1e3 * elapsed / cfg.steps,
             "ms_per_step": {p: timer.ms.get(p, 0.0) / cfg.steps for p in PARTS},
             "flops_per_step": flops, "achieved_flops_per_s": achieved, "matmul_peak_flops_per_s": peak,

@@ -37,7 +37,7 @@ from . import build_models, distributed
 from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint, recipe_difference, write_slim
 from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
-from .stream import STEP_SPAN, StreamConfig
+from .stream import STEP_SPAN, StreamConfig, stream_seed
 from .iebins_head import run_iebins
 from .layers import disp_to_depth, pose_to_matrix
 from .losses import LossConfig, Views, supervised_terms, total_loss
@@ -81,8 +81,9 @@ class TrainConfig:
     # loss.photo_scales = 1, makes the mixed step 1.5x faster at no loss of accuracy (120-step A/B from
     # the shipped weights, same batches: tune seeds 0.090 -> 0.088, KITTI 0.390 -> 0.394, DGP 0.392 -> 0.341)
     pose_scale: float = 0.5
-    # bf16 autocast of the nets' forward passes (losses, warps and IEBins bins stay float32): "auto" is on
-    # for CUDA and off on CPU (this CPU runs bf16 convolutions 4x slower than fp32), "bf16" / "off" force it
+    # bf16 autocast of the static, dynamic and pose nets' forward passes (the IEBins head, the bins, the
+    # warps and the losses stay float32): "auto" is on for CUDA and off on CPU (this CPU runs bf16
+    # convolutions 4x slower than fp32), "bf16" / "off" force it; a run records the one it used
     amp: str = "auto"
     channels_last: bool = True        # NHWC nets and inputs: oneDNN's fast path on CPU (static net fwd+bwd ~25% faster)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
@@ -135,6 +136,10 @@ class TrainConfig:
     def from_dict(cls, data: Mapping[str, Any], base: "TrainConfig | None" = None) -> "TrainConfig":
         """Config from a dict (e.g. a --config file or a checkpoint), over `base`; unknown keys are an error."""
         return _from_dict(cls, data, base or cls())
+
+    def streaming(self, slots: int) -> "TrainConfig":
+        """A copy with `slots` streamed generator items (models.stream; 0: none)."""
+        return self.replace(stream=dataclasses.replace(self.stream, slots=slots))
 
     def replace(self, **changes: Any) -> "TrainConfig":
         """A copy with some fields changed (validated again)."""
@@ -347,8 +352,13 @@ class BatchPlan:
     """
 
     def __init__(self, n_items: int, batch_size: int, seed: int, start: int, stop: int,
-                 gt_items: Sequence[int] = (), prior_steps: int = 0, real_fraction: float = 0.0) -> None:
+                 gt_items: Sequence[int] = (), prior_steps: int = 0, real_fraction: float = 0.0,
+                 stream_from: int | None = None) -> None:
         self.n, self.b, self.seed, self.start, self.stop = n_items, batch_size, seed, start, stop
+        # items from this index on are streamed (models.stream): one batch never holds the same one twice
+        self.stream_from = stream_from if stream_from is not None and stream_from < n_items else None
+        if self.stream_from is not None and n_items - self.stream_from < batch_size:
+            raise DimdeError(f"stream slots ({n_items - self.stream_from}) must be >= the batch size ({batch_size})")
         self.steps_per_epoch = max(1, n_items // batch_size)
         self.gt = np.asarray(sorted(gt_items), dtype=np.int64)
         gt_set = set(self.gt.tolist())
@@ -366,11 +376,24 @@ class BatchPlan:
             rng = np.random.default_rng([self.seed, step, 7])
             n_real = 0 if self.is_prior(step) else int(round(self.b * self.real_fraction))
             idx = list(rng.choice(self.other, n_real)) + list(rng.choice(self.gt, self.b - n_real))
-            return [(int(i), step) for i in idx]
+            return [(int(i), step) for i in self._unique_stream(idx, step)]
         epoch, pos = divmod(step, self.steps_per_epoch)
         perm = np.random.default_rng([self.seed, epoch]).permutation(self.n)
         idx = [int(perm[(pos * self.b + j) % self.n]) for j in range(self.b)]
         return [(i, step) for i in idx]
+
+    def _unique_stream(self, idx: list[int], step: int) -> list[int]:
+        """The drawn items with a streamed item drawn twice in the batch redrawn among the slots not drawn
+        (a stream item's sequence is a function of slot and step: a repeat would be an identical copy)."""
+        if self.stream_from is None:
+            return [int(i) for i in idx]
+        rng = np.random.default_rng([self.seed, step, 11])
+        out: list[int] = []
+        for i in map(int, idx):
+            while i >= self.stream_from and i in out:
+                i = int(rng.integers(self.stream_from, self.n))
+            out.append(i)
+        return out
 
     def __iter__(self) -> Iterator[list[tuple[int, int]]]:
         for step in range(self.start, self.stop):
@@ -397,7 +420,7 @@ def describe_data(data_paths: Sequence[str | Path], dataset: Any) -> list[dict[s
                                   if k in cfg}
         out.append(entry)
     out.append({"clips": len(dataset.clips), "frames": int(sum(len(c) for c in dataset.clips)),
-                "triplets": len(dataset)})
+                "triplets": len(dataset.items)})
     stream = dataset.cfg.stream
     if stream.slots:
         out.append({"stream": dataclasses.asdict(stream), "seeds": f"{stream.seed0} + run seed x {STEP_SPAN} + "
@@ -600,6 +623,8 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
            intrinsics: tuple[float, ...] | None, init: str | Path | None = None) -> TrainResult:
     """The body of `train` (thread count already set; one rank of a multi-process run)."""
     info = distributed.from_env(device)
+    # the precision the run uses, recorded as such (a resume on another device type is checked against it)
+    train_cfg = train_cfg.replace(amp="bf16" if uses_bf16(train_cfg, torch.device(device).type) else "off")
     model_cfg = (model_cfg or ModelConfig()).replace(height=train_cfg.height, width=train_cfg.width)
     if device.startswith("cuda") and not torch.cuda.is_available():
         raise DimdeError("--device cuda requested but CUDA is not available")
@@ -634,8 +659,10 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
     k_norm = camera.normalised(dataset.reference_k(), train_cfg.height, train_cfg.width)
     run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev,
                describe_data(data_paths, dataset), info)
+    if train_cfg.stream.slots and total > 0:   # a seed span the run would pass fails now, not in a worker
+        stream_seed(train_cfg.stream, train_cfg.seed, total - 1, train_cfg.stream.slots - 1)
     plan: Any = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total),
-                          dataset.gt_items, train_cfg.prior_steps, train_cfg.real_fraction)
+                          dataset.gt_items, train_cfg.prior_steps, train_cfg.real_fraction, len(dataset.items))
     if info.world > 1:
         plan = distributed.ShardedPlan(plan, info)
         progress = progress and info.main

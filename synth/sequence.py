@@ -42,7 +42,8 @@ def iter_frames(cfg: SynthConfig) -> Iterator[SynthFrame]:
 
 
 def render_frames(cfg: SynthConfig, times: tuple[int, ...]) -> Sequence:
-    """Render only the frames `times` (indices into the cfg.frames-long camera path) of a sequence, in memory:
+    """Render only the frames `times` (indices into the cfg.frames-long camera path) of a sequence, in memory
+    (frames BGR uint8 [n, H, W, 3], depth float32 [n, H, W] metres, dynamic uint8 [n, H, W], poses [n, 4, 4]):
     the same pixels as those frames of `generate(cfg)`; meta describes the whole sequence."""
     if not times or min(times) < 0 or max(times) >= cfg.frames:
         raise DimdeError(f"frame indices {list(times)} outside 0..{cfg.frames - 1}")

@@ -16,8 +16,9 @@ from dimde_cli.train import main as train_cli  # noqa: E402
 from dimde_infer.errors import DimdeError  # noqa: E402
 from dimde_synth import TRAINING_SCENARIOS, generate, render_frames, training_config, write_sequence  # noqa: E402
 from dimde_models.data import AugmentConfig, DataConfig, TripletDataset, open_clips  # noqa: E402
-from dimde_models.stream import StreamConfig, render_triplet, stream_seed  # noqa: E402
-from dimde_models.trainer import BatchPlan, load_checkpoint  # noqa: E402
+from dimde_models.config import ModelConfig  # noqa: E402
+from dimde_models.stream import StreamConfig, nominal_k, render_triplet, stream_seed  # noqa: E402
+from dimde_models.trainer import BatchPlan, TrainConfig, load_checkpoint, train  # noqa: E402
 
 pytestmark = pytest.mark.torch
 
@@ -70,9 +71,14 @@ def test_every_step_and_slot_renders_a_new_sequence_and_the_same_key_the_same_on
     assert stream_seed(STREAM, 4, 0, 0) not in seeds                 # another run seed, another stream
     a, b, again = ds[(2, 10)], ds[(2, 11)], ds[(2, 10)]
     assert not torch.equal(a["target"], b["target"])
-    assert not torch.equal(a["motion"][:2], b["motion"][:2])       # its own flow, not a cached one
+    assert ds._motion == {}                                          # a streamed item's flow is never cached
     for name in a:
         assert torch.equal(a[name], again[name]), name
+    # through a DataLoader worker process (the dataset pickles without its flow object)
+    from torch.utils.data import DataLoader
+    plan = [[(2, 10), (3, 10)]]
+    (batch,) = list(DataLoader(ds, batch_sampler=plan, num_workers=1))
+    assert torch.equal(batch["target"][0], a["target"]) and torch.equal(batch["motion"][0], a["motion"])
 
 
 def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> None:
@@ -86,9 +92,23 @@ def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> N
     for keys in plan:
         assert sum(k[0] >= 4 for k in keys) == 2                     # half of each batch streamed
     assert ds.reference_k() is clip.k
-    assert _dataset([]).reference_k().shape == (3, 3)
+    np.testing.assert_allclose(_dataset([]).reference_k(), nominal_k((H, W)))   # not a random item's camera
+    assert nominal_k((H, W))[0, 0] == pytest.approx(0.58 * W)
+    # a batch never holds one slot twice (it would be an identical copy), whichever way it is drawn
+    few = _dataset([clip], StreamConfig(slots=4, frames=8, height=2 * H, width=2 * W))
+    for prior, real in ((8, 0.0), (0, 0.5), (0, 0.0)):
+        plan = BatchPlan(len(few), 4, 0, 0, 8, few.gt_items, prior, real, len(few.items))
+        for keys in plan:
+            streamed = [k[0] for k in keys if k[0] >= 4]
+            assert len(streamed) == len(set(streamed)), (prior, real, keys)
+    with pytest.raises(DimdeError, match="batch size"):
+        BatchPlan(len(few), 8, 0, 0, 1, few.gt_items, 1, 0.0, len(few.items))
     with pytest.raises(DimdeError, match="slots"):
         StreamConfig(slots=-1)
+    with pytest.raises(DimdeError, match="integer"):
+        StreamConfig(slots=1.5)
+    with pytest.raises(DimdeError, match="render size"):
+        StreamConfig(height=0)
     with pytest.raises(DimdeError, match="seed span"):
         stream_seed(StreamConfig(slots=10 ** 6), 0, 10 ** 4, 0)
 
@@ -96,7 +116,7 @@ def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> N
 def test_cli_trains_on_the_stream_alone_and_records_it(tmp_path: Path) -> None:
     cfg = tmp_path / "c.json"
     cfg.write_text(json.dumps({"train": {"stream": {"frames": 6, "height": 2 * H, "width": 2 * W},
-                                         "prior_steps": 2}}))
+                                         "prior_steps": 1}}))                   # then a self-supervised step
     args = ["--out", str(tmp_path / "r"), "--size", f"{W}x{H}", "--batch-size", "2", "--quiet",
             "--config", str(cfg), "--threads", "1"]
     res = CliRunner().invoke(train_cli, args + ["--steps", "2"])
@@ -105,8 +125,12 @@ def test_cli_trains_on_the_stream_alone_and_records_it(tmp_path: Path) -> None:
     assert res.exit_code == 0, res.output
     ckpt = load_checkpoint(tmp_path / "r" / "ckpt_last.pt")
     assert ckpt["step"] == 2 and ckpt["train_config"]["stream"]["slots"] == 64
+    assert ckpt["train_config"]["amp"] == "off"                         # "auto" recorded as what ran (CPU)
+    log = [json.loads(line) for line in (tmp_path / "r" / "log.jsonl").read_text().splitlines()]
+    assert log and "photo" in log[-1]                                   # the self-supervised step ran
     stream = [d for d in ckpt["data"] if "stream" in d]
     assert len(stream) == 1 and stream[0]["stream"]["slots"] == 64
+    assert ckpt["data"][-2]["triplets"] == 0                             # no clip items, only slots
 
 
 def test_train_bench_times_the_parts_and_counts_the_streamed_share(tmp_path: Path) -> None:
@@ -124,3 +148,21 @@ def test_train_bench_times_the_parts_and_counts_the_streamed_share(tmp_path: Pat
     assert all(parts[p] > 0 for p in ("data", "static", "pose", "losses", "backward", "optimiser")), parts
     assert sum(parts.values()) <= train["step_ms"] * 1.01
     assert 0 < train["peak_share"] < 2 and "% streamed" in res.output
+
+
+def test_a_resumed_streamed_run_ends_where_the_straight_one_does(tmp_path: Path) -> None:
+    tc = TrainConfig(height=H, width=W, batch_size=2, lr=1e-3, log_every=1, ckpt_every=1000, num_threads=1,
+                     prior_steps=1, stream=StreamConfig(slots=32, frames=6, height=2 * H, width=2 * W))
+    model_cfg = ModelConfig().replace(height=H, width=W)
+    train([], tmp_path / "straight", model_cfg, tc, steps=3, progress=False)
+    train([], tmp_path / "run", model_cfg, tc, steps=2, progress=False)
+    train([], tmp_path / "run", model_cfg, tc, steps=3, resume=True, progress=False)
+    a = load_checkpoint(tmp_path / "straight" / "ckpt_last.pt")["static_net"]
+    b = load_checkpoint(tmp_path / "run" / "ckpt_last.pt")["static_net"]
+    for k in a:
+        assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
+    with pytest.raises(DimdeError, match="seed span"):                  # refused before the first step
+        train([], tmp_path / "long", model_cfg, tc.streaming(10 ** 5), steps=20_000, progress=False)
+    assert not (tmp_path / "long" / "ckpt_last.pt").exists()
+    with pytest.raises(DimdeError, match="stream.slots: 32"):           # another stream is another recipe
+        train([], tmp_path / "run", model_cfg, tc.streaming(64), steps=4, resume=True, progress=False)

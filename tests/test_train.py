@@ -440,7 +440,7 @@ def test_resume_refuses_a_checkpoint_trained_with_other_settings() -> None:
     assert "lr: 0.0003" in recipe_difference(TrainConfig().to_dict(), TrainConfig().replace(lr=1e-3).to_dict())
 
 
-def test_bf16_autocast_runs_the_nets_in_bf16_and_keeps_the_losses_in_float32(gt_seq) -> None:
+def test_bf16_autocast_runs_the_nets_in_bf16_and_keeps_the_losses_in_float32(gt_seq, monkeypatch) -> None:
     """TrainConfig.amp: "bf16" autocasts the nets' convolutions (the losses see float32 outputs within
     bf16's precision of the fp32 ones); "auto" is off on CPU and on for CUDA."""
     from torch.utils.data import default_collate
@@ -454,13 +454,24 @@ def test_bf16_autocast_runs_the_nets_in_bf16_and_keeps_the_losses_in_float32(gt_
     model_cfg = ModelConfig().replace(height=H, width=W)
     torch.manual_seed(0)
     nets = build_models(model_cfg)
-    conv_dtypes: list[torch.dtype] = []
-    handles = [m.register_forward_hook(lambda _m, _i, out: conv_dtypes.append(out.dtype))
-               for m in nets["static_net"].modules() if isinstance(m, torch.nn.Conv2d)]
+    conv_dtypes: dict[str, list[torch.dtype]] = {"static_net": [], "iebins_head": []}
+    handles = [m.register_forward_hook(lambda _m, _i, out, n=name: conv_dtypes[n].append(out.dtype))
+               for name in conv_dtypes for m in nets[name].modules() if isinstance(m, torch.nn.Conv2d)]
+    import dimde_models.trainer as trainer
+    loss_autocast: list[bool] = []
+
+    def total_loss(*args, **kwargs):
+        loss_autocast.append(torch.is_autocast_enabled("cpu"))
+        return real_total_loss(*args, **kwargs)
+
+    real_total_loss = trainer.total_loss
+    monkeypatch.setattr(trainer, "total_loss", total_loss)
     terms = {amp: forward_losses(nets, batch, model_cfg, _cfg(amp=amp)) for amp in ("off", "bf16")}
     for h in handles:
         h.remove()
-    assert torch.float32 in conv_dtypes and torch.bfloat16 in conv_dtypes
+    assert torch.float32 in conv_dtypes["static_net"] and torch.bfloat16 in conv_dtypes["static_net"]
+    assert set(conv_dtypes["iebins_head"]) == {torch.float32}          # the head and its bins stay float32
+    assert loss_autocast == [False, False]                              # the losses run outside autocast
     for name in ("photo", "total"):
         a, b = float(terms["off"][name].detach()), float(terms["bf16"][name].detach())
         assert terms["bf16"][name].dtype == torch.float32 and a != b and b == pytest.approx(a, rel=0.05), name
