@@ -11,14 +11,19 @@ epoch (the default run length and an epoch-based lr decay grow with them: give -
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from dimde_infer.errors import DimdeError
-from dimde_synth import LAYOUTS, Sequence, SynthConfig, intrinsics, render_frames, training_config
+from dimde_synth import Sequence, SynthConfig, intrinsics, render_frames, training_config
 
 STEP_SPAN = 10 ** 9  # seeds a run's steps use: seed0 + run_seed * STEP_SPAN + step * slots + slot
+
+
+def _default_synth() -> SynthConfig:
+    """The render template of a streamed item: 12 frames at 640x192, street layout."""
+    return SynthConfig(frames=12)
 
 
 @dataclass(frozen=True)
@@ -27,33 +32,26 @@ class StreamConfig:
 
     slots: virtual ground-truth items (a batch's generator share draws among them and any rendered sequences
     given with --data, in proportion); seed0: the first sequence seed (far above the rendered training seeds
-    20000+, the evaluation seeds 10000-10099 and the held-out seeds 30000-30099); frames: the length of the
-    camera path a triplet is cut from; height, width: the render size (pixels), fitted to the training size
-    as a rendered sequence is; layout: dimde_synth's street layout.
+    20000+, the evaluation seeds 10000-10099 and the held-out seeds 30000-30099); synth: the template each
+    item's sequence is made from (render size in pixels, fitted to the training size as a rendered
+    sequence is; the camera path's length in frames; layout), its seed, scenario and camera set per item.
     """
 
     slots: int = 0
     seed0: int = 1_000_000
-    frames: int = 12
-    height: int = 192
-    width: int = 640
-    layout: str = "street"
+    synth: SynthConfig = field(default_factory=_default_synth)
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a stream, with a one-line message."""
-        for name in ("slots", "seed0", "frames", "height", "width"):
+        for name in ("slots", "seed0"):
             if not isinstance(getattr(self, name), int) or isinstance(getattr(self, name), bool):
                 raise DimdeError(f"stream.{name} must be an integer, got {getattr(self, name)!r}")
         if self.slots < 0:
             raise DimdeError(f"stream.slots must be >= 0, got {self.slots}")
-        if not (8 <= self.height <= 8192 and 8 <= self.width <= 8192):
-            raise DimdeError(f"stream render size {self.width}x{self.height} out of range (8..8192 pixels per side)")
-        if self.frames < 3:
-            raise DimdeError(f"stream.frames must be >= 3 (a triplet), got {self.frames}")
-        if self.layout not in LAYOUTS:
-            raise DimdeError(f"stream.layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
         if self.seed0 < 0:
             raise DimdeError(f"stream.seed0 must be >= 0, got {self.seed0}")
+        if self.synth.frames < 3:
+            raise DimdeError(f"stream.synth.frames must be >= 3 (a triplet), got {self.synth.frames}")
 
 
 def stream_seed(cfg: StreamConfig, run_seed: int, step: int, slot: int) -> int:
@@ -76,6 +74,6 @@ def render_triplet(cfg: StreamConfig, seed: int) -> Sequence:
     """Frames t-1, t, t+1 of generator sequence `seed` at the render size (frames BGR uint8 [3, H, W, 3],
     depth float32 [3, H, W] metres, dynamic uint8 [3, H, W] object ids), t drawn by the seed in
     1..frames-2; the scenario cycles with the seed (dimde_synth.training_config)."""
-    synth = training_config(seed, seed, (cfg.height, cfg.width), cfg.frames, cfg.layout)
-    t = int(np.random.default_rng([seed, 0x57E4]).integers(1, cfg.frames - 1))
+    synth = training_config(seed, seed, cfg.synth)
+    t = int(np.random.default_rng([seed, 0x57E4]).integers(1, cfg.synth.frames - 1))
     return render_frames(synth, (t - 1, t, t + 1))

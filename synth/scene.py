@@ -1,6 +1,7 @@
 """Scene description: scenarios, SynthConfig, camera path (randomised training cameras), buildings and moving objects."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -255,13 +256,12 @@ TRAINING_SCENARIOS = ("mixed", "static", "targets3", "targets5", "speed-low", "s
                       "vehicle", "pedestrian", "animal", "targets10", "same-speed")
 
 
-def training_config(seed: int, index: int, size: tuple[int, int] = (192, 640), frames: int = 12,
-                    layout: str = "street", ranges: CameraRanges = CameraRanges()) -> SynthConfig:
-    """The training sequence of a seed: the index-th scenario of TRAINING_SCENARIOS (cyclic), a randomised
-    camera (random_camera), size (height, width) in pixels, as `dimde-synth --random-camera` renders it."""
+def training_config(seed: int, index: int, base: SynthConfig = SynthConfig(frames=12),
+                    ranges: CameraRanges = CameraRanges()) -> SynthConfig:
+    """The training sequence of a seed, as `dimde-synth --random-camera` renders it: `base` (size, length,
+    layout) with the seed, the index-th scenario of TRAINING_SCENARIOS (cyclic) and a randomised camera."""
     scenario = TRAINING_SCENARIOS[index % len(TRAINING_SCENARIOS)]
-    return SynthConfig(height=size[0], width=size[1], frames=frames, seed=seed, scenario=scenario,
-                       layout=layout, **random_camera(seed, ranges))
+    return dataclasses.replace(base, seed=seed, scenario=scenario, **random_camera(seed, ranges))
 
 
 def intrinsics(cfg: SynthConfig) -> np.ndarray:

@@ -14,7 +14,7 @@ from click.testing import CliRunner  # noqa: E402
 
 from dimde_cli.train import main as train_cli  # noqa: E402
 from dimde_infer.errors import DimdeError  # noqa: E402
-from dimde_synth import TRAINING_SCENARIOS, generate, render_frames, training_config, write_sequence  # noqa: E402
+from dimde_synth import TRAINING_SCENARIOS, SynthConfig, generate, render_frames, training_config, write_sequence  # noqa: E402
 from dimde_models.data import AugmentConfig, DataConfig, TripletDataset, open_clips  # noqa: E402
 from dimde_models.config import ModelConfig  # noqa: E402
 from dimde_models.stream import StreamConfig, nominal_k, render_triplet, stream_seed  # noqa: E402
@@ -23,7 +23,7 @@ from dimde_models.trainer import BatchPlan, TrainConfig, load_checkpoint, train 
 pytestmark = pytest.mark.torch
 
 H, W = 64, 192
-STREAM = StreamConfig(slots=16, frames=8, height=2 * H, width=2 * W)
+STREAM = StreamConfig(slots=16, synth=SynthConfig(frames=8, height=2 * H, width=2 * W))
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -34,7 +34,7 @@ def _dataset(clips: list, stream: StreamConfig = STREAM, seed: int = 3) -> Tripl
 
 
 def test_render_frames_are_the_frames_of_the_whole_sequence() -> None:
-    cfg = training_config(20011, 11, (H, W), frames=6)
+    cfg = training_config(20011, 11, SynthConfig(height=H, width=W, frames=6))
     part, whole = render_frames(cfg, (2, 3, 4)), generate(cfg)
     assert np.array_equal(part.frames, whole.frames[2:5]) and np.array_equal(part.depth, whole.depth[2:5])
     assert np.array_equal(part.dynamic, whole.dynamic[2:5]) and np.allclose(part.poses, whole.poses[2:5])
@@ -55,8 +55,8 @@ def test_a_streamed_item_equals_the_item_of_its_rendered_sequence(tmp_path: Path
     streamed = ds[(slot, step)]
     # the same sequence written by the generator and read back as a training clip
     t = int(np.flatnonzero([np.array_equal(render_triplet(STREAM, seed).frames[1], f)
-                            for f in generate(training_config(seed, seed, (2 * H, 2 * W), 8)).frames])[0])
-    write_sequence(generate(training_config(seed, seed, (2 * H, 2 * W), 8)), tmp_path / "seq")
+                            for f in generate(training_config(seed, seed, STREAM.synth)).frames])[0])
+    write_sequence(generate(training_config(seed, seed, STREAM.synth)), tmp_path / "seq")
     rendered = _dataset(open_clips(tmp_path / "seq", (H, W)), StreamConfig())[(t - 1, step)]
     for name, value in streamed.items():
         if name != "index":
@@ -83,7 +83,7 @@ def test_every_step_and_slot_renders_a_new_sequence_and_the_same_key_the_same_on
 
 def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> None:
     video = tmp_path / "clip"
-    write_sequence(generate(training_config(20003, 3, (H, W), 6)), video)
+    write_sequence(generate(training_config(20003, 3, SynthConfig(height=H, width=W, frames=6))), video)
     clip = open_clips(video, (H, W))[0]
     clip.depth = None                                               # a clip without GT: stands for real video
     ds = _dataset([clip])
@@ -95,7 +95,7 @@ def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> N
     np.testing.assert_allclose(_dataset([]).reference_k(), nominal_k((H, W)))   # not a random item's camera
     assert nominal_k((H, W))[0, 0] == pytest.approx(0.58 * W)
     # a batch never holds one slot twice (it would be an identical copy), whichever way it is drawn
-    few = _dataset([clip], StreamConfig(slots=4, frames=8, height=2 * H, width=2 * W))
+    few = _dataset([clip], StreamConfig(slots=4, synth=STREAM.synth))
     for prior, real in ((8, 0.0), (0, 0.5), (0, 0.0)):
         plan = BatchPlan(len(few), 4, 0, 0, 8, few.gt_items, prior, real, len(few.items))
         for keys in plan:
@@ -107,15 +107,15 @@ def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> N
         StreamConfig(slots=-1)
     with pytest.raises(DimdeError, match="integer"):
         StreamConfig(slots=1.5)
-    with pytest.raises(DimdeError, match="render size"):
-        StreamConfig(height=0)
+    with pytest.raises(DimdeError, match="frames"):
+        StreamConfig(synth=SynthConfig(frames=2))
     with pytest.raises(DimdeError, match="seed span"):
         stream_seed(StreamConfig(slots=10 ** 6), 0, 10 ** 4, 0)
 
 
 def test_cli_trains_on_the_stream_alone_and_records_it(tmp_path: Path) -> None:
     cfg = tmp_path / "c.json"
-    cfg.write_text(json.dumps({"train": {"stream": {"frames": 6, "height": 2 * H, "width": 2 * W},
+    cfg.write_text(json.dumps({"train": {"stream": {"synth": {"frames": 6, "height": 2 * H, "width": 2 * W}},
                                          "prior_steps": 1}}))                   # then a self-supervised step
     args = ["--out", str(tmp_path / "r"), "--size", f"{W}x{H}", "--batch-size", "2", "--quiet",
             "--config", str(cfg), "--threads", "1"]
@@ -151,8 +151,9 @@ def test_train_bench_times_the_parts_and_counts_the_streamed_share(tmp_path: Pat
 
 
 def test_a_resumed_streamed_run_ends_where_the_straight_one_does(tmp_path: Path) -> None:
+    stream = StreamConfig(slots=32, synth=SynthConfig(frames=6, height=2 * H, width=2 * W))
     tc = TrainConfig(height=H, width=W, batch_size=2, lr=1e-3, log_every=1, ckpt_every=1000, num_threads=1,
-                     prior_steps=1, stream=StreamConfig(slots=32, frames=6, height=2 * H, width=2 * W))
+                     prior_steps=1, stream=stream)
     model_cfg = ModelConfig().replace(height=H, width=W)
     train([], tmp_path / "straight", model_cfg, tc, steps=3, progress=False)
     train([], tmp_path / "run", model_cfg, tc, steps=2, progress=False)
