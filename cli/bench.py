@@ -13,7 +13,7 @@ from typing import Any, Callable
 import click
 import numpy as np
 
-from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors
+from dimde_cli.common import COMMAND_SETTINGS, check_output_file, debug_option, handle_errors
 from dimde_cli.common import parse_size
 from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_sweep, run_bench, text_summary, write_json
 from dimde_infer.engine import EngineConfig
@@ -96,11 +96,11 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
     cfg = TrainBenchConfig(train=base.replace(**changes).streaming(stream_slots), model=ModelConfig.preset(preset), phase=phase,
                            steps=steps, warmup=min(warmup, 2))
     res = run_train_bench(cfg)
+    click.echo(text_summary(res), nl=False)
     if json_path:
         from dimde_infer.atomic import atomic_write_text
         import json
         atomic_write_text(json_path, json.dumps({"format": "dimde-bench-train/1", "train": res}, indent=2) + "\n")
-    click.echo(text_summary(res), nl=False)
 
 
 @click.command(**COMMAND_SETTINGS)
@@ -119,7 +119,8 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
               help="Device to project latency to.")
 @click.option("--efficiency", type=float, default=None,
               help="Fraction of the target's peak reached (default 0.20, the FastDepth figure on a TX2).")
-@click.option("--json", "json_path", default=None, help="Write the results (schema: dimde_measure.bench) to FILE.")
+@click.option("--json", "json_path", default=None, metavar="FILE",
+              help="Write the results to FILE (schema: dimde_measure.bench; with --train: dimde-bench-train/1).")
 @click.option("--markdown", "as_markdown", is_flag=True, help="Print README-ready markdown tables.")
 @click.option("--sweep", default=None, help="iterations=1,3,5,8 or size=320x96,640x192,1024x320.")
 @click.option("--checkpoint", default=None, type=click.Path(dir_okay=False),
@@ -135,8 +136,8 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
 @click.option("--steps", type=int, default=8, show_default=True, help="--train: timed optimiser steps.")
 @click.option("--workers", type=int, default=0, show_default=True, help="--train: data loader worker processes.")
 @click.option("--stream-synth", "stream_slots", type=click.IntRange(min=0), default=0, show_default=True,
-              help="--train: N streamed generator items beside the benchmark's 3 rendered sequences (30 items): "
-                   "their triplets are rendered while training, as dimde-train --stream-synth does.")
+              help="--train: N streamed generator items (N >= --batch) beside the benchmark's 3 rendered "
+                   "sequences (30 items), rendered while training as dimde-train --stream-synth does.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 @debug_option
 @handle_errors
@@ -147,6 +148,9 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
          steps: int, workers: int, stream_slots: int, progress: bool, debug: bool) -> None:
     """Benchmark a model bundle on this machine and project its latency to other devices (or, with
     --train, the trainer's throughput)."""
+    check_output_file(json_path, "--json")
+    if stream_slots and not train_mode:
+        raise DimdeError("--stream-synth goes with --train")
     if train_mode:
         _train_bench(preset, phase, size, batch, steps, warmup, workers, threads, iterations, json_path,
                      stream_slots)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import functools
 import sys
+from pathlib import Path
 from typing import Any, Callable, TypeVar
 
 import click
@@ -112,3 +113,15 @@ def parse_floats(text: str, count: int, what: str) -> tuple[float, ...]:
     if len(vals) != count:
         raise DimdeError(f"bad {what} {text!r}: expected {count} comma-separated numbers")
     return vals
+
+
+def check_output_file(path: str | None, option: str) -> None:
+    """Refuse, before any work, an output FILE path that cannot be written: an existing folder, or a file
+    whose folder does not exist (DimdeError naming the option)."""
+    if path is None:
+        return
+    p = Path(path)
+    if p.is_dir():
+        raise DimdeError(f"{option} {path}: is a folder, not a file")
+    if not p.parent.is_dir():
+        raise DimdeError(f"{option} {path}: folder {p.parent} does not exist")

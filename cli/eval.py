@@ -10,7 +10,7 @@ from typing import Any
 
 import click
 
-from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors, parse_size
+from dimde_cli.common import COMMAND_SETTINGS, check_output_file, debug_option, handle_errors, parse_size
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
 from dimde_infer.engine import FITS, EngineConfig
@@ -116,6 +116,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
          motion_depth: bool | None, no_persist: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
+    check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
         raise DimdeError("--pred and --gt go together")
     if (boxes is None) != (run_dir is None):

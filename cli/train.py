@@ -72,9 +72,10 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
 @click.option("--minutes", type=float, default=None,
               help="Stop after this many minutes of training (checkpoint saved; --resume continues).")
 @click.option("--stream-synth", "stream_slots", type=click.IntRange(min=0), default=None,
-              help="Render fresh generator sequences while training, one per generator item a batch draws "
-                   "(no sequence seen twice): N virtual items beside the --data ones (a batch's generator share "
-                   "draws among all in proportion; 0 = off). Config: train.stream.")
+              help="Train on N streamed generator items beside the --data ones: each time a batch draws one, "
+                   "a fresh sequence is rendered, so none is seen twice (N >= --batch-size, at most 1,000,000; "
+                   "a batch's generator share draws among rendered and streamed items in proportion; the "
+                   "items count in an epoch, so give --steps). 0 = off. Config: train.stream.")
 @click.option("--summary", is_flag=True, help="Print params/GFLOPs of the preset's nets at 640x192 and exit.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @debug_option

@@ -19,6 +19,8 @@ from dimde_infer.errors import DimdeError
 from dimde_synth import Sequence, SynthConfig, intrinsics, render_frames, training_config
 
 STEP_SPAN = 10 ** 9  # seeds a run's steps use: seed0 + run_seed * STEP_SPAN + step * slots + slot
+MAX_SLOTS = 1_000_000  # the dataset and the batch plan list every slot: bounded memory (~100 MB at the cap)
+MAX_FRAMES = 300       # a streamed sequence's camera path (only 3 of its frames are rendered)
 
 
 def _default_synth() -> SynthConfig:
@@ -46,12 +48,26 @@ class StreamConfig:
         for name in ("slots", "seed0"):
             if not isinstance(getattr(self, name), int) or isinstance(getattr(self, name), bool):
                 raise DimdeError(f"stream.{name} must be an integer, got {getattr(self, name)!r}")
-        if self.slots < 0:
-            raise DimdeError(f"stream.slots must be >= 0, got {self.slots}")
+        if not 0 <= self.slots <= MAX_SLOTS:
+            raise DimdeError(f"--stream-synth (stream.slots) must be in 0..{MAX_SLOTS}, got {self.slots}")
         if self.seed0 < 0:
             raise DimdeError(f"stream.seed0 must be >= 0, got {self.seed0}")
-        if self.synth.frames < 3:
-            raise DimdeError(f"stream.synth.frames must be >= 3 (a triplet), got {self.synth.frames}")
+        if not 3 <= self.synth.frames <= MAX_FRAMES:
+            raise DimdeError(f"stream.synth.frames must be in 3..{MAX_FRAMES} (a triplet is cut from the path), "
+                             f"got {self.synth.frames}")
+
+
+def check_run(cfg: StreamConfig, batch_size: int, steps: int | None) -> None:
+    """Refuse, before a run starts, a stream that cannot serve it: fewer slots than a batch holds (a batch
+    never holds one twice), or more steps x slots than the seed span."""
+    if not cfg.slots:
+        return
+    if cfg.slots < batch_size:
+        raise DimdeError(f"--stream-synth {cfg.slots} must be >= the batch size ({batch_size}): a batch never "
+                         f"holds one streamed item twice")
+    if steps is not None and steps * cfg.slots > STEP_SPAN:
+        raise DimdeError(f"--stream-synth {cfg.slots} x --steps {steps} passes the stream's seed span "
+                         f"({STEP_SPAN}): give fewer slots or steps")
 
 
 def stream_seed(cfg: StreamConfig, run_seed: int, step: int, slot: int) -> int:

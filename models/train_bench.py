@@ -25,6 +25,7 @@ from dimde_synth import SynthConfig, random_camera, write_sequence
 
 from . import build_models
 from .config import ModelConfig
+from .stream import check_run
 from .trainer import BatchPlan, TrainConfig, build_dataset, forward_losses, seed_everything, to_layout
 
 PHASES = ("prior", "mixed", "self")
@@ -98,6 +99,7 @@ def _render(folder: Path, cfg: TrainBenchConfig) -> list[Path]:
 def run_train_bench(cfg: TrainBenchConfig) -> dict[str, Any]:
     """Time cfg.steps optimiser steps (after cfg.warmup) and return the `train` section of the bench JSON."""
     tc = cfg.train
+    check_run(tc.stream, tc.batch_size, cfg.warmup + cfg.steps)
     threads = tc.num_threads or torch.get_num_threads()
     old_threads = torch.get_num_threads()
     torch.set_num_threads(threads)

@@ -37,7 +37,7 @@ from . import build_models, distributed
 from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint, recipe_difference, write_slim
 from .config import ModelConfig
 from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
-from .stream import STEP_SPAN, StreamConfig, stream_seed
+from .stream import STEP_SPAN, StreamConfig, check_run
 from .iebins_head import run_iebins
 from .layers import disp_to_depth, pose_to_matrix
 from .losses import LossConfig, Views, supervised_terms, total_loss
@@ -358,7 +358,7 @@ class BatchPlan:
         # items from this index on are streamed (models.stream): one batch never holds the same one twice
         self.stream_from = stream_from if stream_from is not None and stream_from < n_items else None
         if self.stream_from is not None and n_items - self.stream_from < batch_size:
-            raise DimdeError(f"stream slots ({n_items - self.stream_from}) must be >= the batch size ({batch_size})")
+            raise DimdeError(f"--stream-synth {n_items - self.stream_from} must be >= the batch size ({batch_size})")
         self.steps_per_epoch = max(1, n_items // batch_size)
         self.gt = np.asarray(sorted(gt_items), dtype=np.int64)
         gt_set = set(self.gt.tolist())
@@ -494,6 +494,20 @@ def predict_depth(nets: Mapping[str, nn.Module], model_cfg: ModelConfig, rgb: to
     return ie["depth"]
 
 
+# training settings that have a dimde-train option of their own (named in a refused resume's message)
+SETTING_OPTIONS = {"stream.slots": "--stream-synth", "amp": "--amp", "lr": "--lr", "batch_size": "--batch-size",
+                   "height": "--size", "width": "--size"}
+
+
+def _option_hint(diff: str) -> str:
+    """' or OPTION VALUE' for a recipe difference 'key: saved (checkpoint) vs ...' whose key has an option."""
+    key, _, rest = diff.partition(": ")
+    option = SETTING_OPTIONS.get(key)
+    if option is None or option == "--size":
+        return f" or {option}" if option else ""
+    return f" or {option} {rest.split(' (checkpoint)')[0]}"
+
+
 def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
              model_cfg: ModelConfig, train_cfg: TrainConfig) -> int:
     """Load weights, optimiser and RNG from a checkpoint into a run; returns its step. A checkpoint
@@ -503,7 +517,7 @@ def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: 
     diff = recipe_difference(ckpt.get("train_config") or {}, train_cfg.to_dict())
     if diff is not None:
         raise DimdeError(f"--resume: the checkpoint was trained with other settings ({diff}); "
-                         f"pass the run's --config")
+                         f"pass the run's --config{_option_hint(diff)}")
     for name, net in nets.items():
         net.load_state_dict(ckpt[name])
     optimizer.load_state_dict(ckpt["optimizer"])
@@ -590,6 +604,7 @@ def train(data_paths: Sequence[str | Path], out_dir: str | Path, model_cfg: Mode
     train_cfg = train_cfg or TrainConfig()
     if nproc < 1:
         raise DimdeError(f"--nproc must be >= 1, got {nproc}")
+    check_run(train_cfg.stream, train_cfg.batch_size, steps)   # before any process or folder is made
     if nproc > 1 and int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         if train_cfg.batch_size % nproc:
             raise DimdeError(f"batch size {train_cfg.batch_size} must be a multiple of --nproc {nproc}")
@@ -654,13 +669,12 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
     total = steps if steps is not None else train_cfg.epochs * plan_probe.steps_per_epoch
     if total < 0:
         raise DimdeError(f"--steps must be >= 0, got {total}")
+    check_run(train_cfg.stream, 0, total)   # the epochs' length, known now: before the run folder is made
     if info.main:
         out.mkdir(parents=True, exist_ok=True)
     k_norm = camera.normalised(dataset.reference_k(), train_cfg.height, train_cfg.width)
     run = _Run(nets, optimizer, model_cfg, train_cfg, ckpt_path, log_path, k_norm, dev,
                describe_data(data_paths, dataset), info)
-    if train_cfg.stream.slots and total > 0:   # a seed span the run would pass fails now, not in a worker
-        stream_seed(train_cfg.stream, train_cfg.seed, total - 1, train_cfg.stream.slots - 1)
     plan: Any = BatchPlan(len(dataset), train_cfg.batch_size, train_cfg.seed, start, max(start, total),
                           dataset.gt_items, train_cfg.prior_steps, train_cfg.real_fraction, len(dataset.items))
     if info.world > 1:

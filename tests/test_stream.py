@@ -139,6 +139,8 @@ def test_train_bench_times_the_parts_and_counts_the_streamed_share(tmp_path: Pat
     out = tmp_path / "t.json"
     args = ["--train", "--phase", "mixed", "--size", "128x64", "--batch", "2", "--steps", "2", "--warmup", "0",
             "--threads", "1", "--stream-synth", "3000", "--json", str(out)]
+    res = CliRunner().invoke(bench_main, args[:-1] + [str(tmp_path)])          # a folder: refused first
+    assert res.exit_code == 2 and "is a folder" in res.output and len(res.output.strip().splitlines()) == 1
     res = CliRunner().invoke(bench_main, args)
     assert res.exit_code == 0, res.output
     train = json.loads(out.read_text())["train"]
@@ -164,6 +166,9 @@ def test_a_resumed_streamed_run_ends_where_the_straight_one_does(tmp_path: Path)
         assert torch.allclose(a[k].float(), b[k].float(), atol=1e-5), k
     with pytest.raises(DimdeError, match="seed span"):                  # refused before the first step
         train([], tmp_path / "long", model_cfg, tc.streaming(10 ** 5), steps=20_000, progress=False)
-    assert not (tmp_path / "long" / "ckpt_last.pt").exists()
-    with pytest.raises(DimdeError, match="stream.slots: 32"):           # another stream is another recipe
+    assert not (tmp_path / "long").exists()                              # no folder left behind
+    with pytest.raises(DimdeError, match="batch size"):
+        train([], tmp_path / "small", model_cfg, tc.streaming(1), steps=2, progress=False, nproc=2)
+    assert not (tmp_path / "small").exists()
+    with pytest.raises(DimdeError, match="stream.slots: 32 .* or --stream-synth 32$"):   # another recipe
         train([], tmp_path / "run", model_cfg, tc.streaming(64), steps=4, resume=True, progress=False)
