@@ -52,13 +52,16 @@ def _synth_size(text: str) -> tuple[int, int]:
 @click.option("--layout", default="street", show_default=True, type=click.Choice(LAYOUTS),
               help="street: a near-continuous row of buildings on both sides; varied: rows, rows set far back "
                    "or open ground per side, cross streets, a backdrop 40-200 m away (training data).")
+@click.option("--shadows", is_flag=True,
+              help="Buildings, poles and moving objects cast sun shadows on the ground (ambient light only "
+                   "there); depth and object ids are unchanged.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @click.option("--list-scenarios", is_flag=True, help="List the scenarios and exit.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--debug", is_flag=True, help="Show tracebacks for errors.")
 def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
          n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
-         camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+         camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, shadows: bool, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
     """Entry point of dimde-synth."""
     if list_scenarios:
         for name, text in scenario_descriptions().items():
@@ -77,7 +80,8 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
         if random_camera_:
             camera = random_camera(seed)
         cfg = SynthConfig(height=height, width=width, frames=n_frames, fps=fps, seed=seed, scenario=scenario,
-                          n_objects=n_objects, speed=speed, object_class=object_class, layout=layout, **camera)
+                          n_objects=n_objects, speed=speed, object_class=object_class, layout=layout, shadows=shadows,
+                          **camera)
         from tqdm import tqdm
         bars: list[tqdm] = []
 

@@ -10,6 +10,7 @@ width x height x length), moving along the road, against it or across it (yaw-ro
 crossings). Textures are procedural (multi-octave value noise, stripes, bricks, windows; a colour per
 surface) and indexed by the hit point's world coordinates (object coordinates for moving objects), so a
 static point keeps its colour from frame to frame; octaves finer than a pixel's footprint are faded out.
+With ``shadows`` the boxes cast sun shadows on the ground (ground only: not on other boxes).
 
 Ground truth per frame: depth = z in camera coordinates (metres, float32 [H, W], 0 = invalid: sky or
 farther than ``max_depth``), dynamic (uint8 [H, W], 0 static, k = k-th moving object, the same k in every

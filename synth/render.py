@@ -89,6 +89,20 @@ def _box_rects(cam: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> list[tu
     return rects
 
 
+def _points_rect(cam: np.ndarray, K: np.ndarray, size: tuple[int, int]) -> tuple[int, int, int, int] | None:
+    """Image rectangle (y0, y1, x0, x1) holding the projections of camera-frame points cam [N,3] (m); the
+    whole image where a point is behind the camera (its projection is unbounded), None when off the image."""
+    h, w = size
+    z = cam[:, 2]
+    if (z <= _NEAR).any():
+        return (0, h, 0, w)
+    u = K[0, 0] * cam[:, 0] / z + K[0, 2]
+    v = K[1, 1] * cam[:, 1] / z + K[1, 2]
+    x0, x1 = max(math.floor(u.min()) - 1, 0), min(math.ceil(u.max()) + 2, w)
+    y0, y1 = max(math.floor(v.min()) - 1, 0), min(math.ceil(v.max()) + 2, h)
+    return (y0, y1, x0, x1) if x0 < x1 and y0 < y1 else None
+
+
 class _Renderer:
     """Casts one ray per pixel into a scene; holds the per-scene constants (camera rays, tables, noise)."""
 
@@ -122,7 +136,58 @@ class _Renderer:
         depth = np.minimum(tbest, np.float32(1e9)) * ((sid != _SKY) & (tbest <= sc.max_depth))
         dyn = np.take(self.tables["dyn"], sid)
         image = self._shade(t, C, d, tbest, sid)
+        if sc.shadows and sc.boxes:
+            shadow = self._shadowed(t, pose, d, tbest, sid)
+            # Lambertian ground (normal up): lit = albedo (ambient + (1 - ambient) sin elev), shadowed = albedo ambient
+            lit = sc.ambient + (1.0 - sc.ambient) * max(-sc.sun[1], 0.0)
+            image[shadow] = np.clip(image[shadow].astype(np.float32) * np.float32(sc.ambient / lit) + 0.5,
+                                    0, 255).astype(np.uint8)
         return image, depth, dyn
+
+    def _shadowed(self, t: int, pose: np.ndarray, d: list, tbest: np.ndarray, sid: np.ndarray) -> np.ndarray:
+        """Ground pixels in a box's sun shadow at frame t (bool [H,W]): the ray from the ground point towards
+        the sun enters a box. Each box is tested only inside the image rectangle of its shadow's footprint."""
+        sc = self.scene
+        h, w = sc.height, sc.width
+        out = np.zeros((h, w), bool)
+        ground = sid == _GROUND
+        if not ground.any():
+            return out
+        sun = np.asarray(sc.sun, np.float64)
+        if sun[1] >= -1e-6:                                     # sun at or below the horizon: no cast shadows
+            return out
+        C = pose[:3, 3]
+        centres = self.centre0 + t * self.velocity
+        for b, box in enumerate(sc.boxes):
+            corners = centres[b] + self.corners[b]                                     # [8,3] world
+            feet = corners - (corners[:, 1:2] / sun[1]) * sun                          # cast onto Y = 0
+            rect = _points_rect((np.concatenate([corners, feet]) - C) @ pose[:3, :3], sc.K, (h, w))
+            if rect is None:
+                continue
+            y0, y1, x0, x1 = rect
+            g = ground[y0:y1, x0:x1]
+            if not g.any():
+                continue
+            tt = tbest[y0:y1, x0:x1][g]
+            p = [np.float32(C[k]) + tt * d[k][y0:y1, x0:x1][g] - np.float32(centres[b][k]) for k in range(3)]
+            c, s = math.cos(box.yaw), math.sin(box.yaw)
+            o = [c * p[0] - s * p[2], p[1], s * p[0] + c * p[2]]                       # box frame (R_y^T)
+            ld = (c * sun[0] - s * sun[2], sun[1], s * sun[0] + c * sun[2])
+            tnear = np.full(tt.shape, -np.inf, np.float32)
+            tfar = np.full(tt.shape, np.inf, np.float32)
+            for k in range(3):
+                if abs(ld[k]) < 1e-9:                           # parallel to this slab: inside it or never
+                    inside = np.abs(o[k]) <= box.half[k]
+                    tfar = np.where(inside, tfar, -np.inf).astype(np.float32)
+                    continue
+                t1 = (np.float32(-box.half[k]) - o[k]) / np.float32(ld[k])
+                t2 = (np.float32(box.half[k]) - o[k]) / np.float32(ld[k])
+                tnear = np.maximum(tnear, np.minimum(t1, t2))
+                tfar = np.minimum(tfar, np.maximum(t1, t2))
+            hit = (tfar >= np.maximum(tnear, np.float32(1e-3)))
+            view = out[y0:y1, x0:x1]
+            view[g] |= hit
+        return out
 
     def _intersect(self, t: int, pose: np.ndarray, C: np.ndarray, d: list, inv: list
                    ) -> tuple[np.ndarray, np.ndarray]:

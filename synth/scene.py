@@ -110,6 +110,9 @@ class SynthConfig:
     # and the backdrop stands 40-200 m away, so far structure (25-80 m) is seen, as on real roads (a
     # backdrop beyond max_depth gets depth 0, i.e. trains as sky, like a real horizon's)
     layout: str = "street"
+    # boxes (buildings, poles, moving objects) cast sun shadows on the ground: the shadowed road keeps only
+    # the ambient light (a shadow lies on the road: its depth is the road's, its pixels are not an object)
+    shadows: bool = False
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a sequence, with a one-line message."""
@@ -222,6 +225,7 @@ class _Scene:
     ground_salt: int
     noise_seed: int
     max_depth: float
+    shadows: bool = False
 
 
 def fx_ratio_for_fov(fov_deg: float) -> float:
@@ -506,4 +510,4 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
     return _Scene(height=cfg.height, width=cfg.width, K=K, camera=cam, boxes=tuple(buildings + objects),
                   backdrop_z=backdrop_z, skyline=skyline, skyline_base=skyline_base, sun=sun, ambient=ambient,
                   gain=gain, ground_salt=ground_salt, noise_seed=noise_seed,
-                  max_depth=cfg.max_depth)
+                  max_depth=cfg.max_depth, shadows=cfg.shadows)

@@ -1,6 +1,7 @@
 """Synthetic ground-truth generator: determinism, exact geometry, file round trip, CLI."""
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -374,3 +375,59 @@ def test_cli_layout_option(tmp_path) -> None:
     assert read_sequence(tmp_path / "v").meta["config"]["layout"] == "varied"
     res = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "w"), "--layout", "city"])
     assert res.exit_code == 2 and "Traceback" not in res.output
+
+
+def test_shadows_darken_only_the_ground_by_the_sun_term() -> None:
+    """SynthConfig.shadows: the boxes' sun shadows on the ground keep the ambient light only; depth, object
+    ids and every other pixel are those of the unshadowed frame."""
+    from dimde_synth.render import _Renderer
+    from dimde_synth.scene import _GROUND, _build_scene, _camera_pose
+
+    cfg = SynthConfig(height=96, width=320, frames=3, seed=20003, scenario="targets5")
+    plain, shadowed = generate(cfg), generate(dataclasses.replace(cfg, shadows=True))
+    assert np.array_equal(plain.depth, shadowed.depth) and np.array_equal(plain.dynamic, shadowed.dynamic)
+    scene = _build_scene(cfg)
+    renderer = _Renderer(scene)
+    pose = _camera_pose(scene.camera, 1)
+    C, R = pose[:3, 3], pose[:3, :3].astype(np.float32)
+    d = [R[i, 0] * renderer.rx + R[i, 1] * renderer.ry + R[i, 2] for i in range(3)]
+    inv = [np.float32(1.0) / np.where(di == 0, 1e-12, di) for di in d]
+    _, sid = renderer._intersect(1, pose, C, d, inv)
+    changed = (plain.frames[1] != shadowed.frames[1]).any(-1)
+    assert 0.01 < changed.mean() < 0.6                                    # some road is in shadow
+    assert (sid[changed] == _GROUND).all()                                 # and only the ground changes
+    # an independent test of what a shadow is: march from the ground point towards the sun (5 cm steps, 80 m)
+    # and look for a point inside a box; shadowed samples find one, lit ground samples none
+    rng = np.random.default_rng(0)
+    tbest = renderer._intersect(1, pose, C, d, inv)[0]
+    world = np.stack([C[k] + tbest * d[k] for k in range(3)], -1)            # [H, W, 3] m
+    centres = renderer.centre0 + renderer.velocity
+    sun = np.asarray(scene.sun)
+    steps = np.arange(1, 1600)[:, None] * 0.05 * sun                         # [S, 3]
+
+    def in_shadow(p: np.ndarray) -> bool:
+        pts = p + steps
+        for box, centre in zip(scene.boxes, centres):
+            c, s = np.cos(box.yaw), np.sin(box.yaw)
+            q = pts - centre
+            local = np.stack([c * q[:, 0] - s * q[:, 2], q[:, 1], s * q[:, 0] + c * q[:, 2]], 1)
+            if (np.abs(local) <= np.asarray(box.half)).all(1).any():
+                return True
+        return False
+
+    for mask, expected in ((changed, True), ((sid == _GROUND) & ~changed, False)):
+        ys, xs = np.nonzero(mask)
+        pick = rng.choice(len(ys), 60, replace=False)
+        agree = [in_shadow(world[ys[i], xs[i]]) == expected for i in pick]
+        assert np.mean(agree) >= 0.95, (expected, np.mean(agree))
+    lit = scene.ambient + (1 - scene.ambient) * -scene.sun[1]
+    ratio = shadowed.frames[1][changed].astype(float) / np.maximum(plain.frames[1][changed], 1)
+    bright = plain.frames[1][changed] >= 40                                # away from uint8 rounding
+    np.testing.assert_allclose(np.median(ratio[bright]), scene.ambient / lit, atol=0.02)
+
+
+def test_cli_shadows_option(tmp_path) -> None:
+    res = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "s"), "--frames", "1", "--size", "96x32",
+                                          "--shadows", "--no-progress"])
+    assert res.exit_code == 0, res.output
+    assert read_sequence(tmp_path / "s").meta["config"]["shadows"] is True
