@@ -122,6 +122,9 @@ def main(data: tuple[str, ...], out: str | None, config: str | None, preset: str
     losses = ", ".join(f"{n} {result.losses[n]:.4f}" for n in ("total", "photo", "sup") if n in result.losses)
     if int(os.environ.get("RANK", "0")) != 0:
         return
+    if not losses:
+        click.echo(f"step {result.step}: no steps to run; checkpoint {result.checkpoint}")
+        return
     click.echo(f"step {result.step}: {losses}; {result.frames_per_s:.1f} frames/s; "
                f"checkpoint {result.checkpoint}")
 

@@ -50,8 +50,10 @@ class TrainBenchConfig:
         """One-line errors for values that cannot run."""
         if self.phase not in PHASES:
             raise DimdeError(f"unknown phase {self.phase!r} (choose from {', '.join(PHASES)})")
-        if self.steps < 1 or self.warmup < 0 or self.sequences < 1:
-            raise DimdeError("--steps must be >= 1, warmup >= 0 and sequences >= 1")
+        if self.steps < 1:
+            raise DimdeError(f"--steps must be >= 1, got {self.steps}")
+        if self.warmup < 0 or self.sequences < 1:
+            raise DimdeError(f"--warmup must be >= 0 (got {self.warmup}) and sequences >= 1 (got {self.sequences})")
 
 
 class PartTimer:
