@@ -16,7 +16,7 @@ from typing import Any
 
 _EXPORTS = {
     "Bundle": "bundle", "create_sessions": "bundle", "load_bundle": "bundle",
-    "DepthEngine": "engine", "EngineConfig": "engine", "FrameResult": "engine", "ObjectInfo": "engine",
+    "DepthEngine": "engine", "EngineConfig": "engine", "FrameResult": "engine", "ObjectInfo": "objects",
     "BundleError": "errors", "DimdeError": "errors", "InputError": "errors",
     "InferOptions": "pipeline", "parse_intrinsics": "pipeline", "run_video": "pipeline",
     "Frame": "sources", "SourceOptions": "sources", "StreamBrokenError": "sources", "open_source": "sources",

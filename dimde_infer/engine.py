@@ -34,6 +34,7 @@ from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, est
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, road_snapped, screen_motion
+from .objects import ObjectInfo, object_infos
 from .sources import to_bgr_uint8
 from .temporal import TemporalConfig, TemporalFusion
 
@@ -95,25 +96,6 @@ class EngineConfig:
     persist: PersistConfig = field(default_factory=PersistConfig)
     # the ego vehicle's bonnet (still at the image bottom while the scene flows) is never a mover
     bonnet: BonnetConfig = field(default_factory=BonnetConfig)
-
-
-@dataclass(frozen=True)
-class ObjectInfo:
-    """One moving object: label, area (net pixels), bbox (x0, y0, x1, y1) in source pixels, DSA scale
-    beta, its support ring size (net pixels), the fallback reason, and the DSA cue ("contact" / "ring")."""
-
-    label: int
-    area_px: int
-    bbox: tuple[int, int, int, int]
-    beta: float | None
-    support_px: int
-    fallback: str | None
-    cue: str | None = None
-
-    def to_dict(self) -> dict[str, Any]:
-        """JSON-ready dict."""
-        return {"label": self.label, "area_px": self.area_px, "bbox": list(self.bbox),
-                "beta": self.beta, "support_px": self.support_px, "fallback": self.fallback, "cue": self.cue}
 
 
 @dataclass(frozen=True)
@@ -647,55 +629,13 @@ class DepthEngine:
                 labels = nearest_labels(labels, inside)
             mask = (labels > 0).astype(np.uint8)
         clock.lap("upsample")
-        objects = _object_infos(motion, scales, self.geometry, src_hw, labels_net is not None,
-                                labels if inside is not None else None)
+        objects = object_infos(motion, scales, (self.geometry.height, self.geometry.width), src_hw,
+                               labels_net is not None, labels if inside is not None else None)
         timings = {k: v for k, v in clock.ms.items() if not k.startswith("_")}
         timings["total"] = clock.busy_ms()
         return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
                            objects=objects, timings_ms=timings, flags=tuple(flags),
                            iterations=self.iterations, scale=scale, K=K_src, ground=ground, temporal=temporal)
-
-
-def _object_infos(motion: MotionResult | None, scales: list[Any], g: NetGeometry,
-                  src_hw: tuple[int, int], composited: bool,
-                  labels_src: np.ndarray | None = None) -> tuple[ObjectInfo, ...]:
-    """Join motion objects with their DSA scales; bbox in source pixels: the extent of the object in
-    labels_src int32 [H, W] (the written mask, which follows the frame's edges) when given, else mapped
-    from the net size."""
-    if motion is None:
-        return ()
-    by_label = {int(s.label): s for s in scales}
-    sx, sy = src_hw[1] / g.width, src_hw[0] / g.height
-    out = []
-    for obj in motion.objects:
-        x0, y0, x1, y1 = obj.bbox
-        bbox = (int(x0 * sx), int(y0 * sy), min(src_hw[1] - 1, int((x1 + 1) * sx) - 1),
-                min(src_hw[0] - 1, int((y1 + 1) * sy) - 1))
-        if labels_src is not None:
-            bbox = _label_extent(labels_src, int(obj.label), bbox, (int(np.ceil(3 * sx)), int(np.ceil(3 * sy))))
-        s = by_label.get(int(obj.label))
-        if s is not None:
-            beta = None if s.beta is None else float(s.beta)
-            out.append(ObjectInfo(int(obj.label), int(obj.area), bbox, beta, int(s.support), s.fallback,
-                                  None if s.beta is None else s.cue))
-        else:
-            reason = "dsa off" if composited else "dynamic net not run"
-            out.append(ObjectInfo(int(obj.label), int(obj.area), bbox, None, 0, reason))
-    return tuple(out)
-
-
-def _label_extent(labels: np.ndarray, label: int, near: tuple[int, int, int, int],
-                  margin: tuple[int, int]) -> tuple[int, int, int, int]:
-    """Inclusive bbox (x0, y0, x1, y1, pixels) of `label` in labels int32 [H, W], searched within margin
-    (x, y pixels) of the bbox `near` (the written mask stays within 2 net pixels of the net's); `near`
-    itself when the label has no pixel there."""
-    h, w = labels.shape
-    xa, ya = max(0, near[0] - margin[0]), max(0, near[1] - margin[1])
-    xb, yb = min(w, near[2] + 1 + margin[0]), min(h, near[3] + 1 + margin[1])
-    ys, xs = np.nonzero(labels[ya:yb, xa:xb] == label)
-    if ys.size == 0:
-        return near
-    return xa + int(xs.min()), ya + int(ys.min()), xa + int(xs.max()), ya + int(ys.max())
 
 
 def _as_frame(image: np.ndarray, what: str) -> np.ndarray:

@@ -26,7 +26,8 @@ from dimde_synth import SynthConfig, random_camera, write_sequence
 from . import build_models
 from .config import ModelConfig
 from .stream import check_run
-from .trainer import BatchPlan, TrainConfig, build_dataset, forward_losses, seed_everything, to_layout
+from .plan import BatchPlan
+from .trainer import TrainConfig, build_dataset, forward_losses, seed_everything, to_layout
 
 PHASES = ("prior", "mixed", "self")
 PARTS = ("data", "static", "dynamic", "iebins", "pose", "losses", "backward", "optimiser")

@@ -15,7 +15,8 @@ from dimde_infer.errors import DimdeError  # noqa: E402
 from dimde_synth import SynthConfig, write_sequence  # noqa: E402
 from dimde_models.config import ModelConfig  # noqa: E402
 from dimde_models.losses import LossConfig, silog, supervised_terms  # noqa: E402
-from dimde_models.trainer import (BatchPlan, TrainConfig, build_dataset, forward_losses, load_checkpoint,  # noqa: E402
+from dimde_models.plan import BatchPlan  # noqa: E402
+from dimde_models.trainer import (TrainConfig, build_dataset, forward_losses, load_checkpoint,  # noqa: E402
                                   train)
 
 pytestmark = pytest.mark.torch

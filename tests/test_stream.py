@@ -18,7 +18,8 @@ from dimde_synth import TRAINING_SCENARIOS, SynthConfig, generate, render_frames
 from dimde_models.data import AugmentConfig, DataConfig, TripletDataset, open_clips  # noqa: E402
 from dimde_models.config import ModelConfig  # noqa: E402
 from dimde_models.stream import StreamConfig, nominal_k, render_triplet, stream_seed  # noqa: E402
-from dimde_models.trainer import BatchPlan, TrainConfig, load_checkpoint, train  # noqa: E402
+from dimde_models.plan import BatchPlan  # noqa: E402
+from dimde_models.trainer import TrainConfig, load_checkpoint, train  # noqa: E402
 
 pytestmark = pytest.mark.torch
 

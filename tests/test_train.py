@@ -446,7 +446,7 @@ def test_bf16_autocast_runs_the_nets_in_bf16_and_keeps_the_losses_in_float32(gt_
     from torch.utils.data import default_collate
 
     from dimde_models import build_models
-    from dimde_models.trainer import uses_bf16
+    from dimde_models.precision import uses_bf16
 
     path, _ = gt_seq
     ds = TripletDataset(open_clips(path, size=(H, W)), DataConfig(height=H, width=W, augment=AugmentConfig.off()))
