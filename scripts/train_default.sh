@@ -11,18 +11,21 @@
 #     half size, photometric term at full resolution only; 1.5-1.75x the step rate) and a new seed;
 #   D "mixed3": from C's average, the same again with a new seed (each continued round + average lowered
 #     the real LiDAR error: docs/figures/snapshots.md), then its average;
-#   E "mixed4": from D's average, the same at a lower learning rate (3e-5) and a new seed;
-#   the shipped weights: the average of E's snapshots from step SNAP_FROM_E to STEPS_E.
+#   E "mixed4": from D's average, the same at a lower learning rate (3e-5) and a new seed, then its average;
+#   F "stream5": from E's average, the same low-lr recipe with a new seed and the generator half of every
+#     batch streamed (models/stream.py: a fresh sequence with ground shadows for each generator item, no
+#     pre-rendered sequence; the real clips as before);
+#   the shipped weights: the average of F's snapshots from step SNAP_FROM_F to STEPS_F.
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
-# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), STEPS_E (1400), SNAP_FROM (600),
-# SNAP_FROM_E (200), N_SEQ (480), THREADS (2),
+# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), STEPS_E (1400), STEPS_F (1273),
+# SNAP_FROM (600), SNAP_FROM_E (200), SNAP_FROM_F (200), N_SEQ (480), THREADS (2),
 # SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; STEPS_F="${STEPS_F:-1273}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM_F="${SNAP_FROM_F:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -42,18 +45,20 @@ cat > "$WORK/config_a.json" <<JSON
            "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
 JSON
-mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR]: the mixed recipe (phases B to E)
+mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_JSON]: the mixed recipe (B to F)
   cat > "$1" <<JSON
 {"train": {$OLD_MOTION "seed": $2, "batch_size": 8, "lr": ${5:-1e-4}, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
            "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": $3,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": $4}}}
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": $4}${6:+, $6}}}
 JSON
 }
 mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales
 mixed_config "$WORK/config_c.json" $((SEED + 2)) 0.5 1      # the faster trainer settings
 mixed_config "$WORK/config_d.json" $((SEED + 3)) 0.5 1
 mixed_config "$WORK/config_e.json" $((SEED + 4)) 0.5 1 3e-5
+mixed_config "$WORK/config_f.json" $((SEED + 5)) 0.5 1 3e-5 \
+  '"stream": {"slots": 4800, "synth": {"frames": 12, "shadows": true}}'
 
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
@@ -65,8 +70,9 @@ run() {  # run NAME CONFIG STEPS [extra args]
     if [ "$resuming" -eq 1 ] && [ "$a" = "--init" ]; then skip=1; continue; fi
     args+=("$a")
   done
-  dimde-train "${synth[@]}" "${real[@]}" "${args[@]}"
+  dimde-train "${RUN_SYNTH[@]}" "${real[@]}" "${args[@]}"
 }
+RUN_SYNTH=("${synth[@]}")   # the pre-rendered sequences a run trains on (none for F: it streams)
 # EXTRA_A / EXTRA_B: more dimde-train options per run (scripts/train_gpu.sh passes --minutes)
 if [ "$STEPS_A" -gt 0 ]; then
   run prior "$WORK/config_a.json" "$STEPS_A" ${EXTRA_A:-}
@@ -98,7 +104,12 @@ if [ "$STEPS_E" -gt 0 ] && [ -f "$WORK/averaged3.pt" ]; then
   run mixed4 "$WORK/config_e.json" "$STEPS_E" --init "$WORK/averaged3.pt" ${EXTRA_E:-}
   average mixed4 "$WORK/averaged4.pt" "$SNAP_FROM_E"
 fi
-for f in "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
+if [ "$STEPS_F" -gt 0 ] && [ -f "$WORK/averaged4.pt" ]; then
+  RUN_SYNTH=()
+  run stream5 "$WORK/config_f.json" "$STEPS_F" --init "$WORK/averaged4.pt" ${EXTRA_F:-}
+  average stream5 "$WORK/averaged5.pt" "$SNAP_FROM_F"
+fi
+for f in "$WORK/averaged5.pt" "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
   if [ -f "$f" ]; then echo "weights to ship: $f (export with dimde-export)"; break; fi
 done
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt"
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt, $WORK/stream5/ckpt_last.pt"
