@@ -14,7 +14,8 @@
 #   E "mixed4": from D's average, the same at a lower learning rate (3e-5) and a new seed, then its average;
 #   F "stream5": from E's average, the same low-lr recipe with a new seed and the generator half of every
 #     batch streamed (models/stream.py: a fresh sequence with ground shadows for each generator item, no
-#     pre-rendered sequence; the real clips as before);
+#     pre-rendered sequence; the real clips as before; the shipped run started from the float16
+#     weights-only copy of E's average that was models/weights/dimde-default-cpu.pt then);
 #   the shipped weights: the average of F's snapshots from step SNAP_FROM_F to STEPS_F.
 #
 #   scripts/train_default.sh [WORK_DIR]
