@@ -11,6 +11,7 @@ from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import parse_size
 from dimde_synth import (LAYOUTS, SCENARIOS, SPEEDS, SynthConfig, fx_ratio_for_fov, random_camera, scenario_descriptions,
                                write_sequence)
+from dimde_synth.photos import load_photo_bank
 
 
 def _scenario_help() -> str:
@@ -55,13 +56,18 @@ def _synth_size(text: str) -> tuple[int, int]:
 @click.option("--shadows", is_flag=True,
               help="Buildings, poles and moving objects cast sun shadows on the ground (ambient light only "
                    "there); depth and object ids are unchanged.")
+@click.option("--photos", multiple=True, type=click.Path(path_type=Path),
+              help="Real-photo detail textures: an image, a video or a folder of images whose tiles modulate the "
+                   "surfaces' procedural colour (ground from the photos' lower rows); repeatable. Depth and "
+                   "object ids are unchanged.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @click.option("--list-scenarios", is_flag=True, help="List the scenarios and exit.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
 @click.option("--debug", is_flag=True, help="Show tracebacks for errors.")
 def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
          n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
-         camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, shadows: bool, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+         camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, shadows: bool,
+         photos: tuple[Path, ...], force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
     """Entry point of dimde-synth."""
     if list_scenarios:
         for name, text in scenario_descriptions().items():
@@ -81,7 +87,9 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
             camera = random_camera(seed)
         cfg = SynthConfig(height=height, width=width, frames=n_frames, fps=fps, seed=seed, scenario=scenario,
                           n_objects=n_objects, speed=speed, object_class=object_class, layout=layout, shadows=shadows,
-                          **camera)
+                          photos=tuple(str(p) for p in photos), **camera)
+        if cfg.photos:
+            load_photo_bank(cfg.photos)       # a bad source fails here, before the output folder exists
         from tqdm import tqdm
         bars: list[tqdm] = []
 

@@ -17,6 +17,7 @@ import numpy as np
 
 from dimde_infer.errors import DimdeError
 from dimde_synth import Sequence, SynthConfig, intrinsics, render_frames, training_config
+from dimde_synth.photos import load_photo_bank
 
 STEP_SPAN = 10 ** 9  # seeds a run's steps use: seed0 + run_seed * STEP_SPAN + step * slots + slot
 MAX_SLOTS = 1_000_000  # the dataset and the batch plan list every slot: bounded memory (~100 MB at the cap)
@@ -59,9 +60,11 @@ class StreamConfig:
 
 def check_run(cfg: StreamConfig, batch_size: int, steps: int | None) -> None:
     """Refuse, before a run starts, a stream that cannot serve it: fewer slots than a batch holds (a batch
-    never holds one twice), or more steps x slots than the seed span."""
+    never holds one twice), more steps x slots than the seed span, or photo texture sources that give no tile."""
     if not cfg.slots:
         return
+    if cfg.synth.photos:
+        load_photo_bank(cfg.synth.photos)
     if cfg.slots < batch_size:
         raise DimdeError(f"--stream-synth {cfg.slots} must be >= the batch size ({batch_size}): a batch never "
                          f"holds one streamed item twice")

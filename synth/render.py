@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .photos import detail_gain, load_photo_bank, photo_params
 from .scene import _BACKDROP, _Box, _FIRST_BOX, _GROUND, _SKY, _Scene
 from .textures import _KIND_BACKDROP, _KIND_GROUND, _KIND_SKY, _MATERIALS, _MATERIAL_CODE, _NOISE_PERIOD, _Texel, _compose, _noise_table, _octaves
 
@@ -35,6 +36,7 @@ def _surface_tables(scene: _Scene) -> dict[str, np.ndarray]:
     # a random texture offset per surface (m), so that no two surfaces share a pattern
     tab["off_u"] = ((salts & 0xFFFF) / 65536.0 * _NOISE_PERIOD).astype(f32)
     tab["off_v"] = (((salts >> 16) & 0x7FFF) / 32768.0 * _NOISE_PERIOD).astype(f32)
+    tab["salt"] = salts
     return tab
 
 
@@ -119,6 +121,8 @@ class _Renderer:
         self.velocity = np.array([b.velocity for b in scene.boxes], np.float64).reshape(-1, 3)
         self.corners = _corner_offsets(scene.boxes)
         self.noise = _noise_table(scene.noise_seed)
+        self.bank = load_photo_bank(scene.photos) if scene.photos else None
+        self.photo = photo_params(self.bank, self.tables["material"], self.tables["salt"]) if self.bank else None
         self.focal = float(0.5 * (K[0, 0] + K[1, 1]))
 
     def render(self, t: int, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -301,8 +305,8 @@ class _Renderer:
         self._plane_geometry(C, rays, pix, int(bounds[ground]), int(bounds[ground + 1]), 1, geo)
         self._plane_geometry(C, rays, pix, int(bounds[back]), int(bounds[back + 1]), 2, geo)
         self._box_geometry(t, C, rays, pix, ids, int(bounds[back + 1]), n, geo)
-        octaves = _octaves(self.noise, geo.u + np.take(tab["off_u"], ids), geo.v + np.take(tab["off_v"], ids),
-                           geo.fp)
+        u_off, v_off = geo.u + np.take(tab["off_u"], ids), geo.v + np.take(tab["off_v"], ids)
+        octaves = _octaves(self.noise, u_off, v_off, geo.fp)
         out = np.empty((3, n), f32)
         for m, material in enumerate(_MATERIALS, start=1):
             a, b = int(bounds[m]), int(bounds[m + 1])
@@ -313,8 +317,25 @@ class _Renderer:
                            octaves=[o[a:b] for o in octaves],
                            p=lambda name, ids_m=ids_m: np.take(tab[name], ids_m, axis=-1))
             out[:, a:b] = material(texel)
+            if self.photo is not None:
+                self._photo_detail(m, ids_m, u_off[a:b], v_off[a:b], geo.fp[a:b], out[:, a:b])
         out *= geo.shade
         return out
+
+    def _photo_detail(self, m: int, ids: np.ndarray, u: np.ndarray, v: np.ndarray, fp: np.ndarray,
+                      colour: np.ndarray) -> None:
+        """Modulate material m's colour (planar BGR float32 [3, N], in place) by each surface's photo tile at
+        texture coords u, v (m, offset per surface) with footprint fp (m); surfaces without a tile keep theirs."""
+        assert self.photo is not None and self.bank is not None
+        tile = np.take(self.photo.tile, ids)
+        sel = np.flatnonzero(tile >= 0)
+        if sel.size == 0:
+            return
+        ids_s = np.take(ids, sel)
+        atlas = self.bank.ground if m == _MATERIAL_CODE[_KIND_GROUND] else self.bank.upright
+        gain = detail_gain(atlas, np.take(tile, sel), np.take(u, sel), np.take(v, sel), np.take(fp, sel),
+                           np.take(self.photo.texel, ids_s), np.take(self.photo.strength, ids_s))
+        colour[:, sel] *= gain
 
     def _light(self, nx: np.ndarray | float, ny: np.ndarray | float, nz: np.ndarray | float) -> np.ndarray | float:
         """Lambertian sun plus ambient light, times the scene gain, for world normals (unitless)."""

@@ -113,9 +113,15 @@ class SynthConfig:
     # boxes (buildings, poles, moving objects) cast sun shadows on the ground: the shadowed road keeps only
     # the ambient light (a shadow lies on the road: its depth is the road's, its pixels are not an object)
     shadows: bool = False
+    # real-photo detail textures (synth/photos.py): image files, videos or folders of images whose tiles
+    # modulate the surfaces' procedural colour; () = procedural only
+    photos: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a sequence, with a one-line message."""
+        if isinstance(self.photos, (str, bytes)) or not all(isinstance(p, str) and p for p in self.photos):
+            raise DimdeError(f"photos must be a list of file or folder paths, got {self.photos!r}")
+        object.__setattr__(self, "photos", tuple(self.photos))
         if self.scenario not in SCENARIOS:
             raise DimdeError(f"unknown scenario {self.scenario!r}; choose one of: {', '.join(SCENARIOS)}")
         if not (8 <= self.height <= 8192 and 8 <= self.width <= 8192):
@@ -226,6 +232,7 @@ class _Scene:
     noise_seed: int
     max_depth: float
     shadows: bool = False
+    photos: tuple[str, ...] = ()
 
 
 def fx_ratio_for_fov(fov_deg: float) -> float:
@@ -510,4 +517,4 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
     return _Scene(height=cfg.height, width=cfg.width, K=K, camera=cam, boxes=tuple(buildings + objects),
                   backdrop_z=backdrop_z, skyline=skyline, skyline_base=skyline_base, sun=sun, ambient=ambient,
                   gain=gain, ground_salt=ground_salt, noise_seed=noise_seed,
-                  max_depth=cfg.max_depth, shadows=cfg.shadows)
+                  max_depth=cfg.max_depth, shadows=cfg.shadows, photos=cfg.photos)

@@ -28,7 +28,7 @@ def _meta(cfg: SynthConfig, scene: _Scene) -> dict:
             "classes": sorted({o["class"] for o in objects}), "speeds": [o["speed"] for o in objects],
             "objects": objects, "lighting_gain": scene.gain,
             "world": "X right, Y down, Z forward (metres); ground Y = 0; poses camera-to-world",
-            "config": asdict(cfg)}
+            "config": json.loads(json.dumps(asdict(cfg)))}       # as meta.json reads back (tuples as lists)
 
 
 def iter_frames(cfg: SynthConfig) -> Iterator[SynthFrame]:
