@@ -137,8 +137,8 @@ def load_photo_bank(sources: tuple[str, ...]) -> PhotoBank:
 
 @dataclass(frozen=True)
 class PhotoParams:
-    """Per-surface photo detail (arrays indexed by surface id): tile index (-1: none), texel size (m) and
-    strength (std of the log gain)."""
+    """Per-surface photo detail (arrays indexed by surface id): tile index, texel size (m) and strength (std
+    of the log gain; 0: no detail, as for the sky and the surfaces drawn without)."""
 
     tile: np.ndarray       # int32 [S]
     texel: np.ndarray      # float32 [S] metres per texel
@@ -159,7 +159,7 @@ def photo_params(bank: PhotoBank, materials: np.ndarray, salts: np.ndarray) -> P
     materials: int [S] material codes (0 sky); salts: int64 [S] per-surface salts.
     """
     n = materials.size
-    tile = np.full(n, -1, np.int32)
+    tile = np.zeros(n, np.int32)
     texel = np.ones(n, np.float32)
     strength = np.zeros(n, np.float32)
     for i in range(n):
@@ -197,7 +197,7 @@ def _remap(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
 
 def detail_gain(atlas: tuple[np.ndarray, ...], tile: np.ndarray, u: np.ndarray, v: np.ndarray, fp: np.ndarray,
                 texel: np.ndarray, strength: np.ndarray) -> np.ndarray:
-    """Multiplicative colour gain exp(strength x detail) of N surface pixels: tile int [N] (>= 0), texture
+    """Multiplicative colour gain exp(strength x detail) of N surface pixels: tile int [N], texture
     coords u, v and footprint fp (metres, float32 [N]), texel size (m) and strength float32 [N] -> float32 [N].
 
     Trilinear mip sampling: level = log2(footprint / texel), a tent weight over the two nearest levels, so

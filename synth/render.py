@@ -325,17 +325,12 @@ class _Renderer:
     def _photo_detail(self, m: int, ids: np.ndarray, u: np.ndarray, v: np.ndarray, fp: np.ndarray,
                       colour: np.ndarray) -> None:
         """Modulate material m's colour (planar BGR float32 [3, N], in place) by each surface's photo tile at
-        texture coords u, v (m, offset per surface) with footprint fp (m); surfaces without a tile keep theirs."""
+        texture coords u, v (m, offset per surface) with footprint fp (m); a surface without a tile has
+        strength 0 (gain 1)."""
         assert self.photo is not None and self.bank is not None
-        tile = np.take(self.photo.tile, ids)
-        sel = np.flatnonzero(tile >= 0)
-        if sel.size == 0:
-            return
-        ids_s = np.take(ids, sel)
         atlas = self.bank.ground if m == _MATERIAL_CODE[_KIND_GROUND] else self.bank.upright
-        gain = detail_gain(atlas, np.take(tile, sel), np.take(u, sel), np.take(v, sel), np.take(fp, sel),
-                           np.take(self.photo.texel, ids_s), np.take(self.photo.strength, ids_s))
-        colour[:, sel] *= gain
+        colour *= detail_gain(atlas, np.take(self.photo.tile, ids), u, v, fp, np.take(self.photo.texel, ids),
+                              np.take(self.photo.strength, ids))
 
     def _light(self, nx: np.ndarray | float, ny: np.ndarray | float, nz: np.ndarray | float) -> np.ndarray | float:
         """Lambertian sun plus ambient light, times the scene gain, for world normals (unitless)."""
