@@ -7,12 +7,14 @@
 # Environment: N_SEQ (default 480), FRAMES (12), GEN_SIZE (640x192), SEED0 (20000; the evaluation seeds
 # 10000-10099 and this project's own held-out seeds 30000-30099 stay out of training), JOBS (1),
 # LAYOUT (street; varied: open sides, set-back rows, cross streets, far backdrops: dimde-synth --layout),
-# SHADOWS (0; 1: the boxes cast sun shadows on the ground, dimde-synth --shadows).
+# SHADOWS (0; 1: the boxes cast sun shadows on the ground, dimde-synth --shadows), PHOTOS (none; space-separated
+# images, videos or folders of real photos for detail textures, dimde-synth --photos; no spaces in the paths).
 set -euo pipefail
 if [ $# -lt 1 ]; then echo "usage: $0 OUT_DIR" >&2; exit 2; fi
 OUT="$1"
 N_SEQ="${N_SEQ:-480}"; FRAMES="${FRAMES:-12}"; GEN_SIZE="${GEN_SIZE:-640x192}"; SEED0="${SEED0:-20000}"
 JOBS="${JOBS:-1}"; LAYOUT="${LAYOUT:-street}"; SHADOW_FLAG=""; [ "${SHADOWS:-0}" = 1 ] && SHADOW_FLAG="--shadows"
+PHOTO_FLAGS=""; for p in ${PHOTOS:-}; do PHOTO_FLAGS="$PHOTO_FLAGS --photos $p"; done
 SCENARIOS=(mixed static targets3 targets5 speed-low speed-medium speed-high vehicle pedestrian animal
            targets10 same-speed)
 mkdir -p "$OUT"
@@ -21,6 +23,6 @@ for ((i = 0; i < N_SEQ; i++)); do
   seed=$((SEED0 + i))
   dir="$OUT/${scenario}_${seed}"
   [ -f "$dir/meta.json" ] && continue
-  echo "dimde-synth --out $dir --scenario $scenario --seed $seed --frames $FRAMES --size $GEN_SIZE --random-camera --layout $LAYOUT $SHADOW_FLAG --force --no-progress"
+  echo "dimde-synth --out $dir --scenario $scenario --seed $seed --frames $FRAMES --size $GEN_SIZE --random-camera --layout $LAYOUT $SHADOW_FLAG$PHOTO_FLAGS --force --no-progress"
 done | xargs -P "$JOBS" -I{} sh -c '{} >/dev/null'
 ls "$OUT" | wc -l
