@@ -10,7 +10,8 @@ width x height x length), moving along the road, against it or across it (yaw-ro
 crossings). Textures are procedural (multi-octave value noise, stripes, bricks, windows; a colour per
 surface) and indexed by the hit point's world coordinates (object coordinates for moving objects), so a
 static point keeps its colour from frame to frame; octaves finer than a pixel's footprint are faded out.
-With ``shadows`` the boxes cast sun shadows on the ground (ground only: not on other boxes).
+With ``shadows`` the boxes cast sun shadows on the ground (ground only: not on other boxes). With
+``photos`` (images, videos or folders) tiles of real-photo detail scale each surface's colour (``photos``).
 
 Ground truth per frame: depth = z in camera coordinates (metres, float32 [H, W], 0 = invalid: sky or
 farther than ``max_depth``), dynamic (uint8 [H, W], 0 static, k = k-th moving object, the same k in every
@@ -35,7 +36,7 @@ seed only, not on the scenario: ``static`` and ``targets5`` with the same seed s
 Files (docs/ARCHITECTURE.md, "Ground-truth sequence"): ``video.mp4`` (mp4v), ``frames/NNNNNN.png``
 (lossless), ``gt.npz`` (depth, dynamic, K, poses), ``meta.json`` (written last).
 
-Modules: scene (config, scenarios, cameras, objects), textures, render (ray casting), sequence (API and files).
+Modules: scene (config, scenarios, cameras, objects), textures, photos (real-photo detail), render (ray casting), sequence (API and files).
 """
 from __future__ import annotations
 
