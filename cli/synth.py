@@ -60,6 +60,9 @@ def _synth_size(text: str) -> tuple[int, int]:
               help="Real-photo detail textures: an image, a video or a folder of images whose tiles modulate the "
                    "surfaces' procedural colour (ground from the photos' lower rows); repeatable. Depth and "
                    "object ids are unchanged.")
+@click.option("--parked-cars", default=0.0, show_default=True, type=float,
+              help="Cars parked along both curbs (static): each side fills a share of its 6 m curb slots drawn "
+                   "in 0..SHARE (0: none, 1: up to every slot).")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @click.option("--list-scenarios", is_flag=True, help="List the scenarios and exit.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -67,7 +70,7 @@ def _synth_size(text: str) -> tuple[int, int]:
 def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
          n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
          camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, shadows: bool,
-         photos: tuple[Path, ...], force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+         photos: tuple[Path, ...], parked_cars: float, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
     """Entry point of dimde-synth."""
     if list_scenarios:
         for name, text in scenario_descriptions().items():
@@ -87,7 +90,7 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
             camera = random_camera(seed)
         cfg = SynthConfig(height=height, width=width, frames=n_frames, fps=fps, seed=seed, scenario=scenario,
                           n_objects=n_objects, speed=speed, object_class=object_class, layout=layout, shadows=shadows,
-                          photos=tuple(str(p) for p in photos), **camera)
+                          photos=tuple(str(p) for p in photos), parked_cars=parked_cars, **camera)
         if cfg.photos:
             load_photo_bank(cfg.photos)       # a bad source fails here, before the output folder exists
         from tqdm import tqdm

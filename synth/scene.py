@@ -116,9 +116,14 @@ class SynthConfig:
     # real-photo detail textures (synth/photos.py): image files, videos or folders of images whose tiles
     # modulate the surfaces' procedural colour; () = procedural only
     photos: tuple[str, ...] = ()
+    # cars parked along both curbs (static vehicles, dynamic id 0): each side fills a share of its 6 m curb
+    # slots drawn uniformly in 0..parked_cars; 0 = none
+    parked_cars: float = 0.0
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a sequence, with a one-line message."""
+        if not isinstance(self.parked_cars, (int, float)) or not 0.0 <= self.parked_cars <= 1.0:
+            raise DimdeError(f"parked_cars must be a share in 0..1, got {self.parked_cars!r}")
         if isinstance(self.photos, (str, bytes)) or not all(isinstance(p, str) and p for p in self.photos):
             raise DimdeError(f"photos must be a list of file or folder paths, got {self.photos!r}")
         object.__setattr__(self, "photos", tuple(self.photos))
@@ -437,13 +442,45 @@ def _propose(cls: str, speed_name: str, same: bool, cfg: SynthConfig, rng: np.ra
     return (float(rng.uniform(-6.0, 6.0)), 0.0, ahead), yaw, speed, "across"
 
 
-def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray, K: np.ndarray) -> list[_Box]:
-    """Moving objects placed by rejection sampling: no collisions with the camera car, each other or buildings."""
+PARKED_SLOT = 6.0                     # metres of curb per parked car
+
+
+def _make_parked(cfg: SynthConfig, z_min: float, z_max: float) -> list[_Box]:
+    """Static cars parked along both curbs from z_min to z_max (m), nose along the road, wheels on the road by
+    the curb; their own random stream (the seed's other content is unchanged)."""
+    if cfg.parked_cars <= 0:
+        return []
+    rng = np.random.default_rng([cfg.seed, 0xCA25])
+    boxes: list[_Box] = []
+    w, h, length = CLASS_SIZE["vehicle"]
+    for side in (-1.0, 1.0):
+        share = float(rng.uniform(0.0, cfg.parked_cars))
+        for z in np.arange(z_min, z_max, PARKED_SLOT):
+            if rng.random() >= share:
+                continue
+            half = (0.5 * w * float(rng.uniform(0.9, 1.1)), 0.5 * h * float(rng.uniform(0.9, 1.15)),
+                    0.5 * length * float(rng.uniform(0.9, 1.15)))
+            x = side * (ROAD_HALF - 0.25 - half[0] - float(rng.uniform(0.0, 0.3)))
+            centre = (x, -half[1], float(z + rng.uniform(0.5, PARKED_SLOT - 0.5)))
+            yaw = math.radians(float(rng.uniform(-3.0, 3.0))) + (math.pi if rng.random() < 0.5 else 0.0)
+            boxes.append(_Box(centre0=centre, half=half, yaw=yaw, velocity=(0.0, 0.0, 0.0), kind=_KIND_VEHICLE,
+                              dyn_id=0, colour=_jitter_colour(rng, _CAR_COLOURS),
+                              colour2=_jitter_colour(rng, _CLOTH_COLOURS), variant=int(rng.integers(3)),
+                              period=float(rng.uniform(0.15, 0.4)), salt=int(rng.integers(1, 2**31)),
+                              info={"class": "vehicle", "parked": True}))
+    return boxes
+
+
+def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray, K: np.ndarray,
+                  obstacles: tuple[_Box, ...] = ()) -> list[_Box]:
+    """Moving objects placed by rejection sampling: no collisions with the camera car, each other, buildings
+    or the static obstacles (parked cars)."""
     n, classes, speeds, same = _resolve_objects(cfg, rng)
     frames = np.arange(cfg.frames, dtype=np.float64)
     cam_track = (poses[:, :3, 3], (0.9 + 0.3, 2.0 + 0.8))      # the camera's car, with a margin
     need = max(1, min(int(math.ceil(0.4 * cfg.frames)), 20))
-    placed: list[tuple[np.ndarray, tuple[float, float]]] = []
+    placed: list[tuple[np.ndarray, tuple[float, float]]] = [
+        (np.repeat(np.array(b.centre0)[None], cfg.frames, 0), _footprint_half(b.half, b.yaw)) for b in obstacles]
     boxes: list[_Box] = []
     for i in range(n):
         cls, spd = classes[i], speeds[i]
@@ -513,8 +550,9 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
     gain = cfg.lighting * float(rng_light.uniform(0.85, 1.15))
     ground_salt = int(rng_light.integers(1, 2**31))
     noise_seed = int(rng_light.integers(0, 2**31))
-    objects = _make_objects(cfg, rng_obj, poses, K)
-    return _Scene(height=cfg.height, width=cfg.width, K=K, camera=cam, boxes=tuple(buildings + objects),
+    parked = _make_parked(cfg, -20.0, min(z_far, z_last + cfg.max_depth))
+    objects = _make_objects(cfg, rng_obj, poses, K, tuple(parked))
+    return _Scene(height=cfg.height, width=cfg.width, K=K, camera=cam, boxes=tuple(buildings + parked + objects),
                   backdrop_z=backdrop_z, skyline=skyline, skyline_base=skyline_base, sun=sun, ambient=ambient,
                   gain=gain, ground_salt=ground_salt, noise_seed=noise_seed,
                   max_depth=cfg.max_depth, shadows=cfg.shadows, photos=cfg.photos)

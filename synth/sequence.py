@@ -26,7 +26,8 @@ def _meta(cfg: SynthConfig, scene: _Scene) -> dict:
             "camera_speed_m_per_frame": cfg.camera_speed, "camera_height_m": cfg.camera_height,
             "max_depth_m": cfg.max_depth, "n_objects": len(objects),
             "classes": sorted({o["class"] for o in objects}), "speeds": [o["speed"] for o in objects],
-            "objects": objects, "lighting_gain": scene.gain,
+            "objects": objects, "parked_cars": sum(1 for b in scene.boxes if b.info.get("parked")),
+            "lighting_gain": scene.gain,
             "world": "X right, Y down, Z forward (metres); ground Y = 0; poses camera-to-world",
             "config": json.loads(json.dumps(asdict(cfg)))}       # as meta.json reads back (tuples as lists)
 
