@@ -8,13 +8,14 @@
 # 10000-10099 and this project's own held-out seeds 30000-30099 stay out of training), JOBS (1),
 # LAYOUT (street; varied: open sides, set-back rows, cross streets, far backdrops: dimde-synth --layout),
 # SHADOWS (0; 1: the boxes cast sun shadows on the ground, dimde-synth --shadows), PHOTOS (none; space-separated
-# images, videos or folders of real photos for detail textures, dimde-synth --photos; no spaces in the paths).
+# images, videos or folders of real photos for detail textures, dimde-synth --photos; no spaces in the paths),
+# PARKED (0; a share in 0..1: cars parked along the curbs, dimde-synth --parked-cars).
 set -euo pipefail
 if [ $# -lt 1 ]; then echo "usage: $0 OUT_DIR" >&2; exit 2; fi
 OUT="$1"
 N_SEQ="${N_SEQ:-480}"; FRAMES="${FRAMES:-12}"; GEN_SIZE="${GEN_SIZE:-640x192}"; SEED0="${SEED0:-20000}"
 JOBS="${JOBS:-1}"; LAYOUT="${LAYOUT:-street}"; SHADOW_FLAG=""; [ "${SHADOWS:-0}" = 1 ] && SHADOW_FLAG="--shadows"
-PHOTO_FLAGS=""; for p in ${PHOTOS:-}; do PHOTO_FLAGS="$PHOTO_FLAGS --photos $p"; done
+PHOTO_FLAGS=" --parked-cars ${PARKED:-0}"; for p in ${PHOTOS:-}; do PHOTO_FLAGS="$PHOTO_FLAGS --photos $p"; done
 SCENARIOS=(mixed static targets3 targets5 speed-low speed-medium speed-high vehicle pedestrian animal
            targets10 same-speed)
 mkdir -p "$OUT"
