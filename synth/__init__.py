@@ -11,7 +11,8 @@ crossings). Textures are procedural (multi-octave value noise, stripes, bricks, 
 surface) and indexed by the hit point's world coordinates (object coordinates for moving objects), so a
 static point keeps its colour from frame to frame; octaves finer than a pixel's footprint are faded out.
 With ``shadows`` the boxes cast sun shadows on the ground (ground only: not on other boxes). With
-``photos`` (images, videos or folders) tiles of real-photo detail scale each surface's colour (``photos``).
+``photos`` (images, videos or folders) tiles of real-photo detail scale each surface's colour (``photos``);
+with ``parked_cars`` static cars line both curbs (dynamic id 0).
 
 Ground truth per frame: depth = z in camera coordinates (metres, float32 [H, W], 0 = invalid: sky or
 farther than ``max_depth``), dynamic (uint8 [H, W], 0 static, k = k-th moving object, the same k in every
