@@ -162,6 +162,8 @@ def _from_dict(cls: type, data: Mapping[str, Any], base: Any) -> Any:
         if dataclasses.is_dataclass(current):
             changes[name] = _from_dict(type(current), value, current)
         elif isinstance(current, tuple):
+            if isinstance(value, (str, bytes)) or not isinstance(value, (list, tuple)):
+                raise DimdeError(f"{cls.__name__}.{name}: expected a list, got {value!r}")
             changes[name] = tuple(value)
         else:
             changes[name] = value

@@ -15,7 +15,7 @@ if [ $# -lt 1 ]; then echo "usage: $0 OUT_DIR" >&2; exit 2; fi
 OUT="$1"
 N_SEQ="${N_SEQ:-480}"; FRAMES="${FRAMES:-12}"; GEN_SIZE="${GEN_SIZE:-640x192}"; SEED0="${SEED0:-20000}"
 JOBS="${JOBS:-1}"; LAYOUT="${LAYOUT:-street}"; SHADOW_FLAG=""; [ "${SHADOWS:-0}" = 1 ] && SHADOW_FLAG="--shadows"
-PHOTO_FLAGS=" --parked-cars ${PARKED:-0}"; for p in ${PHOTOS:-}; do PHOTO_FLAGS="$PHOTO_FLAGS --photos $p"; done
+EXTRA_FLAGS=" --parked-cars ${PARKED:-0}"; for p in ${PHOTOS:-}; do EXTRA_FLAGS="$EXTRA_FLAGS --photos $p"; done
 SCENARIOS=(mixed static targets3 targets5 speed-low speed-medium speed-high vehicle pedestrian animal
            targets10 same-speed)
 mkdir -p "$OUT"
@@ -24,6 +24,6 @@ for ((i = 0; i < N_SEQ; i++)); do
   seed=$((SEED0 + i))
   dir="$OUT/${scenario}_${seed}"
   [ -f "$dir/meta.json" ] && continue
-  echo "dimde-synth --out $dir --scenario $scenario --seed $seed --frames $FRAMES --size $GEN_SIZE --random-camera --layout $LAYOUT $SHADOW_FLAG$PHOTO_FLAGS --force --no-progress"
+  echo "dimde-synth --out $dir --scenario $scenario --seed $seed --frames $FRAMES --size $GEN_SIZE --random-camera --layout $LAYOUT $SHADOW_FLAG$EXTRA_FLAGS --force --no-progress"
 done | xargs -P "$JOBS" -I{} sh -c '{} >/dev/null'
 ls "$OUT" | wc -l

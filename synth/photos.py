@@ -54,23 +54,24 @@ def _source_images(path: Path) -> list[np.ndarray]:
 
 
 def _video_frames(path: Path) -> list[np.ndarray]:
-    """Up to MAX_IMAGES_PER_SOURCE evenly spaced frames of a video (BGR uint8); the others are only grabbed."""
+    """Up to MAX_IMAGES_PER_SOURCE evenly spaced frames of a video (BGR uint8); the others are only grabbed.
+    Without a frame count, the first MAX_IMAGES_PER_SOURCE frames 10 apart."""
     cap = cv2.VideoCapture(str(path))
-    frames = []
+    frames: list[np.ndarray] = []
     try:
         count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
-        wanted = set(np.linspace(0, max(count - 1, 0), MAX_IMAGES_PER_SOURCE).astype(int).tolist()) if count > 0 else None
+        wanted = (set(np.linspace(0, count - 1, MAX_IMAGES_PER_SOURCE).astype(int).tolist()) if count > 0
+                  else set(range(0, 10 * MAX_IMAGES_PER_SOURCE, 10)))
         i = 0
-        while cap.grab():
-            if wanted is None or i in wanted:
+        while len(frames) < MAX_IMAGES_PER_SOURCE and i <= max(wanted) and cap.grab():
+            if i in wanted:
                 ok, frame = cap.retrieve()
                 if ok:
                     frames.append(frame)
             i += 1
     finally:
         cap.release()
-    step = 1 if wanted is not None else max(1, len(frames) // MAX_IMAGES_PER_SOURCE)
-    return frames[::step][:MAX_IMAGES_PER_SOURCE]
+    return frames
 
 
 def _detail(image: np.ndarray) -> np.ndarray:
@@ -105,12 +106,13 @@ def _cut_tiles(details: list[np.ndarray], rows: tuple[float, float], rng: np.ran
 
 
 def _atlas(tiles: list[np.ndarray]) -> tuple[np.ndarray, ...]:
-    """Mip atlases of tiles: level k is float32 [n * (TILE >> k), TILE >> k] (tiles stacked by rows)."""
+    """Mip atlases of tiles: level k is float32 [n * (TILE >> k), TILE >> k] (tiles stacked by rows); each
+    level averages 2 x 2 texels of the one before (texel j of level k+1 covers texels 2j, 2j+1 of level k)."""
     levels = []
     current = tiles
     for _ in range(MIP_LEVELS):
         levels.append(np.ascontiguousarray(np.concatenate(current, axis=0)))
-        current = [cv2.pyrDown(t) for t in current]
+        current = [cv2.resize(t, (t.shape[1] // 2, t.shape[0] // 2), interpolation=cv2.INTER_AREA) for t in current]
     return tuple(levels)
 
 
@@ -123,9 +125,10 @@ def load_photo_bank(sources: tuple[str, ...]) -> PhotoBank:
         p = Path(s)
         if not p.exists():
             raise DimdeError(f"photo texture source {s}: no such file or folder")
-        images += _source_images(p)
-    if not images:
-        raise DimdeError(f"photo texture sources {', '.join(sources)}: no readable image of >= {TILE} px a side")
+        found = _source_images(p)
+        if not found:
+            raise DimdeError(f"photo texture source {s}: no readable image or video frame of >= {TILE} px a side")
+        images += found
     details = [_detail(im) for im in images]
     rng = np.random.default_rng(0x9407)
     ground = _cut_tiles(details, (0.6, 1.0), rng)
@@ -177,10 +180,14 @@ def photo_params(bank: PhotoBank, materials: np.ndarray, salts: np.ndarray) -> P
 
 
 def _mirror(x: np.ndarray, size: int) -> np.ndarray:
-    """Texel coordinate x (float32 [N]) folded into [0, size - 1] by mirroring (a continuous triangle wave)."""
-    period = np.float32(2 * (size - 1))
-    x = x - period * np.floor(x * (np.float32(1.0) / period))
-    return np.where(x > size - 1, period - x, x)
+    """Texel coordinate x (float32 [N], texel centres at integers) of a tile mirrored at its edges (period
+    2 x size: texels 0..size-1, then size-1..0), folded into [0, size - 1]; continuous, and the same point
+    at every mip level (the levels' edges coincide)."""
+    period = np.float32(2 * size)
+    y = x + np.float32(0.5)
+    y = y - period * np.floor(y * (np.float32(1.0) / period))
+    y = np.where(y > size, period - y, y)
+    return np.clip(y - np.float32(0.5), 0.0, np.float32(size - 1))
 
 
 def _remap(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -203,19 +210,19 @@ def detail_gain(atlas: tuple[np.ndarray, ...], tile: np.ndarray, u: np.ndarray, 
     Trilinear mip sampling: level = log2(footprint / texel), a tent weight over the two nearest levels, so
     texture finer than a pixel is averaged away (detail fades out past the coarsest level).
     """
-    level = np.log2(np.maximum(fp / texel, np.float32(1.0)))
+    level = np.log2(np.maximum(fp / texel, np.float32(1.0)))      # >= 0
     x0, y0 = u / texel, v / texel
     detail = np.zeros_like(u)
     for k in range(MIP_LEVELS):
         w = np.float32(1.0) - np.abs(level - np.float32(k))
-        if k == 0:
-            w = np.where(level < 0, np.float32(1.0), w)
         sel = np.flatnonzero(w > 0)
         if sel.size == 0:
             continue
         size = TILE >> k
         scale = np.float32(1.0 / (1 << k))
-        xs = _mirror(np.take(x0, sel) * scale, size)
-        ys = _mirror(np.take(y0, sel) * scale, size) + np.take(tile, sel).astype(np.float32) * np.float32(size)
+        half = np.float32(0.5)
+        # level-k texel centre j lies at level-0 coordinate (j + 0.5) 2^k - 0.5
+        xs = _mirror((np.take(x0, sel) + half) * scale - half, size)
+        ys = _mirror((np.take(y0, sel) + half) * scale - half, size) + np.take(tile, sel).astype(np.float32) * np.float32(size)
         detail[sel] += np.take(w, sel) * _remap(atlas[k], xs, ys)
     return np.exp(strength * detail).astype(np.float32)

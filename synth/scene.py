@@ -122,9 +122,10 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a sequence, with a one-line message."""
-        if not isinstance(self.parked_cars, (int, float)) or not 0.0 <= self.parked_cars <= 1.0:
+        if isinstance(self.parked_cars, bool) or not isinstance(self.parked_cars, (int, float)) \
+                or not 0.0 <= self.parked_cars <= 1.0:
             raise DimdeError(f"parked_cars must be a share in 0..1, got {self.parked_cars!r}")
-        if isinstance(self.photos, (str, bytes)) or not all(isinstance(p, str) and p for p in self.photos):
+        if not isinstance(self.photos, (tuple, list)) or not all(isinstance(p, str) and p for p in self.photos):
             raise DimdeError(f"photos must be a list of file or folder paths, got {self.photos!r}")
         object.__setattr__(self, "photos", tuple(self.photos))
         if self.scenario not in SCENARIOS:
@@ -460,9 +461,11 @@ def _make_parked(cfg: SynthConfig, z_min: float, z_max: float) -> list[_Box]:
                 continue
             half = (0.5 * w * float(rng.uniform(0.9, 1.1)), 0.5 * h * float(rng.uniform(0.9, 1.15)),
                     0.5 * length * float(rng.uniform(0.9, 1.15)))
-            x = side * (ROAD_HALF - 0.25 - half[0] - float(rng.uniform(0.0, 0.3)))
-            centre = (x, -half[1], float(z + rng.uniform(0.5, PARKED_SLOT - 0.5)))
             yaw = math.radians(float(rng.uniform(-3.0, 3.0))) + (math.pi if rng.random() < 0.5 else 0.0)
+            fx, fz = _footprint_half(half, yaw)
+            x = side * (ROAD_HALF - 0.25 - fx - float(rng.uniform(0.0, 0.3)))
+            # inside its own slot with 0.2 m to spare at either end: neighbours never touch
+            centre = (x, -half[1], float(z + rng.uniform(fz + 0.2, PARKED_SLOT - fz - 0.2)))
             boxes.append(_Box(centre0=centre, half=half, yaw=yaw, velocity=(0.0, 0.0, 0.0), kind=_KIND_VEHICLE,
                               dyn_id=0, colour=_jitter_colour(rng, _CAR_COLOURS),
                               colour2=_jitter_colour(rng, _CLOTH_COLOURS), variant=int(rng.integers(3)),

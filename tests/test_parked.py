@@ -33,14 +33,17 @@ def test_parked_cars_are_static_and_reproject() -> None:
 def test_parked_cars_stand_by_the_curb_and_block_no_mover() -> None:
     """Every parked car stands on the road inside the curb, off the camera's lane, and no moving object's
     track runs through one."""
-    for seed in range(4):
+    for seed in range(12):
         scene = _build_scene(small(scenario="targets10", frames=8, seed=seed, parked_cars=1.0))
         parked = [b for b in scene.boxes if b.info.get("parked")]
         movers = [b for b in scene.boxes if b.dyn_id > 0]
         assert parked and movers
-        for b in parked:
+        for i, b in enumerate(parked):
             fp = _footprint_half(b.half, b.yaw)
-            assert ROAD_HALF - 2.6 < abs(b.centre0[0]) - fp[0] and abs(b.centre0[0]) + fp[0] < ROAD_HALF
+            still = np.array(b.centre0)[None]
+            assert not any(_overlaps((still, fp), (np.array(o.centre0)[None], _footprint_half(o.half, o.yaw)), 0.3)
+                           for o in parked[i + 1:]), "two parked cars touch"
+            assert ROAD_HALF - 2.9 < abs(b.centre0[0]) - fp[0] and abs(b.centre0[0]) + fp[0] < ROAD_HALF
             assert b.centre0[1] == pytest.approx(-b.half[1]) and b.velocity == (0.0, 0.0, 0.0)
         frames = np.arange(8, dtype=np.float64)[:, None]
         for m in movers:

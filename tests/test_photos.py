@@ -2,6 +2,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -13,7 +15,6 @@ from dimde_cli.synth import main as synth_main
 from dimde_infer.errors import DimdeError
 from dimde_synth import generate, read_sequence
 from dimde_synth.photos import MIP_LEVELS, TILE, _mirror, detail_gain, load_photo_bank
-from dimde_models.stream import StreamConfig, check_run
 from test_synth import bilinear, depth_agrees, reproject, small
 
 SHARED_CLIP = Path(__file__).resolve().parents[2] / "shared" / "data" / "udacity_carnd_lanelines" / "solidWhiteRight.mp4"
@@ -82,27 +83,55 @@ def test_detail_gain_samples_texels_and_fades_past_the_coarsest_mip(photo: str) 
 
 
 def test_mirror_folds_continuously_into_the_tile() -> None:
-    """Texel coordinates fold into [0, size - 1] as a triangle wave: continuous, seamless at the edges."""
+    """Texel coordinates fold into [0, size - 1], mirrored at the edges with period 2 x size (the edge texel
+    twice): continuous, seamless."""
     x = np.linspace(-300, 300, 60001, dtype=np.float32)
     m = _mirror(x, 128)
     assert m.min() >= 0 and m.max() <= 127
     assert np.abs(np.diff(m)).max() <= 0.011
-    assert np.allclose(_mirror(np.float32([0.0, 5.5, 127.0, 130.0]), 128), [0.0, 5.5, 127.0, 124.0])
+    assert np.allclose(_mirror(np.float32([0.0, 5.5, 127.0, 128.0, 131.0, 256.0]), 128), [0.0, 5.5, 127.0, 127.0, 124.0, 0.0])
 
 
-def test_bad_photo_sources_are_refused_before_any_output(tmp_path: Path) -> None:
-    """A missing or unreadable source: one line and exit 2, no output folder; the stream refuses it up front."""
+def test_mip_levels_show_the_same_detail_far_from_the_origin(photo: str) -> None:
+    """Level 1 at a point is level 0 averaged there, near the origin and thousands of texels away (levels
+    that drift apart would blend unrelated detail, and a static point's colour would change with its
+    footprint as the camera approaches)."""
+    bank = load_photo_bank((photo,))
+    for offset in (0.0, 1500.0, 12345.0):
+        x = offset + np.arange(0, 400, 0.25, dtype=np.float32)
+        y = np.full_like(x, 37.3)
+        n = x.size
+        args = (np.full(n, 1, np.int32), x, y)
+        one, tex = np.ones(n, np.float32), np.ones(n, np.float32)
+        level0 = np.log(detail_gain(bank.ground, *args, np.full(n, 1.0, np.float32), tex, one))
+        level1 = np.log(detail_gain(bank.ground, *args, np.full(n, 2.0, np.float32), tex, one))
+        smoothed = cv2.blur(level0[None], (9, 1))[0]          # 2 texels of 0.25 steps, as level 1 averages
+        assert np.corrcoef(smoothed, level1)[0, 1] > 0.9, offset
+
+
+def test_the_bank_is_the_same_in_another_process(photo: str, tmp_path: Path) -> None:
+    """A fresh process cuts the same tiles (the stream's worker processes render what the files hold)."""
+    out = tmp_path / "bank.npy"
+    code = ("import sys, numpy as np; from dimde_synth.photos import load_photo_bank; "
+            "np.save(sys.argv[2], load_photo_bank((sys.argv[1],)).upright[0])")
+    subprocess.run([sys.executable, "-c", code, photo, str(out)], check=True)
+    assert np.array_equal(np.load(out), load_photo_bank((photo,)).upright[0])
+
+
+def test_bad_photo_sources_are_refused_before_any_output(tmp_path: Path, photo: str) -> None:
+    """A missing or unreadable source (alone or among good ones): one line and exit 2, no output folder."""
     (tmp_path / "notes.txt").write_text("not an image")
     for bad in (tmp_path / "missing", tmp_path / "notes.txt"):
         out = tmp_path / "out"
         res = CliRunner().invoke(synth_main, ["--out", str(out), "--frames", "2", "--size", "64x32",
                                               "--photos", str(bad), "--no-progress"])
         assert res.exit_code == 2 and res.output.startswith("error: photo texture source") and not out.exists()
-    stream = StreamConfig(slots=16, synth=dataclasses.replace(StreamConfig().synth, photos=(str(tmp_path / "missing"),)))
-    with pytest.raises(DimdeError, match="photo texture source"):
-        check_run(stream, 8, 10)
-    with pytest.raises(DimdeError, match="photos must be a list"):
-        small(photos="one/path")
+    with pytest.raises(DimdeError, match="photo texture source .*notes.txt"):
+        load_photo_bank((photo, str(tmp_path / "notes.txt")))     # one bad source among good ones
+    for bad in ("one/path", None, Path("p")):
+        with pytest.raises(DimdeError, match="photos must be a list"):
+            small(photos=bad)
+
 
 
 def test_cli_photos_option(tmp_path: Path, photo: str) -> None:

@@ -1,10 +1,12 @@
 """The streamed generator: fresh sequences rendered while training, identical to rendered files, resumable."""
 from __future__ import annotations
 
+import dataclasses
 import json
 import re
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ from dimde_infer.errors import DimdeError  # noqa: E402
 from dimde_synth import TRAINING_SCENARIOS, SynthConfig, generate, render_frames, training_config, write_sequence  # noqa: E402
 from dimde_models.data import AugmentConfig, DataConfig, TripletDataset, open_clips  # noqa: E402
 from dimde_models.config import ModelConfig  # noqa: E402
-from dimde_models.stream import StreamConfig, nominal_k, render_triplet, stream_seed  # noqa: E402
+from dimde_models.stream import StreamConfig, check_run, nominal_k, render_triplet, stream_seed  # noqa: E402
 from dimde_models.plan import BatchPlan  # noqa: E402
 from dimde_models.trainer import TrainConfig, load_checkpoint, train  # noqa: E402
 
@@ -49,15 +51,22 @@ def test_render_script_cycles_the_training_scenarios() -> None:
     assert tuple(listed) == TRAINING_SCENARIOS
 
 
-def test_a_streamed_item_equals_the_item_of_its_rendered_sequence(tmp_path: Path) -> None:
-    ds = _dataset([])
+@pytest.mark.parametrize("extras", ["plain", "photos and parked cars"])
+def test_a_streamed_item_equals_the_item_of_its_rendered_sequence(tmp_path: Path, extras: str) -> None:
+    stream = STREAM
+    if extras != "plain":
+        photo = tmp_path / "photo.png"
+        cv2.imwrite(str(photo), np.random.default_rng(2).integers(0, 255, (160, 200, 3), dtype=np.uint8))
+        stream = dataclasses.replace(STREAM, synth=dataclasses.replace(STREAM.synth, photos=(str(photo),),
+                                                                          parked_cars=1.0))
+    ds = _dataset([], stream)
     step, slot = 7, 5
-    seed = stream_seed(STREAM, 3, step, slot)
+    seed = stream_seed(stream, 3, step, slot)
     streamed = ds[(slot, step)]
     # the same sequence written by the generator and read back as a training clip
-    t = int(np.flatnonzero([np.array_equal(render_triplet(STREAM, seed).frames[1], f)
-                            for f in generate(training_config(seed, seed, STREAM.synth)).frames])[0])
-    write_sequence(generate(training_config(seed, seed, STREAM.synth)), tmp_path / "seq")
+    t = int(np.flatnonzero([np.array_equal(render_triplet(stream, seed).frames[1], f)
+                            for f in generate(training_config(seed, seed, stream.synth)).frames])[0])
+    write_sequence(generate(training_config(seed, seed, stream.synth)), tmp_path / "seq")
     rendered = _dataset(open_clips(tmp_path / "seq", (H, W)), StreamConfig())[(t - 1, step)]
     for name, value in streamed.items():
         if name != "index":
@@ -173,3 +182,13 @@ def test_a_resumed_streamed_run_ends_where_the_straight_one_does(tmp_path: Path)
     assert not (tmp_path / "small").exists()
     with pytest.raises(DimdeError, match="stream.slots: 32 .* or --stream-synth 32$"):   # another recipe
         train([], tmp_path / "run", model_cfg, tc.streaming(64), steps=4, resume=True, progress=False)
+
+
+def test_bad_photo_sources_are_refused_before_a_run(tmp_path: Path) -> None:
+    """train.stream.synth.photos: a missing source is refused by check_run (before any folder or rank), and a
+    string where the config wants a list is one line, not a tuple of characters."""
+    stream = dataclasses.replace(STREAM, synth=dataclasses.replace(STREAM.synth, photos=(str(tmp_path / "missing"),)))
+    with pytest.raises(DimdeError, match="photo texture source"):
+        check_run(stream, 8, 10)
+    with pytest.raises(DimdeError, match="expected a list"):
+        TrainConfig.from_dict({"stream": {"synth": {"photos": "one/path"}}})
