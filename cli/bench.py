@@ -78,7 +78,8 @@ def _torch_runner(checkpoint: Path, bundle: str | None, threads: int | None) -> 
     return runner
 
 def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: int, warmup: int, workers: int,
-                 threads: int | None, iterations: int | None, json_path: str | None, stream_slots: int) -> None:
+                 threads: int | None, iterations: int | None, json_path: str | None, stream_slots: int,
+                 nproc: int = 1) -> None:
     """dimde-bench --train: time the trainer (dimde_models.train_bench) and print / write the result."""
     if importlib.util.find_spec("torch") is None:
         raise DimdeError("--train needs torch: pip install '.[train]'")
@@ -94,7 +95,7 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
     if preset == "cpu" and not size:
         changes["height"], changes["width"] = base.height, base.width
     cfg = TrainBenchConfig(train=base.replace(**changes).streaming(stream_slots), model=ModelConfig.preset(preset), phase=phase,
-                           steps=steps, warmup=min(warmup, 2))
+                           steps=steps, warmup=min(warmup, 2), nproc=nproc)
     res = run_train_bench(cfg)
     click.echo(text_summary(res), nl=False)
     if json_path:
@@ -138,6 +139,9 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
 @click.option("--stream-synth", "stream_slots", type=click.IntRange(min=0), default=0, show_default=True,
               help="--train: N streamed generator items (N >= --batch) beside the benchmark's 3 rendered "
                    "sequences (30 items), rendered while training as dimde-train --stream-synth does.")
+@click.option("--nproc", type=click.IntRange(min=1, max=64), default=1, show_default=True,
+              help="--train: data-parallel processes, as dimde-train --nproc (each --threads threads, default "
+                   "the cores / N); samples/s counts the whole batch.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 @debug_option
 @handle_errors
@@ -145,15 +149,15 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
          iterations: int | None, input_video: str | None, scenario: str, seed: int, target: str,
          efficiency: float | None, json_path: str | None, as_markdown: bool, sweep: str | None,
          checkpoint: str | None, no_pytorch: bool, train_mode: bool, preset: str, phase: str, batch: int,
-         steps: int, workers: int, stream_slots: int, progress: bool, debug: bool) -> None:
+         steps: int, workers: int, stream_slots: int, nproc: int, progress: bool, debug: bool) -> None:
     """Benchmark a model bundle on this machine and project its latency to other devices (or, with
     --train, the trainer's throughput)."""
     check_output_file(json_path, "--json")
-    if stream_slots and not train_mode:
-        raise DimdeError("--stream-synth goes with --train")
+    if (stream_slots or nproc > 1) and not train_mode:
+        raise DimdeError("--stream-synth and --nproc go with --train")
     if train_mode:
         _train_bench(preset, phase, size, batch, steps, warmup, workers, threads, iterations, json_path,
-                     stream_slots)
+                     stream_slots, nproc)
         return
     if efficiency is not None and not 0 < efficiency <= 1:
         raise DimdeError(f"efficiency must be in (0, 1] (got {efficiency})")

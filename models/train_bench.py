@@ -4,11 +4,16 @@ Data: generator sequences rendered into a temporary folder at twice the training
 recipe renders them), with randomised cameras. Reported: samples per second over the timed steps (data
 included), milliseconds per part (data, static, dynamic, IEBins, pose, losses, backward, optimiser), the
 training FLOPs of one step (torch's FlopCounterMode, forward + backward) and their rate as a share of
-this CPU's fp32 matrix-multiply peak, measured in the same run with the same thread count.
+this CPU's fp32 matrix-multiply peak, measured in the same run with the same thread count. With `nproc` > 1
+the steps run data-parallel as `dimde-train --nproc` runs them (each rank a share of every batch, gradients
+averaged by all-reduce, gloo): samples/s counts the global batch, the FLOPs and the matmul peak are summed
+over the ranks (each rank measures its own peak at the same time), the per-part times are rank 0's.
 """
 from __future__ import annotations
 
 import contextlib
+import json
+import os
 import platform
 import tempfile
 import time
@@ -25,6 +30,7 @@ from dimde_synth import SynthConfig, random_camera, write_sequence
 
 from . import build_models
 from .config import ModelConfig
+from .distributed import DistInfo, ShardedPlan, average_gradients, from_env, spawn
 from .stream import check_run
 from .plan import BatchPlan
 from .trainer import TrainConfig, build_dataset, forward_losses, seed_everything, to_layout
@@ -46,6 +52,7 @@ class TrainBenchConfig:
     warmup: int = 2
     sequences: int = 3
     seed: int = 30_000
+    nproc: int = 1              # data-parallel processes (as dimde-train --nproc)
 
     def __post_init__(self) -> None:
         """One-line errors for values that cannot run."""
@@ -55,6 +62,9 @@ class TrainBenchConfig:
             raise DimdeError(f"--steps must be >= 1, got {self.steps}")
         if self.warmup < 0 or self.sequences < 1:
             raise DimdeError(f"--warmup must be >= 0 (got {self.warmup}) and sequences >= 1 (got {self.sequences})")
+        if not 1 <= self.nproc <= 64 or self.train.batch_size % self.nproc:
+            raise DimdeError(f"--nproc must be in 1..64 and divide the batch size ({self.train.batch_size}), "
+                             f"got {self.nproc}")
 
 
 class PartTimer:
@@ -103,18 +113,37 @@ def run_train_bench(cfg: TrainBenchConfig) -> dict[str, Any]:
     """Time cfg.steps optimiser steps (after cfg.warmup) and return the `train` section of the bench JSON."""
     tc = cfg.train
     check_run(tc.stream, tc.batch_size, cfg.warmup + cfg.steps)
-    threads = tc.num_threads or torch.get_num_threads()
-    old_threads = torch.get_num_threads()
+    threads = tc.num_threads or (torch.get_num_threads() if cfg.nproc == 1
+                                 else max(1, (os.cpu_count() or 1) // cfg.nproc))
+    with tempfile.TemporaryDirectory(prefix="dimde_train_bench_") as tmp:
+        paths = _render(Path(tmp), cfg)
+        if cfg.nproc == 1:
+            return _with_threads(threads, lambda: _run(cfg, paths, threads))
+        result = Path(tmp) / "result.json"
+        spawn(_rank, cfg.nproc, cfg, paths, threads, str(result))
+        return json.loads(result.read_text())
+
+
+def _with_threads(threads: int, fn: Any) -> dict[str, Any]:
+    """fn() with torch at `threads` intra-op threads (restored after)."""
+    old = torch.get_num_threads()
     torch.set_num_threads(threads)
     try:
-        with tempfile.TemporaryDirectory(prefix="dimde_train_bench_") as tmp:
-            return _run(cfg, _render(Path(tmp), cfg), threads)
+        return fn()
     finally:
-        torch.set_num_threads(old_threads)
+        torch.set_num_threads(old)
 
 
-def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, Any]:
-    """The timed loop of `run_train_bench` over generator sequences at paths."""
+def _rank(cfg: TrainBenchConfig, paths: list[Path], threads: int, result: str) -> None:
+    """One data-parallel rank of the benchmark (spawned); rank 0 writes the result JSON to `result`."""
+    info = from_env("cpu")
+    res = _with_threads(threads, lambda: _run(cfg, paths, threads, info))
+    if info.main:
+        Path(result).write_text(json.dumps(res))
+
+
+def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int, info: DistInfo = DistInfo()) -> dict[str, Any]:
+    """The timed loop of `run_train_bench` over generator sequences at paths (this rank's share of it)."""
     tc = cfg.train
     seed_everything(tc.seed)
     model_cfg = cfg.model.replace(height=tc.height, width=tc.width)
@@ -128,7 +157,8 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
     total = cfg.warmup + cfg.steps
     plan = BatchPlan(len(dataset), tc.batch_size, tc.seed, 0, total, dataset.gt_items,
                      total if prior else 0, 0.0, len(dataset.items))
-    loader = DataLoader(dataset, batch_sampler=plan, num_workers=tc.num_workers,
+    loader = DataLoader(dataset, batch_sampler=plan if info.world == 1 else ShardedPlan(plan, info),
+                        num_workers=tc.num_workers,
                         generator=torch.Generator().manual_seed(tc.seed))
     timer = PartTimer()
     flops = 0.0
@@ -148,6 +178,7 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
             with timer("backward"):
                 optimizer.zero_grad(set_to_none=True)
                 terms["total"].backward()
+                average_gradients(params, info)
         with timer("optimiser"):
             optimizer.step()
         if step == 0:
@@ -155,9 +186,14 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int) -> dict[str, An
     elapsed = time.perf_counter() - t_start
     samples = cfg.steps * tc.batch_size
     peak = matmul_peak_flops(threads)
+    if info.world > 1:                 # every rank's share of the work and of the machine
+        both = torch.tensor([flops, peak], dtype=torch.float64)
+        torch.distributed.all_reduce(both)
+        flops, peak = float(both[0]), float(both[1])
     achieved = flops * cfg.steps / elapsed
     return {"phase": cfg.phase, "height": tc.height, "width": tc.width, "batch": tc.batch_size,
-            "steps": cfg.steps, "warmup": cfg.warmup, "threads": threads, "num_workers": tc.num_workers,
+            "steps": cfg.steps, "warmup": cfg.warmup, "threads": threads, "nproc": info.world,
+            "num_workers": tc.num_workers,
             "iebins_steps": tc.iebins_steps, "encoder": model_cfg.encoder, "stream_slots": tc.stream.slots,
             "streamed_share": _streamed_share(plan, len(dataset.items)),
             "samples_per_s": samples / elapsed, "step_ms": 1e3 * elapsed / cfg.steps,
@@ -180,7 +216,7 @@ def text_summary(res: dict[str, Any]) -> str:
     parts = ", ".join(f"{p} {v:.0f}" for p, v in res["ms_per_step"].items() if v > 0)
     stream = f", {100 * res['streamed_share']:.0f}% streamed" if res.get("stream_slots") else ""
     return (f"train ({res['phase']}, {res['width']}x{res['height']}, batch {res['batch']}, T {res['iebins_steps']}, "
-            f"{res['threads']} threads, {res['num_workers']} workers{stream}): {res['samples_per_s']:.2f} samples/s, {res['step_ms']:.0f} ms/step\n"
+            f"{res.get('nproc', 1)} x {res['threads']} threads, {res['num_workers']} workers{stream}): {res['samples_per_s']:.2f} samples/s, {res['step_ms']:.0f} ms/step\n"
             f"  ms per step: {parts}\n"
             f"  {res['flops_per_step'] / 1e9:.1f} GFLOP/step, {res['achieved_flops_per_s'] / 1e9:.1f} GFLOP/s = "
             f"{100 * res['peak_share']:.1f}% of the fp32 matmul peak ({res['matmul_peak_flops_per_s'] / 1e9:.0f} GFLOP/s)\n")

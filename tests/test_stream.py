@@ -192,3 +192,23 @@ def test_bad_photo_sources_are_refused_before_a_run(tmp_path: Path) -> None:
         check_run(stream, 8, 10)
     with pytest.raises(DimdeError, match="expected a list"):
         TrainConfig.from_dict({"stream": {"synth": {"photos": "one/path"}}})
+
+
+def test_train_bench_nproc_shares_each_batch_between_ranks(tmp_path: Path) -> None:
+    """dimde-bench --train --nproc 2: each rank runs half of every batch (the ranks' FLOPs add up to one
+    process's), samples/s counts the whole batch, and the JSON says how it ran."""
+    from dimde_cli.bench import main as bench_main
+
+    runs = {}
+    for n in (1, 2):
+        out = tmp_path / f"t{n}.json"
+        res = CliRunner().invoke(bench_main, ["--train", "--phase", "prior", "--size", "96x32", "--batch", "2",
+                                              "--steps", "1", "--warmup", "0", "--threads", "1", "--nproc", str(n),
+                                              "--json", str(out)])
+        assert res.exit_code == 0, res.output
+        runs[n] = json.loads(out.read_text())["train"]
+    assert runs[2]["nproc"] == 2 and runs[1]["nproc"] == 1 and "2 x 1 threads" in res.output
+    assert runs[2]["flops_per_step"] == pytest.approx(runs[1]["flops_per_step"], rel=0.05)
+    assert runs[2]["samples_per_s"] == pytest.approx(2 / (runs[2]["step_ms"] / 1e3), rel=1e-6)
+    res = CliRunner().invoke(bench_main, ["--train", "--batch", "3", "--nproc", "2"])
+    assert res.exit_code == 2 and "divide the batch size" in res.output
