@@ -168,7 +168,7 @@ def evaluate_synthetic(bundle: Bundle, folder: str | os.PathLike, cfg: EvalConfi
             "scenario": seq.meta.get("scenario"), "seed": seq.meta.get("seed"), "metrics": scorer.result()}
 
 
-DRIVING_FORMATS = ("kitti", "dgp")   # formats whose frames come from a road vehicle: the prior applies
+DRIVING_FORMATS = ("kitti", "dgp", "stereo")   # formats whose frames come from a road vehicle: the prior applies
 PRIOR_CAMERA_HEIGHT = 1.65   # metres (KITTI's); with median scaling the prior's score does not depend on it
 PRIOR_FAR = 80.0             # metres, the prior's depth at and above the horizon row
 
@@ -189,7 +189,8 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
         raise InputError(f"{folder}: --masks gt needs generator sequences (real data has no moving-object labels)")
     formats = [fmt] if fmt else detect_formats(folder)
     if not formats:
-        raise InputError(f"{folder}: no gt.npz, KITTI layout or TUM/NYU/SUN RGB-D pairs found (pass --format)")
+        raise InputError(f"{folder}: no gt.npz, KITTI layout, DGP scene, stereo pair or TUM/NYU/SUN RGB-D pairs "
+                         f"found (pass --format)")
     engine = make_engine(bundle, cfg)
     out: dict[str, Any] = {}
     for f in formats:

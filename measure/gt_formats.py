@@ -11,6 +11,8 @@ Decoding (the data sets' own conventions; all depths returned in metres, 0 = inv
   * TRI DGP (DDAD's format): LIDAR points (npz key `data`, X Y Z INTENSITY in the sensor frame)
     projected into CAMERA_01 with the per-datum world poses of the scene JSON,
     p_cam = inv(T_cam_world) . T_lidar_world . p_lidar, then the calibration's K.
+  * stereo (pseudo-GT, `dimde_measure.stereo`): a rectified pair with calib.json (K, stereo_bf_px_m),
+    depth = bf / SGBM disparity where the left-right and right-left matches agree.
 Folder layouts: RGB-D pairs `<prefix>color.<ext>` + `<prefix>depth.<ext>` in one folder (the prefix
 names the dataset, e.g. `TUM_color.png`), or `rgb|color/` + `depth/` sub-folders with equal file
 stems; KITTI `[training/]{image_2,velodyne,calib}/<id>.*`. Intrinsics of RGB-D frames come from a
@@ -30,9 +32,10 @@ import numpy as np
 
 from dimde_infer.errors import InputError
 from dimde_measure.metrics import MetricsConfig
+from dimde_measure.stereo import read_stereo_calib, stereo_depth, stereo_pairs
 
 RGBD_FORMATS = ("tum", "nyu", "sun")
-REAL_FORMATS = RGBD_FORMATS + ("kitti", "dgp")
+REAL_FORMATS = RGBD_FORMATS + ("kitti", "dgp", "stereo")
 _IMAGE_EXT = (".png", ".jpg", ".jpeg", ".ppm", ".bmp")
 _DEPTH_EXT = (".png", ".pgm")
 
@@ -67,6 +70,8 @@ def protocol_for(dataset: str) -> MetricsConfig:
         return MetricsConfig.kitti()
     if dataset == "dgp":   # DDAD's protocol: cap 200 m, no crop
         return MetricsConfig(min_depth=1e-3, max_depth=200.0, crop="none")
+    if dataset == "stereo":   # KITTI's crop; cap 50 m, where a KITTI-baseline disparity is still >= 7.6 px
+        return MetricsConfig(min_depth=1e-3, max_depth=50.0, crop="garg")
     if dataset == "nyu":
         return MetricsConfig.nyu()
     return MetricsConfig(min_depth=1e-3, max_depth=10.0, crop="none")
@@ -207,6 +212,12 @@ def load(src: GTSource) -> GTFrame:
     elif src.dataset == "dgp":
         T_lidar, T_cam, K = (np.asarray(a, dtype=np.float64) for a in src.extra)
         depth = dgp_depth(read_dgp_points(src.depth), np.linalg.inv(T_cam) @ T_lidar, K, h, w)
+    elif src.dataset == "stereo":
+        K, bf = read_stereo_calib(src.color.parent)
+        right = read_color(src.depth)
+        if right.shape != image.shape:
+            raise InputError(f"{src.depth}: right image is {right.shape[1]}x{right.shape[0]}, left is {w}x{h}")
+        depth = stereo_depth(image, right, bf)
     else:
         if src.dataset == "nyu":
             raw = read_pgm16_le(src.depth) if src.depth.suffix.lower() == ".pgm" else read_png16(src.depth)
@@ -333,7 +344,7 @@ def _kitti_root(folder: Path) -> Path | None:
 
 
 def find_frames(folder: str | Path, fmt: str) -> list[GTSource]:
-    """All frames of format fmt ("tum" | "nyu" | "sun" | "kitti") under folder; InputError if none."""
+    """All frames of format fmt ("tum" | "nyu" | "sun" | "kitti" | "dgp" | "stereo") under folder; InputError if none."""
     folder = Path(folder)
     if not folder.is_dir():
         raise InputError(f"data folder not found: {folder}")
@@ -346,6 +357,8 @@ def find_frames(folder: str | Path, fmt: str) -> list[GTSource]:
                if (root / "velodyne" / f"{p.stem}.bin").is_file() and (root / "calib" / f"{p.stem}.txt").is_file()]
     elif fmt == "dgp":
         out = find_dgp(folder)
+    elif fmt == "stereo":
+        out = [GTSource("stereo", left.stem, left, right) for left, right in stereo_pairs(folder)]
     elif fmt in RGBD_FORMATS:
         flat = _pairs_flat(folder)
         named = [t for t in flat if fmt in t[0].lower()]
@@ -369,5 +382,7 @@ def detect_formats(folder: str | Path) -> list[str]:
         return ["kitti"]
     if next(folder.rglob("scene_*.json"), None) is not None:
         return ["dgp"]
+    if stereo_pairs(folder):
+        return ["stereo"]
     prefixes = [t[0].lower() for t in _pairs_flat(folder)]
     return [f for f in RGBD_FORMATS if any(f in p for p in prefixes)]

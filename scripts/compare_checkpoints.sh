@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Pick among training checkpoints: export each to a temporary bundle and print one row per checkpoint
 # with Abs Rel (median scaling) on generator tune seeds (12000,12001: neither training seeds, 20000+, nor
-# the seeds the README reports, 10000-10002) and on the real LiDAR frames of ../shared/data (KITTI, DGP).
+# the seeds the README reports, 10000-10002), on the real LiDAR frames of ../shared/data (KITTI, DGP) and
+# on the KITTI odometry stereo pair (SGBM pseudo ground truth, a held-out frame of another drive).
 #
 #   scripts/compare_checkpoints.sh CKPT [CKPT...]      (PARITY_TOL: dimde-export --parity-tol, default 1e-4)
 set -euo pipefail
@@ -11,14 +12,14 @@ TMP="$(mktemp -d)"; trap 'rm -rf "$TMP"' EXIT
 absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not the prior's row)
   python -c "import json,sys; m=json.load(open(sys.argv[1]))['results'][sys.argv[2]]['metrics']; print(f\"{m['scalings']['median']['all']['frame_mean']['abs_rel']:.3f}\")" "$1" "$2"
 }
-printf "| checkpoint | step | generator tune Abs Rel | KITTI | DGP |\n|---|---:|---:|---:|---:|\n"
+printf "| checkpoint | step | generator tune Abs Rel | KITTI | DGP | stereo |\n|---|---:|---:|---:|---:|---:|\n"
 for ck in "$@"; do
   b="$TMP/bundle"; rm -rf "$b"
   dimde-export "$ck" --out "$b" --height 96 --width 320 --dynamic-size --force --parity-tol "${PARITY_TOL:-1e-4}" >/dev/null
   step="$(python -c "import torch,sys; print(torch.load(sys.argv[1], map_location='cpu', weights_only=True).get('step', '?'))" "$ck")"
   dimde-eval --bundle "$b" --seed 12000,12001 --frames 8 --size 640x192 --ablation --no-progress --json "$TMP/g.json" >/dev/null
   g="$(python -c "import json,sys; r=json.load(open(sys.argv[1]))['ablation']; rows=r['rows']; v=[rows[gr][s]['full']['abs_rel'] for gr in rows for s in rows[gr]]; print(f'{sum(v)/len(v):.3f}')" "$TMP/g.json")"
-  k=-; d=-
+  k=-; d=-; s=-
   if [ -d "$SHARED/kitti_object" ]; then
     dimde-eval --bundle "$b" --data "$SHARED/kitti_object" --format kitti --no-progress --json "$TMP/k.json" >/dev/null
     k="$(absrel "$TMP/k.json" kitti)"
@@ -27,5 +28,10 @@ for ck in "$@"; do
     dimde-eval --bundle "$b" --data "$SHARED/tri_dgp" --format dgp --no-progress --json "$TMP/d.json" >/dev/null
     d="$(absrel "$TMP/d.json" dgp)"
   fi
-  printf "| %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$k" "$d"
+  if [ -d "$SHARED/real_video/kitti_odom_06_pyslam" ]; then
+    dimde-eval --bundle "$b" --data "$SHARED/real_video/kitti_odom_06_pyslam" --format stereo --no-progress \
+      --json "$TMP/s.json" >/dev/null
+    s="$(absrel "$TMP/s.json" stereo)"
+  fi
+  printf "| %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$k" "$d" "$s"
 done

@@ -33,7 +33,7 @@ dimde-eval "${EVAL[@]}" --ablation --no-temporal --json "$FIG/ablation_no_tempor
 dimde-eval "${EVAL[@]}" --ablation --masks gt --json "$FIG/ablation_oracle_masks.json" | tee "$FIG/ablation_oracle_masks.md"
 dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/scenarios.md"
 
-for fmt in kitti:kitti_object dgp:tri_dgp; do
+for fmt in kitti:kitti_object dgp:tri_dgp stereo:real_video/kitti_odom_06_pyslam; do
   f="${fmt%%:*}"; d="${fmt#*:}"
   if [ -d "$SHARED/$d" ]; then
     dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --markdown --json "$FIG/real_$f.json" \
