@@ -140,8 +140,8 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
               help="--train: N streamed generator items (N >= --batch) beside the benchmark's 3 rendered "
                    "sequences (30 items), rendered while training as dimde-train --stream-synth does.")
 @click.option("--nproc", type=click.IntRange(min=1, max=64), default=1, show_default=True,
-              help="--train: data-parallel processes, as dimde-train --nproc (each --threads threads, default "
-                   "the cores / N); samples/s counts the whole batch.")
+              help="--train: data-parallel processes, as dimde-train --nproc (N divides --batch; each "
+                   "--threads threads, default the cores / N); samples/s counts the whole batch.")
 @click.option("--progress/--no-progress", default=True, show_default=True, help="Progress bar on stderr.")
 @debug_option
 @handle_errors
@@ -153,8 +153,9 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
     """Benchmark a model bundle on this machine and project its latency to other devices (or, with
     --train, the trainer's throughput)."""
     check_output_file(json_path, "--json")
-    if (stream_slots or nproc > 1) and not train_mode:
-        raise DimdeError("--stream-synth and --nproc go with --train")
+    for given, name in ((stream_slots, "--stream-synth"), (nproc > 1, "--nproc")):
+        if given and not train_mode:
+            raise DimdeError(f"{name} goes with --train")
     if train_mode:
         _train_bench(preset, phase, size, batch, steps, warmup, workers, threads, iterations, json_path,
                      stream_slots, nproc)

@@ -68,7 +68,9 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
 @click.option("--data", default=None, help="Ground truth: a generator sequence (gt.npz) or real RGB-D / KITTI frames.")
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default=None,
-              help="Data format (default: synthetic when DIR holds gt.npz, else detected).")
+              help="Data format (default: synthetic when DIR holds gt.npz, else detected). stereo: a rectified pair "
+                   "<name>-<last>.png + <name>-R-<last>.png beside a calib.json with K and stereo_bf_px_m "
+                   "(SGBM pseudo ground truth).")
 @click.option("--pred", "pred_dir", default=None, help="Score predictions already written (16-bit PNGs or .npy) ...")
 @click.option("--gt", "gt_dir", default=None, help="... against this ground truth (gt.npz or depth files, same names).")
 @click.option("--max-depth", type=float, default=None, help="GT cap in metres for --pred/--gt (default 80).")

@@ -56,7 +56,7 @@ def _synth_size(text: str) -> tuple[int, int]:
 @click.option("--shadows", is_flag=True,
               help="Buildings, poles and moving objects cast sun shadows on the ground (ambient light only "
                    "there); depth and object ids are unchanged.")
-@click.option("--photos", multiple=True, type=click.Path(path_type=Path),
+@click.option("--photos", multiple=True, type=str,
               help="Real-photo detail textures: an image, a video or a folder of images whose tiles modulate the "
                    "surfaces' procedural colour (ground from the photos' lower rows); repeatable. Depth and "
                    "object ids are unchanged.")
@@ -70,7 +70,7 @@ def _synth_size(text: str) -> tuple[int, int]:
 def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
          n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
          camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, shadows: bool,
-         photos: tuple[Path, ...], parked_cars: float, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+         photos: tuple[str, ...], parked_cars: float, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
     """Entry point of dimde-synth."""
     if list_scenarios:
         for name, text in scenario_descriptions().items():
@@ -82,6 +82,10 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
         if scenario not in SCENARIOS:
             raise DimdeError(f"unknown scenario {scenario!r}; choose one of: {', '.join(SCENARIOS)}")
         height, width = _synth_size(size)
+        if any(not p.strip() for p in photos):
+            raise DimdeError("--photos needs a file or folder path, got an empty one")
+        if not 0.0 <= parked_cars <= 1.0:          # (nan fails too)
+            raise DimdeError(f"--parked-cars must be a share in 0..1, got {parked_cars}")
         if fov is not None and not 5.0 <= fov <= 170.0:
             raise DimdeError(f"--fov must be in 5..170 degrees, got {fov}")
         camera = {"camera_speed": camera_speed, "lighting": lighting, "camera_height": camera_height,
@@ -90,7 +94,7 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
             camera = random_camera(seed)
         cfg = SynthConfig(height=height, width=width, frames=n_frames, fps=fps, seed=seed, scenario=scenario,
                           n_objects=n_objects, speed=speed, object_class=object_class, layout=layout, shadows=shadows,
-                          photos=tuple(str(p) for p in photos), parked_cars=parked_cars, **camera)
+                          photos=tuple(photos), parked_cars=parked_cars, **camera)
         if cfg.photos:
             load_photo_bank(cfg.photos)       # a bad source fails here, before the output folder exists
         from tqdm import tqdm

@@ -212,8 +212,10 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
             names.append(src.name)
             bar.update(1)
         bar.close()
+        gt_kind = "stereo pseudo ground truth (SGBM, left-right checked), " if f == "stereo" else ""
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
-                  "protocol": "single image, no motion; " + _protocol_text(scorer.cfg), "metrics": scorer.result()}
+                  "protocol": f"single image, no motion; {gt_kind}" + _protocol_text(scorer.cfg),
+                  "metrics": scorer.result()}
         if cfg.engine.ground.enabled:
             out[f]["road_plane"] = {"found": planes, "frames": len(names)}
         if f not in DRIVING_FORMATS:

@@ -32,7 +32,7 @@ import numpy as np
 
 from dimde_infer.errors import InputError
 from dimde_measure.metrics import MetricsConfig
-from dimde_measure.stereo import read_stereo_calib, stereo_depth, stereo_pairs
+from dimde_measure.stereo import find_stereo, looks_like_stereo, read_stereo_calib, stereo_depth
 
 RGBD_FORMATS = ("tum", "nyu", "sun")
 REAL_FORMATS = RGBD_FORMATS + ("kitti", "dgp", "stereo")
@@ -358,7 +358,7 @@ def find_frames(folder: str | Path, fmt: str) -> list[GTSource]:
     elif fmt == "dgp":
         out = find_dgp(folder)
     elif fmt == "stereo":
-        out = [GTSource("stereo", left.stem, left, right) for left, right in stereo_pairs(folder)]
+        out = [GTSource("stereo", left.stem, left, right) for left, right in find_stereo(folder)]
     elif fmt in RGBD_FORMATS:
         flat = _pairs_flat(folder)
         named = [t for t in flat if fmt in t[0].lower()]
@@ -382,7 +382,7 @@ def detect_formats(folder: str | Path) -> list[str]:
         return ["kitti"]
     if next(folder.rglob("scene_*.json"), None) is not None:
         return ["dgp"]
-    if stereo_pairs(folder):
+    if looks_like_stereo(folder):
         return ["stereo"]
     prefixes = [t[0].lower() for t in _pairs_flat(folder)]
     return [f for f in RGBD_FORMATS if any(f in p for p in prefixes)]

@@ -67,12 +67,20 @@ def stereo_depth(left: np.ndarray, right: np.ndarray, bf: float, cfg: StereoConf
 def read_stereo_calib(folder: Path) -> tuple[np.ndarray, float]:
     """K (float64 3x3, pixels) and bf (px m) from folder/calib.json; InputError when either is missing."""
     path = folder / "calib.json"
+    if not path.is_file():
+        raise InputError(f"{folder}: no calib.json (a stereo folder needs one with K and stereo_bf_px_m)")
     try:
         data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not readable JSON ({exc})") from None
+    missing = [k for k in ("K", "stereo_bf_px_m") if not isinstance(data, dict) or k not in data]
+    if missing:
+        raise InputError(f"{path}: no stereo calibration: missing key(s) {', '.join(missing)}")
+    try:
         K = np.asarray(data["K"], dtype=np.float64)
         bf = float(data["stereo_bf_px_m"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"{path}: no stereo calibration (K and stereo_bf_px_m): {exc}") from None
+    except (ValueError, TypeError) as exc:
+        raise InputError(f"{path}: bad stereo calibration ({exc})") from None
     if K.shape != (3, 3) or not bf > 0:
         raise InputError(f"{path}: K must be 3x3 and stereo_bf_px_m > 0")
     return K, bf
@@ -85,8 +93,21 @@ def right_partner(left: Path) -> Path:
 
 
 def stereo_pairs(folder: Path) -> list[tuple[Path, Path]]:
-    """(left, right) image pairs in folder whose calib.json has a stereo baseline; [] when it has none."""
-    if not (folder / "calib.json").is_file() or "stereo_bf_px_m" not in (folder / "calib.json").read_text():
-        return []
+    """(left, right) image pairs in folder (left `<name>.png`, right `right_partner`); no calibration check."""
     return [(p, right_partner(p)) for p in sorted(folder.glob("*.png"))
             if "-R-" not in p.name and right_partner(p).is_file()]
+
+
+def looks_like_stereo(folder: Path) -> bool:
+    """Whether folder holds image pairs and a calib.json that names a stereo baseline (format detection)."""
+    calib = folder / "calib.json"
+    return calib.is_file() and "stereo_bf_px_m" in calib.read_text(errors="replace") and bool(stereo_pairs(folder))
+
+
+def find_stereo(folder: Path) -> list[tuple[Path, Path]]:
+    """The pairs of a folder given as stereo: its calibration checked first; InputError naming what is missing."""
+    read_stereo_calib(folder)
+    pairs = stereo_pairs(folder)
+    if not pairs:
+        raise InputError(f"{folder}: no stereo pair (a left <name>-<last>.png beside its right <name>-R-<last>.png)")
+    return pairs

@@ -128,6 +128,8 @@ def test_bad_photo_sources_are_refused_before_any_output(tmp_path: Path, photo: 
         assert res.exit_code == 2 and res.output.startswith("error: photo texture source") and not out.exists()
     with pytest.raises(DimdeError, match="photo texture source .*notes.txt"):
         load_photo_bank((photo, str(tmp_path / "notes.txt")))     # one bad source among good ones
+    res = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "o"), "--photos", "", "--no-progress"])
+    assert res.exit_code == 2 and "empty" in res.output and not (tmp_path / "o").exists()
     for bad in ("one/path", None, Path("p")):
         with pytest.raises(DimdeError, match="photos must be a list"):
             small(photos=bad)

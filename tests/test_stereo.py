@@ -72,8 +72,21 @@ def test_stereo_folder_is_found_and_loaded(tmp_path: Path) -> None:
     assert (frame.depth > 0).mean() > 0.5
     (tmp_path / "calib.json").write_text(json.dumps({"K": K}))
     assert detect_formats(tmp_path) == []
-    with pytest.raises(InputError, match="stereo calibration"):
+    with pytest.raises(InputError, match="stereo calibration: missing key"):
         load(src)
+    # given as stereo, a folder says what it lacks
+    with pytest.raises(InputError, match="missing key.*stereo_bf_px_m"):
+        find_frames(tmp_path, "stereo")
+    (tmp_path / "calib.json").write_text("{")
+    with pytest.raises(InputError, match="not readable JSON"):
+        find_frames(tmp_path, "stereo")
+    (tmp_path / "calib.json").unlink()
+    with pytest.raises(InputError, match="no calib.json"):
+        find_frames(tmp_path, "stereo")
+    (tmp_path / "calib.json").write_text(json.dumps({"K": K, "stereo_bf_px_m": BF}))
+    (tmp_path / "drive-07-R-color.png").unlink()
+    with pytest.raises(InputError, match="no stereo pair"):
+        find_frames(tmp_path, "stereo")
 
 
 @pytest.mark.skipif(not SHARED.is_dir(), reason="needs ../shared/data (KITTI odometry 06 stereo pair)")
