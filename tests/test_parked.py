@@ -61,6 +61,6 @@ def test_parked_cars_option_and_bad_values(tmp_path) -> None:
     meta = read_sequence(tmp_path / "s").meta
     assert meta["config"]["parked_cars"] == 0.7 and meta["parked_cars"] > 0
     res = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "t"), "--parked-cars", "1.5", "--no-progress"])
-    assert res.exit_code == 2 and "parked_cars must be a share in 0..1" in res.output and not (tmp_path / "t").exists()
+    assert res.exit_code == 2 and "--parked-cars must be a share in 0..1" in res.output and not (tmp_path / "t").exists()
     with pytest.raises(DimdeError):
         small(parked_cars=-0.1)
