@@ -112,3 +112,25 @@ def test_failed_write_leaves_no_file(tmp_path: Path, monkeypatch: pytest.MonkeyP
         with pytest.raises(OSError, match="No space"):
             write()
     assert list(tmp_path.iterdir()) == []
+
+
+def test_depth_encoding_and_colours_of_edge_values() -> None:
+    """NaN, +-inf, 0 and negative depths are invalid (0 in the PNG, black in colour); tiny valid depths
+    stay nonzero; huge ones clip at 65535; the colour index is the float64 formula's within one level."""
+    from dimde_infer import writers
+    d = np.array([[np.nan, np.inf, -np.inf, 0.0, -1.0, 1e-4, 1.0, 300.0, 1e9]], np.float32)
+    assert writers.depth_to_kitti_u16(d).tolist() == [[0, 0, 0, 0, 0, 1, 256, 65535, 65535]]
+    img = writers.colourise(d, writers.ColourRange(1.0, 100.0))
+    assert not img[0, :5].any() and img[0, 5:].any(axis=1).all()
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(0.5, 150.0, (40, 60)).astype(np.float32)
+    cr = writers.ColourRange(2.0, 80.0)
+    t = np.clip((1.0 / depth.astype(np.float64) - 1 / 80.0) / (1 / 2.0 - 1 / 80.0), 0, 1)
+    ref = cv2.applyColorMap((t * 255.0 + 0.5).astype(np.uint8), cv2.COLORMAP_TURBO)
+    lut = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cv2.COLORMAP_TURBO)[:, 0].astype(int)
+    got = writers.colourise(depth, cr).reshape(-1, 3).astype(int)
+    index = np.abs(got[:, None, :] - lut[None]).sum(-1).argmin(1)
+    assert np.abs(index - (t * 255.0 + 0.5).astype(int).ravel()).max() <= 1
+    assert np.mean(np.all(got == ref.reshape(-1, 3), axis=1)) > 0.99
+    kitti = np.round(depth.astype(np.float64) * 256).astype(np.uint16)
+    assert np.array_equal(writers.depth_to_kitti_u16(depth), kitti)
