@@ -49,15 +49,39 @@ def from_env(device: str) -> DistInfo:
     return DistInfo(rank, world)
 
 
+BUCKET_BYTES = 32 * 2 ** 20   # gradients all-reduced together, per dtype and device, up to this size
+
+
 def average_gradients(params: Iterable[torch.nn.Parameter], info: DistInfo) -> None:
-    """Average every parameter's gradient over the ranks (a parameter unused here counts as zero)."""
+    """Average every parameter's gradient over the ranks (a parameter unused here counts as zero).
+
+    The gradients go through the all-reduce in flat buckets (one call per bucket of up to BUCKET_BYTES,
+    as DDP's reducer does): one call per parameter tensor (300-odd here) made the gloo round trips, not
+    the sums, the cost of a data-parallel step on CPU."""
     if info.world <= 1:
         return
+    buckets: dict[tuple, list[list[torch.Tensor]]] = {}
+    sizes: dict[tuple, int] = {}
     for p in params:
         if p.grad is None:
             p.grad = torch.zeros_like(p)
-        dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
-        p.grad.div_(info.world)
+        key = (p.grad.dtype, p.grad.device)
+        groups = buckets.setdefault(key, [[]])
+        if sizes.get(key, 0) >= BUCKET_BYTES:
+            groups.append([])
+            sizes[key] = 0
+        groups[-1].append(p.grad)
+        sizes[key] = sizes.get(key, 0) + p.grad.numel() * p.grad.element_size()
+    for groups in buckets.values():
+        for grads in groups:
+            flat = torch.cat([g.reshape(-1) for g in grads])      # logical (NCHW) order, any memory layout
+            dist.all_reduce(flat, op=dist.ReduceOp.SUM)
+            flat.div_(info.world)
+            offset = 0
+            for g in grads:
+                n = g.numel()
+                g.copy_(flat[offset:offset + n].view(g.shape))     # by logical index: keeps g's layout
+                offset += n
 
 
 def average_terms(terms: dict[str, float], info: DistInfo) -> dict[str, float]:

@@ -93,9 +93,11 @@ dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720" --save color,video --quiet
 python -c "import json; s=json.load(open('$TMP/out720/summary.json')); print('1280x720 --save color,video:', s['fps'], 'frames/s;', 'write p50', s['latency_ms']['write']['p50'], 'ms; K', s['intrinsics']['K'][0][0], s['intrinsics']['K'][1][1])" | tee "$FIG/speed_720p.txt"
 dimde-bench --train --phase prior --steps 8 --json "$FIG/train_bench_prior.json" | tee "$FIG/train_bench.txt"
 dimde-bench --train --phase mixed --steps 6 --json "$FIG/train_bench_mixed.json" | tee -a "$FIG/train_bench.txt"
-# the same steps data-parallel: two processes of one thread each (dimde-train --nproc 2 --threads 1)
-{ dimde-bench --train --phase prior --steps 8 --nproc 2 --threads 1 --json "$FIG/train_bench_prior_nproc2.json"
+# the same steps data-parallel, two processes of one thread each (dimde-train --nproc 2 --threads 1), right
+# after a 2-thread mixed step for comparison
+{ dimde-bench --train --phase mixed --steps 6
   dimde-bench --train --phase mixed --steps 6 --nproc 2 --threads 1 --json "$FIG/train_bench_mixed_nproc2.json"
+  dimde-bench --train --phase prior --steps 8 --nproc 2 --threads 1 --json "$FIG/train_bench_prior_nproc2.json"
 } | tee "$FIG/train_bench_nproc2.txt"
 # the mixed step without and with streamed generator items, back to back (the stream's triplets are
 # rendered in the step's data part: no worker process, so its whole cost shows)

@@ -204,3 +204,39 @@ def test_a_time_budget_stops_training_with_a_checkpoint(tiny_gt: Path, tmp_path:
                      max_minutes=1e-6)
     res = train([tiny_gt], tmp_path / "t", None, tc, steps=100, progress=False)
     assert res.step == 1 and load_checkpoint(res.checkpoint)["step"] == 1
+
+
+def _bucket_rank(out: str, bucket_bytes: int) -> None:
+    """A rank of the bucket test: gradients rank + 1 x a fixed tensor per parameter (some channels_last,
+    one unused), averaged in buckets of bucket_bytes; rank 0 saves the results."""
+    import torch.distributed as dist
+
+    from dimde_models import distributed as dd
+
+    info = dd.from_env("cpu")
+    dd.BUCKET_BYTES = bucket_bytes
+    gen = torch.Generator().manual_seed(0)
+    params = [torch.nn.Parameter(torch.zeros(s)) for s in ((3, 4, 5, 6), (7,), (2, 8, 3, 3), (11, 13))]
+    base = [torch.randn(p.shape, generator=gen) for p in params]
+    for i, (p, b) in enumerate(zip(params, base)):
+        if i < 3:
+            p.grad = (b * (info.rank + 1)).contiguous(memory_format=torch.channels_last) if b.dim() == 4 \
+                else b * (info.rank + 1)
+    dd.average_gradients(params, info)          # the last parameter has no gradient: it counts as zero
+    if info.main:
+        torch.save({"grads": [p.grad for p in params], "base": base}, out)
+    dist.barrier()
+
+
+def test_gradients_are_averaged_in_buckets(tmp_path: Path) -> None:
+    """average_gradients over 2 gloo ranks, one bucket and a bucket per tensor: every gradient is the
+    ranks' mean (1.5 x the base here), a channels_last one keeps its layout, a missing one becomes 0."""
+    from dimde_models.distributed import spawn
+
+    for bucket in (2 ** 30, 1):
+        out = tmp_path / f"g{bucket}.pt"
+        spawn(_bucket_rank, 2, str(out), bucket)
+        res = torch.load(out, weights_only=True)
+        for i, (g, b) in enumerate(zip(res["grads"], res["base"])):
+            torch.testing.assert_close(g, 1.5 * b if i < 3 else torch.zeros_like(b))
+        assert res["grads"][0].is_contiguous(memory_format=torch.channels_last)
