@@ -136,7 +136,11 @@ class ImageFolderSource:
                              and p.suffix.lower() in IMAGE_EXTENSIONS),
                             key=lambda p: natural_key(p.name))
         if not self.files:
-            raise InputError(f"{folder}: folder holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))})")
+            hint = ""
+            if (folder / "image_02" / "data").is_dir():       # a KITTI raw drive: its frames are two levels down
+                hint = (f"; a KITTI raw drive: pass {folder / 'image_02' / 'data'} and its camera with "
+                        f"--intrinsics fx,fy,cx,cy (P_rect_02)")
+            raise InputError(f"{folder}: folder holds no images ({', '.join(sorted(IMAGE_EXTENSIONS))}){hint}")
         self.fps: float | None = None
         self.size = self._check_sizes()
 

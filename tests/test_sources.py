@@ -154,3 +154,12 @@ def test_corrupt_image_mid_folder_breaks_stream(tmp_path: Path) -> None:
         for f in open_source(folder):
             got.append(f.index)
     assert got == [0, 1] and exc.value.index == 2
+
+
+def test_a_kitti_raw_drive_folder_points_to_its_frames(tmp_path: Path) -> None:
+    """A KITTI raw drive folder (frames in image_02/data) is refused with the folder to pass instead."""
+    (tmp_path / "image_02" / "data").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "image_02" / "data" / "0000000000.png"), np.zeros((8, 8, 3), np.uint8))
+    with pytest.raises(InputError, match=r"KITTI raw drive: pass .*image_02/data and its camera with --intrinsics"):
+        open_source(tmp_path)
+    assert open_source(tmp_path / "image_02" / "data").frame_count() == 1
