@@ -1,7 +1,7 @@
 """Data-parallel training over N processes with torch.distributed (gloo on CPU, NCCL on CUDA).
 
 Each rank takes its shard (every world-th item) of every global batch; after backward the gradients of
-every parameter are averaged across ranks with one all-reduce each (what DistributedDataParallel does;
+every parameter are averaged across ranks, all-reduced in flat buckets (what DistributedDataParallel does;
 its module wrapper is not used because the four nets run conditionally per step: the pose net not in
 the prior phase, the dynamic net only on batches with moving objects, which DDP's reducer cannot follow
 without find_unused_parameters and per-step graph checks). Rank 0 alone writes the log and checkpoints.
