@@ -19,6 +19,8 @@ import numpy as np
 
 from dimde_infer.errors import DimdeError
 
+from .textures import remap_points
+
 TILE = 128                      # texels per tile side at mip level 0
 MIP_LEVELS = 6                  # 128 .. 4 texels; detail fades out past the coarsest level
 TILES_PER_SET = 48              # tiles in each of the ground and upright sets
@@ -190,18 +192,6 @@ def _mirror(x: np.ndarray, size: int) -> np.ndarray:
     return np.clip(y - np.float32(0.5), 0.0, np.float32(size - 1))
 
 
-def _remap(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear samples of image at (x, y) texels (float32 [N], inside the image) -> float32 [N]."""
-    n = x.size
-    cols = 4096
-    rows = -(-n // cols)
-    xy = np.zeros((2, rows * cols), np.float32)      # remap wants 2-D maps under 32767 per side
-    xy[0, :n], xy[1, :n] = x, y
-    out = cv2.remap(image, xy[0].reshape(rows, cols), xy[1].reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_REPLICATE)
-    return out.ravel()[:n]
-
-
 def detail_gain(atlas: tuple[np.ndarray, ...], tile: np.ndarray, u: np.ndarray, v: np.ndarray, fp: np.ndarray,
                 texel: np.ndarray, strength: np.ndarray) -> np.ndarray:
     """Multiplicative colour gain exp(strength x detail) of N surface pixels: tile int [N], texture
@@ -224,5 +214,5 @@ def detail_gain(atlas: tuple[np.ndarray, ...], tile: np.ndarray, u: np.ndarray, 
         # level-k texel centre j lies at level-0 coordinate (j + 0.5) 2^k - 0.5
         xs = _mirror((np.take(x0, sel) + half) * scale - half, size)
         ys = _mirror((np.take(y0, sel) + half) * scale - half, size) + np.take(tile, sel).astype(np.float32) * np.float32(size)
-        detail[sel] += np.take(w, sel) * _remap(atlas[k], xs, ys)
+        detail[sel] += np.take(w, sel) * remap_points(atlas[k], xs, ys, cv2.BORDER_REPLICATE)
     return np.exp(strength * detail).astype(np.float32)

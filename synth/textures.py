@@ -31,15 +31,16 @@ def _noise_table(seed: int) -> np.ndarray:
     return np.ascontiguousarray(up[n:2 * n, n:2 * n])
 
 
-def _remap_flat(table: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Bilinear wrap-around samples of table at texel coords x, y (float32 [N], inside the table) -> [N]."""
+def remap_points(table: np.ndarray, x: np.ndarray, y: np.ndarray, border: int = cv2.BORDER_WRAP) -> np.ndarray:
+    """Bilinear samples of table (float32 [H, W]) at texel coords x, y (float32 [N], inside the table) -> [N];
+    `border` (OpenCV's) for the samples' neighbours at the edges (wrap: a tileable table)."""
     n = x.size
     cols = 4096
     rows = -(-n // cols)
     xy = np.zeros((2, rows * cols), np.float32)      # remap wants 2-D maps under 32767 per side
     xy[0, :n], xy[1, :n] = x, y
     out = cv2.remap(table, xy[0].reshape(rows, cols), xy[1].reshape(rows, cols), cv2.INTER_LINEAR,
-                    borderMode=cv2.BORDER_WRAP)
+                    borderMode=border)
     return out.ravel()[:n]
 
 
@@ -71,9 +72,9 @@ def _octaves(table: np.ndarray, u: np.ndarray, v: np.ndarray, fp: np.ndarray) ->
                 x -= size * np.floor(x * (1 / size))               # slower on out-of-range coordinates
                 y -= size * np.floor(y * (1 / size))
             if sel is None:
-                noise = _remap_flat(table, x, y) * w
+                noise = remap_points(table, x, y) * w
             else:
-                noise[sel] = _remap_flat(table, x, y) * np.take(w, sel)
+                noise[sel] = remap_points(table, x, y) * np.take(w, sel)
         out.append(noise)
     return out
 
