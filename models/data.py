@@ -278,11 +278,34 @@ class AugmentConfig:
     max_blur_sigma: float = 1.2   # pixels of the training size
     noise_prob: float = 0.0
     max_noise: float = 0.03       # Gaussian noise sigma, in [0, 1] intensity units
+    # camera exposure and tone curve: a gain log-uniform in [1 / max_exposure, max_exposure], clipped at
+    # white, then a gamma log-uniform in [1 / max_gamma, max_gamma]. Real driving frames clip the sky and
+    # sunlit road (6-15% of the KITTI pixels at white, 0.3% of the generator's), and a net that never saw
+    # a clipped road calls it sky: the shipped model's KITTI / DGP / stereo frames all scored better when
+    # darkened by 0.7 before the net (Abs Rel 0.23 -> 0.18 on KITTI 000002)
+    exposure_prob: float = 0.0
+    max_exposure: float = 2.0
+    max_gamma: float = 1.5
+
+    def __post_init__(self) -> None:
+        """One-line errors for ranges that cannot be drawn from."""
+        if self.max_exposure < 1.0 or self.max_gamma < 1.0:
+            raise InputError(f"augment: max_exposure ({self.max_exposure}) and max_gamma ({self.max_gamma}) must be >= 1")
 
     @classmethod
     def off(cls) -> "AugmentConfig":
         """No augmentation (evaluation and tests)."""
-        return cls(flip_prob=0.0, jitter_prob=0.0, crop_prob=0.0, blur_prob=0.0, noise_prob=0.0)
+        return cls(flip_prob=0.0, jitter_prob=0.0, crop_prob=0.0, blur_prob=0.0, noise_prob=0.0, exposure_prob=0.0)
+
+
+def exposure(images: list[np.ndarray], rng: np.random.Generator, cfg: AugmentConfig) -> list[np.ndarray]:
+    """Random exposure gain (clipped at white) and gamma, the same draw for the triplet, on RGB float32
+    [H, W, 3] in [0, 1]; the images unchanged when not drawn."""
+    if rng.random() >= cfg.exposure_prob:
+        return images
+    gain = float(np.exp(rng.uniform(-np.log(cfg.max_exposure), np.log(cfg.max_exposure))))
+    gamma = float(np.exp(rng.uniform(-np.log(cfg.max_gamma), np.log(cfg.max_gamma))))
+    return [np.power(np.clip(im * gain, 0.0, 1.0), gamma).astype(np.float32) for im in images]
 
 
 def degrade(images: list[np.ndarray], rng: np.random.Generator, cfg: AugmentConfig) -> list[np.ndarray]:
@@ -470,7 +493,7 @@ class TripletDataset(Dataset):
         images, flow, labels, k, depth = self._geometric(rng, images, flow, labels, k, depth)
         params = jitter_params(rng, self.cfg.augment)
         jittered = images if params is None else [colour_jitter(im, params) for im in images]
-        jittered = degrade(jittered, rng, self.cfg.augment)
+        jittered = degrade(exposure(jittered, rng, self.cfg.augment), rng, self.cfg.augment)
         mask = (labels > 0).astype(np.float32)
         augmented = MotionResult(flow=flow, residual=np.zeros_like(mask), mask=mask.astype(np.uint8),
                                  labels=labels, objects=[])

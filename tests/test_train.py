@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -209,6 +210,33 @@ def test_augmentation_flip_and_jitter(gt_seq):
     d = crop[(3, 1)]
     assert d["target"].shape == (3, H, W)
     assert float(d["K"][0, 0]) > float(a["K"][0, 0])              # zoomed in: larger focal length
+
+
+def test_exposure_augmentation_clips_the_nets_inputs_only(gt_seq):
+    """Exposure: the nets' inputs of a triplet share one gain and gamma (bright draws clip at white), the
+    losses' frames are untouched, and a range below 1 is refused."""
+    from dimde_models.data import exposure
+    path, _ = gt_seq
+    clips = open_clips(path, size=(H, W))
+    plain = TripletDataset(clips, DataConfig(height=H, width=W, augment=AugmentConfig.off()))
+    cfg = replace(AugmentConfig.off(), exposure_prob=1.0, max_exposure=3.0, max_gamma=1.0)
+    ds = TripletDataset(clips, DataConfig(height=H, width=W, augment=cfg))
+    a = plain[3]
+    outs = [ds[(3, k)] for k in range(8)]
+    assert all(torch.equal(o["target"], a["target"]) for o in outs)       # losses see the original
+    for o in outs:                                                         # one gain for the triplet
+        ratio = [float(o[f"{n}_aug"].sum() / a[n].sum()) for n in ("prev", "target", "next")]
+        dark = [float((o[f"{n}_aug"] / a[n].clamp(min=1e-3))[a[n] < 0.2].median()) for n in ("prev", "target")]
+        assert dark[0] == pytest.approx(dark[1], rel=1e-3) and min(ratio) > 0
+    white = max(float((o["target_aug"] >= 1.0).float().mean()) for o in outs)
+    assert white > 5 * float((a["target"] >= 1.0).float().mean()) + 0.01  # bright draws saturate
+    rng = np.random.default_rng(0)
+    im = [np.full((4, 4, 3), 0.25, np.float32)]
+    g = exposure(im, rng, replace(AugmentConfig.off(), exposure_prob=1.0, max_exposure=1.0, max_gamma=2.0))[0]
+    assert 0.25 ** 2 - 1e-6 <= float(g[0, 0, 0]) <= 0.25 ** 0.5 + 1e-6   # gamma alone in its range
+    assert exposure(im, rng, AugmentConfig.off())[0] is im[0]             # not drawn: unchanged
+    with pytest.raises(InputError):
+        AugmentConfig(max_exposure=0.5)
 
 
 def test_stretch_augmentation_keeps_the_geometry(gt_seq):
