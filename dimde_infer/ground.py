@@ -18,13 +18,15 @@ from __future__ import annotations
 import dataclasses
 import math
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 
 from .errors import DimdeError
 from .horizon import HorizonConfig, RoadDirection, plausible_road
-from .motion.config import EgoMotion
+
+if TYPE_CHECKING:   # annotations only: the motion package imports this module (motion.ground_bound, screen)
+    from .motion.config import EgoMotion
 
 
 @dataclass(frozen=True)

@@ -7,12 +7,13 @@ import numpy as np
 import pytest
 
 from dimde_infer.errors import DimdeError, InputError
-from dimde_infer.motion import (FlowEstimator, MotionConfig, MotionObject, compute_flow, estimate_motion,
+from dimde_infer.motion import (FlowEstimator, GroundBoundConfig, MotionConfig, MotionObject, compute_flow, estimate_motion,
                                 fit_translation, half_line_distance, motion_channels, motion_front, occluded_in_previous,
                                 photometric_residual, reference_index, refine_with_depth, segment_objects)
 from dimde_synth import SynthConfig, generate
 
 H, W = 128, 416
+FORWARD_CUE_ONLY = MotionConfig(ground_bound=GroundBoundConfig(enabled=False))   # the half-line test from q
 
 
 # ------------------------------------------------------------------ a tiny street, ray cast in NumPy
@@ -191,7 +192,9 @@ def test_generator_static_scenario() -> None:
 
 
 def test_generator_vehicle_pulling_away() -> None:
-    """A generator vehicle ahead, faster than the camera: found on every frame with IoU >= 0.5 on average."""
+    """A generator vehicle ahead, faster than the camera: found on every frame with IoU >= 0.5 on average
+    by the wrong-sign cue alone (the road bound, which also catches it, bleeds onto the road beside it:
+    tests/test_ground_bound.py bounds that)."""
     for seed in range(6):
         seq = generate(SynthConfig(height=H, width=W, frames=4, seed=seed, scenario="speed-high"))
         cam = seq.meta["camera_speed_m_per_frame"]
@@ -206,7 +209,7 @@ def test_generator_vehicle_pulling_away() -> None:
     ious = []
     est = FlowEstimator("fast")
     for t in range(1, 4):
-        res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est)
+        res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, FORWARD_CUE_ONLY, est)
         truth = seq.dynamic[t] == oid
         hit = [k for k in np.unique(res.labels[truth]) if k > 0]
         assert hit, f"frame {t}: the vehicle ahead was not found"

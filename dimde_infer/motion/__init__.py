@@ -70,7 +70,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from dimde_infer.errors import InputError
 
-from .config import EgoMotion, MotionConfig, MotionObject, MotionResult, _DIS_PRESETS  # noqa: F401
+from .config import EgoMotion, GroundBoundConfig, MotionConfig, MotionObject, MotionResult, _DIS_PRESETS  # noqa: F401
 from .flow import FlowEstimator, _check_pair, compute_flow, to_gray  # noqa: F401
 from .ego import _apply_homography, _cross, _depth_signs, _grid_correspondences, _pose_from_essential, estimate_ego  # noqa: F401
 from .residual import _Blocks, _Residual, _aperture_norm, _blocks, _half_line_offset, _residual_blocks, _rigid_residual, _structure_tensor, _upsample, ego_residual, half_line_distance  # noqa: F401

@@ -17,6 +17,22 @@ _DIS_PRESETS = {
 
 
 @dataclass(frozen=True)
+class GroundBoundConfig:
+    """The road's bound on static parallax (`motion.ground_bound`): margins relative, rows as shares of the
+    image height, angles in degrees."""
+
+    enabled: bool = True
+    margin: float = 0.3           # a static point may lie up to 1 / (1 - margin) x the fitted road's depth
+    min_parallax_px: float = 1.0  # the road's parallax below this (near the horizon) gives no bound
+    top: float = 0.55             # the plane is fitted to blocks below this share of the height ...
+    inlier_tol: float = 0.1       # ... within this share of its height (flow depth is noisier than a net's)
+    min_inliers: float = 0.3      # ... explaining at least this share of them
+    max_tilt: float = 25.0        # ... with its normal within this of the camera's down axis ...
+    max_roll: float = 3.0         # ... and leaning sideways by at most this (camera roll and camber; a
+                                  # street's walls pulled a free fit to 23 degrees of roll)
+
+
+@dataclass(frozen=True)
 class MotionConfig:
     """Motion-mask settings; all lengths in pixels of the image passed in (the net size at run time)."""
 
@@ -52,6 +68,9 @@ class MotionConfig:
     min_texture: float = 1.0          # gradient strength (grey levels / px) below which flow is not
                                       # trusted (sky, blank walls); 0 = off (needs aperture)
     connectivity: int = 8             # connected-component connectivity (4 or 8)
+    # below the horizon nothing static lies beyond the road: flow short of the road's parallax is a mover
+    # (cars at the camera's speed, cars ahead pulling away); the plane from the flow (motion.ground_bound)
+    ground_bound: GroundBoundConfig = field(default_factory=GroundBoundConfig)
     # --- with a depth map (estimate_motion(..., depth=...)) ---
     t_motion_depth: float = 2.0       # photometric=False only: threshold on the DIS-vs-rigid flow residual
     t_rel_depth: float = 0.15         # (px) plus this fraction of the rigid parallax (or the depth's error)
@@ -108,6 +127,7 @@ class EgoMotion:
     R: np.ndarray | None = None        # float64 3x3
     t: np.ndarray | None = None        # float64 [3], unit
     reason: str | None = None          # why the pose was not used
+    ground_bound: bool = False         # the road plane fitted to the flow bounded the static parallax
     # --- filled by the depth path (estimate_motion with depth) ---
     depth_scale: float | None = None   # |t| in the depth's units
     t_depth: np.ndarray | None = None  # float64 [3], t in the depth's units

@@ -7,6 +7,7 @@ import cv2
 import numpy as np
 
 from .config import EgoMotion, MotionConfig
+from .ground_bound import ground_floor
 from .photometric import photometric_residual
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
 
@@ -86,7 +87,10 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
         elif ego.mode == "rotation":
             rx, ry = dx, dy
         else:
-            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t)
+            floor, _ = ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
+                                    cfg.ground_bound)
+            ego.ground_bound = floor is not None
+            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor)
     res = _aperture_norm(rx, ry, b.tensor)
     res[(b.x2 < 0) | (b.x2 > w - 1) | (b.y2 < 0) | (b.y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
     if judged is not None:
@@ -153,14 +157,16 @@ def _structure_tensor(gray: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarr
 
 
 def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray,
-                      K: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                      K: np.ndarray, t: np.ndarray, floor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Vector (px) from the nearest static position to the observed parallax (dx, dy): (rx, ry).
 
     Static positions form the half-line from q (the point at infinity) along s = (K t)_xy - (K t)_z q:
     towards the epipole for forward motion (t_z > 0, where they also stop at the epipole), away from
     it for backward motion, along (fx tx, fy ty) for sideways motion. The offset's component across
     the line is the epipolar distance in the previous image; along the line, flow of the wrong sign
-    (towards where no static point can go) is the cue for pure forward translation.
+    (towards where no static point can go) is the cue for pure forward translation. `floor` (px, like
+    dx; from `ground_bound.ground_floor`) moves the line's start from q to where the road would be: a
+    static point below the horizon is no farther than the road.
     """
     kt = (K @ t).astype(np.float32)
     sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
@@ -168,7 +174,8 @@ def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.nda
     ex, ey = sx / norm, sy / norm
     along = dx * ex + dy * ey                # + towards where static points go
     hi = norm / kt[2] if kt[2] > 1e-6 else np.float32(np.inf)
-    nearest = np.clip(along, 0.0, hi)        # nearest feasible static position on the half-line
+    lo = np.float32(0.0) if floor is None else np.minimum(floor, hi)
+    nearest = np.clip(along, lo, hi)         # nearest feasible static position on the half-line
     return dx - nearest * ex, dy - nearest * ey
 
 

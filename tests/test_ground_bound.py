@@ -1,0 +1,80 @@
+"""The road's bound on static parallax (dimde_infer.motion.ground_bound): flow short of the road's is a mover."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from dimde_infer.motion import EgoMotion, GroundBoundConfig, MotionConfig, ego_residual
+from dimde_infer.motion.segment import motion_threshold
+
+H, W, F = 128, 416, 300.0
+K = np.array([[F, 0.0, W / 2], [0.0, F, H / 2], [0.0, 0.0, 1.0]])
+CAR = (slice(78, 104), slice(250, 300))        # rows, cols of a car holding the camera's speed
+CAMERA_HEIGHT = 1.5                            # metres above a level road; the camera moves 1 m forward
+
+
+def _scene(road: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Exact flow float32 [H, W, 2] (px, into the previous frame) of a forward step over a level road
+    (or, road=False, a wall facing the camera 30 m ahead) under a far backdrop, with CAR's pixels still
+    (moving with the camera); a textured grey image uint8 [H, W]."""
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ry = (v - K[1, 2]) / F
+    z = np.full((H, W), 30.0 if not road else 200.0)
+    if road:
+        with np.errstate(divide="ignore"):
+            z = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0)
+    x = (u - K[0, 2]) / F * z
+    y = ry * z
+    zp = z + 1.0                                # X_prev = X_cur + t, t = (0, 0, 1): farther before the step
+    flow = np.stack([F * x / zp + K[0, 2] - u, F * y / zp + K[1, 2] - v], axis=-1).astype(np.float32)
+    flow[CAR] = 0.0
+    rng = np.random.default_rng(3)
+    grey = cv2.GaussianBlur(rng.random((H, W)).astype(np.float32), (0, 0), 1.5)
+    grey = (255 * (grey - grey.min()) / (grey.max() - grey.min())).astype(np.uint8)
+    return flow, grey
+
+
+def _score(flow: np.ndarray, grey: np.ndarray, cfg: MotionConfig) -> tuple[np.ndarray, EgoMotion]:
+    """Residual over its threshold (float32 [H, W]; > 1 = moving) with the true pose."""
+    ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, 1.0]))
+    res, par, tex = ego_residual(flow, K, ego, cfg, grey)
+    return res / motion_threshold(par, ego, cfg, W, tex), ego
+
+
+def test_a_car_at_the_camera_speed_is_found_below_the_horizon() -> None:
+    """Zero flow looks like a static point at infinity to the half-line test; below the horizon the road
+    rules it out. The road itself and the backdrop stay static."""
+    flow, grey = _scene()
+    on, ego_on = _score(flow, grey, MotionConfig())
+    off, ego_off = _score(flow, grey, MotionConfig(ground_bound=GroundBoundConfig(enabled=False)))
+    inner = (slice(CAR[0].start + 4, CAR[0].stop - 4), slice(CAR[1].start + 4, CAR[1].stop - 4))
+    assert ego_on.ground_bound and not ego_off.ground_bound
+    assert (off[inner] > 1).mean() < 0.05                      # invisible to the half-line test alone
+    assert (on[inner] > 1).mean() > 0.8                        # found with the road's bound
+    static = np.ones((H, W), bool)
+    static[CAR[0].start - 8:CAR[0].stop + 8, CAR[1].start - 8:CAR[1].stop + 8] = False
+    assert (on[static] > 1).mean() < 0.005                     # the road and the backdrop are static
+
+
+def test_no_road_no_bound() -> None:
+    """A wall facing the camera fills the view: no road plane passes the fit, the half-line test is as before."""
+    flow, grey = _scene(road=False)
+    on, ego = _score(flow, grey, MotionConfig())
+    off, _ = _score(flow, grey, MotionConfig(ground_bound=GroundBoundConfig(enabled=False)))
+    assert not ego.ground_bound
+    np.testing.assert_array_equal(on, off)
+
+
+@pytest.mark.parametrize("margin", [0.3, 0.6])
+def test_a_static_point_nearer_than_the_road_is_never_flagged(margin: float) -> None:
+    """Poles, walls and cars parked on the road are nearer than the road along their rays: their larger
+    parallax is static whatever the margin."""
+    flow, grey = _scene()
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    pole = (slice(70, 120), slice(60, 90))      # a post 6 m ahead, its parallax that of its own depth
+    z = 6.0
+    x, y = (u[pole] - K[0, 2]) / F * z, (v[pole] - K[1, 2]) / F * z
+    flow[pole] = np.stack([F * x / (z + 1) + K[0, 2] - u[pole], F * y / (z + 1) + K[1, 2] - v[pole]], -1)
+    on, _ = _score(flow, grey, MotionConfig(ground_bound=GroundBoundConfig(margin=margin)))
+    assert (on[pole[0].start + 4:pole[0].stop - 4, pole[1].start + 4:pole[1].stop - 4] > 1).mean() < 0.01
