@@ -25,12 +25,13 @@ from .clock import StageClock
 from . import camera
 from .imaging import deblock, nearest_labels, object_region, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
-from .ground import GroundConfig, GroundScale
+from .ground import GroundConfig, GroundScale, fit_ground
 from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
                      motion_front, resize_labels, resize_motion)
+from .motion.ground_bound import RoadHint, road_hint
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, road_snapped, screen_motion
@@ -326,17 +327,26 @@ class DepthEngine:
             return s * g.height, s * g.width
         return g.height, g.width
 
+    def _road_hint(self, depth: np.ndarray, K: np.ndarray) -> RoadHint | None:
+        """The road plane of the static depth float32 [H, W] (net size, K 3x3 in its pixels) for the
+        motion test's road bound: the screening's plane fit (`ScreenConfig.ground`); None without one."""
+        fit = fit_ground(depth, K, None, self.cfg.screen.ground)
+        return road_hint(depth, K, fit, self.cfg.motion.ground_bound.road_tol)
+
     def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray, clock: StageClock,
-                depth: np.ndarray | None = None, front: MotionFront | None = None) -> MotionResult | None:
+                depth: np.ndarray | None = None, front: MotionFront | None = None,
+                road: RoadHint | None = None) -> MotionResult | None:
         """Flow and moving objects from motion-size BGR frames, returned at the net size (None without
         a previous frame); depth float32 [H, W] (net size, metres, any global scale) turns on the
-        depth-aware motion path; front: the pair's flow and ego-motion, timed where they were computed."""
+        depth-aware motion path; front: the pair's flow and ego-motion, timed where they were computed;
+        road: the static depth's road plane for the flow-only test's road bound."""
         if prev_img is None:
             return None
         hw = img.shape[:2]
         if depth is not None and depth.shape != hw:
             depth = cv2.resize(depth, (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
-        res = estimate_motion(prev_img, img, K_motion, self.cfg.motion, self._flow, depth=depth, front=front)
+        res = estimate_motion(prev_img, img, K_motion, self.cfg.motion, self._flow, depth=depth, front=front,
+                              road=road)
         res = resize_motion(res, (self.geometry.height, self.geometry.width))
         front_ms = res.timings.get("flow", 0.0) + (res.timings.get("ego", 0.0) if front is not None else 0.0)
         if front is None:
@@ -453,8 +463,9 @@ class DepthEngine:
             flags.append("no_previous_frame")
         # with motion_depth the motion test needs the static net's depth, so only the flow and the
         # ego-motion run here (in the pipeline's prepare thread) and the rest waits for `infer`
+        # so does the flow-only test with the road's bound, whose plane comes from the static depth
         motion = front = None
-        if not self.cfg.motion_depth:
+        if not (self.cfg.motion_depth or self.cfg.motion.ground_bound.enabled):
             motion = self._motion(prev_img, motion_img, K_motion, clock)
         elif prev_img is not None:
             front = motion_front(prev_img, motion_img, K_motion, self.cfg.motion, self._flow)
@@ -476,6 +487,11 @@ class DepthEngine:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
             motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front)
+        elif p.front is not None and motion is None:
+            # flow only, bounded by the road: the plane of the static depth (its road, never its objects);
+            # a motion already there (an evaluation's oracle labels) is kept
+            hint = None if static is None else self._road_hint(static[1][0, 0], K_net)
+            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, front=p.front, road=hint)
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
             motion = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
             clock.lap("screen")

@@ -32,7 +32,7 @@ from dimde_infer.engine import DepthEngine, EngineConfig, PreparedFrame
 from dimde_infer.errors import DimdeError, InputError
 from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
-from dimde_infer.motion import MotionResult, objects_from_labels, reference_index, resize_labels
+from dimde_infer.motion import MotionResult, objects_from_labels, reference_index, resize_labels, resize_motion
 from dimde_infer.sources import natural_key
 from dimde_infer.writers import read_depth_png
 
@@ -101,13 +101,20 @@ def _bar(total: int, desc: str, enabled: bool) -> Any:
 
 def oracle_motion(prepared: PreparedFrame, labels: np.ndarray, hw: tuple[int, int]) -> MotionResult:
     """The prepared frame's motion with its mask and objects replaced by GT labels int [H0, W0] resized
-    (nearest) to the net size hw; flow and ego-motion kept (zero flow on a first frame)."""
+    (nearest) to the net size hw; flow and ego-motion kept (from the motion, or from the front that the
+    road-bounded flow-only path computes in prepare; zero flow on a first frame)."""
     lab = resize_labels(labels.astype(np.int32), hw[0], hw[1])
-    if prepared.motion is None:
-        return MotionResult(flow=np.zeros(hw + (2,), np.float32), residual=np.zeros(hw, np.float32),
-                            mask=(lab > 0).astype(np.uint8), labels=lab, objects=objects_from_labels(lab))
-    return MotionResult(flow=prepared.motion.flow, residual=np.zeros(hw, np.float32), mask=(lab > 0).astype(np.uint8),
-                        labels=lab, objects=objects_from_labels(lab), ego=prepared.motion.ego)
+    base = dict(residual=np.zeros(hw, np.float32), mask=(lab > 0).astype(np.uint8), labels=lab,
+                objects=objects_from_labels(lab))
+    if prepared.motion is not None:
+        return MotionResult(flow=prepared.motion.flow, ego=prepared.motion.ego, **base)
+    if prepared.front is not None:             # at the motion size: resampled to the net size
+        f = prepared.front.flow
+        blank = np.zeros(f.shape[:2], np.int32)
+        moved = resize_motion(MotionResult(flow=f, residual=np.zeros(f.shape[:2], np.float32), mask=blank.astype(np.uint8),
+                                           labels=blank, objects=[], ego=replace(prepared.front.ego)), hw)
+        return MotionResult(flow=moved.flow, ego=moved.ego, **base)
+    return MotionResult(flow=np.zeros(hw + (2,), np.float32), **base)
 
 
 def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | None,

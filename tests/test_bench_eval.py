@@ -208,9 +208,18 @@ def test_oracle_masks_feed_gt_labels_to_the_engine(tiny_bundle: Path) -> None:
     eng = DepthEngine(load_bundle(tiny_bundle), EngineConfig(threads=1, iterations=0, use_dsa=False,
                                                               motion_depth=False))
     p = eng.prepare(seq.frames[1], prev_bgr=seq.frames[0], K=seq.K)
+    assert p.motion is None and p.front is not None      # the road-bounded flow-only path: flow + ego only
     m = oracle_motion(p, seq.dynamic[1], (64, 192))
-    assert np.array_equal(m.labels, seq.dynamic[1].astype(np.int32)) and np.array_equal(m.flow, p.motion.flow)
+    assert np.array_equal(m.labels, seq.dynamic[1].astype(np.int32))
     assert sorted(o.label for o in m.objects) == sorted(int(v) for v in np.unique(seq.dynamic[1]) if v)
+    # the oracle keeps the pair's flow and ego-motion: those of the mask computed in prepare without the bound
+    from dimde_infer.motion import GroundBoundConfig, MotionConfig
+    unbounded = DepthEngine(load_bundle(tiny_bundle), EngineConfig(
+        threads=1, iterations=0, use_dsa=False, motion=MotionConfig(ground_bound=GroundBoundConfig(enabled=False))))
+    q = unbounded.prepare(seq.frames[1], prev_bgr=seq.frames[0], K=seq.K)
+    np.testing.assert_array_equal(m.flow, q.motion.flow)
+    np.testing.assert_array_equal(m.ego.t, q.motion.ego.t)
+    assert np.array_equal(oracle_motion(q, seq.dynamic[1], (64, 192)).flow, q.motion.flow)
     # with DSA off the objects' pixels carry the dynamic net's depth, elsewhere the static depth
     flow_pred = predict_sequence(eng, seq.frames, seq.K)
     gt_pred = predict_sequence(eng, seq.frames, seq.K, gt_labels=seq.dynamic)

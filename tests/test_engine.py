@@ -14,7 +14,7 @@ from dimde_infer import DepthEngine, DimdeError, EngineConfig
 from dimde_infer.camera import DEFAULT_FOV_DEG
 from dimde_infer.dsa import DSAConfig, align_objects
 from dimde_infer.iebins import elastic_update, initial_bins
-from dimde_infer.motion import MotionConfig, MotionResult, estimate_motion, motion_channels
+from dimde_infer.motion import GroundBoundConfig, MotionConfig, MotionResult, estimate_motion, motion_channels
 from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.motion.screen import ScreenConfig
 from dimde_infer.motion.segment import objects_from_labels
@@ -22,6 +22,10 @@ from dimde_infer.temporal import TemporalConfig
 from dimde_synth import read_sequence
 
 STAGES = {"preprocess", "flow", "mask", "static", "upsample", "total"}
+
+
+# the flow-only test without the road's bound: its mask is computed in `prepare`, before the static net
+UNBOUNDED = MotionConfig(ground_bound=GroundBoundConfig(enabled=False))
 
 
 def _engine(bundle: Path, **kw: Any) -> DepthEngine:
@@ -322,8 +326,8 @@ class _Counted:
         return self.session.run(names, feeds)
 
 
-def _spy_motion(monkeypatch: pytest.MonkeyPatch, log: list, depths: list) -> None:
-    """Wrap the engine's estimate_motion: log "motion" and keep the depth it was given."""
+def _spy_motion(monkeypatch: pytest.MonkeyPatch, log: list, depths: list, roads: list | None = None) -> None:
+    """Wrap the engine's estimate_motion: log "motion" and keep the depth (and road hint) it was given."""
     import dimde_infer.engine as engine_mod
 
     real = engine_mod.estimate_motion
@@ -331,6 +335,8 @@ def _spy_motion(monkeypatch: pytest.MonkeyPatch, log: list, depths: list) -> Non
     def spy(*args: Any, **kw: Any) -> Any:
         log.append("motion")
         depths.append(kw.get("depth"))
+        if roads is not None:
+            roads.append(kw.get("road"))
         return real(*args, **kw)
 
     monkeypatch.setattr(engine_mod, "estimate_motion", spy)
@@ -402,20 +408,59 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
 
 def test_flow_only_path_runs_motion_first_without_depth(
         tiny_bundle: Path, moving_frames: list, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Without the road's bound the flow-only mask is computed before the static net and is exactly
+    estimate_motion's without depth."""
     log: list = []
     depths: list = []
     _spy_motion(monkeypatch, log, depths)
     assert EngineConfig().motion_depth is False    # the default is the flow-only path
-    flow_only = _engine(tiny_bundle, iterations=2, motion_depth=False)
+    flow_only = _engine(tiny_bundle, iterations=2, motion_depth=False, motion=UNBOUNDED)
     static = flow_only.sessions["static_net"] = _Counted(flow_only.sessions["static_net"], "static", log)
     for k in (1, 2, 3):
         a = flow_only.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
         assert a.flags == ()
         # the flow-only mask, exactly as estimate_motion gives it
         K = flow_only.default_intrinsics(*moving_frames[k].shape[:2])
-        ref = estimate_motion(moving_frames[k - 1], moving_frames[k], K, MotionConfig())
+        ref = estimate_motion(moving_frames[k - 1], moving_frames[k], K, UNBOUNDED)
         np.testing.assert_array_equal(a.labels, ref.labels)
     assert static.calls == 3 and log[:2] == ["motion", "static"]
+    assert depths and all(d is None for d in depths)
+
+
+def test_flow_only_path_bounds_by_the_static_depths_road(
+        tiny_bundle: Path, moving_frames: list, monkeypatch: pytest.MonkeyPatch) -> None:
+    """With the road's bound (the default) the flow-only test waits for the static net: it gets that
+    depth's road plane (`road_hint`), never the depth itself, and its mask is estimate_motion's with it."""
+    from dimde_infer.engine import scale_intrinsics
+    from dimde_infer.motion import road_hint
+    log: list = []
+    depths: list = []
+    roads: list = []
+    _spy_motion(monkeypatch, log, depths, roads)
+    import dimde_infer.engine as engine_mod
+    from dimde_infer.ground import GroundFit
+    plane = GroundFit(normal=(0.0, 0.999, 0.0447), height=1.0, inlier_share=1.0, candidates=100)
+    fits: list = []       # the tiny net's depth has no road: every fit gives this plane, on the depth passed
+    monkeypatch.setattr(engine_mod, "fit_ground", lambda d, *a, **kw: (fits.append(d.copy()), plane)[1])
+    eng = _engine(tiny_bundle, iterations=2)
+    assert eng.cfg.motion.ground_bound.enabled and not eng.cfg.motion_depth
+    static = eng.sessions["static_net"] = _Counted(eng.sessions["static_net"], "static", log)
+    for k in (1, 2, 3):
+        before = static.calls
+        a = eng.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
+        assert static.calls == before + 1 and log[-2:] == ["static", "motion"]
+        g = eng.geometry
+        small = cv2.resize(moving_frames[k], (g.width, g.height), interpolation=cv2.INTER_LINEAR)
+        depth = _static(eng, small)[1][0, 0]
+        K = eng.default_intrinsics(*moving_frames[k].shape[:2])
+        K_net = scale_intrinsics(K, moving_frames[k].shape[:2], (g.height, g.width))
+        np.testing.assert_array_equal(fits[-1], depth)               # the plane is fitted to the static depth
+        hint = road_hint(depth, K_net, plane, eng.cfg.motion.ground_bound.road_tol)
+        got = roads[-1]
+        assert got is not None and got.normal == plane.normal
+        np.testing.assert_array_equal(got.road, hint.road)
+        ref = estimate_motion(moving_frames[k - 1], moving_frames[k], K, MotionConfig(), road=hint)
+        np.testing.assert_array_equal(a.labels, ref.labels)
     assert depths and all(d is None for d in depths)
 
 
@@ -488,8 +533,9 @@ def test_dynamic_net_runs_on_the_objects_box_with_a_dynamic_size_bundle(moving_f
     bundle = load_bundle(None)                  # the shipped default: exported with --dynamic-size
     assert bundle.manifest.dynamic_size
     prev, cur = moving_frames[1], moving_frames[2]
-    eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False, motion_depth=False))
-    p = eng.prepare(cur, prev_bgr=prev)       # the flow-only path computes the mask in prepare
+    eng = DepthEngine(bundle, EngineConfig(threads=1, iterations=0, use_dsa=False, motion_depth=False,
+                                           motion=UNBOUNDED))
+    p = eng.prepare(cur, prev_bgr=prev)       # without the road's bound the mask comes with prepare
     H, W = eng.geometry.height, eng.geometry.width        # the net size for this source's aspect
     (obj,) = p.motion.objects
     rec = _Recorder(eng.sessions["dynamic_net"])
@@ -550,7 +596,7 @@ def test_resize_motion_rescales_flow_labels_and_objects() -> None:
 
 def test_motion_runs_at_twice_the_net_size_for_large_sources(tiny_bundle: Path, moving_frames: list) -> None:
     big = [cv2.resize(f, None, fx=2, fy=2, interpolation=cv2.INTER_LINEAR) for f in moving_frames]
-    eng = _engine(tiny_bundle, iterations=0, motion_depth=False)   # the mask comes with prepare
+    eng = _engine(tiny_bundle, iterations=0, motion_depth=False, motion=UNBOUNDED)   # the mask comes with prepare
     g = eng.geometry
     assert eng.motion_size(big[0].shape[:2]) == (2 * g.height, 2 * g.width)
     assert eng.motion_size(moving_frames[0].shape[:2]) == (g.height, g.width)

@@ -78,3 +78,44 @@ def test_a_static_point_nearer_than_the_road_is_never_flagged(margin: float) -> 
     flow[pole] = np.stack([F * x / (z + 1) + K[0, 2] - u[pole], F * y / (z + 1) + K[1, 2] - v[pole]], -1)
     on, _ = _score(flow, grey, MotionConfig(ground_bound=GroundBoundConfig(margin=margin)))
     assert (on[pole[0].start + 4:pole[0].stop - 4, pole[1].start + 4:pole[1].stop - 4] > 1).mean() < 0.01
+
+
+def _floor(flow: np.ndarray, grey: np.ndarray, hint, cfg: GroundBoundConfig) -> np.ndarray | None:
+    """`ground_floor` on 4-px blocks of an exact scene with the true pose."""
+    from dimde_infer.motion.ground_bound import ground_floor
+    from dimde_infer.motion.residual import _blocks
+    from dimde_infer.motion.rigid import _rotated_rays
+    ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, 1.0]))
+    b = _blocks(flow, grey, 4)
+    m = _rotated_rays(np.eye(3), b.x, b.y)    # K R K^-1 = I with R = I: m = (x, y, 1)
+    return ground_floor(b.x2 - m[0], b.y2 - m[1], m, (m[0], m[1]), b.x, b.y, K, ego, 4, 0.04 * W, cfg, hint,
+                        b.texture, 1.0)
+
+
+def test_a_depth_maps_road_sets_the_bound_at_any_scale() -> None:
+    """With a RoadHint (a depth map's plane and road pixels) the bound is the road's own parallax x (1 -
+    margin), whatever the depth's scale: only the normal and which pixels are road are taken from it."""
+    from dimde_infer.ground import GroundFit
+    from dimde_infer.motion import road_hint
+    flow, grey = _scene()
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ry = (v - K[1, 2]) / F
+    depth = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0).astype(np.float32)
+    cfg = GroundBoundConfig(margin=0.25)
+    floors = []
+    for scale in (1.0, 3.0):
+        fit = GroundFit(normal=(0.0, 1.0, 0.0), height=CAMERA_HEIGHT * scale, inlier_share=1.0, candidates=1000)
+        hint = road_hint(depth * np.float32(scale), K, fit, 0.08)
+        assert hint is not None and hint.road[100, 50] == 1.0 and hint.road[10, 50] == 0.0
+        floors.append(_floor(flow, grey, hint, cfg))
+    np.testing.assert_allclose(floors[0], floors[1], rtol=1e-4, atol=1e-4)
+    # the road's own parallax along the half-line from the FOE, at a block on the road
+    i, j = 24, 20                                   # block centre (x, y) = (81.5, 97.5) px
+    x, y = 4 * j + 1.5, 4 * i + 1.5
+    z = CAMERA_HEIGHT * F / (y - K[1, 2])
+    road_px = np.hypot(x - K[0, 2], y - K[1, 2]) * (1.0 / (z + 1.0))   # |x - x_prev| of a road point
+    rho = 0.75 / z                                  # (1 - margin) x the road's inverse depth
+    expected = np.hypot(x - K[0, 2], y - K[1, 2]) * rho / (1.0 + rho)
+    assert floors[0][i, j] == pytest.approx(expected, rel=0.03)
+    assert floors[0][i, j] < road_px                # the road itself stays on the feasible side
+    assert road_hint(depth, K, None, 0.08) is None

@@ -76,6 +76,7 @@ from .ego import _apply_homography, _cross, _depth_signs, _grid_correspondences,
 from .residual import _Blocks, _Residual, _aperture_norm, _blocks, _half_line_offset, _residual_blocks, _rigid_residual, _structure_tensor, _upsample, ego_residual, half_line_distance  # noqa: F401
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth, occluded_in_previous  # noqa: F401
 from .photometric import _brightness_offset, _channel_max, _half_sample_error, _half_sample_range, _rigid_warps, _screened_boxes, _window_error, photo_threshold, photometric_residual  # noqa: F401
+from .ground_bound import RoadHint, road_hint  # noqa: F401
 from .segment import _kernel, motion_channels, resize_labels, resize_motion, motion_threshold, objects_from_labels, reference_index, refine_with_depth, segment_objects  # noqa: F401
 
 
@@ -113,7 +114,7 @@ def motion_front(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: 
 
 def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
                     estimator: FlowEstimator | None = None, depth: np.ndarray | None = None,
-                    front: MotionFront | None = None) -> MotionResult:
+                    front: MotionFront | None = None, road: RoadHint | None = None) -> MotionResult:
     """Moving objects of the current frame from (previous, current) uint8 BGR [H, W, 3] and K 3x3 (pixels).
 
     Frame 0 of a video has no previous frame: pass frame 1 as `prev_bgr` (see `reference_index`); the
@@ -131,6 +132,8 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     rigid flow (px).
 
     `front`: this pair's `motion_front`, computed earlier (same result; its ego is copied, not changed).
+    `road`: the road plane of a depth map of this frame (`ground_bound.road_hint`, any size) for the
+    road's bound on static parallax without `depth`; else the bound's plane comes from the flow.
     """
     t0 = time.perf_counter()
     prev_g, cur_g = to_gray(prev_bgr), to_gray(cur_bgr)
@@ -148,7 +151,7 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     flow, ego = front.flow, replace(front.ego)
     t2 = time.perf_counter()
     step = max(1, cfg.residual_step)
-    r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr))
+    r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr), road)
     ego.photo_threshold = None
     if r.photo is not None:
         # with depth the photometric test decides: the flow test added false alarms at depth edges (where

@@ -30,6 +30,10 @@ class GroundBoundConfig:
     max_tilt: float = 25.0        # ... with its normal within this of the camera's down axis ...
     max_roll: float = 3.0         # ... and leaning sideways by at most this (camera roll and camber; a
                                   # street's walls pulled a free fit to 23 degrees of roll)
+    # with a RoadHint (a depth map's road plane): its offset from at least this many textured road blocks
+    min_road_blocks: int = 20
+    min_ray: float = 0.02         # ... at least this far below the horizon (n . K^-1 x)
+    road_tol: float = 0.08        # ... the depth's pixels within this many camera heights of its plane
 
 
 @dataclass(frozen=True)

@@ -8,19 +8,62 @@ ahead pulling away slowly from a static point farther away; below the horizon th
 flow that falls short of the road's parallax at its own pixel is a mover (Sawhney 1994, "3D geometry from
 planar parallax"; Irani & Anandan 1998).
 
-The road plane comes from the flow itself: each block's inverse depth along its epipolar line (units of
-|t| = 1, from the essential matrix) back-projects to a point cloud whose lower part the RANSAC road fit
-of `dimde_infer.ground` explains. Its normal is scale-free and its offset is in the same |t| units as the
-parallax, so no depth net is needed and the test runs in the flow-only path. Where no plane passes the
-fit (no road in view, the camera barely moving) there is no bound and the half-line test is as before.
+The road plane, in the parallax's units (|t| = 1, from the essential matrix):
+- with a `RoadHint` (the runtime: the plane fitted to the static net's depth, and which pixels lie on
+  it), its normal, which is scale-free, and its offset from the flow of the road's own textured blocks
+  (a median of inverse depth over n . K^-1 x). Only the net's road is used, never its depth of objects;
+  real roads are too bare for flow alone (the Udacity clip: a plane from the flow in 4% of its frames);
+- without one, from the flow itself: each block's inverse depth along its epipolar line back-projects to
+  a point cloud whose lower part the RANSAC road fit of `dimde_infer.ground` explains.
+Where neither gives a plane (no road in view, the camera barely moving) there is no bound and the
+half-line test is as before.
 """
 from __future__ import annotations
 
+from dataclasses import dataclass
+
+import cv2
 import numpy as np
 
 from dimde_infer.ground import GroundConfig, GroundFit, fit_ground
 
 from .config import EgoMotion, GroundBoundConfig
+from .screen import height_above_road
+
+
+@dataclass(frozen=True)
+class RoadHint:
+    """A road plane seen in a depth map: its unit normal (camera frame, pointing down; any depth scale)
+    and the share of each pixel's neighbourhood on it, float32 [H, W] in 0..1 (the depth's size)."""
+
+    normal: tuple[float, float, float]
+    road: np.ndarray
+
+
+def road_hint(depth: np.ndarray, K: np.ndarray, fit: GroundFit | None, tol: float) -> RoadHint | None:
+    """The hint of plane `fit` in depth float32 [H, W] (K 3x3 in its pixels): pixels within tol camera
+    heights of the plane are road; None without a plane."""
+    if fit is None:
+        return None
+    rows, cols = np.nonzero(np.isfinite(depth) & (depth > 0))
+    road = np.zeros(depth.shape, np.float32)
+    road[rows, cols] = np.abs(height_above_road(depth, K, fit, rows, cols)) < tol
+    return RoadHint(fit.normal, road)
+
+
+def _hint_height(hint: RoadHint, inv: np.ndarray, ray: np.ndarray, trusted: np.ndarray, texture: np.ndarray | None,
+                 cfg: GroundBoundConfig, min_texture: float) -> float | None:
+    """The hint's plane offset in units of |t| from the flow's inverse depth inv [h, w] (NaN unknown) on
+    the road's textured blocks below the horizon (ray = n . K^-1 x) whose flow DIS follows (`trusted`,
+    bool [h, w]); None with too few of them."""
+    hb, wb = inv.shape
+    road = cv2.resize(hint.road, (wb, hb), interpolation=cv2.INTER_AREA) > 0.75
+    sel = road & trusted & np.isfinite(inv) & (ray > cfg.min_ray)
+    if texture is not None:
+        sel &= texture >= min_texture
+    if int(sel.sum()) < cfg.min_road_blocks:
+        return None
+    return float(np.median(ray[sel] / inv[sel]))
 
 
 def fit_config(cfg: GroundBoundConfig) -> GroundConfig:
@@ -55,32 +98,47 @@ def road_plane(inv: np.ndarray, x: np.ndarray, y: np.ndarray, K: np.ndarray, ste
     return fit_ground(depth, Kb, None, fit_config(cfg))
 
 
+def _ray(normal: tuple[float, float, float], x: np.ndarray, y: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """n . K^-1 (x, y, 1) at pixels x, y (float32 like x): > 0 below the plane's horizon."""
+    n = np.asarray(normal, dtype=np.float32)
+    return n[0] * (x - K[0, 2]) / K[0, 0] + n[1] * (y - K[1, 2]) / K[1, 1] + n[2]
+
+
 def ground_floor(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarray, np.ndarray],
                  q: tuple[np.ndarray, np.ndarray], x: np.ndarray, y: np.ndarray, K: np.ndarray, ego: EgoMotion,
-                 step: int, max_px: float, cfg: GroundBoundConfig) -> tuple[np.ndarray | None, GroundFit | None]:
+                 step: int, max_px: float, cfg: GroundBoundConfig, hint: RoadHint | None = None,
+                 texture: np.ndarray | None = None, min_texture: float = 0.0) -> np.ndarray | None:
     """Least distance (px) along the static half-line from q that a static point of each block can lie at
-    (float32 like dx; 0 where the road gives no bound), and the plane; (None, None) without one.
+    (float32 like dx; 0 where the road gives no bound); None without a road plane.
 
     dx, dy: parallax after removing the rotation (px); m: the rotated rays K R K^-1 x (homogeneous);
     q: their image (the position of a point at infinity); x, y: block centres (pixels); max_px: the
-    largest parallax (px) DIS follows (`MotionConfig.max_parallax_frac` x the width)."""
+    largest parallax (px) DIS follows (`MotionConfig.max_parallax_frac` x the width); hint: the road
+    plane of a depth map (else the plane comes from the flow); texture: the blocks' gradient strength
+    (grey levels / px), the road's blocks below min_texture left out of the hint's offset."""
     if not cfg.enabled or ego.t is None:
-        return None, None
+        return None
     kt = (K @ ego.t).astype(np.float32)
     if kt[2] <= 1e-6:                   # not moving forward: the road's parallax bound is not used
-        return None, None
+        return None
     sx, sy = kt[0] - kt[2] * q[0], kt[1] - kt[2] * q[1]
     norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
     along = (dx * sx + dy * sy) / norm
     inv = flow_inverse_depth(along, norm, m[2], float(kt[2]))
-    plane = road_plane(inv, x, y, K, step, cfg)
-    if plane is None:
-        return None, None
-    n = np.asarray(plane.normal, dtype=np.float32)
-    ray = n[0] * (x - K[0, 2]) / K[0, 0] + n[1] * (y - K[1, 2]) / K[1, 1] + n[2]     # n . K^-1 x
-    rho = np.maximum(ray, 0.0) / np.float32(plane.height) * np.float32(1.0 - cfg.margin)
+    height = normal = None
+    if hint is not None:
+        normal = hint.normal
+        trusted = np.hypot(dx, dy) <= max_px
+        height = _hint_height(hint, inv, _ray(normal, x, y, K), trusted, texture, cfg, min_texture)
+    if height is None:
+        plane = road_plane(inv, x, y, K, step, cfg)
+        if plane is None:
+            return None
+        normal, height = plane.normal, plane.height
+    ray = _ray(normal, x, y, K)
+    rho = np.maximum(ray, 0.0) / np.float32(height) * np.float32(1.0 - cfg.margin)
     rho_p = rho / m[2]
     floor = rho_p * norm / (1.0 + rho_p * kt[2])          # the road's position on the half-line (px)
     # too small to measure (near the horizon) or too large for DIS to follow (the image bottom)
     floor = np.where((floor >= cfg.min_parallax_px) & (floor <= max_px), floor, 0.0)
-    return floor.astype(np.float32), plane
+    return floor.astype(np.float32)

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from .config import EgoMotion, MotionConfig
-from .ground_bound import ground_floor
+from .ground_bound import RoadHint, ground_floor
 from .photometric import photometric_residual
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
 
@@ -59,11 +59,12 @@ class _Residual(NamedTuple):
 
 def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
                      depth: np.ndarray | None = None,
-                     images: tuple[np.ndarray, np.ndarray] | None = None) -> _Residual:
+                     images: tuple[np.ndarray, np.ndarray] | None = None, road: RoadHint | None = None) -> _Residual:
     """Residual, static parallax (px), texture and (with depth and images) photometric error on blocks.
 
     images: (previous, current) uint8 BGR or grey frames for the photometric test. Sets ego.depth_scale
     (None unless `depth`, float [H, W] of any scale, <= 0 or NaN = unknown, was used) and its companions.
+    road: a depth map's road plane for the road's parallax bound (`ground_bound`; without depth only).
     """
     h, w = flow.shape[:2]
     step = max(1, cfg.residual_step)
@@ -87,8 +88,8 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
         elif ego.mode == "rotation":
             rx, ry = dx, dy
         else:
-            floor, _ = ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
-                                    cfg.ground_bound)
+            floor = ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
+                                 cfg.ground_bound, road, b.texture, cfg.min_texture)
             ego.ground_bound = floor is not None
             rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor)
     res = _aperture_norm(rx, ry, b.tensor)
