@@ -281,5 +281,5 @@ def test_shipped_box_labels_are_well_formed() -> None:
     import json as _json
     labels = _json.loads((Path(__file__).parent / "data" / "udacity_solidWhiteRight_boxes.json").read_text())
     boxes = [b for f in labels["frames"].values() for b in f]
-    assert len(labels["frames"]) == 4 and sum(b.get("main", False) for b in boxes) == 8
+    assert len(labels["frames"]) == 7 and sum(b.get("main", False) for b in boxes) == 14
     assert all(0 <= b["box"][0] < b["box"][2] <= 960 and 0 <= b["box"][1] < b["box"][3] <= 540 for b in boxes)
