@@ -61,8 +61,8 @@ def test_flat_rule_drops_a_marking() -> None:
     labels[80:86, 20:60] = 1         # a patch of road: a marking or a shadow
     labels[40:70, 145:175] = 2       # the box
     objects = objects_from_labels(labels)
-    off = screen_objects(labels, objects, depth, K, ScreenConfig(flat_height=0.0), plane=LEVEL)
-    assert len(off.objects) == 2     # flat_height 0: the rule is off
+    off = screen_objects(labels, objects, depth, K, ScreenConfig(flat_height=0.0, trim_road=0.0), plane=LEVEL)
+    assert len(off.objects) == 2     # flat_height 0: the rule is off (and the road trim, which would take it)
     on = screen_objects(labels, objects, depth, K, ScreenConfig(), plane=LEVEL)
     assert on.dropped["flat"] == 1 and len(on.objects) == 1 and on.labels[82, 30] == 0
     assert on.labels[55, 160] > 0    # the box rises above the road and stays
@@ -80,3 +80,28 @@ def test_snap_to_road_replaces_only_road_pixels() -> None:
     assert np.allclose(out[road], depth[road], rtol=1e-4)       # the road back on the exact plane
     assert np.array_equal(out[40:60, 150:170], noisy[40:60, 150:170])  # the box is left alone
     assert np.array_equal(out[:40], noisy[:40])                   # sky and above the horizon untouched
+
+
+def test_kept_objects_lose_their_road_pixels() -> None:
+    """DIS smears a mover's flow onto the road below it: the kept object keeps its body, loses the road
+    (and an object that is all road after the flat rule's percentile is gone, the rest relabelled)."""
+    depth = _street()
+    labels = np.zeros((H, W), np.int32)
+    foot = int(np.ceil(K[1, 2] + K[1, 1] * 1.5 / 12.0))
+    labels[40:foot + 12, 145:175] = 1     # the box and the road below it
+    labels[40:foot + 12, 200:230] = 2     # a blob of road whose upper part is the far backdrop (60 m)
+    labels[40:70, 60:90] = 3              # nothing but the backdrop above the horizon and road below
+    objects = objects_from_labels(labels)
+    on = screen_objects(labels, objects, depth, K, ScreenConfig(flat_height=0.0), plane=LEVEL)
+    assert on.labels[50, 160] > 0 and (on.labels[foot + 2:foot + 12, 145:175] == 0).all()
+    assert sorted(np.unique(on.labels).tolist()) == list(range(len(on.objects) + 1))   # dense 1..k
+    for o in on.objects:                                                              # boxes recounted
+        ys, xs = np.nonzero(on.labels == o.label)
+        assert o.area == ys.size and o.bbox == (xs.min(), ys.min(), xs.max(), ys.max())
+    off = screen_objects(labels, objects, depth, K, ScreenConfig(flat_height=0.0, trim_road=0.0), plane=LEVEL)
+    assert (off.labels[foot + 2:foot + 12, 145:175] > 0).all()                        # 0 = off
+    road_only = np.zeros((H, W), np.int32)
+    road_only[foot + 2:foot + 12, 20:60] = 1
+    gone = screen_objects(road_only, objects_from_labels(road_only), depth, K,
+                          ScreenConfig(flat_height=0.0), plane=LEVEL)
+    assert gone.objects == [] and not gone.labels.any()

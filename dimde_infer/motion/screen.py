@@ -9,7 +9,9 @@ facts of driving scenes sort them out, once the road plane n . X = h is fitted i
 - a mover stands on the ground: the lowest row of its blob lies below the horizon, the image of the
   plane's vanishing line (row v_h(u) where n . K^-1 [u, v, 1] = 0);
 - a mover rises above the ground: the height of its pixels above the road, (h - n . X) / h in units
-  of the camera height, reaches more than a marking's or a shadow's (about 0) at its upper pixels.
+  of the camera height, reaches more than a marking's or a shadow's (about 0) at its upper pixels;
+- and what lies on the road is not part of it: a kept object loses its pixels within `trim_road` camera
+  heights of the plane (the road the flow smeared it onto, its shadow, the markings beside it).
 
 Without a fitted plane (no road in view, or a depth the fit does not trust) nothing is dropped. Everything is computed at the size of the labels (the net size at run time).
 """
@@ -22,7 +24,7 @@ import numpy as np
 from dimde_infer.ground import GroundConfig, GroundFit, backproject, fit_ground
 
 from .config import MotionObject, MotionResult
-from .segment import keep_objects
+from .segment import keep_objects, objects_from_labels
 
 
 @dataclass(frozen=True)
@@ -35,6 +37,9 @@ class ScreenConfig:
     flat_percentile: float = 90.0  # ... measured at this percentile of its pixels' heights
     snap_road: float = 0.08        # depth-aware masks: road pixels (within this many camera heights of the
                                    # plane) take the plane's exact depth for the rigid test; 0 = off
+    # kept objects lose their pixels within this many camera heights of the plane (DIS smears a mover's
+    # flow onto the road below it; tune seeds: mixed-scenario precision 0.53 -> 0.85); 0 = off
+    trim_road: float = 0.08
     # the road-plane fit (its camera_height / momentum are not used here: only the plane is); strict
     # only and up to 25 degrees of tilt: screening was tuned on those planes (Udacity clip: outside-the-
     # cars mask 0.38% with them, 1.21% at the metric fit's 10 degrees), and no plane means nothing is dropped
@@ -129,7 +134,29 @@ def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.nd
                     continue
         keep.append(ob.label)
     new, kept = keep_objects(labels, objects, keep)
+    if plane is not None and cfg.trim_road > 0 and kept:
+        new, kept = _trim_road(new, depth, K, plane, cfg.trim_road)
     return ScreenResult(new, kept, plane, dropped)
+
+
+def _trim_road(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, plane: GroundFit,
+               tol: float) -> tuple[np.ndarray, list[MotionObject]]:
+    """Labels int32 [H, W] without the object pixels whose depth lies within tol camera heights of the
+    road plane, relabelled 1..k (an object left with no pixel is gone), and their objects."""
+    rows, cols = np.nonzero(labels > 0)
+    d = depth[rows, cols]
+    ok = np.isfinite(d) & (d > 0)
+    on_road = np.zeros(rows.shape, bool)
+    on_road[ok] = np.abs(height_above_road(depth, K, plane, rows[ok], cols[ok])) < tol
+    if not on_road.any():
+        return labels, objects_from_labels(labels)
+    out = labels.copy()
+    out[rows[on_road], cols[on_road]] = 0
+    present = [int(v) for v in np.unique(out) if v > 0]
+    lut = np.zeros(int(labels.max()) + 1, dtype=np.int32)
+    lut[present] = np.arange(1, len(present) + 1, dtype=np.int32)
+    out = lut[out]
+    return out, objects_from_labels(out)
 
 
 def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> MotionResult:
