@@ -225,6 +225,9 @@ class PreparedFrame:
     flags: list[str]
     clock: StageClock
     road: RoadDirection | None = None    # the road's vanishing point, when the road-plane scale is on
+    # the net geometry this frame was prepared for: `infer` uses it, never the engine's current one, which
+    # the prepare thread may already have moved on to the next frame's (a folder of mixed-size images)
+    geometry: NetGeometry | None = None
 
 
 class DepthEngine:
@@ -335,11 +338,12 @@ class DepthEngine:
 
     def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray, clock: StageClock,
                 depth: np.ndarray | None = None, front: MotionFront | None = None,
-                road: RoadHint | None = None) -> MotionResult | None:
+                road: RoadHint | None = None, net: NetGeometry | None = None) -> MotionResult | None:
         """Flow and moving objects from motion-size BGR frames, returned at the net size (None without
         a previous frame); depth float32 [H, W] (net size, metres, any global scale) turns on the
         depth-aware motion path; front: the pair's flow and ego-motion, timed where they were computed;
-        road: the static depth's road plane for the flow-only test's road bound."""
+        road: the static depth's road plane for the flow-only test's road bound; net: the geometry the
+        frame was prepared for (default: the engine's current one, right in `prepare`)."""
         if prev_img is None:
             return None
         hw = img.shape[:2]
@@ -347,7 +351,8 @@ class DepthEngine:
             depth = cv2.resize(depth, (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
         res = estimate_motion(prev_img, img, K_motion, self.cfg.motion, self._flow, depth=depth, front=front,
                               road=road)
-        res = resize_motion(res, (self.geometry.height, self.geometry.width))
+        g = self.geometry if net is None else net
+        res = resize_motion(res, (g.height, g.width))
         front_ms = res.timings.get("flow", 0.0) + (res.timings.get("ego", 0.0) if front is not None else 0.0)
         if front is None:
             clock.add("flow", front_ms)
@@ -475,23 +480,26 @@ class DepthEngine:
         if self.cfg.ground.enabled and self.cfg.ground.use_travel:
             road = road_direction(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), K_src, self.cfg.ground.horizon)
             clock.lap("horizon")
-        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, front, flags, clock, road)
+        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, front, flags, clock, road,
+                             g)
 
     def infer(self, p: "PreparedFrame") -> FrameResult:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
         clock, flags, x, motion = p.clock, list(p.flags), p.x, p.motion
+        net = self.geometry if p.geometry is None else p.geometry
         clock.resume()
         static = self._static(x, clock, flags)
         K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], x.shape[2:])
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
-            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front)
+            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front, net=net)
         elif p.front is not None and motion is None:
             # flow only, bounded by the road: the plane of the static depth (its road, never its objects);
             # a motion already there (an evaluation's oracle labels) is kept
             hint = None if static is None else self._road_hint(static[1][0, 0], K_net)
-            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, front=p.front, road=hint)
+            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, front=p.front, road=hint,
+                                  net=net)
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
             motion = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
             clock.lap("screen")
@@ -512,7 +520,7 @@ class DepthEngine:
             clock.lap("bonnet")
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion)
-        depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags)
+        depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags, net)
         scale, temporal = 1.0, None
         if depth_net is None:
             self._fusion.reset()         # the carried depths would skip this frame
@@ -536,7 +544,7 @@ class DepthEngine:
             background = None if background is None else background * np.float32(scale)
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
         return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
-                            flags, clock, ground, background, temporal)
+                            flags, clock, ground, background, temporal, net)
 
     def _fuse(self, depth: np.ndarray, background: np.ndarray | None, motion: MotionResult | None,
               K_net: np.ndarray, vehicle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
@@ -568,14 +576,14 @@ class DepthEngine:
         return outs
 
     def _net_depth(self, x: np.ndarray, static: list[np.ndarray] | None, motion: MotionResult | None,
-                   clock: StageClock, flags: list[str],
+                   clock: StageClock, flags: list[str], g: NetGeometry,
                    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
         """Depth [H, W], the depth before objects were composited (None without objects), sigma [h, w] at
         the net size (metres), object scales, labels used; None on NaN.
 
-        static: this frame's static net outputs (`_static`), None when they were not finite.
+        static: this frame's static net outputs (`_static`), None when they were not finite; g: the
+        geometry the frame was prepared for.
         """
-        g = self.geometry
         if static is None:
             return None, None, None, [], None
         _disp, depth, depth_lr, context, hidden = static
@@ -613,7 +621,7 @@ class DepthEngine:
                 sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,
                 scales: list[Any], scale: float, flags: list[str], clock: StageClock,
                 ground: Mapping[str, Any] | None = None, background: np.ndarray | None = None,
-                temporal: Mapping[str, Any] | None = None) -> FrameResult:
+                temporal: Mapping[str, Any] | None = None, net: NetGeometry | None = None) -> FrameResult:
         """Upsample the net-size maps to the source size and package the FrameResult.
 
         background: the net-size depth before the objects were composited; then the objects are
@@ -645,7 +653,8 @@ class DepthEngine:
                 labels = nearest_labels(labels, inside)
             mask = (labels > 0).astype(np.uint8)
         clock.lap("upsample")
-        objects = object_infos(motion, scales, (self.geometry.height, self.geometry.width), src_hw,
+        g = self.geometry if net is None else net
+        objects = object_infos(motion, scales, (g.height, g.width), src_hw,
                                labels_net is not None, labels if inside is not None else None)
         timings = {k: v for k, v in clock.ms.items() if not k.startswith("_")}
         timings["total"] = clock.busy_ms()

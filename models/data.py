@@ -301,8 +301,8 @@ class AugmentConfig:
 def exposure(images: list[np.ndarray], rng: np.random.Generator, cfg: AugmentConfig) -> list[np.ndarray]:
     """Random exposure gain (clipped at white) and gamma, the same draw for the triplet, on RGB float32
     [H, W, 3] in [0, 1]; the images unchanged when not drawn."""
-    if rng.random() >= cfg.exposure_prob:
-        return images
+    if cfg.exposure_prob <= 0 or rng.random() >= cfg.exposure_prob:   # off: no draw, so older recipes'
+        return images                                                  # later random draws are unchanged
     gain = float(np.exp(rng.uniform(-np.log(cfg.max_exposure), np.log(cfg.max_exposure))))
     gamma = float(np.exp(rng.uniform(-np.log(cfg.max_gamma), np.log(cfg.max_gamma))))
     return [np.power(np.clip(im * gain, 0.0, 1.0), gamma).astype(np.float32) for im in images]

@@ -722,3 +722,22 @@ def test_written_labels_take_the_nearest_object_and_thin_objects_stay() -> None:
     assert kept.sum() >= 0.5 * bilinear.sum() > 0
     near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)
     assert not (kept & ~(cv2.resize(near, (640, 192), interpolation=cv2.INTER_NEAREST) > 0)).any()
+
+
+def test_infer_uses_the_geometry_its_frame_was_prepared_for(moving_frames: list) -> None:
+    """The pipeline prepares frame n + 1 while frame n is on the nets: a folder of mixed-size images under
+    --fit aspect must not give frame n the next frame's net size (the flow-only mask now runs in infer)."""
+    from dimde_infer.bundle import load_bundle
+    eng = DepthEngine(load_bundle(None), EngineConfig(threads=1, iterations=0, fit="aspect"))
+    wide = moving_frames[2]
+    tall = cv2.resize(wide, (wide.shape[1], 2 * wide.shape[0]))
+    alone = eng.run(wide, prev_bgr=moving_frames[1])
+    eng.reset()
+    p_wide = eng.prepare(wide, prev_bgr=moving_frames[1])
+    g_wide = eng.geometry
+    eng.prepare(tall, prev_bgr=cv2.resize(moving_frames[1], (tall.shape[1], tall.shape[0])))
+    assert eng.geometry != g_wide and p_wide.geometry == g_wide       # the engine has moved on
+    r = eng.infer(p_wide)
+    assert r.depth.shape == wide.shape[:2] and r.labels.shape == wide.shape[:2]
+    np.testing.assert_array_equal(r.labels, alone.labels)
+    np.testing.assert_allclose(r.depth, alone.depth, rtol=1e-5)

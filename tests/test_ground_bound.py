@@ -92,12 +92,19 @@ def _floor(flow: np.ndarray, grey: np.ndarray, hint, cfg: GroundBoundConfig) -> 
                         b.texture, 1.0)
 
 
-def test_a_depth_maps_road_sets_the_bound_at_any_scale() -> None:
+def test_a_depth_maps_road_sets_the_bound_at_any_scale(monkeypatch: pytest.MonkeyPatch) -> None:
     """With a RoadHint (a depth map's plane and road pixels) the bound is the road's own parallax x (1 -
-    margin), whatever the depth's scale: only the normal and which pixels are road are taken from it."""
+    margin), whatever the depth's scale: only the normal and which pixels are road are taken from it,
+    the offset from the flow (the flow's own plane fit is not used)."""
     from dimde_infer.ground import GroundFit
-    from dimde_infer.motion import road_hint
+    from dimde_infer.motion import RoadHint, ground_bound, road_hint
     flow, grey = _scene()
+    free = _floor(flow, grey, None, GroundBoundConfig(margin=0.25))      # the plane from the flow alone
+
+    def no_flow_plane(*_a: object, **_k: object) -> None:
+        raise AssertionError("the flow's own plane was fitted although the hint has a road")
+
+    monkeypatch.setattr(ground_bound, "road_plane", no_flow_plane)
     v, u = np.mgrid[0:H, 0:W].astype(np.float64)
     ry = (v - K[1, 2]) / F
     depth = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0).astype(np.float32)
@@ -109,6 +116,11 @@ def test_a_depth_maps_road_sets_the_bound_at_any_scale() -> None:
         assert hint is not None and hint.road[100, 50] == 1.0 and hint.road[10, 50] == 0.0
         floors.append(_floor(flow, grey, hint, cfg))
     np.testing.assert_allclose(floors[0], floors[1], rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(floors[0], free, atol=0.02)                # the same road either way
+    a = np.radians(4.0)                  # a hint whose plane is pitched: its normal is the one used
+    pitched = GroundFit(normal=(0.0, float(np.cos(a)), float(np.sin(a))), height=1.0, inlier_share=1.0, candidates=9)
+    tilted = _floor(flow, grey, RoadHint(pitched.normal, hint.road), cfg)
+    assert tilted is not None and np.abs(tilted - floors[0]).max() > 0.2
     # the road's own parallax along the half-line from the FOE, at a block on the road
     i, j = 24, 20                                   # block centre (x, y) = (81.5, 97.5) px
     x, y = 4 * j + 1.5, 4 * i + 1.5

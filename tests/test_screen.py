@@ -105,3 +105,9 @@ def test_kept_objects_lose_their_road_pixels() -> None:
     gone = screen_objects(road_only, objects_from_labels(road_only), depth, K,
                           ScreenConfig(flat_height=0.0), plane=LEVEL)
     assert gone.objects == [] and not gone.labels.any()
+    road_only[40:70, 145:175] = 2        # beside it, the box: object 1 goes, the box becomes 1
+    both = screen_objects(road_only, objects_from_labels(road_only), depth, K,
+                          ScreenConfig(flat_height=0.0), plane=LEVEL)
+    assert [o.label for o in both.objects] == [1] and both.labels[50, 160] == 1
+    assert not both.labels[foot + 2:foot + 12, 20:60].any()
+    assert both.objects[0].area == int((both.labels == 1).sum())

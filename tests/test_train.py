@@ -225,16 +225,19 @@ def test_exposure_augmentation_clips_the_nets_inputs_only(gt_seq):
     outs = [ds[(3, k)] for k in range(8)]
     assert all(torch.equal(o["target"], a["target"]) for o in outs)       # losses see the original
     for o in outs:                                                         # one gain for the triplet
-        ratio = [float(o[f"{n}_aug"].sum() / a[n].sum()) for n in ("prev", "target", "next")]
-        dark = [float((o[f"{n}_aug"] / a[n].clamp(min=1e-3))[a[n] < 0.2].median()) for n in ("prev", "target")]
-        assert dark[0] == pytest.approx(dark[1], rel=1e-3) and min(ratio) > 0
+        dark = [float((o[f"{n}_aug"] / a[n].clamp(min=1e-3))[a[n] < 0.2].median()) for n in ("prev", "target", "next")]
+        assert dark[0] == pytest.approx(dark[1], rel=1e-3) and dark[0] == pytest.approx(dark[2], rel=1e-3)
+    assert max(abs(np.log(float((o["target_aug"] / a["target"].clamp(min=1e-3))[a["target"] < 0.2].median())))
+               for o in outs) > np.log(1.2)                                # the gain varies between draws
     white = max(float((o["target_aug"] >= 1.0).float().mean()) for o in outs)
     assert white > 5 * float((a["target"] >= 1.0).float().mean()) + 0.01  # bright draws saturate
     rng = np.random.default_rng(0)
     im = [np.full((4, 4, 3), 0.25, np.float32)]
     g = exposure(im, rng, replace(AugmentConfig.off(), exposure_prob=1.0, max_exposure=1.0, max_gamma=2.0))[0]
     assert 0.25 ** 2 - 1e-6 <= float(g[0, 0, 0]) <= 0.25 ** 0.5 + 1e-6   # gamma alone in its range
-    assert exposure(im, rng, AugmentConfig.off())[0] is im[0]             # not drawn: unchanged
+    state = rng.bit_generator.state
+    assert exposure(im, rng, AugmentConfig.off())[0] is im[0]             # off: unchanged, and no draw
+    assert rng.bit_generator.state == state
     with pytest.raises(InputError):
         AugmentConfig(max_exposure=0.5)
 

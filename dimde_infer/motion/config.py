@@ -131,7 +131,7 @@ class EgoMotion:
     R: np.ndarray | None = None        # float64 3x3
     t: np.ndarray | None = None        # float64 [3], unit
     reason: str | None = None          # why the pose was not used
-    ground_bound: bool = False         # the road plane fitted to the flow bounded the static parallax
+    ground_bound: bool = False         # a road plane (a depth map's or the flow's) bounded the static parallax
     # --- filled by the depth path (estimate_motion with depth) ---
     depth_scale: float | None = None   # |t| in the depth's units
     t_depth: np.ndarray | None = None  # float64 [3], t in the depth's units

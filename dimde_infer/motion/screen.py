@@ -135,21 +135,22 @@ def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.nd
         keep.append(ob.label)
     new, kept = keep_objects(labels, objects, keep)
     if plane is not None and cfg.trim_road > 0 and kept:
-        new, kept = _trim_road(new, depth, K, plane, cfg.trim_road)
+        new, kept = _trim_road(new, kept, depth, K, plane, cfg.trim_road)
     return ScreenResult(new, kept, plane, dropped)
 
 
-def _trim_road(labels: np.ndarray, depth: np.ndarray, K: np.ndarray, plane: GroundFit,
+def _trim_road(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray, K: np.ndarray, plane: GroundFit,
                tol: float) -> tuple[np.ndarray, list[MotionObject]]:
     """Labels int32 [H, W] without the object pixels whose depth lies within tol camera heights of the
-    road plane, relabelled 1..k (an object left with no pixel is gone), and their objects."""
+    road plane, relabelled 1..k (an object left with no pixel is gone), and their objects (`objects`
+    themselves when nothing lies on the road)."""
     rows, cols = np.nonzero(labels > 0)
     d = depth[rows, cols]
     ok = np.isfinite(d) & (d > 0)
     on_road = np.zeros(rows.shape, bool)
     on_road[ok] = np.abs(height_above_road(depth, K, plane, rows[ok], cols[ok])) < tol
     if not on_road.any():
-        return labels, objects_from_labels(labels)
+        return labels, objects
     out = labels.copy()
     out[rows[on_road], cols[on_road]] = 0
     present = [int(v) for v in np.unique(out) if v > 0]
