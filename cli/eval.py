@@ -15,6 +15,7 @@ from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
 from dimde_infer.engine import FITS, EngineConfig
 from dimde_infer.ground import GroundConfig
+from dimde_infer.motion import MotionConfig
 from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.errors import DimdeError
 from dimde_measure.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
@@ -93,6 +94,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
               help="Depth-aware motion masks (static net first) or flow-only ones (default), as dimde-infer "
                    "(both drop objects flat on the road).")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
+@click.option("--no-road-bound", is_flag=True, help="Flow-only masks without the road's bound on static parallax (as dimde-infer --no-road-bound).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
@@ -116,7 +118,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool | None, no_persist: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_persist: bool, no_road_bound: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -134,6 +136,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                           threads=threads, motion_depth=bool(motion_depth), motion_scale=motion_scale, fit=fit,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
                           persist=PersistConfig(enabled=not no_persist),
+                          motion=replace(MotionConfig(), ground_bound=replace(MotionConfig().ground_bound,
+                                                                              enabled=not no_road_bound)),
                           temporal=replace(EngineConfig().temporal, enabled=not no_temporal))
     cfg = EvalConfig(engine=engine, progress=progress, masks=masks)
     out: dict[str, Any] = {}

@@ -91,6 +91,10 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help="Motion masks from flow plus the static net's depth (finds objects moving along "
                           "epipolar lines, cars at the camera's speed, and more false objects on real footage; "
                           "default: off, flow alone; both drop objects flat on the road)."),
+        click.option("--road-bound/--no-road-bound", default=None,
+                     help="Flow-only masks: below the horizon flow short of the road's parallax is a mover (cars "
+                          "at the camera's speed, cars pulling away; the road plane from the static depth; "
+                          "default: on)."),
         click.option("--persist/--no-persist", default=None,
                      help="Declare a moving object only where the previous frame also saw motion, and carry "
                           "it through one missed frame (default: the engine's, on)."),
@@ -137,11 +141,14 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
         opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
+    road_bound = kw.pop("road_bound")
+    motion = defaults.motion if road_bound is None else dataclasses.replace(
+        defaults.motion, ground_bound=dataclasses.replace(defaults.motion.ground_bound, enabled=road_bound))
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        use_dynamic=not kw.pop("no_dynamic"),
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
-                       motion_depth=defaults.motion_depth if motion_depth is None else motion_depth,
+                       motion_depth=defaults.motion_depth if motion_depth is None else motion_depth, motion=motion,
                        motion_scale=kw.pop("motion_scale"), provider=kw.pop("provider"), threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
                        ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),

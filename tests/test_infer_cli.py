@@ -382,6 +382,23 @@ def _masks_and_depths(out: Path) -> dict[str, bytes]:
     return {f"{d}/{p.name}": p.read_bytes() for d in ("depth", "mask") for p in sorted((out / d).glob("*.png"))}
 
 
+def test_road_bound_option_reaches_the_engine(tiny_bundle: Path, tmp_path: Path) -> None:
+    """--no-road-bound turns the flow-only test's road bound off (summary.json records the motion
+    settings); by default it is on."""
+    import json as _json
+    from dimde_synth import SynthConfig, generate, write_sequence
+
+    seq_dir = tmp_path / "seq"
+    write_sequence(generate(SynthConfig(height=96, width=320, frames=3, seed=7, scenario="same-speed")), seq_dir)
+    args = [seq_dir / "frames", "--bundle", tiny_bundle, "--quiet", "--threads", "1"]
+    bound = {}
+    for name, extra in (("on", ()), ("off", ("--no-road-bound",))):
+        assert _cli(*args, "--out", tmp_path / name, *extra).exit_code == 0
+        summary = _json.loads((tmp_path / name / "summary.json").read_text())
+        bound[name] = summary["engine"]["motion"]["ground_bound"]["enabled"]
+    assert bound == {"on": True, "off": False}
+
+
 def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny_bundle: Path, tmp_path: Path) -> None:
     from dimde_synth import SynthConfig, generate, write_sequence
 
