@@ -358,6 +358,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": engine_config(cfg).persist.enabled,
+            "road_bound": engine_config(cfg).motion.ground_bound.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
@@ -463,6 +464,8 @@ def _mask_text(res: dict[str, Any]) -> str:
     if res.get("masks") == "gt":
         return "ORACLE masks: the generator's moving-object labels, not the engine's"
     kind = " (depth-aware, --motion-depth" if res.get("motion_depth") else " (flow only"
+    if not res.get("motion_depth"):
+        kind += ", no road bound" if res.get("road_bound") is False else ", road bound"
     return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")
 
 

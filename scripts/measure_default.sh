@@ -27,6 +27,9 @@ EVAL=(--bundle "$BUNDLE" --seed "$SEEDS" --frames 8 --size 640x192 --markdown --
 dimde-eval "${EVAL[@]}" --ablation --json "$FIG/ablation.json" | tee "$FIG/ablation.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_depth.json" | tee "$FIG/ablation_motion_depth.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
+dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
+dimde-eval "${EVAL[@]}" --scenarios --no-road-bound --json "$FIG/scenarios_no_road_bound.json" \
+  | tee "$FIG/scenarios_no_road_bound.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/ablation_motion_depth_no_persist.json" \
   | tee "$FIG/ablation_motion_depth_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-temporal --json "$FIG/ablation_no_temporal.json" | tee "$FIG/ablation_no_temporal.md"
@@ -63,7 +66,7 @@ done
 if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
-  for v in "no-persist" "motion-depth" "motion-depth no-persist"; do
+  for v in "no-persist" "no-road-bound" "motion-depth" "motion-depth no-persist"; do
     name="ud-${v// /-}"; flags=(); for f in $v; do flags+=("--$f"); done
     rm -rf "$TMP/$name"
     dimde-infer "$UDACITY" --out "$TMP/$name" "${flags[@]}" --save mask --threads 1 --quiet
