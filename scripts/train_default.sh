@@ -16,17 +16,22 @@
 #     batch streamed (models/stream.py: a fresh sequence with ground shadows for each generator item, no
 #     pre-rendered sequence; the real clips as before; the shipped run started from the float16
 #     weights-only copy of E's average that was models/weights/dimde-default-cpu.pt then);
-#   the shipped weights: the average of F's snapshots from step SNAP_FROM_F to STEPS_F.
+#   G "stream6": from F's average, the same streamed low-lr recipe with a new seed and the camera
+#     exposure augmentation (half the items: a gain in [1/2, 2] clipped at white, then a gamma in
+#     [1/1.5, 1.5], on the nets' inputs only; the shipped run started from the float16 weights-only copy
+#     of F's average);
+#   the shipped weights: G's last snapshot (step STEPS_G); on the generator tune seeds it scored better
+#   than the average of G's snapshots (0.069 against 0.072), as on every real frame.
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
-# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), STEPS_E (1400), STEPS_F (1273),
+# Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), STEPS_E (1400), STEPS_F (1273), STEPS_G (2400),
 # SNAP_FROM (600), SNAP_FROM_E (200), SNAP_FROM_F (200), N_SEQ (480), THREADS (2),
 # SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; STEPS_F="${STEPS_F:-1273}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM_F="${SNAP_FROM_F:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; STEPS_F="${STEPS_F:-1273}"; STEPS_G="${STEPS_G:-2400}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM_F="${SNAP_FROM_F:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -46,12 +51,12 @@ cat > "$WORK/config_a.json" <<JSON
            "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
 JSON
-mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_JSON]: the mixed recipe (B to F)
+mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_JSON] [AUGMENT_JSON]: the mixed recipe (B to G)
   cat > "$1" <<JSON
 {"train": {$OLD_MOTION "seed": $2, "batch_size": 8, "lr": ${5:-1e-4}, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
            "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": $3,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": $4}${6:+, $6}}}
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3${7:+, $7}}, "loss": {"sky_depth": 80.0, "photo_scales": $4}${6:+, $6}}}
 JSON
 }
 mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales
@@ -60,6 +65,10 @@ mixed_config "$WORK/config_d.json" $((SEED + 3)) 0.5 1
 mixed_config "$WORK/config_e.json" $((SEED + 4)) 0.5 1 3e-5
 mixed_config "$WORK/config_f.json" $((SEED + 5)) 0.5 1 3e-5 \
   '"stream": {"slots": 4800, "synth": {"frames": 12, "shadows": true}}'
+# seeds 48-51 went to rounds that were not shipped (docs/figures/snapshots.md)
+mixed_config "$WORK/config_g.json" $((SEED + 10)) 0.5 1 3e-5 \
+  '"stream": {"slots": 4800, "synth": {"frames": 12, "shadows": true}}' \
+  '"exposure_prob": 0.5, "max_exposure": 2.0, "max_gamma": 1.5'
 
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
@@ -110,7 +119,11 @@ if [ "$STEPS_F" -gt 0 ] && [ -f "$WORK/averaged4.pt" ]; then
   run stream5 "$WORK/config_f.json" "$STEPS_F" --init "$WORK/averaged4.pt" ${EXTRA_F:-}
   average stream5 "$WORK/averaged5.pt" "$SNAP_FROM_F"
 fi
-for f in "$WORK/averaged5.pt" "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
+if [ "$STEPS_G" -gt 0 ] && [ -f "$WORK/averaged5.pt" ]; then
+  RUN_SYNTH=()
+  run stream6 "$WORK/config_g.json" "$STEPS_G" --init "$WORK/averaged5.pt" ${EXTRA_G:-}
+fi
+for f in "$WORK/stream6/snap_$(printf %06d "$STEPS_G").pt" "$WORK/averaged5.pt" "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
   if [ -f "$f" ]; then echo "weights to ship: $f (export with dimde-export)"; break; fi
 done
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt, $WORK/stream5/ckpt_last.pt"
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt, $WORK/stream5/ckpt_last.pt, $WORK/stream6/ckpt_last.pt"

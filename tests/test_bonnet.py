@@ -91,8 +91,8 @@ def test_the_engine_leaves_a_still_bonnet_out_of_its_masks(monkeypatch) -> None:
         frames.append(f)
     real = engine_mod.estimate_motion
 
-    def flags_the_bonnet(prev, cur, K, cfg, estimator=None, depth=None, front=None):
-        res = real(prev, cur, K, cfg, estimator, depth=depth, front=front)
+    def flags_the_bonnet(prev, cur, K, cfg, estimator=None, depth=None, front=None, road=None):
+        res = real(prev, cur, K, cfg, estimator, depth=depth, front=front, road=road)
         labels = res.labels.copy()
         labels[cv2.resize(bonnet.astype(np.uint8), labels.shape[::-1], interpolation=cv2.INTER_NEAREST) > 0] = 99
         return MotionResult(flow=res.flow, residual=res.residual, mask=(labels > 0).astype(np.uint8),
