@@ -34,7 +34,7 @@ from .screen import height_above_road
 @dataclass(frozen=True)
 class RoadHint:
     """A road plane seen in a depth map: its unit normal (camera frame, pointing down; any depth scale)
-    and the share of each pixel's neighbourhood on it, float32 [H, W] in 0..1 (the depth's size)."""
+    and which pixels lie on it, float32 [H, W] 1 / 0 at the depth's size (resampled to blocks, a share)."""
 
     normal: tuple[float, float, float]
     road: np.ndarray
