@@ -94,6 +94,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
               help="Depth-aware motion masks (static net first) or flow-only ones (default), as dimde-infer "
                    "(both drop objects flat on the road).")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
+@click.option("--mask-gap", type=click.IntRange(1, 3), default=EngineConfig().mask_gap, show_default=True,
+              help="Road-bounded flow-only masks from frames t and t - N (as dimde-infer --mask-gap).")
 @click.option("--no-road-bound", is_flag=True, help="Flow-only masks without the road's bound on static parallax (as dimde-infer --no-road-bound).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
@@ -118,7 +120,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool | None, no_persist: bool, no_road_bound: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_persist: bool, mask_gap: int, no_road_bound: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -134,6 +136,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           threads=threads, motion_depth=bool(motion_depth), motion_scale=motion_scale, fit=fit,
+                          mask_gap=mask_gap,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
                           persist=PersistConfig(enabled=not no_persist),
                           motion=replace(MotionConfig(), ground_bound=replace(MotionConfig().ground_bound,

@@ -95,6 +95,9 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help="Flow-only masks: below the horizon flow short of the road's parallax is a mover (cars "
                           "at the camera's speed, cars pulling away; the road plane from the static depth; "
                           "default: on)."),
+        click.option("--mask-gap", type=click.IntRange(1, 3), default=EngineConfig().mask_gap, show_default=True,
+                     help="Road-bounded flow-only masks from frames t and t - N (2: twice the parallax, finds "
+                          "more cars moving with the camera and masks more beside them)."),
         click.option("--persist/--no-persist", default=None,
                      help="Declare a moving object only where the previous frame also saw motion, and carry "
                           "it through one missed frame (default: the engine's, on)."),
@@ -149,7 +152,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
                        motion_depth=defaults.motion_depth if motion_depth is None else motion_depth, motion=motion,
-                       motion_scale=kw.pop("motion_scale"), provider=kw.pop("provider"), threads=kw.pop("threads"),
+                       motion_scale=kw.pop("motion_scale"), mask_gap=kw.pop("mask_gap"), provider=kw.pop("provider"),
+                       threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
                        ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),
                        persist=defaults.persist if persist is None else

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
 
 import cv2
@@ -25,13 +25,15 @@ from .clock import StageClock
 from . import camera
 from .imaging import deblock, nearest_labels, object_region, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
-from .ground import GroundConfig, GroundScale, fit_ground
+from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
                      motion_front, resize_labels, resize_motion)
-from .motion.ground_bound import RoadHint, road_hint
+from .motion.ground_bound import RoadHint, depth_road_hint
+from .motion.chain import FrameChain
+from .motion.segment import resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, road_snapped, screen_motion
@@ -55,21 +57,22 @@ class EngineConfig:
     threads: int | None = None
     motion: MotionConfig = field(default_factory=MotionConfig)
     dsa: DSAConfig = field(default_factory=DSAConfig)
-    # True: run the static net first and give its net-size depth to estimate_motion (depth-aware path:
-    # objects moving along epipolar lines, cars at the camera's speed; held-out generator streets mask
-    # IoU 0.18 against 0.08); False (default): motion from flow alone. On real clips the depth path's
-    # false objects cover ~10x the frame area (Udacity clip, mean mask share 1.09% against 0.10%)
+    # True: the static net first, its net-size depth to estimate_motion (depth-aware path: objects along
+    # epipolar lines; README figures); False (default): flow alone (the depth path's false objects cover
+    # far more of real frames: the Udacity clip's 5.16% against 0.22% outside its labelled cars)
     motion_depth: bool = False
-    # True: the dynamic net runs on the bounding box of the moving pixels (grown by dynamic_margin net
-    # pixels, rounded to multiples of 32) instead of the whole frame; needs a dynamic-size bundle
-    # (a fixed-size bundle always runs the whole frame). Its input is M * I, zero outside the objects.
+    # True: the dynamic net on the moving pixels' box (grown by dynamic_margin net pixels, to multiples of
+    # 32; a dynamic-size bundle, else the whole frame); its input is M * I, zero outside the objects
     dynamic_crop: bool = True
     dynamic_margin: int = 32
-    # motion masks are computed at motion_scale x the net size when the source frame is at least that
-    # large (then resized to the net size): small objects and slow motions need the pixels (held-out
-    # generator streets at 640x192, 320x96 net: mask IoU 0.093 at 2x against 0.049 at 1x, dimde-eval
-    # --ablation --size 640x192 [--motion-scale 1])
+    # motion masks at motion_scale x the net size when the source is that large (then resized to the net
+    # size): small and slow objects need the pixels (held-out streets, 320x96 net: mask IoU 0.093 at 2x,
+    # 0.049 at 1x; dimde-eval --ablation --size 640x192 [--motion-scale 1])
     motion_scale: int = 2
+    # the road-bounded flow-only mask from frames t and t - mask_gap (seen in order; the t - 1 flow still
+    # feeds persistence, fusion, bonnet, dynamic net): 2 doubles the parallax (README: held-out IoU 0.103
+    # -> 0.153) but masks the trees beside the Udacity cars (0.22% -> 1.33% outside them)
+    mask_gap: int = 1
     # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
     # "squash" resizes to the bundle's size whatever the aspect; "aspect" keeps the source's aspect at
     # about the bundle's pixel count (multiples of 32, pixels stay nearly square). The default model was
@@ -225,6 +228,9 @@ class PreparedFrame:
     flags: list[str]
     clock: StageClock
     road: RoadDirection | None = None    # the road's vanishing point, when the road-plane scale is on
+    # the road-bounded flow-only mask's pair (EngineConfig.mask_gap): frame t - gap's image and its flow
+    gap_motion_image: np.ndarray | None = None
+    gap_front: MotionFront | None = None
     # the net geometry this frame was prepared for: `infer` uses it, never the engine's current one, which
     # the prepare thread may already have moved on to the next frame's (a folder of mixed-size images)
     geometry: NetGeometry | None = None
@@ -262,6 +268,7 @@ class DepthEngine:
         self.providers = session_providers(self.sessions)
         self._flow = FlowEstimator.for_config(self.cfg.motion)
         self._prev_motion: np.ndarray | None = None
+        self._chain = FrameChain()               # prepare-thread state, like the previous frame
         self._fusion = TemporalFusion(self.cfg.temporal)
         self._last_image: np.ndarray | None = None   # motion image of the frame seen last (jump test)
         self._ground = GroundScale(self.cfg.ground)
@@ -278,11 +285,17 @@ class DepthEngine:
         bonnet = self.cfg.bonnet.window - 1 if self.cfg.bonnet.enabled else 0
         persist = 2 + self.cfg.persist.coast_frames if self.cfg.persist.enabled else 0
         fused = self.cfg.temporal.frames if self.cfg.temporal.enabled else 0
-        return bonnet + persist + fused
+        return bonnet + persist + fused + self._mask_gap() - 1     # each mask sees mask_gap frames back
+
+    def _mask_gap(self) -> int:
+        """Frames between the road-bounded flow-only mask's pair (1 on the other motion paths)."""
+        bounded = self.cfg.motion.ground_bound.enabled and not self.cfg.motion_depth
+        return max(1, int(self.cfg.mask_gap)) if bounded else 1
 
     def reset(self) -> None:
         """Forget the previous frame and the running scale (start of a new video)."""
         self._prev_motion = None
+        self._chain.reset()
         self._fusion.reset()
         self._last_image = None
         self._ground.reset()
@@ -329,12 +342,6 @@ class DepthEngine:
         if src_hw[0] >= s * g.height and src_hw[1] >= s * g.width:
             return s * g.height, s * g.width
         return g.height, g.width
-
-    def _road_hint(self, depth: np.ndarray, K: np.ndarray) -> RoadHint | None:
-        """The road plane of the static depth float32 [H, W] (net size, K 3x3 in its pixels) for the
-        motion test's road bound: the screening's plane fit (`ScreenConfig.ground`); None without one."""
-        fit = fit_ground(depth, K, None, self.cfg.screen.ground)
-        return road_hint(depth, K, fit, self.cfg.motion.ground_bound.road_tol)
 
     def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray, clock: StageClock,
                 depth: np.ndarray | None = None, front: MotionFront | None = None,
@@ -462,6 +469,7 @@ class DepthEngine:
         prev_img = _resize(_as_frame(prev_bgr, "previous frame"), m_hw) if prev_bgr is not None \
             else None if self._prev_motion is None else _resize(self._prev_motion, m_hw)
         self._prev_motion = motion_img
+        gap_img = self._chain.step(prev_img, motion_img, self._mask_gap())
         clock.lap("preprocess")
         flags: list[str] = []
         if prev_img is None:
@@ -476,12 +484,18 @@ class DepthEngine:
             front = motion_front(prev_img, motion_img, K_motion, self.cfg.motion, self._flow)
             clock.add("flow", front.flow_ms + front.ego_ms)
             clock.lap("_motion")
+        gap_front = None
+        if gap_img is not None and front is not None and not self.cfg.motion_depth:
+            gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow)
+            clock.add("flow", gap_front.flow_ms + gap_front.ego_ms)
+            clock.lap("_motion")
         road = None
         if self.cfg.ground.enabled and self.cfg.ground.use_travel:
             road = road_direction(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), K_src, self.cfg.ground.horizon)
             clock.lap("horizon")
-        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, front, flags, clock, road,
-                             g)
+        return PreparedFrame(frame, K_src, K_motion, small, motion_img, prev_img, x, motion, front, flags, clock,
+                             road=road, gap_motion_image=None if gap_front is None else gap_img,
+                             gap_front=gap_front, geometry=g)
 
     def infer(self, p: "PreparedFrame") -> FrameResult:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
@@ -497,9 +511,16 @@ class DepthEngine:
         elif p.front is not None and motion is None:
             # flow only, bounded by the road: the plane of the static depth (its road, never its objects);
             # a motion already there (an evaluation's oracle labels) is kept
-            hint = None if static is None else self._road_hint(static[1][0, 0], K_net)
-            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, front=p.front, road=hint,
-                                  net=net)
+            hint = None if static is None else depth_road_hint(static[1][0, 0], K_net, self.cfg.screen.ground,
+                                                               self.cfg.motion.ground_bound.road_tol)
+            if p.gap_front is None:
+                motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, front=p.front,
+                                      road=hint, net=net)
+            else:       # the mask from the t - gap pair; the flow and ego-motion downstream stay t - 1's
+                motion = self._motion(p.gap_motion_image, p.motion_image, p.K_motion, clock, front=p.gap_front,
+                                      road=hint, net=net)
+                motion = replace(motion, flow=resize_flow(p.front.flow, (net.height, net.width)),
+                                 ego=replace(p.front.ego))
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
             motion = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
             clock.lap("screen")

@@ -353,6 +353,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "screen": asdict(cfg.screen), "persist": asdict(cfg.persist), "bonnet": asdict(cfg.bonnet),
                        "use_dynamic": cfg.use_dynamic, "temporal": asdict(cfg.temporal), "ground": asdict(cfg.ground),
                        "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale, "motion": asdict(cfg.motion),
+                       "mask_gap": cfg.mask_gap,
                        "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
                        "net_size": list(_net_hw(engine, tuple(source.size)))},
             "intrinsics": {"K": K.tolist(), "source": k_source},

@@ -32,7 +32,8 @@ from dimde_infer.engine import DepthEngine, EngineConfig, PreparedFrame
 from dimde_infer.errors import DimdeError, InputError
 from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
-from dimde_infer.motion import MotionResult, objects_from_labels, reference_index, resize_labels, resize_motion
+from dimde_infer.motion import MotionResult, objects_from_labels, reference_index, resize_labels
+from dimde_infer.motion.segment import resize_flow
 from dimde_infer.sources import natural_key
 from dimde_infer.writers import read_depth_png
 
@@ -109,11 +110,7 @@ def oracle_motion(prepared: PreparedFrame, labels: np.ndarray, hw: tuple[int, in
     if prepared.motion is not None:
         return MotionResult(flow=prepared.motion.flow, ego=prepared.motion.ego, **base)
     if prepared.front is not None:             # at the motion size: resampled to the net size
-        f = prepared.front.flow
-        blank = np.zeros(f.shape[:2], np.int32)
-        moved = resize_motion(MotionResult(flow=f, residual=np.zeros(f.shape[:2], np.float32), mask=blank.astype(np.uint8),
-                                           labels=blank, objects=[], ego=replace(prepared.front.ego)), hw)
-        return MotionResult(flow=moved.flow, ego=moved.ego, **base)
+        return MotionResult(flow=resize_flow(prepared.front.flow, hw), ego=replace(prepared.front.ego), **base)
     return MotionResult(flow=np.zeros(hw + (2,), np.float32), **base)
 
 
@@ -358,7 +355,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": engine_config(cfg).persist.enabled,
-            "road_bound": engine_config(cfg).motion.ground_bound.enabled,
+            "road_bound": engine_config(cfg).motion.ground_bound.enabled, "mask_gap": engine_config(cfg).mask_gap,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
@@ -466,6 +463,7 @@ def _mask_text(res: dict[str, Any]) -> str:
     kind = " (depth-aware, --motion-depth" if res.get("motion_depth") else " (flow only"
     if not res.get("motion_depth"):
         kind += ", no road bound" if res.get("road_bound") is False else ", road bound"
+        kind += f", mask gap {res['mask_gap']}" if res.get("mask_gap", 1) != 1 else ""
     return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")
 
 

@@ -28,6 +28,7 @@ dimde-eval "${EVAL[@]}" --ablation --json "$FIG/ablation.json" | tee "$FIG/ablat
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_depth.json" | tee "$FIG/ablation_motion_depth.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
+dimde-eval "${EVAL[@]}" --ablation --mask-gap 2 --json "$FIG/ablation_mask_gap2.json" | tee "$FIG/ablation_mask_gap2.md"
 dimde-eval "${EVAL[@]}" --scenarios --no-road-bound --json "$FIG/scenarios_no_road_bound.json" \
   | tee "$FIG/scenarios_no_road_bound.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/ablation_motion_depth_no_persist.json" \
@@ -72,6 +73,9 @@ if [ -e "$UDACITY" ]; then
     dimde-infer "$UDACITY" --out "$TMP/$name" "${flags[@]}" --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/$name" | tee -a "$FIG/udacity_boxes.txt"
   done
+  rm -rf "$TMP/ud-gap2"
+  dimde-infer "$UDACITY" --out "$TMP/ud-gap2" --mask-gap 2 --save mask --threads 1 --quiet
+  dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-gap2" | tee -a "$FIG/udacity_boxes.txt"
 fi
 
 # speed: the net sizes, a 1280x720 clip with colour previews and the preview video

@@ -441,7 +441,8 @@ def test_flow_only_path_bounds_by_the_static_depths_road(
     from dimde_infer.ground import GroundFit
     plane = GroundFit(normal=(0.0, 0.999, 0.0447), height=1.0, inlier_share=1.0, candidates=100)
     fits: list = []       # the tiny net's depth has no road: every fit gives this plane, on the depth passed
-    monkeypatch.setattr(engine_mod, "fit_ground", lambda d, *a, **kw: (fits.append(d.copy()), plane)[1])
+    import dimde_infer.motion.ground_bound as bound_mod
+    monkeypatch.setattr(bound_mod, "fit_ground", lambda d, *a, **kw: (fits.append(d.copy()), plane)[1])
     eng = _engine(tiny_bundle, iterations=2)
     assert eng.cfg.motion.ground_bound.enabled and not eng.cfg.motion_depth
     static = eng.sessions["static_net"] = _Counted(eng.sessions["static_net"], "static", log)
@@ -741,3 +742,46 @@ def test_infer_uses_the_geometry_its_frame_was_prepared_for(moving_frames: list)
     assert r.depth.shape == wide.shape[:2] and r.labels.shape == wide.shape[:2]
     np.testing.assert_array_equal(r.labels, alone.labels)
     np.testing.assert_allclose(r.depth, alone.depth, rtol=1e-5)
+
+
+def test_mask_gap_takes_the_mask_from_two_frames_back(tiny_bundle: Path, moving_frames: list,
+                                                     monkeypatch: pytest.MonkeyPatch) -> None:
+    """--mask-gap 2: once two frames were seen in order, the road-bounded flow-only mask compares frame t
+    with t - 2 (twice the parallax), while the flow passed downstream stays the t - 1 pair's; a jump
+    (a previous frame other than the last one seen) starts the chain again; one more history frame."""
+    pairs: list = []
+    import dimde_infer.engine as engine_mod
+    real = engine_mod.estimate_motion
+
+    def spy(prev, cur, *a: Any, **kw: Any) -> Any:
+        pairs.append((prev.copy(), cur.copy()))
+        return real(prev, cur, *a, **kw)
+
+    monkeypatch.setattr(engine_mod, "estimate_motion", spy)
+    gap1, gap2 = _engine(tiny_bundle, iterations=0), _engine(tiny_bundle, iterations=0, mask_gap=2)
+    assert gap2.history_frames == gap1.history_frames + 1
+    assert _engine(tiny_bundle, mask_gap=2, motion=UNBOUNDED).history_frames == \
+        _engine(tiny_bundle, motion=UNBOUNDED).history_frames          # no bound, no gap
+    for f in moving_frames[:4]:
+        gap1.run(f)
+    pairs.clear()
+    for f in moving_frames[:4]:
+        gap2.run(f)
+    g = gap2.geometry
+    small = [cv2.resize(f, (g.width, g.height), interpolation=cv2.INTER_LINEAR) for f in moving_frames[:4]]
+    # frame 1 has one frame behind it; frames 2 and 3 take t - 2
+    assert len(pairs) == 3
+    assert [np.array_equal(p, small[k]) for (p, _), k in zip(pairs, (0, 0, 1))] == [True, True, True]
+    assert [np.array_equal(c, small[k]) for (_, c), k in zip(pairs, (1, 2, 3))] == [True, True, True]
+    # the flow downstream is the t - 1 pair's: the same dynamic-net input channels as with gap 1
+    p1 = gap1.prepare(moving_frames[4])
+    p2 = gap2.prepare(moving_frames[4])
+    assert p2.gap_front is not None and p1.gap_front is None
+    np.testing.assert_array_equal(p2.front.flow, p1.front.flow)
+    m2 = gap2.infer(p2)
+    assert m2.depth.shape == moving_frames[4].shape[:2]
+    # a jump: the previous frame given is not the last one seen
+    jump = gap2.prepare(moving_frames[2], prev_bgr=moving_frames[0])
+    assert jump.gap_front is None
+    assert gap2.prepare(moving_frames[3], prev_bgr=moving_frames[2]).gap_front is None   # chain of 2
+    assert gap2.prepare(moving_frames[4], prev_bgr=moving_frames[3]).gap_front is not None

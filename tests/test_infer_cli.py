@@ -391,12 +391,15 @@ def test_road_bound_option_reaches_the_engine(tiny_bundle: Path, tmp_path: Path)
     seq_dir = tmp_path / "seq"
     write_sequence(generate(SynthConfig(height=96, width=320, frames=3, seed=7, scenario="same-speed")), seq_dir)
     args = [seq_dir / "frames", "--bundle", tiny_bundle, "--quiet", "--threads", "1"]
-    bound = {}
-    for name, extra in (("on", ()), ("off", ("--no-road-bound",))):
+    bound, gap = {}, {}
+    for name, extra in (("on", ()), ("off", ("--no-road-bound",)), ("gap", ("--mask-gap", "2"))):
         assert _cli(*args, "--out", tmp_path / name, *extra).exit_code == 0
         summary = _json.loads((tmp_path / name / "summary.json").read_text())
         bound[name] = summary["engine"]["motion"]["ground_bound"]["enabled"]
-    assert bound == {"on": True, "off": False}
+        gap[name] = summary["engine"]["mask_gap"]
+    assert bound == {"on": True, "off": False, "gap": True} and gap == {"on": 1, "off": 1, "gap": 2}
+    bad = _cli(*args, "--out", tmp_path / "bad", "--mask-gap", "5")
+    assert bad.exit_code == 2 and not (tmp_path / "bad").exists()
 
 
 def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny_bundle: Path, tmp_path: Path) -> None:

@@ -173,14 +173,23 @@ def resize_labels(labels: np.ndarray, height: int, width: int) -> np.ndarray:
                       interpolation=cv2.INTER_NEAREST_EXACT)
 
 
+def resize_flow(flow: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Flow float32 [H, W, 2] (pixels) resampled to (h, w) and rescaled to pixels of the new grid."""
+    H, W = flow.shape[:2]
+    if (H, W) == hw:
+        return flow
+    scale = np.array([hw[1] / W, hw[0] / H], np.float32)
+    return (cv2.resize(flow, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * scale).astype(np.float32)
+
+
 def resize_motion(res: MotionResult, hw: tuple[int, int]) -> MotionResult:
     """A MotionResult computed on another grid, at (h, w): flow and residual resampled and rescaled to
     pixels of the new grid, labels by nearest neighbour, objects' areas and boxes recounted."""
     H, W = res.mask.shape
     if (H, W) == hw:
         return res
-    sy, sx = hw[0] / H, hw[1] / W
-    flow = cv2.resize(res.flow, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.array([sx, sy], np.float32)
+    sx = hw[1] / W
+    flow = resize_flow(res.flow, hw)
     residual = cv2.resize(res.residual, (hw[1], hw[0]), interpolation=cv2.INTER_AREA) * np.float32(sx)
     labels = resize_labels(res.labels, hw[0], hw[1])
     objects = objects_from_labels(labels, [o.label for o in res.objects])
