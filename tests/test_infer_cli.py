@@ -432,6 +432,22 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
         res = _cli(*args, "--out", out, "--resume")
         assert res.exit_code == 0, res.stderr
         assert _masks_and_depths(out) == ref, f"resumed at frame {cut}"
+    # with --mask-gap 2 (each mask reaches one frame further back, history_frames + 1) a resume is identical too
+    gapped = [*args, "--mask-gap", "2"]
+    assert _cli(*gapped, "--out", tmp_path / "g_full").exit_code == 0
+    g_ref = _masks_and_depths(tmp_path / "g_full")
+    assert g_ref != ref
+    cut = history + 7
+    out = tmp_path / "g_cut"
+    shutil.copytree(tmp_path / "g_full", out)
+    for d in ("depth", "mask"):
+        for p in (out / d).glob("*.png"):
+            if int(p.stem) >= cut:
+                p.unlink()
+    lines = (out / "frames.jsonl").read_text().splitlines()[:cut]
+    (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    assert _cli(*gapped, "--out", out, "--resume").exit_code == 0
+    assert _masks_and_depths(out) == g_ref
     # the same with every other frame (source indices 0, 2, ...: the replay steps by the stride)
     strided = [*args, "--stride", "2"]
     assert _cli(*strided, "--out", tmp_path / "s_full").exit_code == 0
