@@ -402,6 +402,18 @@ def test_road_bound_option_reaches_the_engine(tiny_bundle: Path, tmp_path: Path)
     assert bad.exit_code == 2 and not (tmp_path / "bad").exists()
 
 
+def _cut_run(full: Path, out: Path, cut: int) -> Path:
+    """A copy of run folder `full` at `out` as if it had stopped before output frame `cut`."""
+    shutil.copytree(full, out)
+    for d in ("depth", "mask"):
+        for p in (out / d).glob("*.png"):
+            if int(p.stem) >= cut:
+                p.unlink()
+    lines = (out / "frames.jsonl").read_text().splitlines()[:cut]
+    (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    return out
+
+
 def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny_bundle: Path, tmp_path: Path) -> None:
     from dimde_synth import SynthConfig, generate, write_sequence
 
@@ -421,14 +433,7 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     history = DepthEngine(tiny_bundle, EngineConfig(threads=1)).history_frames
     assert history == 11                 # bonnet window 6 - 1, persistence 2 + 1, temporal fusion 3
     for cut in (7, history + 6):         # the second: frames before the replayed ones are not run again
-        out = tmp_path / f"cut{cut}"
-        shutil.copytree(full, out)
-        for d in ("depth", "mask"):
-            for p in (out / d).glob("*.png"):
-                if int(p.stem) >= cut:
-                    p.unlink()
-        lines = (out / "frames.jsonl").read_text().splitlines()[:cut]
-        (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
+        out = _cut_run(full, tmp_path / f"cut{cut}", cut)
         res = _cli(*args, "--out", out, "--resume")
         assert res.exit_code == 0, res.stderr
         assert _masks_and_depths(out) == ref, f"resumed at frame {cut}"
@@ -437,15 +442,7 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     assert _cli(*gapped, "--out", tmp_path / "g_full").exit_code == 0
     g_ref = _masks_and_depths(tmp_path / "g_full")
     assert g_ref != ref
-    cut = history + 7
-    out = tmp_path / "g_cut"
-    shutil.copytree(tmp_path / "g_full", out)
-    for d in ("depth", "mask"):
-        for p in (out / d).glob("*.png"):
-            if int(p.stem) >= cut:
-                p.unlink()
-    lines = (out / "frames.jsonl").read_text().splitlines()[:cut]
-    (out / "frames.jsonl").write_text("\n".join(lines) + "\n")
+    out = _cut_run(tmp_path / "g_full", tmp_path / "g_cut", history + 7)
     assert _cli(*gapped, "--out", out, "--resume").exit_code == 0
     assert _masks_and_depths(out) == g_ref
     # the same with every other frame (source indices 0, 2, ...: the replay steps by the stride)
