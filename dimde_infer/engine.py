@@ -485,7 +485,7 @@ class DepthEngine:
             clock.add("flow", front.flow_ms + front.ego_ms)
             clock.lap("_motion")
         gap_front = None
-        if gap_img is not None and front is not None and not self.cfg.motion_depth:
+        if gap_img is not None and front is not None:      # only on the road-bounded flow-only path
             gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow)
             clock.add("flow", gap_front.flow_ms + gap_front.ego_ms)
             clock.lap("_motion")

@@ -132,17 +132,15 @@ def ground_floor(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarray
     norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
     along = (dx * sx + dy * sy) / norm
     inv = flow_inverse_depth(along, norm, m[2], float(kt[2]))
-    height = normal = None
+    height = ray = None
     if hint is not None:
-        normal = hint.normal
-        trusted = np.hypot(dx, dy) <= max_px
-        height = _hint_height(hint, inv, _ray(normal, x, y, K), trusted, texture, cfg, min_texture)
+        ray = _ray(hint.normal, x, y, K)
+        height = _hint_height(hint, inv, ray, np.hypot(dx, dy) <= max_px, texture, cfg, min_texture)
     if height is None:
         plane = road_plane(inv, x, y, K, step, cfg)
         if plane is None:
             return None
-        normal, height = plane.normal, plane.height
-    ray = _ray(normal, x, y, K)
+        ray, height = _ray(plane.normal, x, y, K), plane.height
     rho = np.maximum(ray, 0.0) / np.float32(height) * np.float32(1.0 - cfg.margin)
     rho_p = rho / m[2]
     floor = rho_p * norm / (1.0 + rho_p * kt[2])          # the road's position on the half-line (px)
