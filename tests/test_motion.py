@@ -2,6 +2,8 @@
 occlusions, rigid-warp photometric test, depth refinement), generator scenes, helpers."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 import pytest
@@ -303,6 +305,29 @@ def test_photometric_residual_sees_what_the_depth_does_not_explain() -> None:
     far = cv2.dilate(box.astype(np.uint8), np.ones((25, 25), np.uint8))[2::4, 2::4] == 0
     assert (err[inside] > cfg.t_photo).mean() > 0.7
     assert np.percentile(err[far & (judged > 0.99)], 99) < cfg.t_photo
+
+
+def test_photometric_residual_leaves_out_what_the_flow_cannot_explain_either() -> None:
+    """A blank patch 4 grey levels brighter in the current frame (compression banding, a light change) fails
+    the rigid warp and the DIS-flow warp alike: with the flow as reference it is no evidence, while the
+    moving square, which the flow follows and the depth does not explain, still is."""
+    cfg = MotionConfig()
+    prev, cur, depth, K, H, kt, box = _rendered_pair(0.3)
+    prev, cur = prev.copy(), cur.copy()
+    prev[50:96, 116:160], cur[50:96, 116:160] = 120, 124     # the wall moves 10 px: blank maps onto blank
+    flow = np.zeros(cur.shape[:2] + (2,), np.float32)
+    flow[..., 0] = np.where(box, 8.0, 10.0)                  # the true flow: the square moved 0.3 of 0.5 m
+    inv = (1.0 / np.where(box, 5.0, 10.0)).astype(np.float32)  # the static depth: the square at its depth
+    patch = np.zeros((24, 40), bool)
+    patch[14:23, 31:37] = True
+    inside = cv2.erode(box.astype(np.uint8), np.ones((9, 9), np.uint8))[2::4, 2::4] > 0
+    alone, _ = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05)
+    ref, _ = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05, flow)
+    assert (alone[patch] > cfg.t_photo).mean() > 0.9         # without the reference the patch lights up
+    assert (ref[patch] > cfg.t_photo).mean() < 0.05
+    assert (ref[inside] > cfg.t_photo).mean() > 0.6
+    off, _ = photometric_residual(prev, cur, inv, H, kt, 4, replace(cfg, photo_flow_gain=0.0), 0.05, flow)
+    np.testing.assert_array_equal(off, alone)
 
 
 def test_refine_with_depth_fills_and_trims() -> None:

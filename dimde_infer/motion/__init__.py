@@ -34,7 +34,10 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
    c. photometric test (the cue that decides): the previous frame, sampled where the *rigid* flow sends
       each pixel, must match the current frame (colour, sampling-insensitive, tolerant to the measured
       depth error along the epipolar line; disocclusions beside poles and corners masked by a z-buffer;
-      every 2nd pixel first, then full size around candidates). DIS cannot provide this: it follows the
+      every 2nd pixel first, then full size around candidates). What the DIS-flow warp cannot explain
+      either (compression banding in a blank sky, a light change) is taken off, up to 4 grey levels
+      (`photo_flow_gain`, `photo_flow_cap`; Udacity clip: masked area outside the cars 5.2% -> 1.9%).
+      DIS cannot replace the rigid warp: it follows the
       background over small moving objects (their DIS flow error is ~7 px median on the generator), so
       their flow looks static although their pixels do not move as their depth predicts. The DIS flow
       against the rigid flow is still the `residual` output (and decides with photometric=False), but

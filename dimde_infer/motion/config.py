@@ -90,6 +90,11 @@ class MotionConfig:
     photo_scale: int = 2              # first pass: every photo_scale-th pixel (tolerates photo_scale / 2 px)
     photo_screen: float = 0.7         # second pass at full size where the first exceeds this x the threshold
     photo_screen_blocks: int = 6      # ... in at least this many blocks close together
+    # the error the rigid warp adds over the DIS-flow warp's (less this multiple of it) is what counts:
+    # image noise, compression and what no warp explains cost both alike; 0 = off
+    photo_flow_gain: float = 1.0
+    photo_flow_cap: float = 4.0       # ... by at most this many grey levels (a mover the flow did not follow
+                                      # costs more)
     occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion (z-buffer) test
     depth_refine: bool = True         # snap each object to its depth-consistent pixels ...
     refine_grow_px: int = 8           # ... within this margin (px) of its box

@@ -91,7 +91,7 @@ def _rigid_warps(prev_img: np.ndarray, H: np.ndarray, kt: np.ndarray, inv: np.nd
 
 def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np.ndarray, H: np.ndarray,
                          kt: np.ndarray, step: int, cfg: MotionConfig,
-                         depth_tol: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+                         depth_tol: float = 0.0, flow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rigid-warp photometric error (grey levels) and judged fraction on step x step blocks: float32 [h/step, w/step].
 
     prev_img, cur_img: uint8 [H, W, 3] (BGR) or [H, W]; inv_full: inverse depth float32 [H, W] of the
@@ -104,6 +104,11 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
     1 px) inside the boxes of blocks above photo_screen x the threshold, which replaces the first pass
     there. A global brightness offset is removed. Cells whose rigid end point leaves the image or is
     hidden by a nearer surface (`occluded_in_previous`) are not judged (error 0).
+
+    With `flow` (the pair's DIS flow float32 [H, W, 2], px, cur(x) ~ prev(x + flow)) and
+    cfg.photo_flow_gain > 0, each block's error is what the rigid warp adds over photo_flow_gain x the
+    error of the previous frame warped by that flow (`flow_warp_error`): what a free flow cannot explain
+    either (image noise, compression, a blank sky's banding, light changes) is no evidence of motion.
     """
     h, w = cur_img.shape[:2]
     r = max(1, cfg.photo_scale)
@@ -122,6 +127,13 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
     out = (-(-w // step), -(-h // step))
     photo = cv2.resize(err.astype(np.float32), out, interpolation=cv2.INTER_AREA)
     judged = cv2.resize(good.astype(np.float32), out, interpolation=cv2.INTER_AREA)
+    if flow is not None and cfg.photo_flow_gain > 0:
+        ref = flow_warp_error(prev_img, cur, flow, r, offset if shift else None)
+        ref = cv2.resize(ref, out, interpolation=cv2.INTER_AREA)
+        ref = np.minimum(np.float32(cfg.photo_flow_gain) * ref, np.float32(cfg.photo_flow_cap))
+        photo = np.maximum(photo - ref, 0.0).astype(np.float32)
+    else:
+        ref = None
     if r == 1 or cfg.photo_screen <= 0:
         return photo, judged
     screen = (photo > cfg.photo_screen * photo_threshold(photo, judged, cfg)).astype(np.uint8)
@@ -136,8 +148,25 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
         g = cv2.resize(good[y0 // r:y1 // r, x0 // r:x1 // r], (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
         full = cv2.multiply(full, g).astype(np.float32)
         nb = (-(-(y1 - y0) // step), -(-(x1 - x0) // step))
-        photo[by:by + nb[0], bx:bx + nb[1]] = cv2.resize(full, (nb[1], nb[0]), interpolation=cv2.INTER_AREA)
+        full = cv2.resize(full, (nb[1], nb[0]), interpolation=cv2.INTER_AREA)
+        if ref is not None:
+            full = np.maximum(full - ref[by:by + nb[0], bx:bx + nb[1]], 0.0)
+        photo[by:by + nb[0], bx:bx + nb[1]] = full
     return photo, judged
+
+
+def flow_warp_error(prev_img: np.ndarray, cur: np.ndarray, flow: np.ndarray, r: int,
+                    offset: tuple | None) -> np.ndarray:
+    """Error (grey levels, float32 [h/r, w/r]) of `cur` (the current frame at every r-th pixel, uint8) against
+    the previous frame sampled where the DIS flow float32 [H, W, 2] (px) sends those pixels, with the same
+    sampling-insensitive error as the rigid warp's; `offset` a brightness offset removed from cur."""
+    f = np.ascontiguousarray(flow[::r, ::r])
+    hs, ws = f.shape[:2]
+    x = np.arange(ws, dtype=np.float32)[None, :] * np.float32(r) + f[..., 0]
+    y = np.arange(hs, dtype=np.float32)[:, None] * np.float32(r) + f[..., 1]
+    warped = cv2.remap(prev_img, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    c = cur if offset is None else cv2.subtract(cur, offset)
+    return _half_sample_error(c, [warped]).astype(np.float32)
 
 
 def _screened_boxes(screen: np.ndarray, min_blocks: int, gap: int = 4) -> list[tuple[int, int, int, int]]:

@@ -82,7 +82,7 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
         par = np.sqrt(dx * dx + dy * dy)
         rigid = None
         if ego.mode == "essential" and depth is not None:
-            rigid = _rigid_residual(b, m, (qx, qy), par, K, H, ego, cfg, depth, images, (h, w, step))
+            rigid = _rigid_residual(b, m, (qx, qy), par, K, H, ego, cfg, depth, images, (h, w, step), flow)
         if rigid is not None:
             rx, ry, par, photo, judged = rigid
         elif ego.mode == "rotation":
@@ -101,8 +101,10 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
 
 def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
                     K: np.ndarray, H: np.ndarray, ego: EgoMotion, cfg: MotionConfig, depth: np.ndarray,
-                    images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int]) -> tuple | None:
-    """Depth path: fit the translation scale, then (rx, ry, rigid parallax, photo, judged) on blocks; None if no fit."""
+                    images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int],
+                    flow: np.ndarray | None = None) -> tuple | None:
+    """Depth path: fit the translation scale, then (rx, ry, rigid parallax, photo, judged) on blocks; None if no
+    fit. flow: the pair's DIS flow float32 [H, W, 2] (px), the photometric test's reference warp."""
     h, w, step = size
     inv_full = inverse_depth(depth)
     small = (-(-w // step), -(-h // step))
@@ -122,7 +124,7 @@ def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, 
     photo = judged = None
     if images is not None and cfg.photometric:
         prev_img, cur_img = images
-        photo, judged = photometric_residual(prev_img, cur_img, inv_full, H, kt, step, cfg, tol)
+        photo, judged = photometric_residual(prev_img, cur_img, inv_full, H, kt, step, cfg, tol, flow)
     return rx, ry, rigid_par, photo, judged
 
 
