@@ -405,6 +405,21 @@ def test_generator_static_scenario_with_depth() -> None:
     assert with_objects <= n // 3
 
 
+def test_depth_path_does_not_judge_where_the_flow_is_far_nearer_than_the_depth() -> None:
+    """A static patch whose depth is 6x too far (a net's roadside trees) lights up in the rigid test; its
+    flow puts it 6x nearer than that depth, which no mover closing at under 3x the camera's speed does,
+    so it is not judged (max_nearer), while the moving objects of the same-speed scene are still found."""
+    seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=0, scenario="static"))
+    region = (slice(40, 120), slice(480, 600))
+    for t in (1, 2):
+        depth = seq.depth[t].copy()
+        depth[region] *= 6.0
+        off = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(max_nearer=0.0), depth=depth)
+        on = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), depth=depth)
+        assert off.mask[region].mean() > 0.5
+        assert on.mask[region].mean() == 0.0 and on.mask.mean() < 0.002
+
+
 def test_depth_path_tolerates_noise_and_a_brightness_change() -> None:
     """Sensor noise (sigma 4 grey levels) and a +8 grey-level exposure step do not flag the static scene."""
     rng = np.random.default_rng(2)

@@ -95,6 +95,12 @@ class MotionConfig:
     photo_flow_gain: float = 1.0
     photo_flow_cap: float = 4.0       # ... by at most this many grey levels (a mover the flow did not follow
                                       # costs more)
+    # the depth is not trusted where the flow puts a block this many times nearer than it (along the
+    # epipolar line: an object closing at more than max_nearer - 1 times the camera's speed, or a static
+    # surface the net put far; Udacity clip: the masked roadside's flow is 3-13x its depth's, outside
+    # the cars 1.9% -> 1.0%; oncoming traffic at the camera's speed is 2x): the photometric test does not
+    # judge it; 0 = off
+    max_nearer: float = 4.0
     occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion (z-buffer) test
     depth_refine: bool = True         # snap each object to its depth-consistent pixels ...
     refine_grow_px: int = 8           # ... within this margin (px) of its box

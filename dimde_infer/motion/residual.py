@@ -125,7 +125,19 @@ def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, 
     if images is not None and cfg.photometric:
         prev_img, cur_img = images
         photo, judged = photometric_residual(prev_img, cur_img, inv_full, H, kt, step, cfg, tol, flow)
+        if cfg.max_nearer > 0:
+            photo[_nearer(b, q, (px, py)) > cfg.max_nearer] = 0.0
     return rx, ry, rigid_par, photo, judged
+
+
+def _nearer(b: _Blocks, q: tuple[np.ndarray, np.ndarray], p: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Observed translational parallax along the rigid one, as a multiple of it (float32 blocks): about
+    depth / the depth the flow implies; 1 = static at the depth, < 1 farther (a mover going the camera's
+    way), > 1 nearer (oncoming, or a depth too far). 0 where the rigid parallax is under 0.5 px."""
+    ex, ey = p[0] - q[0], p[1] - q[1]
+    n2 = ex * ex + ey * ey
+    ratio = ((b.x2 - q[0]) * ex + (b.y2 - q[1]) * ey) / np.maximum(n2, 1e-6)
+    return np.where(n2 >= 0.25, ratio, 0.0).astype(np.float32)
 
 
 def _upsample(a: np.ndarray, h: int, w: int) -> np.ndarray:
