@@ -504,15 +504,16 @@ class DepthEngine:
         clock.resume()
         static = self._static(x, clock, flags)
         K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], x.shape[2:])
+        # the road plane of the static depth (its road, never its objects) bounds the flow-only test
+        wanted = self.cfg.motion_depth or (p.front is not None and motion is None)
+        hint = depth_road_hint(static[1][0, 0], K_net, self.cfg.screen.ground, self.cfg.motion.ground_bound.road_tol) \
+            if wanted and static is not None else None
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
-            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front, net=net)
-        elif p.front is not None and motion is None:
-            # flow only, bounded by the road: the plane of the static depth (its road, never its objects);
-            # a motion already there (an evaluation's oracle labels) is kept
-            hint = None if static is None else depth_road_hint(static[1][0, 0], K_net, self.cfg.screen.ground,
-                                                               self.cfg.motion.ground_bound.road_tol)
+            motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front,
+                                  road=hint, net=net)
+        elif p.front is not None and motion is None:      # flow only (oracle labels already there are kept)
             if p.gap_front is None:
                 motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, front=p.front,
                                       road=hint, net=net)

@@ -465,6 +465,24 @@ def test_flow_only_path_bounds_by_the_static_depths_road(
     assert depths and all(d is None for d in depths)
 
 
+def test_motion_depth_path_also_gets_the_static_depths_road(
+        tiny_bundle: Path, moving_frames: list, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The depth-aware test joins the depth-free test's detections, road bound included: it gets the
+    depth and that depth's road plane."""
+    log: list = []
+    depths: list = []
+    roads: list = []
+    _spy_motion(monkeypatch, log, depths, roads)
+    from dimde_infer.ground import GroundFit
+    import dimde_infer.motion.ground_bound as bound_mod
+    plane = GroundFit(normal=(0.0, 0.999, 0.0447), height=1.0, inlier_share=1.0, candidates=100)
+    monkeypatch.setattr(bound_mod, "fit_ground", lambda d, *a, **kw: plane)
+    eng = _engine(tiny_bundle, iterations=2, motion_depth=True)
+    for k in (1, 2):
+        eng.run(moving_frames[k], prev_bgr=moving_frames[k - 1])
+        assert depths[-1] is not None and roads[-1] is not None and roads[-1].normal == plane.normal
+
+
 def test_motion_depth_with_nonfinite_static_uses_flow_only_mask(tiny_bundle: Path, moving_frames: list) -> None:
     eng = _engine(tiny_bundle, motion_depth=True)
     eng.sessions["static_net"] = _Poisoned(eng.sessions["static_net"], 1)

@@ -383,10 +383,12 @@ def test_generator_moving_camera_with_depth(scenario: str, seeds: tuple[int, ...
 
 
 def test_generator_static_scenario_with_depth() -> None:
-    """Nothing moves: with exact or 1.7 x scaled depth no object on most frames and < 2 % of pixels
-    flagged; with a blurred, 10 % wrong depth still < 2 %."""
+    """Nothing moves: with exact or 1.7 x scaled depth the photometric test alone puts no object on most
+    frames, and < 2 % of pixels are flagged (with the depth-free test's detections joined, too); with a
+    blurred, 10 % wrong depth still < 2 %. The union adds only what the depth-free test flags itself."""
     rng = np.random.default_rng(5)
-    n = with_objects = 0
+    n = with_objects = joined_frames = free_frames = 0
+    alone_cfg = MotionConfig(depth_union=False)
     for seed in (0, 1):
         seq = generate(SynthConfig(height=GH, width=GW, frames=4, seed=seed, scenario="static"))
         est = FlowEstimator("fast")
@@ -395,14 +397,19 @@ def test_generator_static_scenario_with_depth() -> None:
             noisy = np.where(depth > 0, depth, 150.0).astype(np.float32)
             field_ = cv2.GaussianBlur(rng.normal(0, 1, depth.shape).astype(np.float32), (0, 0), 15)
             noisy = cv2.GaussianBlur(noisy, (0, 0), 1.5) * np.exp(0.1 * field_ / field_.std()) * 1.7
+            free = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est)
             for dep in (depth, depth * 1.7, noisy):
-                res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est, depth=dep)
+                res = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, alone_cfg, est, depth=dep)
+                joined = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), est, depth=dep)
                 assert res.ego.depth_scale is not None
-                assert res.mask.mean() < 0.02
+                assert res.mask.mean() < 0.02 and joined.mask.mean() < 0.02
                 if dep is not noisy:
                     with_objects += bool(res.objects)
+                    joined_frames += bool(joined.objects)
+                    free_frames += bool(free.objects)
                     n += 1
     assert with_objects <= n // 3
+    assert joined_frames <= with_objects + free_frames
 
 
 def test_depth_path_does_not_judge_where_the_flow_is_far_nearer_than_the_depth() -> None:
@@ -418,6 +425,26 @@ def test_depth_path_does_not_judge_where_the_flow_is_far_nearer_than_the_depth()
         on = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), depth=depth)
         assert off.mask[region].mean() > 0.5
         assert on.mask[region].mean() == 0.0 and on.mask.mean() < 0.002
+
+
+def test_depth_path_joins_the_depth_free_tests_detections() -> None:
+    """With depth, the half-line test's detections (crossing and fast objects) join the photometric ones:
+    with the photometric test blinded (t_photo huge) and no depth refinement the masks are the flow-only
+    path's less the blocks the previous frame did not see (z-buffer), and without the union there are none."""
+    seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=0, scenario="speed-high"))
+    blind = MotionConfig(t_photo=1e9, depth_refine=False)
+    found = 0
+    for t in (1, 2):
+        free = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, blind)
+        joined = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, blind, depth=seq.depth[t])
+        alone = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, replace(blind, depth_union=False),
+                                depth=seq.depth[t])
+        assert joined.ego.depth_scale is not None
+        assert not np.any(joined.mask > free.mask)
+        assert joined.mask.sum() >= 0.8 * free.mask.sum()
+        assert alone.mask.sum() == 0
+        found += int(joined.mask.sum())
+    assert found > 0
 
 
 def test_depth_path_tolerates_noise_and_a_brightness_change() -> None:

@@ -41,7 +41,9 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
       background over small moving objects (their DIS flow error is ~7 px median on the generator), so
       their flow looks static although their pixels do not move as their depth predicts. The DIS flow
       against the rigid flow is still the `residual` output (and decides with photometric=False), but
-      it fires at depth edges, where DIS smooths, and added nothing on the generator;
+      it fires at depth edges, where DIS smooths, and added nothing on the generator. The depth-free
+      test of step 3 (road bound included) joins in (`depth_union`): it finds crossing and fast objects
+      where the depth is wrong (tune seeds with the net's depth: IoU 0.25 -> 0.29, mixed 0.36 -> 0.48);
    d. after segmentation each object snaps to the depth-consistent pixels connected to its detection
       (`refine_with_depth`): fills untextured insides, trims the background the block grid added.
 5. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual (or the
@@ -168,6 +170,10 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
         # DIS smooths) and no detections on the generator
         ego.photo_threshold = photo_threshold(r.photo, r.judged, cfg)
         score = r.photo / ego.photo_threshold
+        if cfg.depth_union and r.half_line is not None:
+            # and what the depth-free test finds (crossing objects, fast ones: flow off the static half-line)
+            flow_only = replace(ego, depth_scale=None)
+            score = np.maximum(score, r.half_line / motion_threshold(r.half_parallax, flow_only, cfg, w, r.texture))
     else:
         score = r.residual / motion_threshold(r.parallax, ego, cfg, w, r.texture)
     t3 = time.perf_counter()

@@ -55,6 +55,9 @@ class _Residual(NamedTuple):
     texture: np.ndarray | None
     photo: np.ndarray | None        # grey levels (block mean), only with depth
     judged: np.ndarray | None       # fraction of each block the photometric test judged
+    # with depth: the depth-free test's residual (px, distance to the static half-line) and its parallax
+    half_line: np.ndarray | None = None
+    half_parallax: np.ndarray | None = None
 
 
 def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
@@ -70,7 +73,7 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
     step = max(1, cfg.residual_step)
     b = _blocks(flow, gray, step)
     ego.depth_scale = None
-    photo = judged = None
+    photo = judged = half = half_par = None
     if ego.mode == "magnitude":
         rx, ry = b.x2 - b.x, b.y2 - b.y
         par = np.sqrt(rx * rx + ry * ry)
@@ -84,7 +87,13 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
         if ego.mode == "essential" and depth is not None:
             rigid = _rigid_residual(b, m, (qx, qy), par, K, H, ego, cfg, depth, images, (h, w, step), flow)
         if rigid is not None:
-            rx, ry, par, photo, judged = rigid
+            rx, ry, rigid_par, photo, judged = rigid
+            floor = ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
+                                 cfg.ground_bound, road, b.texture, cfg.min_texture) if road is not None else None
+            ego.ground_bound = floor is not None
+            hx, hy = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor)
+            half, half_par = _aperture_norm(hx, hy, b.tensor), par.astype(np.float32)
+            par = rigid_par
         elif ego.mode == "rotation":
             rx, ry = dx, dy
         else:
@@ -93,10 +102,13 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
             ego.ground_bound = floor is not None
             rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor)
     res = _aperture_norm(rx, ry, b.tensor)
-    res[(b.x2 < 0) | (b.x2 > w - 1) | (b.y2 < 0) | (b.y2 > h - 1)] = 0.0   # flow leaves the image: no evidence
-    if judged is not None:
-        res[judged < 0.75] = 0.0     # mostly uncovered since the previous frame: the flow there is a guess
-    return _Residual(res, par.astype(np.float32), b.texture, photo, judged)
+    outside = (b.x2 < 0) | (b.x2 > w - 1) | (b.y2 < 0) | (b.y2 > h - 1)
+    for r in (res, half):
+        if r is not None:
+            r[outside] = 0.0             # flow leaves the image: no evidence
+            if judged is not None:
+                r[judged < 0.75] = 0.0   # mostly uncovered since the previous frame: the flow there is a guess
+    return _Residual(res, par.astype(np.float32), b.texture, photo, judged, half, half_par)
 
 
 def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
