@@ -294,13 +294,9 @@ class DepthEngine:
 
     def reset(self) -> None:
         """Forget the previous frame and the running scale (start of a new video)."""
-        self._prev_motion = None
-        self._chain.reset()
-        self._fusion.reset()
-        self._last_image = None
-        self._ground.reset()
-        self._persist.reset()
-        self._ego_vehicle.reset()
+        self._prev_motion = self._last_image = None
+        for state in (self._chain, self._fusion, self._ground, self._persist, self._ego_vehicle):
+            state.reset()
 
     def default_intrinsics(self, height: int, width: int) -> np.ndarray:
         """K float64 3x3 assumed for an image of height x width pixels without calibration: square pixels,
@@ -349,7 +345,7 @@ class DepthEngine:
         """Flow and moving objects from motion-size BGR frames, returned at the net size (None without
         a previous frame); depth float32 [H, W] (net size, metres, any global scale) turns on the
         depth-aware motion path; front: the pair's flow and ego-motion, timed where they were computed;
-        road: the static depth's road plane for the flow-only test's road bound; net: the geometry the
+        road: the static depth's road plane for the half-line test's road bound; net: the geometry the
         frame was prepared for (default: the engine's current one, right in `prepare`)."""
         if prev_img is None:
             return None
@@ -504,9 +500,11 @@ class DepthEngine:
         clock.resume()
         static = self._static(x, clock, flags)
         K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], x.shape[2:])
-        # the road plane of the static depth (its road, never its objects) bounds the flow-only test
-        wanted = self.cfg.motion_depth or (p.front is not None and motion is None)
-        hint = depth_road_hint(static[1][0, 0], K_net, self.cfg.screen.ground, self.cfg.motion.ground_bound.road_tol) \
+        # the road plane of the static depth (its road, never its objects) bounds the half-line test
+        m = self.cfg.motion
+        wanted = m.ground_bound.enabled and (self.cfg.motion_depth and p.prev_motion_image is not None and m.depth_union
+                                             and m.photometric or p.front is not None and motion is None)
+        hint = depth_road_hint(static[1][0, 0], K_net, self.cfg.screen.ground, m.ground_bound.road_tol) \
             if wanted and static is not None else None
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test

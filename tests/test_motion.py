@@ -308,26 +308,33 @@ def test_photometric_residual_sees_what_the_depth_does_not_explain() -> None:
 
 
 def test_photometric_residual_leaves_out_what_the_flow_cannot_explain_either() -> None:
-    """A blank patch 4 grey levels brighter in the current frame (compression banding, a light change) fails
-    the rigid warp and the DIS-flow warp alike: with the flow as reference it is no evidence, while the
-    moving square, which the flow follows and the depth does not explain, still is."""
+    """A blank patch brighter in the current frame (compression banding, a light change) fails the rigid
+    warp and the DIS-flow warp alike: with the flow as reference it costs photo_flow_cap grey levels less,
+    in both passes (4 of a 4-level step: nothing left; 4 of an 8-level one, which the full-size second
+    pass re-measures), while the moving square, which the flow follows and the depth does not explain,
+    is still found."""
     cfg = MotionConfig()
-    prev, cur, depth, K, H, kt, box = _rendered_pair(0.3)
-    prev, cur = prev.copy(), cur.copy()
-    prev[50:96, 116:160], cur[50:96, 116:160] = 120, 124     # the wall moves 10 px: blank maps onto blank
-    flow = np.zeros(cur.shape[:2] + (2,), np.float32)
-    flow[..., 0] = np.where(box, 8.0, 10.0)                  # the true flow: the square moved 0.3 of 0.5 m
-    inv = (1.0 / np.where(box, 5.0, 10.0)).astype(np.float32)  # the static depth: the square at its depth
-    patch = np.zeros((24, 40), bool)
-    patch[14:23, 31:37] = True
-    inside = cv2.erode(box.astype(np.uint8), np.ones((9, 9), np.uint8))[2::4, 2::4] > 0
-    alone, _ = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05)
-    ref, _ = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05, flow)
-    assert (alone[patch] > cfg.t_photo).mean() > 0.9         # without the reference the patch lights up
-    assert (ref[patch] > cfg.t_photo).mean() < 0.05
-    assert (ref[inside] > cfg.t_photo).mean() > 0.6
-    off, _ = photometric_residual(prev, cur, inv, H, kt, 4, replace(cfg, photo_flow_gain=0.0), 0.05, flow)
-    np.testing.assert_array_equal(off, alone)
+    assert cfg.photo_flow_cap == 4.0
+    inside_box = None
+    for step_gl, left in ((4, 0.0), (8, 4.0)):
+        prev, cur, depth, K, H, kt, box = _rendered_pair(0.3)
+        prev, cur = prev.copy(), cur.copy()
+        prev[50:96, 116:160], cur[50:96, 116:160] = 120, 120 + step_gl   # the wall moves 10 px: blank onto blank
+        flow = np.zeros(cur.shape[:2] + (2,), np.float32)
+        flow[..., 0] = np.where(box, 8.0, 10.0)              # the true flow: the square moved 0.3 of 0.5 m
+        inv = (1.0 / np.where(box, 5.0, 10.0)).astype(np.float32)  # the static depth: the square at its depth
+        patch = np.zeros((24, 40), bool)
+        patch[14:23, 31:37] = True
+        inside_box = cv2.erode(box.astype(np.uint8), np.ones((9, 9), np.uint8))[2::4, 2::4] > 0
+        alone, _ = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05)
+        ref, _ = photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05, flow)
+        assert np.median(alone[patch]) == pytest.approx(step_gl, abs=0.5)   # alone, the patch lights up
+        assert np.median(ref[patch]) == pytest.approx(left, abs=0.5)
+        assert (ref[inside_box] > cfg.t_photo).mean() > 0.6
+        off, _ = photometric_residual(prev, cur, inv, H, kt, 4, replace(cfg, photo_flow_gain=0.0), 0.05, flow)
+        np.testing.assert_array_equal(off, alone)
+    with pytest.raises(InputError):
+        photometric_residual(prev, cur, inv, H, kt, 4, cfg, 0.05, flow[:-1])
 
 
 def test_refine_with_depth_fills_and_trims() -> None:
@@ -415,7 +422,7 @@ def test_generator_static_scenario_with_depth() -> None:
 def test_depth_path_does_not_judge_where_the_flow_is_far_nearer_than_the_depth() -> None:
     """A static patch whose depth is 6x too far (a net's roadside trees) lights up in the rigid test; its
     flow puts it 6x nearer than that depth, which no mover closing at under 3x the camera's speed does,
-    so it is not judged (max_nearer), while the moving objects of the same-speed scene are still found."""
+    so it is not judged (max_nearer); the movers of a mixed street are found as well as without it."""
     seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=0, scenario="static"))
     region = (slice(40, 120), slice(480, 600))
     for t in (1, 2):
@@ -425,25 +432,44 @@ def test_depth_path_does_not_judge_where_the_flow_is_far_nearer_than_the_depth()
         on = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, MotionConfig(), depth=depth)
         assert off.mask[region].mean() > 0.5
         assert on.mask[region].mean() == 0.0 and on.mask.mean() < 0.002
+    seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=2, scenario="mixed"))
+    for t in (1, 2):
+        truth = seq.dynamic[t] > 0
+        iou = [(lambda m: (m & truth).sum() / (m | truth).sum())(estimate_motion(
+            seq.frames[t - 1], seq.frames[t], seq.K, cfg, depth=seq.depth[t]).mask > 0)
+            for cfg in (MotionConfig(max_nearer=0.0), MotionConfig())]
+        assert iou[1] > 0.5 and iou[1] >= iou[0] - 0.02
 
 
 def test_depth_path_joins_the_depth_free_tests_detections() -> None:
-    """With depth, the half-line test's detections (crossing and fast objects) join the photometric ones:
-    with the photometric test blinded (t_photo huge) and no depth refinement the masks are the flow-only
-    path's less the blocks the previous frame did not see (z-buffer), and without the union there are none."""
-    seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=0, scenario="speed-high"))
+    """With depth, the half-line test's detections (crossing and fast objects, and with a road hint the
+    road bound's cars at the camera's speed) join the photometric ones: with the photometric test
+    blinded (t_photo huge) and no depth refinement the masks are the flow-only path's less the blocks
+    the previous frame did not see (z-buffer), and without the union there are none."""
+    from dimde_infer.ground import GroundConfig, fit_ground
+    from dimde_infer.motion import road_hint
+
     blind = MotionConfig(t_photo=1e9, depth_refine=False)
     found = 0
-    for t in (1, 2):
-        free = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, blind)
-        joined = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, blind, depth=seq.depth[t])
-        alone = estimate_motion(seq.frames[t - 1], seq.frames[t], seq.K, replace(blind, depth_union=False),
-                                depth=seq.depth[t])
-        assert joined.ego.depth_scale is not None
-        assert not np.any(joined.mask > free.mask)
-        assert joined.mask.sum() >= 0.8 * free.mask.sum()
-        assert alone.mask.sum() == 0
-        found += int(joined.mask.sum())
+    for scenario, seed in (("speed-high", 0), ("same-speed", 3)):
+        seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=seed, scenario=scenario))
+        for t in (1, 2):
+            plane = fit_ground(seq.depth[t], seq.K, None, GroundConfig())
+            road = None if scenario == "speed-high" else road_hint(seq.depth[t], seq.K, plane, 0.08)
+            pair = (seq.frames[t - 1], seq.frames[t], seq.K)
+            free = estimate_motion(*pair, blind, road=road)
+            joined = estimate_motion(*pair, blind, depth=seq.depth[t], road=road)
+            alone = estimate_motion(*pair, replace(blind, depth_union=False), depth=seq.depth[t], road=road)
+            assert joined.ego.depth_scale is not None
+            assert not np.any(joined.mask > free.mask)
+            assert joined.mask.sum() >= 0.8 * free.mask.sum()
+            assert alone.mask.sum() == 0
+            hit = int((joined.mask.astype(bool) & (seq.dynamic[t] > 0)).sum())
+            if road is not None:         # the same-speed car is the road bound's, found through the hint
+                assert joined.ego.ground_bound and hit > 1000
+                no_hint = estimate_motion(*pair, blind, depth=seq.depth[t])
+                assert (no_hint.mask.astype(bool) & (seq.dynamic[t] > 0)).sum() < 0.5 * hit
+            found += hit
     assert found > 0
 
 

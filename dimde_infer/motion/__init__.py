@@ -31,12 +31,15 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
       scale exactly (depth x 1.7 gives the same mask);
    b. the depth's own error is measured on the static scene (`depth_error_ratio`: ~0.05 with exact
       depth, the flow's own error; more with a net's depth) and sets the tolerance of c.;
-   c. photometric test (the cue that decides): the previous frame, sampled where the *rigid* flow sends
+   c. photometric test (the cue that decides, with the half-line test's detections joined): the previous
+      frame, sampled where the *rigid* flow sends
       each pixel, must match the current frame (colour, sampling-insensitive, tolerant to the measured
       depth error along the epipolar line; disocclusions beside poles and corners masked by a z-buffer;
       every 2nd pixel first, then full size around candidates). What the DIS-flow warp cannot explain
       either (compression banding in a blank sky, a light change) is taken off, up to 4 grey levels
-      (`photo_flow_gain`, `photo_flow_cap`; Udacity clip: masked area outside the cars 5.2% -> 1.9%).
+      (`photo_flow_gain`, `photo_flow_cap`; Udacity clip: masked area outside the cars 5.2% -> 1.9%),
+      and a block whose flow puts it over 4x nearer than its depth is not judged
+      (`max_nearer`: no mover closes that fast; a net's too-far roadside does; 1.9% -> 1.0%).
       DIS cannot replace the rigid warp: it follows the
       background over small moving objects (their DIS flow error is ~7 px median on the generator), so
       their flow looks static although their pixels do not move as their depth predicts. The DIS flow
@@ -50,11 +53,13 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
    photometric error) instead, then a morphological open/close and connected components with a
    minimum area give the objects.
 
-Measured at 192 x 640 on the generator (DIS flow, seeds 0-5, frames 1-7, mask IoU pooled over frames,
-against all true moving objects): without depth 0.10 (mixed), 0.04 (targets5), 0.18 (speed-high), 0.00
-(same-speed); with the generator's depth (identical with depth x 1.7) 0.48, 0.49, 0.61, 0.48; with that
-depth blurred, 10 % wrong (smooth field) and x 1.7, 0.30, 0.25, 0.36, 0.20. Static scenario: 0.07 % of
-static pixels flagged with depth (objects on 7 % of frames), 0.12 % without. About 40 % of the object
+Measured at 192 x 640 on the generator (`estimate_motion` alone: no screening or persistence; DIS flow,
+seeds 0-5, frames 1-7, mask IoU pooled over frames, against all true moving objects): without depth
+0.11 (mixed), 0.13 (targets5), 0.21 (speed-high), 0.04 (same-speed); with the generator's depth
+(identical with depth x 1.7) 0.46, 0.45, 0.60, 0.49; with that depth blurred, 10 % wrong (smooth field)
+and x 1.7, 0.30, 0.22, 0.34, 0.19. Static scenario: 0.16 % of static pixels flagged with depth (objects
+on 26 % of frames: the joined half-line test's), 0.67 % without (81 %: the road plane fitted to the
+flow; the runtime takes it from the static depth and screens the objects). About 40 % of the object
 frames move less than 1 px against their rigid flow (slow or far objects), which two frames cannot
 show; on the others the IoU is 0.52 / 0.61 / 0.63 / 0.48.
 
@@ -138,14 +143,16 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     and the previous frame sampled where the rigid flow of that depth sends each pixel must match the
     current frame (`photometric_residual`). This finds objects moving along their epipolar line
     (oncoming, slower than or as fast as the camera) as long as the depth there is not corrupted by the
-    motion, and small objects that DIS does not follow; objects are then snapped to their
+    motion, and small objects that DIS does not follow; the depth-free test's detections are joined
+    (`depth_union`); objects are then snapped to their
     depth-consistent pixels (`refine_with_depth`). ego gains depth_scale (|t| in depth units), t_depth,
     depth_rel_err, depth_tol and photo_threshold; `residual` is then the DIS flow's offset from the
     rigid flow (px).
 
     `front`: this pair's `motion_front`, computed earlier (same result; its ego is copied, not changed).
     `road`: the road plane of a depth map of this frame (`ground_bound.road_hint`, any size) for the
-    road's bound on static parallax without `depth`; else the bound's plane comes from the flow.
+    half-line test's road bound on static parallax (without `depth`, and joined to the photometric test
+    with it); else, without `depth` only, the bound's plane comes from the flow.
     """
     t0 = time.perf_counter()
     prev_g, cur_g = to_gray(prev_bgr), to_gray(cur_bgr)
@@ -166,12 +173,13 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     r = _residual_blocks(flow, K, ego, cfg, cur_g if cfg.aperture else None, depth, (prev_bgr, cur_bgr), road)
     ego.photo_threshold = None
     if r.photo is not None:
-        # with depth the photometric test decides: the flow test added false alarms at depth edges (where
-        # DIS smooths) and no detections on the generator
-        ego.photo_threshold = photo_threshold(r.photo, r.judged, cfg)
+        # with depth the photometric test decides (not the flow's offset from the rigid flow: it added
+        # false alarms at depth edges, where DIS smooths, and no detections on the generator) ...
+        ego.photo_threshold = photo_threshold(r.photo, r.judged, cfg, r.skip)
         score = r.photo / ego.photo_threshold
         if cfg.depth_union and r.half_line is not None:
-            # and what the depth-free test finds (crossing objects, fast ones: flow off the static half-line)
+            # ... joined by the depth-free test's detections (crossing and fast objects: flow off the
+            # static half-line, or short of the road's parallax)
             flow_only = replace(ego, depth_scale=None)
             score = np.maximum(score, r.half_line / motion_threshold(r.half_parallax, flow_only, cfg, w, r.texture))
     else:

@@ -85,9 +85,11 @@ class MotionConfig:
     depth_tol_gain: float = 1.5       # ... or this multiple of the error measured on the static scene
     depth_tol_max: float = 0.3        # ... at most
     photometric: bool = True          # the rigid-warp photometric test (needs depth)
-    depth_union: bool = True          # ... joined by the depth-free half-line test's detections
+    depth_union: bool = True          # ... joined by the depth-free half-line test's detections (with
+                                      # the photometric test only)
     t_photo: float = 1.0              # its threshold: block-mean error (grey levels) ...
-    photo_noise_gain: float = 3.0     # ... or this multiple of the median block error (image noise)
+    photo_noise_gain: float = 3.0     # ... or this multiple of the median block error (image noise; with
+                                      # the flow reference, of what is left above it)
     photo_scale: int = 2              # first pass: every photo_scale-th pixel (tolerates photo_scale / 2 px)
     photo_screen: float = 0.7         # second pass at full size where the first exceeds this x the threshold
     photo_screen_blocks: int = 6      # ... in at least this many blocks close together

@@ -4,6 +4,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from dimde_infer.errors import InputError
+
 from .config import MotionConfig
 from .rigid import _rigid_points, _rotated_rays, occluded_in_previous
 
@@ -90,8 +92,9 @@ def _rigid_warps(prev_img: np.ndarray, H: np.ndarray, kt: np.ndarray, inv: np.nd
 
 
 def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np.ndarray, H: np.ndarray,
-                         kt: np.ndarray, step: int, cfg: MotionConfig,
-                         depth_tol: float = 0.0, flow: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                         kt: np.ndarray, step: int, cfg: MotionConfig, depth_tol: float = 0.0,
+                         flow: np.ndarray | None = None,
+                         skip: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Rigid-warp photometric error (grey levels) and judged fraction on step x step blocks: float32 [h/step, w/step].
 
     prev_img, cur_img: uint8 [H, W, 3] (BGR) or [H, W]; inv_full: inverse depth float32 [H, W] of the
@@ -107,10 +110,14 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
 
     With `flow` (the pair's DIS flow float32 [H, W, 2], px, cur(x) ~ prev(x + flow)) and
     cfg.photo_flow_gain > 0, each block's error is what the rigid warp adds over photo_flow_gain x the
-    error of the previous frame warped by that flow (`flow_warp_error`): what a free flow cannot explain
-    either (image noise, compression, a blank sky's banding, light changes) is no evidence of motion.
+    error of the previous frame warped by that flow, measured alike in each pass (at most photo_flow_cap
+    grey levels off): what a free flow cannot explain either (image noise, compression, a blank sky's
+    banding, light changes) is no evidence of motion. `skip` (bool blocks) are not judged: error 0, and
+    left out of the screening threshold's noise level.
     """
     h, w = cur_img.shape[:2]
+    if flow is not None:
+        flow = _checked_flow(flow, (h, w))
     r = max(1, cfg.photo_scale)
     cur = np.ascontiguousarray(cur_img[::r, ::r])
     inv = np.ascontiguousarray(inv_full[::r, ::r])
@@ -123,20 +130,20 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
     good = (~bad).astype(np.uint8)
     offset = _brightness_offset(cur, warps[0], good)
     shift = any(abs(v) >= 1.0 for v in offset)
-    err = cv2.multiply(_half_sample_error(cv2.subtract(cur, offset) if shift else cur, warps), good)
+    cur_s = cv2.subtract(cur, offset) if shift else cur
+    err = cv2.multiply(_half_sample_error(cur_s, warps), good)
+    use_flow = flow is not None and cfg.photo_flow_gain > 0
+    if use_flow:
+        fx, fy = x + flow[::r, ::r, 0], y + flow[::r, ::r, 1]
+        err = _less_flow_error(err, _half_sample_error(cur_s, [_warp(prev_img, fx, fy)]), good, cfg)
     out = (-(-w // step), -(-h // step))
     photo = cv2.resize(err.astype(np.float32), out, interpolation=cv2.INTER_AREA)
     judged = cv2.resize(good.astype(np.float32), out, interpolation=cv2.INTER_AREA)
-    if flow is not None and cfg.photo_flow_gain > 0:
-        ref = flow_warp_error(prev_img, cur, flow, r, offset if shift else None)
-        ref = cv2.resize(ref, out, interpolation=cv2.INTER_AREA)
-        ref = np.minimum(np.float32(cfg.photo_flow_gain) * ref, np.float32(cfg.photo_flow_cap))
-        photo = np.maximum(photo - ref, 0.0).astype(np.float32)
-    else:
-        ref = None
+    if skip is not None:
+        photo[skip] = 0.0
     if r == 1 or cfg.photo_screen <= 0:
         return photo, judged
-    screen = (photo > cfg.photo_screen * photo_threshold(photo, judged, cfg)).astype(np.uint8)
+    screen = (photo > cfg.photo_screen * photo_threshold(photo, judged, cfg, skip)).astype(np.uint8)
     for bx, by, bw, bh in _screened_boxes(screen, cfg.photo_screen_blocks):
         x0, y0, x1, y1 = bx * step, by * step, min(w, (bx + bw) * step), min(h, (by + bh) * step)
         xs = np.arange(x0, x1, dtype=np.float32)
@@ -144,29 +151,39 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
         xc, yc = np.broadcast_to(xs[None, :], (len(ys), len(xs))), np.broadcast_to(ys[:, None], (len(ys), len(xs)))
         fw, _, _ = _rigid_warps(prev_img, H, kt, inv_full[y0:y1, x0:x1], xc, yc, depth_tol)
         cc = cur_img[y0:y1, x0:x1]
-        full = _window_error(cv2.subtract(cc, offset) if shift else cc, fw)
+        cc = cv2.subtract(cc, offset) if shift else cc
         g = cv2.resize(good[y0 // r:y1 // r, x0 // r:x1 // r], (x1 - x0, y1 - y0), interpolation=cv2.INTER_NEAREST)
-        full = cv2.multiply(full, g).astype(np.float32)
+        full = cv2.multiply(_window_error(cc, fw), g)
+        if use_flow:
+            ff = flow[y0:y1, x0:x1]
+            full = _less_flow_error(full, _window_error(cc, [_warp(prev_img, xc + ff[..., 0], yc + ff[..., 1])]), g, cfg)
         nb = (-(-(y1 - y0) // step), -(-(x1 - x0) // step))
-        full = cv2.resize(full, (nb[1], nb[0]), interpolation=cv2.INTER_AREA)
-        if ref is not None:
-            full = np.maximum(full - ref[by:by + nb[0], bx:bx + nb[1]], 0.0)
-        photo[by:by + nb[0], bx:bx + nb[1]] = full
+        photo[by:by + nb[0], bx:bx + nb[1]] = cv2.resize(full.astype(np.float32), (nb[1], nb[0]),
+                                                         interpolation=cv2.INTER_AREA)
+    if skip is not None:
+        photo[skip] = 0.0
     return photo, judged
 
 
-def flow_warp_error(prev_img: np.ndarray, cur: np.ndarray, flow: np.ndarray, r: int,
-                    offset: tuple | None) -> np.ndarray:
-    """Error (grey levels, float32 [h/r, w/r]) of `cur` (the current frame at every r-th pixel, uint8) against
-    the previous frame sampled where the DIS flow float32 [H, W, 2] (px) sends those pixels, with the same
-    sampling-insensitive error as the rigid warp's; `offset` a brightness offset removed from cur."""
-    f = np.ascontiguousarray(flow[::r, ::r])
-    hs, ws = f.shape[:2]
-    x = np.arange(ws, dtype=np.float32)[None, :] * np.float32(r) + f[..., 0]
-    y = np.arange(hs, dtype=np.float32)[:, None] * np.float32(r) + f[..., 1]
-    warped = cv2.remap(prev_img, x, y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    c = cur if offset is None else cv2.subtract(cur, offset)
-    return _half_sample_error(c, [warped]).astype(np.float32)
+def _checked_flow(flow: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Flow as float32 [H, W, 2] on the frame's grid hw, or a one-line InputError."""
+    flow = np.asarray(flow)
+    if flow.shape != hw + (2,):
+        raise InputError(f"flow shape {flow.shape} differs from the frame's {hw + (2,)}")
+    return flow.astype(np.float32, copy=False)
+
+
+def _warp(img: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """img sampled (bilinear, border replicated) at float32 positions x, y (pixels): like x's shape."""
+    return cv2.remap(img, np.ascontiguousarray(x, np.float32), np.ascontiguousarray(y, np.float32),
+                     cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def _less_flow_error(err: np.ndarray, flow_err: np.ndarray, good: np.ndarray, cfg: MotionConfig) -> np.ndarray:
+    """Rigid-warp error uint8 [h, w] less min(photo_flow_gain x the flow warp's error, photo_flow_cap)
+    (grey levels) where judged (`good` uint8 0/1): float32 [h, w], >= 0."""
+    ref = np.minimum(np.float32(cfg.photo_flow_gain) * flow_err.astype(np.float32), np.float32(cfg.photo_flow_cap))
+    return np.maximum(err.astype(np.float32) - ref * good, 0.0)
 
 
 def _screened_boxes(screen: np.ndarray, min_blocks: int, gap: int = 4) -> list[tuple[int, int, int, int]]:
@@ -194,9 +211,13 @@ def _screened_boxes(screen: np.ndarray, min_blocks: int, gap: int = 4) -> list[t
     return [tuple(b) for b in boxes]
 
 
-def photo_threshold(photo: np.ndarray, judged: np.ndarray, cfg: MotionConfig) -> float:
+def photo_threshold(photo: np.ndarray, judged: np.ndarray, cfg: MotionConfig,
+                    skip: np.ndarray | None = None) -> float:
     """Threshold (grey levels) on the block photometric error: t_photo, raised to photo_noise_gain x the
-    median over judged blocks when the images are noisy (the static majority sets the noise level)."""
+    median over judged blocks (but the `skip` ones) when the images are noisy (the static majority sets
+    the noise level; with a flow reference, the error left above it)."""
     sel = judged > 0.75
+    if skip is not None:
+        sel &= ~skip
     noise = float(np.median(photo[sel])) if np.any(sel) else 0.0
     return max(cfg.t_photo, cfg.photo_noise_gain * noise)

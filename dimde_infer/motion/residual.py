@@ -58,6 +58,19 @@ class _Residual(NamedTuple):
     # with depth: the depth-free test's residual (px, distance to the static half-line) and its parallax
     half_line: np.ndarray | None = None
     half_parallax: np.ndarray | None = None
+    skip: np.ndarray | None = None  # bool: blocks whose depth the photometric test did not trust (max_nearer)
+
+
+class _Rigid(NamedTuple):
+    """The depth path's block maps: offset (px) from the rigid flow, rigid parallax (px), photometric error
+    (grey levels) and judged fraction (None without images), the blocks not trusted (bool)."""
+
+    rx: np.ndarray
+    ry: np.ndarray
+    parallax: np.ndarray
+    photo: np.ndarray | None
+    judged: np.ndarray | None
+    skip: np.ndarray | None
 
 
 def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
@@ -67,13 +80,15 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
 
     images: (previous, current) uint8 BGR or grey frames for the photometric test. Sets ego.depth_scale
     (None unless `depth`, float [H, W] of any scale, <= 0 or NaN = unknown, was used) and its companions.
-    road: a depth map's road plane for the road's parallax bound (`ground_bound`; without depth only).
+    road: a depth map's road plane for the road's parallax bound of the half-line test (`ground_bound`),
+    which runs without depth (without `road` the plane comes from the flow) and, joined to the
+    photometric test (`depth_union`), with it (there only with `road`).
     """
     h, w = flow.shape[:2]
     step = max(1, cfg.residual_step)
     b = _blocks(flow, gray, step)
     ego.depth_scale = None
-    photo = judged = half = half_par = None
+    rigid = half = half_par = None
     if ego.mode == "magnitude":
         rx, ry = b.x2 - b.x, b.y2 - b.y
         par = np.sqrt(rx * rx + ry * ry)
@@ -83,40 +98,40 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
         qx, qy = m[0] / m[2], m[1] / m[2]
         dx, dy = b.x2 - qx, b.y2 - qy            # translational parallax (px): flow minus the rotation's flow
         par = np.sqrt(dx * dx + dy * dy)
-        rigid = None
         if ego.mode == "essential" and depth is not None:
             rigid = _rigid_residual(b, m, (qx, qy), par, K, H, ego, cfg, depth, images, (h, w, step), flow)
-        if rigid is not None:
-            rx, ry, rigid_par, photo, judged = rigid
-            floor = ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
-                                 cfg.ground_bound, road, b.texture, cfg.min_texture) if road is not None else None
-            ego.ground_bound = floor is not None
-            hx, hy = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor)
-            half, half_par = _aperture_norm(hx, hy, b.tensor), par.astype(np.float32)
-            par = rigid_par
-        elif ego.mode == "rotation":
-            rx, ry = dx, dy
-        else:
-            floor = ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
-                                 cfg.ground_bound, road, b.texture, cfg.min_texture)
+        rx, ry = dx, dy
+        joined = rigid is not None and rigid.photo is not None and cfg.depth_union
+        if ego.mode == "essential" and (rigid is None or joined):
+            # joined to the photometric test, the road bound needs a road hint: the flow's own plane put
+            # false objects on the generator's streets (exact depth, targets5: precision 0.88 -> 0.49)
+            floor = None if joined and road is None else \
+                ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
+                             cfg.ground_bound, road, b.texture, cfg.min_texture)
             ego.ground_bound = floor is not None
             rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor)
+            if rigid is not None:
+                half, half_par = _aperture_norm(rx, ry, b.tensor), par.astype(np.float32)
+        if rigid is not None:
+            rx, ry, par = rigid.rx, rigid.ry, rigid.parallax
     res = _aperture_norm(rx, ry, b.tensor)
+    judged = None if rigid is None else rigid.judged
     outside = (b.x2 < 0) | (b.x2 > w - 1) | (b.y2 < 0) | (b.y2 > h - 1)
     for r in (res, half):
         if r is not None:
             r[outside] = 0.0             # flow leaves the image: no evidence
             if judged is not None:
                 r[judged < 0.75] = 0.0   # mostly uncovered since the previous frame: the flow there is a guess
-    return _Residual(res, par.astype(np.float32), b.texture, photo, judged, half, half_par)
+    return _Residual(res, par.astype(np.float32), b.texture, None if rigid is None else rigid.photo, judged,
+                     half, half_par, None if rigid is None else rigid.skip)
 
 
 def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
                     K: np.ndarray, H: np.ndarray, ego: EgoMotion, cfg: MotionConfig, depth: np.ndarray,
                     images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int],
-                    flow: np.ndarray | None = None) -> tuple | None:
-    """Depth path: fit the translation scale, then (rx, ry, rigid parallax, photo, judged) on blocks; None if no
-    fit. flow: the pair's DIS flow float32 [H, W, 2] (px), the photometric test's reference warp."""
+                    flow: np.ndarray | None = None) -> _Rigid | None:
+    """Depth path: fit the translation scale, then the rigid maps on blocks; None if no fit. flow: the
+    pair's DIS flow float32 [H, W, 2] (px), the photometric test's reference warp."""
     h, w, step = size
     inv_full = inverse_depth(depth)
     small = (-(-w // step), -(-h // step))
@@ -131,25 +146,26 @@ def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, 
     t_depth = np.linalg.solve(K, kt)
     ego.depth_scale, ego.t_depth = float(np.linalg.norm(t_depth)), t_depth
     ego.depth_rel_err, ego.depth_tol = rel, tol
-    rx, ry = b.x2 - px, b.y2 - py
     rigid_par = np.sqrt((px - q[0]) ** 2 + (py - q[1]) ** 2)
-    photo = judged = None
+    photo = judged = skip = None
     if images is not None and cfg.photometric:
         prev_img, cur_img = images
-        photo, judged = photometric_residual(prev_img, cur_img, inv_full, H, kt, step, cfg, tol, flow)
-        if cfg.max_nearer > 0:
-            photo[_nearer(b, q, (px, py)) > cfg.max_nearer] = 0.0
-    return rx, ry, rigid_par, photo, judged
+        skip = _too_near(b, q, (px, py), cfg) if cfg.max_nearer > 0 else None
+        photo, judged = photometric_residual(prev_img, cur_img, inv_full, H, kt, step, cfg, tol, flow, skip)
+    return _Rigid(b.x2 - px, b.y2 - py, rigid_par, photo, judged, skip)
 
 
-def _nearer(b: _Blocks, q: tuple[np.ndarray, np.ndarray], p: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """Observed translational parallax along the rigid one, as a multiple of it (float32 blocks): about
-    depth / the depth the flow implies; 1 = static at the depth, < 1 farther (a mover going the camera's
-    way), > 1 nearer (oncoming, or a depth too far). 0 where the rigid parallax is under 0.5 px."""
+def _too_near(b: _Blocks, q: tuple[np.ndarray, np.ndarray], p: tuple[np.ndarray, np.ndarray],
+              cfg: MotionConfig) -> np.ndarray:
+    """Blocks (bool) whose observed translational parallax along the rigid one exceeds max_nearer x the
+    rigid parallax: the flow puts them far nearer than the depth does (about depth / flow depth; 1 =
+    static at the depth, < 1 a mover going the camera's way). Where the rigid parallax is a fraction of a
+    pixel (far, by the depth) flow noise alone passes it: those blocks are left to the half-line test (an
+    added 2 px margin let the net's too-far roadside back in: Udacity outside the cars 1.25% -> 1.98%)."""
     ex, ey = p[0] - q[0], p[1] - q[1]
-    n2 = ex * ex + ey * ey
-    ratio = ((b.x2 - q[0]) * ex + (b.y2 - q[1]) * ey) / np.maximum(n2, 1e-6)
-    return np.where(n2 >= 0.25, ratio, 0.0).astype(np.float32)
+    rigid = np.sqrt(ex * ex + ey * ey)
+    along = ((b.x2 - q[0]) * ex + (b.y2 - q[1]) * ey) / np.maximum(rigid, 1e-6)
+    return along > cfg.max_nearer * rigid
 
 
 def _upsample(a: np.ndarray, h: int, w: int) -> np.ndarray:
