@@ -31,6 +31,8 @@ dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road
 dimde-eval "${EVAL[@]}" --ablation --mask-gap 2 --json "$FIG/ablation_mask_gap2.json" | tee "$FIG/ablation_mask_gap2.md"
 dimde-eval "${EVAL[@]}" --scenarios --no-road-bound --json "$FIG/scenarios_no_road_bound.json" \
   | tee "$FIG/scenarios_no_road_bound.md"
+dimde-eval "${EVAL[@]}" --scenarios --motion-depth --json "$FIG/scenarios_motion_depth.json" \
+  | tee "$FIG/scenarios_motion_depth.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/ablation_motion_depth_no_persist.json" \
   | tee "$FIG/ablation_motion_depth_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-temporal --json "$FIG/ablation_no_temporal.json" | tee "$FIG/ablation_no_temporal.md"
@@ -98,6 +100,10 @@ PY
 rm -rf "$TMP/out720"
 dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720" --save color,video --quiet
 python -c "import json; s=json.load(open('$TMP/out720/summary.json')); print('1280x720 --save color,video:', s['fps'], 'frames/s;', 'write p50', s['latency_ms']['write']['p50'], 'ms; K', s['intrinsics']['K'][0][0], s['intrinsics']['K'][1][1])" | tee "$FIG/speed_720p.txt"
+# the same with the depth-aware masks (the mask test waits for the static net, more objects to composite)
+rm -rf "$TMP/out720md"
+dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720md" --save color,video --motion-depth --quiet
+python -c "import json; s=json.load(open('$TMP/out720md/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --motion-depth:', s['fps'], 'frames/s;', 'mask p50', l['mask']['p50'], 'ms; upsample p50', l['upsample']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
 dimde-bench --train --phase prior --steps 8 --json "$FIG/train_bench_prior.json" | tee "$FIG/train_bench.txt"
 dimde-bench --train --phase mixed --steps 6 --json "$FIG/train_bench_mixed.json" | tee -a "$FIG/train_bench.txt"
 # the same steps data-parallel, two processes of one thread each (dimde-train --nproc 2 --threads 1), right
