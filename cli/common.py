@@ -125,3 +125,13 @@ def check_output_file(path: str | None, option: str) -> None:
         raise DimdeError(f"{option} {path}: is a folder, not a file")
     if not p.parent.is_dir():
         raise DimdeError(f"{option} {path}: folder {p.parent} does not exist")
+
+
+def check_mask_gap(mask_gap: int, motion_depth: bool, road_bound: bool) -> None:
+    """Refuse --mask-gap > 1 where it cannot apply (it sets the road-bounded flow-only masks' frame pair),
+    rather than run with gap 1 and record 2 (DimdeError naming the options)."""
+    if mask_gap > 1 and motion_depth:
+        raise DimdeError("--mask-gap applies to the flow-only masks; it does not combine with --motion-depth")
+    if mask_gap > 1 and not road_bound:
+        raise DimdeError("--mask-gap applies to the road-bounded flow-only masks; it does not combine with "
+                         "--no-road-bound")

@@ -10,7 +10,7 @@ from typing import Any
 
 import click
 
-from dimde_cli.common import COMMAND_SETTINGS, check_output_file, debug_option, handle_errors, parse_size
+from dimde_cli.common import COMMAND_SETTINGS, check_mask_gap, check_output_file, debug_option, handle_errors, parse_size
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
 from dimde_infer.engine import FITS, EngineConfig
@@ -134,6 +134,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                          "does not combine with it")
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
+    check_mask_gap(mask_gap, bool(motion_depth), not no_road_bound)
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           threads=threads, motion_depth=bool(motion_depth), motion_scale=motion_scale, fit=fit,
                           mask_gap=mask_gap,

@@ -17,7 +17,7 @@ from typing import Any, Callable, Iterator
 import click
 from tqdm import tqdm
 
-from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors
+from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, check_mask_gap, debug_option, handle_errors
 from dimde_infer.engine import FITS, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.errors import DimdeError
@@ -75,7 +75,10 @@ def _ground_config(base: GroundConfig, camera_height: float | None, on: bool | N
     if camera_height is not None and on is False:
         raise DimdeError("--camera-height needs the road-plane fit; drop --no-ground-scale")
     enabled = True if camera_height is not None else base.enabled if on is None else on
-    return dataclasses.replace(base, camera_height=camera_height, enabled=enabled)
+    try:
+        return dataclasses.replace(base, camera_height=camera_height, enabled=enabled)
+    except DimdeError as exc:
+        raise DimdeError(f"--camera-height: {exc}") from None
 
 
 def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -97,7 +100,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                           "default: on)."),
         click.option("--mask-gap", type=click.IntRange(1, 3), default=EngineConfig().mask_gap, show_default=True,
                      help="Road-bounded flow-only masks from frames t and t - N (2: twice the parallax, finds "
-                          "more cars moving with the camera and masks more beside them)."),
+                          "more cars moving with the camera and masks more beside them; not with --motion-depth or "
+                          "--no-road-bound)."),
         click.option("--persist/--no-persist", default=None,
                      help="Declare a moving object only where the previous frame also saw motion, and carry "
                           "it through one missed frame (default: the engine's, on)."),
@@ -147,6 +151,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     road_bound = kw.pop("road_bound")
     motion = defaults.motion if road_bound is None else dataclasses.replace(
         defaults.motion, ground_bound=dataclasses.replace(defaults.motion.ground_bound, enabled=road_bound))
+    check_mask_gap(kw["mask_gap"], bool(defaults.motion_depth if motion_depth is None else motion_depth),
+                   motion.ground_bound.enabled)
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        use_dynamic=not kw.pop("no_dynamic"),
                        temporal=defaults.temporal if temporal is None else

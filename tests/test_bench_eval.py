@@ -184,6 +184,9 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     bad = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--no-progress", "--masks", "gt",
                               "--motion-depth"])
     assert bad.exit_code == 2 and "does not combine" in bad.output
+    gap = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--no-progress", "--motion-depth",
+                              "--mask-gap", "2"])
+    assert gap.exit_code == 2 and "--mask-gap applies to the flow-only masks" in gap.output
 
 
 def test_scenario_tables_library(tiny_bundle: Path) -> None:

@@ -193,6 +193,10 @@ def test_missing_and_tampered_bundle(tiny_bundle: Path, synth_seq: Path, tmp_pat
     (["--intrinsics", "-1,2,3,4"], "fx, fy must be positive"),
     (["--intrinsics", "missing.json"], "does not exist"),
     (["--stride", "0"], "stride must be >= 1"),
+    # --mask-gap sets the road-bounded flow-only masks' pair: refused where it would be ignored
+    (["--motion-depth", "--mask-gap", "2"], "does not combine with --motion-depth"),
+    (["--no-road-bound", "--mask-gap", "2"], "does not combine with --no-road-bound"),
+    (["--camera-height", "-1"], "--camera-height: camera height must be in"),
 ])
 def test_bad_options(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, args: list, needle: str) -> None:
     res = _cli(synth_seq / "video.mp4", "--out", tmp_path / "out", "--bundle", tiny_bundle, *args)
