@@ -504,7 +504,7 @@ class DepthEngine:
         m = self.cfg.motion
         wanted = m.ground_bound.enabled and (self.cfg.motion_depth and p.prev_motion_image is not None and m.depth_union
                                              and m.photometric or p.front is not None and motion is None)
-        hint = depth_road_hint(static[1][0, 0], K_net, self.cfg.screen.ground, m.ground_bound.road_tol) \
+        hint = depth_road_hint(static[1][0, 0], K_net, m.ground_bound.hint_fit, m.ground_bound.road_tol) \
             if wanted and static is not None else None
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test

@@ -442,7 +442,9 @@ def test_flow_only_path_bounds_by_the_static_depths_road(
     plane = GroundFit(normal=(0.0, 0.999, 0.0447), height=1.0, inlier_share=1.0, candidates=100)
     fits: list = []       # the tiny net's depth has no road: every fit gives this plane, on the depth passed
     import dimde_infer.motion.ground_bound as bound_mod
-    monkeypatch.setattr(bound_mod, "fit_ground", lambda d, *a, **kw: (fits.append(d.copy()), plane)[1])
+    configs: list = []
+    monkeypatch.setattr(bound_mod, "fit_ground",
+                        lambda d, K, mask, cfg, *a, **kw: (fits.append(d.copy()), configs.append(cfg), plane)[-1])
     eng = _engine(tiny_bundle, iterations=2)
     assert eng.cfg.motion.ground_bound.enabled and not eng.cfg.motion_depth
     static = eng.sessions["static_net"] = _Counted(eng.sessions["static_net"], "static", log)
@@ -456,6 +458,7 @@ def test_flow_only_path_bounds_by_the_static_depths_road(
         K = eng.default_intrinsics(*moving_frames[k].shape[:2])
         K_net = scale_intrinsics(K, moving_frames[k].shape[:2], (g.height, g.width))
         np.testing.assert_array_equal(fits[-1], depth)               # the plane is fitted to the static depth
+        assert configs[-1] is eng.cfg.motion.ground_bound.hint_fit   # ... with the hint's fit (a looser retry)
         hint = road_hint(depth, K_net, plane, eng.cfg.motion.ground_bound.road_tol)
         got = roads[-1]
         assert got is not None and got.normal == plane.normal

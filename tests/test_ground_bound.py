@@ -131,3 +131,21 @@ def test_a_depth_maps_road_sets_the_bound_at_any_scale(monkeypatch: pytest.Monke
     assert floors[0][i, j] == pytest.approx(expected, rel=0.03)
     assert floors[0][i, j] < road_px                # the road itself stays on the feasible side
     assert road_hint(depth, K, None, 0.08) is None
+
+
+def test_the_hint_takes_a_noisy_road_plane_the_strict_fit_refuses() -> None:
+    """A net's road is noisier than the strict fit's 4% of the camera height: the hint's fit tries once
+    more at 8% (`GroundBoundConfig.hint_fit`), so a road with +-20% depth noise still bounds the flow, with
+    the level normal, where the screening's strict fit finds no plane."""
+    from dimde_infer.motion.ground_bound import depth_road_hint
+    from dimde_infer.motion.screen import ScreenConfig
+
+    K = np.array([[200.0, 0, 160], [0, 200, 48], [0, 0, 1]])
+    v = np.mgrid[0:96, 0:320][0].astype(np.float64)
+    ray = (v - 48) / 200
+    z = np.where(ray > 0.01, 1.5 / np.maximum(ray, 1e-6), 80.0)
+    depth = (z * (1 + np.random.default_rng(0).uniform(-0.2, 0.2, z.shape))).astype(np.float32)
+    assert depth_road_hint(depth, K, ScreenConfig().ground, 0.08) is None
+    hint = depth_road_hint(depth, K, GroundBoundConfig().hint_fit, 0.08)
+    assert hint is not None and abs(hint.normal[1]) > 0.999
+    assert hint.road[60:].mean() > 0.3 and hint.road[:40].mean() == 0.0

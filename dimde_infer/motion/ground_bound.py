@@ -53,7 +53,7 @@ def road_hint(depth: np.ndarray, K: np.ndarray, fit: GroundFit | None, tol: floa
 
 def depth_road_hint(depth: np.ndarray, K: np.ndarray, fit_cfg: GroundConfig, tol: float) -> RoadHint | None:
     """The road hint of a depth map float32 [H, W] (any scale; K 3x3 in its pixels): its plane fitted with
-    `fit_cfg` (`dimde_infer.ground.fit_ground`, the runtime passes the screening's) and its road pixels
+    `fit_cfg` (`dimde_infer.ground.fit_ground`; the runtime passes `GroundBoundConfig.hint_fit`) and its road pixels
     within tol camera heights; None without a plane."""
     return road_hint(depth, K, fit_ground(depth, K, None, fit_cfg), tol)
 
