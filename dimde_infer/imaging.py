@@ -51,40 +51,67 @@ def guided_upsample(soft: np.ndarray, guide_bgr: np.ndarray, radius: int, eps: f
         return out
     m = 3 * radius                                      # the filter's reach: two boxes of `radius`
     y0, y1, x0, x1 = max(0, rows[0] - m), min(h, rows[-1] + m + 1), max(0, cols[0] - m), min(w, cols[-1] + m + 1)
-    pc = p[y0:y1, x0:x1]
-    g = cv2.cvtColor(guide_bgr[y0:y1, x0:x1], cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
+    out[y0:y1, x0:x1] = _guided(p[y0:y1, x0:x1], guide_bgr[y0:y1, x0:x1], radius, eps)
+    return out
+
+
+def _guided(p: np.ndarray, guide_bgr: np.ndarray, radius: int, eps: float) -> np.ndarray:
+    """The guided filter of float32 p [h, w] with the grey levels of BGR uint8 guide [h, w, 3] (see
+    `guided_upsample`): float32 [h, w]."""
+    g = cv2.cvtColor(guide_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32) / 255.0
     k = (2 * radius + 1, 2 * radius + 1)
 
     def box(x: np.ndarray) -> np.ndarray:
         return cv2.boxFilter(x, -1, k, borderType=cv2.BORDER_REFLECT)
 
-    mean_g, mean_p = box(g), box(pc)
-    a = (box(g * pc) - mean_g * mean_p) / (box(g * g) - mean_g * mean_g + np.float32(eps))
+    mean_g, mean_p = box(g), box(p)
+    a = (box(g * p) - mean_g * mean_p) / (box(g * g) - mean_g * mean_g + np.float32(eps))
     b = mean_p - a * mean_g
-    out[y0:y1, x0:x1] = box(a) * g + box(b)
-    return out
+    return box(a) * g + box(b)
+
+
+def _source_grid(n_src: int, n_net: int, lo: int, hi: int) -> tuple[np.ndarray, np.ndarray]:
+    """Source pixels lo..hi-1 of a side of n_src pixels upsampled from n_net: their net coordinates as
+    cv2.resize samples them, bilinear (float32, pixel centres) and nearest (int, floor)."""
+    s = np.arange(lo, hi)
+    return ((s + 0.5) * (n_net / n_src) - 0.5).astype(np.float32), np.minimum(s * n_net // n_src, n_net - 1)
 
 
 def object_region(objects: np.ndarray, frame: np.ndarray) -> np.ndarray:
     """The source-size region bool [H, W] of net-size object pixels (bool [h, w]) in frame BGR uint8
-    [H, W, 3]: upsampled along the frame's own edges (`guided_upsample`), within two net pixels of the
-    objects; an object the guided region would lose (thin, no edge to hold it) keeps its bilinear
-    region; the same pixels when the sizes agree."""
+    [H, W, 3]: upsampled along the frame's own edges (guided filter, as `guided_upsample`), within two
+    net pixels of the objects; an object the guided region would lose (thin, no edge to hold it) keeps
+    its bilinear region; the same pixels when the sizes agree. Computed on the objects' box only."""
     h, w = frame.shape[:2]
     if objects.shape == (h, w):
         return objects.copy()
-    radius = 2 * max(1, round(max(w / objects.shape[1], h / objects.shape[0])))
-    guided = guided_upsample(objects.astype(np.float32), frame, radius) >= 0.5
-    near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)
-    region = guided & (cv2.resize(near, (w, h), interpolation=cv2.INTER_NEAREST) > 0)
-    bilinear = cv2.resize(objects.astype(np.float32), (w, h), interpolation=cv2.INTER_LINEAR) >= 0.5
+    hs, ws = objects.shape
+    out = np.zeros((h, w), bool)
+    rows, cols = np.flatnonzero(objects.any(axis=1)), np.flatnonzero(objects.any(axis=0))
+    if rows.size == 0:
+        return out
+    radius = 2 * max(1, round(max(w / ws, h / hs)))
+    # the box: the objects grown by the region's reach (3 net px) and the guided filter's (two boxes of
+    # `radius`), so that every pixel the region can keep sees the whole filter window
+    m = 2 * radius + 1
+    y0, y1 = max(0, int(rows[0] - 3) * h // hs - m), min(h, -(-int(rows[-1] + 4) * h // hs) + m)
+    x0, x1 = max(0, int(cols[0] - 3) * w // ws - m), min(w, -(-int(cols[-1] + 4) * w // ws) + m)
+    (fy, ny), (fx, nx) = _source_grid(h, hs, y0, y1), _source_grid(w, ws, x0, x1)
+    mx, my = np.broadcast_to(fx[None, :], (y1 - y0, x1 - x0)), np.broadcast_to(fy[:, None], (y1 - y0, x1 - x0))
+    bilinear_p = cv2.remap(objects.astype(np.float32), np.ascontiguousarray(mx), np.ascontiguousarray(my),
+                           cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    guided = _guided(bilinear_p, frame[y0:y1, x0:x1], radius, 1e-3) >= 0.5
+    near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)[ny][:, nx] > 0
+    region = guided & near
+    bilinear = bilinear_p >= 0.5
     n, comp = cv2.connectedComponents(objects.astype(np.uint8), connectivity=8)
-    comp = cv2.resize(comp.astype(np.int32), (w, h), interpolation=cv2.INTER_NEAREST)
+    comp = comp[ny][:, nx]
     own = np.bincount(comp[bilinear], minlength=n)                   # each object's bilinear area ...
     kept = np.bincount(comp[bilinear & region], minlength=n)         # ... and what the guided region keeps
     lost = kept < 0.5 * own
     lost[0] = False
-    return region | (bilinear & lost[comp])
+    out[y0:y1, x0:x1] = region | (bilinear & lost[comp])
+    return out
 
 
 def nearest_labels(labels: np.ndarray, region: np.ndarray) -> np.ndarray:

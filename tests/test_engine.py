@@ -746,6 +746,37 @@ def test_written_labels_take_the_nearest_object_and_thin_objects_stay() -> None:
     assert not (kept & ~(cv2.resize(near, (640, 192), interpolation=cv2.INTER_NEAREST) > 0)).any()
 
 
+def test_object_region_on_the_objects_box_is_the_whole_frames() -> None:
+    """object_region works on the objects' box only (the 720p composite's cost); it keeps exactly the
+    pixels the whole-frame computation keeps (guided filter of the bilinear upsampling, within two net
+    pixels, thin objects' bilinear region), at a non-integer scale, for a car whose edges lie a net pixel
+    outside its detection, a thin object and objects at the borders."""
+    from dimde_infer.imaging import guided_upsample, object_region
+    rng = np.random.default_rng(3)
+    frame = cv2.GaussianBlur(rng.integers(0, 255, (720, 1280, 3), dtype=np.uint8), (0, 0), 3)
+    frame[285:420, 392:528] = 230                 # a bright car a net pixel wider than its detection below
+    radius = 2 * round(max(1280 / 320, 720 / 96))
+    beyond = thin_kept = 0
+    for boxes in ([(40, 55, 100, 130)], [(60, 80, 200, 201)], [(0, 4, 0, 6), (90, 96, 300, 320)]):
+        objects = np.zeros((96, 320), bool)
+        for r0, r1, c0, c1 in boxes:
+            objects[r0:r1, c0:c1] = True
+        guided = guided_upsample(objects.astype(np.float32), frame, radius) >= 0.5
+        near = cv2.dilate(objects.astype(np.uint8), np.ones((3, 3), np.uint8), iterations=2)
+        region = guided & (cv2.resize(near, (1280, 720), interpolation=cv2.INTER_NEAREST) > 0)
+        bilinear = cv2.resize(objects.astype(np.float32), (1280, 720), interpolation=cv2.INTER_LINEAR) >= 0.5
+        n, comp = cv2.connectedComponents(objects.astype(np.uint8), connectivity=8)
+        comp = cv2.resize(comp.astype(np.int32), (1280, 720), interpolation=cv2.INTER_NEAREST)
+        lost = np.bincount(comp[bilinear & region], minlength=n) < 0.5 * np.bincount(comp[bilinear], minlength=n)
+        lost[0] = False
+        expected = region | (bilinear & lost[comp])
+        np.testing.assert_array_equal(object_region(objects, frame), expected)
+        beyond += int((expected & ~bilinear).sum())
+        thin_kept += int(lost[1:].any())
+    assert beyond > 500 and thin_kept          # the car's edges reached; the thin object kept by its bilinear region
+    assert not object_region(np.zeros((96, 320), bool), frame).any()
+
+
 def test_infer_uses_the_geometry_its_frame_was_prepared_for(moving_frames: list) -> None:
     """The pipeline prepares frame n + 1 while frame n is on the nets: a folder of mixed-size images under
     --fit aspect must not give frame n the next frame's net size (the flow-only mask now runs in infer)."""
