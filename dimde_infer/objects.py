@@ -47,7 +47,9 @@ def object_infos(motion: MotionResult | None, scales: list[Any], net_hw: tuple[i
         bbox = (int(x0 * sx), int(y0 * sy), min(src_hw[1] - 1, int((x1 + 1) * sx) - 1),
                 min(src_hw[0] - 1, int((y1 + 1) * sy) - 1))
         if labels_src is not None:
-            bbox = label_extent(labels_src, int(obj.label), bbox, (int(np.ceil(3 * sx)), int(np.ceil(3 * sy))))
+            # the written mask reaches 2 net px past the net's (the composite) and a third through the
+            # nearest-label fill, plus the resizes' rounding: searched 4 net px out
+            bbox = label_extent(labels_src, int(obj.label), bbox, (int(np.ceil(4 * sx)), int(np.ceil(4 * sy))))
         s = by_label.get(int(obj.label))
         if s is not None:
             beta = None if s.beta is None else float(s.beta)

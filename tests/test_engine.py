@@ -837,3 +837,21 @@ def test_mask_gap_takes_the_mask_from_two_frames_back(tiny_bundle: Path, moving_
     assert jump.gap_front is None
     assert gap2.prepare(moving_frames[3], prev_bgr=moving_frames[2]).gap_front is None   # chain of 2
     assert gap2.prepare(moving_frames[4], prev_bgr=moving_frames[3]).gap_front is not None
+
+
+def test_object_boxes_follow_the_written_mask_to_its_reach() -> None:
+    """frames.jsonl boxes are the written mask's extent: the composite and the nearest-label fill reach 3
+    net pixels past the net's box, and the resizes' rounding a source pixel more (a run's box once stopped
+    a pixel short of its mask)."""
+    from dimde_infer.motion import MotionObject, MotionResult
+    from dimde_infer.objects import object_infos
+    net = np.zeros((96, 320), np.int32)
+    net[40:50, 18:30] = 1
+    motion = MotionResult(flow=np.zeros((96, 320, 2), np.float32), residual=np.zeros((96, 320), np.float32),
+                          mask=(net > 0).astype(np.uint8), labels=net,
+                          objects=[MotionObject(label=1, area=120, bbox=(18, 40, 29, 49))])
+    src = np.zeros((540, 960), np.int32)                  # 3 source px per net px across, 5.625 down
+    src[222:282, 18 * 3 - 3 * 3 - 1:30 * 3 + 3 * 3 + 1] = 1
+    (info,) = object_infos(motion, [], (96, 320), (540, 960), True, src)
+    ys, xs = np.nonzero(src == 1)
+    assert info.bbox == (int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max()))
