@@ -346,7 +346,7 @@ class _Renderer:
 
     def _plane_geometry(self, C: np.ndarray, rays: tuple, pix: np.ndarray, a: int, b: int, axis: int,
                         geo: "_Geometry") -> None:
-        """Face coords of the ground (axis 1: u = X, v = Z) or backdrop (axis 2: u = X, v = height) for
+        """Face coords of the ground (axis 1: u = offset across the road, v = Z) or backdrop (axis 2: u = X, v = height) for
         pix[a:b]; both planes face the camera (normal -Y resp. -Z)."""
         if a == b:
             return
@@ -356,6 +356,11 @@ class _Renderer:
         geo.u[a:b] = f32(C[0]) + tb * dx
         if axis == 1:
             geo.v[a:b] = f32(C[2]) + tb * dz
+            road = self.scene.road
+            if road.curvature:                      # lanes and sidewalks follow the centreline
+                z = geo.v[a:b]
+                geo.u[a:b] = (geo.u[a:b] - f32(0.5 * road.curvature) * z * z) \
+                    / np.sqrt(f32(1.0) + (f32(road.curvature) * z) ** 2)
             cos_inc = np.abs(dy) / norm
             geo.shade[a:b] = self._light(0.0, -1.0, 0.0)
         else:

@@ -10,6 +10,8 @@ import numpy as np
 
 from dimde_infer.errors import DimdeError
 
+from .road import MAX_CURVATURE, Road
+
 
 FORMAT = "dimde-synth/1"
 
@@ -119,9 +121,16 @@ class SynthConfig:
     # cars parked along both curbs (static vehicles, dynamic id 0): each side fills a share of its 6 m curb
     # slots drawn uniformly in 0..parked_cars; 0 = none
     parked_cars: float = 0.0
+    # the road bends: each scene's curvature (1/m, synth/road.py) is drawn uniformly in -curve..curve by its
+    # seed (its own random stream: the rest of the scene is the seed's straight one, bent); 0 = straight
+    curve: float = 0.0
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a sequence, with a one-line message."""
+        if isinstance(self.curve, bool) or not isinstance(self.curve, (int, float)) \
+                or not 0.0 <= self.curve <= MAX_CURVATURE:
+            raise DimdeError(f"curve must be a curvature in 0..{MAX_CURVATURE:.5f} 1/m (radius >= "
+                             f"{1 / MAX_CURVATURE:.0f} m), got {self.curve!r}")
         if isinstance(self.parked_cars, bool) or not isinstance(self.parked_cars, (int, float)) \
                 or not 0.0 <= self.parked_cars <= 1.0:
             raise DimdeError(f"parked_cars must be a share in 0..1, got {self.parked_cars!r}")
@@ -217,6 +226,7 @@ class _Camera:
     pitch0: float                         # radians, mean pitch (+: looking down)
     periods: tuple[float, float, float, float]
     phases: tuple[float, float, float, float]
+    road: Road = Road()                   # the path follows the road's centreline
 
 
 @dataclass(frozen=True)
@@ -239,6 +249,7 @@ class _Scene:
     max_depth: float
     shadows: bool = False
     photos: tuple[str, ...] = ()
+    road: Road = Road()
 
 
 def fx_ratio_for_fov(fov_deg: float) -> float:
@@ -288,26 +299,28 @@ def intrinsics(cfg: SynthConfig) -> np.ndarray:
     return np.array([[fx, 0.0, 0.5 * cfg.width], [0.0, fy, 0.5 * cfg.height], [0.0, 0.0, 1.0]])
 
 
-def _make_camera(cfg: SynthConfig, rng: np.random.Generator) -> _Camera:
-    """Random wobble of the driving camera (amplitudes in metres and radians, periods in frames)."""
+def _make_camera(cfg: SynthConfig, rng: np.random.Generator, road: Road = Road()) -> _Camera:
+    """Random wobble of the driving camera along the road (amplitudes in metres and radians, periods in frames)."""
     periods = tuple(float(p) for p in rng.uniform([25, 17, 30, 40], [60, 35, 70, 90]) * cfg.fps / 10.0)
     phases = tuple(float(p) for p in rng.uniform(0, 2 * math.pi, 4))
     return _Camera(speed=cfg.camera_speed, height=cfg.camera_height, sway=float(rng.uniform(0.03, 0.15)),
                    bounce=float(rng.uniform(0.005, 0.02)), yaw_amp=math.radians(rng.uniform(0.3, 1.0)),
                    pitch_amp=math.radians(rng.uniform(0.1, 0.4)),
-                   pitch0=-math.radians(cfg.camera_pitch), periods=periods, phases=phases)
+                   pitch0=-math.radians(cfg.camera_pitch), periods=periods, phases=phases, road=road)
 
 
 def _camera_pose(cam: _Camera, t: float) -> np.ndarray:
-    """Camera-to-world pose (float64 [4,4], metres) at frame t: forward motion plus wobble."""
+    """Camera-to-world pose (float64 [4,4], metres) at frame t: forward motion along the road plus wobble."""
     w = [math.sin(2 * math.pi * t / p + ph) for p, ph in zip(cam.periods, cam.phases)]
-    yaw, pitch = cam.yaw_amp * w[2], cam.pitch0 + cam.pitch_amp * w[1]
+    along = cam.speed * t
+    x, z = cam.road.to_world(cam.sway * w[0], along)
+    yaw, pitch = cam.road.heading(along) + cam.yaw_amp * w[2], cam.pitch0 + cam.pitch_amp * w[1]
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     r_yaw = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     r_pitch = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
     pose = np.eye(4)
     pose[:3, :3] = r_yaw @ r_pitch
-    pose[:3, 3] = [cam.sway * w[0], -cam.height + cam.bounce * w[3], cam.speed * t]
+    pose[:3, 3] = [x, -cam.height + cam.bounce * w[3], z]
     return pose
 
 
@@ -342,8 +355,16 @@ def _side_style(rng: np.random.Generator, layout: str) -> tuple[bool, tuple[floa
     return bool(style != 2), ((0.3, 9.0) if style == 0 else (8.0, 40.0)), 0.15
 
 
-def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout: str = "street") -> list[_Box]:
-    """Static buildings along both sides of the road between z_min and z_max (metres)."""
+def _along(road: Road, lateral: float, y: float, z: float) -> tuple[tuple[float, float, float], float]:
+    """World centre (m) and yaw (rad) of a box `lateral` m right of the road's centreline at distance z (m),
+    facing along the road."""
+    x, zw = road.to_world(lateral, z)
+    return (x, y, zw), road.heading(z)
+
+
+def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout: str = "street",
+                    road: Road = Road()) -> list[_Box]:
+    """Static buildings along both sides of the road between z_min and z_max (metres along it)."""
     boxes: list[_Box] = []
     for side in (-1.0, 1.0):
         built, setback, long_break = _side_style(rng, layout)
@@ -357,8 +378,8 @@ def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout
             inner = SIDEWALK_OUTER + float(rng.uniform(*setback))
             thick = float(rng.uniform(8.0, 14.0))
             height = float(rng.uniform(4.0, 22.0))
-            centre = (side * (inner + 0.5 * thick), -0.5 * height, z + 0.5 * length)
-            boxes.append(_Box(centre0=centre, half=(0.5 * thick, 0.5 * height, 0.5 * length), yaw=0.0,
+            centre, yaw = _along(road, side * (inner + 0.5 * thick), -0.5 * height, z + 0.5 * length)
+            boxes.append(_Box(centre0=centre, half=(0.5 * thick, 0.5 * height, 0.5 * length), yaw=yaw,
                               velocity=(0.0, 0.0, 0.0), kind=_KIND_BUILDING, dyn_id=0,
                               colour=_jitter_colour(rng, _BUILDING_COLOURS),
                               colour2=_jitter_colour(rng, _BUILDING_COLOURS * 0.35),
@@ -368,7 +389,8 @@ def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout
         # lamp posts on the sidewalk every ~25 m (thin static structures)
         z = z_min + float(rng.uniform(0, 25))
         while z < z_max:
-            boxes.append(_Box(centre0=(side * 7.55, -2.5, z), half=(0.09, 2.5, 0.09), yaw=0.0,
+            centre, yaw = _along(road, side * 7.55, -2.5, z)
+            boxes.append(_Box(centre0=centre, half=(0.09, 2.5, 0.09), yaw=yaw,
                               velocity=(0.0, 0.0, 0.0), kind=_KIND_POLE, dyn_id=0, colour=(0.35, 0.37, 0.38),
                               colour2=(0.2, 0.2, 0.2), variant=0, period=1.0, salt=int(rng.integers(1, 2**31))))
             z += float(rng.uniform(20.0, 30.0))
@@ -446,9 +468,9 @@ def _propose(cls: str, speed_name: str, same: bool, cfg: SynthConfig, rng: np.ra
 PARKED_SLOT = 6.0                     # metres of curb per parked car
 
 
-def _make_parked(cfg: SynthConfig, z_min: float, z_max: float) -> list[_Box]:
-    """Static cars parked along both curbs from z_min to z_max (m), nose along the road, wheels on the road by
-    the curb; their own random stream (the seed's other content is unchanged)."""
+def _make_parked(cfg: SynthConfig, z_min: float, z_max: float, road: Road = Road()) -> list[_Box]:
+    """Static cars parked along both curbs from z_min to z_max (m along the road), nose along the road, wheels
+    on the road by the curb; their own random stream (the seed's other content is unchanged)."""
     if cfg.parked_cars <= 0:
         return []
     rng = np.random.default_rng([cfg.seed, 0xCA25])
@@ -465,8 +487,8 @@ def _make_parked(cfg: SynthConfig, z_min: float, z_max: float) -> list[_Box]:
             fx, fz = _footprint_half(half, yaw)
             x = side * (ROAD_HALF - 0.25 - fx - float(rng.uniform(0.0, 0.3)))
             # inside its own slot with 0.2 m to spare at either end: neighbours never touch
-            centre = (x, -half[1], float(z + rng.uniform(fz + 0.2, PARKED_SLOT - fz - 0.2)))
-            boxes.append(_Box(centre0=centre, half=half, yaw=yaw, velocity=(0.0, 0.0, 0.0), kind=_KIND_VEHICLE,
+            centre, heading = _along(road, x, -half[1], float(z + rng.uniform(fz + 0.2, PARKED_SLOT - fz - 0.2)))
+            boxes.append(_Box(centre0=centre, half=half, yaw=yaw + heading, velocity=(0.0, 0.0, 0.0), kind=_KIND_VEHICLE,
                               dyn_id=0, colour=_jitter_colour(rng, _CAR_COLOURS),
                               colour2=_jitter_colour(rng, _CLOTH_COLOURS), variant=int(rng.integers(3)),
                               period=float(rng.uniform(0.15, 0.4)), salt=int(rng.integers(1, 2**31)),
@@ -475,9 +497,10 @@ def _make_parked(cfg: SynthConfig, z_min: float, z_max: float) -> list[_Box]:
 
 
 def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray, K: np.ndarray,
-                  obstacles: tuple[_Box, ...] = ()) -> list[_Box]:
+                  obstacles: tuple[_Box, ...] = (), road: Road = Road()) -> list[_Box]:
     """Moving objects placed by rejection sampling: no collisions with the camera car, each other, buildings
-    or the static obstacles (parked cars)."""
+    or the static obstacles (parked cars). On a curved road an object is placed and headed in road
+    coordinates at its middle frame and moves straight along that heading (the tangent)."""
     n, classes, speeds, same = _resolve_objects(cfg, rng)
     frames = np.arange(cfg.frames, dtype=np.float64)
     cam_track = (poses[:, :3, 3], (0.9 + 0.3, 2.0 + 0.8))      # the camera's car, with a margin
@@ -494,15 +517,20 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
         for _ in range(80):
             t_mid = float(rng.uniform(0.25, 0.75)) * (cfg.frames - 1)
             cam_z_mid = float(np.interp(t_mid, frames, poses[:, 2, 3]))
-            pos, yaw, v, motion = _propose(cls, spd, same and i == 0, cfg, rng, cam_z_mid, t_mid)
-            vel = np.array([math.sin(yaw), 0.0, math.cos(yaw)]) * v
-            p0 = np.array([pos[0], -half[1], pos[2]]) - vel * t_mid
+            pos, road_yaw, v, motion = _propose(cls, spd, same and i == 0, cfg, rng, cam_z_mid, t_mid)
+            (x_mid, _, z_mid), heading = _along(road, pos[0], -half[1], pos[2])
+            yaw = road_yaw + heading
             if motion == "same-speed":
+                v *= math.hypot(1.0, road.curvature * pos[2])  # keeps pace with the camera's advance along Z
+            vel = np.array([math.sin(yaw), 0.0, math.cos(yaw)]) * v
+            p0 = np.array([x_mid, -half[1], z_mid]) - vel * t_mid
+            if motion == "same-speed" and road.curvature == 0.0:
                 p0 = np.array([pos[0], -half[1], poses[0, 2, 3] + (pos[2] - cam_z_mid)])
                 vel = np.array([0.0, 0.0, v])
             track = p0[None] + frames[:, None] * vel[None]
             fp = _footprint_half(half, yaw)
-            if np.any(np.abs(track[:, 0]) + fp[0] > SIDEWALK_OUTER - 0.3):
+            across = np.abs(road.lateral(track[:, 0], track[:, 2])) + _footprint_half(half, road_yaw)[0]
+            if np.any(across > SIDEWALK_OUTER - 0.3):
                 continue                                      # would walk into a lamp post or a building
             if _overlaps((track, fp), cam_track, 0.0) or any(_overlaps((track, fp), o, 0.4) for o in placed):
                 continue
@@ -534,7 +562,9 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
     """The static street, camera path, lighting and moving objects for a config (deterministic by seed)."""
     seeds = np.random.SeedSequence(cfg.seed).spawn(4)
     rng_cam, rng_bld, rng_light, rng_obj = (np.random.default_rng(s) for s in seeds)
-    cam = _make_camera(cfg, rng_cam)
+    curvature = float(np.random.default_rng([cfg.seed, 0xC0E5]).uniform(-cfg.curve, cfg.curve)) if cfg.curve else 0.0
+    road = Road(curvature)
+    cam = _make_camera(cfg, rng_cam, road)
     K = intrinsics(cfg)
     poses = np.stack([_camera_pose(cam, t) for t in range(cfg.frames)])
     z_last = float(poses[-1, 2, 3])
@@ -543,7 +573,7 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
         distance = float(rng_bld.uniform(40.0, 200.0))
     backdrop_z = z_last + distance if distance > 0 else None
     z_far = backdrop_z if backdrop_z is not None else z_last + cfg.max_depth
-    buildings = _make_buildings(rng_bld, -40.0, z_far, cfg.layout)
+    buildings = _make_buildings(rng_bld, -40.0, z_far, cfg.layout, road)
     skyline = tuple((float(a), float(f), float(p)) for a, f, p in zip(
         rng_light.uniform(0.5, 4.0, 3), rng_light.uniform(0.01, 0.08, 3), rng_light.uniform(0, 2 * math.pi, 3)))
     skyline_base = float(rng_light.uniform(4.0, 14.0))
@@ -553,9 +583,9 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
     gain = cfg.lighting * float(rng_light.uniform(0.85, 1.15))
     ground_salt = int(rng_light.integers(1, 2**31))
     noise_seed = int(rng_light.integers(0, 2**31))
-    parked = _make_parked(cfg, -20.0, min(z_far, z_last + cfg.max_depth))
-    objects = _make_objects(cfg, rng_obj, poses, K, tuple(parked))
+    parked = _make_parked(cfg, -20.0, min(z_far, z_last + cfg.max_depth), road)
+    objects = _make_objects(cfg, rng_obj, poses, K, tuple(parked), road)
     return _Scene(height=cfg.height, width=cfg.width, K=K, camera=cam, boxes=tuple(buildings + parked + objects),
                   backdrop_z=backdrop_z, skyline=skyline, skyline_base=skyline_base, sun=sun, ambient=ambient,
                   gain=gain, ground_salt=ground_salt, noise_seed=noise_seed,
-                  max_depth=cfg.max_depth, shadows=cfg.shadows, photos=cfg.photos)
+                  max_depth=cfg.max_depth, shadows=cfg.shadows, photos=cfg.photos, road=road)

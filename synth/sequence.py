@@ -27,7 +27,7 @@ def _meta(cfg: SynthConfig, scene: _Scene) -> dict:
             "max_depth_m": cfg.max_depth, "n_objects": len(objects),
             "classes": sorted({o["class"] for o in objects}), "speeds": [o["speed"] for o in objects],
             "objects": objects, "parked_cars": sum(1 for b in scene.boxes if b.info.get("parked")),
-            "lighting_gain": scene.gain,
+            "lighting_gain": scene.gain, "road_curvature_per_m": scene.road.curvature,
             "world": "X right, Y down, Z forward (metres); ground Y = 0; poses camera-to-world",
             "config": json.loads(json.dumps(asdict(cfg)))}       # as meta.json reads back (tuples as lists)
 
