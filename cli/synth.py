@@ -12,7 +12,7 @@ from dimde_infer.imaging import parse_size
 from dimde_synth import (LAYOUTS, SCENARIOS, SPEEDS, SynthConfig, fx_ratio_for_fov, random_camera, scenario_descriptions,
                                write_sequence)
 from dimde_synth.photos import load_photo_bank
-from dimde_synth.road import MAX_CURVATURE
+from dimde_synth.road import MAX_CURVATURE, MAX_GRADE
 
 
 def _scenario_help() -> str:
@@ -67,6 +67,9 @@ def _synth_size(text: str) -> tuple[int, int]:
 @click.option("--curve", default=0.0, show_default=True, type=float,
               help="The road bends: its curvature (1/m, left or right) is drawn in -CURVE..CURVE by --seed; "
                    f"at most {MAX_CURVATURE:.4f} (a 150 m radius); 0: straight.")
+@click.option("--grade", default=0.0, show_default=True, type=float,
+              help="The road's grade changes ahead: a rise per metre (up or down) drawn in -GRADE..GRADE by --seed, "
+                   f"reached over a vertical curve; at most {MAX_GRADE:g}; 0: flat.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @click.option("--list-scenarios", is_flag=True, help="List the scenarios and exit.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -74,7 +77,7 @@ def _synth_size(text: str) -> tuple[int, int]:
 def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
          n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
          camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, shadows: bool,
-         photos: tuple[str, ...], parked_cars: float, curve: float, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+         photos: tuple[str, ...], parked_cars: float, curve: float, grade: float, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
     """Entry point of dimde-synth."""
     if list_scenarios:
         for name, text in scenario_descriptions().items():
@@ -93,6 +96,8 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
         if not 0.0 <= curve <= MAX_CURVATURE:
             raise DimdeError(f"--curve must be a curvature in 0..{MAX_CURVATURE:.5f} 1/m (a radius of at least "
                              f"{1 / MAX_CURVATURE:.0f} m), got {curve}")
+        if not 0.0 <= grade <= MAX_GRADE:
+            raise DimdeError(f"--grade must be a rise per metre in 0..{MAX_GRADE:g}, got {grade}")
         if fov is not None and not 5.0 <= fov <= 170.0:
             raise DimdeError(f"--fov must be in 5..170 degrees, got {fov}")
         camera = {"camera_speed": camera_speed, "lighting": lighting, "camera_height": camera_height,
@@ -101,7 +106,8 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
             camera = random_camera(seed)
         cfg = SynthConfig(height=height, width=width, frames=n_frames, fps=fps, seed=seed, scenario=scenario,
                           n_objects=n_objects, speed=speed, object_class=object_class, layout=layout, shadows=shadows,
-                          photos=tuple(photos), parked_cars=parked_cars, curve=curve, **camera)
+                          photos=tuple(photos), parked_cars=parked_cars, curve=curve, grade=grade,
+                          **camera)
         if cfg.photos:
             load_photo_bank(cfg.photos)       # a bad source fails here, before the output folder exists
         from tqdm import tqdm

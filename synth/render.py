@@ -161,10 +161,12 @@ class _Renderer:
         if sun[1] >= -1e-6:                                     # sun at or below the horizon: no cast shadows
             return out
         C = pose[:3, 3]
+        # the plane the culling rectangles cast shadows onto: Y = 0, or below it where the road descends
+        low = max(0.0, -sc.road.rise(C[2] + sc.max_depth), -sc.road.rise(C[2] - sc.max_depth))
         centres = self.centre0 + t * self.velocity
         for b, box in enumerate(sc.boxes):
             corners = centres[b] + self.corners[b]                                     # [8,3] world
-            feet = corners - (corners[:, 1:2] / sun[1]) * sun                          # cast onto Y = 0
+            feet = corners - ((corners[:, 1:2] - low) / sun[1]) * sun                  # onto the lowest ground
             rect = _points_rect((np.concatenate([corners, feet]) - C) @ pose[:3, :3], sc.K, (h, w))
             if rect is None:
                 continue
@@ -199,8 +201,11 @@ class _Renderer:
         sc = self.scene
         tbest = np.full((sc.height, sc.width), np.inf, np.float32)
         sid = np.zeros((sc.height, sc.width), np.intp)
-        # ground plane Y = 0 (camera above it at C_y < 0): t = -C_y / d_y for rays going down
-        self._keep_nearest(tbest, sid, np.float32(-C[1]) * inv[1], d[1] > 0, _GROUND)
+        if sc.road.grade:                                       # the road's profile (synth/road.py)
+            hit = sc.road.ground_hits(C, d)
+            self._keep_nearest(tbest, sid, hit.astype(np.float32), np.isfinite(hit), _GROUND)
+        else:       # ground plane Y = 0 (camera above it at C_y < 0): t = -C_y / d_y for rays going down
+            self._keep_nearest(tbest, sid, np.float32(-C[1]) * inv[1], d[1] > 0, _GROUND)
         if sc.backdrop_z is not None:
             self._backdrop(C, d, inv, tbest, sid)
         if sc.boxes:
@@ -218,7 +223,7 @@ class _Renderer:
         tb = np.float32(sc.backdrop_z - C[2]) * inv[2]
         x = np.float32(C[0]) + tb * d[0]
         y = np.float32(C[1]) + tb * d[1]
-        top = np.full(x.shape, -sc.skyline_base, np.float32)
+        top = np.full(x.shape, -sc.skyline_base - sc.road.rise(sc.backdrop_z), np.float32)   # above the road there
         for a, f, ph in sc.skyline:
             top -= np.float32(a) * np.sin(np.float32(f) * x + np.float32(ph))
         self._keep_nearest(tbest, sid, tb, (d[2] > 0) & (y >= top), _BACKDROP)
@@ -361,8 +366,14 @@ class _Renderer:
                 z = geo.v[a:b]
                 geo.u[a:b] = (geo.u[a:b] - f32(0.5 * road.curvature) * z * z) \
                     / np.sqrt(f32(1.0) + (f32(road.curvature) * z) ** 2)
-            cos_inc = np.abs(dy) / norm
-            geo.shade[a:b] = self._light(0.0, -1.0, 0.0)
+            if road.grade:                          # the profile's up normal (0, -1, -rise') / |.|
+                rate = f32(road.grade) * np.clip((geo.v[a:b] - f32(road.grade_start)) / f32(road.grade_length), 0, 1)
+                ny = -f32(1.0) / np.sqrt(f32(1.0) + rate * rate)
+                cos_inc = np.abs(ny * dy + ny * rate * dz) / norm
+                geo.shade[a:b] = self._light(0.0, ny, ny * rate)
+            else:
+                cos_inc = np.abs(dy) / norm
+                geo.shade[a:b] = self._light(0.0, -1.0, 0.0)
         else:
             geo.v[a:b] = -(f32(C[1]) + tb * dy)
             cos_inc = np.abs(dz) / norm

@@ -10,7 +10,7 @@ import numpy as np
 
 from dimde_infer.errors import DimdeError
 
-from .road import MAX_CURVATURE, Road
+from .road import MAX_CURVATURE, MAX_GRADE, Road
 
 
 FORMAT = "dimde-synth/1"
@@ -124,9 +124,16 @@ class SynthConfig:
     # the road bends: each scene's curvature (1/m, synth/road.py) is drawn uniformly in -curve..curve by its
     # seed (its own random stream: the rest of the scene is the seed's straight one, bent); 0 = straight
     curve: float = 0.0
+    # the road's grade changes ahead: each scene's grade (rise per metre, up or down) is drawn uniformly in
+    # -grade..grade by its seed, reached over a vertical curve that starts -10..60 m from the first camera
+    # (synth/road.py); buildings stand vertical on it, the camera pitches with it; 0 = flat
+    grade: float = 0.0
 
     def __post_init__(self) -> None:
         """Reject values that cannot make a sequence, with a one-line message."""
+        if isinstance(self.grade, bool) or not isinstance(self.grade, (int, float)) \
+                or not 0.0 <= self.grade <= MAX_GRADE:
+            raise DimdeError(f"grade must be a rise per metre in 0..{MAX_GRADE}, got {self.grade!r}")
         if isinstance(self.curve, bool) or not isinstance(self.curve, (int, float)) \
                 or not 0.0 <= self.curve <= MAX_CURVATURE:
             raise DimdeError(f"curve must be a curvature in 0..{MAX_CURVATURE:.5f} 1/m (radius >= "
@@ -315,12 +322,14 @@ def _camera_pose(cam: _Camera, t: float) -> np.ndarray:
     along = cam.speed * t
     x, z = cam.road.to_world(cam.sway * w[0], along)
     yaw, pitch = cam.road.heading(along) + cam.yaw_amp * w[2], cam.pitch0 + cam.pitch_amp * w[1]
+    if cam.road.grade:
+        pitch += math.atan(cam.road.rise_rate(z))                     # +: up, with the road
     cy, sy, cp, sp = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
     r_yaw = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
     r_pitch = np.array([[1, 0, 0], [0, cp, -sp], [0, sp, cp]])
     pose = np.eye(4)
     pose[:3, :3] = r_yaw @ r_pitch
-    pose[:3, 3] = [x, -cam.height + cam.bounce * w[3], z]
+    pose[:3, 3] = [x, -cam.height + cam.bounce * w[3] - cam.road.rise(z), z]
     return pose
 
 
@@ -362,6 +371,19 @@ def _along(road: Road, lateral: float, y: float, z: float) -> tuple[tuple[float,
     return (x, y, zw), road.heading(z)
 
 
+def _stand(road: Road, centre: tuple[float, float, float], half: tuple[float, float, float], yaw: float
+           ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Centre and half extents (m) of a box given standing on the plane Y = 0, stretched down to stand on
+    the road's profile: its bottom at the lowest ground under its footprint, its top its height above the
+    highest (a wall on a slope reaches into the ground, which hides it; it never floats)."""
+    if road.grade == 0.0:
+        return centre, half
+    fz = _footprint_half(half, yaw)[1]
+    r = (road.rise(centre[2] - fz), road.rise(centre[2] + fz))
+    bottom, top = -min(r), -max(r) - 2.0 * half[1]
+    return (centre[0], 0.5 * (bottom + top), centre[2]), (half[0], 0.5 * (bottom - top), half[2])
+
+
 def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout: str = "street",
                     road: Road = Road()) -> list[_Box]:
     """Static buildings along both sides of the road between z_min and z_max (metres along it)."""
@@ -379,7 +401,8 @@ def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout
             thick = float(rng.uniform(8.0, 14.0))
             height = float(rng.uniform(4.0, 22.0))
             centre, yaw = _along(road, side * (inner + 0.5 * thick), -0.5 * height, z + 0.5 * length)
-            boxes.append(_Box(centre0=centre, half=(0.5 * thick, 0.5 * height, 0.5 * length), yaw=yaw,
+            centre, half = _stand(road, centre, (0.5 * thick, 0.5 * height, 0.5 * length), yaw)
+            boxes.append(_Box(centre0=centre, half=half, yaw=yaw,
                               velocity=(0.0, 0.0, 0.0), kind=_KIND_BUILDING, dyn_id=0,
                               colour=_jitter_colour(rng, _BUILDING_COLOURS),
                               colour2=_jitter_colour(rng, _BUILDING_COLOURS * 0.35),
@@ -390,7 +413,8 @@ def _make_buildings(rng: np.random.Generator, z_min: float, z_max: float, layout
         z = z_min + float(rng.uniform(0, 25))
         while z < z_max:
             centre, yaw = _along(road, side * 7.55, -2.5, z)
-            boxes.append(_Box(centre0=centre, half=(0.09, 2.5, 0.09), yaw=yaw,
+            centre, half = _stand(road, centre, (0.09, 2.5, 0.09), yaw)
+            boxes.append(_Box(centre0=centre, half=half, yaw=yaw,
                               velocity=(0.0, 0.0, 0.0), kind=_KIND_POLE, dyn_id=0, colour=(0.35, 0.37, 0.38),
                               colour2=(0.2, 0.2, 0.2), variant=0, period=1.0, salt=int(rng.integers(1, 2**31))))
             z += float(rng.uniform(20.0, 30.0))
@@ -488,6 +512,7 @@ def _make_parked(cfg: SynthConfig, z_min: float, z_max: float, road: Road = Road
             x = side * (ROAD_HALF - 0.25 - fx - float(rng.uniform(0.0, 0.3)))
             # inside its own slot with 0.2 m to spare at either end: neighbours never touch
             centre, heading = _along(road, x, -half[1], float(z + rng.uniform(fz + 0.2, PARKED_SLOT - fz - 0.2)))
+            centre, half = _stand(road, centre, half, yaw + heading)
             boxes.append(_Box(centre0=centre, half=half, yaw=yaw + heading, velocity=(0.0, 0.0, 0.0), kind=_KIND_VEHICLE,
                               dyn_id=0, colour=_jitter_colour(rng, _CAR_COLOURS),
                               colour2=_jitter_colour(rng, _CLOTH_COLOURS), variant=int(rng.integers(3)),
@@ -523,7 +548,8 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
             if motion == "same-speed":
                 v *= math.hypot(1.0, road.curvature * pos[2])  # keeps pace with the camera's advance along Z
             vel = np.array([math.sin(yaw), 0.0, math.cos(yaw)]) * v
-            p0 = np.array([x_mid, -half[1], z_mid]) - vel * t_mid
+            vel[1] = -road.rise_rate(z_mid) * vel[2]                 # up or down the grade with the road
+            p0 = np.array([x_mid, -half[1] - road.rise(z_mid), z_mid]) - vel * t_mid
             if motion == "same-speed" and road.curvature == 0.0:
                 p0 = np.array([pos[0], -half[1], poses[0, 2, 3] + (pos[2] - cam_z_mid)])
                 vel = np.array([0.0, 0.0, v])
@@ -563,7 +589,9 @@ def _build_scene(cfg: SynthConfig) -> _Scene:
     seeds = np.random.SeedSequence(cfg.seed).spawn(4)
     rng_cam, rng_bld, rng_light, rng_obj = (np.random.default_rng(s) for s in seeds)
     curvature = float(np.random.default_rng([cfg.seed, 0xC0E5]).uniform(-cfg.curve, cfg.curve)) if cfg.curve else 0.0
-    road = Road(curvature)
+    rng_grade = np.random.default_rng([cfg.seed, 0x6AADE])
+    grade = float(rng_grade.uniform(-cfg.grade, cfg.grade)) if cfg.grade else 0.0
+    road = Road(curvature, grade, float(rng_grade.uniform(-10.0, 60.0)), float(rng_grade.uniform(15.0, 60.0)))
     cam = _make_camera(cfg, rng_cam, road)
     K = intrinsics(cfg)
     poses = np.stack([_camera_pose(cam, t) for t in range(cfg.frames)])

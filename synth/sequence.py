@@ -28,6 +28,8 @@ def _meta(cfg: SynthConfig, scene: _Scene) -> dict:
             "classes": sorted({o["class"] for o in objects}), "speeds": [o["speed"] for o in objects],
             "objects": objects, "parked_cars": sum(1 for b in scene.boxes if b.info.get("parked")),
             "lighting_gain": scene.gain, "road_curvature_per_m": scene.road.curvature,
+            "road_grade": {"grade": scene.road.grade, "start_m": scene.road.grade_start,
+                           "length_m": scene.road.grade_length},
             "world": "X right, Y down, Z forward (metres); ground Y = 0; poses camera-to-world",
             "config": json.loads(json.dumps(asdict(cfg)))}       # as meta.json reads back (tuples as lists)
 
