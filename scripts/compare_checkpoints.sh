@@ -2,7 +2,9 @@
 # Pick among training checkpoints: export each to a temporary bundle and print one row per checkpoint
 # with Abs Rel (median scaling) on generator tune seeds (12000,12001: neither training seeds, 20000+, nor
 # the seeds the README reports, 10000-10002), on the real LiDAR frames of ../shared/data (KITTI, DGP) and
-# on the KITTI odometry stereo pair (SGBM pseudo ground truth, a held-out frame of another drive).
+# on the KITTI odometry stereo pair (SGBM pseudo ground truth, a held-out frame of another drive). The
+# "bent" column: generator tune seeds 12100-12105 with curved roads and grade changes (dimde-synth --curve
+# 0.0066 --grade 0.08, random cameras, shadows; mixed and targets5), the mean over the six sequences.
 #
 #   scripts/compare_checkpoints.sh CKPT [CKPT...]      (PARITY_TOL: dimde-export --parity-tol, default 1e-4)
 set -euo pipefail
@@ -12,13 +14,24 @@ TMP="$(mktemp -d)"; trap 'rm -rf "$TMP"' EXIT
 absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not the prior's row)
   python -c "import json,sys; m=json.load(open(sys.argv[1]))['results'][sys.argv[2]]['metrics']; print(f\"{m['scalings']['median']['all']['frame_mean']['abs_rel']:.3f}\")" "$1" "$2"
 }
-printf "| checkpoint | step | generator tune Abs Rel | KITTI | DGP | stereo |\n|---|---:|---:|---:|---:|---:|\n"
+for seed in 12100 12101 12102 12103 12104 12105; do
+  scen=mixed; [ "$seed" -ge 12104 ] && scen=targets5
+  dimde-synth --out "$TMP/bent/$seed" --seed "$seed" --scenario "$scen" --frames 8 --size 640x192 --curve 0.0066 \
+    --grade 0.08 --random-camera --shadows --no-progress >/dev/null
+done
+printf "| checkpoint | step | generator tune Abs Rel | bent | KITTI | DGP | stereo |\n|---|---:|---:|---:|---:|---:|---:|\n"
 for ck in "$@"; do
   b="$TMP/bundle"; rm -rf "$b"
   dimde-export "$ck" --out "$b" --height 96 --width 320 --dynamic-size --force --parity-tol "${PARITY_TOL:-1e-4}" >/dev/null
   step="$(python -c "import torch,sys; print(torch.load(sys.argv[1], map_location='cpu', weights_only=True).get('step', '?'))" "$ck")"
   dimde-eval --bundle "$b" --seed 12000,12001 --frames 8 --size 640x192 --ablation --no-progress --json "$TMP/g.json" >/dev/null
   g="$(python -c "import json,sys; r=json.load(open(sys.argv[1]))['ablation']; rows=r['rows']; v=[rows[gr][s]['full']['abs_rel'] for gr in rows for s in rows[gr]]; print(f'{sum(v)/len(v):.3f}')" "$TMP/g.json")"
+  bent=()
+  for seq in "$TMP"/bent/*; do
+    dimde-eval --bundle "$b" --data "$seq" --no-progress --json "$TMP/bent.json" >/dev/null
+    bent+=("$(absrel "$TMP/bent.json" synthetic)")
+  done
+  bt="$(python -c "import sys; v=[float(x) for x in sys.argv[1:]]; print(f'{sum(v)/len(v):.3f}')" "${bent[@]}")"
   k=-; d=-; s=-
   if [ -d "$SHARED/kitti_object" ]; then
     dimde-eval --bundle "$b" --data "$SHARED/kitti_object" --format kitti --no-progress --json "$TMP/k.json" >/dev/null
@@ -33,5 +46,5 @@ for ck in "$@"; do
       --json "$TMP/s.json" >/dev/null
     s="$(absrel "$TMP/s.json" stereo)"
   fi
-  printf "| %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$k" "$d" "$s"
+  printf "| %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "$s"
 done
