@@ -66,7 +66,7 @@ def _synth_size(text: str) -> tuple[int, int]:
                    "in 0..SHARE (0: none, 1: up to every slot).")
 @click.option("--curve", default=0.0, show_default=True, type=float,
               help="The road bends: its curvature (1/m, left or right) is drawn in -CURVE..CURVE by --seed; "
-                   f"at most {MAX_CURVATURE:.4f} (a 150 m radius); 0: straight.")
+                   f"at most {MAX_CURVATURE:.5f} (a 150 m radius); 0: straight.")
 @click.option("--grade", default=0.0, show_default=True, type=float,
               help="The road's grade changes ahead: a rise per metre (up or down) drawn in -GRADE..GRADE by --seed, "
                    f"reached over a vertical curve; at most {MAX_GRADE:g}; 0: flat.")
@@ -77,7 +77,8 @@ def _synth_size(text: str) -> tuple[int, int]:
 def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, fps: float,
          n_objects: int | None, speed: str | None, object_class: str, camera_speed: float, lighting: float,
          camera_height: float, fov: float | None, camera_pitch: float, random_camera_: bool, layout: str, shadows: bool,
-         photos: tuple[str, ...], parked_cars: float, curve: float, grade: float, force: bool, list_scenarios: bool, no_progress: bool, debug: bool) -> None:
+         photos: tuple[str, ...], parked_cars: float, curve: float, grade: float, force: bool, list_scenarios: bool,
+         no_progress: bool, debug: bool) -> None:
     """Entry point of dimde-synth."""
     if list_scenarios:
         for name, text in scenario_descriptions().items():

@@ -120,10 +120,20 @@ class _Renderer:
         self.centre0 = np.array([b.centre0 for b in scene.boxes], np.float64).reshape(-1, 3)
         self.velocity = np.array([b.velocity for b in scene.boxes], np.float64).reshape(-1, 3)
         self.corners = _corner_offsets(scene.boxes)
+        self.ride = np.array([b.ride and bool(scene.road.grade) for b in scene.boxes], bool)
+        self.half_y = np.array([b.half[1] for b in scene.boxes], np.float64)
         self.noise = _noise_table(scene.noise_seed)
         self.bank = load_photo_bank(scene.photos) if scene.photos else None
         self.photo = photo_params(self.bank, self.tables["material"], self.tables["salt"]) if self.bank else None
         self.focal = float(0.5 * (K[0, 0] + K[1, 1]))
+
+    def centres(self, t: int) -> np.ndarray:
+        """Box centres (m, float64 [B, 3]) at frame t: straight tracks, the movers that ride the road held on
+        its profile (their bottom on the ground under their centre)."""
+        c = self.centre0 + t * self.velocity
+        if self.ride.any():
+            c[self.ride, 1] = -self.half_y[self.ride] - self.scene.road.rise(c[self.ride, 2])
+        return c
 
     def render(self, t: int, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Frame t: (BGR uint8 [H,W,3], depth float32 [H,W] m, dynamic uint8 [H,W])."""
@@ -142,11 +152,23 @@ class _Renderer:
         image = self._shade(t, C, d, tbest, sid)
         if sc.shadows and sc.boxes:
             shadow = self._shadowed(t, pose, d, tbest, sid)
-            # Lambertian ground (normal up): lit = albedo (ambient + (1 - ambient) sin elev), shadowed = albedo ambient
-            lit = sc.ambient + (1.0 - sc.ambient) * max(-sc.sun[1], 0.0)
-            image[shadow] = np.clip(image[shadow].astype(np.float32) * np.float32(sc.ambient / lit) + 0.5,
-                                    0, 255).astype(np.uint8)
+            # Lambertian ground: lit = albedo (ambient + (1 - ambient) n . sun), shadowed = albedo ambient
+            image[shadow] = np.clip(image[shadow].astype(np.float32) * (sc.ambient / self._ground_lit(
+                pose, d, tbest, shadow))[:, None] + 0.5, 0, 255).astype(np.uint8)
         return image, depth, dyn
+
+    def _ground_lit(self, pose: np.ndarray, d: list, tbest: np.ndarray, where: np.ndarray) -> np.ndarray:
+        """The sun-lit light factor (ambient + direct, unitless, float32 [N]) of the ground at pixels `where`
+        (bool [H, W]): the flat ground's normal up, or the grade's profile normal at each pixel's Z."""
+        sc = self.scene
+        n = int(where.sum())
+        if not sc.road.grade:
+            return np.full(n, sc.ambient + (1.0 - sc.ambient) * max(-sc.sun[1], 0.0), np.float32)
+        z = np.float32(pose[2, 3]) + tbest[where] * d[2][where]
+        rate = sc.road.rise_rate(z)
+        ny = -np.float32(1.0) / np.sqrt(np.float32(1.0) + rate * rate)
+        return (sc.ambient + (1.0 - sc.ambient) * np.maximum(ny * sc.sun[1] + ny * rate * sc.sun[2], 0.0)
+                ).astype(np.float32)
 
     def _shadowed(self, t: int, pose: np.ndarray, d: list, tbest: np.ndarray, sid: np.ndarray) -> np.ndarray:
         """Ground pixels in a box's sun shadow at frame t (bool [H,W]): the ray from the ground point towards
@@ -163,7 +185,7 @@ class _Renderer:
         C = pose[:3, 3]
         # the plane the culling rectangles cast shadows onto: Y = 0, or below it where the road descends
         low = max(0.0, -sc.road.rise(C[2] + sc.max_depth), -sc.road.rise(C[2] - sc.max_depth))
-        centres = self.centre0 + t * self.velocity
+        centres = self.centres(t)
         for b, box in enumerate(sc.boxes):
             corners = centres[b] + self.corners[b]                                     # [8,3] world
             feet = corners - ((corners[:, 1:2] - low) / sun[1]) * sun                  # onto the lowest ground
@@ -209,7 +231,7 @@ class _Renderer:
         if sc.backdrop_z is not None:
             self._backdrop(C, d, inv, tbest, sid)
         if sc.boxes:
-            centres = self.centre0 + t * self.velocity                                  # [B,3] m
+            centres = self.centres(t)                                                   # [B,3] m
             corners = centres[:, None, :] + self.corners                                # [B,8,3] m
             rects = _box_rects((corners - C) @ pose[:3, :3], sc.K, (sc.height, sc.width))
             for b, box in enumerate(sc.boxes):
@@ -351,8 +373,8 @@ class _Renderer:
 
     def _plane_geometry(self, C: np.ndarray, rays: tuple, pix: np.ndarray, a: int, b: int, axis: int,
                         geo: "_Geometry") -> None:
-        """Face coords of the ground (axis 1: u = offset across the road, v = Z) or backdrop (axis 2: u = X, v = height) for
-        pix[a:b]; both planes face the camera (normal -Y resp. -Z)."""
+        """Face coords of the ground (axis 1: u = offset across the road, v = Z) or backdrop (axis 2: u = X,
+        v = height) for pix[a:b]; both face the camera (normal up, on a grade the profile's, resp. -Z)."""
         if a == b:
             return
         f32 = np.float32
@@ -367,7 +389,7 @@ class _Renderer:
                 geo.u[a:b] = (geo.u[a:b] - f32(0.5 * road.curvature) * z * z) \
                     / np.sqrt(f32(1.0) + (f32(road.curvature) * z) ** 2)
             if road.grade:                          # the profile's up normal (0, -1, -rise') / |.|
-                rate = f32(road.grade) * np.clip((geo.v[a:b] - f32(road.grade_start)) / f32(road.grade_length), 0, 1)
+                rate = road.rise_rate(geo.v[a:b])
                 ny = -f32(1.0) / np.sqrt(f32(1.0) + rate * rate)
                 cos_inc = np.abs(ny * dy + ny * rate * dz) / norm
                 geo.shade[a:b] = self._light(0.0, ny, ny * rate)
@@ -396,7 +418,7 @@ class _Renderer:
         # hit point relative to the box centre (float32 is enough because it is local), then into the
         # box frame (R_y^T)
         origin = np.zeros((len(sc.boxes) + _FIRST_BOX, 3), np.float64)
-        origin[_FIRST_BOX:] = self.centre0 + t * self.velocity
+        origin[_FIRST_BOX:] = self.centres(t)
         oc = (C[None] - origin).astype(f32)
         rx, ry, rz = (np.take(oc[:, k], ib) + tt * dk for k, dk in enumerate((dx, dy, dz)))
         c, s = take("cos"), take("sin")

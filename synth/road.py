@@ -46,8 +46,11 @@ class Road:
         out = self.grade * (bend * bend / (2.0 * self.grade_length) + beyond)
         return out if isinstance(z, np.ndarray) else float(out)
 
-    def rise_rate(self, z: float) -> float:
-        """dRise/dZ (rise per metre) of the road surface at Z = z (m)."""
+    def rise_rate(self, z: np.ndarray | float) -> np.ndarray | float:
+        """dRise/dZ (rise per metre) of the road surface at Z = z (m); float32 arrays stay float32."""
+        if isinstance(z, np.ndarray):
+            g, z0, length = (z.dtype.type(v) for v in (self.grade, self.grade_start, self.grade_length))
+            return g * np.clip((z - z0) / length, 0, 1) if self.grade else np.zeros_like(z)
         if self.grade == 0.0:
             return 0.0
         return self.grade * float(np.clip((z - self.grade_start) / self.grade_length, 0.0, 1.0))

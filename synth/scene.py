@@ -204,7 +204,8 @@ class SynthFrame(NamedTuple):
 @dataclass(frozen=True)
 class _Box:
     """A textured box standing on the ground: centre at frame 0 (m), half extents (m), yaw (rad),
-    velocity (m/frame, world), kind, dynamic id (0 static), colours and texture salt."""
+    velocity (m/frame, world; a riding mover's height follows the road instead), kind, dynamic id (0 static),
+    colours and texture salt."""
 
     centre0: tuple[float, float, float]
     half: tuple[float, float, float]
@@ -218,6 +219,7 @@ class _Box:
     period: float
     salt: int
     info: dict = field(default_factory=dict)
+    ride: bool = False                    # a mover whose height follows the road's profile (render.centres)
 
 
 @dataclass(frozen=True)
@@ -513,12 +515,42 @@ def _make_parked(cfg: SynthConfig, z_min: float, z_max: float, road: Road = Road
             # inside its own slot with 0.2 m to spare at either end: neighbours never touch
             centre, heading = _along(road, x, -half[1], float(z + rng.uniform(fz + 0.2, PARKED_SLOT - fz - 0.2)))
             centre, half = _stand(road, centre, half, yaw + heading)
-            boxes.append(_Box(centre0=centre, half=half, yaw=yaw + heading, velocity=(0.0, 0.0, 0.0), kind=_KIND_VEHICLE,
+            boxes.append(_Box(centre0=centre, half=half, yaw=yaw + heading, velocity=(0.0, 0.0, 0.0),
+                              kind=_KIND_VEHICLE,
                               dyn_id=0, colour=_jitter_colour(rng, _CAR_COLOURS),
                               colour2=_jitter_colour(rng, _CLOTH_COLOURS), variant=int(rng.integers(3)),
                               period=float(rng.uniform(0.15, 0.4)), salt=int(rng.integers(1, 2**31)),
                               info={"class": "vehicle", "parked": True}))
     return boxes
+
+
+def _track(road: Road, pos: tuple[float, float, float], road_yaw: float, v: float, motion: str,
+           half: tuple[float, float, float], t_mid: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """A mover's straight track from its proposal in road coordinates (lateral, -, along; m) at frame t_mid:
+    (world centre at frame 0 [3] m, world yaw rad, velocity [3] m/frame along the road's tangent there;
+    its height rides the grade's profile, `_Box.ride`)."""
+    (x_mid, _, z_mid), heading = _along(road, pos[0], -half[1], pos[2])
+    yaw = road_yaw + heading
+    if motion == "same-speed":
+        v *= math.hypot(1.0, road.curvature * pos[2])      # keeps pace with the camera's advance along Z
+    vel = np.array([math.sin(yaw), 0.0, math.cos(yaw)]) * v
+    p0 = np.array([x_mid, -half[1], z_mid]) - vel * t_mid
+    p0[1] -= road.rise(p0[2])                               # on the ground at frame 0 (and riding it after)
+    return p0, yaw, vel
+
+
+LANE_DRIFT = 0.75      # m: how far a mover along the road may drift across it (a car's room in its lane)
+
+
+def _keeps_to_road(road: Road, track: np.ndarray, half: tuple[float, float, float], road_yaw: float,
+                   motion: str) -> bool:
+    """Whether a straight track (centres [F, 3], m) stays on the road: clear of the lamp posts and, for
+    movers along or against the road, in its lane on a bend."""
+    lateral = road.lateral(track[:, 0], track[:, 2])
+    if np.any(np.abs(lateral) + _footprint_half(half, road_yaw)[0] > SIDEWALK_OUTER - 0.3):
+        return False                                          # would walk into a lamp post or a building
+    # on a bend, the tangent must not leave its lane
+    return motion == "across" or not road.curvature or float(np.ptp(lateral)) <= LANE_DRIFT
 
 
 def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray, K: np.ndarray,
@@ -543,21 +575,14 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
             t_mid = float(rng.uniform(0.25, 0.75)) * (cfg.frames - 1)
             cam_z_mid = float(np.interp(t_mid, frames, poses[:, 2, 3]))
             pos, road_yaw, v, motion = _propose(cls, spd, same and i == 0, cfg, rng, cam_z_mid, t_mid)
-            (x_mid, _, z_mid), heading = _along(road, pos[0], -half[1], pos[2])
-            yaw = road_yaw + heading
-            if motion == "same-speed":
-                v *= math.hypot(1.0, road.curvature * pos[2])  # keeps pace with the camera's advance along Z
-            vel = np.array([math.sin(yaw), 0.0, math.cos(yaw)]) * v
-            vel[1] = -road.rise_rate(z_mid) * vel[2]                 # up or down the grade with the road
-            p0 = np.array([x_mid, -half[1] - road.rise(z_mid), z_mid]) - vel * t_mid
-            if motion == "same-speed" and road.curvature == 0.0:
+            p0, yaw, vel = _track(road, pos, road_yaw, v, motion, half, t_mid)
+            if motion == "same-speed" and road.curvature == 0.0 and road.grade == 0.0:
                 p0 = np.array([pos[0], -half[1], poses[0, 2, 3] + (pos[2] - cam_z_mid)])
                 vel = np.array([0.0, 0.0, v])
             track = p0[None] + frames[:, None] * vel[None]
             fp = _footprint_half(half, yaw)
-            across = np.abs(road.lateral(track[:, 0], track[:, 2])) + _footprint_half(half, road_yaw)[0]
-            if np.any(across > SIDEWALK_OUTER - 0.3):
-                continue                                      # would walk into a lamp post or a building
+            if not _keeps_to_road(road, track, half, road_yaw, motion):
+                continue
             if _overlaps((track, fp), cam_track, 0.0) or any(_overlaps((track, fp), o, 0.4) for o in placed):
                 continue
             vis = _visible_frames(track, poses, K, (cfg.height, cfg.width), cfg.max_depth)
@@ -573,6 +598,7 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
         palette = {"vehicle": _CAR_COLOURS, "pedestrian": _CLOTH_COLOURS, "animal": _FUR_COLOURS}[cls]
         info = {"id": k, "class": cls, "speed": "same" if motion == "same-speed" else spd,
                 "speed_mps": float(np.linalg.norm(vel) * cfg.fps), "motion": motion,
+                "rides_profile": bool(road.grade),
                 "size_m": [2 * half[0], 2 * half[1], 2 * half[2]], "yaw_rad": yaw,
                 "position0_m": [float(x) for x in p0], "velocity_m_per_frame": [float(x) for x in vel],
                 "visible_frames": vis}
@@ -580,7 +606,7 @@ def _make_objects(cfg: SynthConfig, rng: np.random.Generator, poses: np.ndarray,
                           velocity=tuple(float(x) for x in vel), kind=_CLASS_KIND[cls], dyn_id=k,
                           colour=_jitter_colour(rng, palette), colour2=_jitter_colour(rng, _CLOTH_COLOURS),
                           variant=int(rng.integers(3)), period=float(rng.uniform(0.15, 0.4)),
-                          salt=int(rng.integers(1, 2**31)), info=info))
+                          salt=int(rng.integers(1, 2**31)), info=info, ride=True))
     return boxes
 
 

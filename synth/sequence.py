@@ -30,7 +30,8 @@ def _meta(cfg: SynthConfig, scene: _Scene) -> dict:
             "lighting_gain": scene.gain, "road_curvature_per_m": scene.road.curvature,
             "road_grade": {"grade": scene.road.grade, "start_m": scene.road.grade_start,
                            "length_m": scene.road.grade_length},
-            "world": "X right, Y down, Z forward (metres); ground Y = 0; poses camera-to-world",
+            "world": "X right, Y down, Z forward (metres); ground Y = 0 (or -rise(Z) with road_grade, synth/road.py); "
+                     "poses camera-to-world",
             "config": json.loads(json.dumps(asdict(cfg)))}       # as meta.json reads back (tuples as lists)
 
 

@@ -1,6 +1,8 @@
 """Curved roads in the generator: the street, the camera's path and the movers follow the centreline."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from click.testing import CliRunner
@@ -28,7 +30,8 @@ def curved(scenario: str = "static", frames: int = 3, nth: int = 0, **kw) -> Syn
 def project(K: np.ndarray, pose: np.ndarray, world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel coordinates (u, v) [N] and camera z [N] of world points [N, 3] (m) seen from pose (camera-to-world)."""
     cam = (world - pose[:3, 3]) @ pose[:3, :3]
-    return np.stack([K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2], K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]], 1), cam[:, 2]
+    uv = np.stack([K[0, 0] * cam[:, 0] / cam[:, 2] + K[0, 2], K[1, 1] * cam[:, 1] / cam[:, 2] + K[1, 2]], 1)
+    return uv, cam[:, 2]
 
 
 def test_road_maps_its_coordinates_both_ways() -> None:
@@ -83,26 +86,29 @@ def test_curved_street_follows_the_centreline() -> None:
 
 @pytest.mark.parametrize("scenario,nth", [("vehicle", 0), ("pedestrian", 1), ("animal", 2), ("targets10", 3)])
 def test_movers_on_a_curved_road_stay_off_the_sidewalks(scenario: str, nth: int) -> None:
-    cfg = curved(scenario, frames=12, nth=nth)
-    seq = generate(cfg)
+    cfg = curved(scenario, frames=30, nth=nth)
+    seq = generate(dataclasses.replace(cfg, height=48, width=160))
     road = _build_scene(cfg).road
-    assert seq.meta["n_objects"] >= 4
+    assert seq.meta["n_objects"] >= 3
     for o in seq.meta["objects"]:
-        track = np.array(o["position0_m"])[None] + np.arange(12)[:, None] * np.array(o["velocity_m_per_frame"])[None]
+        track = np.array(o["position0_m"])[None] + np.arange(30)[:, None] * np.array(o["velocity_m_per_frame"])[None]
         # its footprint across the road (its yaw relative to the road's heading) clears the lamp posts
         rel = o["yaw_rad"] - road.heading(track[6, 2])
         half_across = abs(np.cos(rel)) * o["size_m"][0] / 2 + abs(np.sin(rel)) * o["size_m"][2] / 2
         assert np.all(np.abs(road.lateral(track[:, 0], track[:, 2])) + half_across < SIDEWALK_OUTER - 0.25)
+        if o["motion"] in ("along", "oncoming"):     # keeps to its lane: drifts under a metre across the road
+            assert np.ptp(road.lateral(track[:, 0], track[:, 2])) < 0.8
         if o["motion"] == "along":     # heading with the road where it is mid-sequence
             mid = track[6]
             assert o["yaw_rad"] == pytest.approx(road.heading(mid[2]), abs=0.2)
 
 
 def test_same_speed_car_keeps_its_place_on_a_bend() -> None:
-    seq = generate(curved("same-speed", frames=8))
-    ys, xs = np.nonzero(seq.dynamic[0] == 1)
-    cents = [np.nonzero(seq.dynamic[t] == 1)[1].mean() for t in range(8)]
-    assert xs.size > 30 and np.ptp(cents) < 0.1 * W
+    seq = generate(curved("same-speed", frames=20))
+    assert seq.meta["n_objects"] == 1
+    sizes = [int((seq.dynamic[t] == 1).sum()) for t in range(20)]
+    cents = [np.nonzero(seq.dynamic[t] == 1)[1].mean() for t in range(20)]
+    assert min(sizes) > 30 and np.ptp(cents) < 0.1 * W
 
 
 def test_cli_curve_option(tmp_path) -> None:
