@@ -20,18 +20,20 @@
 #     exposure augmentation (half the items: a gain in [1/2, 2] clipped at white, then a gamma in
 #     [1/1.5, 1.5], on the nets' inputs only; the shipped run started from the float16 weights-only copy
 #     of F's average);
-#   the shipped weights: G's last snapshot (step STEPS_G); on the generator tune seeds it scored better
-#   than the average of G's snapshots (0.069 against 0.072), as on every real frame.
+#   H "stream7": from G's last snapshot (step STEPS_G), the same with every streamed street bent (a
+#     curvature in -0.0066..0.0066 1/m, dimde-synth --curve) and a new seed (the shipped run started from
+#     the float16 weights-only copy of G's last snapshot, then the shipped model); then the average of H's
+#     snapshots from SNAP_FROM_H on: the shipped weights (docs/figures/snapshots.md, run R).
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
 # Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), STEPS_E (1400), STEPS_F (1273), STEPS_G (2400),
-# SNAP_FROM (600), SNAP_FROM_E (200), SNAP_FROM_F (200), N_SEQ (480), THREADS (2),
+# STEPS_H (1941), SNAP_FROM (600), SNAP_FROM_E (200), SNAP_FROM_F (200), SNAP_FROM_H (200), N_SEQ (480), THREADS (2),
 # SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; STEPS_F="${STEPS_F:-1273}"; STEPS_G="${STEPS_G:-2400}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM_F="${SNAP_FROM_F:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; STEPS_F="${STEPS_F:-1273}"; STEPS_G="${STEPS_G:-2400}"; STEPS_H="${STEPS_H:-1941}"; SNAP_FROM_H="${SNAP_FROM_H:-200}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM_F="${SNAP_FROM_F:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -68,6 +70,10 @@ mixed_config "$WORK/config_f.json" $((SEED + 5)) 0.5 1 3e-5 \
 # seeds 48-51 went to rounds that were not shipped (docs/figures/snapshots.md)
 mixed_config "$WORK/config_g.json" $((SEED + 10)) 0.5 1 3e-5 \
   '"stream": {"slots": 4800, "synth": {"frames": 12, "shadows": true}}' \
+  '"exposure_prob": 0.5, "max_exposure": 2.0, "max_gamma": 1.5'
+# seeds 53 and 54 went to rounds that were not shipped (P, Q), 56 to the graded run S
+mixed_config "$WORK/config_h.json" $((SEED + 13)) 0.5 1 3e-5 \
+  '"stream": {"slots": 4800, "synth": {"frames": 12, "shadows": true, "curve": 0.0066}}' \
   '"exposure_prob": 0.5, "max_exposure": 2.0, "max_gamma": 1.5'
 
 run() {  # run NAME CONFIG STEPS [extra args]
@@ -123,7 +129,13 @@ if [ "$STEPS_G" -gt 0 ] && [ -f "$WORK/averaged5.pt" ]; then
   RUN_SYNTH=()
   run stream6 "$WORK/config_g.json" "$STEPS_G" --init "$WORK/averaged5.pt" ${EXTRA_G:-}
 fi
-for f in "$WORK/stream6/snap_$(printf %06d "$STEPS_G").pt" "$WORK/averaged5.pt" "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
+G_LAST="$WORK/stream6/snap_$(printf %06d "$STEPS_G").pt"
+if [ "$STEPS_H" -gt 0 ] && [ -f "$G_LAST" ]; then
+  RUN_SYNTH=()
+  run stream7 "$WORK/config_h.json" "$STEPS_H" --init "$G_LAST" ${EXTRA_H:-}
+  average stream7 "$WORK/averaged7.pt" "$SNAP_FROM_H"
+fi
+for f in "$WORK/averaged7.pt" "$G_LAST" "$WORK/averaged5.pt" "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
   if [ -f "$f" ]; then echo "weights to ship: $f (export with dimde-export)"; break; fi
 done
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt, $WORK/stream5/ckpt_last.pt, $WORK/stream6/ckpt_last.pt"
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt, $WORK/stream5/ckpt_last.pt, $WORK/stream6/ckpt_last.pt, $WORK/stream7/ckpt_last.pt"
