@@ -59,7 +59,7 @@ class EngineConfig:
     dsa: DSAConfig = field(default_factory=DSAConfig)
     # True: the static net first, its net-size depth to estimate_motion (depth-aware path: objects along
     # epipolar lines; README figures); False (default): flow alone (the depth path's false objects cover
-    # far more of real frames: the Udacity clip's 1.27% against 0.31% outside its labelled cars)
+    # more of real frames: the Udacity clip's 0.95% against 0.62% outside its labelled cars)
     motion_depth: bool = False
     # True: the dynamic net on the moving pixels' box (grown by dynamic_margin net pixels, to multiples of
     # 32; a dynamic-size bundle, else the whole frame); its input is M * I, zero outside the objects
@@ -70,8 +70,8 @@ class EngineConfig:
     # 0.049 at 1x; dimde-eval --ablation --size 640x192 [--motion-scale 1])
     motion_scale: int = 2
     # the road-bounded flow-only mask from frames t and t - mask_gap (seen in order; the t - 1 flow still
-    # feeds persistence, fusion, bonnet, dynamic net): 2 doubles the parallax (README: held-out IoU 0.103
-    # -> 0.153) but masks the trees beside the Udacity cars (0.31% -> 1.64% outside them)
+    # feeds persistence, fusion, bonnet, dynamic net): 2 doubles the parallax (README: held-out IoU 0.101
+    # -> 0.162) but masks the trees beside the Udacity cars (0.62% -> 1.09% outside them)
     mask_gap: int = 1
     # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
     # "squash" resizes to the bundle's size whatever the aspect; "aspect" keeps the source's aspect at
