@@ -19,7 +19,7 @@ from dimde_infer.batch import plan_jobs, run_batch, summary_table
 from dimde_infer.errors import DimdeError
 
 
-@click.command(**COMMAND_SETTINGS)
+@click.command("dimde-batch", **COMMAND_SETTINGS)
 @click.argument("inputs", metavar="INPUT...", nargs=-1, required=True, type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
               help="Output folder: one dimde-infer run folder per input, OUT/<name>/.")

@@ -104,7 +104,7 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
         atomic_write_text(json_path, json.dumps({"format": "dimde-bench-train/1", "train": res}, indent=2) + "\n")
 
 
-@click.command(**COMMAND_SETTINGS)
+@click.command("dimde-bench", **COMMAND_SETTINGS)
 @click.option("--bundle", "bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True,
               help="onnxruntime execution provider (auto: TensorRT, then CUDA, then CPU, whichever is installed).")

@@ -65,7 +65,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
             f"{dyn}  [median scaling; global-scale AbsRel {_f(r['global_abs_rel'], '.4f')}]")
 
 
-@click.command(**COMMAND_SETTINGS)
+@click.command("dimde-eval", **COMMAND_SETTINGS)
 @click.option("--bundle", default=None, help="Model bundle folder (default: the bundle shipped with the package).")
 @click.option("--data", default=None, help="Ground truth: a generator sequence (gt.npz) or real RGB-D / KITTI frames.")
 @click.option("--format", "fmt", type=click.Choice(FORMATS), default=None,

@@ -29,7 +29,7 @@ def _summary(out: Path) -> str:
     return "\n".join(lines)
 
 
-@click.command(**COMMAND_SETTINGS)
+@click.command("dimde-export", **COMMAND_SETTINGS)
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), default=None,
               help="Bundle folder (default: <checkpoint stem>_bundle next to the checkpoint).")

@@ -175,7 +175,7 @@ def quiet_ffmpeg(debug: bool) -> None:
         os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
 
 
-@click.command(**COMMAND_SETTINGS)
+@click.command("dimde-infer", **COMMAND_SETTINGS)
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
 @run_options

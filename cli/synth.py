@@ -28,7 +28,8 @@ def _synth_size(text: str) -> tuple[int, int]:
     return h, w
 
 
-@click.command(**COMMAND_SETTINGS, help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
+@click.command("dimde-synth", **COMMAND_SETTINGS,
+               help="Render a synthetic driving sequence (video.mp4, frames/, gt.npz with exact depth, "
                     "dynamic ids, K and poses, meta.json) into --out. Scenarios: " + _scenario_help())
 @click.option("--out", "out", type=click.Path(path_type=Path), help="Output folder (created; must be empty "
               "unless --force).")
@@ -66,10 +67,10 @@ def _synth_size(text: str) -> tuple[int, int]:
                    "in 0..SHARE (0: none, 1: up to every slot).")
 @click.option("--curve", default=0.0, show_default=True, type=float,
               help="The road bends: its curvature (1/m, left or right) is drawn in -CURVE..CURVE by --seed; "
-                   f"at most {MAX_CURVATURE:.5f} (a 150 m radius); 0: straight.")
+                   f"at most {MAX_CURVATURE:g} (a {1 / MAX_CURVATURE:.0f} m radius; the sign is drawn too); 0: straight.")
 @click.option("--grade", default=0.0, show_default=True, type=float,
               help="The road's grade changes ahead: a rise per metre (up or down) drawn in -GRADE..GRADE by --seed, "
-                   f"reached over a vertical curve; at most {MAX_GRADE:g}; 0: flat.")
+                   f"reached over a vertical curve; at most {MAX_GRADE:g} (the sign is drawn too); 0: flat.")
 @click.option("--force", is_flag=True, help="Overwrite a non-empty output folder.")
 @click.option("--list-scenarios", is_flag=True, help="List the scenarios and exit.")
 @click.option("--no-progress", is_flag=True, help="No progress bar.")
@@ -95,7 +96,7 @@ def main(out: Path | None, scenario: str, seed: int, n_frames: int, size: str, f
         if not 0.0 <= parked_cars <= 1.0:          # (nan fails too)
             raise DimdeError(f"--parked-cars must be a share in 0..1, got {parked_cars}")
         if not 0.0 <= curve <= MAX_CURVATURE:
-            raise DimdeError(f"--curve must be a curvature in 0..{MAX_CURVATURE:.5f} 1/m (a radius of at least "
+            raise DimdeError(f"--curve must be a curvature in 0..{MAX_CURVATURE:g} 1/m (a radius of at least "
                              f"{1 / MAX_CURVATURE:.0f} m), got {curve}")
         if not 0.0 <= grade <= MAX_GRADE:
             raise DimdeError(f"--grade must be a rise per metre in 0..{MAX_GRADE:g}, got {grade}")

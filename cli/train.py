@@ -43,7 +43,7 @@ def _model_config(preset: str, changes: object, path: str | None) -> ModelConfig
     return ModelConfig.from_dict({**base, **changes})
 
 
-@click.command(**COMMAND_SETTINGS)
+@click.command("dimde-train", **COMMAND_SETTINGS)
 @click.option("--data", "data", multiple=True, type=click.Path(),
               help="Video file, frame folder, KITTI raw drive/date folder or dimde-synth sequence (repeatable).")
 @click.option("--out", "out", type=click.Path(file_okay=False), help="Run folder (log.jsonl, ckpt_last.pt).")

@@ -2,7 +2,7 @@
 changing grade ahead (metres, radians).
 
 World axes as in scene.py (X right, Y down, Z forward; the ground is Y = 0). The centreline is the
-parabola X = c Z^2 / 2 through the origin, heading +Z there: for the radii a road has (|c| <= 1/150 m)
+parabola X = c Z^2 / 2 through the origin, heading +Z there: for the radii a road has (|c| <= 0.0067/m)
 it is a circular arc to within a few centimetres over the 150 m a camera sees. Everything that stands
 along the road (buildings, lamp posts, parked cars, lanes, the camera's path, the movers' tracks) is
 placed in road coordinates (lateral offset, distance along Z) and mapped to the world here, so a curved
@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 
-MAX_CURVATURE = 1.0 / 150.0           # 1/m: the tightest bend a generated street gets (radius 150 m)
+MAX_CURVATURE = 0.0067                # 1/m: the tightest bend a generated street gets (a radius of 149 m)
 
 
 MAX_GRADE = 0.12                      # rise per metre: the steepest generated grade (12%, a steep city street)

@@ -136,7 +136,7 @@ class SynthConfig:
             raise DimdeError(f"grade must be a rise per metre in 0..{MAX_GRADE}, got {self.grade!r}")
         if isinstance(self.curve, bool) or not isinstance(self.curve, (int, float)) \
                 or not 0.0 <= self.curve <= MAX_CURVATURE:
-            raise DimdeError(f"curve must be a curvature in 0..{MAX_CURVATURE:.5f} 1/m (radius >= "
+            raise DimdeError(f"curve must be a curvature in 0..{MAX_CURVATURE:g} 1/m (a radius of at least "
                              f"{1 / MAX_CURVATURE:.0f} m), got {self.curve!r}")
         if isinstance(self.parked_cars, bool) or not isinstance(self.parked_cars, (int, float)) \
                 or not 0.0 <= self.parked_cars <= 1.0:

@@ -221,7 +221,7 @@ def test_usage_errors_are_one_line(module: str) -> None:
         pytest.importorskip("torch")
     main = importlib.import_module(f"dimde_cli.{module}").main
     runner = CliRunner()
-    assert_one_line_error(runner.invoke(main, ["--no-such-option"]), "No such option", "--help")
+    assert_one_line_error(runner.invoke(main, ["--no-such-option"]), "No such option", f"(see dimde-{module} --help)")
     ok = runner.invoke(main, ["-h"])
     assert ok.exit_code == 0 and "Usage:" in ok.output
 

@@ -119,3 +119,15 @@ def test_cli_curve_option(tmp_path) -> None:
     assert meta["config"]["curve"] == 0.005 and 0 < abs(meta["road_curvature_per_m"]) <= 0.005
     res = CliRunner().invoke(synth_main, ["--out", str(tmp_path / "d"), "--curve", "0.1"])
     assert res.exit_code == 2 and "--curve" in res.stderr and "Traceback" not in res.output
+
+
+def test_cli_takes_the_documented_limit_and_names_itself() -> None:
+    """The --help limit is accepted as typed, and a usage error points to dimde-synth's own help."""
+    runner = CliRunner()
+    assert f"{MAX_CURVATURE:g}" in runner.invoke(synth_main, ["--help"]).output
+    with runner.isolated_filesystem():
+        res = runner.invoke(synth_main, ["--out", "c", "--frames", "1", "--size", "64x32", "--curve",
+                                         f"{MAX_CURVATURE:g}", "--no-progress"])
+        assert res.exit_code == 0, res.output
+    res = runner.invoke(synth_main, ["--out", "x", "--grade"])
+    assert res.exit_code == 2 and "(see dimde-synth --help)" in res.stderr
