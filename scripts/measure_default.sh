@@ -2,7 +2,7 @@
 # Export the default model from a checkpoint into the package, then measure it. Every figure in the
 # README comes from here (outputs in FIG_DIR):
 #   accuracy  dimde-eval on held-out generator seeds (ablation, scenario tables with mask precision /
-#             recall) and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
+#             recall), on bent and graded generator streets, and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
 #             prior; metric depth from --camera-height 1.65 on the KITTI frames;
 #   flicker   road flicker of real clips with and without the temporal fusion and the road-plane scale;
 #   speed     dimde-bench at the net sizes and on a 1280x720 clip with --save color,video;
@@ -38,6 +38,17 @@ dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/abla
 dimde-eval "${EVAL[@]}" --ablation --no-temporal --json "$FIG/ablation_no_temporal.json" | tee "$FIG/ablation_no_temporal.md"
 dimde-eval "${EVAL[@]}" --ablation --masks gt --json "$FIG/ablation_oracle_masks.json" | tee "$FIG/ablation_oracle_masks.md"
 dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/scenarios.md"
+
+# bent and graded generator streets (the tune seeds scripts/compare_checkpoints.sh scores, never trained on)
+: > "$FIG/bent.txt"
+for seed in 12100 12101 12102 12103 12104 12105; do
+  scen=mixed; [ "$seed" -ge 12104 ] && scen=targets5
+  rm -rf "$TMP/bent_$seed"
+  dimde-synth --out "$TMP/bent_$seed" --seed "$seed" --scenario "$scen" --frames 8 --size 640x192 --curve 0.0066 \
+    --grade 0.08 --random-camera --shadows --no-progress >/dev/null
+  echo "seed $seed ($scen, $(python -c "import json,sys; m=json.load(open(sys.argv[1])); print(f\"curvature {m['road_curvature_per_m']:+.4f}/m, grade {m['road_grade']['grade']:+.3f}\")" "$TMP/bent_$seed/meta.json")): $(dimde-eval --bundle "$BUNDLE" --data "$TMP/bent_$seed" --no-progress | head -1)" \
+    | tee -a "$FIG/bent.txt"
+done
 
 for fmt in kitti:kitti_object dgp:tri_dgp stereo:real_video/kitti_odom_06_pyslam; do
   f="${fmt%%:*}"; d="${fmt#*:}"
