@@ -165,9 +165,8 @@ class _Renderer:
         if not sc.road.grade:
             return np.full(n, sc.ambient + (1.0 - sc.ambient) * max(-sc.sun[1], 0.0), np.float32)
         z = np.float32(pose[2, 3]) + tbest[where] * d[2][where]
-        rate = sc.road.rise_rate(z)
-        ny = -np.float32(1.0) / np.sqrt(np.float32(1.0) + rate * rate)
-        return (sc.ambient + (1.0 - sc.ambient) * np.maximum(ny * sc.sun[1] + ny * rate * sc.sun[2], 0.0)
+        ny, nz = sc.road.up_normal(z)
+        return (sc.ambient + (1.0 - sc.ambient) * np.maximum(ny * sc.sun[1] + nz * sc.sun[2], 0.0)
                 ).astype(np.float32)
 
     def _shadowed(self, t: int, pose: np.ndarray, d: list, tbest: np.ndarray, sid: np.ndarray) -> np.ndarray:
@@ -388,11 +387,10 @@ class _Renderer:
                 z = geo.v[a:b]
                 geo.u[a:b] = (geo.u[a:b] - f32(0.5 * road.curvature) * z * z) \
                     / np.sqrt(f32(1.0) + (f32(road.curvature) * z) ** 2)
-            if road.grade:                          # the profile's up normal (0, -1, -rise') / |.|
-                rate = road.rise_rate(geo.v[a:b])
-                ny = -f32(1.0) / np.sqrt(f32(1.0) + rate * rate)
-                cos_inc = np.abs(ny * dy + ny * rate * dz) / norm
-                geo.shade[a:b] = self._light(0.0, ny, ny * rate)
+            if road.grade:                          # the profile's up normal
+                ny, nz = road.up_normal(geo.v[a:b])
+                cos_inc = np.abs(ny * dy + nz * dz) / norm
+                geo.shade[a:b] = self._light(0.0, ny, nz)
             else:
                 cos_inc = np.abs(dy) / norm
                 geo.shade[a:b] = self._light(0.0, -1.0, 0.0)

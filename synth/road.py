@@ -55,6 +55,13 @@ class Road:
             return 0.0
         return self.grade * float(np.clip((z - self.grade_start) / self.grade_length, 0.0, 1.0))
 
+    def up_normal(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The road surface's unit up normal (0, ny, nz) at Z = z (m, float32 [N]): ny, nz float32 [N]
+        (-rise' / |.| forward component; (-1, 0) on the flat piece)."""
+        rate = self.rise_rate(z)
+        ny = -np.float32(1.0) / np.sqrt(np.float32(1.0) + rate * rate)
+        return ny, ny * rate
+
     def ground_hits(self, origin: np.ndarray, d: list[np.ndarray]) -> np.ndarray:
         """Ray parameter t (float64 [H, W]; inf: no hit) of the first point C + t d on the ground Y = -rise(Z)
         for rays d = [dx, dy, dz] (each [H, W]) from origin C [3] (m): the flat piece, the vertical curve
