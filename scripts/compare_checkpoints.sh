@@ -14,11 +14,7 @@ TMP="$(mktemp -d)"; trap 'rm -rf "$TMP"' EXIT
 absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not the prior's row)
   python -c "import json,sys; m=json.load(open(sys.argv[1]))['results'][sys.argv[2]]['metrics']; print(f\"{m['scalings']['median']['all']['frame_mean']['abs_rel']:.3f}\")" "$1" "$2"
 }
-for seed in 12100 12101 12102 12103 12104 12105; do
-  scen=mixed; [ "$seed" -ge 12104 ] && scen=targets5
-  dimde-synth --out "$TMP/bent/$seed" --seed "$seed" --scenario "$scen" --frames 8 --size 640x192 --curve 0.0066 \
-    --grade 0.08 --random-camera --shadows --no-progress >/dev/null
-done
+"$(dirname "$0")/render_bent_tune.sh" "$TMP/bent"
 printf "| checkpoint | step | generator tune Abs Rel | bent | KITTI | DGP | stereo |\n|---|---:|---:|---:|---:|---:|---:|\n"
 for ck in "$@"; do
   b="$TMP/bundle"; rm -rf "$b"

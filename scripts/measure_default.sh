@@ -41,12 +41,9 @@ dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/sce
 
 # bent and graded generator streets (the tune seeds scripts/compare_checkpoints.sh scores, never trained on)
 : > "$FIG/bent.txt"
-for seed in 12100 12101 12102 12103 12104 12105; do
-  scen=mixed; [ "$seed" -ge 12104 ] && scen=targets5
-  rm -rf "$TMP/bent_$seed"
-  dimde-synth --out "$TMP/bent_$seed" --seed "$seed" --scenario "$scen" --frames 8 --size 640x192 --curve 0.0066 \
-    --grade 0.08 --random-camera --shadows --no-progress >/dev/null
-  echo "seed $seed ($scen, $(python -c "import json,sys; m=json.load(open(sys.argv[1])); print(f\"curvature {m['road_curvature_per_m']:+.4f}/m, grade {m['road_grade']['grade']:+.3f}\")" "$TMP/bent_$seed/meta.json")): $(dimde-eval --bundle "$BUNDLE" --data "$TMP/bent_$seed" --no-progress | head -1)" \
+"$(dirname "$0")/render_bent_tune.sh" "$TMP/bent"
+for seq in "$TMP"/bent/*; do
+  echo "seed $(basename "$seq") ($(python -c "import json,sys; m=json.load(open(sys.argv[1])); print(f\"{m['scenario']}, curvature {m['road_curvature_per_m']:+.4f}/m, grade {m['road_grade']['grade']:+.3f}\")" "$seq/meta.json")): $(dimde-eval --bundle "$BUNDLE" --data "$seq" --no-progress | head -1)" \
     | tee -a "$FIG/bent.txt"
 done
 
