@@ -502,8 +502,8 @@ class DepthEngine:
         K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], x.shape[2:])
         # the road plane of the static depth (its road, never its objects) bounds the half-line test
         m = self.cfg.motion
-        wanted = m.ground_bound.enabled and (self.cfg.motion_depth and p.prev_motion_image is not None and m.depth_union
-                                             and m.photometric or p.front is not None and motion is None)
+        joined = self.cfg.motion_depth and p.prev_motion_image is not None and m.depth_union and m.photometric
+        wanted = m.ground_bound.enabled and (joined or (p.front is not None and motion is None))
         hint = depth_road_hint(static[1][0, 0], K_net, m.ground_bound.hint_fit, m.ground_bound.road_tol) \
             if wanted and static is not None else None
         if self.cfg.motion_depth:

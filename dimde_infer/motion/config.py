@@ -35,12 +35,11 @@ class GroundBoundConfig:
     min_road_blocks: int = 20
     min_ray: float = 0.02         # ... at least this far below the horizon (n . K^-1 x)
     road_tol: float = 0.08        # ... the depth's pixels within this many camera heights of its plane
-    # the hint's plane fit in the static depth: the screening's (strict, up to 25 degrees of tilt) with one
-    # looser try when no strict plane passes, as the metric scale's (a net's road is noisier than 4% of
-    # the height; Udacity clip: a plane on 131 -> 210 of 220 frames, cars found 2 -> 4 of 30, outside
-    # them 0.22% -> 0.31%; the generator's planar road always passes strict)
-    hint_fit: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=0.08, max_tilt=25.0,
-                                                                        max_roll=None))
+    # the hint's plane fit in the static depth: up to 25 degrees of tilt, as the screening's, but with the
+    # metric scale's looser retry when no strict plane passes (GroundConfig's default fallback: a net's road
+    # is noisier than 4% of the height; Udacity clip: a plane on 131 -> 210 of 220 frames, cars found 2 -> 4
+    # of 30, outside them 0.22% -> 0.31%; the generator's planar road always passes strict)
+    hint_fit: GroundConfig = field(default_factory=lambda: GroundConfig(max_tilt=25.0, max_roll=None))
 
 
 @dataclass(frozen=True)
