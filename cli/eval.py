@@ -17,6 +17,7 @@ from dimde_infer.engine import FITS, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.motion import MotionConfig
 from dimde_infer.motion.persist import PersistConfig
+from dimde_infer.motion.screen import ScreenConfig
 from dimde_infer.errors import DimdeError
 from dimde_measure.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
                                   markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
@@ -94,6 +95,9 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
               help="Depth-aware motion masks (static net first) or flow-only ones (default), as dimde-infer "
                    "(both drop objects flat on the road).")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
+@click.option("--grow/--no-grow", default=None,
+              help="Grow declared objects over their own static depth (as dimde-infer; default: on with "
+                   "--motion-depth).")
 @click.option("--mask-gap", type=click.IntRange(1, 3), default=EngineConfig().mask_gap, show_default=True,
               help="Road-bounded flow-only masks from frames t and t - N (as dimde-infer --mask-gap).")
 @click.option("--no-road-bound", is_flag=True, help="Flow-only masks without the road's bound on static parallax (as dimde-infer --no-road-bound).")
@@ -120,7 +124,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool | None, no_persist: bool, mask_gap: int, no_road_bound: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_persist: bool, grow: bool | None, mask_gap: int, no_road_bound: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -140,6 +144,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                           mask_gap=mask_gap,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
                           persist=PersistConfig(enabled=not no_persist),
+                          screen=replace(ScreenConfig(), grow=replace(ScreenConfig().grow, enabled=grow)),
                           motion=replace(MotionConfig(), ground_bound=replace(MotionConfig().ground_bound,
                                                                               enabled=not no_road_bound)),
                           temporal=replace(EngineConfig().temporal, enabled=not no_temporal))

@@ -105,6 +105,9 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--persist/--no-persist", default=None,
                      help="Declare a moving object only where the previous frame also saw motion, and carry "
                           "it through one missed frame (default: the engine's, on)."),
+        click.option("--grow/--no-grow", default=None,
+                     help="Grow each declared moving object over the static depth's pixels of its own depth, "
+                          "off the road (default: on with --motion-depth, off without)."),
         click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale,
                      show_default=True, help="Motion masks at this multiple of the net size when the source is "
                                              "that large (1 = at the net size: faster, misses small and slow objects)."),
@@ -148,7 +151,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
         opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
-    road_bound = kw.pop("road_bound")
+    road_bound, grow = kw.pop("road_bound"), kw.pop("grow")
     motion = defaults.motion if road_bound is None else dataclasses.replace(
         defaults.motion, ground_bound=dataclasses.replace(defaults.motion.ground_bound, enabled=road_bound))
     check_mask_gap(kw["mask_gap"], bool(defaults.motion_depth if motion_depth is None else motion_depth),
@@ -163,7 +166,9 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        fit=kw.pop("fit"),
                        ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),
                        persist=defaults.persist if persist is None else
-                       dataclasses.replace(defaults.persist, enabled=persist))
+                       dataclasses.replace(defaults.persist, enabled=persist),
+                       screen=dataclasses.replace(defaults.screen, grow=dataclasses.replace(defaults.screen.grow,
+                                                                                            enabled=grow)))
     return cfg, opts
 
 

@@ -33,10 +33,11 @@ from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, est
                      motion_front, resize_labels, resize_motion)
 from .motion.ground_bound import RoadHint, depth_road_hint
 from .motion.chain import FrameChain
+from .motion.grow import grows
 from .motion.segment import resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
-from .motion.screen import ScreenConfig, road_snapped, screen_motion
+from .motion.screen import ScreenConfig, grow_motion, road_snapped, screen_motion
 from .objects import ObjectInfo, object_infos
 from .sources import to_bgr_uint8
 from .temporal import TemporalConfig, TemporalFusion
@@ -169,14 +170,6 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
 
     h = r(math.sqrt(budget / aspect))
     return h, r(h * aspect)
-
-
-def intrinsics_from_normalised(K_norm: Any, height: int, width: int) -> np.ndarray:
-    """Normalised K (row 0 / W, row 1 / H) -> K 3x3 in pixels for an image of height x width."""
-    K = np.array(K_norm, dtype=np.float64).reshape(3, 3).copy()
-    K[0] *= width
-    K[1] *= height
-    return K
 
 
 def _resize_labels(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -540,6 +533,11 @@ class DepthEngine:
             clock.lap("bonnet")
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion)
+        if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled and \
+                grows(self.cfg.screen.grow, self.cfg.motion_depth):
+            motion = grow_motion(motion, static[1][0, 0], K_net, self.cfg.screen)  # after persistence: it
+            motion = motion if vehicle is None else cut_out(motion, vehicle)         # judges detections
+            clock.lap("grow")
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags, net)
         scale, temporal = 1.0, None
         if depth_net is None:

@@ -24,6 +24,7 @@ import numpy as np
 from dimde_infer.ground import GroundConfig, GroundFit, backproject, fit_ground
 
 from .config import MotionObject, MotionResult
+from .grow import GrowConfig, grow_objects
 from .segment import keep_objects, objects_from_labels
 
 
@@ -44,6 +45,8 @@ class ScreenConfig:
     # only and up to 25 degrees of tilt: screening was tuned on those planes (Udacity clip: outside-the-
     # cars mask 0.38% with them, 1.21% at the metric fit's 10 degrees), and no plane means nothing is dropped
     ground: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=None, max_tilt=25.0, max_roll=None))
+    # declared objects then grow over their own depth, off the road (`grow_motion`, motion.grow)
+    grow: GrowConfig = field(default_factory=GrowConfig)
 
 
 @dataclass(frozen=True)
@@ -166,3 +169,17 @@ def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: S
     if res.objects is motion.objects:
         return motion
     return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8))
+
+
+def grow_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> MotionResult:
+    """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) with each object grown over its
+    depth-consistent, off-road pixels (`motion.grow`) on the road plane fitted around the objects; the
+    runtime calls it after persistence, which judges the detections themselves, where cfg.grow.enabled
+    says (None: with the depth-aware masks); unchanged without a plane."""
+    if not motion.objects:
+        return motion
+    plane = fit_ground(depth, K, motion.labels > 0, cfg.ground)
+    if plane is None:
+        return motion
+    labels, objects = grow_objects(motion.labels, motion.objects, depth, K, plane, cfg.grow)
+    return replace(motion, labels=labels, objects=objects, mask=(labels > 0).astype(np.uint8))

@@ -1,0 +1,103 @@
+"""Growing detected objects over their own depth: a motion test's blocks rarely cover a whole mover.
+
+The flow and photometric tests fire where a mover's image motion shows: its textured edges, the side
+whose parallax is largest, the blocks the threshold lets through. A box car's flat face, a same-speed
+car's inside or a slow car's far half stay below the threshold, so a found object is often a sliver of
+the mover (generator tune seeds 20003-20005, depth-aware masks: a found object covers 30-45% of its
+mover). The static depth already draws the mover as one surface standing on the road (or, where the
+net dug a hole, as one too-far surface): each kept object takes the pixels connected to it whose
+inverse depth lies within `tol` of its own median, inside its box grown by `margin` of its size, and
+never the road (pixels within `road_tol` camera heights of the fitted plane), so the growth cannot run
+along the road it stands on. Computed at the labels' size (the net size at run time), after screening.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from dimde_infer.ground import GroundFit
+
+from .config import MotionObject
+from .rigid import inverse_depth
+from .segment import objects_from_labels
+
+
+@dataclass(frozen=True)
+class GrowConfig:
+    """Object growth settings: tolerances relative (inverse depth) or in camera heights, margins as a
+    share of the object's box size, with a floor in pixels of the labels' grid."""
+
+    # None: with the depth-aware masks only (generator tune seeds: the flow-only masks miss most movers
+    # outright, so growth adds little there, and on the Udacity clip it grew their false blobs)
+    enabled: bool | None = None
+    tol: float = 0.1          # relative inverse-depth tolerance around the object's median
+    margin: float = 0.5       # the box grows by this share of its width / height on each side ...
+    min_margin_px: int = 3    # ... and at least this many pixels; downwards only by below_px: a mover's
+    below_px: int = 2         # foot is what the tests see best (the road bound), and below it lies road
+    road_tol: float = 0.08    # pixels within this many camera heights of the road plane are never taken ...
+    max_height: float = 2.5   # ... nor those higher than this above it (tree tops, buildings behind)
+    max_ratio: float = 2.0    # an object grows ring by ring up to this multiple of its detected area
+
+
+def grows(cfg: GrowConfig, motion_depth: bool) -> bool:
+    """Whether objects grow: cfg.enabled, or with the depth-aware masks only when it is None."""
+    return motion_depth if cfg.enabled is None else cfg.enabled
+
+
+def road_heights(depth: np.ndarray, K: np.ndarray, plane: GroundFit) -> np.ndarray:
+    """Height of every pixel above the road plane, float32 [H, W] in camera heights (NaN where the depth
+    float32 [H, W] is unknown: <= 0 or NaN); K 3x3 in pixels of the depth's size."""
+    h, w = depth.shape
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = np.asarray(depth, dtype=np.float64)
+    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
+    out = (plane.height - d * (rays @ np.asarray(plane.normal, dtype=np.float64))) / plane.height
+    return np.where(np.isfinite(d) & (d > 0), out, np.nan).astype(np.float32)
+
+
+def _grown_box(bbox: tuple[int, int, int, int], hw: tuple[int, int], cfg: GrowConfig) -> tuple[int, int, int, int]:
+    """(xa, ya, xb, yb), exclusive ends: the inclusive bbox grown by its margin, clipped to the grid hw."""
+    x0, y0, x1, y1 = bbox
+    mx = max(cfg.min_margin_px, int(round(cfg.margin * (x1 - x0 + 1))))
+    my = max(cfg.min_margin_px, int(round(cfg.margin * (y1 - y0 + 1))))
+    return max(0, x0 - mx), max(0, y0 - my), min(hw[1], x1 + mx + 1), min(hw[0], y1 + cfg.below_px + 1)
+
+
+def _geodesic_growth(seed: np.ndarray, allowed: np.ndarray, max_ratio: float) -> np.ndarray:
+    """bool [h, w]: seed grown ring by ring (4-connected steps) inside `allowed`, until it stops changing
+    or would exceed max_ratio x the seed's area (the last ring that fits is kept)."""
+    cap = max_ratio * np.count_nonzero(seed)
+    cross = cv2.getStructuringElement(cv2.MORPH_CROSS, (3, 3))
+    cur, ok = seed.astype(np.uint8), allowed.astype(np.uint8)
+    while True:
+        nxt = cv2.dilate(cur, cross) & ok
+        n = np.count_nonzero(nxt)
+        if n > cap or n == np.count_nonzero(cur):
+            return cur > 0
+        cur = nxt
+
+
+def grow_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray, K: np.ndarray,
+                 plane: GroundFit, cfg: GrowConfig) -> tuple[np.ndarray, list[MotionObject]]:
+    """Each object grown over the depth-consistent, off-road pixels connected to it: (labels int32 [H, W],
+    objects with areas and boxes recounted; labels and order kept; a pixel goes to the first object
+    that reaches it). depth float32 [H, W] (the static depth, any global scale), K 3x3 in its pixels."""
+    if not objects:
+        return labels, objects
+    inv = inverse_depth(np.asarray(depth, dtype=np.float32))
+    up = road_heights(depth, K, plane)
+    free = (inv > 0) & (up > cfg.road_tol) & (up < cfg.max_height)     # NaN compares False
+    out = labels.copy()
+    for ob in objects:
+        xa, ya, xb, yb = _grown_box(ob.bbox, labels.shape, cfg)
+        own = labels[ya:yb, xa:xb] == ob.label
+        seen = own & free[ya:yb, xa:xb]
+        if not seen.any():
+            continue
+        ref = float(np.median(inv[ya:yb, xa:xb][seen]))
+        cand = free[ya:yb, xa:xb] & (np.abs(inv[ya:yb, xa:xb] - ref) <= cfg.tol * ref)
+        view = out[ya:yb, xa:xb]
+        view[_geodesic_growth(own, cand | own, cfg.max_ratio) & (view == 0)] = ob.label
+    return out, objects_from_labels(out, [o.label for o in objects])

@@ -1,0 +1,163 @@
+"""Growing declared objects over their own depth (dimde_infer.motion.grow) and its place in the engine."""
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from dimde_infer.engine import DepthEngine, EngineConfig
+from dimde_infer.ground import GroundFit
+from dimde_infer.motion import MotionResult
+from dimde_infer.motion.grow import GrowConfig, grow_objects, grows, road_heights
+from dimde_infer.motion.persist import PersistConfig
+from dimde_infer.motion.screen import ScreenConfig, plane_depth
+from dimde_infer.motion.segment import objects_from_labels
+from dimde_infer.temporal import TemporalConfig
+from dimde_synth import read_sequence
+
+H, W = 96, 320
+K = np.array([[250.0, 0.0, 159.5], [0.0, 250.0, 47.5], [0.0, 0.0, 1.0]])
+LEVEL = GroundFit(normal=(0.0, 1.0, 0.0), height=1.5, inlier_share=1.0, candidates=1000)
+FOOT = int(np.ceil(K[1, 2] + K[1, 1] * 1.5 / 12.0))          # road row 12 m ahead: the box's foot
+TOP = int(np.floor(K[1, 2] + K[1, 1] * (1.5 - 1.6) / 12.0))  # its top, 1.6 m above the road
+BOX = (slice(TOP, FOOT), slice(140, 181))
+
+
+def _street() -> np.ndarray:
+    """Depth float32 [H, W] (metres): a level camera 1.5 m above a flat road, 60 m beyond, a 1.6 m tall
+    box standing on the road 12 m ahead in columns 140-180 and a wall 30 m ahead in columns 200-260."""
+    z = plane_depth(LEVEL, K, (H, W))
+    z[z <= 0] = 60.0
+    z = np.minimum(z, 60.0)
+    z[TOP - 6:int(np.ceil(K[1, 2] + K[1, 1] * 1.5 / 30.0)), 200:261] = 30.0
+    z[BOX] = 12.0
+    return z.astype(np.float32)
+
+
+def _detection() -> np.ndarray:
+    """Labels int32 [H, W]: the box's lower middle (its foot included), as a motion test finds it."""
+    labels = np.zeros((H, W), np.int32)
+    labels[FOOT - 20:FOOT, 150:171] = 1
+    return labels
+
+
+def test_road_heights_of_a_level_road_and_a_box() -> None:
+    up = road_heights(_street(), K, LEVEL)
+    assert np.allclose(up[FOOT + 5:, :100], 0.0, atol=1e-5)                 # the road itself
+    assert np.isclose(up[TOP, 160], 1.6 / 1.5, atol=0.02)                     # the box's top row
+    bad = _street()
+    bad[0, 0], bad[0, 1] = 0.0, np.nan
+    assert np.isnan(road_heights(bad, K, LEVEL)[0, :2]).all()                 # unknown depth
+
+
+def test_a_detected_part_grows_over_its_box_and_nowhere_else() -> None:
+    """Capped at max_ratio x its area and inside its box; uncapped it fills the box, and never takes
+    the road under it (same depth at the foot), the wall beside it or the backdrop."""
+    depth, labels = _street(), _detection()
+    area = int((labels > 0).sum())
+    box = np.zeros((H, W), bool)
+    box[BOX] = True
+    capped, objs = grow_objects(labels, objects_from_labels(labels), depth, K, LEVEL, GrowConfig())
+    grown = capped > 0
+    assert area < grown.sum() <= GrowConfig().max_ratio * area
+    assert not (grown & ~box).any()
+    assert objs[0].area == int(grown.sum())
+    ys, xs = np.nonzero(grown)
+    assert objs[0].bbox == (xs.min(), ys.min(), xs.max(), ys.max())
+    near, _ = grow_objects(labels, objects_from_labels(labels), depth, K, LEVEL, GrowConfig(max_ratio=100.0))
+    assert np.nonzero(near)[0].min() == FOOT - 20 - 10          # the box's margin: half the detection's height
+    full, _ = grow_objects(labels, objects_from_labels(labels), depth, K, LEVEL,
+                           GrowConfig(max_ratio=100.0, margin=1.0))
+    # all of it but its two lowest rows, which lie within road_tol (0.08 camera heights) of the road
+    assert (full[TOP:FOOT - 2, 140:181] > 0).all() and not ((full > 0) & ~box).any()
+    # the road at the foot row lies within the inverse-depth tolerance: only its height keeps it out
+    leaky, _ = grow_objects(labels, objects_from_labels(labels), depth, K, LEVEL,
+                            GrowConfig(max_ratio=100.0, road_tol=-1.0, below_px=6))
+    assert (leaky[FOOT:FOOT + 4, 140:181] > 0).any()
+
+
+def test_growth_keeps_labels_and_never_takes_another_objects_pixels() -> None:
+    depth, labels = _street(), _detection()
+    labels[20:40, 220:240] = 2                       # the wall, a second object (on no road)
+    labels[FOOT - 3:FOOT, 172:180] = 3               # a third one inside the box, beside the first
+    out, objs = grow_objects(labels, objects_from_labels(labels), depth, K, LEVEL,
+                             GrowConfig(max_ratio=100.0, margin=1.0))
+    assert [o.label for o in objs] == [1, 2, 3]
+    assert (out[FOOT - 3:FOOT, 172:180] == 3).all()   # 1 grew around 3, not over it
+    assert (out[labels == 2] == 2).all() and (out == 2).sum() > (labels == 2).sum()   # the wall grew too
+    assert not (out[BOX] == 2).any()
+
+
+def test_grows_follows_the_masks_by_default() -> None:
+    assert grows(GrowConfig(), motion_depth=True) and not grows(GrowConfig(), motion_depth=False)
+    assert grows(GrowConfig(enabled=True), motion_depth=False)
+    assert not grows(GrowConfig(enabled=False), motion_depth=True)
+
+
+def _engine(bundle: Path, **kw: Any) -> DepthEngine:
+    """A one-thread engine without the post-filter and the temporal fusion."""
+    return DepthEngine(bundle, EngineConfig(threads=1, deblock=False, temporal=TemporalConfig(enabled=False), **kw))
+
+
+def test_engine_grows_after_persistence(tiny_bundle: Path, synth_seq: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Persistence judges the detections, then the declared objects grow: a small blob seen in every frame
+    stays declared although it grows into another region each frame (grown first, each frame's object
+    would overlap the last frame's by far under 20%); the flow-only path does not grow unless asked."""
+    import dimde_infer.engine as engine_mod
+    import dimde_infer.motion.screen as screen_mod
+
+    level = GroundFit(normal=(0.0, 1.0, 0.0), height=1.5, inlier_share=1.0, candidates=100)
+    monkeypatch.setattr(screen_mod, "fit_ground", lambda *a, **k: level)
+    seq = read_sequence(synth_seq)
+    h, w = seq.frames.shape[1:3]
+    real = engine_mod.estimate_motion
+
+    def blob(*args: Any, **kw: Any) -> MotionResult:
+        r = real(*args, **kw)
+        labels = np.zeros(r.mask.shape, np.int32)
+        lh, lw = labels.shape
+        labels[int(0.8 * lh):int(0.85 * lh), 8:12] = 1
+        return MotionResult(flow=np.zeros_like(r.flow), residual=r.residual, mask=(labels > 0).astype(np.uint8),
+                            labels=labels, objects=objects_from_labels(labels), ego=r.ego, timings=r.timings)
+
+    calls: list[int] = []
+
+    def big(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> MotionResult:
+        calls.append(motion.objects[0].area)
+        labels = motion.labels.copy()
+        lh, lw = labels.shape
+        side = slice(0, lw // 2) if len(calls) % 2 else slice(lw // 2, lw)     # left, right, left
+        labels[int(0.5 * lh):, side] = 1
+        return replace(motion, labels=labels, mask=(labels > 0).astype(np.uint8), objects=objects_from_labels(labels))
+
+    monkeypatch.setattr(engine_mod, "estimate_motion", blob)
+    monkeypatch.setattr(engine_mod, "grow_motion", big)
+    frames = [(seq.frames[i], seq.frames[i - 1]) for i in (1, 2, 3)]
+    persist = PersistConfig(coast_frames=0)
+    eng = _engine(tiny_bundle, iterations=0, motion_depth=True, persist=persist)
+    masks = [eng.run(*f, K=seq.K).mask for f in frames]
+    assert len(calls) == 3 and all(a < 0.01 * h * w for a in calls)    # grown from the detections
+    assert [bool(m[int(0.6 * h), w // 4]) for m in masks] == [True, False, True]   # declared and grown
+    assert [bool(m[int(0.6 * h), 3 * w // 4]) for m in masks] == [False, True, False]
+    calls.clear()
+    flow_only = [_engine(tiny_bundle, iterations=0, persist=persist).run(*f, K=seq.K) for f in frames]
+    assert not calls and not flow_only[-1].mask[int(0.6 * h), w // 4]
+    asked = _engine(tiny_bundle, iterations=0, persist=persist,
+                    screen=ScreenConfig(grow=GrowConfig(enabled=True))).run(*frames[0], K=seq.K)
+    assert calls and asked.mask[int(0.6 * h), w // 4]
+
+
+@pytest.mark.parametrize("flag, motion_depth, expected", [([], [], False), ([], ["--motion-depth"], True),
+                                                          (["--grow"], [], True),
+                                                          (["--no-grow"], ["--motion-depth"], False)])
+def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], expected: bool) -> None:
+    from dimde_cli.infer import main, settings_from
+
+    ctx = main.make_context("dimde-infer", ["clip.mp4", "--out", "out", *flag, *motion_depth])
+    kw = {k: v for k, v in ctx.params.items()
+          if k not in ("input_path", "out_dir", "start_s", "end_s", "debug", "bundle", "quiet")}
+    cfg, _ = settings_from(kw)
+    assert grows(cfg.screen.grow, cfg.motion_depth) is expected
