@@ -26,6 +26,9 @@ cp docs/MODEL_CARD.md "$BUNDLE/MODEL_CARD.md"
 EVAL=(--bundle "$BUNDLE" --seed "$SEEDS" --frames 8 --size 640x192 --markdown --no-progress)
 dimde-eval "${EVAL[@]}" --ablation --json "$FIG/ablation.json" | tee "$FIG/ablation.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_depth.json" | tee "$FIG/ablation_motion_depth.md"
+dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-grow --json "$FIG/ablation_motion_depth_no_grow.json" \
+  | tee "$FIG/ablation_motion_depth_no_grow.md"
+dimde-eval "${EVAL[@]}" --ablation --grow --json "$FIG/ablation_grow.json" | tee "$FIG/ablation_grow.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
 dimde-eval "${EVAL[@]}" --ablation --mask-gap 2 --json "$FIG/ablation_mask_gap2.json" | tee "$FIG/ablation_mask_gap2.md"
@@ -77,7 +80,7 @@ done
 if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
-  for v in "no-persist" "no-road-bound" "motion-depth" "motion-depth no-persist"; do
+  for v in "no-persist" "no-road-bound" "grow" "motion-depth" "motion-depth no-grow" "motion-depth no-persist"; do
     name="ud-${v// /-}"; flags=(); for f in $v; do flags+=("--$f"); done
     rm -rf "$TMP/$name"
     dimde-infer "$UDACITY" --out "$TMP/$name" "${flags[@]}" --save mask --threads 1 --quiet
