@@ -136,6 +136,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     if masks == "gt" and motion_depth:
         raise DimdeError("--masks gt replaces the motion masks; --motion-depth (a way to compute them) "
                          "does not combine with it")
+    if masks == "gt" and grow:
+        raise DimdeError("--masks gt replaces the motion masks; --grow (a way to shape them) does not combine with it")
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     check_mask_gap(mask_gap, bool(motion_depth), not no_road_bound)

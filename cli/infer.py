@@ -20,6 +20,7 @@ from tqdm import tqdm
 from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, check_mask_gap, debug_option, handle_errors
 from dimde_infer.engine import FITS, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
+from dimde_infer.motion.screen import grows
 from dimde_infer.errors import DimdeError
 from dimde_infer.camera import DEFAULT_FOV_DEG
 from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, parse_intrinsics, run_video
@@ -152,23 +153,26 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     road_bound, grow = kw.pop("road_bound"), kw.pop("grow")
+    motion_depth = defaults.motion_depth if motion_depth is None else motion_depth
     motion = defaults.motion if road_bound is None else dataclasses.replace(
         defaults.motion, ground_bound=dataclasses.replace(defaults.motion.ground_bound, enabled=road_bound))
-    check_mask_gap(kw["mask_gap"], bool(defaults.motion_depth if motion_depth is None else motion_depth),
+    check_mask_gap(kw["mask_gap"], bool(motion_depth),
                    motion.ground_bound.enabled)
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        use_dynamic=not kw.pop("no_dynamic"),
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
-                       motion_depth=defaults.motion_depth if motion_depth is None else motion_depth, motion=motion,
+                       motion_depth=motion_depth, motion=motion,
                        motion_scale=kw.pop("motion_scale"), mask_gap=kw.pop("mask_gap"), provider=kw.pop("provider"),
                        threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
                        ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),
                        persist=defaults.persist if persist is None else
                        dataclasses.replace(defaults.persist, enabled=persist),
-                       screen=dataclasses.replace(defaults.screen, grow=dataclasses.replace(defaults.screen.grow,
-                                                                                            enabled=grow)))
+                       # the effective choice, so run.json records it and --resume compares like with like
+                       screen=dataclasses.replace(defaults.screen, grow=dataclasses.replace(
+                           defaults.screen.grow, enabled=grows(defaults.screen, motion_depth) if grow is None
+                           else grow)))
     return cfg, opts
 
 

@@ -33,11 +33,10 @@ from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, est
                      motion_front, resize_labels, resize_motion)
 from .motion.ground_bound import RoadHint, depth_road_hint
 from .motion.chain import FrameChain
-from .motion.grow import grows
 from .motion.segment import resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
-from .motion.screen import ScreenConfig, grow_motion, road_snapped, screen_motion
+from .motion.screen import ScreenConfig, grow_motion, grows, road_snapped, screen_motion
 from .objects import ObjectInfo, object_infos
 from .sources import to_bgr_uint8
 from .temporal import TemporalConfig, TemporalFusion
@@ -513,8 +512,9 @@ class DepthEngine:
                                       road=hint, net=net)
                 motion = replace(motion, flow=resize_flow(p.front.flow, (net.height, net.width)),
                                  ego=replace(p.front.ego))
+        plane = None                     # the screening's road plane, for the growth below
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
-            motion = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
+            motion, plane = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
             clock.lap("screen")
         if self._last_image is None or p.prev_motion_image is None or \
                 not np.array_equal(p.prev_motion_image, self._last_image):
@@ -533,10 +533,11 @@ class DepthEngine:
             clock.lap("bonnet")
         if motion is not None and self.cfg.persist.enabled:
             motion = self._persist.update(motion)
-        if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled and \
-                grows(self.cfg.screen.grow, self.cfg.motion_depth):
-            motion = grow_motion(motion, static[1][0, 0], K_net, self.cfg.screen)  # after persistence: it
-            motion = motion if vehicle is None else cut_out(motion, vehicle)         # judges detections
+            clock.lap("persist")
+        # after persistence, which so judges the detections themselves; the bonnet stays cut out
+        if motion is not None and static is not None and motion.objects and grows(self.cfg.screen, self.cfg.motion_depth):
+            motion = grow_motion(motion, static[1][0, 0], K_net, self.cfg.screen, plane)
+            motion = motion if vehicle is None else cut_out(motion, vehicle)
             clock.lap("grow")
         depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags, net)
         scale, temporal = 1.0, None

@@ -103,6 +103,14 @@ def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.nda
     return np.stack([x, y, z], axis=1)
 
 
+def height_above_road(depth: np.ndarray, K: np.ndarray, fit: GroundFit, rows: np.ndarray,
+                      cols: np.ndarray) -> np.ndarray:
+    """Height of pixels (rows, cols) above the road plane, float64 [N], in camera heights (road = 0)."""
+    pts = backproject(depth, K, rows, cols)
+    n = np.asarray(fit.normal, dtype=np.float64)
+    return (fit.height - pts @ n) / fit.height
+
+
 def within_bounds(n: np.ndarray, cfg: GroundConfig) -> np.ndarray:
     """Whether unit normals n [..., 3] (pointing down, +Y) lie within cfg's tilt and roll bounds (bool [...])."""
     ok = n[..., 1] >= math.cos(math.radians(cfg.max_tilt))

@@ -33,7 +33,7 @@ from dimde_infer.errors import DimdeError, InputError
 from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
 from dimde_infer.motion import MotionResult, objects_from_labels, reference_index, resize_labels
-from dimde_infer.motion.grow import grows
+from dimde_infer.motion.screen import grows
 from dimde_infer.motion.segment import resize_flow
 from dimde_infer.sources import natural_key
 from dimde_infer.writers import read_depth_png
@@ -356,7 +356,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": engine_config(cfg).persist.enabled,
-            "grow": engine_config(cfg).screen.enabled and grows(engine_config(cfg).screen.grow, engine_config(cfg).motion_depth),
+            "grow": grows(engine_config(cfg).screen, engine_config(cfg).motion_depth),
             "road_bound": engine_config(cfg).motion.ground_bound.enabled, "mask_gap": engine_config(cfg).mask_gap,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 

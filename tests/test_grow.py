@@ -11,9 +11,9 @@ import pytest
 from dimde_infer.engine import DepthEngine, EngineConfig
 from dimde_infer.ground import GroundFit
 from dimde_infer.motion import MotionResult
-from dimde_infer.motion.grow import GrowConfig, grow_objects, grows, road_heights
+from dimde_infer.motion.grow import GrowConfig, grow_objects
 from dimde_infer.motion.persist import PersistConfig
-from dimde_infer.motion.screen import ScreenConfig, plane_depth
+from dimde_infer.motion.screen import ScreenConfig, grow_motion, grows, plane_depth
 from dimde_infer.motion.segment import objects_from_labels
 from dimde_infer.temporal import TemporalConfig
 from dimde_synth import read_sequence
@@ -42,15 +42,6 @@ def _detection() -> np.ndarray:
     labels = np.zeros((H, W), np.int32)
     labels[FOOT - 20:FOOT, 150:171] = 1
     return labels
-
-
-def test_road_heights_of_a_level_road_and_a_box() -> None:
-    up = road_heights(_street(), K, LEVEL)
-    assert np.allclose(up[FOOT + 5:, :100], 0.0, atol=1e-5)                 # the road itself
-    assert np.isclose(up[TOP, 160], 1.6 / 1.5, atol=0.02)                     # the box's top row
-    bad = _street()
-    bad[0, 0], bad[0, 1] = 0.0, np.nan
-    assert np.isnan(road_heights(bad, K, LEVEL)[0, :2]).all()                 # unknown depth
 
 
 def test_a_detected_part_grows_over_its_box_and_nowhere_else() -> None:
@@ -91,10 +82,58 @@ def test_growth_keeps_labels_and_never_takes_another_objects_pixels() -> None:
     assert not (out[BOX] == 2).any()
 
 
+def test_growth_never_passes_through_another_object() -> None:
+    """A detection below a bar-shaped second object at its own depth does not reach the box's part above
+    the bar (connected only through the bar), and the bar does not leak into the first object."""
+    depth, labels = _street(), _detection()
+    labels[FOOT - 24:FOOT - 21, 140:181] = 2        # a bar across the box, right above the detection
+    out, _ = grow_objects(labels, objects_from_labels(labels), depth, K, LEVEL,
+                          GrowConfig(max_ratio=100.0, margin=1.0))
+    assert not (out[TOP:FOOT - 24, 140:181] == 1).any()
+    assert (out[FOOT - 20:FOOT - 2, 140:181] == 1).all()          # its own side, beside the detection
+
+
+def test_a_too_far_hole_grows_and_the_limits_hold() -> None:
+    """A mover the net put too far (a hole: its pixels below the road's plane) grows sideways over its own
+    depth (up to the rows where that surface crosses the plane, which look like road); nothing grows
+    more than below_px rows under the box nor above max_height."""
+    depth, labels = _street(), _detection()
+    depth[BOX] = 40.0                                  # the box's pixels 40 m away: under the road plane
+    out, _ = grow_objects(labels, objects_from_labels(labels), depth, K, LEVEL,
+                          GrowConfig(max_ratio=100.0, margin=1.0))
+    assert (out[FOOT - 20:FOOT, 140:181] == 1).all()
+    tall = _street()
+    tall[:FOOT, 140:181] = 12.0                        # a 12 m wide wall 12 m ahead up to the image top
+    up = GrowConfig(max_ratio=100.0, margin=5.0, max_height=1.5)
+    out, _ = grow_objects(labels, objects_from_labels(labels), tall, K, LEVEL, up)
+    rows = np.nonzero((out == 1).any(axis=1))[0]
+    top_row = int(np.floor(K[1, 2] + K[1, 1] * (1.5 - up.max_height * 1.5) / 12.0))   # 1.5 heights up
+    assert rows.min() in (top_row, top_row + 1) and rows.max() == FOOT - 1
+    low = _street()
+    low[FOOT - 20:FOOT + 10, 150:171] = 12.0          # the detection's depth carried 10 rows below it
+    out, _ = grow_objects(labels, objects_from_labels(labels), low, K, LEVEL,
+                          GrowConfig(max_ratio=100.0, road_tol=-1.0, below_px=3))
+    assert np.nonzero((out == 1).any(axis=1))[0].max() == FOOT - 1 + 3
+
+
+def test_grow_motion_fits_a_plane_or_leaves_the_motion() -> None:
+    depth, labels = _street(), _detection()
+    motion = MotionResult(flow=np.zeros((H, W, 2), np.float32), residual=np.zeros((H, W), np.float32),
+                          mask=(labels > 0).astype(np.uint8), labels=labels, objects=objects_from_labels(labels))
+    grown = grow_motion(motion, depth, K, ScreenConfig())                     # plane fitted here
+    assert grown.mask.sum() > motion.mask.sum() and (grown.mask == (grown.labels > 0)).all()
+    assert grown.objects[0].area == int(grown.mask.sum())
+    given = grow_motion(motion, depth, K, ScreenConfig(), plane=LEVEL)
+    assert (given.labels == grown.labels).all()
+    sky = np.full((H, W), 60.0, np.float32)                                    # no road: no plane
+    assert grow_motion(motion, sky, K, ScreenConfig()) is motion
+
+
 def test_grows_follows_the_masks_by_default() -> None:
-    assert grows(GrowConfig(), motion_depth=True) and not grows(GrowConfig(), motion_depth=False)
-    assert grows(GrowConfig(enabled=True), motion_depth=False)
-    assert not grows(GrowConfig(enabled=False), motion_depth=True)
+    assert grows(ScreenConfig(), motion_depth=True) and not grows(ScreenConfig(), motion_depth=False)
+    assert grows(ScreenConfig(grow=GrowConfig(enabled=True)), motion_depth=False)
+    assert not grows(ScreenConfig(grow=GrowConfig(enabled=False)), motion_depth=True)
+    assert not grows(ScreenConfig(enabled=False), motion_depth=True)           # no screening, no plane
 
 
 def _engine(bundle: Path, **kw: Any) -> DepthEngine:
@@ -107,10 +146,7 @@ def test_engine_grows_after_persistence(tiny_bundle: Path, synth_seq: Path, monk
     stays declared although it grows into another region each frame (grown first, each frame's object
     would overlap the last frame's by far under 20%); the flow-only path does not grow unless asked."""
     import dimde_infer.engine as engine_mod
-    import dimde_infer.motion.screen as screen_mod
 
-    level = GroundFit(normal=(0.0, 1.0, 0.0), height=1.5, inlier_share=1.0, candidates=100)
-    monkeypatch.setattr(screen_mod, "fit_ground", lambda *a, **k: level)
     seq = read_sequence(synth_seq)
     h, w = seq.frames.shape[1:3]
     real = engine_mod.estimate_motion
@@ -125,7 +161,8 @@ def test_engine_grows_after_persistence(tiny_bundle: Path, synth_seq: Path, monk
 
     calls: list[int] = []
 
-    def big(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> MotionResult:
+    def big(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig,
+            plane: GroundFit | None = None) -> MotionResult:
         calls.append(motion.objects[0].area)
         labels = motion.labels.copy()
         lh, lw = labels.shape
@@ -150,6 +187,41 @@ def test_engine_grows_after_persistence(tiny_bundle: Path, synth_seq: Path, monk
     assert calls and asked.mask[int(0.6 * h), w // 4]
 
 
+def test_engine_keeps_the_bonnet_out_of_grown_objects(tiny_bundle: Path, synth_seq: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """An object grown over the ego vehicle's bonnet loses it again (the cut comes before growth too)."""
+    import dimde_infer.engine as engine_mod
+    from dimde_infer.motion.bonnet import EgoVehicle
+
+    seq = read_sequence(synth_seq)
+
+    def bonnet(self: Any, flow: np.ndarray, *images: Any) -> np.ndarray:
+        v = np.zeros(flow.shape[:2], bool)
+        v[int(0.9 * v.shape[0]):] = True
+        return v
+
+    def big(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig,
+            plane: GroundFit | None = None) -> MotionResult:
+        labels = np.zeros_like(motion.labels)
+        labels[labels.shape[0] // 2:] = 1                 # the whole lower half, bonnet included
+        return replace(motion, labels=labels, mask=(labels > 0).astype(np.uint8), objects=objects_from_labels(labels))
+
+    monkeypatch.setattr(EgoVehicle, "update", bonnet)
+    monkeypatch.setattr(engine_mod, "grow_motion", big)
+    real = engine_mod.estimate_motion
+
+    def blob(*args: Any, **kw: Any) -> MotionResult:
+        r = real(*args, **kw)
+        labels = np.zeros(r.mask.shape, np.int32)
+        labels[int(0.6 * labels.shape[0]):int(0.7 * labels.shape[0]), 8:40] = 1
+        return replace(r, labels=labels, mask=(labels > 0).astype(np.uint8), objects=objects_from_labels(labels))
+
+    monkeypatch.setattr(engine_mod, "estimate_motion", blob)
+    h = seq.frames.shape[1]
+    res = _engine(tiny_bundle, iterations=0, motion_depth=True).run(seq.frames[1], prev_bgr=seq.frames[0], K=seq.K)
+    assert res.mask[int(0.7 * h)].all() and not res.mask[int(0.95 * h)].any()
+
+
 @pytest.mark.parametrize("flag, motion_depth, expected", [([], [], False), ([], ["--motion-depth"], True),
                                                           (["--grow"], [], True),
                                                           (["--no-grow"], ["--motion-depth"], False)])
@@ -160,4 +232,4 @@ def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], expected:
     kw = {k: v for k, v in ctx.params.items()
           if k not in ("input_path", "out_dir", "start_s", "end_s", "debug", "bundle", "quiet")}
     cfg, _ = settings_from(kw)
-    assert grows(cfg.screen.grow, cfg.motion_depth) is expected
+    assert cfg.screen.grow.enabled is expected          # the effective choice, as run.json records it

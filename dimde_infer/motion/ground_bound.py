@@ -25,10 +25,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dimde_infer.ground import GroundConfig, GroundFit, fit_ground
+from dimde_infer.ground import GroundConfig, GroundFit, fit_ground, height_above_road
 
 from .config import EgoMotion, GroundBoundConfig
-from .screen import height_above_road
 
 
 @dataclass(frozen=True)

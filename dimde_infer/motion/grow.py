@@ -1,14 +1,15 @@
-"""Growing detected objects over their own depth: a motion test's blocks rarely cover a whole mover.
+"""Growing declared objects over their own depth: a motion test's blocks rarely cover a whole mover.
 
 The flow and photometric tests fire where a mover's image motion shows: its textured edges, the side
 whose parallax is largest, the blocks the threshold lets through. A box car's flat face, a same-speed
 car's inside or a slow car's far half stay below the threshold, so a found object is often a sliver of
 the mover (generator tune seeds 20003-20005, depth-aware masks: a found object covers 30-45% of its
 mover). The static depth already draws the mover as one surface standing on the road (or, where the
-net dug a hole, as one too-far surface): each kept object takes the pixels connected to it whose
-inverse depth lies within `tol` of its own median, inside its box grown by `margin` of its size, and
-never the road (pixels within `road_tol` camera heights of the fitted plane), so the growth cannot run
-along the road it stands on. Computed at the labels' size (the net size at run time), after screening.
+net dug a hole, as one too-far surface below the road's plane): each object takes the pixels connected
+to it, through no other object, whose inverse depth lies within `tol` of its own median, inside its box
+grown by `margin` of its size, and never the road (pixels within `road_tol` camera heights of the
+fitted plane, above or below it), so the growth cannot run along the road it stands on. The runtime
+grows the declared objects (after persistence and the bonnet cut) at the labels' size, the net size.
 """
 from __future__ import annotations
 
@@ -17,7 +18,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dimde_infer.ground import GroundFit
+from dimde_infer.ground import GroundFit, height_above_road
 
 from .config import MotionObject
 from .rigid import inverse_depth
@@ -41,28 +42,23 @@ class GrowConfig:
     max_ratio: float = 2.0    # an object grows ring by ring up to this multiple of its detected area
 
 
-def grows(cfg: GrowConfig, motion_depth: bool) -> bool:
-    """Whether objects grow: cfg.enabled, or with the depth-aware masks only when it is None."""
-    return motion_depth if cfg.enabled is None else cfg.enabled
-
-
-def road_heights(depth: np.ndarray, K: np.ndarray, plane: GroundFit) -> np.ndarray:
-    """Height of every pixel above the road plane, float32 [H, W] in camera heights (NaN where the depth
-    float32 [H, W] is unknown: <= 0 or NaN); K 3x3 in pixels of the depth's size."""
-    h, w = depth.shape
-    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
-    d = np.asarray(depth, dtype=np.float64)
-    rays = np.stack([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], np.ones_like(u)], axis=-1)
-    out = (plane.height - d * (rays @ np.asarray(plane.normal, dtype=np.float64))) / plane.height
-    return np.where(np.isfinite(d) & (d > 0), out, np.nan).astype(np.float32)
-
-
 def _grown_box(bbox: tuple[int, int, int, int], hw: tuple[int, int], cfg: GrowConfig) -> tuple[int, int, int, int]:
-    """(xa, ya, xb, yb), exclusive ends: the inclusive bbox grown by its margin, clipped to the grid hw."""
+    """(xa, ya, xb, yb), exclusive ends: the inclusive bbox grown by its margins, clipped to the grid hw."""
     x0, y0, x1, y1 = bbox
-    mx = max(cfg.min_margin_px, int(round(cfg.margin * (x1 - x0 + 1))))
-    my = max(cfg.min_margin_px, int(round(cfg.margin * (y1 - y0 + 1))))
+    mx = max(cfg.min_margin_px, int(cfg.margin * (x1 - x0 + 1) + 0.5))
+    my = max(cfg.min_margin_px, int(cfg.margin * (y1 - y0 + 1) + 0.5))
     return max(0, x0 - mx), max(0, y0 - my), min(hw[1], x1 + mx + 1), min(hw[0], y1 + cfg.below_px + 1)
+
+
+def _free(depth: np.ndarray, inv: np.ndarray, K: np.ndarray, plane: GroundFit, box: tuple[int, int, int, int],
+          cfg: GrowConfig) -> np.ndarray:
+    """bool [yb - ya, xb - xa]: the box's pixels growth may take (known depth, off the road, under max_height)."""
+    xa, ya, xb, yb = box
+    free = inv[ya:yb, xa:xb] > 0
+    rows, cols = np.nonzero(free)
+    up = height_above_road(depth, K, plane, rows + ya, cols + xa)
+    free[rows, cols] = (np.abs(up) > cfg.road_tol) & (up < cfg.max_height)
+    return free
 
 
 def _geodesic_growth(seed: np.ndarray, allowed: np.ndarray, max_ratio: float) -> np.ndarray:
@@ -83,21 +79,23 @@ def grow_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.ndar
                  plane: GroundFit, cfg: GrowConfig) -> tuple[np.ndarray, list[MotionObject]]:
     """Each object grown over the depth-consistent, off-road pixels connected to it: (labels int32 [H, W],
     objects with areas and boxes recounted; labels and order kept; a pixel goes to the first object
-    that reaches it). depth float32 [H, W] (the static depth, any global scale), K 3x3 in its pixels."""
+    that reaches it, and no object grows through another). depth float32 [H, W] (the static depth, any
+    global scale; <= 0 or NaN unknown), K 3x3 in its pixels, plane: the road plane in that depth."""
     if not objects:
         return labels, objects
-    inv = inverse_depth(np.asarray(depth, dtype=np.float32))
-    up = road_heights(depth, K, plane)
-    free = (inv > 0) & (up > cfg.road_tol) & (up < cfg.max_height)     # NaN compares False
+    d = np.asarray(depth, dtype=np.float32)
+    inv = inverse_depth(d)
     out = labels.copy()
     for ob in objects:
-        xa, ya, xb, yb = _grown_box(ob.bbox, labels.shape, cfg)
-        own = labels[ya:yb, xa:xb] == ob.label
-        seen = own & free[ya:yb, xa:xb]
+        box = _grown_box(ob.bbox, labels.shape, cfg)
+        xa, ya, xb, yb = box
+        view = out[ya:yb, xa:xb]
+        own = view == ob.label
+        free = _free(d, inv, K, plane, box, cfg)
+        seen = own & free
         if not seen.any():
             continue
         ref = float(np.median(inv[ya:yb, xa:xb][seen]))
-        cand = free[ya:yb, xa:xb] & (np.abs(inv[ya:yb, xa:xb] - ref) <= cfg.tol * ref)
-        view = out[ya:yb, xa:xb]
-        view[_geodesic_growth(own, cand | own, cfg.max_ratio) & (view == 0)] = ob.label
+        cand = free & (np.abs(inv[ya:yb, xa:xb] - ref) <= cfg.tol * ref) & (view == 0)
+        view[_geodesic_growth(own, own | cand, cfg.max_ratio) & (view == 0)] = ob.label
     return out, objects_from_labels(out, [o.label for o in objects])

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dimde_infer.ground import GroundConfig, GroundFit, backproject, fit_ground
+from dimde_infer.ground import GroundConfig, GroundFit, fit_ground, height_above_road
 
 from .config import MotionObject, MotionResult
 from .grow import GrowConfig, grow_objects
@@ -68,14 +68,6 @@ def horizon_rows(fit: GroundFit | None, K: np.ndarray, cols: np.ndarray) -> np.n
     n0, n1, n2 = fit.normal
     # n . [(u - cx) / fx, (v - cy) / fy, 1] = 0, solved for v
     return K[1, 2] - K[1, 1] * (n2 + n0 * (cols - K[0, 2]) / K[0, 0]) / n1
-
-
-def height_above_road(depth: np.ndarray, K: np.ndarray, fit: GroundFit, rows: np.ndarray,
-                      cols: np.ndarray) -> np.ndarray:
-    """Height of pixels (rows, cols) above the road plane, float64 [N], in camera heights (road = 0)."""
-    pts = backproject(depth, K, rows, cols)
-    n = np.asarray(fit.normal, dtype=np.float64)
-    return (fit.height - pts @ n) / fit.height
 
 
 def plane_depth(fit: GroundFit, K: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
@@ -163,22 +155,31 @@ def _trim_road(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarra
     return out, objects_from_labels(out)
 
 
-def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> MotionResult:
-    """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) without the screened objects."""
+def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray,
+                  cfg: ScreenConfig) -> tuple[MotionResult, GroundFit | None]:
+    """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) without the screened objects,
+    and the road plane it was screened on (None: no plane, nothing dropped)."""
     res = screen_objects(motion.labels, motion.objects, depth, K, cfg)
     if res.objects is motion.objects:
-        return motion
-    return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8))
+        return motion, res.plane
+    return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8)), res.plane
 
 
-def grow_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> MotionResult:
+def grows(cfg: ScreenConfig, motion_depth: bool) -> bool:
+    """Whether the runtime grows objects: with screening on, cfg.grow.enabled, or when it is None the
+    depth-aware masks only."""
+    return cfg.enabled and (motion_depth if cfg.grow.enabled is None else cfg.grow.enabled)
+
+
+def grow_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig,
+                plane: GroundFit | None = None) -> MotionResult:
     """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) with each object grown over its
-    depth-consistent, off-road pixels (`motion.grow`) on the road plane fitted around the objects; the
-    runtime calls it after persistence, which judges the detections themselves, where cfg.grow.enabled
-    says (None: with the depth-aware masks); unchanged without a plane."""
+    depth-consistent, off-road pixels (`motion.grow`) on `plane` (the screening's; fitted here around the
+    objects when None, e.g. for a track coasting through a frame that detected nothing); the runtime
+    calls it after persistence, which judges the detections themselves; unchanged without a plane."""
     if not motion.objects:
         return motion
-    plane = fit_ground(depth, K, motion.labels > 0, cfg.ground)
+    plane = plane if plane is not None else fit_ground(depth, K, motion.labels > 0, cfg.ground)
     if plane is None:
         return motion
     labels, objects = grow_objects(motion.labels, motion.objects, depth, K, plane, cfg.grow)
