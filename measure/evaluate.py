@@ -352,12 +352,12 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
     bar.close()
     rows = {g: {s: {v: {**summarise(scorers[(s, v)].result()), **_mask_scores(overlap[(s, v)])}
                     for v in variants} for s in sc} for g, sc in groups.items()}
+    ec = engine_config(cfg)
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
-            "masks": cfg.masks, "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
-            "persist": engine_config(cfg).persist.enabled,
-            "grow": grows(engine_config(cfg).screen, engine_config(cfg).motion_depth),
-            "road_bound": engine_config(cfg).motion.ground_bound.enabled, "mask_gap": engine_config(cfg).mask_gap,
+            "masks": cfg.masks, "motion_depth": ec.motion_depth, "motion_scale": cfg.engine.motion_scale,
+            "persist": ec.persist.enabled, "grow": grows(ec.screen, ec.motion_depth),
+            "road_bound": ec.motion.ground_bound.enabled, "mask_gap": ec.mask_gap,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
