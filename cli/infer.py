@@ -112,6 +112,9 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale,
                      show_default=True, help="Motion masks at this multiple of the net size when the source is "
                                              "that large (1 = at the net size: faster, misses small and slow objects)."),
+        click.option("--motion-fit", type=click.Choice(FITS), default=EngineConfig().motion_fit, show_default=True,
+                     help="Motion masks at the model's aspect (squash) or the frame's (aspect: square pixels; "
+                          "finds more cars beside a 16:9 camera, masks more around them, slower flow)."),
         click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",
                      show_default=True, help="onnxruntime execution provider."),
         click.option("--threads", type=click.IntRange(min=1), default=None, help="CPU threads per session (default: onnxruntime's)."),
@@ -163,7 +166,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
                        motion_depth=motion_depth, motion=motion,
-                       motion_scale=kw.pop("motion_scale"), mask_gap=kw.pop("mask_gap"), provider=kw.pop("provider"),
+                       motion_scale=kw.pop("motion_scale"), motion_fit=kw.pop("motion_fit"), mask_gap=kw.pop("mask_gap"), provider=kw.pop("provider"),
                        threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
                        ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),

@@ -23,7 +23,7 @@ import numpy as np
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
-from .imaging import deblock, nearest_labels, object_region, resize as _resize
+from .imaging import deblock, motion_size, nearest_labels, object_region, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
@@ -69,6 +69,9 @@ class EngineConfig:
     # size): small and slow objects need the pixels (held-out streets, 320x96 net: mask IoU 0.093 at 2x,
     # 0.049 at 1x; dimde-eval --ablation --size 640x192 [--motion-scale 1])
     motion_scale: int = 2
+    # the motion image's aspect: the source's ("aspect": square pixels at motion_scale x the net's width) or
+    # the net's ("squash": a 16:9 clip's mostly vertical road parallax squashed 1.9x; Udacity: 2 of 30 cars)
+    motion_fit: str = "aspect"
     # the road-bounded flow-only mask from frames t and t - mask_gap (seen in order; the t - 1 flow still
     # feeds persistence, fusion, bonnet, dynamic net): 2 doubles the parallax (README: held-out IoU 0.101
     # -> 0.162) but masks the trees beside the Udacity cars (0.62% -> 1.09% outside them)
@@ -325,11 +328,10 @@ class DepthEngine:
         return self.sessions[name].run(None, feeds)
 
     def motion_size(self, src_hw: tuple[int, int]) -> tuple[int, int]:
-        """Size (h, w) the motion masks are computed at for a source of src_hw pixels."""
-        g, s = self.geometry, max(1, int(self.cfg.motion_scale))
-        if src_hw[0] >= s * g.height and src_hw[1] >= s * g.width:
-            return s * g.height, s * g.width
-        return g.height, g.width
+        """Size (h, w) the motion masks are computed at for a source of src_hw pixels (imaging.motion_size)."""
+        g = self.geometry
+        return motion_size(src_hw, (g.height, g.width), self.cfg.motion_scale, self.cfg.motion_fit,
+                           self.cfg.motion.residual_step)
 
     def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray, clock: StageClock,
                 depth: np.ndarray | None = None, front: MotionFront | None = None,

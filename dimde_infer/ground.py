@@ -103,6 +103,16 @@ def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.nda
     return np.stack([x, y, z], axis=1)
 
 
+def along_travel(normal: tuple[float, float, float], t: np.ndarray) -> tuple[float, float, float]:
+    """The road normal made perpendicular to the camera's direction of travel t [3] (the car drives on
+    the road, so the road plane contains t; this fixes the plane's pitch, its horizon through the epipole)."""
+    n = np.asarray(normal, np.float64)
+    u = np.asarray(t, np.float64) / max(float(np.linalg.norm(t)), 1e-12)
+    n = n - float(n @ u) * u
+    n /= max(float(np.linalg.norm(n)), 1e-12)
+    return float(n[0]), float(n[1]), float(n[2])
+
+
 def height_above_road(depth: np.ndarray, K: np.ndarray, fit: GroundFit, rows: np.ndarray,
                       cols: np.ndarray) -> np.ndarray:
     """Height of pixels (rows, cols) above the road plane, float64 [N], in camera heights (road = 0)."""

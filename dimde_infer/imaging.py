@@ -18,6 +18,21 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+def motion_size(src_hw: tuple[int, int], net_hw: tuple[int, int], scale: int, fit: str,
+                multiple: int) -> tuple[int, int]:
+    """Size (h, w) pixels the motion masks are computed at for a source of src_hw and a net input of
+    net_hw: scale x the net's width when the source is that large (else 1x), at the net's aspect
+    ("squash") or at the source's ("aspect": square pixels, the height a multiple of `multiple`)."""
+    s = max(1, int(scale))
+    s = s if src_hw[0] >= s * net_hw[0] and src_hw[1] >= s * net_hw[1] else 1
+    if fit == "squash":
+        return s * net_hw[0], s * net_hw[1]
+    if fit != "aspect":
+        raise DimdeError(f"unknown motion fit {fit!r} (choose from aspect, squash)")
+    w = s * net_hw[1]
+    return max(multiple, int(round(w * src_hw[0] / src_hw[1] / multiple)) * multiple), w
+
+
 def resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_AREA) -> np.ndarray:
     """Image [H, W(, C)] resized to hw = (h, w) pixels: area filter when shrinking both sides, bilinear
     otherwise; the input itself when it already has that size."""

@@ -89,6 +89,20 @@ if [ -e "$UDACITY" ]; then
   rm -rf "$TMP/ud-gap2"
   dimde-infer "$UDACITY" --out "$TMP/ud-gap2" --mask-gap 2 --save mask --threads 1 --quiet
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-gap2" | tee -a "$FIG/udacity_boxes.txt"
+  rm -rf "$TMP/ud-motion-fit-squash"
+  dimde-infer "$UDACITY" --out "$TMP/ud-motion-fit-squash" --motion-fit squash --save mask --threads 1 --quiet
+  dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-motion-fit-squash" \
+    | tee -a "$FIG/udacity_boxes.txt"
+fi
+# cars queueing ahead in city traffic (YOLOP's sample clip, 320x240) against the boxes shipped with the tests
+YOLOP="$SHARED/yolop/input1.gif"
+if [ -e "$YOLOP" ]; then
+  : > "$FIG/yolop_boxes.txt"
+  for m in aspect squash; do
+    rm -rf "$TMP/yolop-$m"
+    dimde-infer "$YOLOP" --out "$TMP/yolop-$m" --motion-fit $m --save mask --threads 1 --quiet
+    dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/yolop-$m" | tee -a "$FIG/yolop_boxes.txt"
+  done
 fi
 
 # speed: the net sizes, a 1280x720 clip with colour previews and the preview video

@@ -358,8 +358,9 @@ def test_motion_depth_runs_static_once_and_feeds_its_depth_to_motion(
 
     seq = read_sequence(synth_seq)
     # the plumbing alone: no road-plane screening or persistence between estimate_motion and the output
+    # (motion at the net's size and aspect, as _net_pair resizes the frames)
     eng = _engine(tiny_bundle, iterations=2, motion_depth=True, screen=ScreenConfig(enabled=False),
-                  persist=PersistConfig(enabled=False))
+                  persist=PersistConfig(enabled=False), motion_fit="squash")
     log: list = []
     depths: list = []
     static = eng.sessions["static_net"] = _Counted(eng.sessions["static_net"], "static", log)
@@ -633,6 +634,40 @@ def test_motion_runs_at_twice_the_net_size_for_large_sources(tiny_bundle: Path, 
     assert one.motion_size(big[0].shape[:2]) == (g.height, g.width)
     r = eng.infer(p)
     assert r.mask.shape == big[0].shape[:2] and r.mask.sum() > 0
+
+
+def test_motion_size_keeps_the_sources_aspect() -> None:
+    """Motion masks at motion_scale x the net's width: at the source's aspect (square pixels, the height
+    a multiple of the residual block) or squashed to the net's; 1x when the source is smaller."""
+    from dimde_infer.errors import DimdeError
+    from dimde_infer.imaging import motion_size
+    assert motion_size((540, 960), (96, 320), 2, "aspect", 4) == (360, 640)
+    assert motion_size((720, 1280), (96, 320), 2, "aspect", 4) == (360, 640)
+    assert motion_size((375, 1242), (96, 320), 2, "aspect", 4) == (192, 640)
+    assert motion_size((540, 960), (96, 320), 2, "squash", 4) == (192, 640)
+    assert motion_size((240, 320), (96, 320), 2, "aspect", 4) == (240, 320)      # too small for 2x
+    assert motion_size((240, 320), (96, 320), 2, "squash", 4) == (96, 320)
+    with pytest.raises(DimdeError):
+        motion_size((540, 960), (96, 320), 2, "crop", 4)
+
+
+def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    import json
+
+    from click.testing import CliRunner
+
+    from dimde_cli.infer import main
+
+    base = [str(synth_seq / "frames"), "--bundle", str(tiny_bundle), "--threads", "1", "--iterations", "0",
+            "--max-frames", "2", "--quiet"]
+    for value, expected in ((None, "aspect"), ("squash", "squash")):
+        out = tmp_path / f"o{value}"
+        res = CliRunner().invoke(main, base + ["--out", str(out)] + (["--motion-fit", value] if value else []),
+                                 catch_exceptions=False)
+        assert res.exit_code == 0, res.stderr
+        assert json.loads((out / "run.json").read_text())["engine"]["motion_fit"] == expected
+    res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "bad"), "--motion-fit", "crop"])
+    assert res.exit_code == 2 and not (tmp_path / "bad").exists()
 
 
 def test_cli_motion_scale_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:

@@ -117,10 +117,12 @@ def test_a_depth_maps_road_sets_the_bound_at_any_scale(monkeypatch: pytest.Monke
         floors.append(_floor(flow, grey, hint, cfg))
     np.testing.assert_allclose(floors[0], floors[1], rtol=1e-4, atol=1e-4)
     np.testing.assert_allclose(floors[0], free, atol=0.02)                # the same road either way
-    a = np.radians(4.0)                  # a hint whose plane is pitched: its normal is the one used
+    a = np.radians(4.0)                  # a hint whose plane is pitched: its normal is the one used ...
     pitched = GroundFit(normal=(0.0, float(np.cos(a)), float(np.sin(a))), height=1.0, inlier_share=1.0, candidates=9)
-    tilted = _floor(flow, grey, RoadHint(pitched.normal, hint.road), cfg)
+    free_cfg = GroundBoundConfig(margin=0.25, along_travel=False)
+    tilted = _floor(flow, grey, RoadHint(pitched.normal, hint.road), free_cfg)
     assert tilted is not None and np.abs(tilted - floors[0]).max() > 0.2
+    np.testing.assert_allclose(_floor(flow, grey, hint, free_cfg), floors[0], atol=1e-5)
     # the road's own parallax along the half-line from the FOE, at a block on the road
     i, j = 24, 20                                   # block centre (x, y) = (81.5, 97.5) px
     x, y = 4 * j + 1.5, 4 * i + 1.5
@@ -149,3 +151,35 @@ def test_the_hint_takes_a_noisy_road_plane_the_strict_fit_refuses() -> None:
     hint = depth_road_hint(depth, K, GroundBoundConfig().hint_fit, 0.08)
     assert hint is not None and abs(hint.normal[1]) > 0.999
     assert hint.road[60:].mean() > 0.3 and hint.road[:40].mean() == 0.0
+
+
+def test_the_hints_plane_is_held_to_the_direction_of_travel() -> None:
+    """The car drives on the road, so the road plane contains the camera's translation: a hint pitched
+    by the net's depth (its horizon raised over far trees, whose small parallax then falls short of a
+    'road') is turned back to contain t, and the trees above the true horizon get no bound; a hint
+    leaning sideways keeps its roll (a turn about t does not move the epipole)."""
+    from dimde_infer.ground import GroundFit
+    from dimde_infer.motion import RoadHint, road_hint
+    from dimde_infer.ground import along_travel
+    flow, grey = _scene()
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ry = (v - K[1, 2]) / F
+    depth = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0).astype(np.float32)
+    level = road_hint(depth, K, GroundFit(normal=(0.0, 1.0, 0.0), height=CAMERA_HEIGHT, inlier_share=1.0,
+                                          candidates=1000), 0.08)
+    assert level is not None
+    cfg = GroundBoundConfig(margin=0.25)
+    a = np.radians(12.0)
+    pitched = RoadHint((0.0, float(np.cos(a)), float(np.sin(a))), level.road)
+    held = _floor(flow, grey, pitched, cfg)
+    raw = _floor(flow, grey, pitched, GroundBoundConfig(margin=0.25, along_travel=False))
+    assert held is not None and raw is not None
+    above = slice(0, int(K[1, 2]) // 4 - 1)        # block rows above the true horizon (the backdrop)
+    assert raw[above].max() > 1.0                  # the pitched plane bounds the backdrop ...
+    assert held[above].max() == 0.0                # ... held to the travel, it does not
+    np.testing.assert_allclose(held, _floor(flow, grey, level, cfg), atol=1e-4)
+    b = np.radians(5.0)                            # roll: a turn about t = (0, 0, 1) is kept
+    rolled = (float(np.sin(b)), float(np.cos(b)), 0.0)
+    np.testing.assert_allclose(along_travel(rolled, np.array([0.0, 0.0, 2.0])), rolled, atol=1e-12)
+    n = np.array(along_travel((0.0, float(np.cos(a)), float(np.sin(a))), np.array([0.1, 0.0, 1.0])))
+    assert abs(float(n @ np.array([0.1, 0.0, 1.0]))) < 1e-9 and abs(np.linalg.norm(n) - 1.0) < 1e-9

@@ -283,3 +283,14 @@ def test_shipped_box_labels_are_well_formed() -> None:
     boxes = [b for f in labels["frames"].values() for b in f]
     assert len(labels["frames"]) == 7 and sum(b.get("main", False) for b in boxes) == 14
     assert all(0 <= b["box"][0] < b["box"][2] <= 960 and 0 <= b["box"][1] < b["box"][3] <= 540 for b in boxes)
+
+
+def test_shipped_yolop_box_labels_are_well_formed() -> None:
+    import json as _json
+    labels = _json.loads((Path(__file__).parent / "data" / "yolop_input1_boxes.json").read_text())
+    boxes = [b for f in labels["frames"].values() for b in f]
+    assert sorted(int(k) for k in labels["frames"]) == [0, 12, 24, 36, 48, 60] and len(boxes) == 19
+    assert all(0 <= b["box"][0] < b["box"][2] <= 320 and 0 <= b["box"][1] < b["box"][3] <= 240 for b in boxes)
+    main = [b for b in boxes if b.get("main")]
+    assert len(main) == 13
+    assert all((b["box"][2] - b["box"][0]) * (b["box"][3] - b["box"][1]) > 900 for b in main)

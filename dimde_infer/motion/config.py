@@ -40,6 +40,11 @@ class GroundBoundConfig:
     # is noisier than 4% of the height; Udacity clip: a plane on 131 -> 210 of 220 frames, cars found 2 -> 4
     # of 30, outside them 0.22% -> 0.31%; the generator's planar road always passes strict)
     hint_fit: GroundConfig = field(default_factory=lambda: GroundConfig(max_tilt=25.0, max_roll=None))
+    # the hint's normal made perpendicular to the pose's translation: the car drives on the road, so its
+    # plane contains the direction of travel and its horizon passes through the epipole. A net's depth of a
+    # squashed frame pitches its road plane (Udacity 16:9: 17 degrees), which raised the horizon over the
+    # trees beside the cars and masked them (with --motion-fit aspect: 2.12% -> 0.55% outside the cars)
+    along_travel: bool = True
 
 
 @dataclass(frozen=True)

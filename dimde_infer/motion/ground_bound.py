@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dimde_infer.ground import GroundConfig, GroundFit, fit_ground, height_above_road
+from dimde_infer.ground import GroundConfig, GroundFit, along_travel, fit_ground, height_above_road
 
 from .config import EgoMotion, GroundBoundConfig
 
@@ -133,7 +133,7 @@ def ground_floor(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarray
     inv = flow_inverse_depth(along, norm, m[2], float(kt[2]))
     height = ray = None
     if hint is not None:
-        ray = _ray(hint.normal, x, y, K)
+        ray = _ray(along_travel(hint.normal, ego.t) if cfg.along_travel else hint.normal, x, y, K)
         height = _hint_height(hint, inv, ray, np.hypot(dx, dy) <= max_px, texture, cfg, min_texture)
     if height is None:
         plane = road_plane(inv, x, y, K, step, cfg)
