@@ -101,6 +101,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--mask-gap", type=click.IntRange(1, 3), default=EngineConfig().mask_gap, show_default=True,
               help="Road-bounded flow-only masks from frames t and t - N (as dimde-infer --mask-gap).")
 @click.option("--no-road-bound", is_flag=True, help="Flow-only masks without the road's bound on static parallax (as dimde-infer --no-road-bound).")
+@click.option("--no-contact", is_flag=True, help="The road bound without each object's foot (as dimde-infer --no-contact).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
@@ -124,7 +125,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool | None, no_persist: bool, grow: bool | None, mask_gap: int, no_road_bound: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_persist: bool, grow: bool | None, mask_gap: int, no_road_bound: bool, no_contact: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -148,7 +149,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                           persist=PersistConfig(enabled=not no_persist),
                           screen=replace(ScreenConfig(), grow=replace(ScreenConfig().grow, enabled=grow)),
                           motion=replace(MotionConfig(), ground_bound=replace(MotionConfig().ground_bound,
-                                                                              enabled=not no_road_bound)),
+                                                                              enabled=not no_road_bound,
+                                                                              contact=not no_contact)),
                           temporal=replace(EngineConfig().temporal, enabled=not no_temporal))
     cfg = EvalConfig(engine=engine, progress=progress, masks=masks)
     out: dict[str, Any] = {}

@@ -95,6 +95,10 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help="Motion masks from flow plus the static net's depth (finds objects moving along "
                           "epipolar lines, cars at the camera's speed, and more false objects on real footage; "
                           "default: off, flow alone; both drop objects flat on the road)."),
+        click.option("--contact/--no-contact", default=None,
+                     help="Road bound at each object's foot: what the static depth shows standing on the road "
+                          "is bounded by the road's parallax at its foot, from both sides (finds more cars on "
+                          "generated streets; more false area on real clips whose depth is off; default: on)."),
         click.option("--road-bound/--no-road-bound", default=None,
                      help="Flow-only masks: below the horizon flow short of the road's parallax is a mover (cars "
                           "at the camera's speed, cars pulling away; the road plane from the static depth; "
@@ -155,10 +159,12 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
         opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
-    road_bound, grow = kw.pop("road_bound"), kw.pop("grow")
+    road_bound, grow, contact = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact")
     motion_depth = defaults.motion_depth if motion_depth is None else motion_depth
-    motion = defaults.motion if road_bound is None else dataclasses.replace(
-        defaults.motion, ground_bound=dataclasses.replace(defaults.motion.ground_bound, enabled=road_bound))
+    gb = defaults.motion.ground_bound
+    gb = dataclasses.replace(gb, enabled=gb.enabled if road_bound is None else road_bound,
+                             contact=gb.contact if contact is None else contact)
+    motion = dataclasses.replace(defaults.motion, ground_bound=gb)
     check_mask_gap(kw["mask_gap"], bool(motion_depth),
                    motion.ground_bound.enabled)
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),

@@ -498,8 +498,9 @@ class DepthEngine:
         m = self.cfg.motion
         joined = self.cfg.motion_depth and p.prev_motion_image is not None and m.depth_union and m.photometric
         wanted = m.ground_bound.enabled and (joined or (p.front is not None and motion is None))
-        hint = depth_road_hint(static[1][0, 0], K_net, m.ground_bound.hint_fit, m.ground_bound.road_tol) \
-            if wanted and static is not None else None
+        gb = m.ground_bound
+        hint = depth_road_hint(static[1][0, 0], K_net, gb.hint_fit, gb.road_tol, gb.contact_tol if gb.contact
+                               else None) if wanted and static is not None else None
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)

@@ -29,6 +29,7 @@ dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_d
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-grow --json "$FIG/ablation_motion_depth_no_grow.json" \
   | tee "$FIG/ablation_motion_depth_no_grow.md"
 dimde-eval "${EVAL[@]}" --ablation --grow --json "$FIG/ablation_grow.json" | tee "$FIG/ablation_grow.md"
+dimde-eval "${EVAL[@]}" --ablation --no-contact --json "$FIG/ablation_no_contact.json" | tee "$FIG/ablation_no_contact.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
 dimde-eval "${EVAL[@]}" --ablation --mask-gap 2 --json "$FIG/ablation_mask_gap2.json" | tee "$FIG/ablation_mask_gap2.md"
@@ -80,7 +81,7 @@ done
 if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
-  for v in "no-persist" "no-road-bound" "grow" "motion-depth" "motion-depth no-grow" "motion-depth no-persist"; do
+  for v in "no-persist" "no-road-bound" "no-contact" "grow" "motion-depth" "motion-depth no-grow" "motion-depth no-persist"; do
     name="ud-${v// /-}"; flags=(); for f in $v; do flags+=("--$f"); done
     rm -rf "$TMP/$name"
     dimde-infer "$UDACITY" --out "$TMP/$name" "${flags[@]}" --save mask --threads 1 --quiet
@@ -103,6 +104,9 @@ if [ -e "$YOLOP" ]; then
     dimde-infer "$YOLOP" --out "$TMP/yolop-$m" --motion-fit $m --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/yolop-$m" | tee -a "$FIG/yolop_boxes.txt"
   done
+  rm -rf "$TMP/yolop-no-contact"
+  dimde-infer "$YOLOP" --out "$TMP/yolop-no-contact" --no-contact --save mask --threads 1 --quiet
+  dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/yolop-no-contact" | tee -a "$FIG/yolop_boxes.txt"
 fi
 
 # speed: the net sizes, a 1280x720 clip with colour previews and the preview video

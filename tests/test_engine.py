@@ -668,6 +668,33 @@ def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_s
         assert json.loads((out / "run.json").read_text())["engine"]["motion_fit"] == expected
     res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "bad"), "--motion-fit", "crop"])
     assert res.exit_code == 2 and not (tmp_path / "bad").exists()
+    out = tmp_path / "no-contact"
+    res = CliRunner().invoke(main, base + ["--out", str(out), "--no-contact"], catch_exceptions=False)
+    assert res.exit_code == 0, res.stderr
+    gb = json.loads((out / "run.json").read_text())["engine"]["motion"]["ground_bound"]
+    assert gb["contact"] is False and gb["enabled"] is True
+    assert json.loads((tmp_path / "oNone" / "run.json").read_text())["engine"]["motion"]["ground_bound"]["contact"] is True
+
+
+def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, moving_frames: list,
+                                                            monkeypatch: pytest.MonkeyPatch) -> None:
+    """--contact reaches the road hint: the feet are asked for (at contact_tol) only when it is on."""
+    import dimde_infer.engine as engine_mod
+    asked: list = []
+    real = engine_mod.depth_road_hint
+
+    def spy(depth: np.ndarray, K: np.ndarray, fit_cfg: Any, tol: float, contact_tol: float | None = None) -> Any:
+        asked.append(contact_tol)
+        return real(depth, K, fit_cfg, tol, contact_tol)
+
+    monkeypatch.setattr(engine_mod, "depth_road_hint", spy)
+    for contact in (False, True):
+        asked.clear()
+        gb = GroundBoundConfig(contact=contact, contact_tol=0.12)
+        eng = _engine(tiny_bundle, iterations=0, motion=MotionConfig(ground_bound=gb))
+        for i in range(1, 3):
+            eng.run(moving_frames[i], prev_bgr=moving_frames[i - 1])
+        assert asked and all(t == (0.12 if contact else None) for t in asked)
 
 
 def test_cli_motion_scale_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:

@@ -80,7 +80,8 @@ def test_a_static_point_nearer_than_the_road_is_never_flagged(margin: float) -> 
     assert (on[pole[0].start + 4:pole[0].stop - 4, pole[1].start + 4:pole[1].stop - 4] > 1).mean() < 0.01
 
 
-def _floor(flow: np.ndarray, grey: np.ndarray, hint, cfg: GroundBoundConfig) -> np.ndarray | None:
+def _floor(flow: np.ndarray, grey: np.ndarray, hint, cfg: GroundBoundConfig,
+           image_hw: tuple[int, int] | None = None) -> np.ndarray | None:
     """`ground_floor` on 4-px blocks of an exact scene with the true pose."""
     from dimde_infer.motion.ground_bound import ground_floor
     from dimde_infer.motion.residual import _blocks
@@ -89,7 +90,7 @@ def _floor(flow: np.ndarray, grey: np.ndarray, hint, cfg: GroundBoundConfig) -> 
     b = _blocks(flow, grey, 4)
     m = _rotated_rays(np.eye(3), b.x, b.y)    # K R K^-1 = I with R = I: m = (x, y, 1)
     return ground_floor(b.x2 - m[0], b.y2 - m[1], m, (m[0], m[1]), b.x, b.y, K, ego, 4, 0.04 * W, cfg, hint,
-                        b.texture, 1.0)
+                        b.texture, 1.0, image_hw)
 
 
 def test_a_depth_maps_road_sets_the_bound_at_any_scale(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -183,3 +184,100 @@ def test_the_hints_plane_is_held_to_the_direction_of_travel() -> None:
     np.testing.assert_allclose(along_travel(rolled, np.array([0.0, 0.0, 2.0])), rolled, atol=1e-12)
     n = np.array(along_travel((0.0, float(np.cos(a)), float(np.sin(a))), np.array([0.1, 0.0, 1.0])))
     assert abs(float(n @ np.array([0.1, 0.0, 1.0]))) < 1e-9 and abs(np.linalg.norm(n) - 1.0) < 1e-9
+
+
+def test_the_feet_of_what_stands_on_the_road() -> None:
+    """contact.foot_rows: a pole standing on a level road gets the row of the road pixel below it; the
+    road itself, a farther wall seen above the pole and the sky stand on nothing."""
+    from dimde_infer.ground import GroundFit
+    from dimde_infer.motion import road_hint
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ry = (v - K[1, 2]) / F
+    depth = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0).astype(np.float32)
+    foot_v = 100                                      # the pole's foot row; the road there is 1.5 * F / 36 m away
+    z = CAMERA_HEIGHT * F / (foot_v - K[1, 2])
+    depth[60:foot_v, 200:220] = z                     # the pole's face, at its foot's depth
+    depth[40:60, 200:220] = 3 * z                     # a wall behind, seen over the pole
+    fit = GroundFit(normal=(0.0, 1.0, 0.0), height=CAMERA_HEIGHT, inlier_share=1.0, candidates=1000)
+    hint = road_hint(depth, K, fit, 0.08, contact_tol=0.1)
+    assert hint is not None and hint.foot is not None
+    foot = hint.foot
+    # the pole stands on the road just below it (its lowest rows are within the road's tolerance)
+    assert np.all(np.abs(foot[60:foot_v - 4, 200:220] - foot_v) <= 3)
+    assert np.isnan(foot[40:60, 200:220]).all()               # the wall behind does not
+    assert np.isnan(foot[foot_v:, :]).all()                   # the road stands on nothing
+    assert np.isnan(foot[:40, :]).all()                       # nor the sky
+    assert road_hint(depth, K, fit, 0.08).foot is None        # not asked for
+
+
+def test_the_foot_bounds_a_car_at_the_camera_speed_over_its_whole_height() -> None:
+    """A car holding the camera's speed (zero flow) whose face the depth puts at its foot: the road
+    bound at its own rows sees only its lower part (near the horizon the road's parallax is under a
+    pixel); bounded at its foot, the whole face is a mover. A static pole standing on the road stays
+    static either way."""
+    from dimde_infer.ground import GroundFit
+    from dimde_infer.motion import road_hint
+    flow, grey = _scene()
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ry = (v - K[1, 2]) / F
+    depth = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0).astype(np.float32)
+    rows, cols = CAR
+    depth[rows, cols] = CAMERA_HEIGHT * F / (rows.stop - K[1, 2])     # its face at its foot's depth
+    pole = (slice(70, 110), slice(60, 80))
+    zp = CAMERA_HEIGHT * F / (pole[0].stop - K[1, 2])
+    depth[pole] = zp
+    x, y = (u[pole] - K[0, 2]) / F * zp, (v[pole] - K[1, 2]) / F * zp
+    flow[pole] = np.stack([F * x / (zp + 1) + K[0, 2] - u[pole], F * y / (zp + 1) + K[1, 2] - v[pole]], -1)
+    fit = GroundFit(normal=(0.0, 1.0, 0.0), height=CAMERA_HEIGHT, inlier_share=1.0, candidates=1000)
+    cfg = GroundBoundConfig(margin=0.3)
+    own = _floor(flow, grey, road_hint(depth, K, fit, 0.08), cfg)
+    feet = _floor(flow, grey, road_hint(depth, K, fit, 0.08, contact_tol=0.1), cfg, image_hw=(H, W))
+    assert own is not None and feet is not None
+    top = slice(rows.start // 4, (rows.start + 8) // 4)              # the car's upper block rows
+    car_cols = slice(cols.start // 4 + 1, cols.stop // 4 - 1)
+    # bounded at its foot, the car's upper rows need well over their own rows' road parallax
+    assert np.all(feet[top, car_cols] > 1.5 * own[top, car_cols])
+    assert np.all(feet >= own - 1e-6)                                # the foot only raises the floor
+    # the pole's own parallax stays above the floor at its foot (static: it is at that depth)
+    pr, pc = slice(pole[0].start // 4 + 1, pole[0].stop // 4 - 1), slice(pole[1].start // 4 + 1, pole[1].stop // 4 - 1)
+    b_par = np.hypot(*[cv2.resize(np.ascontiguousarray(flow[..., i]), (W // 4, H // 4), interpolation=cv2.INTER_AREA)
+                       for i in (0, 1)])
+    assert np.all(feet[pr, pc] < b_par[pr, pc])
+
+
+def test_the_foot_caps_the_parallax_of_a_car_closing_in() -> None:
+    """A car driving towards the camera flows as if twice as near as it is (closing at twice the
+    camera's speed): nearer than the road at its own rows allows, so the floor alone takes it for a
+    static point; no nearer than its foot (the ceiling) rules it out. The static pole stays inside."""
+    from dimde_infer.ground import GroundFit
+    from dimde_infer.motion import road_hint
+    from dimde_infer.motion.ground_bound import ground_bounds
+    from dimde_infer.motion.residual import _blocks, _half_line_offset
+    from dimde_infer.motion.rigid import _rotated_rays
+    flow, grey = _scene()
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ry = (v - K[1, 2]) / F
+    depth = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0).astype(np.float32)
+    rows, cols = CAR
+    z = CAMERA_HEIGHT * F / (rows.stop - K[1, 2])
+    depth[rows, cols] = z
+    x, y = (u[CAR] - K[0, 2]) / F * z, (v[CAR] - K[1, 2]) / F * z
+    flow[CAR] = np.stack([F * x / (z + 2) + K[0, 2] - u[CAR], F * y / (z + 2) + K[1, 2] - v[CAR]], -1)  # 2 m a frame
+    fit = GroundFit(normal=(0.0, 1.0, 0.0), height=CAMERA_HEIGHT, inlier_share=1.0, candidates=1000)
+    ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, 1.0]))
+    b = _blocks(flow, grey, 4)
+    m = _rotated_rays(np.eye(3), b.x, b.y)
+    dx, dy = b.x2 - m[0], b.y2 - m[1]
+    inner = (slice(rows.start // 4 + 1, rows.stop // 4 - 2), slice(cols.start // 4 + 1, cols.stop // 4 - 1))
+
+    def offset(cfg: GroundBoundConfig, contact: bool) -> np.ndarray:
+        hint = road_hint(depth, K, fit, 0.08, contact_tol=0.1 if contact else None)
+        floor, ceil = ground_bounds(dx, dy, m, (m[0], m[1]), b.x, b.y, K, ego, 4, 0.04 * W, cfg, hint, b.texture,
+                                    1.0, (H, W))
+        rx, ry_ = _half_line_offset(dx, dy, m[0], m[1], K, ego.t, floor, ceil)
+        return np.hypot(rx, ry_)
+
+    cfg = GroundBoundConfig(margin=0.3)
+    assert np.median(offset(cfg, False)[inner]) < 0.2                                   # static to the floor
+    assert np.median(offset(GroundBoundConfig(margin=0.3, contact_ceiling=False), True)[inner]) < 0.2
+    assert np.median(offset(cfg, True)[inner]) > 1.0                                    # over the ceiling

@@ -45,6 +45,15 @@ class GroundBoundConfig:
     # squashed frame pitches its road plane (Udacity 16:9: 17 degrees), which raised the horizon over the
     # trees beside the cars and masked them (with --motion-fit aspect: 2.12% -> 0.55% outside the cars)
     along_travel: bool = True
+    # what stands on the road (the hint's depth within contact_tol of the road's inverse depth at its foot,
+    # `contact.foot_rows`) is bounded by the road's parallax at its foot, from below and (contact_ceiling)
+    # from above: no nearer than (1 + margin) x its foot (a car closing in: oncoming, or slower ahead).
+    # Generator tune seeds: mixed IoU 0.387 -> 0.445, vehicles 0.010 -> 0.059, same speed 0 -> 0.039; the
+    # Udacity clip one more car, its area outside the cars 0.55% -> 0.86% (the squashed net's roadside
+    # depth stands where it is road); at contact_tol 0.05 nothing changed (--no-contact)
+    contact: bool = True
+    contact_tol: float = 0.1
+    contact_ceiling: bool = True
 
 
 @dataclass(frozen=True)

@@ -28,6 +28,7 @@ import numpy as np
 from dimde_infer.ground import GroundConfig, GroundFit, along_travel, fit_ground, height_above_road
 
 from .config import EgoMotion, GroundBoundConfig
+from .contact import foot_rows
 
 
 @dataclass(frozen=True)
@@ -37,24 +38,31 @@ class RoadHint:
 
     normal: tuple[float, float, float]
     road: np.ndarray
+    # the row (pixels of the depth, float32 [H, W], NaN none) of the road pixel each pixel stands on
+    # (`contact.foot_rows`); None: not computed
+    foot: np.ndarray | None = None
 
 
-def road_hint(depth: np.ndarray, K: np.ndarray, fit: GroundFit | None, tol: float) -> RoadHint | None:
+def road_hint(depth: np.ndarray, K: np.ndarray, fit: GroundFit | None, tol: float,
+              contact_tol: float | None = None, min_ray: float = 0.02) -> RoadHint | None:
     """The hint of plane `fit` in depth float32 [H, W] (K 3x3 in its pixels): pixels within tol camera
-    heights of the plane are road; None without a plane."""
+    heights of the plane are road, and with contact_tol each pixel's foot (`contact.foot_rows`, feet
+    at least min_ray below the horizon); None without a plane."""
     if fit is None:
         return None
     rows, cols = np.nonzero(np.isfinite(depth) & (depth > 0))
     road = np.zeros(depth.shape, np.float32)
     road[rows, cols] = np.abs(height_above_road(depth, K, fit, rows, cols)) < tol
-    return RoadHint(fit.normal, road)
+    foot = None if contact_tol is None else foot_rows(depth, K, fit, road, contact_tol, min_ray)
+    return RoadHint(fit.normal, road, foot)
 
 
-def depth_road_hint(depth: np.ndarray, K: np.ndarray, fit_cfg: GroundConfig, tol: float) -> RoadHint | None:
+def depth_road_hint(depth: np.ndarray, K: np.ndarray, fit_cfg: GroundConfig, tol: float,
+                    contact_tol: float | None = None) -> RoadHint | None:
     """The road hint of a depth map float32 [H, W] (any scale; K 3x3 in its pixels): its plane fitted with
-    `fit_cfg` (`dimde_infer.ground.fit_ground`; the runtime passes `GroundBoundConfig.hint_fit`) and its road pixels
-    within tol camera heights; None without a plane."""
-    return road_hint(depth, K, fit_ground(depth, K, None, fit_cfg), tol)
+    `fit_cfg` (`dimde_infer.ground.fit_ground`; the runtime passes `GroundBoundConfig.hint_fit`), its road
+    pixels within tol camera heights and, with contact_tol, its feet; None without a plane."""
+    return road_hint(depth, K, fit_ground(depth, K, None, fit_cfg), tol, contact_tol)
 
 
 def _hint_height(hint: RoadHint, inv: np.ndarray, ray: np.ndarray, trusted: np.ndarray, texture: np.ndarray | None,
@@ -104,24 +112,42 @@ def road_plane(inv: np.ndarray, x: np.ndarray, y: np.ndarray, K: np.ndarray, ste
     return fit_ground(depth, Kb, None, fit_config(cfg))
 
 
+def _foot_ray(foot: np.ndarray, normal: tuple[float, float, float], x: np.ndarray, y: np.ndarray, K: np.ndarray,
+              image_hw: tuple[int, int]) -> np.ndarray:
+    """n . K^-1 x at the foot (`RoadHint.foot`, rows of its own grid) below each block centre x, y (pixels
+    of an image of image_hw, K 3x3 in them); 0 where a block stands on nothing."""
+    fh, fw = foot.shape
+    sy, sx = fh / image_hw[0], fw / image_hw[1]
+    r = np.clip(((y + 0.5) * sy).astype(np.int64), 0, fh - 1)
+    c = np.clip(((x + 0.5) * sx).astype(np.int64), 0, fw - 1)
+    f = foot[r, c]
+    fy = (f + 0.5) / sy - 0.5                        # the foot's row in pixels of the image
+    return np.where(np.isfinite(f), _ray(normal, x, np.where(np.isfinite(fy), fy, y), K), 0.0).astype(np.float32)
+
+
 def _ray(normal: tuple[float, float, float], x: np.ndarray, y: np.ndarray, K: np.ndarray) -> np.ndarray:
     """n . K^-1 (x, y, 1) at pixels x, y (float32 like x): > 0 below the plane's horizon."""
     n = np.asarray(normal, dtype=np.float32)
     return n[0] * (x - K[0, 2]) / K[0, 0] + n[1] * (y - K[1, 2]) / K[1, 1] + n[2]
 
 
-def ground_floor(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarray, np.ndarray],
+def ground_bounds(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarray, np.ndarray],
                  q: tuple[np.ndarray, np.ndarray], x: np.ndarray, y: np.ndarray, K: np.ndarray, ego: EgoMotion,
                  step: int, max_px: float, cfg: GroundBoundConfig, hint: RoadHint | None = None,
-                 texture: np.ndarray | None = None, min_texture: float = 0.0) -> np.ndarray | None:
-    """Least distance (px) along the static half-line from q that a static point of each block can lie at
-    (float32 like dx; 0 where the road gives no bound); None without a road plane.
+                 texture: np.ndarray | None = None, min_texture: float = 0.0,
+                 image_hw: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray] | None:
+    """Least and greatest distance (px) along the static half-line from q that a static point of each
+    block can lie at (float32 like dx; 0 and inf where the road gives no bound); None without a road
+    plane. The greatest is finite only where a block stands on the road (`RoadHint.foot`): a static
+    point there is at its foot's depth, so no nearer than (1 + margin) x the road's inverse depth there.
 
     dx, dy: parallax after removing the rotation (px); m: the rotated rays K R K^-1 x (homogeneous);
     q: their image (the position of a point at infinity); x, y: block centres (pixels); max_px: the
     largest parallax (px) DIS follows (`MotionConfig.max_parallax_frac` x the width); hint: the road
     plane of a depth map (else the plane comes from the flow); texture: the blocks' gradient strength
-    (grey levels / px), the road's blocks below min_texture left out of the hint's offset."""
+    (grey levels / px), the road's blocks below min_texture left out of the hint's offset; image_hw: the
+    image's size (pixels), which with the hint's feet (`RoadHint.foot`) bounds a standing pixel by the
+    road at its foot."""
     if not cfg.enabled or ego.t is None:
         return None
     kt = (K @ ego.t).astype(np.float32)
@@ -131,18 +157,36 @@ def ground_floor(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarray
     norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
     along = (dx * sx + dy * sy) / norm
     inv = flow_inverse_depth(along, norm, m[2], float(kt[2]))
-    height = ray = None
+    height = ray = foot_ray = None
     if hint is not None:
-        ray = _ray(along_travel(hint.normal, ego.t) if cfg.along_travel else hint.normal, x, y, K)
+        normal = along_travel(hint.normal, ego.t) if cfg.along_travel else hint.normal
+        ray = _ray(normal, x, y, K)
         height = _hint_height(hint, inv, ray, np.hypot(dx, dy) <= max_px, texture, cfg, min_texture)
+        if height is not None and hint.foot is not None and image_hw is not None:
+            # what stands on the road is bounded by the road at its foot, not behind it along its own ray
+            foot_ray = _foot_ray(hint.foot, normal, x, y, K, image_hw)
+            ray = np.maximum(ray, foot_ray)
     if height is None:
         plane = road_plane(inv, x, y, K, step, cfg)
         if plane is None:
             return None
         ray, height = _ray(plane.normal, x, y, K), plane.height
-    rho = np.maximum(ray, 0.0) / np.float32(height) * np.float32(1.0 - cfg.margin)
-    rho_p = rho / m[2]
-    floor = rho_p * norm / (1.0 + rho_p * kt[2])          # the road's position on the half-line (px)
+    floor = _position(np.maximum(ray, 0.0) / np.float32(height) * np.float32(1.0 - cfg.margin), m[2], norm, kt)
     # too small to measure (near the horizon) or too large for DIS to follow (the image bottom)
-    floor = np.where((floor >= cfg.min_parallax_px) & (floor <= max_px), floor, 0.0)
-    return floor.astype(np.float32)
+    floor = np.where((floor >= cfg.min_parallax_px) & (floor <= max_px), floor, 0.0).astype(np.float32)
+    ceil = np.full(floor.shape, np.inf, np.float32)
+    if foot_ray is not None and cfg.contact_ceiling:
+        c = _position(np.maximum(foot_ray, 0.0) / np.float32(height) * np.float32(1.0 + cfg.margin), m[2], norm, kt)
+        ceil = np.where((foot_ray > 0) & (c >= cfg.min_parallax_px) & (c <= max_px), c, np.inf).astype(np.float32)
+    return floor, ceil
+
+def ground_floor(*args: object, **kwargs: object) -> np.ndarray | None:
+    """The least distance of `ground_bounds` (same arguments): float32 like dx, None without a plane."""
+    b = ground_bounds(*args, **kwargs)
+    return None if b is None else b[0]
+
+
+def _position(rho: np.ndarray, mz: np.ndarray, norm: np.ndarray, kt: np.ndarray) -> np.ndarray:
+    """Position (px) on the static half-line of a point of inverse depth rho (units of |t| = 1)."""
+    rho_p = rho / mz
+    return rho_p * norm / (1.0 + rho_p * kt[2])

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from .config import EgoMotion, MotionConfig
-from .ground_bound import RoadHint, ground_floor
+from .ground_bound import RoadHint, ground_bounds
 from .photometric import photometric_residual
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
 
@@ -105,11 +105,12 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
         if ego.mode == "essential" and (rigid is None or joined):
             # joined to the photometric test, the road bound needs a road hint: the flow's own plane put
             # false objects on the generator's streets (exact depth, targets5: precision 0.88 -> 0.49)
-            floor = None if joined and road is None else \
-                ground_floor(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
-                             cfg.ground_bound, road, b.texture, cfg.min_texture)
+            bounds = None if joined and road is None else \
+                ground_bounds(dx, dy, m, (qx, qy), b.x, b.y, K, ego, step, cfg.max_parallax_frac * w,
+                              cfg.ground_bound, road, b.texture, cfg.min_texture, (h, w))
+            floor, ceil = (None, None) if bounds is None else bounds
             ego.ground_bound = floor is not None
-            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor)
+            rx, ry = _half_line_offset(dx, dy, qx, qy, K, ego.t, floor, ceil)
             if rigid is not None:
                 half, half_par = _aperture_norm(rx, ry, b.tensor), par.astype(np.float32)
         if rigid is not None:
@@ -200,7 +201,8 @@ def _structure_tensor(gray: np.ndarray, step: int) -> tuple[np.ndarray, np.ndarr
 
 
 def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.ndarray,
-                      K: np.ndarray, t: np.ndarray, floor: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+                      K: np.ndarray, t: np.ndarray, floor: np.ndarray | None = None,
+                      ceil: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Vector (px) from the nearest static position to the observed parallax (dx, dy): (rx, ry).
 
     Static positions form the half-line from q (the point at infinity) along s = (K t)_xy - (K t)_z q:
@@ -209,7 +211,8 @@ def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.nda
     the line is the epipolar distance in the previous image; along the line, flow of the wrong sign
     (towards where no static point can go) is the cue for pure forward translation. `floor` (px, like
     dx; from `ground_bound.ground_floor`) moves the line's start from q to where the road would be: a
-    static point below the horizon is no farther than the road.
+    static point below the horizon is no farther than the road; `ceil` (px, inf = none) ends it where a
+    point standing on the road can be no nearer than its foot.
     """
     kt = (K @ t).astype(np.float32)
     sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
@@ -217,6 +220,7 @@ def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.nda
     ex, ey = sx / norm, sy / norm
     along = dx * ex + dy * ey                # + towards where static points go
     hi = norm / kt[2] if kt[2] > 1e-6 else np.float32(np.inf)
+    hi = hi if ceil is None else np.minimum(hi, ceil)
     lo = np.float32(0.0) if floor is None else np.minimum(floor, hi)
     nearest = np.clip(along, lo, hi)         # nearest feasible static position on the half-line
     return dx - nearest * ex, dy - nearest * ey
