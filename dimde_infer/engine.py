@@ -23,7 +23,7 @@ import numpy as np
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
-from .imaging import deblock, motion_size, nearest_labels, object_region, resize as _resize
+from .imaging import MOTION_FITS, deblock, motion_size, nearest_labels, object_region, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
@@ -31,7 +31,7 @@ from .errors import BundleError, DimdeError, InputError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
                      motion_front, resize_labels, resize_motion)
-from .motion.ground_bound import RoadHint, depth_road_hint
+from .motion.ground_bound import RoadHint, bound_hint
 from .motion.chain import FrameChain
 from .motion.segment import resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
@@ -243,8 +243,9 @@ class DepthEngine:
         if not 0 <= self.iterations <= MAX_ITERATIONS:
             raise DimdeError(f"iterations must be in 0..{MAX_ITERATIONS} (got {self.iterations})")
         self.geometry = NetGeometry(m.input_size.height, m.input_size.width, m.iebins.stride)
-        if self.cfg.fit not in FITS:
-            raise DimdeError(f"unknown fit {self.cfg.fit!r} (choose from {', '.join(FITS)})")
+        for name, value, allowed in (("fit", self.cfg.fit, FITS), ("motion fit", self.cfg.motion_fit, MOTION_FITS)):
+            if value not in allowed:
+                raise DimdeError(f"unknown {name} {value!r} (choose from {', '.join(allowed)})")
         if self.cfg.net_size is not None:
             nh, nw = self.cfg.net_size
             if not m.dynamic_size and (nh, nw) != (m.input_size.height, m.input_size.width):
@@ -498,9 +499,7 @@ class DepthEngine:
         m = self.cfg.motion
         joined = self.cfg.motion_depth and p.prev_motion_image is not None and m.depth_union and m.photometric
         wanted = m.ground_bound.enabled and (joined or (p.front is not None and motion is None))
-        gb = m.ground_bound
-        hint = depth_road_hint(static[1][0, 0], K_net, gb.hint_fit, gb.road_tol, gb.contact_tol if gb.contact
-                               else None) if wanted and static is not None else None
+        hint = bound_hint(static[1][0, 0], K_net, m.ground_bound) if wanted and static is not None else None
         if self.cfg.motion_depth:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)

@@ -104,8 +104,9 @@ def backproject(depth: np.ndarray, K: np.ndarray, rows: np.ndarray, cols: np.nda
 
 
 def along_travel(normal: tuple[float, float, float], t: np.ndarray) -> tuple[float, float, float]:
-    """The road normal made perpendicular to the camera's direction of travel t [3] (the car drives on
-    the road, so the road plane contains t; this fixes the plane's pitch, its horizon through the epipole)."""
+    """The road normal made perpendicular to the camera's direction of travel t [3] (the frame the normal is
+    in; either sign; e.g. `travel_direction`): the car drives on the road, so the road plane contains t,
+    which fixes the plane's pitch and puts its horizon through the epipole; its roll (about t) is kept."""
     n = np.asarray(normal, np.float64)
     u = np.asarray(t, np.float64) / max(float(np.linalg.norm(t)), 1e-12)
     n = n - float(n @ u) * u

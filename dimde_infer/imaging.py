@@ -18,19 +18,29 @@ def parse_size(text: str) -> tuple[int, int]:
     return h, w
 
 
+MOTION_FITS = ("aspect", "squash")
+MOTION_MAX_SHARE = 3.0    # "aspect": at most this many times the squashed motion image's pixels (a portrait clip)
+
+
 def motion_size(src_hw: tuple[int, int], net_hw: tuple[int, int], scale: int, fit: str,
                 multiple: int) -> tuple[int, int]:
     """Size (h, w) pixels the motion masks are computed at for a source of src_hw and a net input of
-    net_hw: scale x the net's width when the source is that large (else 1x), at the net's aspect
-    ("squash") or at the source's ("aspect": square pixels, the height a multiple of `multiple`)."""
+    net_hw: scale x the net's size when the source is that large (else 1x), at the net's aspect
+    ("squash") or at the source's ("aspect": square pixels, scale x the net's width, the height a multiple
+    of `multiple`; shrunk to MOTION_MAX_SHARE x the squashed size's pixels where the source is taller)."""
+    if fit not in MOTION_FITS:
+        raise DimdeError(f"unknown motion fit {fit!r} (choose from {', '.join(MOTION_FITS)})")
     s = max(1, int(scale))
     s = s if src_hw[0] >= s * net_hw[0] and src_hw[1] >= s * net_hw[1] else 1
     if fit == "squash":
         return s * net_hw[0], s * net_hw[1]
-    if fit != "aspect":
-        raise DimdeError(f"unknown motion fit {fit!r} (choose from aspect, squash)")
-    w = s * net_hw[1]
-    return max(multiple, int(round(w * src_hw[0] / src_hw[1] / multiple)) * multiple), w
+    h, w = s * net_hw[1] * src_hw[0] / src_hw[1], float(s * net_hw[1])
+    k = min(1.0, (MOTION_MAX_SHARE * s * s * net_hw[0] * net_hw[1] / (h * w)) ** 0.5)
+
+    def r(v: float) -> int:
+        return max(multiple, int(round(v * k / multiple)) * multiple)
+
+    return r(h), r(w)
 
 
 def resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_AREA) -> np.ndarray:

@@ -357,7 +357,8 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": ec.motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": ec.persist.enabled, "grow": grows(ec.screen, ec.motion_depth),
-            "road_bound": ec.motion.ground_bound.enabled, "mask_gap": ec.mask_gap,
+            "road_bound": ec.motion.ground_bound.enabled, "contact": ec.motion.ground_bound.contact,
+            "motion_fit": ec.motion_fit, "mask_gap": ec.mask_gap,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
@@ -422,7 +423,7 @@ def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt
               "engine": {"iterations": cfg.engine.iterations, "use_dsa": cfg.engine.use_dsa,
                          "use_dynamic": cfg.engine.use_dynamic, "provider": cfg.engine.provider, "masks": cfg.masks,
                          "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
-                         "fit": cfg.engine.fit}}
+                         "fit": cfg.engine.fit, "motion_fit": cfg.engine.motion_fit}}
     if fmt == "synthetic" or (fmt is None and (data / "gt.npz").is_file()):
         return {**header, "results": {"synthetic": evaluate_synthetic(bundle, data, cfg)}}
     return {**header, "results": evaluate_real(bundle, data, fmt, cfg)}
@@ -466,6 +467,7 @@ def _mask_text(res: dict[str, Any]) -> str:
     if not res.get("motion_depth"):
         kind += ", no road bound" if res.get("road_bound") is False else ", road bound"
         kind += f", mask gap {res['mask_gap']}" if res.get("mask_gap", 1) != 1 else ""
+    kind += ", no foot contact" if res.get("contact") is False else ""
     kind += ", objects grown over their depth" if res.get("grow") else ""
     return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")
 

@@ -647,8 +647,12 @@ def test_motion_size_keeps_the_sources_aspect() -> None:
     assert motion_size((540, 960), (96, 320), 2, "squash", 4) == (192, 640)
     assert motion_size((240, 320), (96, 320), 2, "aspect", 4) == (240, 320)      # too small for 2x
     assert motion_size((240, 320), (96, 320), 2, "squash", 4) == (96, 320)
+    h, w = motion_size((1920, 1080), (96, 320), 2, "aspect", 4)            # portrait: capped in pixels
+    assert h * w <= 3 * 192 * 640 and abs(h / w - 1920 / 1080) < 0.02
     with pytest.raises(DimdeError):
         motion_size((540, 960), (96, 320), 2, "crop", 4)
+    with pytest.raises(DimdeError):
+        DepthEngine(None, EngineConfig(motion_fit="crop"))                      # refused when built
 
 
 def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
@@ -679,15 +683,16 @@ def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_s
 def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, moving_frames: list,
                                                             monkeypatch: pytest.MonkeyPatch) -> None:
     """--contact reaches the road hint: the feet are asked for (at contact_tol) only when it is on."""
-    import dimde_infer.engine as engine_mod
+    import dimde_infer.motion.ground_bound as gb_mod
     asked: list = []
-    real = engine_mod.depth_road_hint
+    real = gb_mod.depth_road_hint
 
-    def spy(depth: np.ndarray, K: np.ndarray, fit_cfg: Any, tol: float, contact_tol: float | None = None) -> Any:
+    def spy(depth: np.ndarray, K: np.ndarray, fit_cfg: Any, tol: float, contact_tol: float | None = None,
+            min_ray: float = 0.02) -> Any:
         asked.append(contact_tol)
-        return real(depth, K, fit_cfg, tol, contact_tol)
+        return real(depth, K, fit_cfg, tol, contact_tol, min_ray)
 
-    monkeypatch.setattr(engine_mod, "depth_road_hint", spy)
+    monkeypatch.setattr(gb_mod, "depth_road_hint", spy)
     for contact in (False, True):
         asked.clear()
         gb = GroundBoundConfig(contact=contact, contact_tol=0.12)

@@ -82,15 +82,16 @@ def test_a_static_point_nearer_than_the_road_is_never_flagged(margin: float) -> 
 
 def _floor(flow: np.ndarray, grey: np.ndarray, hint, cfg: GroundBoundConfig,
            image_hw: tuple[int, int] | None = None) -> np.ndarray | None:
-    """`ground_floor` on 4-px blocks of an exact scene with the true pose."""
-    from dimde_infer.motion.ground_bound import ground_floor
+    """The floor of `ground_bounds` on 4-px blocks of an exact scene with the true pose."""
+    from dimde_infer.motion.ground_bound import ground_bounds
     from dimde_infer.motion.residual import _blocks
     from dimde_infer.motion.rigid import _rotated_rays
     ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, 1.0]))
     b = _blocks(flow, grey, 4)
     m = _rotated_rays(np.eye(3), b.x, b.y)    # K R K^-1 = I with R = I: m = (x, y, 1)
-    return ground_floor(b.x2 - m[0], b.y2 - m[1], m, (m[0], m[1]), b.x, b.y, K, ego, 4, 0.04 * W, cfg, hint,
-                        b.texture, 1.0, image_hw)
+    bounds = ground_bounds(b.x2 - m[0], b.y2 - m[1], m, (m[0], m[1]), b.x, b.y, K, ego, 4, 0.04 * W, cfg, hint,
+                           b.texture, 1.0, image_hw)
+    return None if bounds is None else bounds[0]
 
 
 def test_a_depth_maps_road_sets_the_bound_at_any_scale(monkeypatch: pytest.MonkeyPatch) -> None:
@@ -208,6 +209,10 @@ def test_the_feet_of_what_stands_on_the_road() -> None:
     assert np.isnan(foot[foot_v:, :]).all()                   # the road stands on nothing
     assert np.isnan(foot[:40, :]).all()                       # nor the sky
     assert road_hint(depth, K, fit, 0.08).foot is None        # not asked for
+    # the pole's lowest rows pass the road's tolerance, so its foot sits on the pole itself: judged against
+    # that pixel's own depth, the pole stands at a tolerance far below the road's 8%
+    tight = road_hint(depth, K, fit, 0.08, contact_tol=0.02).foot
+    assert np.isfinite(tight[60:foot_v - 4, 200:220]).all()
 
 
 def test_the_foot_bounds_a_car_at_the_camera_speed_over_its_whole_height() -> None:
@@ -248,7 +253,7 @@ def test_the_foot_bounds_a_car_at_the_camera_speed_over_its_whole_height() -> No
 def test_the_foot_caps_the_parallax_of_a_car_closing_in() -> None:
     """A car driving towards the camera flows as if twice as near as it is (closing at twice the
     camera's speed): nearer than the road at its own rows allows, so the floor alone takes it for a
-    static point; no nearer than its foot (the ceiling) rules it out. The static pole stays inside."""
+    static point; no nearer than its foot (the ceiling) rules it out. The road stays static with it."""
     from dimde_infer.ground import GroundFit
     from dimde_infer.motion import road_hint
     from dimde_infer.motion.ground_bound import ground_bounds
@@ -280,4 +285,84 @@ def test_the_foot_caps_the_parallax_of_a_car_closing_in() -> None:
     cfg = GroundBoundConfig(margin=0.3)
     assert np.median(offset(cfg, False)[inner]) < 0.2                                   # static to the floor
     assert np.median(offset(GroundBoundConfig(margin=0.3, contact_ceiling=False), True)[inner]) < 0.2
-    assert np.median(offset(cfg, True)[inner]) > 1.0                                    # over the ceiling
+    with_ceiling = offset(cfg, True)
+    assert np.median(with_ceiling[inner]) > 1.0                                         # over the ceiling
+    road = (slice(rows.stop // 4 + 2, H // 4 - 2), slice(8, W // 4 - 8))
+    assert np.percentile(with_ceiling[road], 95) < 0.3                                  # the road is static
+
+
+def _standing_scene() -> tuple[np.ndarray, np.ndarray, np.ndarray, "GroundFit"]:
+    """_scene's flow and grey with a depth map whose CAR face stands at its foot's depth, and the level plane."""
+    from dimde_infer.ground import GroundFit
+    flow, grey = _scene()
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    ry = (v - K[1, 2]) / F
+    depth = np.where(ry > 1e-3, np.minimum(CAMERA_HEIGHT / np.maximum(ry, 1e-9), 200.0), 200.0).astype(np.float32)
+    depth[CAR] = CAMERA_HEIGHT * F / (CAR[0].stop - K[1, 2])
+    return flow, grey, depth, GroundFit(normal=(0.0, 1.0, 0.0), height=CAMERA_HEIGHT, inlier_share=1.0,
+                                        candidates=1000)
+
+
+def test_the_travel_is_taken_in_the_current_frame() -> None:
+    """X_prev = R X_cur + t: the camera moves along R^T t in the current frame, where the hint's plane is;
+    a direction no road can have (45 degrees up) is not followed."""
+    from dimde_infer.motion.ground_bound import _held_normal
+    a, p = np.radians(8.0), np.radians(6.0)
+    R = np.array([[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]])
+    travel = np.array([0.0, 0.0, 1.0])                       # straight ahead in the current frame
+    ego = EgoMotion(mode="essential", used=True, R=R, t=R @ travel)
+    pitched = (0.0, float(np.cos(p)), float(np.sin(p)))
+    n = np.array(_held_normal(pitched, ego, GroundBoundConfig()))
+    assert abs(float(n @ travel)) < 1e-9 and n[1] > 0.99     # held to R^T t, not to t
+    up = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, -0.7, 0.7]))
+    assert _held_normal(pitched, up, GroundBoundConfig()) == pitched
+    assert _held_normal(pitched, ego, GroundBoundConfig(along_travel=False)) == pitched
+
+
+def test_feet_from_a_smaller_squashed_depth_map_land_on_the_same_rows() -> None:
+    """The runtime's hint is at the net's size (here half the height, a quarter of the width: squashed)
+    while the blocks are in the motion image's pixels: the feet map to the same floor within a block."""
+    from dimde_infer.motion import road_hint
+    flow, grey, depth, fit = _standing_scene()
+    small = cv2.resize(depth, (W // 4, H // 2), interpolation=cv2.INTER_NEAREST)
+    Ks = K.copy()
+    Ks[0] /= 4.0
+    Ks[1] /= 2.0
+    Ks[0, 2], Ks[1, 2] = (K[0, 2] + 0.5) / 4.0 - 0.5, (K[1, 2] + 0.5) / 2.0 - 0.5
+    cfg = GroundBoundConfig(margin=0.3)
+    full = _floor(flow, grey, road_hint(depth, K, fit, 0.08, contact_tol=0.1), cfg, image_hw=(H, W))
+    squashed = _floor(flow, grey, road_hint(small, Ks, fit, 0.08, contact_tol=0.1), cfg, image_hw=(H, W))
+    assert full is not None and squashed is not None
+    top = (slice(CAR[0].start // 4 + 1, (CAR[0].start + 12) // 4), slice(CAR[1].start // 4 + 2, CAR[1].stop // 4 - 2))
+    np.testing.assert_allclose(squashed[top], full[top], rtol=0.15)
+
+
+def test_a_foot_beyond_what_dis_follows_keeps_the_blocks_own_floor() -> None:
+    """Where the foot's floor is too large for DIS (max_px), a standing block keeps the floor of its own
+    ray: the feet only ever raise the bound."""
+    from dimde_infer.motion import road_hint
+    from dimde_infer.motion.ground_bound import ground_bounds
+    from dimde_infer.motion.residual import _blocks
+    from dimde_infer.motion.rigid import _rotated_rays
+    flow, grey, depth, fit = _standing_scene()
+    ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, 1.0]))
+    b = _blocks(flow, grey, 4)
+    m = _rotated_rays(np.eye(3), b.x, b.y)
+    cfg = GroundBoundConfig(margin=0.3)
+    own, feet = (ground_bounds(b.x2 - m[0], b.y2 - m[1], m, (m[0], m[1]), b.x, b.y, K, ego, 4, 2.5, cfg,
+                               road_hint(depth, K, fit, 0.08, contact_tol=tol), b.texture, 1.0, (H, W))[0]
+                 for tol in (None, 0.1))
+    assert (own > 0).any() and np.all(feet >= own)
+
+
+def test_the_road_bound_with_feet_reaches_the_residual() -> None:
+    """The residual's blocks pass the motion image's size to the bound: with the hint's feet the car's
+    upper rows are movers, without them they are not."""
+    from dimde_infer.motion import road_hint
+    from dimde_infer.motion.residual import _residual_blocks
+    flow, grey, depth, fit = _standing_scene()
+    ego = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, 1.0]))
+    top = (slice(CAR[0].start // 4 + 1, (CAR[0].start + 8) // 4), slice(CAR[1].start // 4 + 2, CAR[1].stop // 4 - 2))
+    res = [_residual_blocks(flow, K, ego, MotionConfig(), grey, road=road_hint(depth, K, fit, 0.08, contact_tol=tol))
+           for tol in (None, 0.1)]
+    assert np.median(res[1].residual[top]) > 1.5 * np.median(res[0].residual[top]) + 0.5

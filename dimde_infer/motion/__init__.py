@@ -21,7 +21,12 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
    lies beyond the road along its ray, so flow short of the road's parallax there (less a 30% margin)
    is a mover: a car at the camera's speed or one ahead pulling away slowly. The road plane comes from
    a `RoadHint` (the runtime: the static depth's plane and road pixels; the offset from the road's own
-   flow), else from the flow's own inverse depth; no plane, no bound.
+   flow), else from the flow's own inverse depth; no plane, no bound. The hint's plane is held to
+   contain the pose's translation (the car drives on the road: its horizon passes through the epipole).
+   With the hint's feet (`contact`: what the static depth shows standing on the road, and on which road
+   row) a standing pixel is bounded by the road at its foot, not along its own ray: from below (a car
+   at the camera's speed over its whole height) and from above (no nearer than its foot: a car closing
+   in), the depth used only to say what stands where.
    Fallbacks: camera barely moving (median flow < ``min_parallax``): raw flow magnitude (paper
    Sec. 3.1.1); camera only rotating: rotation-compensated magnitude; RANSAC failing: raw magnitude.
 4. With a depth map of the current frame (any global scale, e.g. the static net's depth):
@@ -65,17 +70,18 @@ show; on the others the IoU is 0.52 / 0.61 / 0.63 / 0.48.
 
 Limitations (the hard case; docs/ARCHITECTURE.md, "Motion"): without depth, an object moving along its own
 epipolar line in the static direction (oncoming traffic, traffic ahead slower than the camera) looks
-like a static point at another depth and is not found; only crossing objects, objects pulling away and
-(with the road's bound) objects that would have to lie beyond the road are. The bound sees the lower
-part of an object (near the horizon the road's parallax is under a pixel) and DIS smears it onto the
-road just below. With depth, an object's image motion must differ from its
+like a static point at another depth and is not found unless the static depth shows it standing on the
+road (the foot's bound); only crossing objects, objects pulling away and (with the road's bound) objects
+that would have to lie beyond the road are. Without a foot the bound sees the lower part of an object
+(near the horizon the road's parallax is under a pixel), and DIS smears it onto the road just below. With depth, an object's image motion must differ from its
 rigid motion by more than about a pixel and it must be textured enough for the photometric test;
 where the depth itself is wrong (a net's "hole" at a same-speed car) the test sees what the depth says.
 DIS also loses large displacements near the image bottom.
 
 
 Modules (one idea each): config (settings, results), flow (DIS), ego (essential matrix, pose),
-residual (ego-compensated residual on blocks), ground_bound (the road's bound on static parallax), rigid (depth path: scale fit, depth error, z-buffer),
+residual (ego-compensated residual on blocks), ground_bound (the road's bound on static parallax), contact
+(where what stands on the road stands), rigid (depth path: scale fit, depth error, z-buffer),
 photometric (rigid-warp test), segment (objects, resizing, net channels); `estimate_motion` runs them
 (`motion_front` alone gives steps 1-2, for a caller whose depth comes later).
 """

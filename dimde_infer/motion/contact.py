@@ -7,8 +7,8 @@ above the foot meets the road far behind the object, so it sees only an object's
 foot, every pixel of an object that stands on the road is bounded by the road's parallax at its foot.
 
 Which pixels stand at a foot comes from the depth map: scanning each column upwards from a road pixel
-(within `tol` camera heights of the plane), the pixels whose inverse depth stays within `contact_tol` of
-the road's at that foot belong to what stands there (its face towards the camera); the first pixel that
+(within `tol` camera heights of the plane), the pixels whose inverse depth stays within `contact_tol`
+(relative) of the foot pixel's belong to what stands there (its face towards the camera); the first pixel that
 does not (the sky, a farther building seen over a car's roof) ends the run. The depth is used only to
 say which pixels stand where, never for how far they are: that comes from the road plane.
 """
@@ -23,6 +23,7 @@ def foot_rows(depth: np.ndarray, K: np.ndarray, fit: GroundFit, road: np.ndarray
               min_ray: float) -> np.ndarray:
     """Row (pixels of depth, float32 [H, W]) of the road pixel below that each pixel stands on; NaN for
     road pixels, pixels standing on nothing in view, and feet nearer the horizon than min_ray (n . K^-1 x).
+    contact_tol: relative inverse-depth difference from the foot pixel's that still stands there.
 
     depth float32 [H, W] (any scale; <= 0 or non-finite unknown), K 3x3 in its pixels, fit the road plane
     in that depth (its height in the depth's units), road float32 / bool [H, W] (1 = on the plane)."""
@@ -34,14 +35,16 @@ def foot_rows(depth: np.ndarray, K: np.ndarray, fit: GroundFit, road: np.ndarray
     on_road = road > 0
     out = np.full((h, w), np.nan, np.float32)
     foot = np.full(w, np.nan)
-    foot_inv = np.zeros(w)                # the road's inverse depth at the foot (depth's units)
+    foot_inv = np.zeros(w)                # the depth's own inverse depth at the foot pixel
     for v in range(h - 1, -1, -1):
         ray = n0 * u + n1 * (v - K[1, 2]) / K[1, 1] + n2       # n . K^-1 [u, v, 1]
         r = on_road[v]
-        # a road pixel is a new foot (when it is far enough below the horizon to bound anything)
-        new = r & (ray > min_ray)
+        # a road pixel is a new foot (when it is far enough below the horizon to bound anything). An
+        # object's lowest rows pass the road's tolerance too, so the foot may sit a little up the object:
+        # what stands is judged against the foot pixel's own depth, not the plane's there
+        new = r & (ray > min_ray) & good[v]
         foot = np.where(r, np.where(new, float(v), np.nan), foot)
-        foot_inv = np.where(new, ray / fit.height, np.where(r, 0.0, foot_inv))
+        foot_inv = np.where(new, inv[v], np.where(r, 0.0, foot_inv))
         stands = ~r & np.isfinite(foot) & good[v] & (np.abs(inv[v] / np.maximum(foot_inv, 1e-12) - 1.0) < contact_tol)
         out[v] = np.where(stands, foot, np.nan)
         foot = np.where(r | stands, foot, np.nan)               # a pixel that does not stand ends the run

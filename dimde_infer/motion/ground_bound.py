@@ -25,7 +25,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dimde_infer.ground import GroundConfig, GroundFit, along_travel, fit_ground, height_above_road
+from dimde_infer.ground import (GroundConfig, GroundFit, along_travel, fit_ground, height_above_road,
+                                travel_direction)
+from dimde_infer.horizon import plausible_road
 
 from .config import EgoMotion, GroundBoundConfig
 from .contact import foot_rows
@@ -57,12 +59,19 @@ def road_hint(depth: np.ndarray, K: np.ndarray, fit: GroundFit | None, tol: floa
     return RoadHint(fit.normal, road, foot)
 
 
+def bound_hint(depth: np.ndarray, K: np.ndarray, cfg: GroundBoundConfig) -> RoadHint | None:
+    """The road hint the runtime gives the bound from the static depth float32 [H, W] (any scale; K 3x3 in
+    its pixels): `depth_road_hint` with cfg's fit, road tolerance and, with cfg.contact, its feet."""
+    return depth_road_hint(depth, K, cfg.hint_fit, cfg.road_tol, cfg.contact_tol if cfg.contact else None,
+                           cfg.min_ray)
+
+
 def depth_road_hint(depth: np.ndarray, K: np.ndarray, fit_cfg: GroundConfig, tol: float,
-                    contact_tol: float | None = None) -> RoadHint | None:
+                    contact_tol: float | None = None, min_ray: float = 0.02) -> RoadHint | None:
     """The road hint of a depth map float32 [H, W] (any scale; K 3x3 in its pixels): its plane fitted with
     `fit_cfg` (`dimde_infer.ground.fit_ground`; the runtime passes `GroundBoundConfig.hint_fit`), its road
     pixels within tol camera heights and, with contact_tol, its feet; None without a plane."""
-    return road_hint(depth, K, fit_ground(depth, K, None, fit_cfg), tol, contact_tol)
+    return road_hint(depth, K, fit_ground(depth, K, None, fit_cfg), tol, contact_tol, min_ray)
 
 
 def _hint_height(hint: RoadHint, inv: np.ndarray, ray: np.ndarray, trusted: np.ndarray, texture: np.ndarray | None,
@@ -112,6 +121,15 @@ def road_plane(inv: np.ndarray, x: np.ndarray, y: np.ndarray, K: np.ndarray, ste
     return fit_ground(depth, Kb, None, fit_config(cfg))
 
 
+def _held_normal(normal: tuple[float, float, float], ego: EgoMotion,
+                 cfg: GroundBoundConfig) -> tuple[float, float, float]:
+    """The hint's normal turned to contain the camera's direction of travel (current-frame coordinates,
+    R^T t) when cfg.along_travel and that direction can be a road's (`horizon.plausible_road`: a noisy
+    pose at a crawl is not followed); the normal itself otherwise."""
+    d = travel_direction(ego) if cfg.along_travel else None
+    return normal if d is None or not plausible_road(d, cfg.hint_fit.horizon) else along_travel(normal, d)
+
+
 def _foot_ray(foot: np.ndarray, normal: tuple[float, float, float], x: np.ndarray, y: np.ndarray, K: np.ndarray,
               image_hw: tuple[int, int]) -> np.ndarray:
     """n . K^-1 x at the foot (`RoadHint.foot`, rows of its own grid) below each block centre x, y (pixels
@@ -159,31 +177,31 @@ def ground_bounds(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarra
     inv = flow_inverse_depth(along, norm, m[2], float(kt[2]))
     height = ray = foot_ray = None
     if hint is not None:
-        normal = along_travel(hint.normal, ego.t) if cfg.along_travel else hint.normal
+        normal = _held_normal(hint.normal, ego, cfg)
         ray = _ray(normal, x, y, K)
         height = _hint_height(hint, inv, ray, np.hypot(dx, dy) <= max_px, texture, cfg, min_texture)
         if height is not None and hint.foot is not None and image_hw is not None:
             # what stands on the road is bounded by the road at its foot, not behind it along its own ray
             foot_ray = _foot_ray(hint.foot, normal, x, y, K, image_hw)
-            ray = np.maximum(ray, foot_ray)
     if height is None:
         plane = road_plane(inv, x, y, K, step, cfg)
         if plane is None:
             return None
         ray, height = _ray(plane.normal, x, y, K), plane.height
-    floor = _position(np.maximum(ray, 0.0) / np.float32(height) * np.float32(1.0 - cfg.margin), m[2], norm, kt)
-    # too small to measure (near the horizon) or too large for DIS to follow (the image bottom)
-    floor = np.where((floor >= cfg.min_parallax_px) & (floor <= max_px), floor, 0.0).astype(np.float32)
+    def gated(r: np.ndarray) -> np.ndarray:
+        """The floor of rays r: too small to measure (near the horizon) or too large for DIS to follow
+        (the image bottom) gives none (0)."""
+        f = _position(np.maximum(r, 0.0) / np.float32(height) * np.float32(1.0 - cfg.margin), m[2], norm, kt)
+        return np.where((f >= cfg.min_parallax_px) & (f <= max_px), f, 0.0).astype(np.float32)
+
+    # a standing block takes its foot's floor where DIS can follow that, else its own ray's
+    floor = gated(ray) if foot_ray is None else np.maximum(gated(ray), gated(foot_ray))
     ceil = np.full(floor.shape, np.inf, np.float32)
     if foot_ray is not None and cfg.contact_ceiling:
         c = _position(np.maximum(foot_ray, 0.0) / np.float32(height) * np.float32(1.0 + cfg.margin), m[2], norm, kt)
-        ceil = np.where((foot_ray > 0) & (c >= cfg.min_parallax_px) & (c <= max_px), c, np.inf).astype(np.float32)
+        ceil = np.where((foot_ray > 0) & (c >= cfg.min_parallax_px) & (c <= max_px) & (c > floor), c,
+                        np.inf).astype(np.float32)
     return floor, ceil
-
-def ground_floor(*args: object, **kwargs: object) -> np.ndarray | None:
-    """The least distance of `ground_bounds` (same arguments): float32 like dx, None without a plane."""
-    b = ground_bounds(*args, **kwargs)
-    return None if b is None else b[0]
 
 
 def _position(rho: np.ndarray, mz: np.ndarray, norm: np.ndarray, kt: np.ndarray) -> np.ndarray:

@@ -210,7 +210,7 @@ def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.nda
     it for backward motion, along (fx tx, fy ty) for sideways motion. The offset's component across
     the line is the epipolar distance in the previous image; along the line, flow of the wrong sign
     (towards where no static point can go) is the cue for pure forward translation. `floor` (px, like
-    dx; from `ground_bound.ground_floor`) moves the line's start from q to where the road would be: a
+    dx; from `ground_bound.ground_bounds`) moves the line's start from q to where the road would be: a
     static point below the horizon is no farther than the road; `ceil` (px, inf = none) ends it where a
     point standing on the road can be no nearer than its foot.
     """
