@@ -45,14 +45,15 @@ class GroundBoundConfig:
     # squashed frame pitches its road plane (Udacity 16:9: 17 degrees), which raised the horizon over the
     # trees beside the cars and masked them (with --motion-fit aspect: 2.12% -> 0.55% outside the cars)
     along_travel: bool = True
-    # what stands on the road (the hint's depth within contact_tol of the road's inverse depth at its foot,
+    # what stands on the road (the hint's inverse depth within contact_tol, relative, of its foot pixel's,
     # `contact.foot_rows`) is bounded by the road's parallax at its foot, from below and (contact_ceiling)
     # from above: no nearer than (1 + margin) x its foot (a car closing in: oncoming, or slower ahead).
-    # Generator tune seeds: mixed IoU 0.387 -> 0.445, vehicles 0.010 -> 0.059, same speed 0 -> 0.039; the
-    # Udacity clip one more car, its area outside the cars 0.55% -> 0.86% (the squashed net's roadside
-    # depth stands where it is road); at contact_tol 0.05 nothing changed (--no-contact)
+    # Generator tune seeds 20003-20005 (--no-contact -> 0.05 / 0.1): mixed IoU 0.387 -> 0.409 / 0.426,
+    # vehicles 0.010 -> 0.049 / 0.077, same speed 0 -> 0.038 / 0.040 at precision 0.97-1.0; the Udacity
+    # clip one more car (8 of 30) at 0.55% -> 0.75% / 1.10% outside the cars (the squashed net's roadside
+    # depth stands where it is road)
     contact: bool = True
-    contact_tol: float = 0.1
+    contact_tol: float = 0.05
     contact_ceiling: bool = True
 
 
