@@ -655,7 +655,10 @@ def test_motion_size_keeps_the_sources_aspect() -> None:
         DepthEngine(None, EngineConfig(motion_fit="crop"))                      # refused when built
 
 
-def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+def _engine_option_in_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, flag: str, key: str,
+                                 cases: tuple[tuple[str | None, Any], ...], bad: str) -> list:
+    """Run dimde-infer with each (value, expected) of `flag` (None: left out) and check run.json's
+    engine[key]; a bad value exits 2 and writes nothing. Returns the base command line."""
     import json
 
     from click.testing import CliRunner
@@ -664,20 +667,32 @@ def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_s
 
     base = [str(synth_seq / "frames"), "--bundle", str(tiny_bundle), "--threads", "1", "--iterations", "0",
             "--max-frames", "2", "--quiet"]
-    for value, expected in ((None, "aspect"), ("squash", "squash")):
-        out = tmp_path / f"o{value}"
-        res = CliRunner().invoke(main, base + ["--out", str(out)] + (["--motion-fit", value] if value else []),
+    for value, expected in cases:
+        out = tmp_path / f"{key}-{value}"
+        res = CliRunner().invoke(main, base + ["--out", str(out)] + ([flag, value] if value else []),
                                  catch_exceptions=False)
         assert res.exit_code == 0, res.stderr
-        assert json.loads((out / "run.json").read_text())["engine"]["motion_fit"] == expected
-    res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "bad"), "--motion-fit", "crop"])
+        assert json.loads((out / "run.json").read_text())["engine"][key] == expected
+    res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "bad"), flag, bad])
     assert res.exit_code == 2 and not (tmp_path / "bad").exists()
+    return base
+
+
+def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    import json
+
+    from click.testing import CliRunner
+
+    from dimde_cli.infer import main
+
+    base = _engine_option_in_run_record(tiny_bundle, synth_seq, tmp_path, "--motion-fit", "motion_fit",
+                                        ((None, "aspect"), ("squash", "squash")), "crop")
     out = tmp_path / "no-contact"
     res = CliRunner().invoke(main, base + ["--out", str(out), "--no-contact"], catch_exceptions=False)
     assert res.exit_code == 0, res.stderr
     gb = json.loads((out / "run.json").read_text())["engine"]["motion"]["ground_bound"]
     assert gb["contact"] is False and gb["enabled"] is True
-    assert json.loads((tmp_path / "oNone" / "run.json").read_text())["engine"]["motion"]["ground_bound"]["contact"] is True
+    assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["motion"]["ground_bound"]["contact"] is True
 
 
 def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, moving_frames: list,
@@ -703,22 +718,8 @@ def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, 
 
 
 def test_cli_motion_scale_reaches_engine_and_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
-    import json
-
-    from click.testing import CliRunner
-
-    from dimde_cli.infer import main
-
-    base = [str(synth_seq / "frames"), "--bundle", str(tiny_bundle), "--threads", "1", "--iterations", "0",
-            "--max-frames", "2", "--quiet"]
-    for value, expected in ((None, 2), ("1", 1)):
-        out = tmp_path / f"o{value}"
-        res = CliRunner().invoke(main, base + ["--out", str(out)] + (["--motion-scale", value] if value else []),
-                                 catch_exceptions=False)
-        assert res.exit_code == 0, res.stderr
-        assert json.loads((out / "run.json").read_text())["engine"]["motion_scale"] == expected
-    res = CliRunner().invoke(main, base + ["--out", str(tmp_path / "bad"), "--motion-scale", "9"])
-    assert res.exit_code == 2 and not (tmp_path / "bad").exists()
+    _engine_option_in_run_record(tiny_bundle, synth_seq, tmp_path, "--motion-scale", "motion_scale",
+                                 ((None, 2), ("1", 1)), "9")
 
 
 def _blob_motion(monkeypatch: pytest.MonkeyPatch, blobs: list[tuple[slice, slice]]) -> None:
