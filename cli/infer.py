@@ -23,6 +23,7 @@ from dimde_infer.ground import GroundConfig
 from dimde_infer.motion.screen import grows
 from dimde_infer.errors import DimdeError
 from dimde_infer.camera import DEFAULT_FOV_DEG
+from dimde_infer.imaging import MOTION_FITS
 from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, parse_intrinsics, run_video
 from dimde_infer.sources import SourceOptions, open_source
 
@@ -116,7 +117,7 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale,
                      show_default=True, help="Motion masks at this multiple of the net size when the source is "
                                              "that large (1 = at the net size: faster, misses small and slow objects)."),
-        click.option("--motion-fit", type=click.Choice(FITS), default=EngineConfig().motion_fit, show_default=True,
+        click.option("--motion-fit", type=click.Choice(MOTION_FITS), default=EngineConfig().motion_fit, show_default=True,
                      help="Motion masks at the model's aspect (squash) or the frame's (aspect: square pixels; "
                           "finds more cars beside a 16:9 camera, masks more around them, slower flow)."),
         click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto",

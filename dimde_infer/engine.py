@@ -70,7 +70,7 @@ class EngineConfig:
     # 0.049 at 1x; dimde-eval --ablation --size 640x192 [--motion-scale 1])
     motion_scale: int = 2
     # the motion image's aspect: the source's ("aspect": square pixels at motion_scale x the net's width) or
-    # the net's ("squash": a 16:9 clip's mostly vertical road parallax squashed 1.9x; Udacity: 2 of 30 cars)
+    # the net's ("squash": a 16:9 clip's mostly vertical road parallax squashed 1.9x; Udacity: 3 of 30 cars)
     motion_fit: str = "aspect"
     # the road-bounded flow-only mask from frames t and t - mask_gap (seen in order; the t - 1 flow still
     # feeds persistence, fusion, bonnet, dynamic net): 2 doubles the parallax (README: held-out IoU 0.101
