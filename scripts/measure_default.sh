@@ -79,7 +79,7 @@ for clip in "$KITTI_RAW" "$UDACITY"; do
 done
 # moving cars on the Udacity clip against the hand-labelled boxes shipped with the tests
 if [ -e "$UDACITY" ]; then
-  dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-ground-scale" \
+  dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-no-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
   for v in "no-persist" "no-road-bound" "no-contact" "grow" "motion-depth" "motion-depth no-grow" "motion-depth no-persist"; do
     name="ud-${v// /-}"; flags=(); for f in $v; do flags+=("--$f"); done
