@@ -95,6 +95,17 @@ if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-motion-fit-squash" \
     | tee -a "$FIG/udacity_boxes.txt"
 fi
+# lorries and cars queueing beside and ahead (the KITTI raw drive, its intrinsics) against the boxes shipped with the tests
+if [ -e "$KITTI_RAW" ]; then
+  : > "$FIG/kitti_raw_boxes.txt"
+  for v in "" "no-contact" "motion-depth"; do
+    name="kraw-${v:-default}"; flags=(); for f in $v; do flags+=("--$f"); done
+    rm -rf "$TMP/$name"
+    dimde-infer "$KITTI_RAW" --out "$TMP/$name" "${flags[@]}" --intrinsics 721.5377,721.5377,609.5593,172.854 \
+      --save mask --threads 1 --quiet
+    dimde-eval --boxes tests/data/kitti_raw_sfnd_boxes.json --run "$TMP/$name" | tee -a "$FIG/kitti_raw_boxes.txt"
+  done
+fi
 # cars queueing ahead in city traffic (YOLOP's sample clip, 320x240) against the boxes shipped with the tests
 YOLOP="$SHARED/yolop/input1.gif"
 if [ -e "$YOLOP" ]; then

@@ -294,3 +294,12 @@ def test_shipped_yolop_box_labels_are_well_formed() -> None:
     main = [b for b in boxes if b.get("main")]
     assert len(main) == 13
     assert all((b["box"][2] - b["box"][0]) * (b["box"][3] - b["box"][1]) > 900 for b in main)
+
+
+def test_shipped_kitti_raw_box_labels_are_well_formed() -> None:
+    import json as _json
+    labels = _json.loads((Path(__file__).parent / "data" / "kitti_raw_sfnd_boxes.json").read_text())
+    boxes = [b for f in labels["frames"].values() for b in f]
+    assert sorted(int(k) for k in labels["frames"]) == [0, 12, 24, 36, 48] and len(boxes) == 32
+    assert all(0 <= b["box"][0] < b["box"][2] <= 1242 and 0 <= b["box"][1] < b["box"][3] <= 375 for b in boxes)
+    assert sum(b.get("main", False) for b in boxes) == 17
