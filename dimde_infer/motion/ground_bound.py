@@ -46,7 +46,7 @@ class RoadHint:
 
 
 def road_hint(depth: np.ndarray, K: np.ndarray, fit: GroundFit | None, tol: float,
-              contact_tol: float | None = None, min_ray: float = 0.02) -> RoadHint | None:
+              contact_tol: float | None = None, min_ray: float = GroundBoundConfig.min_ray) -> RoadHint | None:
     """The hint of plane `fit` in depth float32 [H, W] (K 3x3 in its pixels): pixels within tol camera
     heights of the plane are road, and with contact_tol each pixel's foot (`contact.foot_rows`, feet
     at least min_ray below the horizon); None without a plane."""
@@ -67,7 +67,8 @@ def bound_hint(depth: np.ndarray, K: np.ndarray, cfg: GroundBoundConfig) -> Road
 
 
 def depth_road_hint(depth: np.ndarray, K: np.ndarray, fit_cfg: GroundConfig, tol: float,
-                    contact_tol: float | None = None, min_ray: float = 0.02) -> RoadHint | None:
+                    contact_tol: float | None = None,
+                    min_ray: float = GroundBoundConfig.min_ray) -> RoadHint | None:
     """The road hint of a depth map float32 [H, W] (any scale; K 3x3 in its pixels): its plane fitted with
     `fit_cfg` (`dimde_infer.ground.fit_ground`; the runtime passes `GroundBoundConfig.hint_fit`), its road
     pixels within tol camera heights and, with contact_tol, its feet; None without a plane."""
@@ -188,19 +189,24 @@ def ground_bounds(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarra
         if plane is None:
             return None
         ray, height = _ray(plane.normal, x, y, K), plane.height
+
+    def position(r: np.ndarray, gain: float) -> tuple[np.ndarray, np.ndarray]:
+        """Position (px) on the half-line of gain x the road's inverse depth along rays r, and whether it
+        can be used: not too small to measure (near the horizon), not too large for DIS (the image bottom)."""
+        p = _position(np.maximum(r, 0.0) / np.float32(height) * np.float32(gain), m[2], norm, kt)
+        return p, (p >= cfg.min_parallax_px) & (p <= max_px)
+
     def gated(r: np.ndarray) -> np.ndarray:
-        """The floor of rays r: too small to measure (near the horizon) or too large for DIS to follow
-        (the image bottom) gives none (0)."""
-        f = _position(np.maximum(r, 0.0) / np.float32(height) * np.float32(1.0 - cfg.margin), m[2], norm, kt)
-        return np.where((f >= cfg.min_parallax_px) & (f <= max_px), f, 0.0).astype(np.float32)
+        """The floor of rays r (0 where it cannot be used)."""
+        f, ok = position(r, 1.0 - cfg.margin)
+        return np.where(ok, f, 0.0).astype(np.float32)
 
     # a standing block takes its foot's floor where DIS can follow that, else its own ray's
     floor = gated(ray) if foot_ray is None else np.maximum(gated(ray), gated(foot_ray))
     ceil = np.full(floor.shape, np.inf, np.float32)
     if foot_ray is not None and cfg.contact_ceiling:
-        c = _position(np.maximum(foot_ray, 0.0) / np.float32(height) * np.float32(1.0 + cfg.margin), m[2], norm, kt)
-        ceil = np.where((foot_ray > 0) & (c >= cfg.min_parallax_px) & (c <= max_px) & (c > floor), c,
-                        np.inf).astype(np.float32)
+        c, ok = position(foot_ray, 1.0 + cfg.margin)
+        ceil = np.where((foot_ray > 0) & ok & (c > floor), c, np.inf).astype(np.float32)
     return floor, ceil
 
 
