@@ -71,6 +71,10 @@ class DSAConfig:
                        min_contact=max(2, int(round(self.min_contact * factor))),
                        min_support=max(4, int(round(self.min_support * factor * factor))))
 
+    def crop_margin(self) -> int:
+        """Pixels around an object's bounding box that its fit reads (ring, gap, contact rows): exact crops."""
+        return self.gap_px + max(self.ring_px, self.contact_px) + 1
+
 
 @dataclass(frozen=True)
 class ObjectScale:
@@ -220,7 +224,7 @@ def _as_2d(a: np.ndarray, name: str) -> np.ndarray:
     return a
 
 
-def _object_crop(obj: np.ndarray, margin: int) -> tuple[slice, slice]:
+def object_crop(obj: np.ndarray, margin: int) -> tuple[slice, slice]:
     """Bounding box of a bool mask [H, W] grown by `margin` pixels and clipped: (rows, cols) slices."""
     rows, cols = np.flatnonzero(obj.any(axis=1)), np.flatnonzero(obj.any(axis=0))
     h, w = obj.shape
@@ -242,11 +246,11 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
     out = ds.astype(np.float32, copy=True)
     any_obj = lab > 0
     dyn_ok = _valid(dd)
-    margin = cfg.gap_px + max(cfg.ring_px, cfg.contact_px) + 1
+    margin = cfg.crop_margin()
     scales: list[ObjectScale] = []
     for k in np.unique(lab[any_obj]):
         obj = lab == k
-        rs, cs = _object_crop(obj, margin)
+        rs, cs = object_crop(obj, margin)
         o = obj[rs, cs]
         s = fit_beta(ds[rs, cs], dd[rs, cs], o, any_obj[rs, cs] & ~o, cfg, label=int(k))
         if s.clamped:

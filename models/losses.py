@@ -13,7 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from dimde_infer.dsa import DSA_REFERENCE_WIDTH, DSAConfig, fit_beta, ground_contact, support_ring
+from dimde_infer.dsa import DSA_REFERENCE_WIDTH, DSAConfig, fit_beta, ground_contact, object_crop, support_ring
 from dimde_models.geometry import warp
 
 
@@ -69,10 +69,15 @@ class Views:
 
 
 def box3(x: torch.Tensor) -> torch.Tensor:
-    """3x3 mean of [B, C, H, W], no padding -> [B, C, H-2, W-2] (depthwise conv: faster than avg_pool2d on CPU)."""
+    """3x3 mean of [B, C, H, W], no padding -> [B, C, H-2, W-2], contiguous.
+
+    A depthwise conv in channels_last (oneDNN's fast path: a mixed CPU step 881 -> 848 ms median against
+    the same conv in NCHW; avg_pool2d 1,020 ms; three shifted sums 856 ms).
+    """
     c = x.shape[1]
     kernel = torch.full((c, 1, 3, 3), 1.0 / 9.0, dtype=x.dtype, device=x.device)
-    return F.conv2d(x, kernel, groups=c)
+    nhwc = torch.channels_last
+    return F.conv2d(x.contiguous(memory_format=nhwc), kernel.contiguous(memory_format=nhwc), groups=c).contiguous()
 
 
 @dataclass(frozen=True)
@@ -238,10 +243,14 @@ def object_scales(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Ten
     lab = labels.detach().cpu().numpy()
     found = []
     any_obj = lab > 0
+    margin = cfg.crop_margin()
     for k in np.unique(lab[any_obj]):
         obj = lab == k
-        fit = fit_beta(ds, dd, obj, any_obj & ~obj, cfg, label=int(k))
-        ring = ring_depth(ds, obj, any_obj & ~obj, cfg) if fit.beta is not None else None
+        # the object's box and what its fit reads around it (the runtime's align_objects crops alike)
+        rs, cs = object_crop(obj, margin)
+        o, others, s_crop = obj[rs, cs], any_obj[rs, cs] & ~obj[rs, cs], ds[rs, cs]
+        fit = fit_beta(s_crop, dd[rs, cs], o, others, cfg, label=int(k))
+        ring = ring_depth(s_crop, o, others, cfg) if fit.beta is not None else None
         if fit.beta is not None and ring is not None:
             found.append((int(k), fit.beta, ring))
     return found
@@ -357,6 +366,11 @@ def supervised_terms(depths: list[torch.Tensor], stage_depths: list[torch.Tensor
     over stages), sup_dyn and their sum "sup".
     """
     has_gt = gt.flatten(1).amax(1) > 0
+    if not bool(has_gt.all()):     # items without GT (real clips) add nothing to silog: left out before any work
+        idx = has_gt.nonzero().flatten()
+        depths, stage_depths = [d[idx] for d in depths], [d[idx] for d in stage_depths]
+        dyn_depth = dyn_depth[idx] if dyn_depth is not None else None
+        gt, mask, has_gt = gt[idx], mask[idx], has_gt[idx]
     if cfg.sky_depth > 0:          # only on images that have GT at all (real clips carry zeros)
         sky = (gt <= 0) & has_gt[:, None, None, None]
         gt = torch.where(sky, torch.full_like(gt, cfg.sky_depth), gt)

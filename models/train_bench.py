@@ -33,7 +33,7 @@ from .config import ModelConfig
 from .distributed import DistInfo, ShardedPlan, average_gradients, from_env, spawn
 from .stream import check_run
 from .plan import BatchPlan
-from .trainer import TrainConfig, build_dataset, forward_losses, seed_everything, to_layout
+from .trainer import TrainConfig, build_dataset, forward_losses, make_optimizer, seed_everything, to_layout
 
 PHASES = ("prior", "mixed", "self")
 PARTS = ("data", "static", "dynamic", "iebins", "pose", "losses", "backward", "optimiser")
@@ -151,7 +151,7 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int, info: DistInfo 
     nets = build_models(model_cfg)
     to_layout(nets, tc)
     params = [p for n, net in nets.items() if n != "dynamic_net" or tc.train_dynamic for p in net.parameters()]
-    optimizer = torch.optim.Adam(params, lr=tc.lr)
+    optimizer = make_optimizer(params, tc)
     prior = cfg.phase == "prior"
     run_cfg = tc.replace(supervised_weight=0.0 if cfg.phase == "self" else max(tc.supervised_weight, 0.5))
     total = cfg.warmup + cfg.steps

@@ -189,6 +189,35 @@ def test_scale_loss_zero_when_dynamic_depth_matches_ring_and_grows_with_mismatch
     assert scale_alignment_loss(d_static, d_dyn, labels, cfg).item() == pytest.approx(1.0, rel=1e-4)
 
 
+def test_object_scales_on_crops_equal_the_full_frame_fit():
+    """object_scales fits each object on its box plus the fit's margin: the same betas and ring depths as
+    fit_beta and ring_depth on the whole frame (objects near each other, at the border, in noise)."""
+    import numpy as np
+    from dimde_infer.dsa import fit_beta
+    from dimde_models.losses import object_scales, ring_depth
+    rng = np.random.default_rng(3)
+    h, w = 96, 160
+    cfg = DSAConfig().scaled(w / 640)
+    ds = (10.0 + rng.normal(0, 1.5, (h, w))).astype(np.float32)
+    dd = (4.0 + rng.normal(0, 0.8, (h, w))).astype(np.float32)
+    lab = np.zeros((h, w), np.int64)
+    lab[40:70, 10:40] = 1          # beside object 2 (each is the other's "others")
+    lab[45:75, 43:60] = 2
+    lab[80:96, 100:150] = 3        # on the bottom edge: no ground below
+    lab[5:20, 150:160] = 4         # on the right edge
+    got = object_scales(torch.from_numpy(ds), torch.from_numpy(dd), torch.from_numpy(lab), cfg)
+    want = []
+    for k in (1, 2, 3, 4):
+        obj, others = lab == k, (lab > 0) & (lab != k)
+        fit = fit_beta(ds, dd, obj, others, cfg, label=k)
+        if fit.beta is not None:
+            want.append((k, fit.beta, ring_depth(ds, obj, others, cfg)))
+    assert len(want) >= 3
+    assert [g[0] for g in got] == [k for k, _, _ in want]
+    for (_, b1, r1), (_, b2, r2) in zip(got, want):
+        assert b1 == pytest.approx(b2, rel=1e-9) and r1 == pytest.approx(r2, rel=1e-9)
+
+
 def test_scale_loss_without_objects_is_zero():
     d_static, d_dyn, labels = _object_scene(2.0)
     assert scale_alignment_loss(d_static, d_dyn, torch.zeros_like(labels), DSAConfig()).item() == 0.0

@@ -45,6 +45,33 @@ def test_supervised_terms_skip_images_without_gt_and_fill_the_sky() -> None:
     assert pred.grad[1].abs().sum() == 0                 # image 1 has no GT: no gradient
 
 
+def test_supervised_terms_of_a_mixed_batch_equal_those_of_its_gt_items() -> None:
+    """Items without GT are dropped before the terms are computed: same values and gradients as the
+    GT items alone (static scales, IEBins stages, the dynamic net on its mask)."""
+    g = torch.Generator().manual_seed(0)
+    b, h, w = 4, 12, 16
+    gt = torch.rand(b, 1, h, w, generator=g) * 30 + 1
+    gt[1] = 0.0                                          # real-clip items: no GT
+    gt[3] = 0.0
+    gt[0, :, :3] = 0.0                                   # sky rows
+    mask = (torch.rand(b, 1, h, w, generator=g) > 0.5).float()
+    leaves = [(torch.rand(b, 1, h, w, generator=g) * 20 + 1).requires_grad_() for _ in range(4)]
+    cfg = LossConfig(sky_depth=80.0)
+    full = supervised_terms(leaves[:2], [leaves[2]], leaves[3], gt, mask, cfg)
+    full["sup"].backward()
+    keep = torch.tensor([0, 2])
+    sub_leaves = [x.detach()[keep].clone().requires_grad_() for x in leaves]
+    sub = supervised_terms(sub_leaves[:2], [sub_leaves[2]], sub_leaves[3], gt[keep], mask[keep], cfg)
+    sub["sup"].backward()
+    for key in ("sup_static", "sup_iebins", "sup_dyn", "sup"):
+        assert float(full[key]) == pytest.approx(float(sub[key]), rel=1e-6) and float(full[key]) > 0
+    for x, y in zip(leaves, sub_leaves):
+        assert torch.allclose(x.grad[keep], y.grad, atol=1e-7)
+        assert float(x.grad[1].abs().sum() + x.grad[3].abs().sum()) == 0.0
+    none = supervised_terms(leaves[:2], [leaves[2]], leaves[3], torch.zeros_like(gt), mask, cfg)
+    assert float(none["sup"]) == 0.0 and none["sup"].requires_grad
+
+
 def test_batch_plan_prior_draws_gt_items_then_mixes_real() -> None:
     gt_items = list(range(0, 40))
     plan = BatchPlan(60, 8, seed=1, start=0, stop=20, gt_items=gt_items, prior_steps=5, real_fraction=0.5)
