@@ -22,9 +22,9 @@ from dimde_infer.engine import FITS, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.motion.screen import grows
 from dimde_infer.errors import DimdeError
-from dimde_infer.camera import DEFAULT_FOV_DEG
 from dimde_infer.imaging import MOTION_FITS
-from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, parse_intrinsics, run_video
+from dimde_infer.camera import DEFAULT_FOV_DEG, read_intrinsics
+from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video
 from dimde_infer.sources import SourceOptions, open_source
 
 
@@ -126,9 +126,9 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--save", default=None, help=f"Extra outputs, comma-separated: {','.join(SAVE_KINDS)}."),
         click.option("--side-by-side", is_flag=True, help="Colour outputs show the input beside the depth."),
         click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, or a JSON file."),
-        click.option("--fov", type=click.FloatRange(5.0, 170.0), default=DEFAULT_FOV_DEG, show_default=True,
-                     help="Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
-                          "principal point at the centre)."),
+        click.option("--fov", type=click.FloatRange(5.0, 170.0), default=None,
+                     help=f"Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
+                          f"principal point at the centre).  [default: {DEFAULT_FOV_DEG:g}]"),
         click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
                      help="Net input for a frame whose aspect ratio differs from the model's: keep the aspect at "
                           "the model's pixel count (aspect), or resize to the model's size (squash)."),
@@ -156,8 +156,12 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                         fov=kw.pop("fov"))
     intrinsics = kw.pop("intrinsics")
     if intrinsics:
-        k, k_src = parse_intrinsics(intrinsics)
-        opts = dataclasses.replace(opts, intrinsics=k, intrinsics_source=k_src)
+        if opts.fov is not None:
+            raise DimdeError("--fov describes the camera when no --intrinsics are given: give one of them")
+        user = read_intrinsics(intrinsics)
+        opts = dataclasses.replace(opts, intrinsics=user.values, intrinsics_source=user.source,
+                                   intrinsics_size=user.image_size)
+    opts = dataclasses.replace(opts, fov=DEFAULT_FOV_DEG if opts.fov is None else opts.fov)
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     road_bound, grow, contact = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact")

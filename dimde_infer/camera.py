@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -102,16 +103,27 @@ def normalised(k: np.ndarray, height: int, width: int) -> list[list[float]]:
     return kn.tolist()
 
 
-def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]:
-    """`fx,fy,cx,cy` (pixels) or a JSON file -> ((fx, fy, cx, cy), description); InputError if bad.
+@dataclass(frozen=True)
+class UserIntrinsics:
+    """Intrinsics a user gave: (fx, fy, cx, cy) in pixels of an image_size (width, height) image, when the
+    JSON file states one (None: the video's own size), and where they came from."""
+
+    values: tuple[float, float, float, float]
+    source: str
+    image_size: tuple[int, int] | None = None
+
+
+def read_intrinsics(text: str) -> UserIntrinsics:
+    """`fx,fy,cx,cy` (pixels) or a JSON file -> UserIntrinsics; InputError if bad.
 
     JSON: {"fx", "fy", "cx", "cy"} or {"K": 3x3}, or Open3D's {"intrinsic_matrix": 9 values
-    column-major}; the values must be for the video's own image size ("width"/"height" keys are not
-    used to rescale them).
+    column-major}; optional "width" and "height" (pixels) name the image the values are for
+    (`for_image` then rescales them to the video's size, or refuses another aspect ratio).
     """
     path = Path(text)
     if text.lower().endswith(".json") or path.is_file():
-        return _intrinsics_from_json(path), f"file {path}"
+        vals, size = _intrinsics_from_json(path)
+        return UserIntrinsics(vals, f"file {path}", size)
     parts = text.split(",")
     try:
         vals = tuple(float(v) for v in parts)
@@ -120,7 +132,30 @@ def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]
     if len(vals) != 4:
         raise InputError(f"bad --intrinsics {text!r}: expected 4 numbers fx,fy,cx,cy (pixels)")
     _check_focal(vals, text)
-    return (vals[0], vals[1], vals[2], vals[3]), "command line"
+    return UserIntrinsics((vals[0], vals[1], vals[2], vals[3]), "command line")
+
+
+def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]:
+    """`fx,fy,cx,cy` or a JSON file -> ((fx, fy, cx, cy), description) (`read_intrinsics`, without the size)."""
+    user = read_intrinsics(text)
+    return user.values, user.source
+
+
+ASPECT_TOLERANCE = 0.01     # relative: a video of the calibrated image's aspect ratio within this is a resize of it
+
+
+def for_image(user: UserIntrinsics, hw: tuple[int, int]) -> tuple[np.ndarray, str]:
+    """K 3x3 (pixels of an image hw = (height, width)) from user intrinsics and its description: rescaled
+    when they are for another size of the same aspect ratio; InputError for another aspect ratio."""
+    k = from_params(*user.values)
+    if user.image_size is None or tuple(user.image_size) == (hw[1], hw[0]):
+        return k, user.source
+    iw, ih = user.image_size
+    if abs((iw / ih) / (hw[1] / hw[0]) - 1.0) > ASPECT_TOLERANCE:
+        raise InputError(f"--intrinsics {user.source.removeprefix('file ')}: calibrated for a {iw}x{ih} image, "
+                         f"the video is {hw[1]}x{hw[0]} (another aspect ratio: a crop or another camera; "
+                         f"give them in this video's pixels)")
+    return scale(k, (ih, iw), hw), f"{user.source} (scaled from {iw}x{ih})"
 
 
 def _check_focal(vals: tuple[float, ...], what: str) -> None:
@@ -129,8 +164,8 @@ def _check_focal(vals: tuple[float, ...], what: str) -> None:
         raise InputError(f"bad intrinsics {what}: fx, fy must be positive and all values finite")
 
 
-def _intrinsics_from_json(path: Path) -> tuple[float, float, float, float]:
-    """Read (fx, fy, cx, cy) from a JSON intrinsics file (see parse_intrinsics)."""
+def _intrinsics_from_json(path: Path) -> tuple[tuple[float, float, float, float], tuple[int, int] | None]:
+    """Read (fx, fy, cx, cy) and the optional (width, height) from a JSON intrinsics file (see read_intrinsics)."""
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -152,4 +187,17 @@ def _intrinsics_from_json(path: Path) -> tuple[float, float, float, float]:
         raise InputError(f"--intrinsics file {path}: expected fx, fy, cx, cy, K or intrinsic_matrix ({exc})") from None
     vals = tuple(float(v) for v in vals)
     _check_focal(vals, str(path))
-    return (vals[0], vals[1], vals[2], vals[3])
+    return (vals[0], vals[1], vals[2], vals[3]), _image_size(data, path)
+
+
+def _image_size(data: dict, path: Path) -> tuple[int, int] | None:
+    """(width, height) pixels from an intrinsics JSON's "width" / "height", None when it has neither."""
+    if "width" not in data and "height" not in data:
+        return None
+    try:
+        w, h = int(data["width"]), int(data["height"])
+    except (KeyError, TypeError, ValueError):
+        raise InputError(f"--intrinsics file {path}: \"width\" and \"height\" must both be whole pixel counts") from None
+    if w <= 0 or h <= 0:
+        raise InputError(f"--intrinsics file {path}: width and height must be positive, got {w}x{h}")
+    return w, h

@@ -47,6 +47,7 @@ class InferOptions:
     side_by_side: bool = False
     intrinsics: tuple[float, float, float, float] | None = None
     intrinsics_source: str | None = None
+    intrinsics_size: tuple[int, int] | None = None   # (width, height) the intrinsics are for; None: the video's
     fov: float = camera.DEFAULT_FOV_DEG   # degrees, horizontal: the assumed camera when intrinsics is None
     stride: int = 1
     max_frames: int | None = None
@@ -433,8 +434,10 @@ def resolve_intrinsics(engine: DepthEngine, source: FrameSource, opts: InferOpti
     """K (source pixels) and where it came from: the user's values, else square pixels at opts.fov."""
     h, w = source.size
     if opts.intrinsics is not None:
-        k = camera.check(camera.from_params(*opts.intrinsics), "--intrinsics")
-        return camera.check_principal_point(k, (h, w), "--intrinsics"), opts.intrinsics_source or "user"
+        user = camera.UserIntrinsics(opts.intrinsics, opts.intrinsics_source or "user", opts.intrinsics_size)
+        k, where = camera.for_image(user, (h, w))
+        k = camera.check(k, "--intrinsics")
+        return camera.check_principal_point(k, (h, w), "--intrinsics"), where
     return camera.from_fov(h, w, opts.fov), assumed_intrinsics_text(opts.fov)
 
 

@@ -105,6 +105,26 @@ def test_intrinsics_option_and_json(tiny_bundle: Path, synth_seq: Path, tmp_path
     assert res.exit_code == 0
     k = json.loads((tmp_path / "b" / "summary.json").read_text())["intrinsics"]
     assert k["K"][0] == [90.0, 0.0, 100.0] and k["K"][1] == [0.0, 91.0, 30.0] and "cam.json" in k["source"]
+    # calibrated at twice the size: rescaled (f x 0.5, c -> (c + 0.5) 0.5 - 0.5), and said so
+    cam.write_text(json.dumps({"width": 400, "height": 120, "fx": 180, "fy": 182, "cx": 199.5, "cy": 59.5}))
+    res = _cli(synth_seq / "frames", "--out", tmp_path / "c", "--bundle", tiny_bundle, "--max-frames", "1",
+               "--intrinsics", cam, "--quiet")
+    assert res.exit_code == 0
+    k = json.loads((tmp_path / "c" / "summary.json").read_text())["intrinsics"]
+    assert k["K"][0] == [90.0, 0.0, 99.5] and k["K"][1] == [0.0, 91.0, 29.5] and "scaled from 400x120" in k["source"]
+
+
+def test_intrinsics_for_another_aspect_ratio_are_refused(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    """A JSON calibrated for a 640x480 image on a 200x60 video (a crop or another camera): one line, exit 2."""
+    cam = tmp_path / "cam.json"
+    cam.write_text(json.dumps({"width": 640, "height": 480, "fx": 500, "fy": 500, "cx": 100, "cy": 30}))
+    out = tmp_path / "out"
+    res = _cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--intrinsics", cam)
+    assert_one_line_error(res, "calibrated for a 640x480 image, the video is 200x60")
+    assert not out.exists()
+    cam.write_text(json.dumps({"width": 640, "fx": 500, "fy": 500, "cx": 100, "cy": 30}))
+    assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--intrinsics", cam),
+                          "must both be whole pixel counts")
 
 
 @pytest.mark.parametrize("flags,check", [
@@ -192,6 +212,7 @@ def test_missing_and_tampered_bundle(tiny_bundle: Path, synth_seq: Path, tmp_pat
     (["--intrinsics", "1,2,3"], "expected 4 numbers"),
     (["--intrinsics", "-1,2,3,4"], "fx, fy must be positive"),
     (["--intrinsics", "missing.json"], "does not exist"),
+    (["--intrinsics", "100,100,50,30", "--fov", "60"], "give one of them"),
     (["--stride", "0"], "stride must be >= 1"),
     # --mask-gap sets the road-bounded flow-only masks' pair: refused where it would be ignored
     (["--motion-depth", "--mask-gap", "2"], "does not combine with --motion-depth"),
