@@ -13,7 +13,7 @@ import click
 from tqdm import tqdm
 
 from dimde_cli.common import COMMAND_SETTINGS, debug_option, handle_errors
-from dimde_cli.infer import quiet_ffmpeg, run_options, settings_from
+from dimde_cli.infer import run_options, settings_from
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.batch import plan_jobs, run_batch, summary_table
 from dimde_infer.errors import DimdeError
@@ -36,7 +36,6 @@ def main(inputs: tuple[str, ...], out_dir: str, ray_backend: str, workers: int, 
          debug: bool, **kw: Any) -> None:
     """Depth for every video of INPUT... (videos, frame folders, folders of videos) into OUT/<name>/,
     each exactly as `dimde-infer INPUT --out OUT/<name>` with the same options writes it."""
-    quiet_ffmpeg(debug)
     bundle, quiet = kw.pop("bundle"), kw.pop("quiet")
     cfg, opts = settings_from(kw)
     jobs = plan_jobs(inputs, out_dir)

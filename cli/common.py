@@ -14,6 +14,7 @@ This module never imports torch (the runtime CLIs import it).
 from __future__ import annotations
 
 import functools
+import os
 import sys
 from pathlib import Path
 from typing import Any, Callable, TypeVar
@@ -87,12 +88,26 @@ def run_cli(fn: Callable[[], Any], debug: bool = False) -> Any:
         sys.exit(EXIT_INTERRUPTED)
 
 
+def quiet_native_logs(debug: bool) -> None:
+    """Keep OpenCV's and FFmpeg's own complaints (a truncated video, an unreadable image) off stderr: the
+    one-line error says what matters; with --debug, or a user's own OPENCV_LOG_LEVEL, they stay."""
+    if debug:
+        return
+    os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")     # read when OpenCV opens its first capture
+    if "OPENCV_LOG_LEVEL" not in os.environ:
+        os.environ["OPENCV_LOG_LEVEL"] = "ERROR"
+        import cv2                                              # already loaded by every command's library
+        cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
+
+
 def handle_errors(fn: F) -> F:
-    """Decorator for a click callback: apply run_cli using its `debug` keyword (default False)."""
+    """Decorator for a click callback: native library logs quieted, then run_cli with its `debug` keyword
+    (default False)."""
 
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         debug = bool(kwargs.get("debug", False))
+        quiet_native_logs(debug)
         return run_cli(lambda: fn(*args, **kwargs), debug)
 
     return wrapper  # type: ignore[return-value]

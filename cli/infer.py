@@ -7,7 +7,6 @@ user errors into one line on stderr with exit code 2. Ctrl-C stops after the fra
 from __future__ import annotations
 
 import dataclasses
-import os
 import signal
 import sys
 import threading
@@ -40,24 +39,26 @@ def parse_save(text: str | None) -> tuple[str, ...]:
 
 
 @contextmanager
-def stop_on_sigint(stop: threading.Event) -> Iterator[None]:
-    """First Ctrl-C sets `stop` (finish the frame in flight); the second raises KeyboardInterrupt."""
+def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+    """The first Ctrl-C (SIGINT) or SIGTERM (a service manager's stop) sets `stop`: the run finishes the
+    frame in flight and writes its summary; a second one raises KeyboardInterrupt."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
 
     def handler(signum: int, frame: Any) -> None:
-        """SIGINT: ask the run to stop; a second one aborts."""
+        """Ask the run to stop; a second signal aborts."""
         if stop.is_set():
             raise KeyboardInterrupt
         stop.set()
         click.echo("\nstopping after the frame in flight (Ctrl-C again to abort)", err=True)
 
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         yield
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
 
 def _end_report(summary: dict[str, Any], out: str) -> str:
@@ -190,14 +191,6 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     return cfg, opts
 
 
-def quiet_ffmpeg(debug: bool) -> None:
-    """Keep FFmpeg's decoder complaints (e.g. on a truncated file) off stderr: the error line says what
-    matters. Read by OpenCV when it opens its first capture in this process."""
-    if not debug:
-        os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
-        os.environ.setdefault("OPENCV_LOG_LEVEL", "ERROR")
-
-
 @click.command("dimde-infer", **COMMAND_SETTINGS)
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
@@ -210,7 +203,6 @@ def main(input_path: str, out_dir: str, start_s: float | None, end_s: float | No
     """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image).
 
     Many inputs (or a folder of videos): dimde-batch."""
-    quiet_ffmpeg(debug)
     bundle, quiet, has_k = kw.pop("bundle"), kw["quiet"], bool(kw["intrinsics"])
     kw.pop("quiet")
     cfg, opts = settings_from(kw)
@@ -220,7 +212,7 @@ def main(input_path: str, out_dir: str, start_s: float | None, end_s: float | No
     show = not quiet and sys.stderr.isatty()
     stop = threading.Event()
     with tqdm(total=source.frame_count(), unit="frame", disable=not show, dynamic_ncols=True,
-              desc="depth", file=sys.stderr) as bar, stop_on_sigint(stop):
+              desc="depth", file=sys.stderr) as bar, stop_on_signals(stop):
         summary = run_video(source, out_dir, engine, opts, on_frame=bar.update, stop=stop)
     if not quiet:
         click.echo(_end_report(summary, out_dir), err=True)

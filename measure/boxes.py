@@ -34,24 +34,60 @@ def score_mask(mask: np.ndarray, boxes: list[dict[str, Any]], found_share: float
     return {"boxes": per, "outside_share": float(outside.mean())}
 
 
+def read_labels(path: str | Path) -> dict[int, list[dict[str, Any]]]:
+    """Box labels {source frame index: [{"box": [x0, y0, x1, y1], "main": bool}, ...]} from a JSON file
+    (module docstring); InputError with one line for a file that is not such labels."""
+    try:
+        data = json.loads(Path(path).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError) as exc:
+        raise InputError(f"{path}: cannot read box labels ({type(exc).__name__}: {exc})") from None
+    frames = data.get("frames") if isinstance(data, dict) else None
+    if not isinstance(frames, dict) or not frames:
+        raise InputError(f'{path}: box labels need {{"frames": {{"<frame index>": [{{"box": [x0, y0, x1, y1]}}, '
+                         f'...]}}}} with at least one frame')
+    out: dict[int, list[dict[str, Any]]] = {}
+    for key, boxes in frames.items():
+        if not (isinstance(key, str) and key.isdigit()) or not isinstance(boxes, list):
+            raise InputError(f"{path}: frame {key!r}: expected a frame index and a list of boxes")
+        for b in boxes:
+            box = b.get("box") if isinstance(b, dict) else None
+            ok = isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)
+            if not ok or not (box[0] < box[2] and box[1] < box[3]):
+                raise InputError(f"{path}: frame {key}: a box must be {{\"box\": [x0, y0, x1, y1]}} with "
+                                 f"x0 < x1, y0 < y1 (pixels), got {b!r}"[:200])
+        out[int(key)] = boxes
+    return dict(sorted(out.items()))
+
+
+def _mask_path(run_dir: Path, idx: int, labels_path: str | Path) -> Path:
+    """The run's mask PNG of source frame idx; InputError when the run has no masks or not that frame."""
+    folder = run_dir / "mask"
+    if not folder.is_dir():
+        raise InputError(f"{run_dir}: no mask/ folder (run dimde-infer with --save mask)")
+    path = folder / f"{idx:06d}.png"
+    if not path.is_file():
+        have = sorted(p.name for p in folder.glob("[0-9]*.png"))
+        span = f"{len(have)} mask frames ({have[0][:-4]}..{have[-1][:-4]})" if have else "no mask frames"
+        raise InputError(f"{run_dir}: {span}, the labels {labels_path} need frame {idx} (labels for another "
+                         f"video, or a run with --start / --stride / --max-frames?)")
+    return path
+
+
 def score_run(run_dir: str | Path, labels_path: str | Path) -> dict[str, Any]:
     """Every labelled frame of a run folder with --save mask: found rates (all boxes, main boxes) and the
     mean mask share outside the boxes."""
-    try:
-        labels = json.loads(Path(labels_path).read_text())["frames"]
-    except (OSError, ValueError, KeyError) as exc:
-        raise InputError(f"{labels_path}: cannot read box labels ({exc})") from None
+    labels = read_labels(labels_path)
     frames = {}
-    for idx, boxes in sorted(labels.items(), key=lambda kv: int(kv[0])):
-        path = Path(run_dir) / "mask" / f"{int(idx):06d}.png"
+    for idx, boxes in labels.items():
+        path = _mask_path(Path(run_dir), idx, labels_path)
         mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if mask is None:
-            raise InputError(f"{path}: no mask (run dimde-infer with --save mask)")
-        frames[idx] = score_mask(mask, boxes)
+            raise InputError(f"{path}: cannot read the mask PNG")
+        frames[str(idx)] = score_mask(mask, boxes)
     allb = [b for f in frames.values() for b in f["boxes"]]
     main = [b for b in allb if b["main"]]
     rate = (lambda bs: sum(b["found"] for b in bs) / len(bs) if bs else float("nan"))
     return {"run": str(run_dir), "labels": str(labels_path), "frames": len(frames), "boxes": len(allb),
             "found_rate": rate(allb), "main_found_rate": rate(main),
-            "outside_share": float(np.mean([f["outside_share"] for f in frames.values()])) if frames else float("nan"),
+            "outside_share": float(np.mean([f["outside_share"] for f in frames.values()])),
             "found_share": FOUND_SHARE, "per_frame": frames}

@@ -324,6 +324,21 @@ def test_broken_stream_writes_good_frames(tiny_bundle: Path, synth_seq: Path, tm
     assert len(_jsonl(out / "frames.jsonl")) == good and _temp_leftovers(out) == []
 
 
+@pytest.mark.parametrize("command", ["bench", "train"])
+def test_undecodable_input_is_one_line_in_a_real_process(tmp_path: Path, command: str) -> None:
+    """FFmpeg's and OpenCV's own lines stay off stderr for every command, not only dimde-infer."""
+    if command == "train":
+        pytest.importorskip("torch")
+    bad = tmp_path / "notes.mp4"
+    bad.write_text("not a video")
+    args = ["--input", str(bad), "--frames", "1"] if command == "bench" else \
+        ["--data", str(bad), "--out", str(tmp_path / "run"), "--steps", "1"]
+    proc = subprocess.run([sys.executable, "-m", f"dimde_cli.{command}", *args], capture_output=True, text=True,
+                          timeout=120)
+    res = type("R", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})
+    assert_one_line_error(res, "not a video or image that OpenCV/FFmpeg can decode")
+
+
 class _NanOnce:
     """Static-net stand-in returning NaN depth for the call number `bad_call` (0-based)."""
 
@@ -350,7 +365,9 @@ def test_nan_frame_is_flagged_and_run_goes_on(tiny_bundle: Path, synth_seq: Path
     assert (bad == 0).all() and (good > 0).all()
 
 
-def test_interrupt_stops_after_frame_in_flight(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_interrupt_stops_after_frame_in_flight(tiny_bundle: Path, synth_seq: Path, tmp_path: Path, sig: int) -> None:
+    """Ctrl-C or a service manager's SIGTERM: the frame in flight is finished, the summary written."""
     frames = tmp_path / "long"
     frames.mkdir()
     src = sorted((synth_seq / "frames").iterdir())
@@ -363,7 +380,7 @@ def test_interrupt_stops_after_frame_in_flight(tiny_bundle: Path, synth_seq: Pat
     deadline = time.time() + 60
     while time.time() < deadline and len(list((out / "depth").glob("*.png"))) < 3:
         time.sleep(0.05)
-    proc.send_signal(signal.SIGINT)
+    proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 130, err
     assert "Traceback" not in err

@@ -277,6 +277,41 @@ def test_box_scores_count_found_cars_and_false_area(tmp_path: Path) -> None:
     assert res["outside_share"] == pytest.approx(20 / 20000)
 
 
+@pytest.mark.parametrize("text,needle", [
+    ("null", "with at least one frame"), ("[]", "with at least one frame"), ('{"frames": {}}', "at least one frame"),
+    ('{"format": "x", "frames": "nope"}', "with at least one frame"), ('[{"frame": "x"}]', "at least one frame"),
+    ('{"frames": {"0": [[1, 2]]}}', "a box must be"), ('{"frames": {"x": []}}', "expected a frame index"),
+    ('{"frames": {"0": [{"box": [5, 0, 1, 4]}]}}', "x0 < x1"), ("{oops", "cannot read box labels"),
+])
+def test_malformed_box_labels_are_one_line_errors(tmp_path: Path, text: str, needle: str) -> None:
+    from dimde_measure.boxes import score_run
+    labels = tmp_path / "labels.json"
+    labels.write_text(text)
+    (tmp_path / "run" / "mask").mkdir(parents=True)
+    with pytest.raises(InputError, match=needle) as err:
+        score_run(tmp_path / "run", labels)
+    assert "\n" not in str(err.value)
+
+
+def test_box_labels_for_frames_the_run_lacks_say_so(tmp_path: Path) -> None:
+    """A run without mask/ and a run whose masks stop before a labelled frame get errors that say which."""
+    from dimde_measure.boxes import score_run
+    labels = tmp_path / "labels.json"
+    labels.write_text('{"frames": {"0": [{"box": [0, 0, 4, 4]}], "80": [{"box": [0, 0, 4, 4], "main": true}]}}')
+    with pytest.raises(InputError, match="no mask/ folder"):
+        score_run(tmp_path / "run", labels)
+    (tmp_path / "run" / "mask").mkdir(parents=True)
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "run" / "mask" / f"{i:06d}.png"), np.zeros((8, 8), np.uint8))
+    with pytest.raises(InputError, match=r"3 mask frames \(000000..000002\), the labels .* need frame 80"):
+        score_run(tmp_path / "run", labels)
+    mask = np.zeros((8, 8), np.uint8)
+    mask[0:4, 0:4] = 7
+    cv2.imwrite(str(tmp_path / "run" / "mask" / "000080.png"), mask)
+    res = score_run(tmp_path / "run", labels)
+    assert res["frames"] == 2 and res["boxes"] == 2 and res["main_found_rate"] == 1.0 and res["found_rate"] == 0.5
+
+
 def test_shipped_box_labels_are_well_formed() -> None:
     import json as _json
     labels = _json.loads((Path(__file__).parent / "data" / "udacity_solidWhiteRight_boxes.json").read_text())
