@@ -216,6 +216,8 @@ def main(input_path: str, out_dir: str, start_s: float | None, end_s: float | No
         summary = run_video(source, out_dir, engine, opts, on_frame=bar.update, stop=stop)
     if not quiet:
         click.echo(_end_report(summary, out_dir), err=True)
+        if (summary.get("ground") or {}).get("warning"):
+            click.echo(f"road plane: {summary['ground']['warning']}", err=True)
         if not has_k:
             click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
     if summary["status"] == "interrupted":
