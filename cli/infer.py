@@ -23,8 +23,8 @@ from dimde_infer.motion.screen import grows
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import MOTION_FITS
 from dimde_infer.camera import DEFAULT_FOV_DEG, read_intrinsics
-from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video
-from dimde_infer.sources import SourceOptions, open_source
+from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video, source_options
+from dimde_infer.sources import open_source
 
 
 def parse_save(text: str | None) -> tuple[str, ...]:
@@ -144,6 +144,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--resume", is_flag=True, help="Skip frames whose outputs are all complete."),
         click.option("--overwrite", is_flag=True, help="Replace an earlier run in --out."),
         click.option("--quiet", is_flag=True, help="No progress bar and no end report."),
+        click.option("--start", "start_s", type=float, default=None, help="Begin at this time of the video, seconds."),
+        click.option("--end", "end_s", type=float, default=None, help="Stop before this time of the video, seconds."),
     ]
     for o in reversed(opts):
         fn = o(fn)
@@ -154,7 +156,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     """EngineConfig and InferOptions from the `run_options` values (consumed from kw)."""
     opts = InferOptions(save=parse_save(kw.pop("save")), side_by_side=kw.pop("side_by_side"), stride=kw.pop("stride"),
                         max_frames=kw.pop("max_frames"), resume=kw.pop("resume"), overwrite=kw.pop("overwrite"),
-                        fov=kw.pop("fov"))
+                        fov=kw.pop("fov"), start_s=kw.pop("start_s"), end_s=kw.pop("end_s"))
     intrinsics = kw.pop("intrinsics")
     if intrinsics:
         if opts.fov is not None:
@@ -195,19 +197,16 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
 @run_options
-@click.option("--start", "start_s", type=float, default=None, help="Begin at this time of the video, seconds.")
-@click.option("--end", "end_s", type=float, default=None, help="Stop before this time of the video, seconds.")
 @debug_option
 @handle_errors
-def main(input_path: str, out_dir: str, start_s: float | None, end_s: float | None, debug: bool, **kw: Any) -> None:
+def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
     """Write a depth map (16-bit PNG, depth x 256) for every frame of INPUT (video, image folder or image).
 
     Many inputs (or a folder of videos): dimde-batch."""
     bundle, quiet, has_k = kw.pop("bundle"), kw["quiet"], bool(kw["intrinsics"])
     kw.pop("quiet")
     cfg, opts = settings_from(kw)
-    source = open_source(input_path, SourceOptions(stride=opts.stride, max_frames=opts.max_frames, start_s=start_s,
-                                                   end_s=end_s))
+    source = open_source(input_path, source_options(opts))
     engine = DepthEngine(bundle, cfg)
     show = not quiet and sys.stderr.isatty()
     stop = threading.Event()

@@ -56,6 +56,13 @@ class InferOptions:
     queue_size: int = 4
     ply_step: int = 1
     video_fps: float | None = None
+    start_s: float | None = None          # seconds into the video where the run begins (None: its start)
+    end_s: float | None = None            # seconds where it stops (None: the end)
+
+
+def source_options(opts: InferOptions) -> SourceOptions:
+    """Which source frames a run reads (stride, max frames, start / end seconds)."""
+    return SourceOptions(stride=opts.stride, max_frames=opts.max_frames, start_s=opts.start_s, end_s=opts.end_s)
 
 
 # ---------------------------------------------------------------------------------- statistics
@@ -457,7 +464,7 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
     if opts.resume and opts.overwrite:
         raise DimdeError("--resume and --overwrite exclude each other")
     if isinstance(source, (str, Path)):
-        source = open_source(source, SourceOptions(stride=opts.stride, max_frames=opts.max_frames))
+        source = open_source(source, source_options(opts))
     out_dir = Path(out_dir)
     K, k_source = resolve_intrinsics(engine, source, opts)
     run = _run_record(source, engine, opts, K, k_source)

@@ -74,3 +74,17 @@ def test_batch_is_byte_identical_to_infer_and_reports_failures(videos: Path, tin
         rows3 = json.loads((out / "batch.json").read_text())["videos"]
         assert [r["status"] for r in rows3] == ["failed", "failed"]
         assert "persist.enabled: True in the folder, False now" in rows3[0]["error"]
+
+
+def test_batch_takes_start_and_end_as_dimde_infer_does(videos: Path, tiny_bundle: Path, tmp_path: Path) -> None:
+    """--start / --end are run options of both commands: the same frames, the same bytes."""
+    video = videos / "c.mp4"
+    times = ["--start", "0.1", "--end", "0.4"]
+    common = ["--bundle", str(tiny_bundle), "--threads", "1", "--quiet", *times]
+    assert CliRunner().invoke(batch_main, [str(video), "--out", str(tmp_path / "b"), "--ray", "none",
+                                           "--workers", "1", *common], catch_exceptions=False).exit_code == 0
+    assert CliRunner().invoke(infer_main, [str(video), "--out", str(tmp_path / "i"), *common],
+                              catch_exceptions=False).exit_code == 0
+    ref = _depths(tmp_path / "i")
+    assert 0 < len(ref) < 6 and "000000.png" not in ref
+    assert _depths(tmp_path / "b" / "c") == ref
