@@ -79,18 +79,23 @@ def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(image[:, :, :3])
 
 
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
 def read_image(path: Path) -> np.ndarray | None:
     """Decode one image file to BGR uint8 [H, W, 3]; None if cv2 cannot decode it."""
     data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
     if data is None or data.size == 0:
         return None
+    if data[:8].tobytes() == PNG_SIGNATURE and b"IEND" not in data[-12:].tobytes():
+        return None      # a truncated PNG (no closing IEND chunk): libpng would print its complaint on stderr
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     return None if image is None else to_bgr_uint8(image)
 
 
 def _png_size(head: bytes) -> tuple[int, int] | None:
     """(height, width) from a PNG header, or None."""
-    if len(head) >= 24 and head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR":
+    if len(head) >= 24 and head[:8] == PNG_SIGNATURE and head[12:16] == b"IHDR":
         width, height = struct.unpack(">II", head[16:24])
         return height, width
     return None

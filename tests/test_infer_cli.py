@@ -325,6 +325,25 @@ def test_broken_stream_writes_good_frames(tiny_bundle: Path, synth_seq: Path, tm
     assert len(_jsonl(out / "frames.jsonl")) == good and _temp_leftovers(out) == []
 
 
+def test_truncated_png_in_a_folder_is_one_line_in_a_real_process(tiny_bundle: Path, synth_seq: Path,
+                                                                  tmp_path: Path) -> None:
+    """A PNG cut short (no IEND chunk) ends the run at that frame with one error line: libpng's own
+    complaint never reaches stderr, the good frames before it are written."""
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    src = sorted((synth_seq / "frames").iterdir())
+    for k in range(4):
+        shutil.copy(src[k], frames / f"{k:06d}.png")
+    data = (frames / "000002.png").read_bytes()
+    (frames / "000002.png").write_bytes(data[: len(data) // 2])
+    out = tmp_path / "out"
+    proc = subprocess.run([sys.executable, "-m", "dimde_cli.infer", str(frames), "--out", str(out),
+                           "--bundle", str(tiny_bundle), "--threads", "1"], capture_output=True, text=True, timeout=120)
+    res = type("R", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})
+    assert_one_line_error(res, "000002.png: cannot decode image (source frame 2)")
+    assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.png", "000001.png"]
+
+
 @pytest.mark.parametrize("command", ["bench", "train"])
 def test_undecodable_input_is_one_line_in_a_real_process(tmp_path: Path, command: str) -> None:
     """FFmpeg's and OpenCV's own lines stay off stderr for every command, not only dimde-infer."""
