@@ -96,7 +96,10 @@ def quiet_native_logs(debug: bool) -> None:
     os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")     # read when OpenCV opens its first capture
     if "OPENCV_LOG_LEVEL" not in os.environ:
         os.environ["OPENCV_LOG_LEVEL"] = "ERROR"
-        import cv2                                              # already loaded by every command's library
+        try:
+            import cv2                                          # already loaded by every command's library
+        except ImportError:                                     # the command's own import says what is missing
+            return
         cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_ERROR)
 
 
@@ -107,8 +110,13 @@ def handle_errors(fn: F) -> F:
     @functools.wraps(fn)
     def wrapper(*args: Any, **kwargs: Any) -> Any:
         debug = bool(kwargs.get("debug", False))
-        quiet_native_logs(debug)
-        return run_cli(lambda: fn(*args, **kwargs), debug)
+
+        def body() -> Any:
+            """The command, with native logs quieted first."""
+            quiet_native_logs(debug)
+            return fn(*args, **kwargs)
+
+        return run_cli(body, debug)
 
     return wrapper  # type: ignore[return-value]
 

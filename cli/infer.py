@@ -23,8 +23,8 @@ from dimde_infer.motion.screen import grows
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import MOTION_FITS
 from dimde_infer.camera import DEFAULT_FOV_DEG, read_intrinsics
-from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video, source_options
-from dimde_infer.sources import open_source
+from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video
+from dimde_infer.sources import SourceOptions, open_source
 
 
 def parse_save(text: str | None) -> tuple[str, ...]:
@@ -39,23 +39,27 @@ def parse_save(text: str | None) -> tuple[str, ...]:
 
 
 @contextmanager
-def stop_on_signals(stop: threading.Event) -> Iterator[None]:
+def stop_on_signals(stop: threading.Event) -> Iterator[list[int]]:
     """The first Ctrl-C (SIGINT) or SIGTERM (a service manager's stop) sets `stop`: the run finishes the
-    frame in flight and writes its summary; a second one raises KeyboardInterrupt."""
+    frame in flight and writes its summary; a second one raises KeyboardInterrupt. Yields the list the
+    signals received are appended to (the exit status is 128 + the first)."""
+    caught: list[int] = []
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield caught
         return
 
     def handler(signum: int, frame: Any) -> None:
         """Ask the run to stop; a second signal aborts."""
         if stop.is_set():
             raise KeyboardInterrupt
+        caught.append(signum)
         stop.set()
-        click.echo("\nstopping after the frame in flight (Ctrl-C again to abort)", err=True)
+        again = "Ctrl-C again" if signum == signal.SIGINT else f"{signal.Signals(signum).name} again"
+        click.echo(f"\nstopping after the frame in flight ({again} to abort)", err=True)
 
     previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield caught
     finally:
         for sig, old in previous.items():
             signal.signal(sig, old)
@@ -154,17 +158,15 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
 
 def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     """EngineConfig and InferOptions from the `run_options` values (consumed from kw)."""
-    opts = InferOptions(save=parse_save(kw.pop("save")), side_by_side=kw.pop("side_by_side"), stride=kw.pop("stride"),
-                        max_frames=kw.pop("max_frames"), resume=kw.pop("resume"), overwrite=kw.pop("overwrite"),
-                        fov=kw.pop("fov"), start_s=kw.pop("start_s"), end_s=kw.pop("end_s"))
-    intrinsics = kw.pop("intrinsics")
-    if intrinsics:
-        if opts.fov is not None:
-            raise DimdeError("--fov describes the camera when no --intrinsics are given: give one of them")
-        user = read_intrinsics(intrinsics)
-        opts = dataclasses.replace(opts, intrinsics=user.values, intrinsics_source=user.source,
-                                   intrinsics_size=user.image_size)
-    opts = dataclasses.replace(opts, fov=DEFAULT_FOV_DEG if opts.fov is None else opts.fov)
+    source = SourceOptions(stride=kw.pop("stride"), max_frames=kw.pop("max_frames"), start_s=kw.pop("start_s"),
+                           end_s=kw.pop("end_s"))
+    intrinsics, fov = kw.pop("intrinsics"), kw.pop("fov")
+    if intrinsics and fov is not None:
+        raise DimdeError("--fov describes the camera when no --intrinsics are given: give one of them")
+    opts = InferOptions(save=parse_save(kw.pop("save")), side_by_side=kw.pop("side_by_side"), source=source,
+                        resume=kw.pop("resume"), overwrite=kw.pop("overwrite"),
+                        intrinsics=read_intrinsics(intrinsics) if intrinsics else None,
+                        fov=DEFAULT_FOV_DEG if fov is None else fov)
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     road_bound, grow, contact = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact")
@@ -206,12 +208,12 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
     bundle, quiet, has_k = kw.pop("bundle"), kw["quiet"], bool(kw["intrinsics"])
     kw.pop("quiet")
     cfg, opts = settings_from(kw)
-    source = open_source(input_path, source_options(opts))
+    source = open_source(input_path, opts.source)
     engine = DepthEngine(bundle, cfg)
     show = not quiet and sys.stderr.isatty()
     stop = threading.Event()
     with tqdm(total=source.frame_count(), unit="frame", disable=not show, dynamic_ncols=True,
-              desc="depth", file=sys.stderr) as bar, stop_on_signals(stop):
+              desc="depth", file=sys.stderr) as bar, stop_on_signals(stop) as caught:
         summary = run_video(source, out_dir, engine, opts, on_frame=bar.update, stop=stop)
     if not quiet:
         click.echo(_end_report(summary, out_dir), err=True)
@@ -220,7 +222,7 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
         if not has_k:
             click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
     if summary["status"] == "interrupted":
-        sys.exit(EXIT_INTERRUPTED)
+        sys.exit(128 + caught[0] if caught else EXIT_INTERRUPTED)   # 130 after Ctrl-C, 143 after SIGTERM
 
 
 if __name__ == "__main__":

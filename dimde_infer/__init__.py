@@ -19,6 +19,7 @@ _EXPORTS = {
     "DepthEngine": "engine", "EngineConfig": "engine", "FrameResult": "engine", "ObjectInfo": "objects",
     "BundleError": "errors", "DimdeError": "errors", "InputError": "errors",
     "InferOptions": "pipeline", "parse_intrinsics": "pipeline", "run_video": "pipeline",
+    "UserIntrinsics": "camera", "read_intrinsics": "camera",
     "Frame": "sources", "SourceOptions": "sources", "StreamBrokenError": "sources", "open_source": "sources",
 }
 

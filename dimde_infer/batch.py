@@ -84,14 +84,14 @@ class VideoWorker:
     def run(self, job: BatchJob) -> dict[str, Any]:
         """One video into job.out_dir; a row for the summary table (failures reported, not raised)."""
         from .engine import DepthEngine
-        from .pipeline import run_video, source_options
+        from .pipeline import run_video
         from .sources import open_source
 
         row: dict[str, Any] = {"name": job.name, "input": job.input, "out": job.out_dir, "pid": os.getpid()}
         try:
             if self._engine is None:
                 self._engine = DepthEngine(self.bundle, self.engine_cfg)
-            source = open_source(job.input, source_options(self.opts))
+            source = open_source(job.input, self.opts.source)
             opts = self.opts
             if opts.resume and not (Path(job.out_dir) / "run.json").is_file():
                 opts = dataclasses.replace(opts, resume=False)   # never started: a fresh run

@@ -11,6 +11,7 @@ import json
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -136,22 +137,27 @@ def read_intrinsics(text: str) -> UserIntrinsics:
 
 
 def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]:
-    """`fx,fy,cx,cy` or a JSON file -> ((fx, fy, cx, cy), description) (`read_intrinsics`, without the size)."""
+    """`fx,fy,cx,cy` or a JSON file -> ((fx, fy, cx, cy), description), the values as given: a JSON's
+    width / height are not applied here (`read_intrinsics` + `for_image` rescale or refuse by them)."""
     user = read_intrinsics(text)
     return user.values, user.source
 
 
-ASPECT_TOLERANCE = 0.01     # relative: a video of the calibrated image's aspect ratio within this is a resize of it
+RESIZE_ROUNDING_PX = 1.0    # a resize of the calibrated image: both sides one scale's image, within this (px)
 
 
 def for_image(user: UserIntrinsics, hw: tuple[int, int]) -> tuple[np.ndarray, str]:
     """K 3x3 (pixels of an image hw = (height, width)) from user intrinsics and its description: rescaled
-    when they are for another size of the same aspect ratio; InputError for another aspect ratio."""
+    when the video is a resize of the image they are for (each side the other's scale, up to rounding);
+    InputError otherwise (another aspect ratio: a crop, padding or another camera)."""
     k = from_params(*user.values)
     if user.image_size is None or tuple(user.image_size) == (hw[1], hw[0]):
         return k, user.source
     iw, ih = user.image_size
-    if abs((iw / ih) / (hw[1] / hw[0]) - 1.0) > ASPECT_TOLERANCE:
+    h, w = hw
+    # one scale must give both sides up to rounding: the scales each side allows overlap
+    r = RESIZE_ROUNDING_PX
+    if max((w - r) / iw, (h - r) / ih) > min((w + r) / iw, (h + r) / ih):
         raise InputError(f"--intrinsics {user.source.removeprefix('file ')}: calibrated for a {iw}x{ih} image, "
                          f"the video is {hw[1]}x{hw[0]} (another aspect ratio: a crop or another camera; "
                          f"give them in this video's pixels)")
@@ -192,12 +198,16 @@ def _intrinsics_from_json(path: Path) -> tuple[tuple[float, float, float, float]
 
 def _image_size(data: dict, path: Path) -> tuple[int, int] | None:
     """(width, height) pixels from an intrinsics JSON's "width" / "height", None when it has neither."""
-    if "width" not in data and "height" not in data:
+    w, h = data.get("width"), data.get("height")
+    if w is None and h is None:
         return None
-    try:
-        w, h = int(data["width"]), int(data["height"])
-    except (KeyError, TypeError, ValueError):
-        raise InputError(f"--intrinsics file {path}: \"width\" and \"height\" must both be whole pixel counts") from None
-    if w <= 0 or h <= 0:
-        raise InputError(f"--intrinsics file {path}: width and height must be positive, got {w}x{h}")
-    return w, h
+
+    def whole(v: Any) -> bool:
+        """A positive whole pixel count (an int or an integral float, not a bool)."""
+        return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v > 0 \
+            and float(v).is_integer()
+
+    if not (whole(w) and whole(h)):
+        raise InputError(f"--intrinsics file {path}: \"width\" and \"height\" must both be positive whole pixel "
+                         f"counts, got {w!r} x {h!r}")
+    return int(w), int(h)

@@ -41,28 +41,19 @@ RUN_FORMAT = "dimde-run/1"
 
 @dataclass(frozen=True)
 class InferOptions:
-    """What to write and which frames to read. intrinsics: (fx, fy, cx, cy) in source pixels, or None."""
+    """What to write, which frames to read (`source`) and the camera: the user's intrinsics, or square
+    pixels at `fov` degrees of horizontal field of view."""
 
     save: tuple[str, ...] = ()
     side_by_side: bool = False
-    intrinsics: tuple[float, float, float, float] | None = None
-    intrinsics_source: str | None = None
-    intrinsics_size: tuple[int, int] | None = None   # (width, height) the intrinsics are for; None: the video's
+    intrinsics: camera.UserIntrinsics | None = None
     fov: float = camera.DEFAULT_FOV_DEG   # degrees, horizontal: the assumed camera when intrinsics is None
-    stride: int = 1
-    max_frames: int | None = None
+    source: SourceOptions = field(default_factory=SourceOptions)   # stride, max frames, start / end seconds
     resume: bool = False
     overwrite: bool = False
     queue_size: int = 4
     ply_step: int = 1
     video_fps: float | None = None
-    start_s: float | None = None          # seconds into the video where the run begins (None: its start)
-    end_s: float | None = None            # seconds where it stops (None: the end)
-
-
-def source_options(opts: InferOptions) -> SourceOptions:
-    """Which source frames a run reads (stride, max frames, start / end seconds)."""
-    return SourceOptions(stride=opts.stride, max_frames=opts.max_frames, start_s=opts.start_s, end_s=opts.end_s)
 
 
 # ---------------------------------------------------------------------------------- statistics
@@ -366,7 +357,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "dynamic_crop": cfg.dynamic_crop, "fit": cfg.fit,
                        "net_size": list(_net_hw(engine, tuple(source.size)))},
             "intrinsics": {"K": K.tolist(), "source": k_source},
-            "stride": opts.stride, "first_frame": first_frame(source),
+            "stride": opts.source.stride, "first_frame": first_frame(source),
             "save": list(opts.save), "side_by_side": opts.side_by_side,
             "colour_range": None}
 
@@ -441,8 +432,7 @@ def resolve_intrinsics(engine: DepthEngine, source: FrameSource, opts: InferOpti
     """K (source pixels) and where it came from: the user's values, else square pixels at opts.fov."""
     h, w = source.size
     if opts.intrinsics is not None:
-        user = camera.UserIntrinsics(opts.intrinsics, opts.intrinsics_source or "user", opts.intrinsics_size)
-        k, where = camera.for_image(user, (h, w))
+        k, where = camera.for_image(opts.intrinsics, (h, w))
         k = camera.check(k, "--intrinsics")
         return camera.check_principal_point(k, (h, w), "--intrinsics"), where
     return camera.from_fov(h, w, opts.fov), assumed_intrinsics_text(opts.fov)
@@ -464,7 +454,7 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
     if opts.resume and opts.overwrite:
         raise DimdeError("--resume and --overwrite exclude each other")
     if isinstance(source, (str, Path)):
-        source = open_source(source, source_options(opts))
+        source = open_source(source, opts.source)
     out_dir = Path(out_dir)
     K, k_source = resolve_intrinsics(engine, source, opts)
     run = _run_record(source, engine, opts, K, k_source)
@@ -524,7 +514,7 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
     failures: list[BaseException] = []
     decoder = threading.Thread(target=_decode_worker, args=(source, q_in, decode_stop), daemon=True,
                                name="dimde-decode")
-    replay = _replay_frames(done, engine.history_frames, state.opts.stride)
+    replay = _replay_frames(done, engine.history_frames, state.opts.source.stride)
     preparing = threading.Thread(target=_prepare_worker,
                                  args=(q_in, engine, K, done - replay, q_mid, decode_stop, failures), daemon=True,
                                  name="dimde-prepare")
@@ -638,8 +628,8 @@ def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Q
             state.skipped += 1
             _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
             continue
-        if frame.index not in state.resumed and frame.index - state.opts.stride in state.resumed:
-            previous = _clip_record(state.resumed, frame.index, state.opts.stride)
+        if frame.index not in state.resumed and frame.index - state.opts.source.stride in state.resumed:
+            previous = _clip_record(state.resumed, frame.index, state.opts.source.stride)
             if previous is not None:         # the first frame after complete ones: the scale it had
                 engine.restore_clip(previous)
         result = engine.infer(prepared)
@@ -665,8 +655,9 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
         "bundle": run["bundle"], "provider": engine.providers,
         "engine": {**run["engine"], "threads": engine.cfg.threads},
         "intrinsics": run["intrinsics"],
-        "options": {"save": list(state.opts.save), "stride": state.opts.stride,
-                    "max_frames": state.opts.max_frames, "resume": state.opts.resume,
+        "options": {"save": list(state.opts.save), "stride": state.opts.source.stride,
+                    "max_frames": state.opts.source.max_frames, "start_s": state.opts.source.start_s,
+                    "end_s": state.opts.source.end_s, "resume": state.opts.resume,
                     "side_by_side": state.opts.side_by_side},
         "frames": {"written": state.written, "skipped_complete": state.skipped,
                    "complete_total": state.written + state.skipped, "flagged_nonfinite": state.flagged,

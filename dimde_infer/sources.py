@@ -80,6 +80,7 @@ def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
 
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+PNG_END = b"IEND\xaeB`\x82"          # the IEND chunk's type and its CRC (it has no data, so the CRC is fixed)
 
 
 def read_image(path: Path) -> np.ndarray | None:
@@ -87,8 +88,8 @@ def read_image(path: Path) -> np.ndarray | None:
     data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
     if data is None or data.size == 0:
         return None
-    if data[:8].tobytes() == PNG_SIGNATURE and b"IEND" not in data[-12:].tobytes():
-        return None      # a truncated PNG (no closing IEND chunk): libpng would print its complaint on stderr
+    if data[:8].tobytes() == PNG_SIGNATURE and PNG_END not in data.tobytes():
+        return None      # a truncated PNG (no IEND chunk): libpng would print its complaint on stderr
     image = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     return None if image is None else to_bgr_uint8(image)
 

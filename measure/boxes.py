@@ -8,6 +8,7 @@ source pixels; masks: a dimde-infer run's `mask/NNNNNN.png` (nonzero = moving).
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -34,9 +35,9 @@ def score_mask(mask: np.ndarray, boxes: list[dict[str, Any]], found_share: float
     return {"boxes": per, "outside_share": float(outside.mean())}
 
 
-def read_labels(path: str | Path) -> dict[int, list[dict[str, Any]]]:
-    """Box labels {source frame index: [{"box": [x0, y0, x1, y1], "main": bool}, ...]} from a JSON file
-    (module docstring); InputError with one line for a file that is not such labels."""
+def read_labels(path: str | Path) -> dict[str, list[dict[str, Any]]]:
+    """Box labels {frame key (the file's own decimal source frame index): [{"box": [x0, y0, x1, y1], "main":
+    bool}, ...]} from a JSON file (module docstring), in frame order; a one-line InputError otherwise."""
     try:
         data = json.loads(Path(path).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, ValueError) as exc:
@@ -45,18 +46,19 @@ def read_labels(path: str | Path) -> dict[int, list[dict[str, Any]]]:
     if not isinstance(frames, dict) or not frames:
         raise InputError(f'{path}: box labels need {{"frames": {{"<frame index>": [{{"box": [x0, y0, x1, y1]}}, '
                          f'...]}}}} with at least one frame')
-    out: dict[int, list[dict[str, Any]]] = {}
+    out: dict[str, list[dict[str, Any]]] = {}
     for key, boxes in frames.items():
-        if not (isinstance(key, str) and key.isdigit()) or not isinstance(boxes, list):
+        if not (isinstance(key, str) and key.isascii() and key.isdecimal()) or not isinstance(boxes, list):
             raise InputError(f"{path}: frame {key!r}: expected a frame index and a list of boxes")
         for b in boxes:
             box = b.get("box") if isinstance(b, dict) else None
-            ok = isinstance(box, list) and len(box) == 4 and all(isinstance(v, (int, float)) for v in box)
+            ok = isinstance(box, list) and len(box) == 4 and all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) and v >= 0 for v in box)
             if not ok or not (box[0] < box[2] and box[1] < box[3]):
                 raise InputError(f"{path}: frame {key}: a box must be {{\"box\": [x0, y0, x1, y1]}} with "
-                                 f"x0 < x1, y0 < y1 (pixels), got {b!r}"[:200])
-        out[int(key)] = boxes
-    return dict(sorted(out.items()))
+                                 f"0 <= x0 < x1, 0 <= y0 < y1 (pixels), got {b!r}"[:200])
+        out[key] = boxes
+    return dict(sorted(out.items(), key=lambda kv: int(kv[0])))
 
 
 def _mask_path(run_dir: Path, idx: int, labels_path: str | Path) -> Path:
@@ -78,12 +80,16 @@ def score_run(run_dir: str | Path, labels_path: str | Path) -> dict[str, Any]:
     mean mask share outside the boxes."""
     labels = read_labels(labels_path)
     frames = {}
-    for idx, boxes in labels.items():
-        path = _mask_path(Path(run_dir), idx, labels_path)
+    for key, boxes in labels.items():
+        path = _mask_path(Path(run_dir), int(key), labels_path)
         mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if mask is None:
             raise InputError(f"{path}: cannot read the mask PNG")
-        frames[str(idx)] = score_mask(mask, boxes)
+        h, w = mask.shape[:2]
+        if any(b["box"][2] > w or b["box"][3] > h for b in boxes):
+            raise InputError(f"{labels_path}: frame {key} has a box beyond the run's {w}x{h} masks (labels in "
+                             f"another video's pixels?)")
+        frames[key] = score_mask(mask, boxes)
     allb = [b for f in frames.values() for b in f["boxes"]]
     main = [b for b in allb if b["main"]]
     rate = (lambda bs: sum(b["found"] for b in bs) / len(bs) if bs else float("nan"))

@@ -427,8 +427,8 @@ def _option_hint(diff: str) -> str:
 
 def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: torch.optim.Optimizer,
              model_cfg: ModelConfig, train_cfg: TrainConfig) -> int:
-    """Load weights, optimiser and RNG from a checkpoint into a run; returns its step. A checkpoint
-    trained with other settings is refused (a resumed run must continue the same recipe)."""
+    """Load weights, optimiser (with its saved flags: a checkpoint from before fused Adam resumes unfused)
+    and RNG from a checkpoint into a run; returns its step. One trained with other settings is refused."""
     if ModelConfig.from_dict(ckpt["config"]) != model_cfg:
         raise DimdeError("checkpoint's model config differs from this run's; resume with the same settings")
     diff = recipe_difference(ckpt.get("train_config") or {}, train_cfg.to_dict())

@@ -97,3 +97,8 @@ def assert_one_line_error(result: Any, *needles: str) -> None:
     assert "Traceback" not in result.stderr + result.stdout
     for n in needles:
         assert n in lines[0], lines[0]
+
+
+def proc_result(proc: Any) -> Any:
+    """A finished subprocess.run as the (exit_code, stderr, stdout) object assert_one_line_error takes."""
+    return type("ProcResult", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})

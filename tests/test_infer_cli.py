@@ -21,7 +21,7 @@ from dimde_cli.infer import main
 from dimde_infer import DepthEngine, EngineConfig, InferOptions, run_video
 from dimde_infer.ground import GroundConfig
 
-from conftest import assert_one_line_error
+from conftest import assert_one_line_error, proc_result
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
@@ -123,9 +123,22 @@ def test_intrinsics_for_another_aspect_ratio_are_refused(tiny_bundle: Path, synt
     res = _cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--intrinsics", cam)
     assert_one_line_error(res, "calibrated for a 640x480 image, the video is 200x60")
     assert not out.exists()
-    cam.write_text(json.dumps({"width": 640, "fx": 500, "fy": 500, "cx": 100, "cy": 30}))
-    assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--intrinsics", cam),
-                          "must both be whole pixel counts")
+    for size in ({"width": 640}, {"width": True, "height": 60}, {"width": 200.5, "height": 60}):
+        cam.write_text(json.dumps({**size, "fx": 500, "fy": 500, "cx": 100, "cy": 30}))
+        assert_one_line_error(_cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--intrinsics", cam),
+                              "must both be positive whole pixel counts")
+    # a decoder's padding (200x60 calibrated, 200x64 decoded) is not a resize: refused, not rescaled
+    from dimde_infer.camera import UserIntrinsics, for_image
+    from dimde_infer.errors import InputError
+    with pytest.raises(InputError, match="another aspect ratio"):
+        for_image(UserIntrinsics((90.0, 91.0, 100.0, 30.0), "file c.json", (200, 60)), (64, 200))
+    k, where = for_image(UserIntrinsics((720.0, 720.0, 620.5, 187.0), "file c.json", (1242, 375)), (188, 621))
+    assert "scaled from 1242x375" in where and k[0, 0] == pytest.approx(360.0) and k[1, 1] == pytest.approx(360.96)
+    k, where = for_image(UserIntrinsics((90.0, 91.0, 100.0, 30.0), "file c.json", (200, 60)), (60, 200))
+    assert where == "file c.json" and k[0, 0] == 90.0 and k[1, 2] == 30.0           # its own size: as given
+    cam.write_text(json.dumps({"width": None, "height": None, "fx": 90, "fy": 91, "cx": 100, "cy": 30}))
+    assert _cli(synth_seq / "frames", "--out", tmp_path / "n", "--bundle", tiny_bundle, "--max-frames", "1",
+                "--intrinsics", cam, "--quiet").exit_code == 0                         # null: no size stated
 
 
 @pytest.mark.parametrize("flags,check", [
@@ -315,7 +328,7 @@ def test_broken_stream_writes_good_frames(tiny_bundle: Path, synth_seq: Path, tm
     proc = subprocess.run([sys.executable, "-m", "dimde_cli.infer", str(cut), "--out", str(out),
                            "--bundle", str(tiny_bundle), "--save", "npy", "--threads", "1"],
                           capture_output=True, text=True, timeout=120)
-    res = type("R", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})
+    res = proc_result(proc)
     assert_one_line_error(res, f"stream broke at source frame {good} of 10")
     assert sorted(p.name for p in (out / "depth").iterdir()) == [f"{k:06d}.png" for k in range(good)]
     for p in (out / "depth").iterdir():
@@ -339,7 +352,7 @@ def test_truncated_png_in_a_folder_is_one_line_in_a_real_process(tiny_bundle: Pa
     out = tmp_path / "out"
     proc = subprocess.run([sys.executable, "-m", "dimde_cli.infer", str(frames), "--out", str(out),
                            "--bundle", str(tiny_bundle), "--threads", "1"], capture_output=True, text=True, timeout=120)
-    res = type("R", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})
+    res = proc_result(proc)
     assert_one_line_error(res, "000002.png: cannot decode image (source frame 2)")
     assert sorted(p.name for p in (out / "depth").iterdir()) == ["000000.png", "000001.png"]
 
@@ -355,7 +368,7 @@ def test_undecodable_input_is_one_line_in_a_real_process(tmp_path: Path, command
         ["--data", str(bad), "--out", str(tmp_path / "run"), "--steps", "1"]
     proc = subprocess.run([sys.executable, "-m", f"dimde_cli.{command}", *args], capture_output=True, text=True,
                           timeout=120)
-    res = type("R", (), {"exit_code": proc.returncode, "stderr": proc.stderr, "stdout": proc.stdout})
+    res = proc_result(proc)
     assert_one_line_error(res, "not a video or image that OpenCV/FFmpeg can decode")
 
 
@@ -402,7 +415,7 @@ def test_interrupt_stops_after_frame_in_flight(tiny_bundle: Path, synth_seq: Pat
         time.sleep(0.05)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 130, err
+    assert proc.returncode == 128 + sig, err          # 130 after Ctrl-C, 143 after SIGTERM
     assert "Traceback" not in err
     s = json.loads((out / "summary.json").read_text())
     n = s["frames"]["written"]

@@ -282,12 +282,16 @@ def test_box_scores_count_found_cars_and_false_area(tmp_path: Path) -> None:
     ('{"format": "x", "frames": "nope"}', "with at least one frame"), ('[{"frame": "x"}]', "at least one frame"),
     ('{"frames": {"0": [[1, 2]]}}', "a box must be"), ('{"frames": {"x": []}}', "expected a frame index"),
     ('{"frames": {"0": [{"box": [5, 0, 1, 4]}]}}', "x0 < x1"), ("{oops", "cannot read box labels"),
+    ('{"frames": {"\u00b2": []}}', "expected a frame index"), ('{"frames": {"0": [{"box": [-2, 0, 1, 4]}]}}', "0 <= x0"),
+    ('{"frames": {"0": [{"box": [0, 0, 1e999, 4]}]}}', "a box must be"),
+    ('{"frames": {"0": [{"box": [0, 0, 99, 4]}]}}', "beyond the run's 8x8 masks"),
 ])
 def test_malformed_box_labels_are_one_line_errors(tmp_path: Path, text: str, needle: str) -> None:
     from dimde_measure.boxes import score_run
     labels = tmp_path / "labels.json"
     labels.write_text(text)
     (tmp_path / "run" / "mask").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "run" / "mask" / "000000.png"), np.zeros((8, 8), np.uint8))
     with pytest.raises(InputError, match=needle) as err:
         score_run(tmp_path / "run", labels)
     assert "\n" not in str(err.value)
@@ -297,7 +301,7 @@ def test_box_labels_for_frames_the_run_lacks_say_so(tmp_path: Path) -> None:
     """A run without mask/ and a run whose masks stop before a labelled frame get errors that say which."""
     from dimde_measure.boxes import score_run
     labels = tmp_path / "labels.json"
-    labels.write_text('{"frames": {"0": [{"box": [0, 0, 4, 4]}], "80": [{"box": [0, 0, 4, 4], "main": true}]}}')
+    labels.write_text('{"frames": {"0": [{"box": [0, 0, 4, 4]}], "080": [{"box": [0, 0, 4, 4], "main": true}]}}')
     with pytest.raises(InputError, match="no mask/ folder"):
         score_run(tmp_path / "run", labels)
     (tmp_path / "run" / "mask").mkdir(parents=True)
@@ -310,21 +314,22 @@ def test_box_labels_for_frames_the_run_lacks_say_so(tmp_path: Path) -> None:
     cv2.imwrite(str(tmp_path / "run" / "mask" / "000080.png"), mask)
     res = score_run(tmp_path / "run", labels)
     assert res["frames"] == 2 and res["boxes"] == 2 and res["main_found_rate"] == 1.0 and res["found_rate"] == 0.5
+    assert list(res["per_frame"]) == ["0", "080"]            # the label file's own keys, in frame order
 
 
 def test_shipped_box_labels_are_well_formed() -> None:
-    import json as _json
-    labels = _json.loads((Path(__file__).parent / "data" / "udacity_solidWhiteRight_boxes.json").read_text())
-    boxes = [b for f in labels["frames"].values() for b in f]
-    assert len(labels["frames"]) == 7 and sum(b.get("main", False) for b in boxes) == 14
+    from dimde_measure.boxes import read_labels
+    frames = read_labels(Path(__file__).parent / "data" / "udacity_solidWhiteRight_boxes.json")
+    boxes = [b for f in frames.values() for b in f]
+    assert len(frames) == 7 and sum(b.get("main", False) for b in boxes) == 14
     assert all(0 <= b["box"][0] < b["box"][2] <= 960 and 0 <= b["box"][1] < b["box"][3] <= 540 for b in boxes)
 
 
 def test_shipped_yolop_box_labels_are_well_formed() -> None:
-    import json as _json
-    labels = _json.loads((Path(__file__).parent / "data" / "yolop_input1_boxes.json").read_text())
-    boxes = [b for f in labels["frames"].values() for b in f]
-    assert sorted(int(k) for k in labels["frames"]) == [0, 12, 24, 36, 48, 60] and len(boxes) == 19
+    from dimde_measure.boxes import read_labels
+    frames = read_labels(Path(__file__).parent / "data" / "yolop_input1_boxes.json")
+    boxes = [b for f in frames.values() for b in f]
+    assert sorted(int(k) for k in frames) == [0, 12, 24, 36, 48, 60] and len(boxes) == 19
     assert all(0 <= b["box"][0] < b["box"][2] <= 320 and 0 <= b["box"][1] < b["box"][3] <= 240 for b in boxes)
     main = [b for b in boxes if b.get("main")]
     assert len(main) == 13
@@ -332,9 +337,9 @@ def test_shipped_yolop_box_labels_are_well_formed() -> None:
 
 
 def test_shipped_kitti_raw_box_labels_are_well_formed() -> None:
-    import json as _json
-    labels = _json.loads((Path(__file__).parent / "data" / "kitti_raw_sfnd_boxes.json").read_text())
-    boxes = [b for f in labels["frames"].values() for b in f]
-    assert sorted(int(k) for k in labels["frames"]) == [0, 12, 24, 36, 48] and len(boxes) == 32
+    from dimde_measure.boxes import read_labels
+    frames = read_labels(Path(__file__).parent / "data" / "kitti_raw_sfnd_boxes.json")
+    boxes = [b for f in frames.values() for b in f]
+    assert sorted(int(k) for k in frames) == [0, 12, 24, 36, 48] and len(boxes) == 32
     assert all(0 <= b["box"][0] < b["box"][2] <= 1242 and 0 <= b["box"][1] < b["box"][3] <= 375 for b in boxes)
     assert sum(b.get("main", False) for b in boxes) == 17

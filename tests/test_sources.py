@@ -163,3 +163,17 @@ def test_a_kitti_raw_drive_folder_points_to_its_frames(tmp_path: Path) -> None:
     with pytest.raises(InputError, match=r"KITTI raw drive: pass .*image_02/data and its camera with --intrinsics"):
         open_source(tmp_path)
     assert open_source(tmp_path / "image_02" / "data").frame_count() == 1
+
+
+def test_png_completeness_check_reads_padded_files_and_refuses_cut_ones(tmp_path: Path) -> None:
+    """A PNG is complete when its IEND chunk is there: bytes after it (padding, appended metadata) still
+    decode; a file cut before it is refused without decoding."""
+    from dimde_infer.sources import read_image
+    img = (np.arange(12 * 16 * 3) % 251).astype(np.uint8).reshape(12, 16, 3)
+    path = tmp_path / "a.png"
+    cv2.imwrite(str(path), img)
+    data = path.read_bytes()
+    path.write_bytes(data + bytes(5000))
+    assert np.array_equal(read_image(path), img)
+    path.write_bytes(data[:-12])
+    assert read_image(path) is None

@@ -1,6 +1,8 @@
 """Data readers, the triplet dataset, a short training run, resume, Ctrl-C and the dimde-train command."""
 from __future__ import annotations
 
+import copy
+
 import json
 from dataclasses import replace
 from pathlib import Path
@@ -509,3 +511,29 @@ def test_bf16_autocast_runs_the_nets_in_bf16_and_keeps_the_losses_in_float32(gt_
     assert not uses_bf16(_cfg(), "cpu") and uses_bf16(_cfg(), "cuda") and not uses_bf16(_cfg(amp="off"), "cuda")
     with pytest.raises(DimdeError, match="amp"):
         _cfg(amp="fp8")
+
+
+def test_fused_adam_follows_plain_adam_on_channels_last_nets() -> None:
+    """make_optimizer's fused Adam takes the same step as the plain one on the nets in their training
+    layout (channels_last weights and gradients): it assumes a gradient laid out like its parameter. One
+    step: after a few, Adam's normalised steps on near-zero gradients amplify the last-bit differences
+    (about 2e-3 after 4 steps at lr 1e-3 between any two implementations that round differently)."""
+    from dimde_models import build_models
+    from dimde_models.config import ModelConfig
+    from dimde_models.trainer import make_optimizer, to_layout
+    torch.manual_seed(0)
+    cfg = TrainConfig(height=64, width=96, lr=1e-3)
+    nets = build_models(ModelConfig(height=64, width=96))
+    to_layout(nets, cfg)
+    net = nets["static_net"]
+    twin = copy.deepcopy(net)
+    fused = make_optimizer(list(net.parameters()), cfg)
+    plain = torch.optim.Adam(list(twin.parameters()), lr=cfg.lr, betas=(0.9, 0.999), foreach=False)
+    x = torch.rand(2, 3, 64, 96).contiguous(memory_format=torch.channels_last)
+    for model, opt in ((net, fused), (twin, plain)):
+        opt.zero_grad()
+        model(x)["disp"][0].mean().backward()
+        opt.step()
+    assert fused.param_groups[0]["fused"] is True
+    for a, b in zip(net.parameters(), twin.parameters()):
+        assert torch.allclose(a, b, atol=1e-6)
