@@ -119,9 +119,13 @@ def read_intrinsics(text: str) -> UserIntrinsics:
 
     JSON: {"fx", "fy", "cx", "cy"} or {"K": 3x3}, or Open3D's {"intrinsic_matrix": 9 values
     column-major}; optional "width" and "height" (pixels) name the image the values are for
-    (`for_image` then rescales them to the video's size, or refuses another aspect ratio).
+    (`for_image` then rescales them to the video's size, or refuses another aspect ratio). A `.txt` file
+    is read as KITTI raw's calib_cam_to_cam.txt: P_rect_02 and its image size S_rect_02.
     """
     path = Path(text)
+    if path.suffix.lower() == ".txt" and path.is_file():      # KITTI raw: calib_cam_to_cam.txt, camera 02
+        k, size = kitti_rect_intrinsics(path)
+        return UserIntrinsics((k[0, 0], k[1, 1], k[0, 2], k[1, 2]), f"file {path} (P_rect_02)", size)
     if text.lower().endswith(".json") or path.is_file():
         vals, size = _intrinsics_from_json(path)
         return UserIntrinsics(vals, f"file {path}", size)
@@ -134,6 +138,34 @@ def read_intrinsics(text: str) -> UserIntrinsics:
         raise InputError(f"bad --intrinsics {text!r}: expected 4 numbers fx,fy,cx,cy (pixels)")
     _check_focal(vals, text)
     return UserIntrinsics((vals[0], vals[1], vals[2], vals[3]), "command line")
+
+
+def kitti_rect_intrinsics(path: Path, cam_id: str = "02") -> tuple[np.ndarray, tuple[int, int] | None]:
+    """K 3x3 (pixels of the rectified image) from P_rect_<cam_id> of a KITTI calib_cam_to_cam.txt, and that
+    image's (width, height) from S_rect_<cam_id> (None without the line); InputError if unreadable."""
+    try:
+        lines = Path(path).read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError:
+        raise InputError(f"{path}: cannot read KITTI calibration") from None
+    rows = {line.split(":", 1)[0]: line.split(":", 1)[1] for line in lines if ":" in line}
+
+    def numbers(key: str, count: int) -> np.ndarray | None:
+        """The count numbers of line `key`, None if absent."""
+        if key not in rows:
+            return None
+        try:
+            values = np.array([float(v) for v in rows[key].split()], dtype=np.float64)
+        except ValueError:
+            raise InputError(f"{path}: bad numbers in {key}") from None
+        if values.size != count:
+            raise InputError(f"{path}: {key} must hold {count} numbers, found {values.size}")
+        return values
+
+    p = numbers(f"P_rect_{cam_id}", 12)
+    if p is None:
+        raise InputError(f"{path}: no P_rect_{cam_id} line (intrinsics missing)")
+    size = numbers(f"S_rect_{cam_id}", 2)
+    return check(p.reshape(3, 4)[:, :3], str(path)), None if size is None else (int(size[0]), int(size[1]))
 
 
 def parse_intrinsics(text: str) -> tuple[tuple[float, float, float, float], str]:

@@ -161,25 +161,6 @@ def read_folder(path: str | Path, size: tuple[int, int] | None = None,
     return _folder_clip(path, path.name, None, size, intrinsics, preload_limit)
 
 
-def parse_kitti_calib(path: Path, cam_id: str = "02") -> np.ndarray:
-    """K 3x3 (pixels of the rectified image) from P_rect_<cam_id> in a KITTI calib_cam_to_cam.txt."""
-    key = f"P_rect_{cam_id}:"
-    try:
-        lines = path.read_text().splitlines()
-    except OSError:
-        raise InputError(f"{path}: cannot read KITTI calibration") from None
-    for line in lines:
-        if line.startswith(key):
-            try:
-                values = np.array([float(v) for v in line[len(key):].split()], dtype=np.float64)
-            except ValueError:
-                raise InputError(f"{path}: bad numbers in {key[:-1]}") from None
-            if values.size != 12:
-                raise InputError(f"{path}: {key[:-1]} must hold 12 numbers, found {values.size}")
-            return camera.check(values.reshape(3, 4)[:, :3], str(path))
-    raise InputError(f"{path}: no {key[:-1]} line (intrinsics missing)")
-
-
 def kitti_drives(path: Path) -> list[Path]:
     """Drive folders (holding image_02/data) at, or up to two levels below, path."""
     if (path / "image_02" / "data").is_dir():
@@ -204,7 +185,7 @@ def read_kitti(path: str | Path, size: tuple[int, int] | None = None, preload_li
         if calib is None:
             raise InputError(f"{drive}: calib_cam_to_cam.txt not found beside or above the drive "
                              f"(intrinsics missing)")
-        clips.append(_folder_clip(drive / "image_02" / "data", drive.name, parse_kitti_calib(calib),
+        clips.append(_folder_clip(drive / "image_02" / "data", drive.name, camera.kitti_rect_intrinsics(calib)[0],
                                   size, None, preload_limit))
     return clips
 

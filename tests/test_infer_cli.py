@@ -115,6 +115,24 @@ def test_intrinsics_option_and_json(tiny_bundle: Path, synth_seq: Path, tmp_path
     assert k["K"][0] == [90.0, 0.0, 99.5] and k["K"][1] == [0.0, 91.0, 29.5] and "scaled from 400x120" in k["source"]
 
 
+def test_intrinsics_from_a_kitti_calib_cam_to_cam_file(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    """KITTI raw's calib_cam_to_cam.txt: P_rect_02 for the S_rect_02 image (here twice the video's size,
+    so rescaled); one without P_rect_02 is a one-line error."""
+    calib = tmp_path / "calib_cam_to_cam.txt"
+    calib.write_text("calib_time: 09-Jan-2012 13:57:47\nS_rect_02: 4.000000e+02 1.200000e+02\n"
+                     "P_rect_02: 1.8e+02 0.0e+00 1.995e+02 4.4e+01 0.0e+00 1.82e+02 5.95e+01 2.1e-01 "
+                     "0.0e+00 0.0e+00 1.0e+00 2.7e-03\n")
+    res = _cli(synth_seq / "frames", "--out", tmp_path / "a", "--bundle", tiny_bundle, "--max-frames", "1",
+               "--intrinsics", calib, "--quiet")
+    assert res.exit_code == 0, res.stderr
+    k = json.loads((tmp_path / "a" / "summary.json").read_text())["intrinsics"]
+    assert k["K"][0] == [90.0, 0.0, 99.5] and k["K"][1] == [0.0, 91.0, 29.5]
+    assert "P_rect_02" in k["source"] and "scaled from 400x120" in k["source"]
+    calib.write_text("S_rect_02: 4.0e+02 1.2e+02\n")
+    assert_one_line_error(_cli(synth_seq / "frames", "--out", tmp_path / "b", "--bundle", tiny_bundle,
+                               "--intrinsics", calib), "no P_rect_02 line")
+
+
 def test_intrinsics_for_another_aspect_ratio_are_refused(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
     """A JSON calibrated for a 640x480 image on a 200x60 video (a crop or another camera): one line, exit 2."""
     cam = tmp_path / "cam.json"
