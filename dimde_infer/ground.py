@@ -286,3 +286,28 @@ class GroundScale:
             m = self.cfg.momentum
             self._log_scale = m * self._log_scale + (1 - m) * log_s
         return math.exp(self._log_scale), True
+
+
+def run_summary(g: GroundConfig, records: list[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """Road-plane scale over a run (summary.json's `ground`) from its frames' records (`GroundScale`'s,
+    frames.jsonl): camera height asked for, frames with a plane, median fitted height and inlier share,
+    a warning when most planes are fallback fits; None when the road-plane scale is off."""
+    if not g.enabled:
+        return None
+    found = [r for r in records if r.get("found")]
+    med = (lambda k: round(float(np.median([r[k] for r in found])), 4) if found else None)
+    loose = sum(bool(r.get("fallback")) for r in found)
+    out = {"camera_height_m": g.camera_height, "metric": g.camera_height is not None,
+            "frames": len(records), "frames_with_plane": len(found), "frames_without_plane": len(records) - len(found),
+            "frames_with_fallback_plane": loose,
+            "frames_with_travel_plane": sum(bool(r.get("travel")) for r in found),
+            "median_camera_height": med("camera_height"), "median_inlier_share": med("inlier_share"),
+            "median_plane_height_model_units": med("height"),
+            "note": ("depth scaled so the fitted road plane lies camera_height_m below the camera" if g.camera_height
+                     else "depth scaled to the clip's first road-plane height (steady scale, not metric)")}
+    if found and 2 * loose > len(found):
+        # the net's road is not a plane: the scale holds where the fit's inliers are (near the camera)
+        out["warning"] = (f"the depth's road fits a plane only at the looser tolerance on {loose} of {len(found)} "
+                          f"frames (median inlier share {out['median_inlier_share']:.2f}): the scale holds near the "
+                          f"camera, the depth farther along the road may be compressed or stretched")
+    return out

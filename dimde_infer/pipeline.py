@@ -31,6 +31,7 @@ from . import camera
 from .camera import parse_intrinsics  # noqa: F401 (public here since the first release)
 from .engine import DepthEngine, FrameResult
 from .errors import DimdeError
+from .ground import run_summary as ground_run_summary
 from .runfolder import (PER_FRAME_DIRS, RunLock, check_out_dir, fingerprint, foreign_files, frame_path, new_run_id,
                         remove_outputs, same_input, setting_difference, write_marker)
 from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, first_frame, open_source
@@ -670,35 +671,10 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
                        "(waits between the prepare and graph threads included, the decode queue excluded)",
         "latency_ms": state.stats.summary(),
         "colour_range": None if state.colour is None else state.colour.to_dict(),
-        "ground": _ground_summary(engine, state.ground),
+        "ground": ground_run_summary(engine.cfg.ground, state.ground),
         "preview": None if state.preview_codec is None else {
             "codec": state.preview_codec, "format": writers.CODEC_NAMES.get(state.preview_codec, state.preview_codec),
             "note": ("H.264" if state.preview_codec == "avc1" else
                      "this OpenCV build has no H.264 encoder; MPEG-4 Part 2 fallback (plays in VLC, mpv, ffplay; "
                      "re-encode with ffmpeg -i preview.mp4 -c:v libx264 for browsers)")},
     }
-
-
-def _ground_summary(engine: DepthEngine, records: list) -> dict[str, Any] | None:
-    """Road-plane scale over the run (this session's frames): camera height asked for, frames with a plane,
-    median fitted height and inlier share; None when the road-plane scale is off."""
-    g = engine.cfg.ground
-    if not g.enabled:
-        return None
-    found = [r for r in records if r.get("found")]
-    med = (lambda k: round(float(np.median([r[k] for r in found])), 4) if found else None)
-    loose = sum(bool(r.get("fallback")) for r in found)
-    out = {"camera_height_m": g.camera_height, "metric": g.camera_height is not None,
-            "frames": len(records), "frames_with_plane": len(found), "frames_without_plane": len(records) - len(found),
-            "frames_with_fallback_plane": loose,
-            "frames_with_travel_plane": sum(bool(r.get("travel")) for r in found),
-            "median_camera_height": med("camera_height"), "median_inlier_share": med("inlier_share"),
-            "median_plane_height_model_units": med("height"),
-            "note": ("depth scaled so the fitted road plane lies camera_height_m below the camera" if g.camera_height
-                     else "depth scaled to the clip's first road-plane height (steady scale, not metric)")}
-    if found and 2 * loose > len(found):
-        # the net's road is not a plane: the scale holds where the fit's inliers are (near the camera)
-        out["warning"] = (f"the depth's road fits a plane only at the looser tolerance on {loose} of {len(found)} "
-                          f"frames (median inlier share {out['median_inlier_share']:.2f}): the scale holds near the "
-                          f"camera, the depth farther along the road may be compressed or stretched")
-    return out

@@ -230,6 +230,6 @@ def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], expected:
 
     ctx = main.make_context("dimde-infer", ["clip.mp4", "--out", "out", *flag, *motion_depth])
     kw = {k: v for k, v in ctx.params.items()
-          if k not in ("input_path", "out_dir", "start_s", "end_s", "debug", "bundle", "quiet")}
+          if k not in ("input_path", "out_dir", "debug", "bundle", "quiet")}
     cfg, _ = settings_from(kw)
     assert cfg.screen.grow.enabled is expected          # the effective choice, as run.json records it

@@ -556,14 +556,13 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
 
 def test_ground_summary_warns_when_most_planes_are_loose_fits() -> None:
     """A run whose road planes mostly came from the looser fallback fit says the scale holds near the camera only."""
-    from types import SimpleNamespace
-    from dimde_infer.pipeline import _ground_summary
-    engine = SimpleNamespace(cfg=SimpleNamespace(ground=GroundConfig(enabled=True, camera_height=1.65)))
+    from dimde_infer.ground import run_summary
+    cfg = GroundConfig(enabled=True, camera_height=1.65)
     rec = (lambda fallback: {"found": True, "fallback": fallback, "camera_height": 1.65, "inlier_share": 0.2,
                              "height": 3.0})
-    loose = _ground_summary(engine, [rec(True), rec(True), rec(True), rec(False), {"found": False}])
+    loose = run_summary(cfg, [rec(True), rec(True), rec(True), rec(False), {"found": False}])
     assert loose["frames_with_fallback_plane"] == 3 and "looser tolerance on 3 of 4 frames" in loose["warning"]
-    assert "warning" not in _ground_summary(engine, [rec(True), rec(False), rec(False)])
+    assert "warning" not in run_summary(cfg, [rec(True), rec(False), rec(False)])
 
 
 @pytest.mark.parametrize("stride", [1, 2])
