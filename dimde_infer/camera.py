@@ -123,7 +123,9 @@ def read_intrinsics(text: str) -> UserIntrinsics:
     is read as KITTI raw's calib_cam_to_cam.txt: P_rect_02 and its image size S_rect_02.
     """
     path = Path(text)
-    if path.suffix.lower() == ".txt" and path.is_file():      # KITTI raw: calib_cam_to_cam.txt, camera 02
+    if path.suffix.lower() == ".txt":                        # KITTI raw: calib_cam_to_cam.txt, camera 02
+        if not path.is_file():
+            raise InputError(f"--intrinsics file {path} does not exist")
         k, size = kitti_rect_intrinsics(path)
         return UserIntrinsics((k[0, 0], k[1, 1], k[0, 2], k[1, 2]), f"file {path} (P_rect_02)", size)
     if text.lower().endswith(".json") or path.is_file():

@@ -244,6 +244,7 @@ def test_missing_and_tampered_bundle(tiny_bundle: Path, synth_seq: Path, tmp_pat
     (["--intrinsics", "1,2,3"], "expected 4 numbers"),
     (["--intrinsics", "-1,2,3,4"], "fx, fy must be positive"),
     (["--intrinsics", "missing.json"], "does not exist"),
+    (["--intrinsics", "calib_cam_to_cam.txt"], "does not exist"),
     (["--intrinsics", "100,100,50,30", "--fov", "60"], "give one of them"),
     (["--stride", "0"], "stride must be >= 1"),
     # --mask-gap sets the road-bounded flow-only masks' pair: refused where it would be ignored
