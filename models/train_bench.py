@@ -150,8 +150,8 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int, info: DistInfo 
     dataset = build_dataset(paths, tc, model_cfg.flow_scale)
     nets = build_models(model_cfg)
     to_layout(nets, tc)
-    params = [p for n, net in nets.items() if n != "dynamic_net" or tc.train_dynamic for p in net.parameters()]
-    optimizer = make_optimizer(params, tc)
+    optimizer = make_optimizer(nets, tc)
+    params = [p for group in optimizer.param_groups for p in group["params"]]
     prior = cfg.phase == "prior"
     run_cfg = tc.replace(supervised_weight=0.0 if cfg.phase == "self" else max(tc.supervised_weight, 0.5))
     total = cfg.warmup + cfg.steps

@@ -227,8 +227,10 @@ def _dynamic_depth(nets: Mapping[str, nn.Module], target_n: torch.Tensor, batch:
     return depth, disp
 
 
-def make_optimizer(params: Sequence[nn.Parameter], cfg: TrainConfig) -> torch.optim.Adam:
-    """Adam over params (Paper Sec. 4.1), fused: one pass over all tensors (27 -> 9 ms a CPU mixed step)."""
+def make_optimizer(nets: Mapping[str, nn.Module], cfg: TrainConfig) -> torch.optim.Adam:
+    """Fused Adam (Paper Sec. 4.1; one pass over all tensors: 27 -> 9 ms a CPU mixed step) over the nets'
+    parameters, the dynamic net's only when cfg.train_dynamic."""
+    params = [p for n, net in nets.items() if n != "dynamic_net" or cfg.train_dynamic for p in net.parameters()]
     return torch.optim.Adam(params, lr=cfg.lr, betas=(0.9, 0.999), weight_decay=cfg.weight_decay, fused=True)
 
 
@@ -571,9 +573,7 @@ def _train(data_paths: Sequence[str | Path], out: Path, model_cfg: ModelConfig |
     dataset = build_dataset(data_paths, train_cfg, model_cfg.flow_scale, intrinsics)
     dev = torch.device(device)
     nets = {k: v.to(dev) for k, v in build_models(model_cfg).items()}
-    params = [p for n, net in nets.items() if n != "dynamic_net" or train_cfg.train_dynamic
-              for p in net.parameters()]
-    optimizer = make_optimizer(params, train_cfg)
+    optimizer = make_optimizer(nets, train_cfg)
     start = 0
     to_layout(nets, train_cfg)
     if init is not None:

@@ -527,7 +527,7 @@ def test_fused_adam_follows_plain_adam_on_channels_last_nets() -> None:
     to_layout(nets, cfg)
     net = nets["static_net"]
     twin = copy.deepcopy(net)
-    fused = make_optimizer(list(net.parameters()), cfg)
+    fused = make_optimizer({"static_net": net}, cfg)
     plain = torch.optim.Adam(list(twin.parameters()), lr=cfg.lr, betas=(0.9, 0.999), foreach=False)
     x = torch.rand(2, 3, 64, 96).contiguous(memory_format=torch.channels_last)
     for model, opt in ((net, fused), (twin, plain)):

@@ -122,6 +122,16 @@ def road_plane(inv: np.ndarray, x: np.ndarray, y: np.ndarray, K: np.ndarray, ste
     return fit_ground(depth, Kb, None, fit_config(cfg))
 
 
+def half_line(K: np.ndarray, t: np.ndarray, qx: np.ndarray, qy: np.ndarray
+              ) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], np.ndarray]:
+    """The static half-line of each pixel whose rotated position is (qx, qy) (px): K t (float32 [3]), its
+    unit direction (ex, ey) along s = (K t)_xy - (K t)_z q, and |s| (px per unit of 1 / (Z m_z))."""
+    kt = (K @ t).astype(np.float32)
+    sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
+    norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
+    return kt, (sx / norm, sy / norm), norm
+
+
 def _held_normal(normal: tuple[float, float, float], ego: EgoMotion,
                  cfg: GroundBoundConfig) -> tuple[float, float, float]:
     """The hint's normal turned to contain the camera's direction of travel (current-frame coordinates,
@@ -169,12 +179,10 @@ def ground_bounds(dx: np.ndarray, dy: np.ndarray, m: tuple[np.ndarray, np.ndarra
     road at its foot."""
     if not cfg.enabled or ego.t is None:
         return None
-    kt = (K @ ego.t).astype(np.float32)
+    kt, (ex, ey), norm = half_line(K, ego.t, q[0], q[1])
     if kt[2] <= 1e-6:                   # not moving forward: the road's parallax bound is not used
         return None
-    sx, sy = kt[0] - kt[2] * q[0], kt[1] - kt[2] * q[1]
-    norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
-    along = (dx * sx + dy * sy) / norm
+    along = dx * ex + dy * ey
     inv = flow_inverse_depth(along, norm, m[2], float(kt[2]))
     height = ray = foot_ray = None
     if hint is not None:

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 
 from .config import EgoMotion, MotionConfig
-from .ground_bound import RoadHint, ground_bounds
+from .ground_bound import RoadHint, ground_bounds, half_line
 from .photometric import photometric_residual
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
 
@@ -214,10 +214,7 @@ def _half_line_offset(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.nda
     static point below the horizon is no farther than the road; `ceil` (px, inf = none) ends it where a
     point standing on the road can be no nearer than its foot.
     """
-    kt = (K @ t).astype(np.float32)
-    sx, sy = kt[0] - kt[2] * qx, kt[1] - kt[2] * qy
-    norm = np.maximum(np.sqrt(sx * sx + sy * sy), 1e-6)
-    ex, ey = sx / norm, sy / norm
+    kt, (ex, ey), norm = half_line(K, t, qx, qy)
     along = dx * ex + dy * ey                # + towards where static points go
     hi = norm / kt[2] if kt[2] > 1e-6 else np.float32(np.inf)
     hi = hi if ceil is None else np.minimum(hi, ceil)
