@@ -162,3 +162,16 @@ def recipe_difference(saved: Mapping[str, Any], now: Mapping[str, Any]) -> str |
         if old != cur[key]:
             return f"{key}: {old} (checkpoint) vs {cur[key]} (this run)"
     return None
+
+
+def numpy_rng_state() -> dict[str, Any]:
+    """NumPy's legacy global generator state as tensors and plain numbers (loadable with weights_only=True)."""
+    name, keys, pos, has_gauss, cached = np.random.get_state()
+    return {"name": str(name), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
+            "has_gauss": int(has_gauss), "cached": float(cached)}
+
+
+def set_numpy_rng_state(state: Mapping[str, Any]) -> None:
+    """Inverse of `numpy_rng_state`."""
+    np.random.set_state((state["name"], state["keys"].numpy().astype(np.uint32), state["pos"],
+                         state["has_gauss"], state["cached"]))

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Mapping
 
 import cv2
 import numpy as np
@@ -305,6 +306,40 @@ def degrade(images: list[np.ndarray], rng: np.random.Generator, cfg: AugmentConf
 
 
 @dataclass(frozen=True)
+class AspectConfig:
+    """Optimiser steps at other aspect ratios, square pixels: a `share` of the steps (drawn per step, so a
+    batch is one size) trains at one of `sizes` (height, width pixels, multiples of 32) instead of the
+    training size. Real clips are then cropped to that aspect and generator items rendered at it, so the
+    net learns the 16:9 or 16:10 views a taller camera gives at its own aspect (the runtime's `--fit
+    aspect`), where the 10:3 frames alone teach it that the road fills the lower third of a frame."""
+
+    sizes: tuple[tuple[int, int], ...] = ()
+    share: float = 0.0
+
+    def __post_init__(self) -> None:
+        """Sizes as (height, width) tuples of multiples of 32; one-line errors for values that cannot work."""
+        try:
+            sizes = tuple((int(h), int(w)) for h, w in self.sizes)
+        except (TypeError, ValueError):
+            raise InputError(f"aspects.sizes must be [height, width] pairs, got {self.sizes!r}") from None
+        if any(h <= 0 or w <= 0 or h % 32 or w % 32 for h, w in sizes):
+            raise InputError(f"aspects.sizes must be positive multiples of 32, got {list(map(list, sizes))}")
+        if not 0.0 <= self.share <= 1.0:
+            raise InputError(f"aspects.share must be in [0, 1], got {self.share}")
+        object.__setattr__(self, "sizes", sizes)
+
+    def size_at(self, seed: int, step: int, base: tuple[int, int]) -> tuple[int, int]:
+        """(height, width) pixels that optimiser step `step` trains at: base, or one of `sizes` for a
+        `share` of the steps (deterministic in seed and step, so a resumed run draws the same)."""
+        if not self.sizes or self.share <= 0.0:
+            return base
+        rng = np.random.default_rng([seed, step, 0xA5])
+        if rng.random() >= self.share:
+            return base
+        return self.sizes[int(rng.integers(len(self.sizes)))]
+
+
+@dataclass(frozen=True)
 class DataConfig:
     """Dataset settings: training size (pixels), augmentation, motion masks, flow scale."""
 
@@ -318,6 +353,7 @@ class DataConfig:
     # learns an object's depth from a correct mask (at run time its mask comes from the flow)
     gt_masks: bool = True
     stream: StreamConfig = field(default_factory=StreamConfig)   # generator items rendered on the fly
+    aspects: AspectConfig = field(default_factory=AspectConfig)  # steps at other aspect ratios
 
 
 @dataclass
@@ -405,10 +441,17 @@ class TripletDataset(Dataset):
     labels int64 [H, W], index, depth_gt float32 [1, H, W] (metres; 0 where unknown or no GT).
     """
 
-    def __init__(self, clips: list[Clip], cfg: DataConfig, seed: int = 0) -> None:
+    def __init__(self, clips: list[Clip], cfg: DataConfig, seed: int = 0,
+                 sized: Mapping[tuple[int, int], list[Clip]] | None = None) -> None:
+        """clips at the training size; sized: the same clips opened at each of cfg.aspects.sizes."""
         if not clips and not cfg.stream.slots:
             raise InputError("no training clips")
         self.clips, self.cfg, self.seed = clips, cfg, seed
+        self.sized = {(cfg.height, cfg.width): clips, **(sized or {})}
+        for size in cfg.aspects.sizes if cfg.aspects.share > 0 else ():
+            if [len(c) for c in self.sized.get(size, [])] != [len(c) for c in clips]:
+                raise InputError(f"aspect size {size[1]}x{size[0]}: the clips opened at it differ from the "
+                                 "training size's")
         self.items = [(c, t) for c, clip in enumerate(clips) for t in range(1, len(clip) - 1)]
         if not self.items and not cfg.stream.slots:
             raise InputError(f"no clip has at least {MIN_FRAMES} frames")
@@ -416,7 +459,7 @@ class TripletDataset(Dataset):
         # streamed generator's slots (indices after the clips' items)
         self.gt_items = [i for i, (c, _) in enumerate(self.items) if clips[c].depth is not None]
         self.gt_items += list(range(len(self.items), len(self.items) + cfg.stream.slots))
-        self._motion: dict[int, MotionSample] = {}
+        self._motion: dict[tuple[int, tuple[int, int]], MotionSample] = {}   # (item, size)
         self._flow: FlowEstimator | None = None  # created on first use (cv2 objects do not pickle to workers)
 
     def __len__(self) -> int:
@@ -436,27 +479,43 @@ class TripletDataset(Dataset):
     def _clip_at(self, index: int, step: int) -> tuple[Clip, int]:
         """The clip of an item and its target frame: a clip's frame t, or the triplet the stream renders for
         this slot at optimiser step `step` (models.stream)."""
+        size = self.size_at(step)
         if index < len(self.items):
             c, t = self.items[index]
-            return self.clips[c], t
+            return self.sized[size][c], t
         seed = stream_seed(self.cfg.stream, self.seed, step, index - len(self.items))
-        seq = render_triplet(self.cfg.stream, seed)
-        return _make_clip(f"stream_{seed}", list(seq.frames), seq.K, (self.cfg.height, self.cfg.width),
-                          seq.depth, seq.dynamic), 1
+        seq = render_triplet(self.cfg.stream, seed, self._render_size(size))
+        return _make_clip(f"stream_{seed}", list(seq.frames), seq.K, size, seq.depth, seq.dynamic), 1
+
+    def size_at(self, step: int) -> tuple[int, int]:
+        """(height, width) pixels of optimiser step `step`'s items (cfg.aspects)."""
+        return self.cfg.aspects.size_at(self.seed, step, (self.cfg.height, self.cfg.width))
+
+    def _render_size(self, size: tuple[int, int]) -> tuple[int, int] | None:
+        """Render size (height, width) of a streamed item served at `size`: the template's own at the
+        training size (None), else `size` at the template's scale over the training size."""
+        if size == (self.cfg.height, self.cfg.width):
+            return None
+        scale = self.cfg.stream.synth.width / self.cfg.width
+        return int(round(size[0] * scale)), int(round(size[1] * scale))
 
     def motion(self, index: int, clip: Clip | None = None, t: int = 0) -> MotionSample:
-        """Flow and object labels of I_t against I_{t-1} at the training size (a clip item's cached if
-        configured; a streamed item passes its clip and t and is never cached)."""
-        if index in self._motion:
-            return self._motion[index]
-        if clip is None:
+        """Flow and object labels of I_t against I_{t-1} at the clip's size (the training size unless a
+        clip is passed; a clip item's cached per size if configured; a streamed item passes its clip and t
+        and is never cached)."""
+        if clip is None and index < len(self.items):
+            c, t = self.items[index]
+            clip = self.clips[c]
+        elif clip is None:
             clip, t = self._clip_at(index, 0)
+        if (index, clip.size) in self._motion:
+            return self._motion[(index, clip.size)]
         if self._flow is None:
             self._flow = FlowEstimator.for_config(self.cfg.motion)
         res = estimate_motion(clip.frame(t - 1), clip.frame(t), clip.k, self.cfg.motion, self._flow)
         sample = MotionSample(flow=res.flow.astype(np.float32), labels=res.labels.astype(np.int32))
         if self.cfg.cache_motion and index < len(self.items):
-            self._motion[index] = sample
+            self._motion[(index, clip.size)] = sample
         return sample
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, torch.Tensor]:

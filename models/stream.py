@@ -11,6 +11,7 @@ epoch (the default run length and an epoch-based lr decay grow with them: give -
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -89,10 +90,12 @@ def nominal_k(size: tuple[int, int]) -> np.ndarray:
     return intrinsics(SynthConfig(height=size[0], width=size[1]))
 
 
-def render_triplet(cfg: StreamConfig, seed: int) -> Sequence:
-    """Frames t-1, t, t+1 of generator sequence `seed` at the render size (frames BGR uint8 [3, H, W, 3],
-    depth float32 [3, H, W] metres, dynamic uint8 [3, H, W] object ids), t drawn by the seed in
-    1..frames-2; the scenario cycles with the seed (dimde_synth.training_config)."""
-    synth = training_config(seed, seed, cfg.synth)
+def render_triplet(cfg: StreamConfig, seed: int, size: tuple[int, int] | None = None) -> Sequence:
+    """Frames t-1, t, t+1 of generator sequence `seed` at the render size, or at size (height, width
+    pixels; the same horizontal field of view) when given (frames BGR uint8 [3, H, W, 3], depth float32
+    [3, H, W] metres, dynamic uint8 [3, H, W] object ids), t drawn by the seed in 1..frames-2; the
+    scenario cycles with the seed (dimde_synth.training_config)."""
+    template = cfg.synth if size is None else dataclasses.replace(cfg.synth, height=size[0], width=size[1])
+    synth = training_config(seed, seed, template)
     t = int(np.random.default_rng([seed, 0x57E4]).integers(1, cfg.synth.frames - 1))
     return render_frames(synth, (t - 1, t, t + 1))

@@ -34,9 +34,10 @@ from dimde_infer.errors import DimdeError
 from dimde_infer.motion import MotionConfig
 
 from . import build_models, distributed
-from .checkpoint import CHECKPOINT_FORMAT, read_checkpoint, recipe_difference, write_slim
+from .checkpoint import (CHECKPOINT_FORMAT, numpy_rng_state, read_checkpoint, recipe_difference, set_numpy_rng_state,
+                         write_slim)
 from .config import ModelConfig
-from .data import AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
+from .data import AspectConfig, AugmentConfig, Clip, DataConfig, TripletDataset, open_clips
 from .plan import BatchPlan
 from .precision import NetRunner, net_runner, uses_bf16
 from .stream import STEP_SPAN, StreamConfig, check_run
@@ -92,6 +93,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     motion: MotionConfig = field(default_factory=MotionConfig)
     stream: StreamConfig = field(default_factory=StreamConfig)   # generator items rendered while training
+    aspects: AspectConfig = field(default_factory=AspectConfig)  # a share of the steps at other aspect ratios
 
     def __post_init__(self) -> None:
         """Check sizes and rates; DimdeError with a one-line message on a bad value."""
@@ -314,12 +316,14 @@ def build_dataset(data_paths: Sequence[str | Path], train_cfg: TrainConfig, flow
     if not data_paths and not train_cfg.stream.slots:
         raise DimdeError("no --data path given (and no streamed generator: --stream-synth)")
     size = (train_cfg.height, train_cfg.width)
-    clips: list[Clip] = []
+    sizes = [size, *(train_cfg.aspects.sizes if train_cfg.aspects.share > 0 else ())]
+    sized: dict[tuple[int, int], list[Clip]] = {hw: [] for hw in sizes}
     for path in data_paths:
-        clips.extend(open_clips(path, size, intrinsics))
+        for hw in sized:
+            sized[hw].extend(open_clips(path, hw, intrinsics))
     cfg = DataConfig(height=size[0], width=size[1], augment=train_cfg.augment, motion=train_cfg.motion,
-                     flow_scale=flow_scale, stream=train_cfg.stream)
-    return TripletDataset(clips, cfg, seed=train_cfg.seed)
+                     flow_scale=flow_scale, stream=train_cfg.stream, aspects=train_cfg.aspects)
+    return TripletDataset(sized[size], cfg, seed=train_cfg.seed, sized=sized)
 
 
 def describe_data(data_paths: Sequence[str | Path], dataset: Any) -> list[dict[str, Any]]:
@@ -360,7 +364,7 @@ def save_checkpoint(path: Path, nets: Mapping[str, nn.Module], optimizer: torch.
     """Write the checkpoint dict (docs/ARCHITECTURE.md "Checkpoint") atomically."""
     state = {"format": CHECKPOINT_FORMAT, "config": model_cfg.to_dict(), "train_config": train_cfg.to_dict(),
              "step": int(step), "optimizer": optimizer.state_dict(), "intrinsics_norm": k_norm,
-             "rng": {"torch": torch.get_rng_state(), "numpy": _numpy_rng_state()}, "data": data,
+             "rng": {"torch": torch.get_rng_state(), "numpy": numpy_rng_state()}, "data": data,
              "world_size": int(world_size)}
     if torch.cuda.is_available():
         state["rng"]["cuda"] = torch.cuda.get_rng_state_all()
@@ -368,19 +372,6 @@ def save_checkpoint(path: Path, nets: Mapping[str, nn.Module], optimizer: torch.
         state[name] = net.state_dict()
     with atomic_path(path, suffix=".pt") as tmp:
         torch.save(state, tmp)
-
-
-def _numpy_rng_state() -> dict[str, Any]:
-    """NumPy's legacy global generator state as tensors and plain numbers (loadable with weights_only=True)."""
-    name, keys, pos, has_gauss, cached = np.random.get_state()
-    return {"name": str(name), "keys": torch.from_numpy(np.asarray(keys, dtype=np.int64)), "pos": int(pos),
-            "has_gauss": int(has_gauss), "cached": float(cached)}
-
-
-def _set_numpy_rng_state(state: Mapping[str, Any]) -> None:
-    """Inverse of `_numpy_rng_state`."""
-    np.random.set_state((state["name"], state["keys"].numpy().astype(np.uint32), state["pos"],
-                         state["has_gauss"], state["cached"]))
 
 
 def load_checkpoint(path: str | Path, device: str = "cpu") -> dict[str, Any]:
@@ -444,7 +435,7 @@ def _restore(ckpt: Mapping[str, Any], nets: Mapping[str, nn.Module], optimizer: 
     if "torch" in rng:
         torch.set_rng_state(rng["torch"].cpu())
     if "numpy" in rng:
-        _set_numpy_rng_state(rng["numpy"])
+        set_numpy_rng_state(rng["numpy"])
     if "cuda" in rng and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(rng["cuda"])
     return int(ckpt["step"])
