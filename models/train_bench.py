@@ -3,7 +3,8 @@
 Data: generator sequences rendered into a temporary folder at twice the training size (as the default
 recipe renders them), with randomised cameras. Reported: samples per second over the timed steps (data
 included), milliseconds per part (data, static, dynamic, IEBins, pose, losses, backward, optimiser), the
-training FLOPs of one step (torch's FlopCounterMode, forward + backward) and their rate as a share of
+training FLOPs of one step (torch's FlopCounterMode, forward + backward, with a convolution's backward
+counted as its two forward-sized convolutions: `flop_counter`) and their rate as a share of
 this CPU's fp32 matrix-multiply peak, measured in the same run with the same thread count. With `nproc` > 1
 the steps run data-parallel as `dimde-train --nproc` runs them (each rank a share of every batch, gradients
 averaged by all-reduce, gloo): samples/s counts the global batch, the FLOPs and the matmul peak are summed
@@ -23,7 +24,7 @@ from typing import Any, Iterator
 
 import torch
 from torch.utils.data import DataLoader
-from torch.utils.flop_counter import FlopCounterMode
+from torch.utils.flop_counter import FlopCounterMode, conv_flop_count
 
 from dimde_infer.errors import DimdeError
 from dimde_synth import SynthConfig, random_camera, write_sequence
@@ -172,7 +173,7 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int, info: DistInfo 
             t_start = time.perf_counter()
         with timer("data"):
             batch = next(it)
-        counter = FlopCounterMode(display=False) if step == 0 else contextlib.nullcontext()
+        counter = flop_counter() if step == 0 else contextlib.nullcontext()
         with counter:
             terms = forward_losses(nets, batch, model_cfg, run_cfg, prior, timer)
             with timer("backward"):
@@ -201,8 +202,25 @@ def _run(cfg: TrainBenchConfig, paths: list[Path], threads: int, info: DistInfo 
             "flops_per_step": flops, "achieved_flops_per_s": achieved, "matmul_peak_flops_per_s": peak,
             "peak_share": achieved / peak,
             "machine": {"processor": platform.processor() or platform.machine(), "torch": torch.__version__},
-            "note": ("peak_share = training FLOPs per step (forward + backward, torch FlopCounterMode on step 0) "
+            "note": ("peak_share = training FLOPs per step (forward + backward, torch FlopCounterMode on step 0, a "
+                     "convolution's backward counted as two forward-sized convolutions) "
                      "x steps / time, over a 1024^2 fp32 matmul's FLOP/s on the same threads")}
+
+
+def conv_backward_flops(grad_out_shape: Any, x_shape: Any, w_shape: Any, _bias: Any, _stride: Any, _padding: Any,
+                        _dilation: Any, transposed: bool, _output_padding: Any, _groups: Any, output_mask: Any,
+                        out_shape: Any = None, **_kwargs: Any) -> int:
+    """FLOPs of a convolution's backward from its shapes: the input gradient and the weight gradient each
+    cost what the forward convolution does. torch's own formula counts a grouped convolution's weight
+    gradient as if it were dense (a depthwise 3x3 over 64 channels: 64x its FLOPs), which made the
+    MobileNet encoders' and the SSIM box filter's backward 9x the forward and the step look compute-bound."""
+    forward = conv_flop_count(list(x_shape), list(w_shape), list(grad_out_shape), transposed)
+    return forward * (int(bool(output_mask[0])) + int(bool(output_mask[1])))
+
+
+def flop_counter() -> FlopCounterMode:
+    """torch's FLOP counter (matmuls and convolutions, forward and backward) with `conv_backward_flops`."""
+    return FlopCounterMode(display=False, custom_mapping={torch.ops.aten.convolution_backward: conv_backward_flops})
 
 
 def _streamed_share(plan: BatchPlan, first_stream: int) -> float:
