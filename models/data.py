@@ -309,9 +309,10 @@ def degrade(images: list[np.ndarray], rng: np.random.Generator, cfg: AugmentConf
 class AspectConfig:
     """Optimiser steps at other aspect ratios, square pixels: a `share` of the steps (drawn per step, so a
     batch is one size) trains at one of `sizes` (height, width pixels, multiples of 32) instead of the
-    training size. Real clips are then cropped to that aspect and generator items rendered at it, so the
-    net learns the 16:9 or 16:10 views a taller camera gives at its own aspect (the runtime's `--fit
-    aspect`), where the 10:3 frames alone teach it that the road fills the lower third of a frame."""
+    training size. Real clips are then cropped to that aspect about their centre and generator items
+    rendered at it (the template's horizontal field of view), for a net that is to run on taller cameras
+    at their own aspect (the runtime's `--fit aspect`). One round trained with it (run V,
+    docs/figures/snapshots.md) scored worse on the real frames; the shipped recipe leaves it off."""
 
     sizes: tuple[tuple[int, int], ...] = ()
     share: float = 0.0
