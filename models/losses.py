@@ -33,6 +33,9 @@ class LossConfig:
     # 4: the paper's every scale (the "paper" preset); 1: full resolution only, 6 of the 14 warps +
     # SSIMs of a mixed step saved (TrainConfig.pose_scale has the A/B)
     photo_scales: int = 1
+    # SSIM on the luma (BT.601) of both images instead of on each colour channel: a third of the box
+    # filter's work and of SSIM's products (the L1 term stays in colour); False: per channel, as the paper
+    ssim_grey: bool = False
     dyn_weight: float = 1.0          # dynamic-region photometric + smoothness (Paper Sec. 3.1.2)
     scale_weight: float = 0.1        # lambda_scale (Paper Sec. 3.3/3.4)
     iebins_weight: float = 1.0       # IEBins stage photometric losses
@@ -90,21 +93,33 @@ class SsimTarget:
     var: torch.Tensor      # [B, C, H, W] 3x3 variance
 
 
-def ssim_target(y: torch.Tensor) -> SsimTarget:
-    """The 3x3 mean and variance of y [B, C, H, W] in [0, 1], reflection at the border (see ssim)."""
-    yp = F.pad(y, (1, 1, 1, 1), mode="reflect")
+LUMA = (0.299, 0.587, 0.114)   # ITU-R BT.601 weights of R, G, B
+
+
+def luma(rgb: torch.Tensor) -> torch.Tensor:
+    """Luma [B, 1, H, W] of RGB [B, 3, H, W] in [0, 1] (BT.601 weights)."""
+    return LUMA[0] * rgb[:, 0:1] + LUMA[1] * rgb[:, 1:2] + LUMA[2] * rgb[:, 2:3]
+
+
+def ssim_target(y: torch.Tensor, grey: bool = False) -> SsimTarget:
+    """The 3x3 mean and variance of y [B, C, H, W] in [0, 1] (of its luma when grey), reflection at the
+    border (see ssim); `image` stays y itself."""
+    yp = F.pad(luma(y) if grey else y, (1, 1, 1, 1), mode="reflect")
     mu, e_yy = box3(torch.cat([yp, yp * yp], 1)).chunk(2, 1)
     return SsimTarget(image=y, padded=yp, mu=mu, var=e_yy - mu ** 2)
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor | SsimTarget) -> torch.Tensor:
-    """Per-pixel SSIM of x, y [B, C, H, W] in [0, 1] with 3x3 average pooling: [B, C, H, W] in [-1, 1].
+    """Per-pixel SSIM of x, y [B, C, H, W] in [0, 1] with 3x3 average pooling: [B, C', H, W] in [-1, 1].
 
     y may be an `ssim_target` computed once for many x (the warped sources of one target): only x's
-    moments (x, x^2, xy) are pooled here, and only x's 3 padded channels carry a gradient.
+    moments (x, x^2, xy) are pooled here, and only x's padded channels carry a gradient. A grey target
+    (`ssim_target(..., grey=True)`) compares x's luma with it (C' = 1); else C' = C.
     """
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     ref = y if isinstance(y, SsimTarget) else ssim_target(y)
+    if ref.mu.shape[1] == 1 and x.shape[1] == 3:
+        x = luma(x)
     # reflection padding commutes with pointwise products: pad(x) * pad(y) = pad(x * y)
     xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
     mu_x, e_xx, e_xy = box3(torch.cat([xp, xp * xp, xp * ref.padded], 1)).chunk(3, 1)
@@ -318,9 +333,11 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
     own resolution; dyn_depth / dyn_disp [B, 1, H, W] or None; stage_depths: IEBins full-res depths.
     """
     _, _, h, w = views.target.shape
-    if views.target_ssim is None or views.target_ssim.image is not views.target:
+    stale = views.target_ssim is None or views.target_ssim.image is not views.target or \
+        (views.target_ssim.mu.shape[1] == 1) != cfg.ssim_grey
+    if stale:
         # every photometric error of the step compares against one target (recomputed if stale)
-        views = replace(views, target_ssim=ssim_target(views.target))
+        views = replace(views, target_ssim=ssim_target(views.target, cfg.ssim_grey))
     identity = identity_errors(views, cfg.alpha)
     depths = [upsample_to(d, h, w) for d in static_depths]
     terms = multiscale_terms(views, depths, static_disps, cfg, identity)

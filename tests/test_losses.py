@@ -7,7 +7,7 @@ torch = pytest.importorskip("torch")
 
 from dimde_infer.dsa import DSAConfig  # noqa: E402
 from dimde_models.layers import pose_to_matrix  # noqa: E402
-from dimde_models.losses import (LossConfig, Views, box3, identity_errors, min_reprojection,  # noqa: E402
+from dimde_models.losses import (LossConfig, Views, box3, identity_errors, luma, min_reprojection,  # noqa: E402
                                  photometric_error, reprojection_errors, scale_alignment_loss, smoothness,
                                  ssim, ssim_target, static_photometric, total_loss)
 
@@ -71,6 +71,36 @@ def test_ssim_against_a_precomputed_target_matches_the_definition_with_its_gradi
         (g_got,) = torch.autograd.grad(got.sum(), x)
         assert torch.allclose(got, want, atol=1e-10) and torch.allclose(g_got, g_want, atol=1e-8)
     assert torch.allclose(photometric_error(x, ssim_target(y)), photometric_error(x, y), atol=1e-12)
+
+
+def test_grey_ssim_is_the_ssim_of_the_lumas_and_keeps_the_colour_l1():
+    x = torch.rand(2, 3, 10, 14, dtype=torch.float64, requires_grad=True)
+    y = torch.rand(2, 3, 10, 14, dtype=torch.float64)
+    gx, gy = luma(x), luma(y)
+    assert torch.allclose(gx[:, 0], 0.299 * x[:, 0] + 0.587 * x[:, 1] + 0.114 * x[:, 2])
+    want = _ssim_reference(gx, gy)
+    (g_want,) = torch.autograd.grad(want.sum(), x)
+    got = ssim(x, ssim_target(y, grey=True))
+    (g_got,) = torch.autograd.grad(got.sum(), x)
+    assert got.shape == (2, 1, 10, 14)
+    assert torch.allclose(got, want, atol=1e-10) and torch.allclose(g_got, g_want, atol=1e-8)
+    l1 = (x - y).abs().mean(1, keepdim=True)                      # the L1 term stays in colour
+    dssim = ((1 - want) / 2).clamp(0, 1)
+    assert torch.allclose(photometric_error(x, ssim_target(y, grey=True)), 0.85 * dssim + 0.15 * l1, atol=1e-12)
+
+
+def test_total_loss_scores_ssim_on_the_channels_its_config_asks_for():
+    views, depth = _shift_views()
+    losses = {}
+    for grey in (False, True):
+        for cached in (None, ssim_target(views.target, not grey)):      # a cache of the other kind is redone
+            torch.manual_seed(0)
+            v = Views(**{**views.__dict__, "target_ssim": cached})
+            losses[grey, cached is None] = float(total_loss(v, [2 * depth], [0.5 / depth], None, None, [],
+                                                            LossConfig(ssim_grey=grey))["photo"])
+    assert losses[False, True] == pytest.approx(losses[False, False], abs=1e-7)
+    assert losses[True, True] == pytest.approx(losses[True, False], abs=1e-7)
+    assert abs(losses[True, True] - losses[False, True]) > 1e-4      # the two losses do differ
 
 
 def test_total_loss_recomputes_a_stale_target_cache():
