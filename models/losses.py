@@ -34,8 +34,11 @@ class LossConfig:
     # SSIMs of a mixed step saved (TrainConfig.pose_scale has the A/B)
     photo_scales: int = 1
     # SSIM on the luma (BT.601) of both images instead of on each colour channel: a third of the box
-    # filter's work and of SSIM's products (the L1 term stays in colour); False: per channel, as the paper
-    ssim_grey: bool = False
+    # filter's work and of SSIM's products (the L1 term stays in colour; the mixed step's loss part
+    # 164-215 -> 124-150 ms). A round of the shipped recipe with it (run W, docs/figures/snapshots.md)
+    # scored as well as the shipped model or a little better on every set; False: per channel, as the
+    # paper (the "paper" preset, and the rounds that made the shipped model)
+    ssim_grey: bool = True
     dyn_weight: float = 1.0          # dynamic-region photometric + smoothness (Paper Sec. 3.1.2)
     scale_weight: float = 0.1        # lambda_scale (Paper Sec. 3.3/3.4)
     iebins_weight: float = 1.0       # IEBins stage photometric losses

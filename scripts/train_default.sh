@@ -45,20 +45,22 @@ for r in "$SHARED/real_video/kitti_raw_2011_09_26_sfnd" "$SHARED/udacity_carnd_l
   [ -e "$r" ] && real+=(--data "$r")
 done
 
+# every round below scored SSIM per colour channel (loss.ssim_grey false, pinned: the trainer's default
+# is SSIM on luma since; run W, docs/figures/snapshots.md, trained with it from the shipped weights)
 # the runs made their training motion masks with the pose of the time (every point of a 16-px grid,
 # before MotionConfig's corner-only default): pinned, so a rerun trains on the same masks
 OLD_MOTION='"motion": {"grid_step": 16, "corner_texture": 0.0},'
 cat > "$WORK/config_a.json" <<JSON
 {"train": {$OLD_MOTION "seed": $SEED, "batch_size": 8, "lr": 3e-4, "lr_decay_epochs": 3, "prior_steps": $STEPS_A,
            "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4}}}
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4, "ssim_grey": false}}}
 JSON
 mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_JSON] [AUGMENT_JSON]: the mixed recipe (B to G)
   cat > "$1" <<JSON
 {"train": {$OLD_MOTION "seed": $2, "batch_size": 8, "lr": ${5:-1e-4}, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
            "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": $3,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3${7:+, $7}}, "loss": {"sky_depth": 80.0, "photo_scales": $4}${6:+, $6}}}
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3${7:+, $7}}, "loss": {"sky_depth": 80.0, "photo_scales": $4, "ssim_grey": false}${6:+, $6}}}
 JSON
 }
 mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales

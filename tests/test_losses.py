@@ -302,3 +302,11 @@ def test_photo_scales_limits_the_photometric_term_to_the_finest_scales():
         want = sum(smooth[s] + (photo[s] if s < k else 0.0) for s in range(1, 4))
         assert float(got) == pytest.approx(float(want), rel=1e-5), k
     assert min(float(photo[1]), float(photo[2]), float(photo[3])) > 0   # every k above differs
+
+
+def test_the_cpu_preset_scores_ssim_on_luma_and_the_paper_preset_per_channel():
+    from dimde_models.checkpoint import LEGACY
+    from dimde_models.trainer import TrainConfig
+
+    assert TrainConfig.preset("cpu").loss.ssim_grey and not TrainConfig.preset("paper").loss.ssim_grey
+    assert LEGACY["loss.ssim_grey"] is False          # checkpoints from before the option scored per channel
