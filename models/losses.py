@@ -36,7 +36,7 @@ class LossConfig:
     # SSIM on the luma (BT.601) of both images instead of on each colour channel: a third of the box
     # filter's work and of SSIM's products (the L1 term stays in colour; the mixed step's loss part
     # 164-215 -> 124-150 ms). A round of the shipped recipe with it (run W, docs/figures/snapshots.md)
-    # scored as well as the shipped model or a little better on every set; False: per channel, as the
+    # scored as well as the shipped model or a little better on every real set; False: per channel, as the
     # paper (the "paper" preset, and the rounds that made the shipped model)
     ssim_grey: bool = True
     dyn_weight: float = 1.0          # dynamic-region photometric + smoothness (Paper Sec. 3.1.2)
