@@ -329,10 +329,15 @@ class AspectConfig:
             raise InputError(f"aspects.share must be in [0, 1], got {self.share}")
         object.__setattr__(self, "sizes", sizes)
 
+    @property
+    def active_sizes(self) -> tuple[tuple[int, int], ...]:
+        """The sizes steps are drawn at: `sizes`, or none when `share` is 0."""
+        return self.sizes if self.share > 0.0 else ()
+
     def size_at(self, seed: int, step: int, base: tuple[int, int]) -> tuple[int, int]:
         """(height, width) pixels that optimiser step `step` trains at: base, or one of `sizes` for a
         `share` of the steps (deterministic in seed and step, so a resumed run draws the same)."""
-        if not self.sizes or self.share <= 0.0:
+        if not self.active_sizes:
             return base
         rng = np.random.default_rng([seed, step, 0xA5])
         if rng.random() >= self.share:
@@ -449,7 +454,7 @@ class TripletDataset(Dataset):
             raise InputError("no training clips")
         self.clips, self.cfg, self.seed = clips, cfg, seed
         self.sized = {(cfg.height, cfg.width): clips, **(sized or {})}
-        for size in cfg.aspects.sizes if cfg.aspects.share > 0 else ():
+        for size in cfg.aspects.active_sizes:
             if [len(c) for c in self.sized.get(size, [])] != [len(c) for c in clips]:
                 raise InputError(f"aspect size {size[1]}x{size[0]}: the clips opened at it differ from the "
                                  "training size's")

@@ -94,6 +94,7 @@ class SsimTarget:
     padded: torch.Tensor   # [B, C, H + 2, W + 2], reflection at the border
     mu: torch.Tensor       # [B, C, H, W] 3x3 mean
     var: torch.Tensor      # [B, C, H, W] 3x3 variance
+    grey: bool = False     # the moments are of the image's luma (C = 1)
 
 
 LUMA = (0.299, 0.587, 0.114)   # ITU-R BT.601 weights of R, G, B
@@ -109,7 +110,7 @@ def ssim_target(y: torch.Tensor, grey: bool = False) -> SsimTarget:
     border (see ssim); `image` stays y itself."""
     yp = F.pad(luma(y) if grey else y, (1, 1, 1, 1), mode="reflect")
     mu, e_yy = box3(torch.cat([yp, yp * yp], 1)).chunk(2, 1)
-    return SsimTarget(image=y, padded=yp, mu=mu, var=e_yy - mu ** 2)
+    return SsimTarget(image=y, padded=yp, mu=mu, var=e_yy - mu ** 2, grey=grey)
 
 
 def ssim(x: torch.Tensor, y: torch.Tensor | SsimTarget) -> torch.Tensor:
@@ -121,7 +122,7 @@ def ssim(x: torch.Tensor, y: torch.Tensor | SsimTarget) -> torch.Tensor:
     """
     c1, c2 = 0.01 ** 2, 0.03 ** 2
     ref = y if isinstance(y, SsimTarget) else ssim_target(y)
-    if ref.mu.shape[1] == 1 and x.shape[1] == 3:
+    if ref.grey:
         x = luma(x)
     # reflection padding commutes with pointwise products: pad(x) * pad(y) = pad(x * y)
     xp = F.pad(x, (1, 1, 1, 1), mode="reflect")
@@ -337,7 +338,7 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
     """
     _, _, h, w = views.target.shape
     stale = views.target_ssim is None or views.target_ssim.image is not views.target or \
-        (views.target_ssim.mu.shape[1] == 1) != cfg.ssim_grey
+        views.target_ssim.grey != cfg.ssim_grey
     if stale:
         # every photometric error of the step compares against one target (recomputed if stale)
         views = replace(views, target_ssim=ssim_target(views.target, cfg.ssim_grey))

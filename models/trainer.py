@@ -317,7 +317,7 @@ def build_dataset(data_paths: Sequence[str | Path], train_cfg: TrainConfig, flow
     if not data_paths and not train_cfg.stream.slots:
         raise DimdeError("no --data path given (and no streamed generator: --stream-synth)")
     size = (train_cfg.height, train_cfg.width)
-    sizes = [size, *(train_cfg.aspects.sizes if train_cfg.aspects.share > 0 else ())]
+    sizes = [size, *train_cfg.aspects.active_sizes]
     sized: dict[tuple[int, int], list[Clip]] = {hw: [] for hw in sizes}
     for path in data_paths:
         for hw in sized:
