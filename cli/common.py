@@ -150,11 +150,15 @@ def check_output_file(path: str | None, option: str) -> None:
         raise DimdeError(f"{option} {path}: folder {p.parent} does not exist")
 
 
-def check_mask_gap(mask_gap: int, motion_depth: bool, road_bound: bool) -> None:
-    """Refuse --mask-gap > 1 where it cannot apply (it sets the road-bounded flow-only masks' frame pair),
-    rather than run with gap 1 and record 2 (DimdeError naming the options)."""
+def mask_gap_for(mask_gap: int | None, motion_depth: bool, road_bound: bool, default: int) -> int:
+    """The frame gap of the road-bounded flow-only masks' pair: --mask-gap, else `default` where those masks
+    run and 1 on the other motion paths (so run.json records what ran); a gap > 1 given where it cannot
+    apply is refused rather than run with 1 and recorded (DimdeError naming the options)."""
+    if mask_gap is None:
+        return default if road_bound and not motion_depth else 1
     if mask_gap > 1 and motion_depth:
         raise DimdeError("--mask-gap applies to the flow-only masks; it does not combine with --motion-depth")
     if mask_gap > 1 and not road_bound:
         raise DimdeError("--mask-gap applies to the road-bounded flow-only masks; it does not combine with "
                          "--no-road-bound")
+    return mask_gap

@@ -10,12 +10,15 @@ from typing import Any
 
 import click
 
-from dimde_cli.common import COMMAND_SETTINGS, check_mask_gap, check_output_file, debug_option, handle_errors, parse_size
+from dimde_cli.common import (COMMAND_SETTINGS, check_output_file, debug_option, handle_errors, mask_gap_for,
+                              parse_size)
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
 from dimde_infer.engine import FITS, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.motion import MotionConfig
+from dimde_infer.motion.colour_trim import ColourTrimConfig
+from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.motion.screen import ScreenConfig
 from dimde_infer.errors import DimdeError
@@ -98,10 +101,12 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--grow/--no-grow", default=None,
               help="Grow declared objects over their own static depth (as dimde-infer; default: on with "
                    "--motion-depth).")
-@click.option("--mask-gap", type=click.IntRange(1, 3), default=EngineConfig().mask_gap, show_default=True,
-              help="Road-bounded flow-only masks from frames t and t - N (as dimde-infer --mask-gap).")
+@click.option("--mask-gap", type=click.IntRange(1, 3), default=None,
+              help=f"Road-bounded flow-only masks from frames t and t - N (as dimde-infer --mask-gap).  "
+                   f"[default: {EngineConfig().mask_gap}]")
 @click.option("--no-road-bound", is_flag=True, help="Flow-only masks without the road's bound on static parallax (as dimde-infer --no-road-bound).")
 @click.option("--no-contact", is_flag=True, help="The road bound without each object's foot (as dimde-infer --no-contact).")
+@click.option("--no-trim", is_flag=True, help="Object masks as the flow gives them, not cut to their colours (as dimde-infer --no-trim).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
               help="Motion masks at this multiple of the net size when the frames are that large.")
@@ -125,7 +130,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool | None, no_persist: bool, grow: bool | None, mask_gap: int, no_road_bound: bool, no_contact: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -141,12 +146,12 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError("--masks gt replaces the motion masks; --grow (a way to shape them) does not combine with it")
     if frames < 1:
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
-    check_mask_gap(mask_gap, bool(motion_depth), not no_road_bound)
+    mask_gap = mask_gap_for(mask_gap, bool(motion_depth), not no_road_bound, EngineConfig().mask_gap)
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           threads=threads, motion_depth=bool(motion_depth), motion_scale=motion_scale, fit=fit,
                           mask_gap=mask_gap,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
-                          persist=PersistConfig(enabled=not no_persist),
+                          persist=PersistConfig(enabled=not no_persist), source_mask=SourceMaskConfig(trim=ColourTrimConfig(enabled=not no_trim)),
                           screen=replace(ScreenConfig(), grow=replace(ScreenConfig().grow, enabled=grow)),
                           motion=replace(MotionConfig(), ground_bound=replace(MotionConfig().ground_bound,
                                                                               enabled=not no_road_bound,

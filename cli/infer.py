@@ -16,7 +16,7 @@ from typing import Any, Callable, Iterator
 import click
 from tqdm import tqdm
 
-from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, check_mask_gap, debug_option, handle_errors
+from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for
 from dimde_infer.engine import FITS, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.motion.screen import grows
@@ -109,13 +109,17 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help="Flow-only masks: below the horizon flow short of the road's parallax is a mover (cars "
                           "at the camera's speed, cars pulling away; the road plane from the static depth; "
                           "default: on)."),
-        click.option("--mask-gap", type=click.IntRange(1, 3), default=EngineConfig().mask_gap, show_default=True,
-                     help="Road-bounded flow-only masks from frames t and t - N (2: twice the parallax, finds "
-                          "more cars moving with the camera and masks more beside them; not with --motion-depth or "
-                          "--no-road-bound)."),
+        click.option("--mask-gap", type=click.IntRange(1, 3), default=None,
+                     help="Road-bounded flow-only masks from frames t and t - N (1: the last two frames, half the "
+                          "parallax, misses more cars moving with the camera; not with --motion-depth or "
+                          f"--no-road-bound).  [default: {EngineConfig().mask_gap}]"),
         click.option("--persist/--no-persist", default=None,
                      help="Declare a moving object only where the previous frame also saw motion, and carry "
                           "it through one missed frame (default: the engine's, on)."),
+        click.option("--trim/--no-trim", default=None,
+                     help="Cut each moving object's mask to the pixels its own colours explain, at the source size "
+                          "(the static halo the flow leaves around a car: road, trees; also cuts parts of an "
+                          "object coloured like its surroundings; default: on)."),
         click.option("--grow/--no-grow", default=None,
                      help="Grow each declared moving object over the static depth's pixels of its own depth, "
                           "off the road (default: on with --motion-depth, off without)."),
@@ -169,23 +173,24 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                         fov=DEFAULT_FOV_DEG if fov is None else fov)
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
-    road_bound, grow, contact = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact")
+    road_bound, grow, contact, trim = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact"), kw.pop("trim")
     motion_depth = defaults.motion_depth if motion_depth is None else motion_depth
     gb = defaults.motion.ground_bound
     gb = dataclasses.replace(gb, enabled=gb.enabled if road_bound is None else road_bound,
                              contact=gb.contact if contact is None else contact)
     motion = dataclasses.replace(defaults.motion, ground_bound=gb)
-    check_mask_gap(kw["mask_gap"], bool(motion_depth),
-                   motion.ground_bound.enabled)
+    mask_gap = mask_gap_for(kw.pop("mask_gap"), bool(motion_depth), motion.ground_bound.enabled, defaults.mask_gap)
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        use_dynamic=not kw.pop("no_dynamic"),
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
                        motion_depth=motion_depth, motion=motion,
-                       motion_scale=kw.pop("motion_scale"), motion_fit=kw.pop("motion_fit"), mask_gap=kw.pop("mask_gap"), provider=kw.pop("provider"),
+                       motion_scale=kw.pop("motion_scale"), motion_fit=kw.pop("motion_fit"), mask_gap=mask_gap, provider=kw.pop("provider"),
                        threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
                        ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),
+                       source_mask=dataclasses.replace(defaults.source_mask, trim=dataclasses.replace(
+                           defaults.source_mask.trim, enabled=defaults.source_mask.trim.enabled if trim is None else trim)),
                        persist=defaults.persist if persist is None else
                        dataclasses.replace(defaults.persist, enabled=persist),
                        # the effective choice, so run.json records it and --resume compares like with like

@@ -23,11 +23,11 @@ import numpy as np
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
-from .imaging import MOTION_FITS, deblock, motion_size, nearest_labels, object_region, resize as _resize
+from .imaging import MOTION_FITS, deblock, motion_size, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
 from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
-from .errors import BundleError, DimdeError, InputError
+from .errors import BundleError, DimdeError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
                      motion_front, resize_labels, resize_motion)
@@ -38,10 +38,12 @@ from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, grow_motion, grows, road_snapped, screen_motion
 from .objects import ObjectInfo, object_infos
-from .sources import to_bgr_uint8
+from .source_mask import SourceMaskConfig, source_labels
+from .sources import as_frame
 from .temporal import TemporalConfig, TemporalFusion
 
 MAX_ITERATIONS = 8
+GAP_FLOWS = ("composed", "estimated")   # EngineConfig.gap_flow
 
 
 @dataclass(frozen=True)
@@ -72,10 +74,12 @@ class EngineConfig:
     # the motion image's aspect: the source's ("aspect": square pixels at motion_scale x the net's width) or
     # the net's ("squash": a 16:9 clip's mostly vertical road parallax squashed 1.9x; Udacity: 3 of 30 cars)
     motion_fit: str = "aspect"
-    # the road-bounded flow-only mask from frames t and t - mask_gap (seen in order; the t - 1 flow still
-    # feeds persistence, fusion, bonnet, dynamic net): 2 doubles the parallax (README: held-out IoU 0.101
-    # -> 0.162) but masks the trees beside the Udacity cars (0.62% -> 1.09% outside them)
-    mask_gap: int = 1
+    # the road-bounded flow-only mask from frames t and t - mask_gap (in order; the t - 1 flow still feeds
+    # persistence, fusion, bonnet, dynamic net), its flow composed from the pair flows (gap_flow) or a DIS
+    # pass of its own ("estimated", a second flow a frame): 2 doubles the parallax and finds more of the
+    # cars moving with the camera; the colour trim (`source_mask.trim`) cuts the halo that grows (README, "Moving objects")
+    mask_gap: int = 2
+    gap_flow: str = "composed"
     # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
     # "squash" resizes to the bundle's size whatever the aspect; "aspect" keeps the source's aspect at
     # about the bundle's pixel count (multiples of 32, pixels stay nearly square). The default model was
@@ -103,6 +107,8 @@ class EngineConfig:
     persist: PersistConfig = field(default_factory=PersistConfig)
     # the ego vehicle's bonnet (still at the image bottom while the scene flows) is never a mover
     bonnet: BonnetConfig = field(default_factory=BonnetConfig)
+    # the mask at the source size: along the frame's edges, each object cut to its own colours (source_mask)
+    source_mask: SourceMaskConfig = field(default_factory=SourceMaskConfig)
 
 
 @dataclass(frozen=True)
@@ -243,7 +249,8 @@ class DepthEngine:
         if not 0 <= self.iterations <= MAX_ITERATIONS:
             raise DimdeError(f"iterations must be in 0..{MAX_ITERATIONS} (got {self.iterations})")
         self.geometry = NetGeometry(m.input_size.height, m.input_size.width, m.iebins.stride)
-        for name, value, allowed in (("fit", self.cfg.fit, FITS), ("motion fit", self.cfg.motion_fit, MOTION_FITS)):
+        for name, value, allowed in (("fit", self.cfg.fit, FITS), ("motion fit", self.cfg.motion_fit, MOTION_FITS),
+                                     ("gap flow", self.cfg.gap_flow, GAP_FLOWS)):
             if value not in allowed:
                 raise DimdeError(f"unknown {name} {value!r} (choose from {', '.join(allowed)})")
         if self.cfg.net_size is not None:
@@ -446,18 +453,18 @@ class DepthEngine:
         masks; no graph runs): call it in frame order, e.g. in a thread ahead of `infer`. Arguments as
         for `run`."""
         clock = StageClock()
-        frame = _as_frame(frame_bgr, "frame")
+        frame = as_frame(frame_bgr, "frame")
         src_hw = frame.shape[:2]
         g = self.geometry_for(src_hw)
         if g != self.geometry:           # a new source size (frames of one video keep theirs)
             self.geometry = g
-        K_src = self.default_intrinsics(*src_hw) if K is None else _as_K(K)
+        K_src = self.default_intrinsics(*src_hw) if K is None else camera.check(K, "K")
         m_hw = self.motion_size(src_hw)
         K_motion = scale_intrinsics(K_src, src_hw, m_hw)
         small = _resize(frame, (g.height, g.width))
         x = self.preprocess(small)
         motion_img = small if m_hw == small.shape[:2] else _resize(frame, m_hw)
-        prev_img = _resize(_as_frame(prev_bgr, "previous frame"), m_hw) if prev_bgr is not None \
+        prev_img = _resize(as_frame(prev_bgr, "previous frame"), m_hw) if prev_bgr is not None \
             else None if self._prev_motion is None else _resize(self._prev_motion, m_hw)
         self._prev_motion = motion_img
         gap_img = self._chain.step(prev_img, motion_img, self._mask_gap())
@@ -476,8 +483,11 @@ class DepthEngine:
             clock.add("flow", front.flow_ms + front.ego_ms)
             clock.lap("_motion")
         gap_front = None
+        if front is not None:
+            self._chain.add_flow(front.flow)
         if gap_img is not None and front is not None:      # only on the road-bounded flow-only path
-            gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow)
+            gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow,
+                                     self._chain.composed_flow() if self.cfg.gap_flow == "composed" else None)
             clock.add("flow", gap_front.flow_ms + gap_front.ego_ms)
             clock.lap("_motion")
         road = None
@@ -651,13 +661,15 @@ class DepthEngine:
         the image, not the net's blocks."""
         src_hw = frame.shape[:2]
         size_wh = (src_hw[1], src_hw[0])
-        inside = None
+        composited = labels_net > 0 if depth_net is not None and background is not None and labels_net is not None \
+            else None
+        labels, inside = (np.zeros(src_hw, np.int32), None) if motion is None else \
+            source_labels(motion.labels, composited, frame, self.cfg.source_mask)
         if depth_net is None:
             depth = np.zeros(src_hw, np.float32)
         else:
             depth = cv2.resize(depth_net, size_wh, interpolation=cv2.INTER_LINEAR)
-            if background is not None and labels_net is not None:
-                inside = object_region(labels_net > 0, frame)             # along the frame's own edges
+            if inside is not None:
                 depth = np.where(inside, depth, cv2.resize(background, size_wh, interpolation=cv2.INTER_LINEAR))
             bad = ~np.isfinite(depth) | (depth <= 0)
             if bad.any():
@@ -665,35 +677,13 @@ class DepthEngine:
                 depth[bad] = 0.0
         sigma = None if sigma_lr is None or depth_net is None else \
             cv2.resize(sigma_lr.astype(np.float32), size_wh, interpolation=cv2.INTER_LINEAR)
-        if motion is None:
-            mask = np.zeros(src_hw, np.uint8)
-            labels = np.zeros(src_hw, np.int32)
-        else:
-            labels = _resize_labels(motion.labels, src_hw)
-            if inside is not None:           # the mask written is the one the depth was composited with
-                labels = nearest_labels(labels, inside)
-            mask = (labels > 0).astype(np.uint8)
+        mask = (labels > 0).astype(np.uint8)
         clock.lap("upsample")
         g = self.geometry if net is None else net
-        objects = object_infos(motion, scales, (g.height, g.width), src_hw,
-                               labels_net is not None, labels if inside is not None else None)
+        objects = object_infos(motion, scales, (g.height, g.width), src_hw, labels_net is not None,
+                               None if motion is None else labels)
         timings = {k: v for k, v in clock.ms.items() if not k.startswith("_")}
         timings["total"] = clock.busy_ms()
         return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
                            objects=objects, timings_ms=timings, flags=tuple(flags),
                            iterations=self.iterations, scale=scale, K=K_src, ground=ground, temporal=temporal)
-
-
-def _as_frame(image: np.ndarray, what: str) -> np.ndarray:
-    """Validate/convert a user image to BGR uint8 [H, W, 3]; InputError if it is not an image array."""
-    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
-        raise InputError(f"{what} must be an image array [H, W, 3] (BGR uint8)")
-    return to_bgr_uint8(image)
-
-
-def _as_K(K: np.ndarray) -> np.ndarray:
-    """Validate intrinsics: float64 3x3 with positive focal lengths (pixels)."""
-    K = np.asarray(K, dtype=np.float64)
-    if K.shape != (3, 3) or not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise InputError("intrinsics K must be a finite 3x3 matrix with positive fx, fy (pixels)")
-    return K

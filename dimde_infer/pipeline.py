@@ -350,7 +350,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
             "bundle": {"name": engine.bundle.name, "path": str(engine.bundle.path),
                        "manifest_sha256": engine.bundle.manifest_sha256},
             "engine": {"iterations": engine.iterations, "use_dsa": cfg.use_dsa,
-                       "screen": asdict(cfg.screen), "persist": asdict(cfg.persist), "bonnet": asdict(cfg.bonnet),
+                       "screen": asdict(cfg.screen), "persist": asdict(cfg.persist), "bonnet": asdict(cfg.bonnet), "source_mask": asdict(cfg.source_mask),
                        "use_dynamic": cfg.use_dynamic, "temporal": asdict(cfg.temporal), "ground": asdict(cfg.ground),
                        "motion_depth": cfg.motion_depth, "motion_scale": cfg.motion_scale, "motion_fit": cfg.motion_fit,
                        "motion": asdict(cfg.motion),

@@ -57,6 +57,13 @@ def natural_key(name: str) -> list[object]:
     return [int(part) if part.isdigit() else part.lower() for part in re.split(r"(\d+)", name)]
 
 
+def as_frame(image: object, what: str) -> np.ndarray:
+    """A user's image array as BGR uint8 [H, W, 3] (`to_bgr_uint8`); InputError naming `what` if it is none."""
+    if not isinstance(image, np.ndarray) or image.ndim not in (2, 3) or image.size == 0:
+        raise InputError(f"{what} must be an image array [H, W, 3] (BGR uint8)")
+    return to_bgr_uint8(image)
+
+
 def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
     """Convert a decoded image (grey, grey+alpha, BGR, BGRA; uint8/uint16/float) to BGR uint8 [H, W, 3]."""
     if image.dtype == np.uint16:

@@ -78,14 +78,14 @@ class EvalConfig:
 
 
 def engine_config(cfg: EvalConfig) -> EngineConfig:
-    """The engine settings an evaluation runs with: with oracle masks no screening, bonnet cut or
+    """The engine settings an evaluation runs with: with oracle masks no screening, bonnet cut, trim or
     persistence stands between the generator's labels and DSA, and the flow comes from the flow-only
     path (the labels replace its mask, which `prepare` computes only there)."""
     engine = cfg.engine
     if cfg.masks == "gt":
         engine = replace(engine, screen=replace(engine.screen, enabled=False),
                          persist=replace(engine.persist, enabled=False), motion_depth=False,
-                         bonnet=replace(engine.bonnet, enabled=False))
+                         bonnet=replace(engine.bonnet, enabled=False), source_mask=replace(engine.source_mask, trim=replace(engine.source_mask.trim, enabled=False)))
     return engine
 
 
@@ -358,7 +358,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
             "masks": cfg.masks, "motion_depth": ec.motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": ec.persist.enabled, "grow": grows(ec.screen, ec.motion_depth),
             "road_bound": ec.motion.ground_bound.enabled, "contact": ec.motion.ground_bound.contact,
-            "motion_fit": ec.motion_fit, "mask_gap": ec.mask_gap,
+            "motion_fit": ec.motion_fit, "mask_gap": ec.mask_gap, "trim": ec.source_mask.trim.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
 
@@ -469,6 +469,7 @@ def _mask_text(res: dict[str, Any]) -> str:
         kind += f", mask gap {res['mask_gap']}" if res.get("mask_gap", 1) != 1 else ""
     kind += ", no foot contact" if res.get("contact") is False else ""
     kind += ", objects grown over their depth" if res.get("grow") else ""
+    kind += ", trimmed to their colours" if res.get("trim") else ""
     return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")
 
 

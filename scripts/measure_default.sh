@@ -32,7 +32,11 @@ dimde-eval "${EVAL[@]}" --ablation --grow --json "$FIG/ablation_grow.json" | tee
 dimde-eval "${EVAL[@]}" --ablation --no-contact --json "$FIG/ablation_no_contact.json" | tee "$FIG/ablation_no_contact.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
-dimde-eval "${EVAL[@]}" --ablation --mask-gap 2 --json "$FIG/ablation_mask_gap2.json" | tee "$FIG/ablation_mask_gap2.md"
+dimde-eval "${EVAL[@]}" --ablation --no-trim --json "$FIG/ablation_no_trim.json" | tee "$FIG/ablation_no_trim.md"
+dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --json "$FIG/ablation_mask_gap1.json" | tee "$FIG/ablation_mask_gap1.md"
+# the masks before this version: the last pair of frames, no trim
+dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --no-trim --json "$FIG/ablation_mask_gap1_no_trim.json" \
+  | tee "$FIG/ablation_mask_gap1_no_trim.md"
 dimde-eval "${EVAL[@]}" --scenarios --no-road-bound --json "$FIG/scenarios_no_road_bound.json" \
   | tee "$FIG/scenarios_no_road_bound.md"
 dimde-eval "${EVAL[@]}" --scenarios --motion-depth --json "$FIG/scenarios_motion_depth.json" \
@@ -81,15 +85,14 @@ done
 if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-no-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
-  for v in "no-persist" "no-road-bound" "no-contact" "grow" "motion-depth" "motion-depth no-grow" "motion-depth no-persist"; do
-    name="ud-${v// /-}"; flags=(); for f in $v; do flags+=("--$f"); done
+  for v in "--no-persist" "--no-road-bound" "--no-contact" "--grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim" \
+           "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist"; do
+    name="ud$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
-    dimde-infer "$UDACITY" --out "$TMP/$name" "${flags[@]}" --save mask --threads 1 --quiet
+    # shellcheck disable=SC2086  # the variant's flags, split on purpose
+    dimde-infer "$UDACITY" --out "$TMP/$name" $v --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/$name" | tee -a "$FIG/udacity_boxes.txt"
   done
-  rm -rf "$TMP/ud-gap2"
-  dimde-infer "$UDACITY" --out "$TMP/ud-gap2" --mask-gap 2 --save mask --threads 1 --quiet
-  dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-gap2" | tee -a "$FIG/udacity_boxes.txt"
   rm -rf "$TMP/ud-motion-fit-squash"
   dimde-infer "$UDACITY" --out "$TMP/ud-motion-fit-squash" --motion-fit squash --save mask --threads 1 --quiet
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-motion-fit-squash" \
@@ -98,10 +101,11 @@ fi
 # lorries and cars queueing beside and ahead (the KITTI raw drive, its intrinsics) against the boxes shipped with the tests
 if [ -e "$KITTI_RAW" ]; then
   : > "$FIG/kitti_raw_boxes.txt"
-  for v in "" "no-contact" "motion-depth"; do
-    name="kraw-${v:-default}"; flags=(); for f in $v; do flags+=("--$f"); done
+  for v in "" "--no-contact" "--no-trim" "--mask-gap 1 --no-trim" "--motion-depth"; do
+    name="kraw$(echo "${v:---default}" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
-    dimde-infer "$KITTI_RAW" --out "$TMP/$name" "${flags[@]}" --intrinsics 721.5377,721.5377,609.5593,172.854 \
+    # shellcheck disable=SC2086  # the variant's flags, split on purpose
+    dimde-infer "$KITTI_RAW" --out "$TMP/$name" $v --intrinsics 721.5377,721.5377,609.5593,172.854 \
       --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/kitti_raw_sfnd_boxes.json --run "$TMP/$name" | tee -a "$FIG/kitti_raw_boxes.txt"
   done
@@ -115,9 +119,13 @@ if [ -e "$YOLOP" ]; then
     dimde-infer "$YOLOP" --out "$TMP/yolop-$m" --motion-fit $m --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/yolop-$m" | tee -a "$FIG/yolop_boxes.txt"
   done
-  rm -rf "$TMP/yolop-no-contact"
-  dimde-infer "$YOLOP" --out "$TMP/yolop-no-contact" --no-contact --save mask --threads 1 --quiet
-  dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/yolop-no-contact" | tee -a "$FIG/yolop_boxes.txt"
+  for v in "--no-contact" "--mask-gap 1 --no-trim"; do
+    name="yolop$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
+    rm -rf "$TMP/$name"
+    # shellcheck disable=SC2086  # the variant's flags, split on purpose
+    dimde-infer "$YOLOP" --out "$TMP/$name" $v --save mask --threads 1 --quiet
+    dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/$name" | tee -a "$FIG/yolop_boxes.txt"
+  done
 fi
 
 # speed: the net sizes, a 1280x720 clip with colour previews and the preview video
@@ -144,6 +152,10 @@ upscale "$TMP/clip720.mp4" 1280 720
 rm -rf "$TMP/out720"
 dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720" --save color,video --quiet
 python -c "import json; s=json.load(open('$TMP/out720/summary.json')); print('1280x720 --save color,video:', s['fps'], 'frames/s;', 'write p50', s['latency_ms']['write']['p50'], 'ms; K', s['intrinsics']['K'][0][0], s['intrinsics']['K'][1][1])" | tee "$FIG/speed_720p.txt"
+# the same with the masks before this version (the last pair of frames, no colour trim)
+rm -rf "$TMP/out720g1"
+dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720g1" --save color,video --mask-gap 1 --no-trim --quiet
+python -c "import json; s=json.load(open('$TMP/out720g1/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --mask-gap 1 --no-trim:', s['fps'], 'frames/s;', 'flow p50', l['flow']['p50'], 'ms; upsample p50', l['upsample']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
 # the same with the depth-aware masks (the mask test waits for the static net, more objects to composite)
 rm -rf "$TMP/out720md"
 dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720md" --save color,video --motion-depth --quiet

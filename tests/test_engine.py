@@ -15,9 +15,11 @@ from dimde_infer.camera import DEFAULT_FOV_DEG
 from dimde_infer.dsa import DSAConfig, align_objects
 from dimde_infer.iebins import elastic_update, initial_bins
 from dimde_infer.motion import GroundBoundConfig, MotionConfig, MotionResult, estimate_motion, motion_channels
+from dimde_infer.motion.colour_trim import ColourTrimConfig
 from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.motion.screen import ScreenConfig
 from dimde_infer.motion.segment import objects_from_labels
+from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.temporal import TemporalConfig
 from dimde_synth import read_sequence
 
@@ -29,10 +31,13 @@ UNBOUNDED = MotionConfig(ground_bound=GroundBoundConfig(enabled=False))
 
 
 def _engine(bundle: Path, **kw: Any) -> DepthEngine:
-    """An engine whose outputs the tests recompute by hand: the post-filter (deblock) and the temporal
-    fusion off unless asked."""
+    """An engine whose outputs the tests recompute by hand: the post-filter (deblock), the temporal
+    fusion and the colour trim of the written mask (tests/test_colour_trim.py) off, and the mask from
+    the last pair of frames (mask_gap 1; the gap-2 default is tested on its own), unless asked."""
     kw.setdefault("deblock", False)
+    kw.setdefault("mask_gap", 1)
     kw.setdefault("temporal", TemporalConfig(enabled=False))
+    kw.setdefault("source_mask", SourceMaskConfig(trim=ColourTrimConfig(enabled=False)))
     return DepthEngine(bundle, EngineConfig(threads=1, **kw))
 
 

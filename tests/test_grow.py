@@ -8,6 +8,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from dimde_infer.motion.colour_trim import ColourTrimConfig
+from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.engine import DepthEngine, EngineConfig
 from dimde_infer.ground import GroundFit
 from dimde_infer.motion import MotionResult
@@ -137,8 +139,10 @@ def test_grows_follows_the_masks_by_default() -> None:
 
 
 def _engine(bundle: Path, **kw: Any) -> DepthEngine:
-    """A one-thread engine without the post-filter and the temporal fusion."""
-    return DepthEngine(bundle, EngineConfig(threads=1, deblock=False, temporal=TemporalConfig(enabled=False), **kw))
+    """A one-thread engine without the post-filter, the temporal fusion and the colour trim of the written
+    mask (the grown objects are what is checked)."""
+    return DepthEngine(bundle, EngineConfig(threads=1, deblock=False, temporal=TemporalConfig(enabled=False),
+                                            source_mask=SourceMaskConfig(trim=ColourTrimConfig(enabled=False)), **kw))
 
 
 def test_engine_grows_after_persistence(tiny_bundle: Path, synth_seq: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -486,12 +486,15 @@ def test_road_bound_option_reaches_the_engine(tiny_bundle: Path, tmp_path: Path)
     write_sequence(generate(SynthConfig(height=96, width=320, frames=3, seed=7, scenario="same-speed")), seq_dir)
     args = [seq_dir / "frames", "--bundle", tiny_bundle, "--quiet", "--threads", "1"]
     bound, gap = {}, {}
-    for name, extra in (("on", ()), ("off", ("--no-road-bound",)), ("gap", ("--mask-gap", "2"))):
+    for name, extra in (("on", ()), ("off", ("--no-road-bound",)), ("gap", ("--mask-gap", "1")),
+                        ("depth", ("--motion-depth",))):
         assert _cli(*args, "--out", tmp_path / name, *extra).exit_code == 0
         summary = _json.loads((tmp_path / name / "summary.json").read_text())
         bound[name] = summary["engine"]["motion"]["ground_bound"]["enabled"]
         gap[name] = summary["engine"]["mask_gap"]
-    assert bound == {"on": True, "off": False, "gap": True} and gap == {"on": 1, "off": 1, "gap": 2}
+    assert bound == {"on": True, "off": False, "gap": True, "depth": True}
+    # the default gap (2) where the road-bounded flow-only masks run; what ran (1) on the other paths
+    assert gap == {"on": 2, "off": 1, "gap": 1, "depth": 1}
     bad = _cli(*args, "--out", tmp_path / "bad", "--mask-gap", "5")
     assert bad.exit_code == 2 and not (tmp_path / "bad").exists()
 
@@ -525,14 +528,15 @@ def test_resume_with_mask_persistence_and_temporal_fusion_is_byte_identical(tiny
     assert _masks_and_depths(tmp_path / "not") != ref
     from dimde_infer import DepthEngine, EngineConfig
     history = DepthEngine(tiny_bundle, EngineConfig(threads=1)).history_frames
-    assert history == 11                 # bonnet window 6 - 1, persistence 2 + 1, temporal fusion 3
+    assert history == 12                 # bonnet window 6 - 1, persistence 2 + 1, temporal fusion 3, mask gap 2 - 1
     for cut in (7, history + 6):         # the second: frames before the replayed ones are not run again
         out = _cut_run(full, tmp_path / f"cut{cut}", cut)
         res = _cli(*args, "--out", out, "--resume")
         assert res.exit_code == 0, res.stderr
         assert _masks_and_depths(out) == ref, f"resumed at frame {cut}"
-    # with --mask-gap 2 (each mask reaches one frame further back, history_frames + 1) a resume is identical too
-    gapped = [*args, "--mask-gap", "2"]
+    # with --mask-gap 3 (each mask reaches one frame further back, history_frames + 1; its flow composed
+    # from three pair flows, which the replay rebuilds) a resume is identical too
+    gapped = [*args, "--mask-gap", "3"]
     assert _cli(*gapped, "--out", tmp_path / "g_full").exit_code == 0
     g_ref = _masks_and_depths(tmp_path / "g_full")
     assert g_ref != ref

@@ -124,12 +124,13 @@ def _check_intrinsics(K: np.ndarray) -> np.ndarray:
 
 
 def motion_front(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
-                 estimator: FlowEstimator | None = None) -> MotionFront:
+                 estimator: FlowEstimator | None = None, flow: np.ndarray | None = None) -> MotionFront:
     """DIS flow and essential-matrix ego-motion of (previous, current) uint8 BGR [H, W, 3] (or grey
-    [H, W]), K 3x3 (pixels)."""
+    [H, W]), K 3x3 (pixels); with `flow` (float32 [H, W, 2], current -> previous, e.g. composed from
+    pair flows) that flow's ego-motion, no DIS pass."""
     t0 = time.perf_counter()
     cur_gray = to_gray(cur_bgr)
-    flow = compute_flow(to_gray(prev_bgr), cur_gray, cfg, estimator)
+    flow = compute_flow(to_gray(prev_bgr), cur_gray, cfg, estimator) if flow is None else flow
     t1 = time.perf_counter()
     ego = estimate_ego(flow, _check_intrinsics(K), cfg, cur_gray)
     return MotionFront(flow=flow, ego=ego, flow_ms=1e3 * (t1 - t0), ego_ms=1e3 * (time.perf_counter() - t1))

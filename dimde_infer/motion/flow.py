@@ -64,3 +64,22 @@ def compute_flow(prev_gray: np.ndarray, cur_gray: np.ndarray, cfg: MotionConfig,
     est = estimator if estimator is not None and estimator.matches(cfg) else FlowEstimator(cfg.dis_preset,
                                                                                           cfg.dis_finest_scale)
     return est.flow(prev_gray, cur_gray)
+
+
+def pixel_grid(hw: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel x and y coordinates float32 [H, W] of an image of hw = (H, W)."""
+    gx, gy = np.meshgrid(np.arange(hw[1], dtype=np.float32), np.arange(hw[0], dtype=np.float32))
+    return gx, gy
+
+
+def compose_flows(flows: list[np.ndarray], grid: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Flow float32 [H, W, 2] (pixels) from the current frame to the frame len(flows) back, from the pair
+    flows newest first (flows[0]: current -> previous, flows[1]: previous -> the one before, each on its
+    own frame's grid): x -> x + f0(x) -> ... , each next flow sampled (bilinear, edges held) where the
+    last one landed. Cheap against another DIS pass; its error is the sum of the pairs' (and occluded
+    pixels take the occluder's flow). grid: `pixel_grid` of the flows' size, when the caller keeps one."""
+    out = flows[0].astype(np.float32, copy=True)
+    gx, gy = pixel_grid(out.shape[:2]) if grid is None else grid
+    for f in flows[1:]:
+        out += cv2.remap(f, gx + out[..., 0], gy + out[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out
