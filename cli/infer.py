@@ -20,6 +20,7 @@ from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, h
 from dimde_infer.engine import FITS, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.motion.screen import grows
+from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import MOTION_FITS
 from dimde_infer.camera import DEFAULT_FOV_DEG, read_intrinsics
@@ -86,6 +87,11 @@ def _ground_config(base: GroundConfig, camera_height: float | None, on: bool | N
         return dataclasses.replace(base, camera_height=camera_height, enabled=enabled)
     except DimdeError as exc:
         raise DimdeError(f"--camera-height: {exc}") from None
+
+
+def _source_mask_config(base: SourceMaskConfig, trim: bool | None) -> SourceMaskConfig:
+    """The source-size mask settings with --trim / --no-trim (None: the default's)."""
+    return base if trim is None else dataclasses.replace(base, trim=dataclasses.replace(base.trim, enabled=trim))
 
 
 def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -189,8 +195,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
                        ground=_ground_config(defaults.ground, kw.pop("camera_height"), kw.pop("ground_scale")),
-                       source_mask=dataclasses.replace(defaults.source_mask, trim=dataclasses.replace(
-                           defaults.source_mask.trim, enabled=defaults.source_mask.trim.enabled if trim is None else trim)),
+                       source_mask=_source_mask_config(defaults.source_mask, trim),
                        persist=defaults.persist if persist is None else
                        dataclasses.replace(defaults.persist, enabled=persist),
                        # the effective choice, so run.json records it and --resume compares like with like

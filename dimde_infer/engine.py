@@ -5,7 +5,8 @@ resize to the net size and normalise -> motion (flow, ego-compensated mask, obje
 size -> static net (with `EngineConfig.motion_depth` the static net runs first and its net-size depth
 feeds the depth-aware motion test) -> dynamic net on M * I + motion channels (only when objects exist) -> T IEBins
 steps with DSA between steps at 1/r -> D_final = depth * up(D_T / depth_lr) -> final DSA compositing
-at the net size -> temporal fusion with the last frames (temporal.py) -> upsample to the source size.
+at the net size -> temporal fusion with the last frames (temporal.py) -> upsample to the source size, the
+objects' mask along the frame's edges and cut to each object's colours (source_mask.py).
 
 The engine is stateful: the previous frame (flow), the last frames' depths (temporal), mask evidence.
 Sessions are created once. This module never imports torch.
@@ -77,7 +78,8 @@ class EngineConfig:
     # the road-bounded flow-only mask from frames t and t - mask_gap (in order; the t - 1 flow still feeds
     # persistence, fusion, bonnet, dynamic net), its flow composed from the pair flows (gap_flow) or a DIS
     # pass of its own ("estimated", a second flow a frame): 2 doubles the parallax and finds more of the
-    # cars moving with the camera; the colour trim (`source_mask.trim`) cuts the halo that grows (README, "Moving objects")
+    # cars moving with the camera; the colour trim (`source_mask.trim`) cuts the halo that grows with it
+    # (README, "Masks from frames two apart")
     mask_gap: int = 2
     gap_flow: str = "composed"
     # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
