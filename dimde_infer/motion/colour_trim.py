@@ -15,7 +15,8 @@ surroundings road, walls and sky). An object too small for a core is left as it 
 
 It cures masks that overreach and costs masks that cover only part of their object (the ring then
 holds the object's own colours) or objects coloured like their surroundings (a silver car on grey
-road): README, "Moving objects", has the figures with and without it (`--no-trim`).
+road): README, "Masks from frames two apart, cut to their own colours", has the figures with and
+without it (`--no-trim`).
 """
 from __future__ import annotations
 
@@ -45,14 +46,17 @@ class ColourTrimConfig:
 
 def _mixture(x: np.ndarray, cfg: ColourTrimConfig) -> Mixture:
     """Gaussian mixture of colours x float32 [N, 3]: k-means into up to cfg.components clusters (one per
-    20 pixels at most), a Gaussian fitted to each, weighted by its share (deterministic: seeded)."""
+    20 pixels at most), a Gaussian fitted to each, weighted by its share."""
     x = x[::max(1, -(-len(x) // cfg.max_fit_px))]
     k = min(cfg.components, max(1, len(x) // 20))
     labels = np.zeros(len(x), np.int32)
     if k > 1:
-        cv2.setRNGSeed(0)
+        # started from the lightness terciles (k quantile groups): deterministic without OpenCV's global RNG
+        start = np.empty(len(x), np.int32)
+        start[np.argsort(x[:, 0], kind="stable")] = np.arange(len(x)) * k // len(x)
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
-        labels = cv2.kmeans(np.ascontiguousarray(x, np.float32), k, None, crit, 1, cv2.KMEANS_PP_CENTERS)[1].ravel()
+        labels = cv2.kmeans(np.ascontiguousarray(x, np.float32), k, start[:, None].copy(), crit, 1,
+                            cv2.KMEANS_USE_INITIAL_LABELS)[1].ravel()
     out: Mixture = []
     for j in range(k):
         xj = x[labels == j]
