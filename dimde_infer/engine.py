@@ -31,10 +31,10 @@ from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
-                     motion_front, resize_labels, resize_motion)
+                     motion_front, resize_motion)
 from .motion.ground_bound import RoadHint, bound_hint
 from .motion.chain import FrameChain
-from .motion.segment import resize_flow
+from .motion.segment import labels_at, resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, grow_motion, grows, road_snapped, screen_motion
@@ -180,11 +180,6 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
 
     h = r(math.sqrt(budget / aspect))
     return h, r(h * aspect)
-
-
-def _resize_labels(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """Nearest-neighbour resize of int32 labels [H, W] to (h, w)."""
-    return labels if labels.shape == hw else resize_labels(labels, hw[0], hw[1])
 
 
 def crop_box(mask: np.ndarray, margin: int, multiple: int = 32) -> tuple[int, int, int, int] | None:
@@ -488,8 +483,9 @@ class DepthEngine:
         if front is not None:
             self._chain.add_flow(front.flow)
         if gap_img is not None and front is not None:      # only on the road-bounded flow-only path
-            gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow,
-                                     self._chain.composed_flow() if self.cfg.gap_flow == "composed" else None)
+            composed = self._chain.composed_flow() if self.cfg.gap_flow == "composed" else None
+            clock.lap("flow")                               # the composition is the gap pair's flow
+            gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow, composed)
             clock.add("flow", gap_front.flow_ms + gap_front.ego_ms)
             clock.lap("_motion")
         road = None
@@ -633,7 +629,7 @@ class DepthEngine:
         sigma_lr = None
         if self.iterations > 0:
             dyn_lr = None if dyn is None else _resize(dyn, g.low)
-            labels_lr = None if labels is None else _resize_labels(labels, g.low)
+            labels_lr = None if labels is None else labels_at(labels, g.low)
             refined = self._iebins(context, hidden, depth_lr, dyn_lr, labels_lr, clock, flags)
             if refined is not None:
                 depth_t, sigma_t = refined
@@ -682,8 +678,7 @@ class DepthEngine:
         mask = (labels > 0).astype(np.uint8)
         clock.lap("upsample")
         g = self.geometry if net is None else net
-        objects = object_infos(motion, scales, (g.height, g.width), src_hw, labels_net is not None,
-                               None if motion is None else labels)
+        objects = object_infos(motion, scales, (g.height, g.width), src_hw, labels_net is not None, labels)
         timings = {k: v for k, v in clock.ms.items() if not k.startswith("_")}
         timings["total"] = clock.busy_ms()
         return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,

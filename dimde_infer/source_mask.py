@@ -17,7 +17,7 @@ import numpy as np
 
 from .imaging import nearest_labels, object_region
 from .motion.colour_trim import ColourTrimConfig, trim_labels
-from .motion.segment import resize_labels
+from .motion.segment import labels_at
 
 
 @dataclass(frozen=True)
@@ -26,11 +26,6 @@ class SourceMaskConfig:
 
     work_width: int = 640
     trim: ColourTrimConfig = field(default_factory=ColourTrimConfig)
-
-
-def _resized(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
-    """Int32 labels [h, w] at hw = (H, W) by nearest neighbour (themselves at that size)."""
-    return labels if labels.shape == hw else resize_labels(labels, hw[0], hw[1])
 
 
 def source_labels(labels: np.ndarray, composited: np.ndarray | None, frame: np.ndarray,
@@ -45,7 +40,7 @@ def source_labels(labels: np.ndarray, composited: np.ndarray | None, frame: np.n
     scale = min(1.0, cfg.work_width / w)
     work_hw = (max(1, round(h * scale)), max(1, round(w * scale)))
     work = frame if work_hw == (h, w) else cv2.resize(frame, work_hw[::-1], interpolation=cv2.INTER_AREA)
-    out = _resized(labels, work_hw)
+    out = labels_at(labels, work_hw)
     inside = None
     if composited is not None:
         inside = object_region(composited, work)                  # along the frame's own edges
@@ -54,7 +49,7 @@ def source_labels(labels: np.ndarray, composited: np.ndarray | None, frame: np.n
     if inside is not None:
         inside = inside & ~((out > 0) & (trimmed == 0))           # what the trim cut is static
     if work_hw != (h, w):
-        trimmed = _resized(trimmed, (h, w))
+        trimmed = labels_at(trimmed, (h, w))
         inside = None if inside is None else cv2.resize(inside.astype(np.uint8), (w, h),
                                                         interpolation=cv2.INTER_NEAREST) > 0
     return trimmed, inside

@@ -173,6 +173,11 @@ def resize_labels(labels: np.ndarray, height: int, width: int) -> np.ndarray:
                       interpolation=cv2.INTER_NEAREST_EXACT)
 
 
+def labels_at(labels: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
+    """Int32 labels [H, W] at hw = (height, width) by nearest neighbour (themselves at that size)."""
+    return labels if labels.shape == hw else resize_labels(labels, hw[0], hw[1])
+
+
 def resize_flow(flow: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Flow float32 [H, W, 2] (pixels) resampled to (h, w) and rescaled to pixels of the new grid."""
     H, W = flow.shape[:2]
