@@ -38,8 +38,8 @@ from .motion.segment import labels_at, resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, grow_motion, grows, road_snapped, screen_motion
-from .objects import ObjectInfo, object_infos
-from .source_mask import SourceMaskConfig, source_labels
+from .finish import FrameResult, NetFrame, finish
+from .source_mask import SourceMaskConfig
 from .sources import as_frame
 from .temporal import TemporalConfig, TemporalFusion
 
@@ -111,35 +111,6 @@ class EngineConfig:
     bonnet: BonnetConfig = field(default_factory=BonnetConfig)
     # the mask at the source size: along the frame's edges, each object cut to its own colours (source_mask)
     source_mask: SourceMaskConfig = field(default_factory=SourceMaskConfig)
-
-
-@dataclass(frozen=True)
-class FrameResult:
-    """Result of one frame, all maps at the source size.
-
-    depth float32 [H, W] metres (0 = invalid); sigma float32 [H, W] metres or None when T = 0;
-    mask uint8 [H, W] 0/1; labels int32 [H, W] (0 = static, k = object k); K float64 3x3 (source pixels).
-    """
-
-    depth: np.ndarray
-    sigma: np.ndarray | None
-    mask: np.ndarray
-    labels: np.ndarray
-    objects: tuple[ObjectInfo, ...]
-    timings_ms: Mapping[str, float]
-    flags: tuple[str, ...]
-    iterations: int
-    scale: float
-    K: np.ndarray
-    ground: Mapping[str, Any] | None = None   # road-plane fit (GroundFit.to_dict + used, scale, camera_height)
-    temporal: Mapping[str, Any] | None = None  # temporal fusion: share of pixels fused, frames, translation
-
-    def mean_sigma(self) -> float | None:
-        """Mean uncertainty over valid pixels (metres), None when T = 0 or nothing is valid."""
-        if self.sigma is None:
-            return None
-        good = (self.depth > 0) & np.isfinite(self.sigma)
-        return float(self.sigma[good].mean()) if good.any() else None
 
 
 @dataclass(frozen=True)
@@ -497,7 +468,12 @@ class DepthEngine:
                              gap_front=gap_front, geometry=g)
 
     def infer(self, p: "PreparedFrame") -> FrameResult:
-        """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, upsampling."""
+        """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, then the source size."""
+        return finish(self.infer_nets(p), self.cfg.source_mask)
+
+    def infer_nets(self, p: "PreparedFrame") -> NetFrame:
+        """Nets, IEBins, DSA, temporal fusion and road scale of a `prepare`d frame, all at the net size
+        (`finish.finish` brings it to the source size; it reads no engine state, so it may run elsewhere)."""
         clock, flags, x, motion = p.clock, list(p.flags), p.x, p.motion
         net = self.geometry if p.geometry is None else p.geometry
         clock.resume()
@@ -572,8 +548,8 @@ class DepthEngine:
             depth_net = depth_net * np.float32(scale)
             background = None if background is None else background * np.float32(scale)
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
-        return self._finish(p.frame, p.K_src, depth_net, sigma_lr, motion, labels_net, scales, scale,
-                            flags, clock, ground, background, temporal, net)
+        return NetFrame(p.frame, p.K_src, (net.height, net.width), depth_net, background, sigma_lr, motion,
+                        labels_net, scales, scale, self.iterations, clock, flags, ground, temporal)
 
     def _fuse(self, depth: np.ndarray, background: np.ndarray | None, motion: MotionResult | None,
               K_net: np.ndarray, vehicle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:
@@ -646,41 +622,3 @@ class DepthEngine:
             clock.lap("dsa")
         return depth2.astype(np.float32), background, sigma_lr, scales, labels
 
-    def _finish(self, frame: np.ndarray, K_src: np.ndarray, depth_net: np.ndarray | None,
-                sigma_lr: np.ndarray | None, motion: MotionResult | None, labels_net: np.ndarray | None,
-                scales: list[Any], scale: float, flags: list[str], clock: StageClock,
-                ground: Mapping[str, Any] | None = None, background: np.ndarray | None = None,
-                temporal: Mapping[str, Any] | None = None, net: NetGeometry | None = None) -> FrameResult:
-        """Upsample the net-size maps to the source size and package the FrameResult.
-
-        background: the net-size depth before the objects were composited; then the objects are
-        composited again at the source size (depth_net inside the mask upsampled along the frame's own
-        edges, background outside), so static pixels keep exactly their own depth and object edges follow
-        the image, not the net's blocks."""
-        src_hw = frame.shape[:2]
-        size_wh = (src_hw[1], src_hw[0])
-        composited = labels_net > 0 if depth_net is not None and background is not None and labels_net is not None \
-            else None
-        labels, inside = (np.zeros(src_hw, np.int32), None) if motion is None else \
-            source_labels(motion.labels, composited, frame, self.cfg.source_mask)
-        if depth_net is None:
-            depth = np.zeros(src_hw, np.float32)
-        else:
-            depth = cv2.resize(depth_net, size_wh, interpolation=cv2.INTER_LINEAR)
-            if inside is not None:
-                depth = np.where(inside, depth, cv2.resize(background, size_wh, interpolation=cv2.INTER_LINEAR))
-            bad = ~np.isfinite(depth) | (depth <= 0)
-            if bad.any():
-                flags.append("nonfinite:depth")
-                depth[bad] = 0.0
-        sigma = None if sigma_lr is None or depth_net is None else \
-            cv2.resize(sigma_lr.astype(np.float32), size_wh, interpolation=cv2.INTER_LINEAR)
-        mask = (labels > 0).astype(np.uint8)
-        clock.lap("upsample")
-        g = self.geometry if net is None else net
-        objects = object_infos(motion, scales, (g.height, g.width), src_hw, labels_net is not None, labels)
-        timings = {k: v for k, v in clock.ms.items() if not k.startswith("_")}
-        timings["total"] = clock.busy_ms()
-        return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
-                           objects=objects, timings_ms=timings, flags=tuple(flags),
-                           iterations=self.iterations, scale=scale, K=K_src, ground=ground, temporal=temporal)

@@ -14,7 +14,6 @@ torn last line.
 from __future__ import annotations
 
 import json
-import math
 import queue
 import threading
 import time
@@ -27,9 +26,11 @@ import numpy as np
 
 from . import writers
 from .atomic import atomic_write_text
+from .clock import LatencyStats
 from . import camera
 from .camera import parse_intrinsics  # noqa: F401 (public here since the first release)
-from .engine import DepthEngine, FrameResult
+from .engine import DepthEngine
+from .finish import FrameResult, NetFrame, finish
 from .errors import DimdeError
 from .ground import run_summary as ground_run_summary
 from .runfolder import (PER_FRAME_DIRS, RunLock, check_out_dir, fingerprint, foreign_files, frame_path, new_run_id,
@@ -55,48 +56,6 @@ class InferOptions:
     queue_size: int = 4
     ply_step: int = 1
     video_fps: float | None = None
-
-
-# ---------------------------------------------------------------------------------- statistics
-
-class LatencyStats:
-    """Fixed-memory latency percentiles (ms): geometric histogram with 0.5 % wide bins, 1 us .. 1000 s."""
-
-    RATIO = 1.005
-    LO_MS = 1e-3
-
-    def __init__(self) -> None:
-        self.n_bins = int(math.ceil(math.log(1e9) / math.log(self.RATIO))) + 1
-        self.counts: dict[str, np.ndarray] = {}
-        self.sums: dict[str, float] = {}
-        self.maxima: dict[str, float] = {}
-
-    def add(self, stage: str, ms: float) -> None:
-        """Record one sample of `stage` (milliseconds)."""
-        if stage not in self.counts:
-            self.counts[stage] = np.zeros(self.n_bins, np.int64)
-            self.sums[stage], self.maxima[stage] = 0.0, 0.0
-        k = int(math.log(max(ms, self.LO_MS) / self.LO_MS) / math.log(self.RATIO))
-        self.counts[stage][min(max(k, 0), self.n_bins - 1)] += 1
-        self.sums[stage] += ms
-        self.maxima[stage] = max(self.maxima[stage], ms)
-
-    def percentile(self, stage: str, q: float) -> float:
-        """q-th percentile (0..100) of `stage` in ms (bin centre, within 0.25 %)."""
-        counts = self.counts[stage]
-        cum = np.cumsum(counts)
-        k = int(np.searchsorted(cum, max(1, math.ceil(q / 100.0 * cum[-1]))))
-        return min(self.LO_MS * self.RATIO ** (k + 0.5), self.maxima[stage])
-
-    def summary(self) -> dict[str, dict[str, float]]:
-        """{stage: {n, mean, p50, p90, p99, max}} in ms."""
-        out = {}
-        for stage, counts in self.counts.items():
-            n = int(counts.sum())
-            out[stage] = {"n": n, "mean": round(self.sums[stage] / n, 3),
-                          **{f"p{q}": round(self.percentile(stage, q), 3) for q in (50, 90, 99)},
-                          "max": round(self.maxima[stage], 3)}
-        return out
 
 
 # ------------------------------------------------------------------------------- output folder
@@ -308,6 +267,27 @@ class _Writer:
             self.video.abort()
 
 
+def _finish_worker(engine: DepthEngine, q_net: "queue.Queue[Any]", q_out: "queue.Queue[Any]", state: _RunState,
+                   stop: threading.Event) -> None:
+    """Finish thread: bring each frame's net-size result to the source size (`finish.finish`) and hand it
+    to the writer, until _END (passed on); an error is the writer's (the run stops, its summary says it)."""
+    while True:
+        item = q_net.get()
+        if item is _END:
+            q_out.put(_END)
+            return
+        frame, nets, t_started, decode_ms = item
+        if state.writer_error is not None:
+            continue  # keep draining so the engine thread never blocks
+        try:
+            result = None if nets is None else finish(nets, engine.cfg.source_mask)
+        except BaseException as exc:  # noqa: BLE001 - reported by the main thread
+            state.writer_error = exc
+            stop.set()
+            continue
+        q_out.put((frame, result, t_started, decode_ms))
+
+
 def _writer_worker(writer: _Writer, q: "queue.Queue[Any]", stop: threading.Event) -> None:
     """Writer thread: drain q until _END; on an error remember it and ask everyone to stop."""
     while True:
@@ -502,13 +482,15 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
               stop: threading.Event) -> tuple[str, BaseException | None]:
     """Run decode -> prepare -> engine -> writer until the end, a stop request or an error: (status, error).
 
-    Four threads: decode, prepare (resize, normalise, flow, ego-motion and masks; with --motion-depth
+    Five threads: decode, prepare (resize, normalise, flow, ego-motion and masks; with --motion-depth
     the mask test waits for the static depth in the main thread: `DepthEngine.prepare`), the main thread
-    (graphs, IEBins, DSA: `DepthEngine.infer`) and the writer, so on two cores the OpenCV work of frame n + 1 and the writing
-    of frame n - 1 overlap the nets of frame n.
+    (graphs, IEBins, DSA at the net size: `DepthEngine.infer_nets`), finish (the source-size mask and
+    composite: `finish.finish`) and the writer, so on two cores the OpenCV work of frame n + 1, the
+    source size of frame n - 1 and the writing of frame n - 2 overlap the nets of frame n.
     """
     q_in: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)
     q_mid: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, state.opts.queue_size // 2))
+    q_net: "queue.Queue[Any]" = queue.Queue(maxsize=max(1, state.opts.queue_size // 2))
     q_out: "queue.Queue[Any]" = queue.Queue(maxsize=state.opts.queue_size)
     decode_stop = threading.Event()
     writer = _Writer(state, K, state.opts.video_fps or source.fps, on_frame)
@@ -519,22 +501,26 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
     preparing = threading.Thread(target=_prepare_worker,
                                  args=(q_in, engine, K, done - replay, q_mid, decode_stop, failures), daemon=True,
                                  name="dimde-prepare")
+    finishing = threading.Thread(target=_finish_worker, args=(engine, q_net, q_out, state, stop), daemon=True,
+                                 name="dimde-finish")
     writing = threading.Thread(target=_writer_worker, args=(writer, q_out, stop), daemon=True,
                                name="dimde-write")
     decoder.start()
     preparing.start()
+    finishing.start()
     writing.start()
     status = "complete"
     engine_error: BaseException | None = None
     try:
-        status = _engine_loop(q_mid, engine, q_out, state, stop, replay)
+        status = _engine_loop(q_mid, engine, q_net, state, stop, replay)
     except KeyboardInterrupt:
         status = "interrupted"
     except Exception as exc:  # noqa: BLE001 - finish the files, write the summary, then re-raise
         engine_error = exc
     finally:
         decode_stop.set()
-        q_out.put(_END)
+        q_net.put(_END)
+        finishing.join()
         writing.join()
         preparing.join(timeout=5.0)
         decoder.join(timeout=5.0)
@@ -614,10 +600,10 @@ def _clip_record(resumed: dict[int, dict[str, Any]], index: int, stride: int) ->
     return None
 
 
-def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Queue[Any]", state: _RunState,
+def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_net: "queue.Queue[Any]", state: _RunState,
                  stop: threading.Event, replay: set[int]) -> str:
-    """Main-thread loop: run the graphs on each prepared frame, hand results to the writer (a replayed
-    complete frame only updates the engine's state and goes on as skipped)."""
+    """Main-thread loop: run the graphs on each prepared frame, hand the net-size results on to the finish
+    thread (a replayed complete frame only updates the engine's state and goes on as skipped)."""
     while True:
         item = _get(q_mid, stop)
         if item is _END:
@@ -627,17 +613,17 @@ def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_out: "queue.Q
         frame, prepared, t_started, decode_ms = item
         if prepared is None:
             state.skipped += 1
-            _put(q_out, (frame, None, t_started, decode_ms), threading.Event())
+            _put(q_net, (frame, None, t_started, decode_ms), threading.Event())
             continue
         if frame.index not in state.resumed and frame.index - state.opts.source.stride in state.resumed:
             previous = _clip_record(state.resumed, frame.index, state.opts.source.stride)
             if previous is not None:         # the first frame after complete ones: the scale it had
                 engine.restore_clip(previous)
-        result = engine.infer(prepared)
-        if frame.index in replay:
+        nets: NetFrame | None = engine.infer_nets(prepared)
+        if frame.index in replay:           # its engine state is what counts; its files exist
             state.skipped += 1
-            result = None
-        _put(q_out, (frame, result, t_started, decode_ms), threading.Event())
+            nets = None
+        _put(q_net, (frame, nets, t_started, decode_ms), threading.Event())
     return "interrupted" if stop.is_set() and state.writer_error is None else "complete"
 
 

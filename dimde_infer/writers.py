@@ -27,14 +27,14 @@ def _write_bytes(target: Path, data: bytes) -> None:
     atomic_write_with(target, lambda tmp: tmp.write_bytes(data))
 
 
-# PNG row filter per content (OpenCV >= 4.10 exposes it; else libpng's adaptive choice): "sub" suits smooth
-# 16-bit depth, "none" colour previews (both several times faster than the adaptive search at 1280x720,
-# files about as small)
-_PNG_FILTERS = {"sub": "IMWRITE_PNG_FILTER_SUB", "none": "IMWRITE_PNG_FILTER_NONE"}
+# PNG row filter per content (OpenCV >= 4.10 exposes it; else libpng's adaptive choice): "up" suits smooth
+# 16-bit depth (a 1280x720 depth map: 22 ms and 525 KiB against "sub"'s 25-27 ms and 640 KiB), "none"
+# colour previews (both several times faster than the adaptive search at 1280x720, files about as small)
+_PNG_FILTERS = {"up": "IMWRITE_PNG_FILTER_UP", "none": "IMWRITE_PNG_FILTER_NONE"}
 
 
 def _encode_png(image: np.ndarray, compression: int = 1, png_filter: str | None = None) -> bytes:
-    """PNG bytes of a uint8/uint16 image (grey [H, W] or BGR [H, W, 3]); png_filter "sub" / "none" / None."""
+    """PNG bytes of a uint8/uint16 image (grey [H, W] or BGR [H, W, 3]); png_filter "up" / "none" / None."""
     params = [cv2.IMWRITE_PNG_COMPRESSION, compression]
     flag = getattr(cv2, _PNG_FILTERS[png_filter], None) if png_filter else None
     if flag is not None and hasattr(cv2, "IMWRITE_PNG_FILTER"):
@@ -74,7 +74,7 @@ def write_depth_png(path: Path, depth: np.ndarray) -> None:
 
 def encode_depth_png(depth: np.ndarray) -> bytes:
     """16-bit KITTI PNG bytes (depth x 256) of depth float32 [H, W] metres."""
-    return _encode_png(depth_to_kitti_u16(depth), png_filter="sub")
+    return _encode_png(depth_to_kitti_u16(depth), png_filter="up")
 
 
 def encode_colour_png(image: np.ndarray) -> bytes:

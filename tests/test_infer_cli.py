@@ -616,3 +616,57 @@ def test_the_scale_state_comes_from_the_last_frame_that_has_one() -> None:
     resumed = {0: state, 2: {"flags": ["nonfinite:static_net"]}, 4: {"ground": {"found": False}}}
     assert _clip_record(resumed, 6, 2) is state
     assert _clip_record(resumed, 1, 2) is None and _clip_record({}, 6, 2) is None
+
+
+def _upscaled_frames(frames: list, folder: Path) -> list:
+    """The moving-block frames at twice their size (the net's), written as PNGs into folder: BGR [2H, 2W, 3]."""
+    folder.mkdir()
+    up = [cv2.resize(f, (2 * f.shape[1], 2 * f.shape[0]), interpolation=cv2.INTER_CUBIC) for f in frames]
+    for k, f in enumerate(up):
+        cv2.imwrite(str(folder / f"{k:06d}.png"), f)
+    return up
+
+
+def test_threaded_pipeline_equals_the_engine_frame_by_frame(tiny_bundle: Path, moving_frames: list,
+                                                             tmp_path: Path) -> None:
+    """Decode, prepare, graphs, finish (source-size mask and composite) and writer on their own threads
+    write what `DepthEngine.run` gives frame after frame: the same depth and mask bytes."""
+    from dimde_infer import writers
+    up = _upscaled_frames(moving_frames, tmp_path / "frames")
+    eng = DepthEngine(tiny_bundle, EngineConfig(threads=1))
+    run_video(tmp_path / "frames", tmp_path / "out", eng, InferOptions(save=("mask",)))
+    serial = DepthEngine(tiny_bundle, EngineConfig(threads=1))
+    h, w = up[0].shape[:2]
+    K = np.array(json.loads((tmp_path / "out" / "summary.json").read_text())["intrinsics"]["K"])
+    objects = 0
+    for k, f in enumerate(up):
+        r = serial.run(f, prev_bgr=up[1] if k == 0 else None, K=K)
+        objects += len(r.objects)
+        assert (tmp_path / "out" / "depth" / f"{k:06d}.png").read_bytes() == writers.encode_depth_png(r.depth)
+        mask = cv2.imread(str(tmp_path / "out" / "mask" / f"{k:06d}.png"), cv2.IMREAD_UNCHANGED)
+        assert np.array_equal(mask > 0, r.labels > 0)
+    assert objects > 0 and (h, w) == (2 * moving_frames[0].shape[0], 2 * moving_frames[0].shape[1])
+
+
+def test_an_error_in_the_finish_thread_ends_the_run_cleanly(tiny_bundle: Path, synth_seq: Path, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """The source-size stage fails on the third frame: the run stops, the error is raised, the summary
+    says 'error', and only the two frames before it have files and frames.jsonl lines."""
+    import dimde_infer.pipeline as pipeline
+    calls = {"n": 0}
+    real = pipeline.finish
+
+    def failing(nets: Any, cfg: Any) -> Any:
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise RuntimeError("finish failed")
+        return real(nets, cfg)
+
+    monkeypatch.setattr(pipeline, "finish", failing)
+    eng = DepthEngine(tiny_bundle, EngineConfig(threads=1))
+    with pytest.raises(RuntimeError, match="finish failed"):
+        run_video(synth_seq / "video.mp4", tmp_path / "out", eng, InferOptions(save=("npy",)))
+    s = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert s["status"] == "error" and "finish failed" in s["error"] and s["frames"]["written"] == 2
+    assert sorted(p.name for p in (tmp_path / "out" / "depth").iterdir()) == ["000000.png", "000001.png"]
+    assert len(_jsonl(tmp_path / "out" / "frames.jsonl")) == 2 and _temp_leftovers(tmp_path / "out") == []

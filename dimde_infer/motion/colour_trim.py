@@ -55,22 +55,29 @@ def _mixture(x: np.ndarray, cfg: ColourTrimConfig) -> Mixture:
         start = np.empty(len(x), np.int32)
         start[np.argsort(x[:, 0], kind="stable")] = np.arange(len(x)) * k // len(x)
         crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 10, 1.0)
-        labels = cv2.kmeans(np.ascontiguousarray(x, np.float32), k, start[:, None].copy(), crit, 1,
+        labels = cv2.kmeans(np.ascontiguousarray(x, np.float32), k, start[:, None], crit, 1,
                             cv2.KMEANS_USE_INITIAL_LABELS)[1].ravel()
-    out: Mixture = []
-    for j in range(k):
-        xj = x[labels == j]
-        if len(xj) < 4:
-            continue
-        cov = np.cov(xj.T) + np.eye(3) * cfg.colour_floor
-        out.append((len(xj) / len(x), xj.mean(axis=0), np.linalg.inv(cov), float(np.linalg.slogdet(cov)[1])))
-    return out
+    x64 = x.astype(np.float64)
+    n = np.bincount(labels, minlength=k)
+    used = np.flatnonzero(n >= 4)
+    if used.size == 0:
+        return []
+    own = (labels[:, None] == used[None]).astype(np.float64)                            # [N, m] one-hot
+    means = (own.T @ x64) / n[used, None]                                               # [m, 3]
+    d = (x64[None] - means[:, None]) * own.T[:, :, None]                                # [m, N, 3], 0 off-cluster
+    # each cluster's sample covariance (n - 1, as np.cov) plus the colour floor
+    cov = d.transpose(0, 2, 1) @ d / (n[used] - 1)[:, None, None] + np.eye(3) * cfg.colour_floor
+    icov, logdet = np.linalg.inv(cov), np.linalg.slogdet(cov)[1]
+    return [(n[j] / len(x), means[i], icov[i], float(logdet[i])) for i, j in enumerate(used)]
 
 
 def _nll(mix: Mixture, x: np.ndarray) -> np.ndarray:
     """Negative log-likelihood (up to a shared constant) of colours x float32 [N, 3] under a mixture."""
-    ll = np.stack([np.log(w) - 0.5 * ((x - mu) @ icov * (x - mu)).sum(axis=1) - 0.5 * logdet
-                   for w, mu, icov, logdet in mix])
+    mu = np.stack([m for _, m, _, _ in mix])                                            # [K, 3]
+    icov = np.stack([c for _, _, c, _ in mix])                                          # [K, 3, 3]
+    bias = np.array([np.log(w) - 0.5 * logdet for w, _, _, logdet in mix])
+    d = x.astype(np.float64)[None] - mu[:, None]                                        # [K, N, 3]
+    ll = bias[:, None] - 0.5 * ((d @ icov) * d).sum(axis=2)
     top = ll.max(axis=0)
     return -(top + np.log(np.exp(ll - top).sum(axis=0)))
 
@@ -90,7 +97,9 @@ def _trim_one(obj: np.ndarray, lab: np.ndarray, core_r: int, ring_r: int, cfg: C
         split[judged] = _nll(_mixture(lab[fg], cfg), x) <= _nll(_mixture(lab[bg], cfg), x)
         _, comp = cv2.connectedComponents(split.astype(np.uint8), connectivity=8)
         joined = np.unique(comp[split & core])
-        keep = np.isin(comp, joined[joined > 0])
+        lut = np.zeros(int(comp.max()) + 1, bool)
+        lut[joined[joined > 0]] = True
+        keep = lut[comp]
         if int(keep.sum()) < cfg.min_core_px:
             return None
         judged, fg, bg = obj, keep, ring | (obj & ~keep)
