@@ -456,7 +456,8 @@ class DepthEngine:
         if gap_img is not None and front is not None:      # only on the road-bounded flow-only path
             composed = self._chain.composed_flow() if self.cfg.gap_flow == "composed" else None
             clock.lap("flow")                               # the composition is the gap pair's flow
-            gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow, composed)
+            gap_front = motion_front(gap_img, motion_img, K_motion, self.cfg.motion, self._flow, composed,
+                                     front.corners)     # the same current frame: its corners once
             clock.add("flow", gap_front.flow_ms + gap_front.ego_ms)
             clock.lap("_motion")
         road = None

@@ -95,7 +95,7 @@ from dimde_infer.errors import InputError
 
 from .config import EgoMotion, GroundBoundConfig, MotionConfig, MotionObject, MotionResult, _DIS_PRESETS  # noqa: F401
 from .flow import FlowEstimator, _check_pair, compute_flow, to_gray  # noqa: F401
-from .ego import _apply_homography, _cross, _depth_signs, _grid_correspondences, _pose_from_essential, estimate_ego  # noqa: F401
+from .ego import _apply_homography, _cross, _depth_signs, _grid_correspondences, _pose_from_essential, corner_strength, estimate_ego  # noqa: F401
 from .residual import _Blocks, _Residual, _aperture_norm, _blocks, _half_line_offset, _residual_blocks, _rigid_residual, _structure_tensor, _upsample, ego_residual, half_line_distance  # noqa: F401
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth, occluded_in_previous  # noqa: F401
 from .photometric import _brightness_offset, _channel_max, _half_sample_error, _half_sample_range, _rigid_warps, _screened_boxes, _window_error, photo_threshold, photometric_residual  # noqa: F401
@@ -113,6 +113,7 @@ class MotionFront:
     ego: EgoMotion
     flow_ms: float
     ego_ms: float
+    corners: np.ndarray | None = None   # the current frame's corner_strength, float32 [H, W] (None: unused)
 
 
 def _check_intrinsics(K: np.ndarray) -> np.ndarray:
@@ -124,16 +125,21 @@ def _check_intrinsics(K: np.ndarray) -> np.ndarray:
 
 
 def motion_front(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,
-                 estimator: FlowEstimator | None = None, flow: np.ndarray | None = None) -> MotionFront:
+                 estimator: FlowEstimator | None = None, flow: np.ndarray | None = None,
+                 corners: np.ndarray | None = None) -> MotionFront:
     """DIS flow and essential-matrix ego-motion of (previous, current) uint8 BGR [H, W, 3] (or grey
     [H, W]), K 3x3 (pixels); with `flow` (float32 [H, W, 2], current -> previous, e.g. composed from
-    pair flows) that flow's ego-motion, no DIS pass."""
+    pair flows) that flow's ego-motion, no DIS pass; with `corners` (another front's `corners` for the
+    same current frame) no second corner strength."""
     t0 = time.perf_counter()
     cur_gray = to_gray(cur_bgr)
     flow = compute_flow(to_gray(prev_bgr), cur_gray, cfg, estimator) if flow is None else flow
     t1 = time.perf_counter()
-    ego = estimate_ego(flow, _check_intrinsics(K), cfg, cur_gray)
-    return MotionFront(flow=flow, ego=ego, flow_ms=1e3 * (t1 - t0), ego_ms=1e3 * (time.perf_counter() - t1))
+    if corners is None and cfg.corner_texture > 0:
+        corners = corner_strength(cur_gray)
+    ego = estimate_ego(flow, _check_intrinsics(K), cfg, cur_gray, corners)
+    return MotionFront(flow=flow, ego=ego, flow_ms=1e3 * (t1 - t0), ego_ms=1e3 * (time.perf_counter() - t1),
+                       corners=corners)
 
 
 def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cfg: MotionConfig,

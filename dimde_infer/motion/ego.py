@@ -18,18 +18,22 @@ def corner_strength(gray: np.ndarray) -> np.ndarray:
     return np.sqrt(np.maximum(lam, 0.0))
 
 
-def _grid_correspondences(flow: np.ndarray, cfg: MotionConfig, gray: np.ndarray | None = None
-                          ) -> tuple[np.ndarray, np.ndarray]:
+def _grid_correspondences(flow: np.ndarray, cfg: MotionConfig, gray: np.ndarray | None = None,
+                          corners: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Grid points in cur and their flow end points in prev: two float64 [N, 2] arrays (pixels); with
-    cur's grey image uint8 [H, W], only the points at corners (cfg.corner_texture)."""
+    cur's grey image uint8 [H, W] (or its `corner_strength`, float32 [H, W], computed once for several
+    flows into the same frame), only the points at corners (cfg.corner_texture)."""
     h, w = flow.shape[:2]
     b, s = cfg.border_px, max(1, cfg.grid_step)
     ys, xs = np.mgrid[b:max(b + 1, h - b):s, b:max(b + 1, w - b):s]
     ys, xs = ys.ravel(), xs.ravel()
-    if gray is not None and gray.shape[:2] != (h, w):
-        raise InputError(f"grey image {gray.shape[:2]} and flow {(h, w)} must have the same size")
-    if gray is not None and cfg.corner_texture > 0 and len(ys) > 0:
-        keep = corner_strength(gray)[ys, xs] >= cfg.corner_texture
+    for name, im in (("grey image", gray), ("corner strength", corners)):
+        if im is not None and im.shape[:2] != (h, w):
+            raise InputError(f"{name} {im.shape[:2]} and flow {(h, w)} must have the same size")
+    if corners is None and gray is not None and cfg.corner_texture > 0 and len(ys) > 0:
+        corners = corner_strength(gray)
+    if corners is not None and cfg.corner_texture > 0 and len(ys) > 0:
+        keep = corners[ys, xs] >= cfg.corner_texture
         ys, xs = ys[keep], xs[keep]
     f = flow[ys, xs].astype(np.float64)
     p_cur = np.stack([xs, ys], axis=1).astype(np.float64)
@@ -72,14 +76,16 @@ def _pose_from_essential(E: np.ndarray, K: np.ndarray, p_cur: np.ndarray,
     return R, (t if front >= behind else -t)
 
 
-def estimate_ego(flow: np.ndarray, K: np.ndarray, cfg: MotionConfig, gray: np.ndarray | None = None) -> EgoMotion:
+def estimate_ego(flow: np.ndarray, K: np.ndarray, cfg: MotionConfig, gray: np.ndarray | None = None,
+                 corners: np.ndarray | None = None) -> EgoMotion:
     """Relative camera motion from grid flow (pixels of the flow's image); gray: the current frame's grey
-    image uint8 [H, W] at the flow's size, to keep only the grid points at corners (cfg.corner_texture).
+    image uint8 [H, W] at the flow's size, to keep only the grid points at corners (cfg.corner_texture),
+    or corners: its `corner_strength` already computed.
 
     mode is "essential" (pose used), "rotation" (camera only rotates: rotation-compensated magnitude)
     or "magnitude" (camera still, or pose estimation failed: raw flow magnitude).
     """
-    p_cur, p_prev = _grid_correspondences(flow, cfg, gray)
+    p_cur, p_prev = _grid_correspondences(flow, cfg, gray, corners)
     info = EgoMotion(n_points=int(len(p_cur)))
     if len(p_cur) < cfg.min_points:
         info.reason = "too few correspondences"
