@@ -18,6 +18,7 @@ from dimde_infer.engine import FITS, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.motion import MotionConfig
 from dimde_infer.motion.colour_trim import ColourTrimConfig
+from dimde_infer.motion.config import DepthGateConfig
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.motion.screen import ScreenConfig
@@ -97,6 +98,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--motion-depth/--no-motion-depth", default=None,
               help="Depth-aware motion masks (static net first) or flow-only ones (default), as dimde-infer "
                    "(both drop objects flat on the road).")
+@click.option("--no-depth-gate", is_flag=True, help="Flow-only masks on every frame, whatever the static depth (as "
+              "dimde-infer --no-depth-gate).")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
 @click.option("--grow/--no-grow", default=None,
               help="Grow declared objects over their own static depth (as dimde-infer; default: on with "
@@ -130,7 +133,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool | None, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -148,7 +151,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError(f"--frames must be >= 1 (got {frames})")
     mask_gap = mask_gap_for(mask_gap, bool(motion_depth), not no_road_bound, EngineConfig().mask_gap)
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
-                          threads=threads, motion_depth=bool(motion_depth), motion_scale=motion_scale, fit=fit,
+                          threads=threads, motion_depth=bool(motion_depth), depth_gate=DepthGateConfig(enabled=not no_depth_gate),
+                          motion_scale=motion_scale, fit=fit,
                           mask_gap=mask_gap,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
                           persist=PersistConfig(enabled=not no_persist), source_mask=SourceMaskConfig(trim=ColourTrimConfig(enabled=not no_trim)),

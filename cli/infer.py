@@ -19,7 +19,6 @@ from tqdm import tqdm
 from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for
 from dimde_infer.engine import FITS, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
-from dimde_infer.motion.screen import grows
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import MOTION_FITS
@@ -107,6 +106,11 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help="Motion masks from flow plus the static net's depth (finds objects moving along "
                           "epipolar lines, cars at the camera's speed, and more false objects on real footage; "
                           "default: off, flow alone; both drop objects flat on the road)."),
+        click.option("--depth-gate/--no-depth-gate", default=None,
+                     help="Flow-only masks: on a frame whose static depth explains its flow on the static scene "
+                          "(within the depth test's tolerance), mask with the depth-aware test instead (generated "
+                          "streets; the real clips measured stay flow-only; frames.jsonl flags 'depth_aware'; "
+                          "default: on)."),
         click.option("--contact/--no-contact", default=None,
                      help="Road bound at each object's foot: what the static depth shows standing on the road "
                           "is bounded by the road's parallax at its foot, from both sides (finds more cars on "
@@ -180,6 +184,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     road_bound, grow, contact, trim = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact"), kw.pop("trim")
+    depth_gate = kw.pop("depth_gate")
     motion_depth = defaults.motion_depth if motion_depth is None else motion_depth
     gb = defaults.motion.ground_bound
     gb = dataclasses.replace(gb, enabled=gb.enabled if road_bound is None else road_bound,
@@ -191,6 +196,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
                        motion_depth=motion_depth, motion=motion,
+                       depth_gate=defaults.depth_gate if depth_gate is None else
+                       dataclasses.replace(defaults.depth_gate, enabled=depth_gate),
                        motion_scale=kw.pop("motion_scale"), motion_fit=kw.pop("motion_fit"), mask_gap=mask_gap, provider=kw.pop("provider"),
                        threads=kw.pop("threads"),
                        fit=kw.pop("fit"),
@@ -198,10 +205,9 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        source_mask=_source_mask_config(defaults.source_mask, trim),
                        persist=defaults.persist if persist is None else
                        dataclasses.replace(defaults.persist, enabled=persist),
-                       # the effective choice, so run.json records it and --resume compares like with like
+                       # None: with the depth-aware test (--motion-depth, or a frame the depth gate passes)
                        screen=dataclasses.replace(defaults.screen, grow=dataclasses.replace(
-                           defaults.screen.grow, enabled=grows(defaults.screen, motion_depth) if grow is None
-                           else grow)))
+                           defaults.screen.grow, enabled=grow)))
     return cfg, opts
 
 

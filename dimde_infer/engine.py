@@ -32,7 +32,10 @@ from .errors import BundleError, DimdeError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
 from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, estimate_motion, motion_channels,
                      motion_front, resize_motion)
+from .motion.flow import to_gray
 from .motion.ground_bound import RoadHint, bound_hint
+from .motion.config import DepthGateConfig
+from .motion.residual import depth_gate
 from .motion.chain import FrameChain
 from .motion.segment import labels_at, resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
@@ -64,6 +67,11 @@ class EngineConfig:
     # epipolar lines; README figures); False (default): flow alone (the depth path's false objects cover
     # more of real frames: the Udacity clip's 0.95% against 0.62% outside its labelled cars)
     motion_depth: bool = False
+    # flow-only masks: a frame whose static depth explains its flow on the static scene (the depth test's
+    # relative parallax error within its tolerance cap, and half a constant depth's or less) is masked by
+    # the depth-aware test instead (frames.jsonl flag "depth_aware"): generator streets measure
+    # 0.05-0.11, the real clips in ../shared/data 0.34-3.4, so real footage stays flow-only
+    depth_gate: DepthGateConfig = field(default_factory=DepthGateConfig)
     # True: the dynamic net on the moving pixels' box (grown by dynamic_margin net pixels, to multiples of
     # 32; a dynamic-size bundle, else the whole frame); its input is M * I, zero outside the objects
     dynamic_crop: bool = True
@@ -468,6 +476,21 @@ class DepthEngine:
                              road=road, gap_motion_image=None if gap_front is None else gap_img,
                              gap_front=gap_front, geometry=g)
 
+    def _depth_agrees(self, p: "PreparedFrame", static: list[np.ndarray] | None, K_net: np.ndarray,
+                      motion: MotionResult | None, clock: StageClock) -> bool:
+        """The depth gate (EngineConfig.depth_gate) on a flow-only frame: does the static net's depth
+        explain the t - 1 pair's flow (`motion.residual.depth_gate`)? Timed as 'mask'."""
+        m = self.cfg.motion
+        if not self.cfg.depth_gate.enabled or static is None or motion is not None or p.front is None \
+                or p.prev_motion_image is None:
+            return False
+        hw = p.motion_image.shape[:2]         # the net's own depth: the road snapping is the test's
+        depth = cv2.resize(static[1][0, 0], (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
+        passed = depth_gate(p.front.flow, p.K_motion, p.front.ego, m, to_gray(p.motion_image) if m.aperture else None,
+                            depth, self.cfg.depth_gate)
+        clock.lap("mask")
+        return passed
+
     def infer(self, p: "PreparedFrame") -> FrameResult:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, then the source size."""
         return finish(self.infer_nets(p), self.cfg.source_mask)
@@ -482,10 +505,13 @@ class DepthEngine:
         K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], x.shape[2:])
         # the road plane of the static depth (its road, never its objects) bounds the half-line test
         m = self.cfg.motion
-        joined = self.cfg.motion_depth and p.prev_motion_image is not None and m.depth_union and m.photometric
+        depth_aware = self.cfg.motion_depth or self._depth_agrees(p, static, K_net, motion, clock)
+        if depth_aware and not self.cfg.motion_depth:
+            flags.append("depth_aware")        # frames.jsonl: the depth gate chose the depth-aware test
+        joined = depth_aware and p.prev_motion_image is not None and m.depth_union and m.photometric
         wanted = m.ground_bound.enabled and (joined or (p.front is not None and motion is None))
         hint = bound_hint(static[1][0, 0], K_net, m.ground_bound) if wanted and static is not None else None
-        if self.cfg.motion_depth:
+        if depth_aware:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
             motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front,
@@ -522,7 +548,7 @@ class DepthEngine:
             motion = self._persist.update(motion)
             clock.lap("persist")
         # after persistence, which so judges the detections themselves; the bonnet stays cut out
-        if motion is not None and static is not None and motion.objects and grows(self.cfg.screen, self.cfg.motion_depth):
+        if motion is not None and static is not None and motion.objects and grows(self.cfg.screen, depth_aware):
             motion = grow_motion(motion, static[1][0, 0], K_net, self.cfg.screen, plane)
             motion = motion if vehicle is None else cut_out(motion, vehicle)
             clock.lap("grow")

@@ -85,6 +85,7 @@ def engine_config(cfg: EvalConfig) -> EngineConfig:
     if cfg.masks == "gt":
         engine = replace(engine, screen=replace(engine.screen, enabled=False),
                          persist=replace(engine.persist, enabled=False), motion_depth=False,
+                         depth_gate=replace(engine.depth_gate, enabled=False),
                          bonnet=replace(engine.bonnet, enabled=False), source_mask=replace(engine.source_mask, trim=replace(engine.source_mask.trim, enabled=False)))
     return engine
 
@@ -356,7 +357,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
     return {"seeds": list(seeds), "size": {"height": size[0], "width": size[1]}, "frames": frames,
             "variants": list(variants), "scaling": "median (per frame), frame-mean", "rows": rows,
             "masks": cfg.masks, "motion_depth": ec.motion_depth, "motion_scale": cfg.engine.motion_scale,
-            "persist": ec.persist.enabled, "grow": grows(ec.screen, ec.motion_depth),
+            "persist": ec.persist.enabled, "grow": grows(ec.screen, ec.motion_depth), "depth_gate": ec.depth_gate.enabled,
             "road_bound": ec.motion.ground_bound.enabled, "contact": ec.motion.ground_bound.contact,
             "motion_fit": ec.motion_fit, "mask_gap": ec.mask_gap, "trim": ec.source_mask.trim.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
@@ -467,6 +468,7 @@ def _mask_text(res: dict[str, Any]) -> str:
     if not res.get("motion_depth"):
         kind += ", no road bound" if res.get("road_bound") is False else ", road bound"
         kind += f", mask gap {res['mask_gap']}" if res.get("mask_gap", 1) != 1 else ""
+        kind += ", depth-aware where the static depth agrees with the flow" if res.get("depth_gate") else ""
     kind += ", no foot contact" if res.get("contact") is False else ""
     kind += ", objects grown over their depth" if res.get("grow") else ""
     kind += ", trimmed to their colours" if res.get("trim") else ""

@@ -16,6 +16,7 @@ from dimde_infer.dsa import DSAConfig, align_objects
 from dimde_infer.iebins import elastic_update, initial_bins
 from dimde_infer.motion import GroundBoundConfig, MotionConfig, MotionResult, estimate_motion, motion_channels
 from dimde_infer.motion.colour_trim import ColourTrimConfig
+from dimde_infer.motion.config import DepthGateConfig
 from dimde_infer.motion.persist import PersistConfig
 from dimde_infer.motion.screen import ScreenConfig
 from dimde_infer.motion.segment import objects_from_labels
@@ -928,3 +929,40 @@ def test_object_boxes_follow_the_written_mask_to_its_reach() -> None:
     (info,) = object_infos(motion, [], (96, 320), (540, 960), True, src)
     ys, xs = np.nonzero(src == 1)
     assert info.bbox == (int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max()))
+
+
+class _ExactDepth:
+    """Static-net stand-in: the session's outputs with the depth replaced by `depth` (net size, metres)."""
+
+    def __init__(self, session: Any) -> None:
+        self.session, self.depth = session, None
+
+    def run(self, names: Any, feeds: dict) -> list[np.ndarray]:
+        out = self.session.run(names, feeds)
+        if self.depth is not None:
+            out[1] = self.depth[None, None].astype(np.float32)
+        return out
+
+
+@pytest.mark.parametrize("gate", [True, False])
+def test_depth_gate_switches_to_the_depth_aware_test_where_the_depth_explains_the_flow(
+        tiny_bundle: Path, gate: bool) -> None:
+    """With the generator's exact depth as the static net's, a flow-only engine masks the frames by the
+    depth-aware test (flagged "depth_aware") when the gate is on, never when it is off; with the random
+    tiny net's own depth the gate stays shut."""
+    from dimde_synth import SynthConfig, generate
+    from conftest import TINY_H, TINY_W
+    # frames at twice the net size, so the masks see them at 2x (at 64x192 DIS alone is off by 30%)
+    seq = generate(SynthConfig(height=2 * TINY_H, width=2 * TINY_W, frames=5, seed=3, scenario="vehicle"))
+    flagged = {}
+    for exact in (True, False):
+        eng = _engine(tiny_bundle, depth_gate=DepthGateConfig(enabled=gate))
+        stand_in = _ExactDepth(eng.sessions["static_net"])
+        eng.sessions["static_net"] = stand_in
+        flags = []
+        for t in range(1, 5):
+            stand_in.depth = cv2.resize(seq.depth[t], (TINY_W, TINY_H), interpolation=cv2.INTER_AREA) if exact else None
+            flags.append("depth_aware" in eng.run(seq.frames[t], prev_bgr=seq.frames[t - 1] if t == 1 else None,
+                                                  K=seq.K).flags)
+        flagged[exact] = flags
+    assert flagged[True] == [gate] * 4 and flagged[False] == [False] * 4

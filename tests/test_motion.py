@@ -569,3 +569,26 @@ def test_ego_motion_keeps_the_corners_and_ignores_blank_sky_flow() -> None:
     assert abs(every.t[0]) > 0.05
     with pytest.raises(InputError, match="corner_texture"):
         MotionConfig(corner_texture=-1.0)
+
+
+def test_depth_agreement_is_the_depth_tests_error_and_tells_good_depth_from_bad() -> None:
+    """`depth_agreement` (the runtime's depth gate) measures what the depth-aware test measures (its
+    ego.depth_rel_err, same blocks and fit); exact depth agrees within the gate's cap, a depth whose far
+    half is 3x too far does not, and a still camera gives no verdict."""
+    from dimde_infer.motion.flow import to_gray
+    from dimde_infer.motion.residual import depth_agreement
+    cfg = MotionConfig()
+    seq = generate(SynthConfig(height=GH, width=GW, frames=3, seed=1, scenario="mixed"))
+    prev, cur, K = seq.frames[1], seq.frames[2], seq.K
+    front = motion_front(prev, cur, K, cfg)
+    exact = seq.depth[2]
+    res = estimate_motion(prev, cur, K, cfg, depth=exact, front=front)
+    agree = depth_agreement(front.flow, K, front.ego, cfg, to_gray(cur), exact)
+    assert agree == pytest.approx(res.ego.depth_rel_err, rel=1e-9, abs=1e-12)
+    assert cfg.depth_tol_gain * agree <= cfg.depth_tol_max
+    wrong = exact.copy()
+    wrong[: GH // 2 + 10] *= 3.0                       # the horizon's half and the road's far rows
+    bad = depth_agreement(front.flow, K, front.ego, cfg, to_gray(cur), wrong)
+    assert bad is not None and cfg.depth_tol_gain * bad > cfg.depth_tol_max
+    still = motion_front(cur, cur, K, cfg)
+    assert depth_agreement(still.flow, K, still.ego, cfg, to_gray(cur), exact) is None

@@ -144,6 +144,16 @@ class MotionConfig:
 
 
 @dataclass(frozen=True)
+class DepthGateConfig:
+    """When the flow-only path hands a frame to the depth-aware test (`residual.depth_gate`): the static
+    depth must explain the flow within the depth test's tolerance cap and with at most `skill` times the
+    error a constant depth leaves (so a depth that knows nothing, e.g. an untrained net's, never passes)."""
+
+    enabled: bool = True        # --no-depth-gate: off
+    skill: float = 0.5          # error ratio against a constant depth's (unitless)
+
+
+@dataclass(frozen=True)
 class MotionObject:
     """One moving object: its label in `labels`, area (pixels) and bbox (x0, y0, x1, y1) inclusive (pixels)."""
 

@@ -6,7 +6,7 @@ from typing import NamedTuple
 import cv2
 import numpy as np
 
-from .config import EgoMotion, MotionConfig
+from .config import DepthGateConfig, EgoMotion, MotionConfig
 from .ground_bound import RoadHint, ground_bounds, half_line
 from .photometric import photometric_residual
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
@@ -228,3 +228,52 @@ def half_line_distance(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.nd
     """Distance (px) from parallax (dx, dy) to the static half-line from q (see `_half_line_offset`)."""
     rx, ry = _half_line_offset(dx, dy, qx, qy, K, t)
     return np.sqrt(rx * rx + ry * ry)
+
+
+PARALLAX_PX = 3.0   # depth_error_ratio's default: blocks with less rigid parallax (px) say little
+
+
+def depth_agreement(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
+                    depth: np.ndarray) -> float | None:
+    """How well a depth map float [H, W] (any scale; <= 0 or NaN unknown) explains a pair's flow on the
+    static scene: the depth test's relative error of the parallax (`depth_error_ratio`, after the same
+    block fit of the translation's scale as the depth-aware test), unitless; None when the ego-motion
+    has no translation to fit (not "essential"), the fit fails or fewer than cfg.min_points blocks have
+    PARALLAX_PX of parallax. flow float32 [H, W, 2] (px), K 3x3 in
+    its pixels, gray the current frame's grey image uint8 [H, W] (the blocks' texture) or None."""
+    if ego.mode != "essential" or ego.R is None or ego.t is None:
+        return None
+    h, w = flow.shape[:2]
+    step = max(1, cfg.residual_step)
+    b = _blocks(flow, gray, step)
+    m = _rotated_rays(K @ ego.R @ np.linalg.inv(K), b.x, b.y)
+    qx, qy = m[0] / m[2], m[1] / m[2]
+    par = np.sqrt((b.x2 - qx) ** 2 + (b.y2 - qy) ** 2)
+    inv = inverse_depth(depth)
+    if step > 1:
+        inv = cv2.resize(inv, (-(-w // step), -(-h // step)), interpolation=cv2.INTER_AREA)
+    ok = _fit_mask(inv, par, b.texture, b.x2, b.y2, w, h, cfg)
+    kt = fit_translation(b.x2, b.y2, m, inv, K @ ego.t, ok, b.tensor, cfg)
+    if kt is None:
+        return None
+    px, py = _rigid_points(m, inv, kt)
+    if int(np.count_nonzero(ok & (np.hypot(px - qx, py - qy) > PARALLAX_PX))) < cfg.min_points:
+        return None                     # too little parallax to judge the depth by (the ratio's 0.0)
+    return depth_error_ratio(b.x2, b.y2, px, py, qx, qy, ok, PARALLAX_PX)
+
+
+def depth_gate(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
+               depth: np.ndarray, gate: DepthGateConfig) -> bool:
+    """Whether depth float [H, W] explains the pair's flow well enough for the depth-aware test: its
+    `depth_agreement` error within the depth test's tolerance cap (depth_tol_gain x error <= depth_tol_max)
+    and at most gate.skill times a constant depth's (the median's). Arguments as `depth_agreement`."""
+    if not gate.enabled:
+        return False
+    err = depth_agreement(flow, K, ego, cfg, gray, depth)
+    if err is None or cfg.depth_tol_gain * err > cfg.depth_tol_max:
+        return False
+    known = depth[np.isfinite(depth) & (depth > 0)]
+    if known.size == 0:
+        return False
+    flat = depth_agreement(flow, K, ego, cfg, gray, np.full(depth.shape, np.median(known), np.float32))
+    return flat is not None and err <= gate.skill * flat
