@@ -476,14 +476,14 @@ class DepthEngine:
                              road=road, gap_motion_image=None if gap_front is None else gap_img,
                              gap_front=gap_front, geometry=g)
 
-    def _depth_agrees(self, p: "PreparedFrame", static: list[np.ndarray] | None, K_net: np.ndarray,
-                      motion: MotionResult | None, clock: StageClock) -> bool:
+    def _depth_agrees(self, p: "PreparedFrame", static: list[np.ndarray] | None,
+                      motion: MotionResult | None, clock: StageClock) -> tuple[bool, float | None]:
         """The depth gate (EngineConfig.depth_gate) on a flow-only frame: does the static net's depth
-        explain the t - 1 pair's flow (`motion.residual.depth_gate`)? Timed as 'mask'."""
+        explain the t - 1 pair's flow (`motion.residual.depth_gate`), and its error? Timed as 'mask'."""
         m = self.cfg.motion
         if not self.cfg.depth_gate.enabled or static is None or motion is not None or p.front is None \
                 or p.prev_motion_image is None:
-            return False
+            return False, None
         hw = p.motion_image.shape[:2]         # the net's own depth: the road snapping is the test's
         depth = cv2.resize(static[1][0, 0], (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
         passed = depth_gate(p.front.flow, p.K_motion, p.front.ego, m, to_gray(p.motion_image) if m.aperture else None,
@@ -505,7 +505,8 @@ class DepthEngine:
         K_net = scale_intrinsics(p.K_src, p.frame.shape[:2], x.shape[2:])
         # the road plane of the static depth (its road, never its objects) bounds the half-line test
         m = self.cfg.motion
-        depth_aware = self.cfg.motion_depth or self._depth_agrees(p, static, K_net, motion, clock)
+        gated, depth_flow = self._depth_agrees(p, static, motion, clock)
+        depth_aware = self.cfg.motion_depth or gated
         if depth_aware and not self.cfg.motion_depth:
             flags.append("depth_aware")        # frames.jsonl: the depth gate chose the depth-aware test
         joined = depth_aware and p.prev_motion_image is not None and m.depth_union and m.photometric
@@ -576,7 +577,7 @@ class DepthEngine:
             background = None if background is None else background * np.float32(scale)
             sigma_lr = None if sigma_lr is None else sigma_lr * np.float32(scale)
         return NetFrame(p.frame, p.K_src, (net.height, net.width), depth_net, background, sigma_lr, motion,
-                        labels_net, scales, scale, self.iterations, clock, flags, ground, temporal)
+                        labels_net, scales, scale, self.iterations, clock, flags, ground, temporal, depth_flow)
 
     def _fuse(self, depth: np.ndarray, background: np.ndarray | None, motion: MotionResult | None,
               K_net: np.ndarray, vehicle: np.ndarray | None) -> tuple[np.ndarray, np.ndarray | None, dict[str, Any]]:

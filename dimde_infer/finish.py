@@ -41,6 +41,9 @@ class FrameResult:
     K: np.ndarray
     ground: Mapping[str, Any] | None = None   # road-plane fit (GroundFit.to_dict + used, scale, camera_height)
     temporal: Mapping[str, Any] | None = None  # temporal fusion: share of pixels fused, frames, translation
+    # the static depth's relative parallax error against the flow on the static scene (unitless, the depth
+    # gate's measure, `motion.residual.depth_agreement`; None where not measured)
+    depth_flow: float | None = None
 
     def mean_sigma(self) -> float | None:
         """Mean uncertainty over valid pixels (metres), None when T = 0 or nothing is valid."""
@@ -72,6 +75,7 @@ class NetFrame:
     flags: list[str] = field(default_factory=list)
     ground: Mapping[str, Any] | None = None
     temporal: Mapping[str, Any] | None = None
+    depth_flow: float | None = None
 
 
 def finish(n: NetFrame, cfg: SourceMaskConfig) -> FrameResult:
@@ -107,4 +111,4 @@ def finish(n: NetFrame, cfg: SourceMaskConfig) -> FrameResult:
     timings["total"] = clock.busy_ms()
     return FrameResult(depth=depth.astype(np.float32), sigma=sigma, mask=mask, labels=labels,
                        objects=objects, timings_ms=timings, flags=tuple(flags), iterations=n.iterations,
-                       scale=n.scale, K=n.K_src, ground=n.ground, temporal=n.temporal)
+                       scale=n.scale, K=n.K_src, ground=n.ground, temporal=n.temporal, depth_flow=n.depth_flow)

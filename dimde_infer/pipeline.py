@@ -29,7 +29,7 @@ from .atomic import atomic_write_text
 from .clock import LatencyStats
 from . import camera
 from .camera import parse_intrinsics  # noqa: F401 (public here since the first release)
-from .engine import DepthEngine
+from .engine import DepthEngine, EngineConfig
 from .finish import FrameResult, NetFrame, finish
 from .errors import DimdeError
 from .ground import run_summary as ground_run_summary
@@ -111,6 +111,8 @@ class _RunState:
     writer_error: BaseException | None = None
     last_written_at: float | None = None
     ground: list = field(default_factory=list)   # per written frame: the engine's road-plane record
+    depth_flow: list = field(default_factory=list)   # per written frame measured: FrameResult.depth_flow
+    depth_aware: int = 0                 # frames written whose masks the depth gate gave the depth-aware test
     preview_codec: str | None = None
     resumed: dict = field(default_factory=dict)  # --resume: the complete frames' frames.jsonl records by index
 
@@ -244,6 +246,10 @@ class _Writer:
             st.ground.append(result.ground)
         if result.temporal is not None:
             rec["temporal"] = dict(result.temporal)
+        if result.depth_flow is not None:
+            rec["depth_flow_error"] = round(result.depth_flow, 6)
+            st.depth_flow.append(result.depth_flow)
+        st.depth_aware += "depth_aware" in result.flags
         self.jsonl.write(json.dumps(rec) + "\n")
         self.jsonl.flush()
         for stage, v in ms.items():
@@ -627,6 +633,19 @@ def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_net: "queue.Q
     return "interrupted" if stop.is_set() and state.writer_error is None else "complete"
 
 
+def _depth_flow_summary(state: _RunState, cfg: EngineConfig) -> dict[str, Any]:
+    """How well the static depth explained the flow over the frames written this run: the median relative
+    parallax error (unitless; the depth gate's measure), the frames it was measured on, and those masked by
+    the depth-aware test."""
+    errs = state.depth_flow
+    return {"median_error": round(float(np.median(errs)), 6) if errs else None, "frames_measured": len(errs),
+            "depth_aware_frames": state.depth_aware,
+            "note": "relative error of the depth-predicted parallax along the epipolar lines on the static "
+                    f"scene (0 = the depth explains the flow); a frame gets depth-aware masks where "
+                    f"{cfg.motion.depth_tol_gain:g} x error <= {cfg.motion.depth_tol_max:g} and error <= "
+                    f"{cfg.depth_gate.skill:g} x a constant depth's"}
+
+
 def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: dict[str, Any],
              status: str, error: BaseException | None, wall: float) -> dict[str, Any]:
     """The run's summary.json content."""
@@ -658,6 +677,7 @@ def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: di
         "latency_ms": state.stats.summary(),
         "colour_range": None if state.colour is None else state.colour.to_dict(),
         "ground": ground_run_summary(engine.cfg.ground, state.ground),
+        "depth_flow": _depth_flow_summary(state, engine.cfg),
         "preview": None if state.preview_codec is None else {
             "codec": state.preview_codec, "format": writers.CODEC_NAMES.get(state.preview_codec, state.preview_codec),
             "note": ("H.264" if state.preview_codec == "avc1" else

@@ -34,8 +34,12 @@ dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist
 dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
 dimde-eval "${EVAL[@]}" --ablation --no-trim --json "$FIG/ablation_no_trim.json" | tee "$FIG/ablation_no_trim.md"
 dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --json "$FIG/ablation_mask_gap1.json" | tee "$FIG/ablation_mask_gap1.md"
-# the masks before this version: the last pair of frames, no trim
-dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --no-trim --json "$FIG/ablation_mask_gap1_no_trim.json" \
+dimde-eval "${EVAL[@]}" --ablation --no-depth-gate --json "$FIG/ablation_no_depth_gate.json" \
+  | tee "$FIG/ablation_no_depth_gate.md"
+dimde-eval "${EVAL[@]}" --scenarios --no-depth-gate --json "$FIG/scenarios_no_depth_gate.json" \
+  | tee "$FIG/scenarios_no_depth_gate.md"
+# the masks of two versions ago: the last pair of frames, no trim, no depth gate
+dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --no-trim --no-depth-gate --json "$FIG/ablation_mask_gap1_no_trim.json" \
   | tee "$FIG/ablation_mask_gap1_no_trim.md"
 dimde-eval "${EVAL[@]}" --scenarios --no-road-bound --json "$FIG/scenarios_no_road_bound.json" \
   | tee "$FIG/scenarios_no_road_bound.md"

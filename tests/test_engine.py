@@ -959,10 +959,15 @@ def test_depth_gate_switches_to_the_depth_aware_test_where_the_depth_explains_th
         eng = _engine(tiny_bundle, depth_gate=DepthGateConfig(enabled=gate))
         stand_in = _ExactDepth(eng.sessions["static_net"])
         eng.sessions["static_net"] = stand_in
-        flags = []
+        flags, errors = [], []
         for t in range(1, 5):
             stand_in.depth = cv2.resize(seq.depth[t], (TINY_W, TINY_H), interpolation=cv2.INTER_AREA) if exact else None
-            flags.append("depth_aware" in eng.run(seq.frames[t], prev_bgr=seq.frames[t - 1] if t == 1 else None,
-                                                  K=seq.K).flags)
+            r = eng.run(seq.frames[t], prev_bgr=seq.frames[t - 1] if t == 1 else None, K=seq.K)
+            flags.append("depth_aware" in r.flags)
+            errors.append(r.depth_flow)
         flagged[exact] = flags
+        if gate:                   # the gate's measure is the frame's record (None with the gate off)
+            assert all(e is not None for e in errors) and (max(errors) < 0.2 if exact else min(errors) > 0.2)
+        else:
+            assert errors == [None] * 4
     assert flagged[True] == [gate] * 4 and flagged[False] == [False] * 4

@@ -89,6 +89,10 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     K = s["intrinsics"]["K"]
     assert K[0][0] == K[1][1] == pytest.approx(0.5 * w / np.tan(np.radians(35.0)))   # fx = fy
     assert s["engine"]["fit"] == "squash" and s["engine"]["net_size"][0] % 32 == 0
+    measured = [r["depth_flow_error"] for r in lines if "depth_flow_error" in r]
+    df = s["depth_flow"]      # how well the (random) depth explained the flow: measured, never gated
+    assert df["frames_measured"] == len(measured) and df["depth_aware_frames"] == 0
+    assert measured and df["median_error"] == pytest.approx(float(np.median(measured)), abs=1e-6)
     assert _temp_leftovers(out) == []
 
 

@@ -263,17 +263,16 @@ def depth_agreement(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motion
 
 
 def depth_gate(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
-               depth: np.ndarray, gate: DepthGateConfig) -> bool:
-    """Whether depth float [H, W] explains the pair's flow well enough for the depth-aware test: its
-    `depth_agreement` error within the depth test's tolerance cap (depth_tol_gain x error <= depth_tol_max)
-    and at most gate.skill times a constant depth's (the median's). Arguments as `depth_agreement`."""
-    if not gate.enabled:
-        return False
+               depth: np.ndarray, gate: DepthGateConfig) -> tuple[bool, float | None]:
+    """Whether depth float [H, W] explains the pair's flow well enough for the depth-aware test, and its
+    `depth_agreement` error (unitless; None when not measurable): passed when that error is within the
+    depth test's tolerance cap (depth_tol_gain x error <= depth_tol_max) and at most gate.skill times a
+    constant depth's (the median's). Arguments as `depth_agreement`."""
     err = depth_agreement(flow, K, ego, cfg, gray, depth)
     if err is None or cfg.depth_tol_gain * err > cfg.depth_tol_max:
-        return False
+        return False, err
     known = depth[np.isfinite(depth) & (depth > 0)]
     if known.size == 0:
-        return False
+        return False, err
     flat = depth_agreement(flow, K, ego, cfg, gray, np.full(depth.shape, np.median(known), np.float32))
-    return flat is not None and err <= gate.skill * flat
+    return flat is not None and err <= gate.skill * flat, err
