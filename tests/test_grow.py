@@ -226,14 +226,19 @@ def test_engine_keeps_the_bonnet_out_of_grown_objects(tiny_bundle: Path, synth_s
     assert res.mask[int(0.7 * h)].all() and not res.mask[int(0.95 * h)].any()
 
 
-@pytest.mark.parametrize("flag, motion_depth, expected", [([], [], False), ([], ["--motion-depth"], True),
-                                                          (["--grow"], [], True),
-                                                          (["--no-grow"], ["--motion-depth"], False)])
-def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], expected: bool) -> None:
+@pytest.mark.parametrize("flag, motion_depth, recorded, flow_only, depth_aware",
+                         [([], [], None, False, True), ([], ["--motion-depth"], None, False, True),
+                          (["--grow"], [], True, True, True), (["--no-grow"], ["--motion-depth"], False, False, False)])
+def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], recorded: bool | None, flow_only: bool,
+                             depth_aware: bool) -> None:
+    """Without --grow / --no-grow the engine grows the objects the depth-aware test found (--motion-depth,
+    or a frame the depth gate passed) and not the flow-only ones; run.json records None for that."""
     from dimde_cli.infer import main, settings_from
+    from dimde_infer.motion.screen import grows
 
     ctx = main.make_context("dimde-infer", ["clip.mp4", "--out", "out", *flag, *motion_depth])
     kw = {k: v for k, v in ctx.params.items()
           if k not in ("input_path", "out_dir", "debug", "bundle", "quiet")}
     cfg, _ = settings_from(kw)
-    assert cfg.screen.grow.enabled is expected          # the effective choice, as run.json records it
+    assert cfg.screen.grow.enabled is recorded
+    assert grows(cfg.screen, False) is flow_only and grows(cfg.screen, True) is depth_aware
