@@ -224,7 +224,7 @@ def time_pipeline(engine: DepthEngine, video: Path, frames: int, out_dir: Path) 
     if summary["status"] != "complete":
         raise DimdeError(f"pipeline run on {video} ended {summary['status']}: {summary['error']}")
     return {"frames": summary["frames"]["written"], "wall_s": summary["wall_s"], "fps": summary["fps"],
-            "note": "dimde-infer's threaded pipeline (decode, prepare, nets, writer) after one warm-up "
+            "note": "dimde-infer's threaded pipeline (decode, prepare, nets, finish, writer) after one warm-up "
                     "pass; fps = frames written / wall time"}
 
 
@@ -453,7 +453,7 @@ def markdown(result: dict[str, Any]) -> str:
                  f"{_f(e['fps'], 1)} fps |")
     pl = result.get("pipeline")
     if pl:
-        lines += ["", f"Threaded pipeline (dimde-infer: decode, prepare, nets, writer threads; decode to written "
+        lines += ["", f"Threaded pipeline (dimde-infer: decode, prepare, nets, finish, writer threads; decode to written "
                       f"16-bit PNG): **{_f(pl['fps'], 1)} frames/s** ({pl['frames']} frames in {_f(pl['wall_s'])} s)."]
     graphs = result["graphs"]
     lines += [""]
