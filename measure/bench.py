@@ -394,7 +394,8 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
             result["calibration"] = (calibrate_cpu(costs, measured_graph_ms(samples), measure_cpu_peak(),
                                                    measure_bandwidth()) if cfg.calibrate else {"note": "skipped"})
             result["projections"] = project_all(costs, engine.iterations, cpu_stage_means(samples, cfg.frames),
-                                                list(cfg.targets), cfg.efficiency, engine.cfg.motion_depth)
+                                                list(cfg.targets), cfg.efficiency,
+                                                engine.cfg.motion_depth or engine.cfg.motion.ground_bound.enabled)
         if torch_runner is not None and frame is not None:
             result["pytorch"] = compare_pytorch(engine, frame, torch_runner)
         else:
@@ -481,8 +482,9 @@ def markdown(result: dict[str, Any]) -> str:
                              f"{pr['paper']['ms']} | "
                              f"{_f(pr['paper']['paper_model_ms_at_this_efficiency'], 1)} |")
         lines += ["", "Latency = nets + every CPU stage in sequence; pipelined = the frame interval of "
-                      "dimde-infer's four threads (decode; prepare = preprocess + flow + mask; nets + IEBins + "
-                      "DSA + upsample; write), i.e. the slowest thread, on a target with >= 4 CPU cores."]
+                      "dimde-infer's five threads (decode; prepare = preprocess + flow; nets + IEBins + DSA (+ mask "
+                      "where it needs the static depth); finish = upsample; write), i.e. the slowest thread, on a "
+                      "target with >= 5 CPU cores."]
         first = next(iter(next(iter(result["projections"].values())).values()))
         lines += ["", f"Efficiency {first['inputs']['efficiency']:.2f}: {first['inputs']['efficiency_source']}."]
         for t in result["projections"]:

@@ -5,12 +5,13 @@ the peak of the targets below and halves the bytes of floating-point tensors).
 End to end per frame: static_net + dynamic_net (assumed to run on every frame: the worst case) +
 T x iebins_step, plus the non-net stages (decode, preprocess, flow, mask, DSA, upsample, write) measured on this CPU and multiplied by the target's assumed CPU slowdown, or "not projected"
 when the target has none. Launch overheads, host-device copies and engine build are not modelled.
-That sum is the latency of one frame. `dimde-infer` runs four threads (decode; prepare = preprocess,
-flow, ego-motion and flow-only masks; nets + IEBins + DSA + upsample; write), so on a target with at least four
-CPU cores (the TX2 has six) frames leave at the pace of the slowest thread: the "pipelined" interval =
-max over threads of that thread's projected ms; the per-thread figures are in the result. The thread
-map follows the mask path: flow-only (the default), masks in the prepare thread; with `--motion-depth`
-the mask test needs the static net's depth and runs on the nets thread (`motion_depth=True`).
+That sum is the latency of one frame. `dimde-infer` runs five threads (decode; prepare = preprocess,
+flow and ego-motion; nets + IEBins + DSA; finish = the source-size mask and composite, the 'upsample'
+stage; write), so on a target with at least five CPU cores (the TX2 has six) frames leave at the pace
+of the slowest thread: the "pipelined" interval = max over threads of that thread's projected ms; the
+per-thread figures are in the result. The mask test runs on the nets thread where it needs the static
+net's depth (the road bound's plane, the depth gate, `--motion-depth`: `mask_on_nets=True`, the
+default engine's case) and in the prepare thread otherwise (`--no-road-bound`).
 The IEBins bin arithmetic (NumPy, between steps) is timed inside each `iebins_<t>` stage and so is
 replaced by the projected graph time, not scaled by the CPU slowdown (an optimistic simplification).
 
@@ -33,15 +34,16 @@ from dimde_measure.flops import GraphCost
 PRECISIONS = ("fp32", "fp16")
 NET_GRAPHS = ("static_net", "dynamic_net", "iebins_step")
 # which dimde-infer thread runs each non-net stage (any other stage runs beside the nets)
-# ("mask" runs in "prepare" on the flow-only path, beside the nets on the depth-aware one)
-STAGE_THREAD = {"decode": "decode", "preprocess": "prepare", "flow": "prepare", "write": "write"}
+# ("mask" runs beside the nets where it needs the static depth, else in "prepare")
+STAGE_THREAD = {"decode": "decode", "preprocess": "prepare", "flow": "prepare", "upsample": "finish",
+                "write": "write"}
 
 
 def pipelined_ms(net_ms: float, scaled_stage_ms: dict[str, float],
-                 motion_depth: bool = False) -> tuple[float, dict[str, float]]:
+                 mask_on_nets: bool = True) -> tuple[float, dict[str, float]]:
     """Frame interval (ms) of the threaded pipeline = its slowest thread; and every thread's ms."""
-    threads = {"decode": 0.0, "prepare": 0.0, "nets": net_ms, "write": 0.0}
-    where = STAGE_THREAD if motion_depth else {**STAGE_THREAD, "mask": "prepare"}
+    threads = {"decode": 0.0, "prepare": 0.0, "nets": net_ms, "finish": 0.0, "write": 0.0}
+    where = STAGE_THREAD if mask_on_nets else {**STAGE_THREAD, "mask": "prepare"}
     for stage, ms in scaled_stage_ms.items():
         threads[where.get(stage, "nets")] += ms
     return max(threads.values()), threads
@@ -114,7 +116,7 @@ def project_graph(cost: GraphCost, target: Target, precision: str, eff: Efficien
 
 
 def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_ms: dict[str, float],
-                       target: Target, precision: str, eff: Efficiency, motion_depth: bool = False) -> dict:
+                       target: Target, precision: str, eff: Efficiency, mask_on_nets: bool = True) -> dict:
     """Projected ms per frame: nets (static + dynamic + T x iebins_step) + non-net stages x CPU slowdown."""
     calls = {"static_net": 1, "dynamic_net": 1, "iebins_step": iterations}
     per_graph = {n: project_graph(costs[n], target, precision, eff) for n in NET_GRAPHS if n in costs}
@@ -128,7 +130,7 @@ def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_m
         cpu = {"ms": sum(scaled.values()), "per_stage_ms": scaled,
                "measured_here_ms": dict(cpu_stage_ms), "slowdown": target.cpu_slowdown}
         total = net_ms + cpu["ms"]
-        interval, threads = pipelined_ms(net_ms, scaled, motion_depth)
+        interval, threads = pipelined_ms(net_ms, scaled, mask_on_nets)
     return {
         "ms": total, "net_ms": net_ms, "fps": (1e3 / total) if total else None,
         "pipelined": {"ms": interval, "fps": (1e3 / interval) if interval else None, "threads_ms": threads,
@@ -149,9 +151,9 @@ def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_m
 
 
 def project_all(costs: dict[str, GraphCost], iterations: int, cpu_stage_ms: dict[str, float],
-                targets: list[str], eff: Efficiency, motion_depth: bool = False) -> dict:
+                targets: list[str], eff: Efficiency, mask_on_nets: bool = True) -> dict:
     """projections.<target>.<precision> for every named target and both precisions."""
-    return {t: {p: project_end_to_end(costs, iterations, cpu_stage_ms, TARGETS[t], p, eff, motion_depth)
+    return {t: {p: project_end_to_end(costs, iterations, cpu_stage_ms, TARGETS[t], p, eff, mask_on_nets)
                 for p in PRECISIONS} for t in targets}
 
 

@@ -40,21 +40,24 @@ def test_end_to_end_counts_iterations_and_cpu_slowdown() -> None:
     costs = {"static_net": _cost("static_net", 1.34, 0.0), "dynamic_net": _cost("dynamic_net", 0.67, 0.0),
              "iebins_step": _cost("iebins_step", 0.134, 0.0)}
     eff = Efficiency(compute=0.2)
-    res = project_end_to_end(costs, 5, {"flow": 2.0, "dsa": 0.5}, TARGETS["jetson-tx2"], "fp32", eff)
-    # nets: 10 + 5 + 5 x 1 = 20 ms; CPU stages 2.5 ms x 4 = 10 ms
+    res = project_end_to_end(costs, 5, {"flow": 2.0, "dsa": 0.5, "upsample": 1.5}, TARGETS["jetson-tx2"], "fp32", eff)
+    # nets: 10 + 5 + 5 x 1 = 20 ms; CPU stages 4 ms x 4 = 16 ms
     assert res["net_ms"] == pytest.approx(20.0)
-    assert res["cpu_stages"]["ms"] == pytest.approx(10.0)
-    assert res["ms"] == pytest.approx(30.0)
+    assert res["cpu_stages"]["ms"] == pytest.approx(16.0)
+    assert res["ms"] == pytest.approx(36.0)
     assert res["projection"] is True
-    # pipelined: flow (prepare thread) 8 ms, nets thread 20 + dsa 2 = 22 ms -> the interval is 22 ms
+    # pipelined: flow (prepare thread) 8 ms, nets thread 20 + dsa 2 = 22 ms, the source-size finish 6 ms
+    # on its own thread -> the interval is 22 ms
     pl = res["pipelined"]
-    assert pl["threads_ms"] == pytest.approx({"decode": 0.0, "prepare": 8.0, "nets": 22.0, "write": 0.0})
+    assert pl["threads_ms"] == pytest.approx({"decode": 0.0, "prepare": 8.0, "nets": 22.0, "finish": 6.0,
+                                              "write": 0.0})
     assert pl["ms"] == pytest.approx(22.0) and pl["fps"] == pytest.approx(1e3 / 22.0)
-    # the depth-aware path tests masks beside the nets; the flow-only default, in the prepare thread
+    # masks that need the static depth (the default's road bound and gate, --motion-depth) run beside the
+    # nets; without the road bound, in the prepare thread
     masks = {"flow": 2.0, "mask": 1.0}
-    beside = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff,
-                                motion_depth=True)["pipelined"]["threads_ms"]
-    ahead = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff)["pipelined"]["threads_ms"]
+    beside = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff)["pipelined"]["threads_ms"]
+    ahead = project_end_to_end(costs, 5, masks, TARGETS["jetson-tx2"], "fp32", eff,
+                               mask_on_nets=False)["pipelined"]["threads_ms"]
     assert (beside["prepare"], beside["nets"]) == pytest.approx((8.0, 24.0))
     assert (ahead["prepare"], ahead["nets"]) == pytest.approx((12.0, 20.0))
     slow = project_end_to_end(costs, 5, {"flow": 9.0, "write": 1.0}, TARGETS["jetson-tx2"], "fp32", eff)
