@@ -185,8 +185,9 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     if boxes:
         from dimde_measure.boxes import score_run
         r = out["boxes"] = score_run(run_dir, boxes)
-        text.append(f"{run_dir}: {r['found_rate']:.2f} of {r['boxes']} labelled cars found (>= "
-                    f"{100 * r['found_share']:.0f}% of the box masked), main cars {r['main_found_rate']:.2f}; "
+        text.append(f"{run_dir}: {r['found']} of {r['boxes']} labelled cars found ({r['found_rate']:.2f}; >= "
+                    f"{100 * r['found_share']:.0f}% of the box masked), main (near) cars {r['main_found']} of "
+                    f"{r['main_boxes']} ({r['main_found_rate']:.2f}); "
                     f"mask outside the boxes {100 * r['outside_share']:.2f}% of the frame ({r['frames']} frames)")
     gen_size = parse_size(size) if size else None
     if ablation or scenarios:

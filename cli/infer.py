@@ -144,7 +144,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--threads", type=click.IntRange(min=1), default=None, help="CPU threads per session (default: onnxruntime's)."),
         click.option("--save", default=None, help=f"Extra outputs, comma-separated: {','.join(SAVE_KINDS)}."),
         click.option("--side-by-side", is_flag=True, help="Colour outputs show the input beside the depth."),
-        click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, or a JSON file."),
+        click.option("--intrinsics", default=None, help="fx,fy,cx,cy in source pixels, a JSON file ({fx, fy, cx, cy} or {K}, "
+                     "optional width / height), or KITTI raw's calib_cam_to_cam.txt (P_rect_02)."),
         click.option("--fov", type=click.FloatRange(5.0, 170.0), default=None,
                      help=f"Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
                           f"principal point at the centre).  [default: {DEFAULT_FOV_DEG:g}]"),

@@ -115,7 +115,7 @@ class UserIntrinsics:
 
 
 def read_intrinsics(text: str) -> UserIntrinsics:
-    """`fx,fy,cx,cy` (pixels) or a JSON file -> UserIntrinsics; InputError if bad.
+    """`fx,fy,cx,cy` (pixels), a JSON file or KITTI's calib_cam_to_cam.txt -> UserIntrinsics; InputError if bad.
 
     JSON: {"fx", "fy", "cx", "cy"} or {"K": 3x3}, or Open3D's {"intrinsic_matrix": 9 values
     column-major}; optional "width" and "height" (pixels) name the image the values are for
@@ -135,7 +135,8 @@ def read_intrinsics(text: str) -> UserIntrinsics:
     try:
         vals = tuple(float(v) for v in parts)
     except ValueError:
-        raise InputError(f"bad --intrinsics {text!r}: expected fx,fy,cx,cy (pixels) or a JSON file") from None
+        raise InputError(f"bad --intrinsics {text!r}: expected fx,fy,cx,cy (pixels), a JSON file or a "
+                         "KITTI calib_cam_to_cam.txt") from None
     if len(vals) != 4:
         raise InputError(f"bad --intrinsics {text!r}: expected 4 numbers fx,fy,cx,cy (pixels)")
     _check_focal(vals, text)
@@ -211,7 +212,8 @@ def _intrinsics_from_json(path: Path) -> tuple[tuple[float, float, float, float]
     except FileNotFoundError:
         raise InputError(f"--intrinsics file {path} does not exist") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"--intrinsics file {path}: cannot read JSON ({type(exc).__name__})") from None
+        raise InputError(f"--intrinsics file {path}: cannot read it as JSON ({type(exc).__name__}; a KITTI "
+                         f"calibration must be named *.txt)") from None
     try:
         if all(k in data for k in ("fx", "fy", "cx", "cy")):
             vals = tuple(float(data[k]) for k in ("fx", "fy", "cx", "cy"))

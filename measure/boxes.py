@@ -63,6 +63,8 @@ def read_labels(path: str | Path) -> dict[str, list[dict[str, Any]]]:
 
 def _mask_path(run_dir: Path, idx: int, labels_path: str | Path) -> Path:
     """The run's mask PNG of source frame idx; InputError when the run has no masks or not that frame."""
+    if not run_dir.is_dir():
+        raise InputError(f"{run_dir}: no such run folder")
     folder = run_dir / "mask"
     if not folder.is_dir():
         raise InputError(f"{run_dir}: no mask/ folder (run dimde-infer with --save mask)")
@@ -94,6 +96,7 @@ def score_run(run_dir: str | Path, labels_path: str | Path) -> dict[str, Any]:
     main = [b for b in allb if b["main"]]
     rate = (lambda bs: sum(b["found"] for b in bs) / len(bs) if bs else float("nan"))
     return {"run": str(run_dir), "labels": str(labels_path), "frames": len(frames), "boxes": len(allb),
+            "found": sum(b["found"] for b in allb), "main_boxes": len(main), "main_found": sum(b["found"] for b in main),
             "found_rate": rate(allb), "main_found_rate": rate(main),
             "outside_share": float(np.mean([f["outside_share"] for f in frames.values()])),
             "found_share": FOUND_SHARE, "per_frame": frames}

@@ -284,7 +284,8 @@ def test_existing_run_needs_resume_or_overwrite(tiny_bundle: Path, synth_seq: Pa
                            "different input")
     # a setting that changes the depth: --camera-height (metric from here on) and the temporal fusion
     for flag, setting in ((["--camera-height", "1.65"], "ground.camera_height: None"),
-                          (["--no-temporal"], "temporal.enabled: True")):
+                          (["--no-temporal"], "temporal.enabled: True"),
+                          (["--no-depth-gate"], "depth_gate.enabled: True")):
         before = _masks_and_depths(out)
         assert_one_line_error(_cli(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, "--resume",
                                    *flag), setting)
@@ -674,3 +675,16 @@ def test_an_error_in_the_finish_thread_ends_the_run_cleanly(tiny_bundle: Path, s
     assert s["status"] == "error" and "finish failed" in s["error"] and s["frames"]["written"] == 2
     assert sorted(p.name for p in (tmp_path / "out" / "depth").iterdir()) == ["000000.png", "000001.png"]
     assert len(_jsonl(tmp_path / "out" / "frames.jsonl")) == 2 and _temp_leftovers(tmp_path / "out") == []
+
+
+def test_run_json_records_every_engine_setting_that_shapes_the_output(tiny_bundle: Path, synth_seq: Path,
+                                                                     tmp_path: Path) -> None:
+    """run.json's engine record (what --resume compares) names every EngineConfig field but how the
+    graphs execute (provider, threads): a new setting left out would let a resume mix two settings."""
+    from dataclasses import fields
+    out = tmp_path / "out"
+    assert _cli(synth_seq / "frames", "--out", out, "--bundle", tiny_bundle, "--max-frames", "1",
+                "--quiet").exit_code == 0
+    engine = json.loads((out / "run.json").read_text())["engine"]
+    wanted = {f.name for f in fields(EngineConfig)} - {"provider", "threads"}
+    assert wanted <= set(engine), sorted(wanted - set(engine))

@@ -275,6 +275,16 @@ def test_box_scores_count_found_cars_and_false_area(tmp_path: Path) -> None:
     res = score_mask(mask, [{"box": [10, 10, 50, 30], "main": True}, {"box": [120, 50, 160, 90]}])
     assert [b["found"] for b in res["boxes"]] == [True, False]
     assert res["outside_share"] == pytest.approx(20 / 20000)
+    # dimde-eval --boxes reports counts, not only rates
+    from click.testing import CliRunner
+    from dimde_cli.eval import main
+    (tmp_path / "run" / "mask").mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "run" / "mask" / "000000.png"), mask)
+    labels = tmp_path / "labels.json"
+    labels.write_text('{"frames": {"0": [{"box": [10, 10, 50, 30], "main": true}, {"box": [120, 50, 160, 90]}]}}')
+    out = CliRunner().invoke(main, ["--boxes", str(labels), "--run", str(tmp_path / "run")], catch_exceptions=False)
+    assert out.exit_code == 0
+    assert "1 of 2 labelled cars found (0.50; >= 30% of the box masked), main (near) cars 1 of 1 (1.00)" in out.output
 
 
 @pytest.mark.parametrize("text,needle", [
@@ -298,13 +308,17 @@ def test_malformed_box_labels_are_one_line_errors(tmp_path: Path, text: str, nee
 
 
 def test_box_labels_for_frames_the_run_lacks_say_so(tmp_path: Path) -> None:
-    """A run without mask/ and a run whose masks stop before a labelled frame get errors that say which."""
+    """No run folder, a run without mask/ and a run whose masks stop before a labelled frame get errors
+    that say which."""
     from dimde_measure.boxes import score_run
     labels = tmp_path / "labels.json"
     labels.write_text('{"frames": {"0": [{"box": [0, 0, 4, 4]}], "080": [{"box": [0, 0, 4, 4], "main": true}]}}')
+    with pytest.raises(InputError, match="no such run folder"):
+        score_run(tmp_path / "run", labels)
+    (tmp_path / "run").mkdir()
     with pytest.raises(InputError, match="no mask/ folder"):
         score_run(tmp_path / "run", labels)
-    (tmp_path / "run" / "mask").mkdir(parents=True)
+    (tmp_path / "run" / "mask").mkdir()
     for i in range(3):
         cv2.imwrite(str(tmp_path / "run" / "mask" / f"{i:06d}.png"), np.zeros((8, 8), np.uint8))
     with pytest.raises(InputError, match=r"3 mask frames \(000000..000002\), the labels .* need frame 80"):
