@@ -17,6 +17,7 @@ from dimde_cli.infer import run_options, settings_from
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.batch import plan_jobs, run_batch, summary_table
 from dimde_infer.errors import DimdeError
+from dimde_infer.pipeline import tune_process_for_pipeline
 
 
 @click.command("dimde-batch", **COMMAND_SETTINGS)
@@ -38,6 +39,7 @@ def main(inputs: tuple[str, ...], out_dir: str, ray_backend: str, workers: int, 
     each exactly as `dimde-infer INPUT --out OUT/<name>` with the same options writes it."""
     bundle, quiet = kw.pop("bundle"), kw.pop("quiet")
     cfg, opts = settings_from(kw)
+    tune_process_for_pipeline()
     jobs = plan_jobs(inputs, out_dir)
     Path(out_dir).mkdir(parents=True, exist_ok=True)
     with tqdm(total=len(jobs), unit="video", disable=quiet or not sys.stderr.isatty(), file=sys.stderr,

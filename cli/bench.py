@@ -19,6 +19,7 @@ from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_sweep,
 from dimde_infer.engine import EngineConfig
 from dimde_infer.bundle import GRAPH_IO, load_bundle, sha256_file
 from dimde_infer.errors import DimdeError
+from dimde_infer.pipeline import tune_process_for_pipeline
 from dimde_measure.projection import TARGETS, Efficiency
 
 
@@ -162,6 +163,7 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
         return
     if efficiency is not None and not 0 < efficiency <= 1:
         raise DimdeError(f"efficiency must be in (0, 1] (got {efficiency})")
+    tune_process_for_pipeline()              # it times dimde-infer's threaded pipeline
     eff = Efficiency() if efficiency is None else Efficiency(compute=efficiency, source="given with --efficiency")
     cfg = BenchConfig(engine=EngineConfig(iterations=iterations, provider=provider, threads=threads),
                       frames=frames, warmup=warmup, size=parse_size(size) if size else None,

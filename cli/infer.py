@@ -23,7 +23,7 @@ from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import MOTION_FITS
 from dimde_infer.camera import DEFAULT_FOV_DEG, read_intrinsics
-from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video
+from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video, tune_process_for_pipeline
 from dimde_infer.sources import SourceOptions, open_source
 
 
@@ -225,6 +225,7 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
     bundle, quiet, has_k = kw.pop("bundle"), kw["quiet"], bool(kw["intrinsics"])
     kw.pop("quiet")
     cfg, opts = settings_from(kw)
+    tune_process_for_pipeline()
     source = open_source(input_path, opts.source)
     engine = DepthEngine(bundle, cfg)
     show = not quiet and sys.stderr.isatty()

@@ -107,7 +107,10 @@ class VideoWorker:
 
 
 def _run_in_process(bundle: str | None, engine_cfg: Any, opts: Any, job: BatchJob) -> dict[str, Any]:
-    """Pool-process entry point: a worker (and its engine) for this one video."""
+    """Pool-process entry point: a worker (and its engine) for this one video, in a process that exists
+    for it (so tuned as dimde-infer's)."""
+    from .pipeline import tune_process_for_pipeline
+    tune_process_for_pipeline()
     return VideoWorker(bundle, engine_cfg, opts).run(job)
 
 

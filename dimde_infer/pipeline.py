@@ -39,6 +39,19 @@ from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, first
 
 SAVE_KINDS = ("npy", "color", "video", "mask", "overlay", "ply")
 RUN_FORMAT = "dimde-run/1"
+# seconds a thread may hold the GIL before the interpreter asks it to hand over (CPython's default 0.005).
+# The five threads mostly run NumPy / OpenCV / onnxruntime calls that release the GIL, between short
+# Python stretches; at the default the forced hand-overs cost the 720p clip 7% of its frame rate on 2
+# cores (four alternate runs of dimde-infer --save color,video: 9.60-10.04 frames/s at 0.02 against
+# 8.58-9.47 at 0.005; 0.05 and 0.2 were slower again)
+GIL_SWITCH_S = 0.02
+
+
+def tune_process_for_pipeline() -> None:
+    """Set this process's GIL switch interval to GIL_SWITCH_S: process-wide, so only for a process that
+    exists to run videos (dimde-infer, dimde-batch and its pool workers, dimde-bench), never on import."""
+    import sys
+    sys.setswitchinterval(GIL_SWITCH_S)
 
 
 @dataclass(frozen=True)

@@ -688,3 +688,19 @@ def test_run_json_records_every_engine_setting_that_shapes_the_output(tiny_bundl
     engine = json.loads((out / "run.json").read_text())["engine"]
     wanted = {f.name for f in fields(EngineConfig)} - {"provider", "threads"}
     assert wanted <= set(engine), sorted(wanted - set(engine))
+
+
+def test_the_pipeline_processes_tune_the_gil_switch_interval_and_importing_does_not(
+        tiny_bundle: Path, synth_seq: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """dimde-infer's process runs with GIL_SWITCH_S; importing the library leaves the interpreter's
+    default alone (a library must not change its host process)."""
+    code = ("import sys; d = sys.getswitchinterval(); import dimde_infer, dimde_infer.pipeline as p; "
+            "assert sys.getswitchinterval() == d, 'import changed it'; p.tune_process_for_pipeline(); "
+            "print(sys.getswitchinterval() == p.GIL_SWITCH_S)")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip() == "True", proc.stderr
+    from dimde_cli import infer as infer_cli
+    calls: list[int] = []
+    monkeypatch.setattr(infer_cli, "tune_process_for_pipeline", lambda: calls.append(1))
+    res = _cli(synth_seq / "frames", "--out", tmp_path / "o", "--bundle", tiny_bundle, "--max-frames", "1", "--quiet")
+    assert res.exit_code == 0 and calls == [1]
