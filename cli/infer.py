@@ -107,10 +107,10 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                           "epipolar lines, cars at the camera's speed, and more false objects on real footage; "
                           "default: off, flow alone; both drop objects flat on the road)."),
         click.option("--depth-gate/--no-depth-gate", default=None,
-                     help="Flow-only masks: on a frame whose static depth explains its flow on the static scene "
-                          "(within the depth test's tolerance), mask with the depth-aware test instead (generated "
-                          "streets; the real clips measured stay flow-only; frames.jsonl flags 'depth_aware'; "
-                          "default: on)."),
+                     help="Road-bounded flow-only masks: on a frame whose static depth explains its flow on the "
+                          "static scene (within the depth test's tolerance), mask with the depth-aware test instead "
+                          "(generated streets; the real clips measured stay flow-only; frames.jsonl flags "
+                          "'depth_aware'; default: on)."),
         click.option("--contact/--no-contact", default=None,
                      help="Road bound at each object's foot: what the static depth shows standing on the road "
                           "is bounded by the road's parallax at its foot, from both sides (finds more cars on "

@@ -106,6 +106,15 @@ class VideoWorker:
         return row
 
 
+class _TunedWorker(VideoWorker):
+    """A VideoWorker in a process of its own (a Ray actor), tuned as dimde-infer's process."""
+
+    def __init__(self, bundle: str | None, engine_cfg: Any, opts: Any) -> None:
+        from .pipeline import tune_process_for_pipeline
+        tune_process_for_pipeline()
+        super().__init__(bundle, engine_cfg, opts)
+
+
 def _run_in_process(bundle: str | None, engine_cfg: Any, opts: Any, job: BatchJob) -> dict[str, Any]:
     """Pool-process entry point: a worker (and its engine) for this one video, in a process that exists
     for it (so tuned as dimde-infer's)."""
@@ -145,7 +154,7 @@ def _run_ray(jobs: list[BatchJob], bundle: str | None, engine_cfg: Any, opts: An
             kw["address"] = None if address == "auto" and not os.environ.get("RAY_ADDRESS") else address
         ray.init(**kw)
     try:
-        actor_cls = ray.remote(num_cpus=1, num_gpus=num_gpus)(VideoWorker)
+        actor_cls = ray.remote(num_cpus=1, num_gpus=num_gpus)(_TunedWorker)
         pool = ActorPool([actor_cls.remote(bundle, engine_cfg, opts) for _ in range(workers)])
         rows = []
         for row in pool.map_unordered(lambda a, j: a.run.remote(j), jobs):

@@ -1,11 +1,13 @@
 """DepthEngine: one frame in, depth (metres), uncertainty, motion mask and object scales out.
 
 Data flow per frame (docs/ARCHITECTURE.md):
-resize to the net size and normalise -> motion (flow, ego-compensated mask, objects) at the net
-size -> static net (with `EngineConfig.motion_depth` the static net runs first and its net-size depth
-feeds the depth-aware motion test) -> dynamic net on M * I + motion channels (only when objects exist) -> T IEBins
-steps with DSA between steps at 1/r -> D_final = depth * up(D_T / depth_lr) -> final DSA compositing
-at the net size -> temporal fusion with the last frames (temporal.py) -> upsample to the source size, the
+`prepare`: resize to the net and motion sizes, normalise, flow and ego-motion (the t - 1 pair and,
+road-bounded, the t - mask_gap pair) -> `infer_nets`: static net -> the depth gate (does its depth
+explain the flow? then the depth-aware test, as with `EngineConfig.motion_depth`) or the flow-only
+test, bounded by the static depth's road plane -> screening, bonnet, persistence -> dynamic net on
+M * I + motion channels (only when objects exist) -> T IEBins steps with DSA between steps at 1/r ->
+D_final = depth * up(D_T / depth_lr) -> final DSA compositing at the net size -> temporal fusion with
+the last frames (temporal.py) -> road-plane scale -> `finish.finish`: upsample to the source size, the
 objects' mask along the frame's edges and cut to each object's colours (source_mask.py).
 
 The engine is stateful: the previous frame (flow), the last frames' depths (temporal), mask evidence.
@@ -35,7 +37,7 @@ from .motion import (FlowEstimator, MotionConfig, MotionFront, MotionResult, est
 from .motion.flow import to_gray
 from .motion.ground_bound import RoadHint, bound_hint
 from .motion.config import DepthGateConfig
-from .motion.residual import depth_gate
+from .motion.residual import depth_agreement, depth_gate
 from .motion.chain import FrameChain
 from .motion.segment import labels_at, resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
@@ -478,18 +480,23 @@ class DepthEngine:
 
     def _depth_agrees(self, p: "PreparedFrame", static: list[np.ndarray] | None,
                       motion: MotionResult | None, clock: StageClock) -> tuple[bool, float | None]:
-        """The depth gate (EngineConfig.depth_gate) on a flow-only frame: does the static net's depth
-        explain the t - 1 pair's flow (`motion.residual.depth_gate`), and its error? Timed as 'mask'."""
+        """The depth gate (EngineConfig.depth_gate) on a frame whose masks wait for the static net: does
+        its depth explain the t - 1 pair's flow (`motion.residual.depth_gate`), and the error; with
+        --motion-depth (every frame depth-aware) only the error. Timed as 'mask'. Frames masked in
+        `prepare` (no road bound) are not gated."""
         m = self.cfg.motion
         if not self.cfg.depth_gate.enabled or static is None or motion is not None or p.front is None \
                 or p.prev_motion_image is None:
             return False, None
         hw = p.motion_image.shape[:2]         # the net's own depth: the road snapping is the test's
         depth = cv2.resize(static[1][0, 0], (hw[1], hw[0]), interpolation=cv2.INTER_LINEAR)
-        passed = depth_gate(p.front.flow, p.K_motion, p.front.ego, m, to_gray(p.motion_image) if m.aperture else None,
-                            depth, self.cfg.depth_gate)
+        gray = to_gray(p.motion_image) if m.aperture else None
+        if self.cfg.motion_depth:
+            verdict = False, depth_agreement(p.front.flow, p.K_motion, p.front.ego, m, gray, depth)
+        else:
+            verdict = depth_gate(p.front.flow, p.K_motion, p.front.ego, m, gray, depth, self.cfg.depth_gate)
         clock.lap("mask")
-        return passed
+        return verdict
 
     def infer(self, p: "PreparedFrame") -> FrameResult:
         """The graph half of `run` on a `prepare`d frame: nets, IEBins, DSA, then the source size."""

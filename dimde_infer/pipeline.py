@@ -1,8 +1,10 @@
-"""Video -> depth files: a decode thread, the engine, and a writer thread joined by bounded queues.
+"""Video -> depth files: decode, prepare, graphs (the engine), finish and writer threads joined by
+bounded queues (`_pipeline`).
 
-Memory stays flat however long the video: at most `queue_size` decoded frames and `queue_size`
-results wait between the threads, latency statistics are fixed-size histograms, and per-frame
-records go straight to `frames.jsonl`.
+Memory stays flat however long the video: at most `queue_size` decoded frames, half as many prepared
+and net-size frames and `queue_size` results wait between the threads, latency statistics are
+fixed-size histograms, and per-frame records go straight to `frames.jsonl` (the summary keeps a float
+per frame for the road-plane and depth-flow figures).
 
 Output contract (docs/ARCHITECTURE.md, "Run folder"): `depth/NNNNNN.png` always (NNNNNN = source frame index), optional
 `npy/`, `color/`, `mask/`, `ply/`, `preview.mp4`; `frames.jsonl` (a line per frame, appended only once
@@ -29,10 +31,10 @@ from .atomic import atomic_write_text
 from .clock import LatencyStats
 from . import camera
 from .camera import parse_intrinsics  # noqa: F401 (public here since the first release)
-from .engine import DepthEngine, EngineConfig
+from .engine import DepthEngine
 from .finish import FrameResult, NetFrame, finish
+from .run_summary import run_summary
 from .errors import DimdeError
-from .ground import run_summary as ground_run_summary
 from .runfolder import (PER_FRAME_DIRS, RunLock, check_out_dir, fingerprint, foreign_files, frame_path, new_run_id,
                         remove_outputs, same_input, setting_difference, write_marker)
 from .sources import Frame, FrameSource, SourceOptions, StreamBrokenError, first_frame, open_source
@@ -122,6 +124,7 @@ class _RunState:
     ego_vehicle: int = 0                 # frames written with the ego vehicle's bonnet left out of the masks
     colour: writers.ColourRange | None = None
     writer_error: BaseException | None = None
+    finish_error: BaseException | None = None   # the finish thread's: frames finished before it are written
     last_written_at: float | None = None
     ground: list = field(default_factory=list)   # per written frame: the engine's road-plane record
     depth_flow: list = field(default_factory=list)   # per written frame measured: FrameResult.depth_flow
@@ -289,19 +292,20 @@ class _Writer:
 def _finish_worker(engine: DepthEngine, q_net: "queue.Queue[Any]", q_out: "queue.Queue[Any]", state: _RunState,
                    stop: threading.Event) -> None:
     """Finish thread: bring each frame's net-size result to the source size (`finish.finish`) and hand it
-    to the writer, until _END (passed on); an error is the writer's (the run stops, its summary says it)."""
+    to the writer, until _END (passed on). On an error it stops the run (the summary says it) and hands
+    nothing more on; the writer still writes the frames finished before it."""
     while True:
         item = q_net.get()
         if item is _END:
             q_out.put(_END)
             return
         frame, nets, t_started, decode_ms = item
-        if state.writer_error is not None:
+        if state.writer_error is not None or state.finish_error is not None:
             continue  # keep draining so the engine thread never blocks
         try:
             result = None if nets is None else finish(nets, engine.cfg.source_mask)
         except BaseException as exc:  # noqa: BLE001 - reported by the main thread
-            state.writer_error = exc
+            state.finish_error = exc
             stop.set()
             continue
         q_out.put((frame, result, t_started, decode_ms))
@@ -486,7 +490,7 @@ def _run_locked(source: FrameSource, out_dir: Path, engine: DepthEngine, opts: I
     wall = time.perf_counter() - t_start
     if opts.resume:
         _sort_jsonl(out_dir / "frames.jsonl")
-    summary = _summary(source, engine, state, run, status, error, wall)
+    summary = run_summary(source, engine, state, run, status, error, wall)
     atomic_write_text(out_dir / "summary.json", json.dumps(summary, indent=2) + "\n")
     if error is not None:
         if isinstance(error, DimdeError):
@@ -500,10 +504,11 @@ def _run_locked(source: FrameSource, out_dir: Path, engine: DepthEngine, opts: I
 def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.ndarray,
               done: set[int], on_frame: Callable[[int], None] | None,
               stop: threading.Event) -> tuple[str, BaseException | None]:
-    """Run decode -> prepare -> engine -> writer until the end, a stop request or an error: (status, error).
+    """Run decode -> prepare -> graphs -> finish -> writer until the end, a stop request or an error:
+    (status, error).
 
-    Five threads: decode, prepare (resize, normalise, flow, ego-motion and masks; with --motion-depth
-    the mask test waits for the static depth in the main thread: `DepthEngine.prepare`), the main thread
+    Five threads: decode, prepare (resize, normalise, flow and ego-motion; the masks too without the road
+    bound, else the mask test waits for the static depth in the main thread: `DepthEngine.prepare`), the main thread
     (graphs, IEBins, DSA at the net size: `DepthEngine.infer_nets`), finish (the source-size mask and
     composite: `finish.finish`) and the writer, so on two cores the OpenCV work of frame n + 1, the
     source size of frame n - 1 and the writing of frame n - 2 overlap the nets of frame n.
@@ -544,7 +549,8 @@ def _pipeline(source: FrameSource, engine: DepthEngine, state: _RunState, K: np.
         writing.join()
         preparing.join(timeout=5.0)
         decoder.join(timeout=5.0)
-    error: BaseException | None = engine_error or state.writer_error or (failures[0] if failures else None)
+    error: BaseException | None = (engine_error or state.finish_error or state.writer_error
+                                   or (failures[0] if failures else None))
     if error is not None:
         status = "broken" if isinstance(error, StreamBrokenError) else "error"
     writer.close(keep_video=status in ("complete", "interrupted", "broken"))
@@ -644,57 +650,5 @@ def _engine_loop(q_mid: "queue.Queue[Any]", engine: DepthEngine, q_net: "queue.Q
             state.skipped += 1
             nets = None
         _put(q_net, (frame, nets, t_started, decode_ms), threading.Event())
-    return "interrupted" if stop.is_set() and state.writer_error is None else "complete"
-
-
-def _depth_flow_summary(state: _RunState, cfg: EngineConfig) -> dict[str, Any]:
-    """How well the static depth explained the flow over the frames written this run: the median relative
-    parallax error (unitless; the depth gate's measure), the frames it was measured on, and those masked by
-    the depth-aware test."""
-    errs = state.depth_flow
-    return {"median_error": round(float(np.median(errs)), 6) if errs else None, "frames_measured": len(errs),
-            "depth_aware_frames": state.depth_aware,
-            "note": "relative error of the depth-predicted parallax along the epipolar lines on the static "
-                    f"scene (0 = the depth explains the flow); a frame gets depth-aware masks where "
-                    f"{cfg.motion.depth_tol_gain:g} x error <= {cfg.motion.depth_tol_max:g} and error <= "
-                    f"{cfg.depth_gate.skill:g} x a constant depth's"}
-
-
-def _summary(source: FrameSource, engine: DepthEngine, state: _RunState, run: dict[str, Any],
-             status: str, error: BaseException | None, wall: float) -> dict[str, Any]:
-    """The run's summary.json content."""
-    fps = None
-    if state.written and state.last_written_at is not None:
-        fps = round(state.written / max(wall, 1e-9), 3)
-    bad_index = error.index if isinstance(error, StreamBrokenError) else None
-    return {
-        "format": "dimde-summary/1", "status": status,
-        "error": None if error is None else " ".join(str(error).split()),
-        "input": {"path": run["input"], "kind": source.kind, "width": int(source.size[1]),
-                  "height": int(source.size[0]), "fps": source.fps, "frames_expected": source.frame_count()},
-        "bundle": run["bundle"], "provider": engine.providers,
-        "engine": {**run["engine"], "threads": engine.cfg.threads},
-        "intrinsics": run["intrinsics"],
-        "options": {"save": list(state.opts.save), "stride": state.opts.source.stride,
-                    "max_frames": state.opts.source.max_frames, "start_s": state.opts.source.start_s,
-                    "end_s": state.opts.source.end_s, "resume": state.opts.resume,
-                    "side_by_side": state.opts.side_by_side},
-        "frames": {"written": state.written, "skipped_complete": state.skipped,
-                   "complete_total": state.written + state.skipped, "flagged_nonfinite": state.flagged,
-                   "bad_index": bad_index, "with_ego_vehicle": state.ego_vehicle},
-        "wall_s": round(wall, 3), "fps": fps,
-        "timing_note": "fps = frames written / wall time of the threaded decode, prepare, graphs and write "
-                       "loop after one warm-up pass; latency_ms per engine stage ('total' = prepare + infer "
-                       "busy time, queue waits excluded), 'decode' = reading the frame, 'write' = writing "
-                       "its files, 'end_to_end' = decode + the start of prepare to the frame's files written "
-                       "(waits between the prepare and graph threads included, the decode queue excluded)",
-        "latency_ms": state.stats.summary(),
-        "colour_range": None if state.colour is None else state.colour.to_dict(),
-        "ground": ground_run_summary(engine.cfg.ground, state.ground),
-        "depth_flow": _depth_flow_summary(state, engine.cfg),
-        "preview": None if state.preview_codec is None else {
-            "codec": state.preview_codec, "format": writers.CODEC_NAMES.get(state.preview_codec, state.preview_codec),
-            "note": ("H.264" if state.preview_codec == "avc1" else
-                     "this OpenCV build has no H.264 encoder; MPEG-4 Part 2 fallback (plays in VLC, mpv, ffplay; "
-                     "re-encode with ffmpeg -i preview.mp4 -c:v libx264 for browsers)")},
-    }
+    failed = state.writer_error is not None or state.finish_error is not None
+    return "interrupted" if stop.is_set() and not failed else "complete"

@@ -6,7 +6,7 @@ flow, mask, static, dynamic, iebins_1..T, dsa, upsample, temporal) -> write (16-
 atomic write to a temp folder). Warm-up frames run first and are not recorded. `dimde-infer`
 overlaps decode and write with the engine in threads, so its throughput can be higher than the
 serial end-to-end figure here: `pipeline` measures that throughput by running `dimde-infer`'s own
-pipeline (decode, prepare, nets and writer threads) on the same video into a temp folder. Percentiles are exact (NumPy, linear interpolation) over the timed
+pipeline (decode, prepare, nets, finish and writer threads) on the same video into a temp folder. Percentiles are exact (NumPy, linear interpolation) over the timed
 frames; a stage that does not run on a frame (e.g. `dynamic` when no object moves) is summarised
 over the frames where it ran (`runs` says how many).
 

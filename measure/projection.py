@@ -134,7 +134,7 @@ def project_end_to_end(costs: dict[str, GraphCost], iterations: int, cpu_stage_m
     return {
         "ms": total, "net_ms": net_ms, "fps": (1e3 / total) if total else None,
         "pipelined": {"ms": interval, "fps": (1e3 / interval) if interval else None, "threads_ms": threads,
-                      "note": "frame interval of dimde-infer's 4 threads (needs >= 4 CPU cores on the target)"},
+                      "note": "frame interval of dimde-infer's 5 threads (needs >= 5 CPU cores on the target)"},
         "projection": True,
         "per_graph": per_graph, "cpu_stages": cpu,
         "inputs": {"target": target.label, "precision": precision,

@@ -656,10 +656,19 @@ def test_threaded_pipeline_equals_the_engine_frame_by_frame(tiny_bundle: Path, m
 def test_an_error_in_the_finish_thread_ends_the_run_cleanly(tiny_bundle: Path, synth_seq: Path, tmp_path: Path,
                                                           monkeypatch: pytest.MonkeyPatch) -> None:
     """The source-size stage fails on the third frame: the run stops, the error is raised, the summary
-    says 'error', and only the two frames before it have files and frames.jsonl lines."""
+    says 'error', and the two frames before it, still queued for a slow writer, have their files and
+    frames.jsonl lines; nothing after it is written."""
     import dimde_infer.pipeline as pipeline
+    from dimde_infer import writers
     calls = {"n": 0}
     real = pipeline.finish
+    encode = writers.encode_depth_png
+
+    def slow_encode(depth: Any) -> bytes:
+        time.sleep(0.3)                       # the writer lags: frames 0 and 1 wait in its queue
+        return encode(depth)
+
+    monkeypatch.setattr(writers, "encode_depth_png", slow_encode)
 
     def failing(nets: Any, cfg: Any) -> Any:
         calls["n"] += 1
@@ -704,3 +713,22 @@ def test_the_pipeline_processes_tune_the_gil_switch_interval_and_importing_does_
     monkeypatch.setattr(infer_cli, "tune_process_for_pipeline", lambda: calls.append(1))
     res = _cli(synth_seq / "frames", "--out", tmp_path / "o", "--bundle", tiny_bundle, "--max-frames", "1", "--quiet")
     assert res.exit_code == 0 and calls == [1]
+
+
+def test_depth_flow_summary_says_which_masks_the_frames_got() -> None:
+    """summary.json depth_flow: the median of the measured errors; with --motion-depth every frame
+    counts as depth-aware; the note names the rule that was in force."""
+    import dataclasses
+    from dimde_infer.motion.config import DepthGateConfig
+    from dimde_infer.run_summary import depth_flow_summary
+    gated = depth_flow_summary([0.1, 0.3, 0.2], 2, 5, EngineConfig())
+    assert gated["median_error"] == pytest.approx(0.2) and gated["frames_measured"] == 3
+    assert gated["depth_aware_frames"] == 2 and "1.5 x error <= 0.3" in gated["note"]
+    md = depth_flow_summary([0.4], 0, 5, EngineConfig(motion_depth=True))
+    assert md["depth_aware_frames"] == 5 and "--motion-depth" in md["note"]
+    off = depth_flow_summary([], 0, 5, EngineConfig(depth_gate=DepthGateConfig(enabled=False)))
+    assert off["median_error"] is None and "--no-depth-gate" in off["note"]
+    unbounded = EngineConfig()
+    unbounded = dataclasses.replace(unbounded, motion=dataclasses.replace(
+        unbounded.motion, ground_bound=dataclasses.replace(unbounded.motion.ground_bound, enabled=False)))
+    assert "no frame is gated" in depth_flow_summary([], 0, 5, unbounded)["note"]

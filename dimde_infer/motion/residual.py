@@ -9,7 +9,8 @@ import numpy as np
 from .config import DepthGateConfig, EgoMotion, MotionConfig
 from .ground_bound import RoadHint, ground_bounds, half_line
 from .photometric import photometric_residual
-from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth
+from .rigid import (RATIO_MIN_PARALLAX_PX, _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio,
+                    fit_translation, inverse_depth)
 
 
 class _Blocks(NamedTuple):
@@ -127,14 +128,13 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
                      half, half_par, None if rigid is None else rigid.skip)
 
 
-def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
-                    K: np.ndarray, H: np.ndarray, ego: EgoMotion, cfg: MotionConfig, depth: np.ndarray,
-                    images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int],
-                    flow: np.ndarray | None = None) -> _Rigid | None:
-    """Depth path: fit the translation scale, then the rigid maps on blocks; None if no fit. flow: the
-    pair's DIS flow float32 [H, W, 2] (px), the photometric test's reference warp."""
+def _fit_depth(b: _Blocks, m: tuple[np.ndarray, ...], par: np.ndarray, K: np.ndarray, ego: EgoMotion,
+               cfg: MotionConfig, inv_full: np.ndarray, size: tuple[int, int, int]
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """The depth test's fit: the translation's scale fitted to inverse depth inv_full float32 [H, W] on the
+    blocks (size = (H, W, step)); (K t scaled [3], rigid end points px, py [h, w] px, the fit's blocks
+    bool [h, w]) or None when no fit."""
     h, w, step = size
-    inv_full = inverse_depth(depth)
     small = (-(-w // step), -(-h // step))
     inv = inv_full if step == 1 else cv2.resize(inv_full, small, interpolation=cv2.INTER_AREA)
     ok = _fit_mask(inv, par, b.texture, b.x2, b.y2, w, h, cfg)
@@ -142,6 +142,21 @@ def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, 
     if kt is None:
         return None
     px, py = _rigid_points(m, inv, kt)
+    return kt, px, py, ok
+
+
+def _rigid_residual(b: _Blocks, m: tuple[np.ndarray, ...], q: tuple[np.ndarray, np.ndarray], par: np.ndarray,
+                    K: np.ndarray, H: np.ndarray, ego: EgoMotion, cfg: MotionConfig, depth: np.ndarray,
+                    images: tuple[np.ndarray, np.ndarray] | None, size: tuple[int, int, int],
+                    flow: np.ndarray | None = None) -> _Rigid | None:
+    """Depth path: fit the translation scale, then the rigid maps on blocks; None if no fit. flow: the
+    pair's DIS flow float32 [H, W, 2] (px), the photometric test's reference warp."""
+    inv_full = inverse_depth(depth)
+    fit = _fit_depth(b, m, par, K, ego, cfg, inv_full, size)
+    if fit is None:
+        return None
+    kt, px, py, ok = fit
+    step = size[2]
     rel = depth_error_ratio(b.x2, b.y2, px, py, q[0], q[1], ok)
     tol = float(np.clip(cfg.depth_tol_gain * rel, cfg.depth_tol_min, cfg.depth_tol_max))
     t_depth = np.linalg.solve(K, kt)
@@ -230,16 +245,13 @@ def half_line_distance(dx: np.ndarray, dy: np.ndarray, qx: np.ndarray, qy: np.nd
     return np.sqrt(rx * rx + ry * ry)
 
 
-PARALLAX_PX = 3.0   # depth_error_ratio's default: blocks with less rigid parallax (px) say little
-
-
 def depth_agreement(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,
                     depth: np.ndarray) -> float | None:
     """How well a depth map float [H, W] (any scale; <= 0 or NaN unknown) explains a pair's flow on the
     static scene: the depth test's relative error of the parallax (`depth_error_ratio`, after the same
     block fit of the translation's scale as the depth-aware test), unitless; None when the ego-motion
     has no translation to fit (not "essential"), the fit fails or fewer than cfg.min_points blocks have
-    PARALLAX_PX of parallax. flow float32 [H, W, 2] (px), K 3x3 in
+    RATIO_MIN_PARALLAX_PX of parallax. flow float32 [H, W, 2] (px), K 3x3 in
     its pixels, gray the current frame's grey image uint8 [H, W] (the blocks' texture) or None."""
     if ego.mode != "essential" or ego.R is None or ego.t is None:
         return None
@@ -249,17 +261,13 @@ def depth_agreement(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motion
     m = _rotated_rays(K @ ego.R @ np.linalg.inv(K), b.x, b.y)
     qx, qy = m[0] / m[2], m[1] / m[2]
     par = np.sqrt((b.x2 - qx) ** 2 + (b.y2 - qy) ** 2)
-    inv = inverse_depth(depth)
-    if step > 1:
-        inv = cv2.resize(inv, (-(-w // step), -(-h // step)), interpolation=cv2.INTER_AREA)
-    ok = _fit_mask(inv, par, b.texture, b.x2, b.y2, w, h, cfg)
-    kt = fit_translation(b.x2, b.y2, m, inv, K @ ego.t, ok, b.tensor, cfg)
-    if kt is None:
+    fit = _fit_depth(b, m, par, K, ego, cfg, inverse_depth(depth), (h, w, step))
+    if fit is None:
         return None
-    px, py = _rigid_points(m, inv, kt)
-    if int(np.count_nonzero(ok & (np.hypot(px - qx, py - qy) > PARALLAX_PX))) < cfg.min_points:
+    _, px, py, ok = fit
+    if int(np.count_nonzero(ok & (np.hypot(px - qx, py - qy) > RATIO_MIN_PARALLAX_PX))) < cfg.min_points:
         return None                     # too little parallax to judge the depth by (the ratio's 0.0)
-    return depth_error_ratio(b.x2, b.y2, px, py, qx, qy, ok, PARALLAX_PX)
+    return depth_error_ratio(b.x2, b.y2, px, py, qx, qy, ok)
 
 
 def depth_gate(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, gray: np.ndarray | None,

@@ -110,8 +110,11 @@ def fit_translation(x2: np.ndarray, y2: np.ndarray, m: tuple[np.ndarray, np.ndar
     return kt if np.all(np.isfinite(kt)) else None
 
 
+RATIO_MIN_PARALLAX_PX = 3.0   # depth_error_ratio: blocks with less rigid parallax (px) say little
+
+
 def depth_error_ratio(x2: np.ndarray, y2: np.ndarray, px: np.ndarray, py: np.ndarray, qx: np.ndarray,
-                      qy: np.ndarray, ok: np.ndarray, min_parallax: float = 3.0) -> float:
+                      qy: np.ndarray, ok: np.ndarray, min_parallax: float = RATIO_MIN_PARALLAX_PX) -> float:
     """Median relative error of the depth-predicted parallax along the epipolar line, over `ok` blocks (unitless).
 
     Along its epipolar line a static point's flow end point x2 differs from the rigid one p by
