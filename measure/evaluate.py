@@ -468,7 +468,8 @@ def _mask_text(res: dict[str, Any]) -> str:
     if not res.get("motion_depth"):
         kind += ", no road bound" if res.get("road_bound") is False else ", road bound"
         kind += f", mask gap {res['mask_gap']}" if res.get("mask_gap", 1) != 1 else ""
-        kind += ", depth-aware where the static depth agrees with the flow" if res.get("depth_gate") else ""
+        gated = res.get("depth_gate") and res.get("road_bound") is not False    # the gate needs the bound
+        kind += ", depth-aware where the static depth agrees with the flow" if gated else ""
     kind += ", no foot contact" if res.get("contact") is False else ""
     kind += ", objects grown over their depth" if res.get("grow") else ""
     kind += ", trimmed to their colours" if res.get("trim") else ""
