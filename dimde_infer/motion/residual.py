@@ -94,9 +94,7 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
         rx, ry = b.x2 - b.x, b.y2 - b.y
         par = np.sqrt(rx * rx + ry * ry)
     else:
-        H = K @ ego.R @ np.linalg.inv(K)
-        m = _rotated_rays(H, b.x, b.y)
-        qx, qy = m[0] / m[2], m[1] / m[2]
+        H, m, qx, qy = _rotation_compensated(b, K, ego.R)
         dx, dy = b.x2 - qx, b.y2 - qy            # translational parallax (px): flow minus the rotation's flow
         par = np.sqrt(dx * dx + dy * dy)
         if ego.mode == "essential" and depth is not None:
@@ -126,6 +124,15 @@ def _residual_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motio
                 r[judged < 0.75] = 0.0   # mostly uncovered since the previous frame: the flow there is a guess
     return _Residual(res, par.astype(np.float32), b.texture, None if rigid is None else rigid.photo, judged,
                      half, half_par, None if rigid is None else rigid.skip)
+
+
+def _rotation_compensated(b: _Blocks, K: np.ndarray, R: np.ndarray
+                          ) -> tuple[np.ndarray, tuple[np.ndarray, ...], np.ndarray, np.ndarray]:
+    """The rotation's homography H = K R K^-1, the blocks' rotated rays m and their image points qx, qy
+    (px): where each block would land in the previous frame were the camera only to turn."""
+    H = K @ R @ np.linalg.inv(K)
+    m = _rotated_rays(H, b.x, b.y)
+    return H, m, m[0] / m[2], m[1] / m[2]
 
 
 def _fit_depth(b: _Blocks, m: tuple[np.ndarray, ...], par: np.ndarray, K: np.ndarray, ego: EgoMotion,
@@ -253,15 +260,27 @@ def depth_agreement(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motion
     has no translation to fit (not "essential"), the fit fails or fewer than cfg.min_points blocks have
     RATIO_MIN_PARALLAX_PX of parallax. flow float32 [H, W, 2] (px), K 3x3 in
     its pixels, gray the current frame's grey image uint8 [H, W] (the blocks' texture) or None."""
+    blocks = _agreement_blocks(flow, K, ego, cfg, gray)
+    return None if blocks is None else _agreement(blocks, K, ego, cfg, depth)
+
+
+def _agreement_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig,
+                      gray: np.ndarray | None) -> tuple | None:
+    """The pair's blocks, rotated rays, their points and translational parallax for `_agreement`, and the
+    size (H, W, step); None without a translation to fit."""
     if ego.mode != "essential" or ego.R is None or ego.t is None:
         return None
     h, w = flow.shape[:2]
     step = max(1, cfg.residual_step)
     b = _blocks(flow, gray, step)
-    m = _rotated_rays(K @ ego.R @ np.linalg.inv(K), b.x, b.y)
-    qx, qy = m[0] / m[2], m[1] / m[2]
-    par = np.sqrt((b.x2 - qx) ** 2 + (b.y2 - qy) ** 2)
-    fit = _fit_depth(b, m, par, K, ego, cfg, inverse_depth(depth), (h, w, step))
+    _, m, qx, qy = _rotation_compensated(b, K, ego.R)
+    return b, m, qx, qy, np.sqrt((b.x2 - qx) ** 2 + (b.y2 - qy) ** 2), (h, w, step)
+
+
+def _agreement(blocks: tuple, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, depth: np.ndarray) -> float | None:
+    """`depth_agreement` of depth on blocks already built (`_agreement_blocks`)."""
+    b, m, qx, qy, par, size = blocks
+    fit = _fit_depth(b, m, par, K, ego, cfg, inverse_depth(depth), size)
     if fit is None:
         return None
     _, px, py, ok = fit
@@ -275,12 +294,11 @@ def depth_gate(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfi
     """Whether depth float [H, W] explains the pair's flow well enough for the depth-aware test, and its
     `depth_agreement` error (unitless; None when not measurable): passed when that error is within the
     depth test's tolerance cap (depth_tol_gain x error <= depth_tol_max) and at most gate.skill times a
-    constant depth's (the median's). Arguments as `depth_agreement`."""
-    err = depth_agreement(flow, K, ego, cfg, gray, depth)
+    constant depth's (the median's, on the same blocks). Arguments as `depth_agreement`."""
+    blocks = _agreement_blocks(flow, K, ego, cfg, gray)
+    err = None if blocks is None else _agreement(blocks, K, ego, cfg, depth)
     if err is None or cfg.depth_tol_gain * err > cfg.depth_tol_max:
         return False, err
     known = depth[np.isfinite(depth) & (depth > 0)]
-    if known.size == 0:
-        return False, err
-    flat = depth_agreement(flow, K, ego, cfg, gray, np.full(depth.shape, np.median(known), np.float32))
+    flat = _agreement(blocks, K, ego, cfg, np.full(depth.shape, np.median(known), np.float32))
     return flat is not None and err <= gate.skill * flat, err
