@@ -52,6 +52,7 @@ class LossConfig:
     sup_min_depth: float = 0.5       # metres: GT outside [min, max] is not used
     sup_max_depth: float = 80.0
     sup_dyn_weight: float = 1.0      # supervised dynamic-net term (object pixels) relative to the static one
+    sup_object_weight: float = 1.0   # weight of a moving object's pixel in the static and IEBins SILog (1: as the rest)
     sky_depth: float = 0.0           # metres given to GT-depth-0 pixels (generator: sky or beyond its range); 0: unused
 
 
@@ -361,19 +362,23 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
     return terms
 
 
-def silog(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, lam: float) -> torch.Tensor:
+def silog(pred: torch.Tensor, gt: torch.Tensor, valid: torch.Tensor, lam: float,
+          weight: torch.Tensor | None = None) -> torch.Tensor:
     """Scale-invariant log loss (Eigen et al. 2014), per image then averaged over images with GT (scalar).
 
-    pred, gt [B, 1, H, W] in metres, valid [B, 1, H, W] bool; loss_b = sqrt(mean g^2 - lam (mean g)^2) with
-    g = log pred - log gt over the valid pixels of image b (0 with a live graph when no image has any).
+    pred, gt [B, 1, H, W] in metres, valid [B, 1, H, W] bool, weight [B, 1, H, W] float per-pixel weights or
+    None (all 1); loss_b = sqrt(mean g^2 - lam (mean g)^2) with g = log pred - log gt and the means weighted
+    over the valid pixels of image b (0 with a live graph when no image has any).
     """
     g = (torch.log(pred.clamp(min=1e-3)) - torch.log(gt.clamp(min=1e-3))) * valid
     n = valid.flatten(1).sum(1)
     has = n > 16
     if not bool(has.any()):
         return pred.sum() * 0.0
-    mean = g.flatten(1).sum(1) / n.clamp(min=1)
-    mean_sq = (g * g).flatten(1).sum(1) / n.clamp(min=1)
+    w = valid.to(g.dtype) if weight is None else weight * valid
+    total = w.flatten(1).sum(1).clamp(min=1e-6)
+    mean = (w * g).flatten(1).sum(1) / total
+    mean_sq = (w * g * g).flatten(1).sum(1) / total
     per = torch.sqrt((mean_sq - lam * mean * mean).clamp(min=1e-8))
     return per[has].mean()
 
@@ -396,12 +401,14 @@ def supervised_terms(depths: list[torch.Tensor], stage_depths: list[torch.Tensor
         sky = (gt <= 0) & has_gt[:, None, None, None]
         gt = torch.where(sky, torch.full_like(gt, cfg.sky_depth), gt)
     valid = (gt > cfg.sup_min_depth) & (gt <= max(cfg.sup_max_depth, cfg.sky_depth))
-    out = {"sup_static": sum(silog(d, gt, valid, cfg.silog_lambda) for d in depths) / len(depths)}
+    weight = None if cfg.sup_object_weight == 1.0 else 1.0 + (cfg.sup_object_weight - 1.0) * (mask > 0).to(gt.dtype)
+    out = {"sup_static": sum(silog(d, gt, valid, cfg.silog_lambda, weight) for d in depths) / len(depths)}
     zero = depths[0].sum() * 0.0
     if stage_depths:
         n = len(stage_depths)
         w = [cfg.iebins_gamma ** (n - 1 - t) for t in range(n)]
-        out["sup_iebins"] = sum(wt * silog(d, gt, valid, cfg.silog_lambda) for wt, d in zip(w, stage_depths)) / sum(w)
+        out["sup_iebins"] = sum(wt * silog(d, gt, valid, cfg.silog_lambda, weight)
+                                for wt, d in zip(w, stage_depths)) / sum(w)
     else:
         out["sup_iebins"] = zero
     out["sup_dyn"] = zero

@@ -32,6 +32,27 @@ def test_silog_is_zero_on_truth_and_scale_invariant_at_lambda_one() -> None:
     assert float(silog(noisy, gt, valid, 0.85)) > 0.1
 
 
+def test_object_weight_makes_the_objects_error_count_more() -> None:
+    """sup_object_weight: unit weights are the unweighted loss; weight on the object pixels raises the loss
+    of a prediction wrong only there and lowers that of one wrong only off them."""
+    g = torch.Generator().manual_seed(1)
+    gt = torch.rand(2, 1, 12, 16, generator=g) * 20 + 1
+    valid = torch.ones_like(gt, dtype=torch.bool)
+    mask = torch.zeros_like(gt)
+    mask[:, :, 4:8, 5:11] = 1.0                          # a moving object
+    noise = torch.exp(0.3 * torch.randn(gt.shape, generator=g))
+    wrong_obj = torch.where(mask > 0, gt * noise, gt)
+    wrong_bg = torch.where(mask > 0, gt, gt * noise)
+    assert float(silog(wrong_obj, gt, valid, 0.85, torch.ones_like(gt))) == pytest.approx(
+        float(silog(wrong_obj, gt, valid, 0.85)), rel=1e-5)
+
+    def static(pred: torch.Tensor, weight: float) -> float:
+        return float(supervised_terms([pred], [], None, gt, mask, LossConfig(sup_object_weight=weight))["sup_static"])
+
+    assert static(wrong_obj, 4.0) > 1.3 * static(wrong_obj, 1.0)
+    assert static(wrong_bg, 4.0) < static(wrong_bg, 1.0)
+
+
 def test_supervised_terms_skip_images_without_gt_and_fill_the_sky() -> None:
     pred = torch.full((2, 1, 8, 8), 10.0, requires_grad=True)
     gt = torch.zeros(2, 1, 8, 8)
