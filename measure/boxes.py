@@ -2,6 +2,12 @@
 
 For each labelled frame: a box is *found* when at least `found_share` of its pixels are masked; the mask
 area outside every labelled box (false objects: shadows, the bonnet, trees) as a share of the frame.
+Where the run wrote depth PNGs, each box's depth profile too: its *rise* (upper body over foot depth) and
+its *contrast* (what is behind it, just above the box, over the upper body). A car the depth shows stands
+up from the road (rise ~1) in front of what is behind it (contrast > 1); one the depth paints as road
+climbs towards the horizon (rise >> 1), and one lost in a blob of equal depth has contrast ~1. A box
+*stands out* at rise <= RISE_MAX and contrast >= RISE_MAX (the usual 1.25 depth-ratio tolerance): a
+ground-truth-free check of "the cars ahead nearer than the road behind them" on real clips.
 Labels: JSON {"frames": {"<source frame index>": [{"box": [x0, y0, x1, y1], "main": bool}, ...]}} in
 source pixels; masks: a dimde-infer run's `mask/NNNNNN.png` (nonzero = moving).
 """
@@ -16,8 +22,11 @@ import cv2
 import numpy as np
 
 from dimde_infer.errors import InputError
+from dimde_infer.writers import KITTI_SCALE
 
 FOUND_SHARE = 0.30
+RISE_MAX = 1.25
+MIN_RISE_BOX_PX = 8      # boxes shorter than this (pixels) have no rise: too few rows for a foot and a body
 
 
 def score_mask(mask: np.ndarray, boxes: list[dict[str, Any]], found_share: float = FOUND_SHARE) -> dict[str, Any]:
@@ -33,6 +42,46 @@ def score_mask(mask: np.ndarray, boxes: list[dict[str, Any]], found_share: float
                     "found": share >= found_share})
         outside[y0:y1, x0:x1] = False
     return {"boxes": per, "outside_share": float(outside.mean())}
+
+
+def depth_profile(depth: np.ndarray, box: list[float]) -> dict[str, float] | None:
+    """Depth medians of a box [x0, y0, x1, y1] (pixels) in depth float32 [H, W] (metres or any scale; 0 /
+    non-finite invalid), in the central half of its columns (clear of the road beside a car): `foot` (the
+    box's bottom 15%), `body` (rows 15-45% of its height) and `behind` (a band half the box's height above
+    it: what the car stands in front of). None for a box under MIN_RISE_BOX_PX rows or with a part empty."""
+    x0, y0, x1, y1 = (int(v) for v in box)
+    h, w = y1 - y0, x1 - x0
+    if h < MIN_RISE_BOX_PX:
+        return None
+    cols = slice(x0 + w // 4, max(x1 - w // 4, x0 + w // 4 + 1))
+
+    def median(r0: int, r1: int) -> float | None:
+        part = depth[max(r0, 0):max(r1, r0 + 1, 1), cols]
+        ok = part[np.isfinite(part) & (part > 0)]
+        return float(np.median(ok)) if ok.size else None
+
+    parts = {"foot": median(y0 + int(0.85 * h), y1), "body": median(y0 + int(0.15 * h), y0 + int(0.45 * h)),
+             "behind": median(y0 - h // 2, y0)}
+    return None if any(v is None for v in parts.values()) else parts  # type: ignore[return-value]
+
+
+def _rise_scores(depth: np.ndarray, per: list[dict[str, Any]]) -> None:
+    """Add each scored box's depth rise (body / foot), contrast (behind / body) and whether it stands out
+    (rise <= RISE_MAX and contrast >= RISE_MAX) to its record, in place."""
+    for b in per:
+        prof = depth_profile(depth, b["box"])
+        if prof is None:
+            b.update(depth_rise=None, depth_contrast=None, stands_out=None)
+            continue
+        rise, contrast = prof["body"] / prof["foot"], prof["behind"] / prof["body"]
+        b.update(depth_rise=round(rise, 4), depth_contrast=round(contrast, 4),
+                 stands_out=rise <= RISE_MAX and contrast >= RISE_MAX)
+
+
+def _depth_path(run_dir: Path, idx: int) -> Path | None:
+    """The run's depth PNG of source frame idx, or None when the run wrote none for it."""
+    path = run_dir / "depth" / f"{idx:06d}.png"
+    return path if path.is_file() else None
 
 
 def read_labels(path: str | Path) -> dict[str, list[dict[str, Any]]]:
@@ -92,11 +141,25 @@ def score_run(run_dir: str | Path, labels_path: str | Path) -> dict[str, Any]:
             raise InputError(f"{labels_path}: frame {key} has a box beyond the run's {w}x{h} masks (labels in "
                              f"another video's pixels?)")
         frames[key] = score_mask(mask, boxes)
+        dpath = _depth_path(Path(run_dir), int(key))
+        if dpath is not None:
+            raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+            if raw is None or raw.shape[:2] != (h, w):
+                raise InputError(f"{dpath}: cannot read it as a {w}x{h} depth PNG (the run's mask size)")
+            _rise_scores(raw.astype(np.float32) / KITTI_SCALE, frames[key]["boxes"])
     allb = [b for f in frames.values() for b in f["boxes"]]
     main = [b for b in allb if b["main"]]
     rate = (lambda bs: sum(b["found"] for b in bs) / len(bs) if bs else float("nan"))
+    risen = [b for b in allb if b.get("stands_out") is not None]
     return {"run": str(run_dir), "labels": str(labels_path), "frames": len(frames), "boxes": len(allb),
             "found": sum(b["found"] for b in allb), "main_boxes": len(main), "main_found": sum(b["found"] for b in main),
             "found_rate": rate(allb), "main_found_rate": rate(main),
             "outside_share": float(np.mean([f["outside_share"] for f in frames.values()])),
-            "found_share": FOUND_SHARE, "per_frame": frames}
+            "found_share": FOUND_SHARE,
+            "depth_boxes": len(risen), "stand_out": sum(bool(b["stands_out"]) for b in risen),
+            "main_depth_boxes": sum(b["main"] for b in risen),
+            "main_stand_out": sum(bool(b["stands_out"]) and b["main"] for b in risen),
+            "median_depth_rise": round(float(np.median([b["depth_rise"] for b in risen])), 4) if risen else None,
+            "median_depth_contrast": (round(float(np.median([b["depth_contrast"] for b in risen])), 4)
+                                      if risen else None),
+            "rise_max": RISE_MAX, "per_frame": frames}

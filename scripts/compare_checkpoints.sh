@@ -5,6 +5,9 @@
 # on the KITTI odometry stereo pair (SGBM pseudo ground truth, a held-out frame of another drive). The
 # "bent" column: generator tune seeds 12100-12105 with curved roads and grade changes (dimde-synth --curve
 # 0.0066 --grade 0.08, random cameras, shadows; mixed and targets5), the mean over the six sequences.
+# The "cars" column: labelled cars of the real clips (Udacity, KITTI raw drive, YOLOP; the boxes in
+# tests/data) that stand out in the depth the runtime writes (`dimde-eval --boxes`: the upper body within
+# 1.25x its foot's depth and 1.25x nearer than what is above the box), out of those with a profile.
 #
 #   scripts/compare_checkpoints.sh CKPT [CKPT...]      (PARITY_TOL: dimde-export --parity-tol, default 1e-4)
 set -euo pipefail
@@ -15,7 +18,7 @@ absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not 
   python -c "import json,sys; m=json.load(open(sys.argv[1]))['results'][sys.argv[2]]['metrics']; print(f\"{m['scalings']['median']['all']['frame_mean']['abs_rel']:.3f}\")" "$1" "$2"
 }
 "$(dirname "$0")/render_bent_tune.sh" "$TMP/bent"
-printf "| checkpoint | step | generator tune Abs Rel | bent | KITTI | DGP | stereo |\n|---|---:|---:|---:|---:|---:|---:|\n"
+printf "| checkpoint | step | generator tune Abs Rel | bent | KITTI | DGP | stereo | cars |\n|---|---:|---:|---:|---:|---:|---:|---:|\n"
 for ck in "$@"; do
   b="$TMP/bundle"; rm -rf "$b"
   dimde-export "$ck" --out "$b" --height 96 --width 320 --dynamic-size --force --parity-tol "${PARITY_TOL:-1e-4}" >/dev/null
@@ -42,5 +45,18 @@ for ck in "$@"; do
       --json "$TMP/s.json" >/dev/null
     s="$(absrel "$TMP/s.json" stereo)"
   fi
-  printf "| %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "$s"
+  cars=(0 0)
+  for clip in "udacity_carnd_lanelines/solidWhiteRight.mp4|udacity_solidWhiteRight_boxes.json|" \
+              "real_video/kitti_raw_2011_09_26_sfnd/image_02/data|kitti_raw_sfnd_boxes.json|--intrinsics 721.5377,721.5377,609.5593,172.854" \
+              "yolop/input1.gif|yolop_input1_boxes.json|"; do
+    IFS='|' read -r src labels extra <<< "$clip"
+    [ -e "$SHARED/$src" ] || continue
+    rm -rf "$TMP/run"
+    # shellcheck disable=SC2086  # the clip's extra flags, split on purpose
+    dimde-infer "$SHARED/$src" --bundle "$b" --out "$TMP/run" $extra --save mask --threads 1 --quiet
+    dimde-eval --boxes "tests/data/$labels" --run "$TMP/run" --json "$TMP/box.json" >/dev/null
+    read -r a n < <(python -c "import json,sys; r=json.load(open(sys.argv[1]))['boxes']; print(r['stand_out'], r['depth_boxes'])" "$TMP/box.json")
+    cars=($((cars[0] + a)) $((cars[1] + n)))
+  done
+  printf "| %s | %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "$s" "${cars[0]} / ${cars[1]}"
 done

@@ -287,6 +287,46 @@ def test_box_scores_count_found_cars_and_false_area(tmp_path: Path) -> None:
     assert "1 of 2 labelled cars found (0.50; >= 30% of the box masked), main (near) cars 1 of 1 (1.00)" in out.output
 
 
+def _road_depth(h: int, w: int, horizon: int, fy: float = 200.0, cam_h: float = 1.5) -> np.ndarray:
+    """A flat road's depth (metres, float32 [h, w]) below the horizon row, 80 m above it."""
+    rows = np.arange(h, dtype=np.float32)[:, None] - horizon
+    depth = np.where(rows > 0.5, fy * cam_h / np.maximum(rows, 0.5), 80.0).astype(np.float32)
+    return np.minimum(depth, 80.0) * np.ones((1, w), np.float32)
+
+
+def test_box_depth_profile_tells_a_standing_car_from_road_and_blob(tmp_path: Path) -> None:
+    """A car drawn at its foot's depth stands out; the same box painted as road (rises to the horizon) or a
+    blob of one depth (no contrast with what is behind it) does not; dimde-eval --boxes prints the count."""
+    from dimde_measure.boxes import score_mask, _rise_scores
+    road = _road_depth(120, 200, horizon=40)
+    box = [80, 36, 120, 70]                         # foot at row 70: 10 m ahead, top just above the horizon
+    car = road.copy()
+    car[36:70, 80:120] = road[69, 100]
+    blob = np.full_like(road, 12.0)
+    verdict = {}
+    for name, depth in (("car", car), ("road", road), ("blob", blob)):
+        per = score_mask(np.zeros((120, 200), np.uint8), [{"box": box}])["boxes"]
+        _rise_scores(depth, per)
+        verdict[name] = per[0]
+    assert verdict["car"]["stands_out"] and verdict["car"]["depth_rise"] == pytest.approx(1.0, abs=0.01)
+    assert not verdict["road"]["stands_out"] and verdict["road"]["depth_rise"] > 2.0
+    assert not verdict["blob"]["stands_out"] and verdict["blob"]["depth_contrast"] == pytest.approx(1.0)
+    # through the CLI, from the run's 16-bit depth PNGs
+    from click.testing import CliRunner
+    from dimde_cli.eval import main
+    from dimde_infer.writers import write_depth_png
+    for sub in ("mask", "depth"):
+        (tmp_path / "run" / sub).mkdir(parents=True)
+    cv2.imwrite(str(tmp_path / "run" / "mask" / "000000.png"), np.zeros((120, 200), np.uint8))
+    write_depth_png(tmp_path / "run" / "depth" / "000000.png", car)
+    labels = tmp_path / "labels.json"
+    labels.write_text('{"frames": {"0": [{"box": [80, 36, 120, 70], "main": true}, {"box": [10, 80, 30, 84]}]}}')
+    out = CliRunner().invoke(main, ["--boxes", str(labels), "--run", str(tmp_path / "run")], catch_exceptions=False)
+    assert out.exit_code == 0
+    assert "in the depth, 1 of 1 labelled cars stand out" in out.output      # the 4-row box has no profile
+    assert "main (near) cars 1 of 1" in out.output
+
+
 @pytest.mark.parametrize("text,needle", [
     ("null", "with at least one frame"), ("[]", "with at least one frame"), ('{"frames": {}}', "at least one frame"),
     ('{"format": "x", "frames": "nope"}', "with at least one frame"), ('[{"frame": "x"}]', "at least one frame"),
