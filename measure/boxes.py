@@ -56,7 +56,10 @@ def depth_profile(depth: np.ndarray, box: list[float]) -> dict[str, float] | Non
     cols = slice(x0 + w // 4, max(x1 - w // 4, x0 + w // 4 + 1))
 
     def median(r0: int, r1: int) -> float | None:
-        part = depth[max(r0, 0):max(r1, r0 + 1, 1), cols]
+        r0 = max(r0, 0)
+        if r1 <= r0:
+            return None                  # a box at the top edge: nothing above it
+        part = depth[r0:r1, cols]
         ok = part[np.isfinite(part) & (part > 0)]
         return float(np.median(ok)) if ok.size else None
 

@@ -311,6 +311,8 @@ def test_box_depth_profile_tells_a_standing_car_from_road_and_blob(tmp_path: Pat
     assert verdict["car"]["stands_out"] and verdict["car"]["depth_rise"] == pytest.approx(1.0, abs=0.01)
     assert not verdict["road"]["stands_out"] and verdict["road"]["depth_rise"] > 2.0
     assert not verdict["blob"]["stands_out"] and verdict["blob"]["depth_contrast"] == pytest.approx(1.0)
+    from dimde_measure.boxes import depth_profile
+    assert depth_profile(car, [80, 0, 120, 70]) is None           # at the top edge: nothing above to compare
     # through the CLI, from the run's 16-bit depth PNGs
     from click.testing import CliRunner
     from dimde_cli.eval import main
