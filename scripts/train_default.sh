@@ -23,17 +23,22 @@
 #   H "stream7": from G's last snapshot (step STEPS_G), the same with every streamed street bent (a
 #     curvature in -0.0066..0.0066 1/m, dimde-synth --curve) and a new seed (the shipped run started from
 #     the float16 weights-only copy of G's last snapshot, then the shipped model); then the average of H's
-#     snapshots from SNAP_FROM_H on: the shipped weights (docs/figures/snapshots.md, run R).
+#     snapshots from SNAP_FROM_H on (docs/figures/snapshots.md, run R);
+#   I "object8": from H's average, the same with SSIM on luma and a moving object's pixels weighted 8x in the
+#     static and IEBins SILog (LossConfig.sup_object_weight; run W's recipe and seed with that weight),
+#     then the average of its snapshots from SNAP_FROM_I on: the shipped weights (docs/figures/snapshots.md,
+#     run Z).
 #
 #   scripts/train_default.sh [WORK_DIR]
 #
 # Environment: STEPS_A (2400), STEPS_B (1600), STEPS_C (2200), STEPS_D (1800), STEPS_E (1400), STEPS_F (1273), STEPS_G (2400),
-# STEPS_H (1941), SNAP_FROM (600), SNAP_FROM_E (200), SNAP_FROM_F (200), SNAP_FROM_H (200), N_SEQ (480), THREADS (2),
+# STEPS_H (1941), STEPS_I (1000), SNAP_FROM (600), SNAP_FROM_E (200), SNAP_FROM_F (200), SNAP_FROM_H (200),
+# SNAP_FROM_I (200), N_SEQ (480), THREADS (2),
 # SHARED (../shared/data), SEED (42), DEVICE (cpu). Real video used in B (when present): the KITTI raw drive in
 # $SHARED/real_video (CC BY-NC-SA 3.0: non-commercial) and the Udacity dash-cam clip (MIT).
 set -euo pipefail
 WORK="${1:-work_data/default_model}"
-STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; STEPS_F="${STEPS_F:-1273}"; STEPS_G="${STEPS_G:-2400}"; STEPS_H="${STEPS_H:-1941}"; SNAP_FROM_H="${SNAP_FROM_H:-200}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM_F="${SNAP_FROM_F:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
+STEPS_A="${STEPS_A:-2400}"; STEPS_B="${STEPS_B:-1600}"; STEPS_C="${STEPS_C:-2200}"; STEPS_D="${STEPS_D:-1800}"; STEPS_E="${STEPS_E:-1400}"; STEPS_F="${STEPS_F:-1273}"; STEPS_G="${STEPS_G:-2400}"; STEPS_H="${STEPS_H:-1941}"; STEPS_I="${STEPS_I:-1000}"; SNAP_FROM_H="${SNAP_FROM_H:-200}"; SNAP_FROM_I="${SNAP_FROM_I:-200}"; SNAP_FROM_E="${SNAP_FROM_E:-200}"; SNAP_FROM_F="${SNAP_FROM_F:-200}"; SNAP_FROM="${SNAP_FROM:-600}"; N_SEQ="${N_SEQ:-480}"; THREADS="${THREADS:-2}"
 SHARED="${SHARED:-../shared/data}"; SEED="${SEED:-42}"; DEVICE="${DEVICE:-cpu}"
 here="$(cd "$(dirname "$0")" && pwd)"
 mkdir -p "$WORK"
@@ -55,12 +60,13 @@ cat > "$WORK/config_a.json" <<JSON
            "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
            "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4, "ssim_grey": false}}}
 JSON
-mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_JSON] [AUGMENT_JSON]: the mixed recipe (B to G)
+mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_JSON] [AUGMENT_JSON] [LOSS_JSON]: the mixed
+                  # recipe (B to I); LOSS_JSON replaces the pinned '"ssim_grey": false' loss entry
   cat > "$1" <<JSON
 {"train": {$OLD_MOTION "seed": $2, "batch_size": 8, "lr": ${5:-1e-4}, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
            "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": $3,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3${7:+, $7}}, "loss": {"sky_depth": 80.0, "photo_scales": $4, "ssim_grey": false}${6:+, $6}}}
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3${7:+, $7}}, "loss": {"sky_depth": 80.0, "photo_scales": $4, ${8:-\"ssim_grey\": false}}${6:+, $6}}}
 JSON
 }
 mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales
@@ -77,6 +83,10 @@ mixed_config "$WORK/config_g.json" $((SEED + 10)) 0.5 1 3e-5 \
 mixed_config "$WORK/config_h.json" $((SEED + 13)) 0.5 1 3e-5 \
   '"stream": {"slots": 4800, "synth": {"frames": 12, "shadows": true, "curve": 0.0066}}' \
   '"exposure_prob": 0.5, "max_exposure": 2.0, "max_gamma": 1.5'
+# seed 60 is run W's (the same recipe with every pixel weighted alike, not shipped)
+mixed_config "$WORK/config_i.json" $((SEED + 18)) 0.5 1 3e-5 \
+  '"stream": {"slots": 4800, "synth": {"frames": 12, "shadows": true, "curve": 0.0066}}' \
+  '"exposure_prob": 0.5, "max_exposure": 2.0, "max_gamma": 1.5' '"ssim_grey": true, "sup_object_weight": 8.0'
 
 run() {  # run NAME CONFIG STEPS [extra args]
   local name="$1" cfg="$2" steps="$3"; shift 3
@@ -137,7 +147,12 @@ if [ "$STEPS_H" -gt 0 ] && [ -f "$G_LAST" ]; then
   run stream7 "$WORK/config_h.json" "$STEPS_H" --init "$G_LAST" ${EXTRA_H:-}
   average stream7 "$WORK/averaged7.pt" "$SNAP_FROM_H"
 fi
-for f in "$WORK/averaged7.pt" "$G_LAST" "$WORK/averaged5.pt" "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
+if [ "$STEPS_I" -gt 0 ] && [ -f "$WORK/averaged7.pt" ]; then
+  RUN_SYNTH=()
+  run object8 "$WORK/config_i.json" "$STEPS_I" --init "$WORK/averaged7.pt" ${EXTRA_I:-}
+  average object8 "$WORK/averaged8.pt" "$SNAP_FROM_I"
+fi
+for f in "$WORK/averaged8.pt" "$WORK/averaged7.pt" "$G_LAST" "$WORK/averaged5.pt" "$WORK/averaged4.pt" "$WORK/averaged3.pt" "$WORK/averaged2.pt" "$WORK/averaged.pt"; do
   if [ -f "$f" ]; then echo "weights to ship: $f (export with dimde-export)"; break; fi
 done
-echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt, $WORK/stream5/ckpt_last.pt, $WORK/stream6/ckpt_last.pt, $WORK/stream7/ckpt_last.pt"
+echo "checkpoints: $WORK/prior/ckpt_last.pt, $WORK/mixed/ckpt_last.pt, $WORK/mixed2/ckpt_last.pt, $WORK/mixed3/ckpt_last.pt, $WORK/mixed4/ckpt_last.pt, $WORK/stream5/ckpt_last.pt, $WORK/stream6/ckpt_last.pt, $WORK/stream7/ckpt_last.pt, $WORK/object8/ckpt_last.pt"
