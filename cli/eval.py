@@ -191,10 +191,13 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                     f"mask outside the boxes {100 * r['outside_share']:.2f}% of the frame ({r['frames']} frames)")
         if r["depth_boxes"]:
             text.append(f"{run_dir}: in the depth, {r['stand_out']} of {r['depth_boxes']} labelled cars stand out "
-                        f"(upper body within {r['rise_max']}x its foot's depth and {r['rise_max']}x nearer than "
-                        f"what is above the box; median rise {r['median_depth_rise']:.2f}, contrast "
-                        f"{r['median_depth_contrast']:.2f}), main (near) cars {r['main_stand_out']} of "
-                        f"{r['main_depth_boxes']}")
+                        f"(upper body at most {r['rise_max']}x its foot's depth and {r['rise_max']}x nearer than "
+                        f"what is above the box; median rise, body / foot, {r['median_depth_rise']:.2f} (passes "
+                        f"<= {r['rise_max']}), contrast, above / body, {r['median_depth_contrast']:.2f} (passes "
+                        f">= {r['rise_max']})), main (near) cars {r['main_stand_out']} of {r['main_depth_boxes']}")
+        else:
+            text.append(f"{run_dir}: the depth is not scored (no depth/ PNGs for the labelled frames, or no box "
+                        f"tall enough for a profile)")
     gen_size = parse_size(size) if size else None
     if ablation or scenarios:
         b = load_bundle(bundle)

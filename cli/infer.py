@@ -7,6 +7,7 @@ user errors into one line on stderr with exit code 2. Ctrl-C stops after the fra
 from __future__ import annotations
 
 import dataclasses
+import math
 import signal
 import sys
 import threading
@@ -178,6 +179,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     intrinsics, fov = kw.pop("intrinsics"), kw.pop("fov")
     if intrinsics and fov is not None:
         raise DimdeError("--fov describes the camera when no --intrinsics are given: give one of them")
+    if fov is not None and not math.isfinite(fov):
+        raise DimdeError(f"--fov must be a horizontal field of view in 5..170 degrees, got {fov}")
     opts = InferOptions(save=parse_save(kw.pop("save")), side_by_side=kw.pop("side_by_side"), source=source,
                         resume=kw.pop("resume"), overwrite=kw.pop("overwrite"),
                         intrinsics=read_intrinsics(intrinsics) if intrinsics else None,

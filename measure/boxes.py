@@ -6,7 +6,8 @@ Where the run wrote depth PNGs, each box's depth profile too: its *rise* (upper 
 its *contrast* (what is behind it, just above the box, over the upper body). A car the depth shows stands
 up from the road (rise ~1) in front of what is behind it (contrast > 1); one the depth paints as road
 climbs towards the horizon (rise >> 1), and one lost in a blob of equal depth has contrast ~1. A box
-*stands out* at rise <= RISE_MAX and contrast >= RISE_MAX (the usual 1.25 depth-ratio tolerance): a
+*stands out* at rise <= RISE_MAX and contrast >= RISE_MAX (the usual 1.25 depth-ratio tolerance; a body
+nearer than its foot is not held against it): a
 ground-truth-free check of "the cars ahead nearer than the road behind them" on real clips.
 Labels: JSON {"frames": {"<source frame index>": [{"box": [x0, y0, x1, y1], "main": bool}, ...]}} in
 source pixels; masks: a dimde-infer run's `mask/NNNNNN.png` (nonzero = moving).
@@ -48,7 +49,8 @@ def depth_profile(depth: np.ndarray, box: list[float]) -> dict[str, float] | Non
     """Depth medians of a box [x0, y0, x1, y1] (pixels) in depth float32 [H, W] (metres or any scale; 0 /
     non-finite invalid), in the central half of its columns (clear of the road beside a car): `foot` (the
     box's bottom 15%), `body` (rows 15-45% of its height) and `behind` (a band half the box's height above
-    it: what the car stands in front of). None for a box under MIN_RISE_BOX_PX rows or with a part empty."""
+    it, cut short at the image's top edge: what the car stands in front of). None for a box under
+    MIN_RISE_BOX_PX rows or with a part empty (a box at the top edge has nothing above it)."""
     x0, y0, x1, y1 = (int(v) for v in box)
     h, w = y1 - y0, x1 - x0
     if h < MIN_RISE_BOX_PX:
@@ -123,6 +125,9 @@ def _mask_path(run_dir: Path, idx: int, labels_path: str | Path) -> Path:
     path = folder / f"{idx:06d}.png"
     if not path.is_file():
         have = sorted(p.name for p in folder.glob("[0-9]*.png"))
+        if have and int(have[0][:-4]) < idx < int(have[-1][:-4]):
+            raise InputError(f"{path}: missing (the run's other mask frames span {have[0][:-4]}..{have[-1][:-4]}; "
+                             f"the labels {labels_path} need frame {idx})")
         span = f"{len(have)} mask frames ({have[0][:-4]}..{have[-1][:-4]})" if have else "no mask frames"
         raise InputError(f"{run_dir}: {span}, the labels {labels_path} need frame {idx} (labels for another "
                          f"video, or a run with --start / --stride / --max-frames?)")
@@ -131,15 +136,20 @@ def _mask_path(run_dir: Path, idx: int, labels_path: str | Path) -> Path:
 
 def score_run(run_dir: str | Path, labels_path: str | Path) -> dict[str, Any]:
     """Every labelled frame of a run folder with --save mask: found rates (all boxes, main boxes) and the
-    mean mask share outside the boxes."""
+    mean mask share outside the boxes; where the run wrote depth PNGs, each box's depth profile (rise,
+    contrast, stands out) and the counts of boxes that stand out (all, main) among those with one."""
     labels = read_labels(labels_path)
-    frames = {}
+    frames: dict[str, dict[str, Any]] = {}
+    size = (0, 0)
     for key, boxes in labels.items():
         path = _mask_path(Path(run_dir), int(key), labels_path)
         mask = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
         if mask is None:
             raise InputError(f"{path}: cannot read the mask PNG")
         h, w = mask.shape[:2]
+        if frames and (h, w) != size:
+            raise InputError(f"{path}: {w}x{h}, the run's other masks are {size[1]}x{size[0]}")
+        size = (h, w)
         if any(b["box"][2] > w or b["box"][3] > h for b in boxes):
             raise InputError(f"{labels_path}: frame {key} has a box beyond the run's {w}x{h} masks (labels in "
                              f"another video's pixels?)")
@@ -147,8 +157,11 @@ def score_run(run_dir: str | Path, labels_path: str | Path) -> dict[str, Any]:
         dpath = _depth_path(Path(run_dir), int(key))
         if dpath is not None:
             raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-            if raw is None or raw.shape[:2] != (h, w):
-                raise InputError(f"{dpath}: cannot read it as a {w}x{h} depth PNG (the run's mask size)")
+            if raw is None or raw.shape != (h, w) or raw.dtype != np.uint16:
+                found = "unreadable" if raw is None else f"{raw.shape[1]}x{raw.shape[0]} {raw.dtype}" + (
+                    f" x {raw.shape[2]}" if raw.ndim == 3 else "")
+                raise InputError(f"{dpath}: not a {w}x{h} 16-bit single-channel depth PNG like the run's masks "
+                                 f"({found})")
             _rise_scores(raw.astype(np.float32) / KITTI_SCALE, frames[key]["boxes"])
     allb = [b for f in frames.values() for b in f["boxes"]]
     main = [b for b in allb if b["main"]]

@@ -13,6 +13,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from dimde_infer.errors import DimdeError
 from dimde_infer.dsa import DSA_REFERENCE_WIDTH, DSAConfig, fit_beta, ground_contact, object_crop, support_ring
 from dimde_models.geometry import warp
 
@@ -54,6 +55,11 @@ class LossConfig:
     sup_dyn_weight: float = 1.0      # supervised dynamic-net term (object pixels) relative to the static one
     sup_object_weight: float = 1.0   # weight of a moving object's pixel in the static and IEBins SILog (1: as the rest)
     sky_depth: float = 0.0           # metres given to GT-depth-0 pixels (generator: sky or beyond its range); 0: unused
+
+    def __post_init__(self) -> None:
+        """One-line errors for weights that make no loss."""
+        if not self.sup_object_weight >= 0.0:
+            raise DimdeError(f"loss.sup_object_weight must be >= 0, got {self.sup_object_weight}")
 
 
 @dataclass

@@ -7,13 +7,14 @@
 # 0.0066 --grade 0.08, random cameras, shadows; mixed and targets5), the mean over the six sequences.
 # The "cars" column: labelled cars of the real clips (Udacity, KITTI raw drive, YOLOP; the boxes in
 # tests/data) that stand out in the depth the runtime writes (`dimde-eval --boxes`: the upper body within
-# 1.25x its foot's depth and 1.25x nearer than what is above the box), out of those with a profile.
+# at most 1.25x its foot's depth and 1.25x nearer than what is above the box), out of those with a profile.
 #
 #   scripts/compare_checkpoints.sh CKPT [CKPT...]      (PARITY_TOL: dimde-export --parity-tol, default 1e-4)
 set -euo pipefail
 if [ $# -lt 1 ]; then echo "usage: $0 CKPT [CKPT...]" >&2; exit 2; fi
 SHARED="${SHARED:-../shared/data}"
 TMP="$(mktemp -d)"; trap 'rm -rf "$TMP"' EXIT
+HERE="$(cd "$(dirname "$0")" && pwd)"
 absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not the prior's row)
   python -c "import json,sys; m=json.load(open(sys.argv[1]))['results'][sys.argv[2]]['metrics']; print(f\"{m['scalings']['median']['all']['frame_mean']['abs_rel']:.3f}\")" "$1" "$2"
 }
@@ -54,9 +55,12 @@ for ck in "$@"; do
     rm -rf "$TMP/run"
     # shellcheck disable=SC2086  # the clip's extra flags, split on purpose
     dimde-infer "$SHARED/$src" --bundle "$b" --out "$TMP/run" $extra --save mask --threads 1 --quiet
-    dimde-eval --boxes "tests/data/$labels" --run "$TMP/run" --json "$TMP/box.json" >/dev/null
-    read -r a n < <(python -c "import json,sys; r=json.load(open(sys.argv[1]))['boxes']; print(r['stand_out'], r['depth_boxes'])" "$TMP/box.json")
+    dimde-eval --boxes "$HERE/../tests/data/$labels" --run "$TMP/run" --json "$TMP/box.json" >/dev/null
+    counts="$(python -c "import json,sys; r=json.load(open(sys.argv[1]))['boxes']; print(r['stand_out'], r['depth_boxes'])" "$TMP/box.json")"
+    read -r a n <<< "$counts"
     cars=($((cars[0] + a)) $((cars[1] + n)))
   done
-  printf "| %s | %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "$s" "${cars[0]} / ${cars[1]}"
+  c=-
+  [ "${cars[1]}" -gt 0 ] && c="${cars[0]} / ${cars[1]}"
+  printf "| %s | %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "$s" "$c"
 done

@@ -50,20 +50,20 @@ PY
 }
 upscale "$TMP/clip720.mp4" 1280 720
 rm -rf "$TMP/out720"
-dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720" --save color,video --quiet
+dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720" --save color,video --quiet
 python -c "import json; s=json.load(open('$TMP/out720/summary.json')); print('1280x720 --save color,video:', s['fps'], 'frames/s;', 'write p50', s['latency_ms']['write']['p50'], 'ms; K', s['intrinsics']['K'][0][0], s['intrinsics']['K'][1][1])" | tee "$FIG/speed_720p.txt"
 # the same with the masks before this version (the last pair of frames, no colour trim)
 rm -rf "$TMP/out720g1"
-dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720g1" --save color,video --mask-gap 1 --no-trim --quiet
+dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720g1" --save color,video --mask-gap 1 --no-trim --quiet
 python -c "import json; s=json.load(open('$TMP/out720g1/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --mask-gap 1 --no-trim:', s['fps'], 'frames/s;', 'flow p50', l['flow']['p50'], 'ms; upsample p50', l['upsample']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
 # the same with the depth-aware masks (the mask test waits for the static net, more objects to composite)
 rm -rf "$TMP/out720md"
-dimde-infer "$TMP/clip720.mp4" --out "$TMP/out720md" --save color,video --motion-depth --quiet
+dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720md" --save color,video --motion-depth --quiet
 python -c "import json; s=json.load(open('$TMP/out720md/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --motion-depth:', s['fps'], 'frames/s;', 'mask p50', l['mask']['p50'], 'ms; upsample p50', l['upsample']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
 # 1920x1080 (the issue names it beside 720p; no target there)
 upscale "$TMP/clip1080.mp4" 1920 1080
 rm -rf "$TMP/out1080"
-dimde-infer "$TMP/clip1080.mp4" --out "$TMP/out1080" --save color,video --quiet
+dimde-infer "$TMP/clip1080.mp4" --bundle "$BUNDLE" --out "$TMP/out1080" --save color,video --quiet
 python -c "import json; s=json.load(open('$TMP/out1080/summary.json')); l=s['latency_ms']; print('1920x1080 --save color,video:', s['fps'], 'frames/s;', 'write p50', l['write']['p50'], 'ms; decode p50', l.get('decode', {}).get('p50'), 'ms')" | tee "$FIG/speed_1080p.txt"
 dimde-bench --train --phase prior --steps 8 --json "$FIG/train_bench_prior.json" | tee "$FIG/train_bench.txt"
 dimde-bench --train --phase mixed --steps 6 --json "$FIG/train_bench_mixed.json" | tee -a "$FIG/train_bench.txt"

@@ -50,8 +50,8 @@ for r in "$SHARED/real_video/kitti_raw_2011_09_26_sfnd" "$SHARED/udacity_carnd_l
   [ -e "$r" ] && real+=(--data "$r")
 done
 
-# every round below scored SSIM per colour channel (loss.ssim_grey false, pinned: the trainer's default
-# is SSIM on luma since; run W, docs/figures/snapshots.md, trained with it from the shipped weights)
+# the rounds A to H scored SSIM per colour channel (loss.ssim_grey false, pinned: the trainer's default
+# is SSIM on luma since); round I trains with SSIM on luma, as run W did (docs/figures/snapshots.md)
 # the runs made their training motion masks with the pose of the time (every point of a 16-px grid,
 # before MotionConfig's corner-only default): pinned, so a rerun trains on the same masks
 OLD_MOTION='"motion": {"grid_step": 16, "corner_texture": 0.0},'

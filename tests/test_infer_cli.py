@@ -250,6 +250,7 @@ def test_missing_and_tampered_bundle(tiny_bundle: Path, synth_seq: Path, tmp_pat
     (["--intrinsics", "missing.json"], "does not exist"),
     (["--intrinsics", "calib_cam_to_cam.txt"], "does not exist"),
     (["--intrinsics", "100,100,50,30", "--fov", "60"], "give one of them"),
+    (["--fov", "nan"], "--fov must be a horizontal field of view in 5..170 degrees"),
     (["--stride", "0"], "stride must be >= 1"),
     # --mask-gap sets the road-bounded flow-only masks' pair: refused where it would be ignored
     (["--motion-depth", "--mask-gap", "2"], "does not combine with --motion-depth"),

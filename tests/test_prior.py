@@ -52,6 +52,14 @@ def test_object_weight_makes_the_objects_error_count_more() -> None:
     assert static(wrong_obj, 4.0) > 1.3 * static(wrong_obj, 1.0)
     assert static(wrong_bg, 4.0) < static(wrong_bg, 1.0)
 
+    def stage(pred: torch.Tensor, weight: float) -> float:      # the IEBins stages get the same weights
+        cfg = LossConfig(sup_object_weight=weight)
+        return float(supervised_terms([gt], [pred], None, gt, mask, cfg)["sup_iebins"])
+
+    assert stage(wrong_obj, 4.0) > 1.3 * stage(wrong_obj, 1.0)
+    with pytest.raises(DimdeError, match="sup_object_weight"):
+        LossConfig(sup_object_weight=-1.0)
+
 
 def test_supervised_terms_skip_images_without_gt_and_fill_the_sky() -> None:
     pred = torch.full((2, 1, 8, 8), 10.0, requires_grad=True)

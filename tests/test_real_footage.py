@@ -287,7 +287,7 @@ def test_box_scores_count_found_cars_and_false_area(tmp_path: Path) -> None:
     assert "1 of 2 labelled cars found (0.50; >= 30% of the box masked), main (near) cars 1 of 1 (1.00)" in out.output
 
 
-def _road_depth(h: int, w: int, horizon: int, fy: float = 200.0, cam_h: float = 1.5) -> np.ndarray:
+def _flat_road_depth(h: int, w: int, horizon: int, fy: float = 200.0, cam_h: float = 1.5) -> np.ndarray:
     """A flat road's depth (metres, float32 [h, w]) below the horizon row, 80 m above it."""
     rows = np.arange(h, dtype=np.float32)[:, None] - horizon
     depth = np.where(rows > 0.5, fy * cam_h / np.maximum(rows, 0.5), 80.0).astype(np.float32)
@@ -298,7 +298,7 @@ def test_box_depth_profile_tells_a_standing_car_from_road_and_blob(tmp_path: Pat
     """A car drawn at its foot's depth stands out; the same box painted as road (rises to the horizon) or a
     blob of one depth (no contrast with what is behind it) does not; dimde-eval --boxes prints the count."""
     from dimde_measure.boxes import score_mask, _rise_scores
-    road = _road_depth(120, 200, horizon=40)
+    road = _flat_road_depth(120, 200, horizon=40)
     box = [80, 36, 120, 70]                         # foot at row 70: 10 m ahead, top just above the horizon
     car = road.copy()
     car[36:70, 80:120] = road[69, 100]
@@ -327,6 +327,28 @@ def test_box_depth_profile_tells_a_standing_car_from_road_and_blob(tmp_path: Pat
     assert out.exit_code == 0
     assert "in the depth, 1 of 1 labelled cars stand out" in out.output      # the 4-row box has no profile
     assert "main (near) cars 1 of 1" in out.output
+    # an 8-bit or another-size depth PNG is refused, not scored
+    from dimde_measure.boxes import score_run
+    for bad in (np.zeros((120, 200), np.uint8), np.zeros((10, 10), np.uint16)):
+        cv2.imwrite(str(tmp_path / "run" / "depth" / "000000.png"), bad)
+        with pytest.raises(InputError, match="not a 200x120 16-bit single-channel depth PNG"):
+            score_run(tmp_path / "run", labels)
+
+
+def test_box_scoring_names_a_missing_or_odd_mask_frame(tmp_path: Path) -> None:
+    """A mask frame missing inside the run's span, or of another size than the run's others, is named as
+    such (not blamed on the labels)."""
+    from dimde_measure.boxes import score_run
+    (tmp_path / "run" / "mask").mkdir(parents=True)
+    for i in (0, 2):
+        cv2.imwrite(str(tmp_path / "run" / "mask" / f"{i:06d}.png"), np.zeros((8, 8), np.uint8))
+    labels = tmp_path / "labels.json"
+    labels.write_text('{"frames": {"0": [{"box": [0, 0, 4, 4]}], "1": [{"box": [0, 0, 4, 4]}]}}')
+    with pytest.raises(InputError, match=r"000001.png: missing"):
+        score_run(tmp_path / "run", labels)
+    cv2.imwrite(str(tmp_path / "run" / "mask" / "000001.png"), np.zeros((10, 10), np.uint8))
+    with pytest.raises(InputError, match=r"000001.png: 10x10, the run's other masks are 8x8"):
+        score_run(tmp_path / "run", labels)
 
 
 @pytest.mark.parametrize("text,needle", [
