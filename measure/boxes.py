@@ -83,10 +83,19 @@ def _rise_scores(depth: np.ndarray, per: list[dict[str, Any]]) -> None:
                  stands_out=rise <= RISE_MAX and contrast >= RISE_MAX)
 
 
-def _depth_path(run_dir: Path, idx: int) -> Path | None:
-    """The run's depth PNG of source frame idx, or None when the run wrote none for it."""
+def _read_depth(run_dir: Path, idx: int, size: tuple[int, int]) -> np.ndarray | None:
+    """The run's depth of source frame idx (float32 [H, W] metres, from its 16-bit PNG, size (H, W) that of
+    the masks), or None when the run wrote none for it; a one-line InputError for any other PNG."""
     path = run_dir / "depth" / f"{idx:06d}.png"
-    return path if path.is_file() else None
+    if not path.is_file():
+        return None
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.shape != size or raw.dtype != np.uint16:
+        found = "unreadable" if raw is None else f"{raw.shape[1]}x{raw.shape[0]} {raw.dtype}" + (
+            f" x {raw.shape[2]}" if raw.ndim == 3 else "")
+        raise InputError(f"{path}: not a {size[1]}x{size[0]} 16-bit single-channel depth PNG like the run's "
+                         f"masks ({found})")
+    return raw.astype(np.float32) / KITTI_SCALE
 
 
 def read_labels(path: str | Path) -> dict[str, list[dict[str, Any]]]:
@@ -154,15 +163,9 @@ def score_run(run_dir: str | Path, labels_path: str | Path) -> dict[str, Any]:
             raise InputError(f"{labels_path}: frame {key} has a box beyond the run's {w}x{h} masks (labels in "
                              f"another video's pixels?)")
         frames[key] = score_mask(mask, boxes)
-        dpath = _depth_path(Path(run_dir), int(key))
-        if dpath is not None:
-            raw = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
-            if raw is None or raw.shape != (h, w) or raw.dtype != np.uint16:
-                found = "unreadable" if raw is None else f"{raw.shape[1]}x{raw.shape[0]} {raw.dtype}" + (
-                    f" x {raw.shape[2]}" if raw.ndim == 3 else "")
-                raise InputError(f"{dpath}: not a {w}x{h} 16-bit single-channel depth PNG like the run's masks "
-                                 f"({found})")
-            _rise_scores(raw.astype(np.float32) / KITTI_SCALE, frames[key]["boxes"])
+        depth = _read_depth(Path(run_dir), int(key), (h, w))
+        if depth is not None:
+            _rise_scores(depth, frames[key]["boxes"])
     allb = [b for f in frames.values() for b in f["boxes"]]
     main = [b for b in allb if b["main"]]
     rate = (lambda bs: sum(b["found"] for b in bs) / len(bs) if bs else float("nan"))
