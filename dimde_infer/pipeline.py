@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import json
 import queue
+import sys
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -52,7 +53,6 @@ GIL_SWITCH_S = 0.02
 def tune_process_for_pipeline() -> None:
     """Set this process's GIL switch interval to GIL_SWITCH_S: process-wide, so only for a process that
     exists to run videos (dimde-infer, dimde-batch and its pool workers, dimde-bench), never on import."""
-    import sys
     sys.setswitchinterval(GIL_SWITCH_S)
 
 

@@ -264,20 +264,32 @@ def depth_agreement(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: Motion
     return None if blocks is None else _agreement(blocks, K, ego, cfg, depth)
 
 
+class _PairBlocks(NamedTuple):
+    """A pair's blocks for `_agreement`: the blocks, their rotated rays m, the points the rotation alone
+    takes them to (qx, qy; px), their translational parallax par (px) and the size (H, W, step)."""
+
+    b: _Blocks
+    m: tuple[np.ndarray, ...]
+    qx: np.ndarray
+    qy: np.ndarray
+    par: np.ndarray
+    size: tuple[int, int, int]
+
+
 def _agreement_blocks(flow: np.ndarray, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig,
-                      gray: np.ndarray | None) -> tuple | None:
-    """The pair's blocks, rotated rays, their points and translational parallax for `_agreement`, and the
-    size (H, W, step); None without a translation to fit."""
+                      gray: np.ndarray | None) -> _PairBlocks | None:
+    """The pair's blocks for `_agreement`; None without a translation to fit."""
     if ego.mode != "essential" or ego.R is None or ego.t is None:
         return None
     h, w = flow.shape[:2]
     step = max(1, cfg.residual_step)
     b = _blocks(flow, gray, step)
     _, m, qx, qy = _rotation_compensated(b, K, ego.R)
-    return b, m, qx, qy, np.sqrt((b.x2 - qx) ** 2 + (b.y2 - qy) ** 2), (h, w, step)
+    return _PairBlocks(b, m, qx, qy, np.sqrt((b.x2 - qx) ** 2 + (b.y2 - qy) ** 2), (h, w, step))
 
 
-def _agreement(blocks: tuple, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig, depth: np.ndarray) -> float | None:
+def _agreement(blocks: _PairBlocks, K: np.ndarray, ego: EgoMotion, cfg: MotionConfig,
+               depth: np.ndarray) -> float | None:
     """`depth_agreement` of depth on blocks already built (`_agreement_blocks`)."""
     b, m, qx, qy, par, size = blocks
     fit = _fit_depth(b, m, par, K, ego, cfg, inverse_depth(depth), size)
