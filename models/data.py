@@ -316,15 +316,23 @@ class AspectConfig:
 
     sizes: tuple[tuple[int, int], ...] = ()
     share: float = 0.0
+    # serve those steps' items squashed to the training size instead (square pixels at the size's aspect,
+    # then resized to the net's shape, K's fx and fy apart): the view the runtime's default `--fit squash`
+    # gives the net of a 16:9 or 4:3 camera; the sizes need not be multiples of 32 then
+    squash: bool = False
 
     def __post_init__(self) -> None:
-        """Sizes as (height, width) tuples of multiples of 32; one-line errors for values that cannot work."""
+        """Sizes as (height, width) tuples (multiples of 32 unless squashed); one-line errors for values
+        that cannot work."""
         try:
             sizes = tuple((int(h), int(w)) for h, w in self.sizes)
         except (TypeError, ValueError):
             raise InputError(f"aspects.sizes must be [height, width] pairs, got {self.sizes!r}") from None
-        if any(h <= 0 or w <= 0 or h % 32 or w % 32 for h, w in sizes):
-            raise InputError(f"aspects.sizes must be positive multiples of 32, got {list(map(list, sizes))}")
+        if any(h <= 0 or w <= 0 for h, w in sizes):
+            raise InputError(f"aspects.sizes must be positive, got {list(map(list, sizes))}")
+        if not self.squash and any(h % 32 or w % 32 for h, w in sizes):
+            raise InputError(f"aspects.sizes must be multiples of 32 (or aspects.squash true), got "
+                             f"{list(map(list, sizes))}")
         if not 0.0 <= self.share <= 1.0:
             raise InputError(f"aspects.share must be in [0, 1], got {self.share}")
         object.__setattr__(self, "sizes", sizes)
@@ -418,6 +426,21 @@ def rescale_crop(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray,
     dep = crop(cv2.resize(depth, (nw, nh), interpolation=cv2.INTER_NEAREST))
     k2 = camera.crop(camera.scale(k, (h, w), (nh, nw)), x0, y0)
     return out, np.ascontiguousarray(fl), np.ascontiguousarray(lab), k2, np.ascontiguousarray(dep)
+
+
+def squash(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np.ndarray, depth: np.ndarray,
+           size: tuple[int, int]) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Resize images [h, w, 3], flow [h, w, 2] (px), labels [h, w] and GT depth float32 [h, w] (metres,
+    nearest neighbour) to size (height, width) whatever its aspect, as the runtime's squash fit resizes a
+    frame (area filter where no side grows); K's fx and fy scale apart (non-square pixels)."""
+    h, w = labels.shape
+    hh, ww = size
+    interp = cv2.INTER_AREA if hh <= h and ww <= w else cv2.INTER_LINEAR
+    out = [cv2.resize(im, (ww, hh), interpolation=interp) for im in images]
+    fl = cv2.resize(flow, (ww, hh), interpolation=cv2.INTER_LINEAR) * np.array([ww / w, hh / h], np.float32)
+    lab = cv2.resize(labels, (ww, hh), interpolation=cv2.INTER_NEAREST)
+    dep = cv2.resize(depth, (ww, hh), interpolation=cv2.INTER_NEAREST)
+    return out, np.ascontiguousarray(fl), lab, camera.scale(k, (h, w), size), dep
 
 
 def hflip(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np.ndarray, depth: np.ndarray
@@ -536,6 +559,8 @@ class TripletDataset(Dataset):
             labels = clip.gt_labels[t].astype(np.int32)
         h, w = labels.shape
         depth = clip.depth[t] if clip.depth is not None else np.zeros((h, w), np.float32)
+        if self.cfg.aspects.squash and (h, w) != (self.cfg.height, self.cfg.width):
+            images, flow, labels, k, depth = squash(images, flow, labels, k, depth, (self.cfg.height, self.cfg.width))
         images, flow, labels, k, depth = self._geometric(rng, images, flow, labels, k, depth)
         params = jitter_params(rng, self.cfg.augment)
         jittered = images if params is None else [colour_jitter(im, params) for im in images]

@@ -53,6 +53,9 @@ def test_a_share_of_the_steps_trains_at_the_other_sizes_drawn_per_step() -> None
 def test_bad_aspect_settings_are_one_line_errors() -> None:
     with pytest.raises(DimdeError, match="multiples of 32"):
         AspectConfig(sizes=((100, 160),), share=0.5)
+    assert AspectConfig(sizes=((100, 160),), share=0.5, squash=True).sizes == ((100, 160),)
+    with pytest.raises(DimdeError, match="positive"):
+        AspectConfig(sizes=((0, 160),), share=0.5, squash=True)
     with pytest.raises(DimdeError, match="pairs"):
         AspectConfig(sizes=(96,), share=0.5)
     with pytest.raises(DimdeError, match=r"share must be in \[0, 1\]"):
@@ -101,6 +104,32 @@ def test_a_step_at_another_size_serves_the_clips_and_the_stream_at_its_aspect(tm
     assert tuple(tall["target"].shape) == (2, 3, *TALL) and tuple(base["target"].shape) == (2, 3, H, W)
 
 
+def test_a_squashed_step_serves_the_whole_wide_frame_at_the_training_size(tmp_path: Path) -> None:
+    video = _video(tmp_path / "wide.mp4")                               # 16:9, 180x320
+    wide = (90, 160)                                                    # 16:9, not a multiple of 32
+    tc = TrainConfig(height=H, width=W, augment=AugmentConfig.off(), stream=STREAM,
+                     aspects=AspectConfig(sizes=(wide,), share=1.0, squash=True))
+    ds = build_dataset([video], tc)
+    n_clip = len(ds.items)
+    clip_item, streamed = ds[(1, 0)], ds[(n_clip + 2, 0)]
+    squash = (W / H) / (wide[1] / wide[0])                              # fx / fy of the squashed view
+    for item in (clip_item, streamed):
+        assert tuple(item["target"].shape) == (3, H, W) and tuple(item["labels"].shape) == (H, W)
+        assert tuple(item["depth_gt"].shape) == (1, H, W) and tuple(item["motion"].shape) == (3, H, W)
+        k = item["K"].numpy()
+        assert k[0, 0] / k[1, 1] == pytest.approx(squash, rel=0.02)   # the runtime's non-square pixels
+        assert k[0, 2] == pytest.approx(W / 2, abs=1) and k[1, 2] == pytest.approx(H / 2, abs=1)
+    # the whole frame (its aspect is the size's: no crop), resized to the net's shape as the runtime does
+    src = cv2.VideoCapture(str(video))
+    for _ in range(3):                                                  # item 1 is frame 2
+        ok, frame = src.read()
+    assert open_clips(video, wide)[0].crop is None
+    expect = cv2.resize(fit_frame(frame, wide, None), (W, H), interpolation=cv2.INTER_LINEAR)
+    got = (clip_item["target"].numpy().transpose(1, 2, 0)[..., ::-1] * 255).round()
+    assert np.abs(got - expect).mean() < 2.0
+    assert float(streamed["depth_gt"].gt(0).float().mean()) > 0.3
+
+
 def test_the_clips_at_each_size_must_be_the_same_clips(tmp_path: Path) -> None:
     clips = open_clips(_video(tmp_path / "wide.mp4"), (H, W))
     cfg = DataConfig(height=H, width=W, stream=STREAM, aspects=AspectConfig(sizes=(TALL,), share=0.5))
@@ -123,7 +152,7 @@ def test_a_run_trains_and_resumes_through_steps_at_other_sizes(tmp_path: Path) -
     train([video], tmp_path / "run", model_cfg, tc, steps=4, resume=True, progress=False)
     a = load_checkpoint(tmp_path / "straight" / "ckpt_last.pt")
     b = load_checkpoint(tmp_path / "run" / "ckpt_last.pt")
-    assert a["step"] == 4 and a["train_config"]["aspects"] == {"sizes": [list(TALL)], "share": 0.5}
+    assert a["step"] == 4 and a["train_config"]["aspects"] == {"sizes": [list(TALL)], "share": 0.5, "squash": False}
     for k in a["static_net"]:
         assert torch.allclose(a["static_net"][k].float(), b["static_net"][k].float(), atol=1e-5), k
     log = [json.loads(line) for line in (tmp_path / "straight" / "log.jsonl").read_text().splitlines()]
