@@ -5,6 +5,7 @@ Thin wrapper over `dimde_measure.evaluate` and `dimde_measure.metrics`; never im
 from __future__ import annotations
 
 import json
+import math
 from dataclasses import replace
 from typing import Any
 
@@ -38,6 +39,20 @@ def _seeds(text: str | None) -> tuple[int, ...]:
         return tuple(int(s) for s in text.split(",") if s.strip())
     except ValueError:
         raise DimdeError(f"bad --seed {text!r}: expected integers separated by commas") from None
+
+
+def _aspect(text: str | None) -> float | None:
+    """--aspect 'W:H' or a ratio ('1.78') -> width / height, or None; one-line error otherwise."""
+    if text is None:
+        return None
+    try:
+        parts = [float(p) for p in text.split(":")]
+        value = parts[0] / parts[1] if len(parts) == 2 else parts[0] if len(parts) == 1 else float("nan")
+    except (ValueError, ZeroDivisionError):
+        value = float("nan")
+    if not (math.isfinite(value) and value > 0):
+        raise DimdeError(f"--aspect must be W:H (e.g. 16:9) or a positive ratio, got {text!r}")
+    return value
 
 
 def _headline(name: str, metrics: dict[str, Any]) -> str:
@@ -121,6 +136,9 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
               help="Metres from the road to the camera: metric depth from the road plane; also scores without scaling.")
 @click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
               help="Net input for frames whose aspect ratio differs from the model's (as dimde-infer --fit).")
+@click.option("--aspect", "aspect_text", default=None,
+              help="Real frames: centre-crop each (image, ground truth, K) to this aspect ratio first, W:H "
+                   "(e.g. 16:9), as a camera of that shape sees the scene.")
 @click.option("--provider", type=click.Choice(["auto", "cpu", "cuda", "tensorrt"]), default="auto", show_default=True,
               help="onnxruntime execution provider (auto: TensorRT, then CUDA, then CPU, whichever is installed).")
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="CPU threads per session.")
@@ -133,7 +151,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, no_dynamic: bool,
-         motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, aspect_text: str | None, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -161,7 +179,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                                                                               enabled=not no_road_bound,
                                                                               contact=not no_contact)),
                           temporal=replace(EngineConfig().temporal, enabled=not no_temporal))
-    cfg = EvalConfig(engine=engine, progress=progress, masks=masks)
+    cfg = EvalConfig(engine=engine, progress=progress, masks=masks, aspect=_aspect(aspect_text))
     out: dict[str, Any] = {}
     text: list[str] = []
     if pred_dir is not None:

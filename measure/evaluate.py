@@ -30,7 +30,7 @@ import numpy as np
 from dimde_infer.bundle import Bundle, load_bundle
 from dimde_infer.engine import DepthEngine, EngineConfig, PreparedFrame
 from dimde_infer.errors import DimdeError, InputError
-from .gt_formats import REAL_FORMATS, detect_formats, find_frames, load, protocol_for
+from .gt_formats import REAL_FORMATS, crop_to_aspect, detect_formats, find_frames, load, protocol_for
 from .metrics import METRIC_KEYS, DepthScorer, MetricsConfig
 from dimde_infer.motion import MotionResult, objects_from_labels, reference_index, resize_labels
 from dimde_infer.motion.screen import grows
@@ -70,11 +70,15 @@ class EvalConfig:
     # "flow": the engine's own motion masks; "gt": the generator's moving-object labels replace them
     # (an oracle, to tell mask errors from depth/DSA errors; never a figure of the product)
     masks: str = "flow"
+    # real frames: centre-crop each to this aspect ratio (width / height) first, None: as they are
+    aspect: float | None = None
 
     def __post_init__(self) -> None:
-        """Check the mask source."""
+        """Check the mask source and the crop's aspect."""
         if self.masks not in MASK_SOURCES:
             raise DimdeError(f"masks must be one of {', '.join(MASK_SOURCES)}, got {self.masks!r}")
+        if self.aspect is not None and not (math.isfinite(self.aspect) and self.aspect > 0):
+            raise DimdeError(f"aspect must be a positive width / height ratio, got {self.aspect}")
 
 
 def engine_config(cfg: EvalConfig) -> EngineConfig:
@@ -208,6 +212,8 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
         bar = _bar(len(sources), f, cfg.progress)
         for k, src in enumerate(sources):
             frame = load(src)
+            if cfg.aspect is not None:
+                frame = crop_to_aspect(frame, cfg.aspect)
             engine.reset()
             res = engine.run(frame.image_bgr, K=frame.K)
             planes += bool(res.ground and res.ground.get("found"))
@@ -219,8 +225,9 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
             bar.update(1)
         bar.close()
         gt_kind = "stereo pseudo ground truth (SGBM, left-right checked), " if f == "stereo" else ""
+        cropped = "" if cfg.aspect is None else f"centre-cropped to aspect {cfg.aspect:.3g}:1; "
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
-                  "protocol": f"single image, no motion; {gt_kind}" + _protocol_text(scorer.cfg),
+                  "protocol": f"single image, no motion; {cropped}{gt_kind}" + _protocol_text(scorer.cfg),
                   "metrics": scorer.result()}
         if cfg.engine.ground.enabled:
             out[f]["road_plane"] = {"found": planes, "frames": len(names)}
@@ -229,7 +236,7 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
         out[f"{f} ground-plane prior"] = {
             "source": str(folder), "format": f, "frames": len(names), "names": names, "baseline": True,
             "protocol": (f"baseline that looks at no pixel: flat road at {PRIOR_CAMERA_HEIGHT:g} m below a level "
-                         f"camera, {PRIOR_FAR:g} m above the horizon; " + _protocol_text(prior.cfg)),
+                         f"camera, {PRIOR_FAR:g} m above the horizon; {cropped}" + _protocol_text(prior.cfg)),
             "metrics": prior.result()}
     return out
 
@@ -424,8 +431,10 @@ def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt
               "engine": {"iterations": cfg.engine.iterations, "use_dsa": cfg.engine.use_dsa,
                          "use_dynamic": cfg.engine.use_dynamic, "provider": cfg.engine.provider, "masks": cfg.masks,
                          "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
-                         "fit": cfg.engine.fit, "motion_fit": cfg.engine.motion_fit}}
+                         "fit": cfg.engine.fit, "motion_fit": cfg.engine.motion_fit}, "aspect": cfg.aspect}
     if fmt == "synthetic" or (fmt is None and (data / "gt.npz").is_file()):
+        if cfg.aspect is not None:
+            raise InputError(f"{data}: --aspect crops real frames; a generator sequence has its own size")
         return {**header, "results": {"synthetic": evaluate_synthetic(bundle, data, cfg)}}
     return {**header, "results": evaluate_real(bundle, data, fmt, cfg)}
 

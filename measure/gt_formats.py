@@ -24,12 +24,13 @@ from __future__ import annotations
 import json
 import math
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from dimde_infer import camera
 from dimde_infer.errors import InputError
 from dimde_measure.metrics import MetricsConfig
 from dimde_measure.stereo import find_stereo, looks_like_stereo, read_stereo_calib, stereo_depth
@@ -233,6 +234,15 @@ def load(src: GTSource) -> GTFrame:
         raise InputError(f"{src.depth}: depth is {depth.shape[1]}x{depth.shape[0]}, image is {w}x{h}")
     return GTFrame(dataset=src.dataset, name=src.name, image_bgr=image, depth=depth, K=K,
                    protocol=protocol_for(src.dataset))
+
+
+def crop_to_aspect(frame: GTFrame, aspect: float) -> GTFrame:
+    """The frame's centred crop at aspect ratio `aspect` (width / height): image, depth and K (principal
+    point shifted), as a camera of that shape at the same focal length would see the scene."""
+    h, w = frame.depth.shape
+    y0, x0, ch, cw = camera.aspect_crop((h, w), (1000, max(1, int(round(1000 * aspect)))))
+    return replace(frame, image_bgr=np.ascontiguousarray(frame.image_bgr[y0:y0 + ch, x0:x0 + cw]),
+                   depth=np.ascontiguousarray(frame.depth[y0:y0 + ch, x0:x0 + cw]), K=camera.crop(frame.K, x0, y0))
 
 
 def _pose_matrix(pose: dict) -> np.ndarray:

@@ -333,3 +333,40 @@ def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.Monke
     assert r["projections"]["note"] == r["graphs"]["note"]
     assert "FLOPs need `pip install onnx`" in bench.text_summary(r) and "FLOPs need" in bench.markdown(r)
     assert r["stages"]["static"]["runs"] == 1 and "iebins_1" not in r["stages"]
+
+
+def test_a_frame_cropped_to_another_aspect_keeps_its_centre_and_k() -> None:
+    from dimde_measure.gt_formats import GTFrame, crop_to_aspect
+    from dimde_measure.metrics import MetricsConfig
+    h, w = 375, 1242
+    yy, xx = np.mgrid[0:h, 0:w]
+    depth = (1.0 + xx + 1000.0 * yy).astype(np.float32)               # each pixel names its own place
+    image = np.zeros((h, w, 3), np.uint8)
+    k = np.array([[721.5, 0.0, 609.6], [0.0, 721.5, 172.9], [0.0, 0.0, 1.0]])
+    f = crop_to_aspect(GTFrame("kitti", "x", image, depth, k, MetricsConfig()), 16 / 9)
+    assert f.depth.shape == (375, 667) and f.image_bgr.shape == (375, 667, 3)      # the sides trimmed
+    x0 = (w - 667) // 2
+    assert f.depth[0, 0] == depth[0, x0] and f.depth[-1, -1] == depth[-1, x0 + 666]
+    assert f.K[0, 2] == pytest.approx(609.6 - x0) and f.K[1, 2] == pytest.approx(172.9)
+    assert f.K[0, 0] == f.K[1, 1] == 721.5                                         # the same camera, cut
+    tall = crop_to_aspect(GTFrame("kitti", "x", image, depth, k, MetricsConfig()), 4.0)
+    y0 = (h - 310) // 2
+    assert tall.depth.shape == (310, 1242) and tall.depth[0, 0] == depth[y0, 0]
+    assert tall.K[1, 2] == pytest.approx(172.9 - y0) and tall.K[0, 2] == pytest.approx(609.6)
+
+
+@pytest.mark.skipif(not DATA.is_dir(), reason="shared/data not present")
+def test_eval_aspect_crops_the_real_frames(tiny_bundle: Path, tmp_path: Path) -> None:
+    out = tmp_path / "real.json"
+    base = ["--bundle", str(tiny_bundle), "--data", str(DATA / "kitti_object"), "--iterations", "1", "--no-progress"]
+    res = _invoke(eval_main, [*base, "--json", str(out)])
+    full = json.loads(out.read_text())["results"]["kitti"]["metrics"]["scalings"]["median"]["all"]["pixels"]
+    res = _invoke(eval_main, [*base, "--aspect", "16:9", "--json", str(out)])
+    assert res.exit_code == 0, res.output
+    r = json.loads(out.read_text())
+    k = r["results"]["kitti"]
+    assert r["aspect"] == pytest.approx(16 / 9) and "centre-cropped to aspect 1.78:1" in k["protocol"]
+    assert 0.3 * full < k["metrics"]["scalings"]["median"]["all"]["pixels"] < 0.8 * full   # the sides' points gone
+    for bad in ("0:9", "16:0", "wide", "1:2:3", "-1"):
+        res = _invoke(eval_main, [*base, "--aspect", bad])
+        assert res.exit_code == 2 and res.output.count("\n") == 1 and "--aspect" in res.output, (bad, res.output)
