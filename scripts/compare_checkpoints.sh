@@ -5,7 +5,8 @@
 # on the KITTI odometry stereo pair (SGBM pseudo ground truth, a held-out frame of another drive). The
 # "bent" column: generator tune seeds 12100-12105 with curved roads and grade changes (dimde-synth --curve
 # 0.0066 --grade 0.08, random cameras, shadows; mixed and targets5), the mean over the six sequences.
-# The "cars" column: labelled cars of the real clips (Udacity, KITTI raw drive, YOLOP; the boxes in
+# The "16:9" column: the KITTI and DGP LiDAR frames centre-cropped to 16:9 (`dimde-eval --aspect 16:9`, the
+# runtime's default fit), what a 16:9 camera sees of those scenes. The "cars" column: labelled cars of the real clips (Udacity, KITTI raw drive, YOLOP; the boxes in
 # tests/data) that stand out in the depth the runtime writes (`dimde-eval --boxes`: the upper body within
 # at most 1.25x its foot's depth and 1.25x nearer than what is above the box), out of those with a profile.
 #
@@ -19,7 +20,7 @@ absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not 
   python -c "import json,sys; m=json.load(open(sys.argv[1]))['results'][sys.argv[2]]['metrics']; print(f\"{m['scalings']['median']['all']['frame_mean']['abs_rel']:.3f}\")" "$1" "$2"
 }
 "$(dirname "$0")/render_bent_tune.sh" "$TMP/bent"
-printf "| checkpoint | step | generator tune Abs Rel | bent | KITTI | DGP | stereo | cars |\n|---|---:|---:|---:|---:|---:|---:|---:|\n"
+printf "| checkpoint | step | generator tune Abs Rel | bent | KITTI | DGP | 16:9 (KITTI / DGP) | stereo | cars |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
 for ck in "$@"; do
   b="$TMP/bundle"; rm -rf "$b"
   dimde-export "$ck" --out "$b" --height 96 --width 320 --dynamic-size --force --parity-tol "${PARITY_TOL:-1e-4}" >/dev/null
@@ -41,6 +42,13 @@ for ck in "$@"; do
     dimde-eval --bundle "$b" --data "$SHARED/tri_dgp" --format dgp --no-progress --json "$TMP/d.json" >/dev/null
     d="$(absrel "$TMP/d.json" dgp)"
   fi
+  wide=()
+  for fmt in kitti:kitti_object dgp:tri_dgp; do
+    f="${fmt%%:*}"; dir="$SHARED/${fmt#*:}"
+    [ -d "$dir" ] || { wide+=(-); continue; }
+    dimde-eval --bundle "$b" --data "$dir" --format "$f" --aspect 16:9 --no-progress --json "$TMP/w.json" >/dev/null
+    wide+=("$(absrel "$TMP/w.json" "$f")")
+  done
   if [ -d "$SHARED/real_video/kitti_odom_06_pyslam" ]; then
     dimde-eval --bundle "$b" --data "$SHARED/real_video/kitti_odom_06_pyslam" --format stereo --no-progress \
       --json "$TMP/s.json" >/dev/null
@@ -62,5 +70,5 @@ for ck in "$@"; do
   done
   c=-
   [ "${cars[1]}" -gt 0 ] && c="${cars[0]} / ${cars[1]}"
-  printf "| %s | %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "$s" "$c"
+  printf "| %s | %s | %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "${wide[0]} / ${wide[1]}" "$s" "$c"
 done

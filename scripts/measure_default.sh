@@ -68,6 +68,12 @@ for fmt in kitti:kitti_object dgp:tri_dgp stereo:real_video/kitti_odom_06_pyslam
       --json "$FIG/real_${f}_metric.json" | tee "$FIG/real_${f}_metric.txt"
     dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit aspect --no-progress \
       | tee "$FIG/real_${f}_aspect.txt"
+    if [ "$f" != stereo ]; then   # what a 16:9 camera sees of the scene: centre crops, both fits
+      for fit in squash aspect; do
+        dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --aspect 16:9 --fit "$fit" --no-progress \
+          | head -1 | sed "s/^/$fit: /"
+      done | tee "$FIG/real_${f}_16x9.txt"
+    fi
   fi
 done
 
