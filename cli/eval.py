@@ -47,9 +47,10 @@ def _aspect(text: str | None) -> float | None:
         return None
     try:
         parts = [float(p) for p in text.split(":")]
-        value = parts[0] / parts[1] if len(parts) == 2 else parts[0] if len(parts) == 1 else float("nan")
-    except (ValueError, ZeroDivisionError):
-        value = float("nan")
+    except ValueError:
+        parts = []
+    good = 1 <= len(parts) <= 2 and all(math.isfinite(p) and p > 0 for p in parts)
+    value = parts[0] / (parts[1] if len(parts) == 2 else 1.0) if good else float("nan")
     if not (math.isfinite(value) and value > 0):
         raise DimdeError(f"--aspect must be W:H (e.g. 16:9) or a positive ratio, got {text!r}")
     return value
@@ -158,6 +159,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError("--pred and --gt go together")
     if (boxes is None) != (run_dir is None):
         raise DimdeError("--boxes and --run go together")
+    if aspect_text is not None and data is None:
+        raise DimdeError("--aspect crops the real frames given with --data")
     if not (data or pred_dir or ablation or scenarios or flicker_dirs or boxes):
         raise DimdeError("nothing to do: pass --data DIR, --pred DIR --gt DIR, --flicker DIR, --ablation or --scenarios")
     if masks == "gt" and motion_depth:

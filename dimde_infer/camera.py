@@ -87,8 +87,12 @@ def crop(k: np.ndarray, x0: int, y0: int) -> np.ndarray:
 
 def aspect_crop(src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> tuple[int, int, int, int]:
     """The centred crop (y0, x0, h, w) of an image src_hw with the aspect ratio of dst_hw (pixels)."""
+    return ratio_crop(src_hw, dst_hw[1] / dst_hw[0])
+
+
+def ratio_crop(src_hw: tuple[int, int], target: float) -> tuple[int, int, int, int]:
+    """The centred crop (y0, x0, h, w) of an image src_hw (pixels) with aspect ratio target = width / height."""
     h, w = src_hw
-    target = dst_hw[1] / dst_hw[0]
     if w / h > target:                       # too wide: trim the sides
         cw = max(1, int(round(h * target)))
         return 0, (w - cw) // 2, h, cw

@@ -95,8 +95,8 @@ class EngineConfig:
     # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
     # "squash" resizes to the bundle's size whatever the aspect; "aspect" keeps the source's aspect at
     # about the bundle's pixel count (multiples of 32, pixels stay nearly square). The default model was
-    # trained at one aspect (10:3) and scores better squashed: DGP frames (1.6:1) Abs Rel 0.414 squashed
-    # against 0.512 aspect-kept (scripts/measure_default.sh, docs/figures/real_dgp*.txt)
+    # trained at one aspect (10:3) and scores better squashed: DGP frames (1.6:1) Abs Rel 0.274 squashed
+    # against 0.372 aspect-kept (scripts/measure_default.sh, docs/figures/real_dgp.md, real_dgp_aspect.txt)
     fit: str = "squash"
     # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles;
     # dimde-bench --size)

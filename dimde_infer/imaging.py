@@ -43,12 +43,17 @@ def motion_size(src_hw: tuple[int, int], net_hw: tuple[int, int], scale: int, fi
     return r(h), r(w)
 
 
-def resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_AREA) -> np.ndarray:
-    """Image [H, W(, C)] resized to hw = (h, w) pixels: area filter when shrinking both sides, bilinear
-    otherwise; the input itself when it already has that size."""
+def resize(image: np.ndarray, hw: tuple[int, int], interp_down: int = cv2.INTER_AREA,
+           area_unless_growing: bool = False) -> np.ndarray:
+    """Image [H, W(, C)] resized to hw = (h, w) pixels: area filter when shrinking both sides (or, with
+    area_unless_growing, when neither side grows), bilinear otherwise; the input itself when it already
+    has that size."""
     if image.shape[:2] == tuple(hw):
         return image
-    shrink = hw[0] < image.shape[0] and hw[1] < image.shape[1]
+    if area_unless_growing:
+        shrink = hw[0] <= image.shape[0] and hw[1] <= image.shape[1]
+    else:
+        shrink = hw[0] < image.shape[0] and hw[1] < image.shape[1]
     return cv2.resize(image, (hw[1], hw[0]), interpolation=interp_down if shrink else cv2.INTER_LINEAR)
 
 

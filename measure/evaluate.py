@@ -205,8 +205,9 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
     out: dict[str, Any] = {}
     for f in formats:
         sources = find_frames(folder, f)
-        scorer = DepthScorer(protocol_for(f))
-        prior = DepthScorer(protocol_for(f))
+        # a cut frame carries its dataset's crop in its zeroed depth (crop_to_aspect), not in the protocol
+        protocol = protocol_for(f) if cfg.aspect is None else replace(protocol_for(f), crop="none")
+        scorer, prior = DepthScorer(protocol), DepthScorer(protocol)
         names = []
         planes = 0
         bar = _bar(len(sources), f, cfg.progress)
@@ -225,7 +226,8 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
             bar.update(1)
         bar.close()
         gt_kind = "stereo pseudo ground truth (SGBM, left-right checked), " if f == "stereo" else ""
-        cropped = "" if cfg.aspect is None else f"centre-cropped to aspect {cfg.aspect:.3g}:1; "
+        cropped = ("" if cfg.aspect is None else f"centre-cropped to aspect {cfg.aspect:.3g}:1 after the "
+                   f"{protocol_for(f).crop} crop of the full frame; ")
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
                   "protocol": f"single image, no motion; {cropped}{gt_kind}" + _protocol_text(scorer.cfg),
                   "metrics": scorer.result()}

@@ -32,7 +32,7 @@ import numpy as np
 
 from dimde_infer import camera
 from dimde_infer.errors import InputError
-from dimde_measure.metrics import MetricsConfig
+from dimde_measure.metrics import MetricsConfig, crop_mask
 from dimde_measure.stereo import find_stereo, looks_like_stereo, read_stereo_calib, stereo_depth
 
 RGBD_FORMATS = ("tum", "nyu", "sun")
@@ -236,13 +236,24 @@ def load(src: GTSource) -> GTFrame:
                    protocol=protocol_for(src.dataset))
 
 
+MIN_CROP_SIDE = 32   # pixels: a centre crop thinner than this is refused
+
+
 def crop_to_aspect(frame: GTFrame, aspect: float) -> GTFrame:
-    """The frame's centred crop at aspect ratio `aspect` (width / height): image, depth and K (principal
-    point shifted), as a camera of that shape at the same focal length would see the scene."""
+    """The frame's centred crop at aspect ratio `aspect` (width / height), as a camera of that shape at the
+    same focal length sees the scene: image uint8 [h, w, 3], depth float32 [h, w] (metres) and K (principal
+    point shifted). The dataset's evaluation crop (KITTI's Garg band) is applied on the full frame first
+    and the cut frame's protocol has none, so the scored pixels are the full frame's inside the cut.
+    InputError when the crop would be thinner than MIN_CROP_SIDE pixels."""
     h, w = frame.depth.shape
-    y0, x0, ch, cw = camera.aspect_crop((h, w), (1000, max(1, int(round(1000 * aspect)))))
+    y0, x0, ch, cw = camera.ratio_crop((h, w), aspect)
+    if min(ch, cw) < MIN_CROP_SIDE:
+        raise InputError(f"{frame.name}: an aspect of {aspect:.3g} leaves a {cw}x{ch} crop of the {w}x{h} frame "
+                         f"(at least {MIN_CROP_SIDE} pixels a side)")
+    depth = np.where(crop_mask(h, w, frame.protocol.crop), frame.depth, 0.0).astype(np.float32)
     return replace(frame, image_bgr=np.ascontiguousarray(frame.image_bgr[y0:y0 + ch, x0:x0 + cw]),
-                   depth=np.ascontiguousarray(frame.depth[y0:y0 + ch, x0:x0 + cw]), K=camera.crop(frame.K, x0, y0))
+                   depth=np.ascontiguousarray(depth[y0:y0 + ch, x0:x0 + cw]), K=camera.crop(frame.K, x0, y0),
+                   protocol=replace(frame.protocol, crop="none"))
 
 
 def _pose_matrix(pose: dict) -> np.ndarray:

@@ -311,8 +311,10 @@ class AspectConfig:
     batch is one size) trains at one of `sizes` (height, width pixels, multiples of 32) instead of the
     training size. Real clips are then cropped to that aspect about their centre and generator items
     rendered at it (the template's horizontal field of view), for a net that is to run on taller cameras
-    at their own aspect (the runtime's `--fit aspect`). One round trained with it (run V,
-    docs/figures/snapshots.md) scored worse on the real frames; the shipped recipe leaves it off."""
+    at their own aspect (the runtime's `--fit aspect`). With `squash` those items are then resized to the
+    training size (sizes at least that, any multiple): the runtime's default fit of such a camera. Rounds
+    trained either way (runs V, AA, AB, docs/figures/snapshots.md) scored worse on the real frames; the
+    shipped recipe leaves it off."""
 
     sizes: tuple[tuple[int, int], ...] = ()
     share: float = 0.0
@@ -324,10 +326,21 @@ class AspectConfig:
     def __post_init__(self) -> None:
         """Sizes as (height, width) tuples (multiples of 32 unless squashed); one-line errors for values
         that cannot work."""
+        if not isinstance(self.squash, bool):
+            raise InputError(f"aspects.squash must be true or false, got {self.squash!r}")
+        if isinstance(self.share, bool) or not isinstance(self.share, (int, float)):
+            raise InputError(f"aspects.share must be a number in [0, 1], got {self.share!r}")
+
+        def whole(v: object) -> int:
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
+                raise TypeError(v)
+            return int(v)
+
         try:
-            sizes = tuple((int(h), int(w)) for h, w in self.sizes)
+            sizes = tuple((whole(h), whole(w)) for h, w in self.sizes)
         except (TypeError, ValueError):
-            raise InputError(f"aspects.sizes must be [height, width] pairs, got {self.sizes!r}") from None
+            raise InputError(f"aspects.sizes must be [height, width] pairs of whole pixels, got "
+                             f"{[list(s) if isinstance(s, (list, tuple)) else s for s in self.sizes]}") from None
         if any(h <= 0 or w <= 0 for h, w in sizes):
             raise InputError(f"aspects.sizes must be positive, got {list(map(list, sizes))}")
         if not self.squash and any(h % 32 or w % 32 for h, w in sizes):
@@ -432,11 +445,11 @@ def squash(images: list[np.ndarray], flow: np.ndarray, labels: np.ndarray, k: np
            size: tuple[int, int]) -> tuple[list[np.ndarray], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Resize images [h, w, 3], flow [h, w, 2] (px), labels [h, w] and GT depth float32 [h, w] (metres,
     nearest neighbour) to size (height, width) whatever its aspect, as the runtime's squash fit resizes a
-    frame (area filter where no side grows); K's fx and fy scale apart (non-square pixels)."""
+    frame (area filter: the squashed sizes are at least the training size); K's fx and fy scale apart
+    (non-square pixels)."""
     h, w = labels.shape
     hh, ww = size
-    interp = cv2.INTER_AREA if hh <= h and ww <= w else cv2.INTER_LINEAR
-    out = [cv2.resize(im, (ww, hh), interpolation=interp) for im in images]
+    out = [imaging.resize(im, size, area_unless_growing=True) for im in images]
     fl = cv2.resize(flow, (ww, hh), interpolation=cv2.INTER_LINEAR) * np.array([ww / w, hh / h], np.float32)
     lab = cv2.resize(labels, (ww, hh), interpolation=cv2.INTER_NEAREST)
     dep = cv2.resize(depth, (ww, hh), interpolation=cv2.INTER_NEAREST)
@@ -478,6 +491,9 @@ class TripletDataset(Dataset):
         self.clips, self.cfg, self.seed = clips, cfg, seed
         self.sized = {(cfg.height, cfg.width): clips, **(sized or {})}
         for size in cfg.aspects.active_sizes:
+            if cfg.aspects.squash and (size[0] < cfg.height or size[1] < cfg.width):
+                raise InputError(f"aspect size {size[1]}x{size[0]}: squashed sizes must be at least the training "
+                                 f"size {cfg.width}x{cfg.height} (the runtime only ever shrinks a frame to the net)")
             if [len(c) for c in self.sized.get(size, [])] != [len(c) for c in clips]:
                 raise InputError(f"aspect size {size[1]}x{size[0]}: the clips opened at it differ from the "
                                  "training size's")

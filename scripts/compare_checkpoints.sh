@@ -6,9 +6,10 @@
 # "bent" column: generator tune seeds 12100-12105 with curved roads and grade changes (dimde-synth --curve
 # 0.0066 --grade 0.08, random cameras, shadows; mixed and targets5), the mean over the six sequences.
 # The "16:9" column: the KITTI and DGP LiDAR frames centre-cropped to 16:9 (`dimde-eval --aspect 16:9`, the
-# runtime's default fit), what a 16:9 camera sees of those scenes. The "cars" column: labelled cars of the real clips (Udacity, KITTI raw drive, YOLOP; the boxes in
-# tests/data) that stand out in the depth the runtime writes (`dimde-eval --boxes`: the upper body within
-# at most 1.25x its foot's depth and 1.25x nearer than what is above the box), out of those with a profile.
+# runtime's default fit), what a 16:9 camera sees of those scenes. The "cars" column: labelled cars of the
+# real clips (Udacity, KITTI raw drive, YOLOP; the boxes in tests/data) that stand out in the depth the
+# runtime writes (`dimde-eval --boxes`: the upper body within at most 1.25x its foot's depth and 1.25x
+# nearer than what is above the box), out of those with a profile.
 #
 #   scripts/compare_checkpoints.sh CKPT [CKPT...]      (PARITY_TOL: dimde-export --parity-tol, default 1e-4)
 set -euo pipefail

@@ -3,7 +3,8 @@
 # README comes from here (outputs in FIG_DIR):
 #   accuracy  dimde-eval on held-out generator seeds (ablation, scenario tables with mask precision /
 #             recall), on bent and graded generator streets, and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
-#             prior; metric depth from --camera-height 1.65 on the KITTI frames;
+#             prior (and centre-cropped to 16:9 and 4:3, both fits: real_*_16x9.txt, real_*_4x3.txt);
+#             metric depth from --camera-height 1.65 on the KITTI frames;
 #   flicker   road flicker of real clips with and without the temporal fusion and the road-plane scale;
 #   speed     dimde-bench at the net sizes and on a 1280x720 clip with --save color,video;
 #             dimde-bench --train for the two recipe phases.
@@ -68,11 +69,13 @@ for fmt in kitti:kitti_object dgp:tri_dgp stereo:real_video/kitti_odom_06_pyslam
       --json "$FIG/real_${f}_metric.json" | tee "$FIG/real_${f}_metric.txt"
     dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit aspect --no-progress \
       | tee "$FIG/real_${f}_aspect.txt"
-    if [ "$f" != stereo ]; then   # what a 16:9 camera sees of the scene: centre crops, both fits
-      for fit in squash aspect; do
-        dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --aspect 16:9 --fit "$fit" --no-progress \
-          | head -1 | sed "s/^/$fit: /"
-      done | tee "$FIG/real_${f}_16x9.txt"
+    if [ "$f" != stereo ]; then   # what 16:9 and 4:3 cameras see of the scene: centre crops, both fits
+      for a in 16:9 4:3; do
+        for fit in squash aspect; do
+          dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --aspect "$a" --fit "$fit" --no-progress \
+            | head -1 | sed "s/^/$fit: /"
+        done | tee "$FIG/real_${f}_${a/:/x}.txt"
+      done
     fi
   fi
 done
@@ -96,13 +99,14 @@ if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-no-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
   for v in "--no-persist" "--no-road-bound" "--no-contact" "--grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim" \
-           "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist"; do
+           "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist" "--fit aspect"; do
     name="ud$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
     # shellcheck disable=SC2086  # the variant's flags, split on purpose
     dimde-infer "$UDACITY" --out "$TMP/$name" $v --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/$name" | tee -a "$FIG/udacity_boxes.txt"
   done
+  echo "solidWhiteRight --fit aspect: $(dimde-eval --flicker "$TMP/ud-fitaspect")" | tee -a "$FIG/flicker.txt"
   rm -rf "$TMP/ud-motion-fit-squash"
   dimde-infer "$UDACITY" --out "$TMP/ud-motion-fit-squash" --motion-fit squash --save mask --threads 1 --quiet
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-motion-fit-squash" \

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import collections
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -13,6 +14,7 @@ torch = pytest.importorskip("torch")
 
 from torch.utils.data import DataLoader  # noqa: E402
 
+from dimde_infer import imaging  # noqa: E402
 from dimde_infer.errors import DimdeError  # noqa: E402
 from dimde_models.data import AspectConfig, AugmentConfig, DataConfig, TripletDataset, fit_frame, open_clips  # noqa: E402
 from dimde_models.stream import StreamConfig, stream_seed  # noqa: E402
@@ -56,6 +58,10 @@ def test_bad_aspect_settings_are_one_line_errors() -> None:
     assert AspectConfig(sizes=((100, 160),), share=0.5, squash=True).sizes == ((100, 160),)
     with pytest.raises(DimdeError, match="positive"):
         AspectConfig(sizes=((0, 160),), share=0.5, squash=True)
+    for bad in ({"squash": "false"}, {"squash": 1}, {"share": "0.5"}, {"share": None}, {"sizes": [[90.7, 160]]},
+                {"sizes": [["96", "160"]]}, {"sizes": [[True, 160]]}):
+        with pytest.raises(DimdeError, match="aspects"):
+            TrainConfig.from_dict({"aspects": {"sizes": [[96, 160]], "share": 0.5, **bad}})
     with pytest.raises(DimdeError, match="pairs"):
         AspectConfig(sizes=(96,), share=0.5)
     with pytest.raises(DimdeError, match=r"share must be in \[0, 1\]"):
@@ -106,7 +112,7 @@ def test_a_step_at_another_size_serves_the_clips_and_the_stream_at_its_aspect(tm
 
 def test_a_squashed_step_serves_the_whole_wide_frame_at_the_training_size(tmp_path: Path) -> None:
     video = _video(tmp_path / "wide.mp4")                               # 16:9, 180x320
-    wide = (90, 160)                                                    # 16:9, not a multiple of 32
+    wide = (135, 240)                                                   # 16:9, not a multiple of 32
     tc = TrainConfig(height=H, width=W, augment=AugmentConfig.off(), stream=STREAM,
                      aspects=AspectConfig(sizes=(wide,), share=1.0, squash=True))
     ds = build_dataset([video], tc)
@@ -119,15 +125,22 @@ def test_a_squashed_step_serves_the_whole_wide_frame_at_the_training_size(tmp_pa
         k = item["K"].numpy()
         assert k[0, 0] / k[1, 1] == pytest.approx(squash, rel=0.02)   # the runtime's non-square pixels
         assert k[0, 2] == pytest.approx(W / 2, abs=1) and k[1, 2] == pytest.approx(H / 2, abs=1)
-    # the whole frame (its aspect is the size's: no crop), resized to the net's shape as the runtime does
+    # the whole frame (its aspect is the size's: no crop), close to the runtime's resize of it to the net
     src = cv2.VideoCapture(str(video))
     for _ in range(3):                                                  # item 1 is frame 2
         ok, frame = src.read()
     assert open_clips(video, wide)[0].crop is None
-    expect = cv2.resize(fit_frame(frame, wide, None), (W, H), interpolation=cv2.INTER_LINEAR)
     got = (clip_item["target"].numpy().transpose(1, 2, 0)[..., ::-1] * 255).round()
-    assert np.abs(got - expect).mean() < 2.0
+    assert np.abs(got - imaging.resize(frame, (H, W))).mean() < 2.0
+    # the flow (pixels) is the wide view's, scaled with the image: columns shrink by W / wide[1]
+    flow_wide = ds.motion(1, ds.sized[wide][0], 1).flow
+    fx = clip_item["motion"][0].numpy() * ds.cfg.flow_scale
+    ref = cv2.resize(flow_wide[..., 0], (W, H), interpolation=cv2.INTER_LINEAR) * (W / wide[1])
+    assert np.abs(flow_wide[..., 0]).max() > 1.0 and np.allclose(fx, ref, atol=1e-3)
     assert float(streamed["depth_gt"].gt(0).float().mean()) > 0.3
+    # a squashed size below the training size would upsample, which the runtime never does: refused
+    with pytest.raises(DimdeError, match="at least the training size"):
+        build_dataset([video], replace(tc, aspects=AspectConfig(sizes=((90, 160),), share=1.0, squash=True)))
 
 
 def test_the_clips_at_each_size_must_be_the_same_clips(tmp_path: Path) -> None:

@@ -337,15 +337,19 @@ def test_bench_without_onnx_says_so(tiny_bundle: Path, monkeypatch: pytest.Monke
 
 def test_a_frame_cropped_to_another_aspect_keeps_its_centre_and_k() -> None:
     from dimde_measure.gt_formats import GTFrame, crop_to_aspect
-    from dimde_measure.metrics import MetricsConfig
+    from dimde_measure.metrics import MetricsConfig, crop_mask
     h, w = 375, 1242
     yy, xx = np.mgrid[0:h, 0:w]
     depth = (1.0 + xx + 1000.0 * yy).astype(np.float32)               # each pixel names its own place
     image = np.zeros((h, w, 3), np.uint8)
     k = np.array([[721.5, 0.0, 609.6], [0.0, 721.5, 172.9], [0.0, 0.0, 1.0]])
+    # KITTI's Garg band is cut on the full frame: the cut frame keeps exactly its pixels, with no crop of its own
+    garg = crop_to_aspect(GTFrame("kitti", "x", image, depth, k, MetricsConfig(crop="garg")), 16 / 9)
+    x0 = (w - 667) // 2
+    assert garg.protocol.crop == "none"
+    assert np.array_equal(garg.depth > 0, crop_mask(h, w, "garg")[:, x0:x0 + 667])
     f = crop_to_aspect(GTFrame("kitti", "x", image, depth, k, MetricsConfig()), 16 / 9)
     assert f.depth.shape == (375, 667) and f.image_bgr.shape == (375, 667, 3)      # the sides trimmed
-    x0 = (w - 667) // 2
     assert f.depth[0, 0] == depth[0, x0] and f.depth[-1, -1] == depth[-1, x0 + 666]
     assert f.K[0, 2] == pytest.approx(609.6 - x0) and f.K[1, 2] == pytest.approx(172.9)
     assert f.K[0, 0] == f.K[1, 1] == 721.5                                         # the same camera, cut
@@ -367,6 +371,12 @@ def test_eval_aspect_crops_the_real_frames(tiny_bundle: Path, tmp_path: Path) ->
     k = r["results"]["kitti"]
     assert r["aspect"] == pytest.approx(16 / 9) and "centre-cropped to aspect 1.78:1" in k["protocol"]
     assert 0.3 * full < k["metrics"]["scalings"]["median"]["all"]["pixels"] < 0.8 * full   # the sides' points gone
-    for bad in ("0:9", "16:0", "wide", "1:2:3", "-1"):
+    from dimde_cli.eval import _aspect
+    assert (_aspect("1.78"), _aspect("3"), _aspect(" 4 : 3 ")) == (1.78, 3.0, pytest.approx(4 / 3))
+    for bad in ("0:9", "16:0", "wide", "1:2:3", "-1", "-16:-9", "nan", "inf:1", "16:", ""):
         res = _invoke(eval_main, [*base, "--aspect", bad])
         assert res.exit_code == 2 and res.output.count("\n") == 1 and "--aspect" in res.output, (bad, res.output)
+    res = _invoke(eval_main, [*base, "--aspect", "1e5"])                  # a 1-pixel crop: refused
+    assert res.exit_code == 2 and res.output.count("\n") == 1 and "pixels a side" in res.output, res.output
+    res = _invoke(eval_main, ["--ablation", "--aspect", "16:9"])           # nothing real to crop
+    assert res.exit_code == 2 and "--aspect crops the real frames" in res.output, res.output
