@@ -143,6 +143,8 @@ def check_output_file(path: str | None, option: str) -> None:
     whose folder does not exist (DimdeError naming the option)."""
     if path is None:
         return
+    if not path.strip():
+        raise DimdeError(f"{option} needs a file name, got an empty one")
     p = Path(path)
     if p.is_dir():
         raise DimdeError(f"{option} {path}: is a folder, not a file")

@@ -159,6 +159,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError("--pred and --gt go together")
     if (boxes is None) != (run_dir is None):
         raise DimdeError("--boxes and --run go together")
+    if data is not None and not data.strip():
+        raise DimdeError("--data needs a folder, got an empty name")
     if aspect_text is not None and data is None:
         raise DimdeError("--aspect crops the real frames given with --data")
     if not (data or pred_dir or ablation or scenarios or flicker_dirs or boxes):
