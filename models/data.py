@@ -332,6 +332,7 @@ class AspectConfig:
             raise InputError(f"aspects.share must be a number in [0, 1], got {self.share!r}")
 
         def whole(v: object) -> int:
+            """A size entry as whole pixels: ints only (no bools, floats or strings)."""
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)):
                 raise TypeError(v)
             return int(v)
