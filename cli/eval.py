@@ -197,7 +197,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         res = evaluate(bundle, data, fmt, cfg)
         out.update(res)
         for name, r in res["results"].items():
-            text.append(markdown_results({name: r}) if as_markdown else _headline(name, r["metrics"]))
+            shown = name if cfg.aspect is None else f"{name} (cropped to {cfg.aspect:.3g}:1)"
+            text.append(markdown_results({name: r}) if as_markdown else _headline(shown, r["metrics"]))
             if camera_height is not None and not r.get("baseline"):
                 text.append(_metric_line(name, r["metrics"], r.get("road_plane")))
     if flicker_dirs:

@@ -370,6 +370,7 @@ def test_eval_aspect_crops_the_real_frames(tiny_bundle: Path, tmp_path: Path) ->
     r = json.loads(out.read_text())
     k = r["results"]["kitti"]
     assert r["aspect"] == pytest.approx(16 / 9) and "centre-cropped to aspect 1.78:1" in k["protocol"]
+    assert res.output.startswith("kitti (cropped to 1.78:1): AbsRel")                   # the text line says so too
     assert 0.3 * full < k["metrics"]["scalings"]["median"]["all"]["pixels"] < 0.8 * full   # the sides' points gone
     from dimde_cli.eval import _aspect
     assert (_aspect("1.78"), _aspect("3"), _aspect(" 4 : 3 ")) == (1.78, 3.0, pytest.approx(4 / 3))
