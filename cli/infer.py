@@ -215,6 +215,20 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     return cfg, opts
 
 
+def _fit_note(summary: dict) -> str | None:
+    """One line when the frames were squashed into a net of another shape (aspect ratios more than 15% apart)."""
+    src, engine = summary.get("input") or {}, summary.get("engine") or {}
+    h, w = src.get("height"), src.get("width")
+    net = engine.get("net_size")
+    if engine.get("fit") != "squash" or not (h and w and net):
+        return None
+    ratio = (w / h) / (net[1] / net[0])
+    if abs(ratio - 1.0) <= 0.15:
+        return None
+    return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net (a {max(ratio, 1 / ratio):.2f}x "
+            f"stretch); --fit aspect keeps square pixels (README, \"Aspect ratio\")")
+
+
 @click.command("dimde-infer", **COMMAND_SETTINGS)
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
@@ -242,6 +256,9 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
             click.echo(f"road plane: {summary['ground']['warning']}", err=True)
         if not has_k:
             click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
+        note = _fit_note(summary)
+        if note:
+            click.echo(note, err=True)
     if summary["status"] == "interrupted":
         sys.exit(128 + caught[0] if caught else EXIT_INTERRUPTED)   # 130 after Ctrl-C, 143 after SIGTERM
 

@@ -733,3 +733,20 @@ def test_depth_flow_summary_says_which_masks_the_frames_got() -> None:
     unbounded = dataclasses.replace(unbounded, motion=dataclasses.replace(
         unbounded.motion, ground_bound=dataclasses.replace(unbounded.motion.ground_bound, enabled=False)))
     assert "no frame is gated" in depth_flow_summary([], 0, 5, unbounded)["note"]
+
+
+def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    frames = sorted((synth_seq / "frames").glob("*.png"))[:4]
+    video = tmp_path / "wide.mp4"                                     # 16:9, into the tiny bundle's 3:1 net
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, (320, 180))
+    for f in frames:
+        out.write(cv2.resize(cv2.imread(str(f)), (320, 180)))
+    out.release()
+    res = _cli(video, "--out", tmp_path / "squash", "--bundle", tiny_bundle, "--threads", "1")
+    assert res.exit_code == 0, res.stderr
+    notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+    assert notes == ['fit: the 320x180 frames are squashed into the 192x64 net (a 1.69x stretch); '
+                     '--fit aspect keeps square pixels (README, "Aspect ratio")']
+    res = _cli(video, "--out", tmp_path / "aspect", "--bundle", tiny_bundle, "--threads", "1", "--fit", "aspect")
+    assert res.exit_code == 0, res.stderr
+    assert not [line for line in res.stderr.splitlines() if line.startswith("fit:")]
