@@ -206,7 +206,8 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
     for f in formats:
         sources = find_frames(folder, f)
         # a cut frame carries its dataset's crop in its zeroed depth (crop_to_aspect), not in the protocol
-        protocol = protocol_for(f) if cfg.aspect is None else replace(protocol_for(f), crop="none")
+        base = protocol_for(f)
+        protocol = base if cfg.aspect is None else replace(base, crop="none")
         scorer, prior = DepthScorer(protocol), DepthScorer(protocol)
         names = []
         planes = 0
@@ -227,7 +228,7 @@ def evaluate_real(bundle: Bundle, folder: str | os.PathLike, fmt: str | None, cf
         bar.close()
         gt_kind = "stereo pseudo ground truth (SGBM, left-right checked), " if f == "stereo" else ""
         cropped = ("" if cfg.aspect is None else f"centre-cropped to aspect {cfg.aspect:.3g}:1 after the "
-                   f"{protocol_for(f).crop} crop of the full frame; ")
+                   f"{base.crop} crop of the full frame; ")
         out[f] = {"source": str(folder), "format": f, "frames": len(names), "names": names,
                   "protocol": f"single image, no motion; {cropped}{gt_kind}" + _protocol_text(scorer.cfg),
                   "metrics": scorer.result()}
