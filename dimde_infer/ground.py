@@ -162,6 +162,15 @@ def travel_direction(ego: EgoMotion) -> np.ndarray | None:
     return None if norm < 1e-9 else d / norm
 
 
+def travel_held_normal(normal: tuple[float, float, float], ego: EgoMotion | None,
+                       cfg: HorizonConfig) -> tuple[float, float, float]:
+    """The road normal turned to contain the camera's direction of travel (`along_travel` on
+    `travel_direction`) when the pair's ego-motion gives one a road can have (`horizon.plausible_road`:
+    a noisy pose at a crawl is not followed); the normal itself otherwise."""
+    d = None if ego is None else travel_direction(ego)
+    return normal if d is None or not plausible_road(d, cfg) else along_travel(normal, d)
+
+
 def fit_ground(depth: np.ndarray, K: np.ndarray, mask: np.ndarray | None, cfg: GroundConfig,
                travel: np.ndarray | None = None) -> GroundFit | None:
     """RANSAC road plane in depth float32 [H, W] (any scale; 0 / non-finite invalid) with K 3x3 (pixels of

@@ -8,6 +8,7 @@ import numpy as np
 from dimde_infer.ground import GroundFit
 from dimde_infer.motion.screen import (ScreenConfig, height_above_road, horizon_rows, plane_depth,
                                        screen_objects, snap_to_road)
+from dimde_infer.motion.config import EgoMotion
 from dimde_infer.motion.segment import objects_from_labels
 
 H, W = 96, 320
@@ -53,6 +54,29 @@ def test_sky_blob_dropped_and_standing_object_kept() -> None:
     # without a plane the level horizon (cy) decides the same
     res = screen_objects(labels, objects_from_labels(labels), depth, K, ScreenConfig(), plane=None)
     assert res.dropped["sky"] == 1 and len(res.objects) == 1
+
+
+def test_sky_test_holds_the_horizon_through_the_direction_of_travel() -> None:
+    # a net's leaning depth of a real frame: its plane pitched and rolled until its horizon leaves the
+    # top of the image, so a blob on an overpass above the road passes as standing below the horizon
+    depth = _street()
+    labels = np.zeros((H, W), np.int32)
+    labels[2:20, 120:150] = 1        # the overpass: far above the true horizon (row 47.5)
+    labels[40:70, 145:175] = 2       # the box standing on the road
+    lean = np.array([0.15, 0.97, 0.19])
+    leaning = replace(LEVEL, normal=tuple(float(v) for v in lean / np.linalg.norm(lean)))
+    assert horizon_rows(leaning, K, np.array([135]))[0] < 20 - 0.03 * H
+    forward = EgoMotion(mode="essential", used=True, R=np.eye(3), t=np.array([0.0, 0.0, 1.0]))
+    objects = objects_from_labels(labels)
+    held = screen_objects(labels, objects, depth, K, ScreenConfig(trim_road=0.0), plane=leaning, ego=forward)
+    assert held.dropped["sky"] == 1 and [o.bbox for o in held.objects] == [objects[1].bbox]
+    free = screen_objects(labels, objects, depth, K, ScreenConfig(trim_road=0.0, hold_travel=False),
+                          plane=leaning, ego=forward)
+    assert free.dropped["sky"] == 0
+    # a pose no road can have (sideways: a noisy pose at a crawl) is not followed
+    sideways = replace(forward, t=np.array([1.0, 0.0, 0.05]))
+    assert screen_objects(labels, objects, depth, K, ScreenConfig(trim_road=0.0), plane=leaning,
+                          ego=sideways).dropped["sky"] == 0
 
 
 def test_flat_rule_drops_a_marking() -> None:

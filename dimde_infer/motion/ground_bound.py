@@ -25,9 +25,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from dimde_infer.ground import (GroundConfig, GroundFit, along_travel, fit_ground, height_above_road,
-                                travel_direction)
-from dimde_infer.horizon import plausible_road
+from dimde_infer.ground import GroundConfig, GroundFit, fit_ground, height_above_road, travel_held_normal
 
 from .config import EgoMotion, GroundBoundConfig
 from .contact import foot_rows
@@ -134,11 +132,9 @@ def half_line(K: np.ndarray, t: np.ndarray, qx: np.ndarray, qy: np.ndarray
 
 def _held_normal(normal: tuple[float, float, float], ego: EgoMotion,
                  cfg: GroundBoundConfig) -> tuple[float, float, float]:
-    """The hint's normal turned to contain the camera's direction of travel (current-frame coordinates,
-    R^T t) when cfg.along_travel and that direction can be a road's (`horizon.plausible_road`: a noisy
-    pose at a crawl is not followed); the normal itself otherwise."""
-    d = travel_direction(ego) if cfg.along_travel else None
-    return normal if d is None or not plausible_road(d, cfg.hint_fit.horizon) else along_travel(normal, d)
+    """The hint's normal turned to contain the camera's direction of travel (`ground.travel_held_normal`)
+    when cfg.along_travel; the normal itself otherwise."""
+    return travel_held_normal(normal, ego, cfg.hint_fit.horizon) if cfg.along_travel else normal
 
 
 def _foot_ray(foot: np.ndarray, normal: tuple[float, float, float], x: np.ndarray, y: np.ndarray, K: np.ndarray,

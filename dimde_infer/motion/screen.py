@@ -7,7 +7,10 @@ facts of driving scenes sort them out, once the road plane n . X = h is fitted i
 (`dimde_infer.ground.fit_ground`, camera frame X right, Y down, Z forward):
 
 - a mover stands on the ground: the lowest row of its blob lies below the horizon, the image of the
-  plane's vanishing line (row v_h(u) where n . K^-1 [u, v, 1] = 0);
+  plane's vanishing line (row v_h(u) where n . K^-1 [u, v, 1] = 0), held through the camera's direction
+  of travel where the pair's ego-motion gives a plausible one (the car drives on its road; a net's
+  leaning depth of a real frame pitches and rolls its plane until the horizon leaves the image: KITTI
+  raw, the overpass's blobs);
 - a mover rises above the ground: the height of its pixels above the road, (h - n . X) / h in units
   of the camera height, reaches more than a marking's or a shadow's (about 0) at its upper pixels;
 - and what lies on the road is not part of it: a kept object loses its pixels within `trim_road` camera
@@ -21,9 +24,9 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from dimde_infer.ground import GroundConfig, GroundFit, fit_ground, height_above_road
+from dimde_infer.ground import GroundConfig, GroundFit, fit_ground, height_above_road, travel_held_normal
 
-from .config import MotionObject, MotionResult
+from .config import EgoMotion, MotionObject, MotionResult
 from .grow import GrowConfig, grow_objects
 from .segment import keep_objects, objects_from_labels
 
@@ -45,6 +48,9 @@ class ScreenConfig:
     # only and up to 25 degrees of tilt: screening was tuned on those planes (Udacity clip: outside-the-
     # cars mask 0.38% with them, 1.21% at the metric fit's 10 degrees), and no plane means nothing is dropped
     ground: GroundConfig = field(default_factory=lambda: GroundConfig(fallback_tol=None, max_tilt=25.0, max_roll=None))
+    # the horizon test's plane normal turned to contain the direction of travel (`ground.travel_held_normal`,
+    # with `ground.horizon`'s bounds on a road's direction); False: the fitted plane's own horizon
+    hold_travel: bool = True
     # declared objects then grow over their own depth, off the road (`grow_motion`, motion.grow)
     grow: GrowConfig = field(default_factory=GrowConfig)
 
@@ -102,21 +108,25 @@ def road_snapped(depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig) -> np.ndar
 
 
 def screen_objects(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray, K: np.ndarray,
-                   cfg: ScreenConfig, plane: GroundFit | None = None) -> ScreenResult:
+                   cfg: ScreenConfig, plane: GroundFit | None = None, ego: EgoMotion | None = None) -> ScreenResult:
     """Drop objects that float above the horizon or lie flat on the road.
 
     labels int [H, W] (0 = static), depth float32 [H, W] (the static depth, any global scale), K 3x3 in
     pixels of that size; `plane` a road plane already fitted to this depth (else it is fitted here,
-    leaving the objects out).
+    leaving the objects out); `ego` the pair's ego-motion, whose direction of travel the horizon holds
+    (cfg.hold_travel).
     """
     h = labels.shape[0]
     if plane is None:
         plane = fit_ground(depth, K, labels > 0, cfg.ground)
+    horizon = plane
+    if plane is not None and cfg.hold_travel:
+        horizon = replace(plane, normal=travel_held_normal(plane.normal, ego, cfg.ground.horizon))
     keep: list[int] = []
     dropped = {"sky": 0, "flat": 0}
     for ob in objects:
         x0, _, x1, y1 = ob.bbox
-        if plane is not None and y1 < horizon_rows(plane, K, np.array([0.5 * (x0 + x1)]))[0] - cfg.horizon_margin * h:
+        if horizon is not None and y1 < horizon_rows(horizon, K, np.array([0.5 * (x0 + x1)]))[0] - cfg.horizon_margin * h:
             dropped["sky"] += 1
             continue
         if plane is not None:
@@ -159,7 +169,7 @@ def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray,
                   cfg: ScreenConfig) -> tuple[MotionResult, GroundFit | None]:
     """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) without the screened objects,
     and the road plane it was screened on (None: no plane, nothing dropped)."""
-    res = screen_objects(motion.labels, motion.objects, depth, K, cfg)
+    res = screen_objects(motion.labels, motion.objects, depth, K, cfg, ego=motion.ego)
     if res.objects is motion.objects:
         return motion, res.plane
     return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8)), res.plane
