@@ -136,7 +136,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--camera-height", type=float, default=None,
               help="Metres from the road to the camera: metric depth from the road plane; also scores without scaling.")
 @click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
-              help="Net input for frames whose aspect ratio differs from the model's (as dimde-infer --fit).")
+              help="Net input for frames whose camera differs from the model's (as dimde-infer --fit).")
 @click.option("--aspect", "aspect_text", default=None,
               help="Real frames: centre-crop each (image, ground truth, K) to this aspect ratio first, W:H "
                    "(e.g. 16:9), as a camera of that shape sees the scene.")

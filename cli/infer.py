@@ -151,8 +151,11 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help=f"Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
                           f"principal point at the centre).  [default: {DEFAULT_FOV_DEG:g}]"),
         click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
-                     help="Net input for a frame whose aspect ratio differs from the model's: keep the aspect at "
-                          "the model's pixel count (aspect), or resize to the model's size (squash)."),
+                     help="Net input for a frame whose camera differs from the model's: resize to the model's "
+                          "size (squash), keep the aspect at the model's pixel count (aspect), or resize so the "
+                          "camera's focal length in net pixels is the training camera's, square pixels (focal: "
+                          "the net size follows --intrinsics / --fov; better on cropped LiDAR frames, fewer "
+                          "cars masked on the highway clip; README, \"Aspect ratio\")."),
         click.option("--camera-height", type=float, default=None,
                      help="Metres from the road to the camera: fit the road plane in every frame and make the "
                           "depth metric (frames.jsonl / summary.json record the fits)."),
@@ -226,7 +229,7 @@ def _fit_note(summary: dict) -> str | None:
     if abs(ratio - 1.0) <= 0.15:
         return None
     return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net (a {max(ratio, 1 / ratio):.2f}x "
-            f"stretch); --fit aspect keeps square pixels (README, \"Aspect ratio\")")
+            f"stretch); --fit aspect or --fit focal keep square pixels (README, \"Aspect ratio\")")
 
 
 @click.command("dimde-infer", **COMMAND_SETTINGS)

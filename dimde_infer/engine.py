@@ -92,11 +92,11 @@ class EngineConfig:
     # (README, "Masks from frames two apart")
     mask_gap: int = 2
     gap_flow: str = "composed"
-    # net input size for a source whose aspect ratio differs from the bundle's (dynamic-size bundles):
+    # net input size for a source whose camera differs from the bundle's (dynamic-size bundles; `fit_net_size`):
     # "squash" resizes to the bundle's size whatever the aspect; "aspect" keeps the source's aspect at
-    # about the bundle's pixel count (multiples of 32, pixels stay nearly square). The default model was
-    # trained at one aspect (10:3) and scores better squashed: DGP frames (1.6:1) Abs Rel 0.274 squashed
-    # against 0.372 aspect-kept (scripts/measure_default.sh, docs/figures/real_dgp.md, real_dgp_aspect.txt)
+    # about the bundle's pixel count (multiples of 32, pixels stay nearly square); "focal" resizes so the
+    # source's focal length in net pixels is the training camera's (the bundle's normalised fy x its
+    # height), square pixels, whatever the aspect: the scale the net learned its cues at
     fit: str = "squash"
     # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles;
     # dimde-bench --size)
@@ -137,8 +137,9 @@ class NetGeometry:
         return self.height // self.stride, self.width // self.stride
 
 
-FITS = ("aspect", "squash")
+FITS = ("aspect", "focal", "squash")
 MIN_NET_SIDE = 64
+FOCAL_MAX_SHARE = 2.0    # "focal": at most this many times the bundle's pixels (a wide lens), scaled down beyond
 
 
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
@@ -146,19 +147,28 @@ def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, 
     return camera.scale(K, src_hw, dst_hw)
 
 
-def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, multiple: int = 32) -> tuple[int, int]:
-    """Net input size (h, w) pixels for a source of src_hw: base_hw ("squash"), or the source's aspect at
-    about base_hw's pixel count, both sides multiples of `multiple` ("aspect")."""
+def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, multiple: int = 32,
+                 K: np.ndarray | None = None, focal: float | None = None) -> tuple[int, int]:
+    """Net input size (h, w) pixels for a source of src_hw: base_hw ("squash"); the source's aspect at
+    about base_hw's pixel count ("aspect"); or the source resized so that its focal lengths (K 3x3, source
+    pixels) become `focal` net pixels, the training camera's, with square pixels ("focal"; at most
+    FOCAL_MAX_SHARE x base_hw's pixels). Both sides multiples of `multiple`, at least MIN_NET_SIDE."""
     if fit == "squash":
         return base_hw
-    if fit != "aspect":
+    if fit not in FITS:
         raise DimdeError(f"unknown fit {fit!r} (choose from {', '.join(FITS)})")
-    aspect = src_hw[1] / src_hw[0]
-    budget = base_hw[0] * base_hw[1]
 
     def r(v: float) -> int:
         return max(MIN_NET_SIDE, int(round(v / multiple)) * multiple)
 
+    budget = base_hw[0] * base_hw[1]
+    if fit == "focal":
+        if K is None or focal is None:
+            raise DimdeError("the focal fit needs the source's intrinsics and the training focal length")
+        h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
+        shrink = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / (h * w)))     # Eq.: pixels <= share x budget
+        return r(h * shrink), r(w * shrink)
+    aspect = src_hw[1] / src_hw[0]
     h = r(math.sqrt(budget / aspect))
     return h, r(h * aspect)
 
@@ -284,8 +294,15 @@ class DepthEngine:
         dimde_infer.camera.DEFAULT_FOV_DEG horizontally, principal point at the centre."""
         return camera.from_fov(height, width, camera.DEFAULT_FOV_DEG)
 
-    def geometry_for(self, src_hw: tuple[int, int]) -> NetGeometry:
-        """Net geometry for a source of src_hw pixels (EngineConfig.fit; the bundle's size when fixed-size)."""
+    @property
+    def training_focal(self) -> float:
+        """The focal length (net pixels) of the camera the bundle was trained for: its normalised fy x height."""
+        m = self.bundle.manifest
+        return float(m.intrinsics_norm[1][1]) * m.input_size.height
+
+    def geometry_for(self, src_hw: tuple[int, int], K: np.ndarray | None = None) -> NetGeometry:
+        """Net geometry for a source of src_hw pixels with intrinsics K (3x3, source pixels; None: the
+        default camera) per EngineConfig.fit; the bundle's size when fixed-size."""
         m = self.bundle.manifest
         base = (m.input_size.height, m.input_size.width)
         if not m.dynamic_size:
@@ -293,7 +310,8 @@ class DepthEngine:
         elif self.cfg.net_size is not None:
             hw = tuple(self.cfg.net_size)
         else:
-            hw = fit_net_size(src_hw, base, self.cfg.fit, 32)
+            K = self.default_intrinsics(*src_hw) if K is None else K
+            hw = fit_net_size(src_hw, base, self.cfg.fit, 32, K, self.training_focal)
         return NetGeometry(hw[0], hw[1], m.iebins.stride)
 
     # ------------------------------------------------------------------ stages
@@ -397,10 +415,11 @@ class DepthEngine:
 
     # ------------------------------------------------------------------ public
 
-    def warmup(self, src_hw: tuple[int, int] | None = None) -> None:
-        """Run every graph once on zeros at the net size for a source of src_hw (first-call allocations out
-        of the timed frames, and a smoke test of the bundle: BundleError if a graph fails); keeps no state."""
-        g = self.geometry if src_hw is None else self.geometry_for(src_hw)
+    def warmup(self, src_hw: tuple[int, int] | None = None, K: np.ndarray | None = None) -> None:
+        """Run every graph once on zeros at the net size for a source of src_hw with intrinsics K (source
+        pixels; None: the default camera) (first-call allocations out of the timed frames, and a smoke test
+        of the bundle: BundleError if a graph fails); keeps no state."""
+        g = self.geometry if src_hw is None else self.geometry_for(src_hw, K)
         x = np.zeros((1, 3, g.height, g.width), np.float32)
         try:
             outs = self._run("static_net", {"image": x})
@@ -433,10 +452,10 @@ class DepthEngine:
         clock = StageClock()
         frame = as_frame(frame_bgr, "frame")
         src_hw = frame.shape[:2]
-        g = self.geometry_for(src_hw)
-        if g != self.geometry:           # a new source size (frames of one video keep theirs)
-            self.geometry = g
         K_src = self.default_intrinsics(*src_hw) if K is None else camera.check(K, "K")
+        g = self.geometry_for(src_hw, K_src)
+        if g != self.geometry:           # a new source size or camera (frames of one video keep theirs)
+            self.geometry = g
         m_hw = self.motion_size(src_hw)
         K_motion = scale_intrinsics(K_src, src_hw, m_hw)
         small = _resize(frame, (g.height, g.width))

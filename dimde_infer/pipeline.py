@@ -360,7 +360,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
                        "mask_gap": cfg.mask_gap, "gap_flow": cfg.gap_flow, "depth_gate": asdict(cfg.depth_gate),
                        "dsa": asdict(cfg.dsa), "dsa_between_steps": cfg.dsa_between_steps, "deblock": cfg.deblock,
                        "dynamic_crop": cfg.dynamic_crop, "dynamic_margin": cfg.dynamic_margin, "fit": cfg.fit,
-                       "net_size": list(_net_hw(engine, tuple(source.size)))},
+                       "net_size": list(_net_hw(engine, tuple(source.size), K))},
             "intrinsics": {"K": K.tolist(), "source": k_source},
             "stride": opts.source.stride, "first_frame": first_frame(source),
             "save": list(opts.save), "side_by_side": opts.side_by_side,
@@ -421,9 +421,9 @@ def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,
     return {r["index"]: r for r in keep}, colour
 
 
-def _net_hw(engine: DepthEngine, src_hw: tuple[int, int]) -> tuple[int, int]:
-    """(height, width) of the net input the engine uses for a source of src_hw pixels."""
-    g = engine.geometry_for(src_hw)
+def _net_hw(engine: DepthEngine, src_hw: tuple[int, int], K: np.ndarray) -> tuple[int, int]:
+    """(height, width) of the net input the engine uses for a source of src_hw pixels with intrinsics K."""
+    g = engine.geometry_for(src_hw, K)
     return g.height, g.width
 
 
@@ -465,7 +465,7 @@ def run_video(source: str | Path | FrameSource, out_dir: str | Path, engine: Dep
     run = _run_record(source, engine, opts, K, k_source)
     check_out_dir(out_dir, source.path)
     engine.reset()
-    engine.warmup(tuple(source.size))        # smoke-tests the bundle before any output exists
+    engine.warmup(tuple(source.size), K)     # smoke-tests the bundle before any output exists
     prepare_output_dir(out_dir)
     lock = RunLock(out_dir)
     lock.acquire()

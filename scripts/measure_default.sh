@@ -3,7 +3,7 @@
 # README comes from here (outputs in FIG_DIR):
 #   accuracy  dimde-eval on held-out generator seeds (ablation, scenario tables with mask precision /
 #             recall), on bent and graded generator streets, and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
-#             prior (and centre-cropped to 16:9 and 4:3, both fits: real_*_16x9.txt, real_*_4x3.txt);
+#             prior (and centre-cropped to 16:9, 4:3, 2:1 and 5:2, every fit: real_*_16x9.txt ...; the focal fit: real_*_focal.txt);
 #             metric depth from --camera-height 1.65 on the KITTI frames;
 #   flicker   road flicker of real clips with and without the temporal fusion and the road-plane scale;
 #   speed     dimde-bench at the net sizes and on a 1280x720 clip with --save color,video;
@@ -69,9 +69,11 @@ for fmt in kitti:kitti_object dgp:tri_dgp stereo:real_video/kitti_odom_06_pyslam
       --json "$FIG/real_${f}_metric.json" | tee "$FIG/real_${f}_metric.txt"
     dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit aspect --no-progress \
       | tee "$FIG/real_${f}_aspect.txt"
-    if [ "$f" != stereo ]; then   # what 16:9 and 4:3 cameras see of the scene: centre crops, both fits
-      for a in 16:9 4:3; do
-        for fit in squash aspect; do
+    dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit focal --no-progress \
+      | tee "$FIG/real_${f}_focal.txt"
+    if [ "$f" != stereo ]; then   # what other camera shapes see of the scene: centre crops, every fit
+      for a in 16:9 4:3 2:1 5:2; do
+        for fit in squash aspect focal; do
           dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --aspect "$a" --fit "$fit" --no-progress \
             | head -1 | sed "s/^/$fit: /"
         done | tee "$FIG/real_${f}_${a/:/x}.txt"
@@ -99,7 +101,7 @@ if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-no-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
   for v in "--no-persist" "--no-road-bound" "--no-contact" "--grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim" \
-           "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist" "--fit aspect"; do
+           "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist" "--fit aspect" "--fit focal"; do
     name="ud$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
     # shellcheck disable=SC2086  # the variant's flags, split on purpose
@@ -107,6 +109,7 @@ if [ -e "$UDACITY" ]; then
     dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/$name" | tee -a "$FIG/udacity_boxes.txt"
   done
   echo "solidWhiteRight --fit aspect: $(dimde-eval --flicker "$TMP/ud-fitaspect")" | tee -a "$FIG/flicker.txt"
+  echo "solidWhiteRight --fit focal: $(dimde-eval --flicker "$TMP/ud-fitfocal")" | tee -a "$FIG/flicker.txt"
   rm -rf "$TMP/ud-motion-fit-squash"
   dimde-infer "$UDACITY" --out "$TMP/ud-motion-fit-squash" --motion-fit squash --save mask --threads 1 --quiet
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-motion-fit-squash" \

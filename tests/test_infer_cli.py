@@ -735,6 +735,31 @@ def test_depth_flow_summary_says_which_masks_the_frames_got() -> None:
     assert "no frame is gated" in depth_flow_summary([], 0, 5, unbounded)["note"]
 
 
+def test_fit_focal_sizes_the_net_by_the_camera_and_keeps_square_pixels(synth_seq: Path, tmp_path: Path) -> None:
+    """--fit focal (the shipped bundle: dynamic-size): the net size follows the camera (a wider lens, fewer
+    net pixels per degree: a bigger net for the same frame), square pixels, recorded in run.json, and no
+    squash note."""
+    import json
+    frames = sorted((synth_seq / "frames").glob("*.png"))[:3]
+    video = tmp_path / "wide.mp4"
+    out = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"mp4v"), 10, (320, 180))
+    for f in frames:
+        out.write(cv2.resize(cv2.imread(str(f)), (320, 180)))
+    out.release()
+    sizes = {}
+    for fov in (50, 90):
+        res = _cli(video, "--out", tmp_path / f"fov{fov}", "--threads", "1", "--fit", "focal", "--fov", str(fov))
+        assert res.exit_code == 0, res.stderr
+        assert not [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+        run = json.loads((tmp_path / f"fov{fov}" / "run.json").read_text())
+        assert run["engine"]["fit"] == "focal"
+        sizes[fov] = tuple(run["engine"]["net_size"])
+        h, w = sizes[fov]
+        assert h % 32 == 0 and w % 32 == 0 and abs(w / h - 320 / 180) < 0.45
+        assert len(list((tmp_path / f"fov{fov}" / "depth").glob("*.png"))) == 3
+    assert sizes[90][0] * sizes[90][1] > sizes[50][0] * sizes[50][1]
+
+
 def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
     frames = sorted((synth_seq / "frames").glob("*.png"))[:4]
     video = tmp_path / "wide.mp4"                                     # 16:9, into the tiny bundle's 3:1 net
@@ -746,7 +771,7 @@ def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth
     assert res.exit_code == 0, res.stderr
     notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
     assert notes == ['fit: the 320x180 frames are squashed into the 192x64 net (a 1.69x stretch); '
-                     '--fit aspect keeps square pixels (README, "Aspect ratio")']
+                     '--fit aspect or --fit focal keep square pixels (README, "Aspect ratio")']
     res = _cli(video, "--out", tmp_path / "aspect", "--bundle", tiny_bundle, "--threads", "1", "--fit", "aspect")
     assert res.exit_code == 0, res.stderr
     assert not [line for line in res.stderr.splitlines() if line.startswith("fit:")]

@@ -50,6 +50,29 @@ def test_fit_net_size_aspect_keeps_budget(src: tuple[int, int], expect: tuple[in
     assert fit_net_size(src, (96, 320), "squash") == (96, 320)
 
 
+def test_fit_net_size_focal_puts_the_training_focal_length_on_the_net() -> None:
+    """The focal fit resizes so the source's focal lengths become the training camera's (net pixels),
+    square pixels whatever the source's, and caps the pixel count for a wide lens."""
+    kitti = camera.from_params(721.5, 721.5, 609.6, 172.9)
+    assert fit_net_size((375, 1242), (96, 320), "focal", 32, kitti, 185.7) == (96, 320)   # the training camera
+    wide = camera.from_fov(720, 1280, 70.0)                                             # fy 914 px
+    assert fit_net_size((720, 1280), (96, 320), "focal", 32, wide, 185.7) == (160, 256)
+    # a narrower lens on the same sensor: fewer net pixels, the same scale per radian
+    narrow = camera.from_fov(720, 1280, 40.0)
+    h, w = fit_net_size((720, 1280), (96, 320), "focal", 32, narrow, 185.7)
+    assert h * w < 160 * 256 and abs(w / h - 1280 / 720) < 0.4
+    # non-square source pixels (fx = 2 fy) come out square: the width follows fx, the height fy
+    anamorphic = camera.from_params(1000.0, 500.0, 640.0, 360.0)
+    assert fit_net_size((720, 1280), (96, 320), "focal", 32, anamorphic, 185.7) == (256, 224)
+    # a fish-eye-wide lens would need far more pixels than the bundle's: capped at FOCAL_MAX_SHARE x
+    from dimde_infer.engine import FOCAL_MAX_SHARE
+    fisheye = camera.from_fov(720, 1280, 150.0)
+    h, w = fit_net_size((720, 1280), (96, 320), "focal", 32, fisheye, 185.7)
+    assert h * w <= FOCAL_MAX_SHARE * 96 * 320 * 1.15 and abs(w / h - 1280 / 720) < 0.4
+    with pytest.raises(Exception, match="intrinsics"):
+        fit_net_size((720, 1280), (96, 320), "focal")
+
+
 def _road_depth(h: int, w: int, K: np.ndarray, height: float) -> np.ndarray:
     """Depth of a flat road `height` below a level camera, 80 m above the horizon."""
     return ground_plane_prior(K, h, w, camera_height=height, far=80.0).copy()
