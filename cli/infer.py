@@ -219,17 +219,25 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
 
 
 def _fit_note(summary: dict) -> str | None:
-    """One line when the frames were squashed into a net of another shape (aspect ratios more than 15% apart)."""
+    """One line when the frames went into a net of another shape than the camera's (square-pixel aspect
+    ratios, the intrinsics' fx / fy counted, more than 15% apart): with the default squash, or where another
+    fit could not keep the shape (a fixed-size bundle)."""
     src, engine = summary.get("input") or {}, summary.get("engine") or {}
     h, w = src.get("height"), src.get("width")
     net = engine.get("net_size")
-    if engine.get("fit") != "squash" or not (h and w and net):
+    K = (summary.get("intrinsics") or {}).get("K")
+    if not (h and w and net):
         return None
-    ratio = (w / h) / (net[1] / net[0])
+    pixel = 1.0 if not K else (K[1][1] / K[0][0])          # a source pixel's width / height
+    ratio = (w * pixel / h) / (net[1] / net[0])
     if abs(ratio - 1.0) <= 0.15:
         return None
-    return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net (a {max(ratio, 1 / ratio):.2f}x "
-            f"stretch); --fit aspect or --fit focal keep square pixels (README, \"Aspect ratio\")")
+    if engine.get("fit") == "squash":
+        return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net (a "
+                f"{max(ratio, 1 / ratio):.2f}x stretch); --fit aspect or --fit focal keep square pixels "
+                f"(README, \"Aspect ratio\")")
+    return (f"fit: the {w}x{h} frames go into a {net[1]}x{net[0]} net (a {max(ratio, 1 / ratio):.2f}x stretch: "
+            f"--fit {engine.get('fit')} needs a bundle exported with --dynamic-size)")
 
 
 @click.command("dimde-infer", **COMMAND_SETTINGS)

@@ -152,7 +152,8 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
     """Net input size (h, w) pixels for a source of src_hw: base_hw ("squash"); the source's aspect at
     about base_hw's pixel count ("aspect"); or the source resized so that its focal lengths (K 3x3, source
     pixels) become `focal` net pixels, the training camera's, with square pixels ("focal"; at most
-    FOCAL_MAX_SHARE x base_hw's pixels). Both sides multiples of `multiple`, at least MIN_NET_SIDE."""
+    FOCAL_MAX_SHARE x base_hw's pixels, the shorter side at least MIN_NET_SIDE, one scale for both).
+    Both sides multiples of `multiple`, at least MIN_NET_SIDE."""
     if fit == "squash":
         return base_hw
     if fit not in FITS:
@@ -166,11 +167,26 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
         if K is None or focal is None:
             raise DimdeError("the focal fit needs the source's intrinsics and the training focal length")
         h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
-        shrink = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / (h * w)))     # Eq.: pixels <= share x budget
-        return r(h * shrink), r(w * shrink)
+        k = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / (h * w)))     # a wide lens: the pixel cap
+        k = max(k, MIN_NET_SIDE / min(h, w))                            # a long lens: the side floor
+        return _square_sides(h * k, w * k, multiple)
     aspect = src_hw[1] / src_hw[0]
     h = r(math.sqrt(budget / aspect))
     return h, r(h * aspect)
+
+
+def _square_sides(h: float, w: float, multiple: int) -> tuple[int, int]:
+    """The multiples of `multiple` (at least MIN_NET_SIDE) nearest an exact size h x w (pixels) that keep
+    its aspect best: each side rounded down or up, scored by the aspect's log error plus the mean scale's."""
+    def around(v: float) -> set[int]:
+        lo = max(MIN_NET_SIDE, int(v // multiple) * multiple)
+        return {lo, max(MIN_NET_SIDE, lo + multiple if lo < v else lo)}
+
+    def cost(hw: tuple[int, int]) -> float:
+        a, b = math.log(hw[0] / h), math.log(hw[1] / w)
+        return abs(b - a) + 0.5 * abs(a + b)
+
+    return min(((H, W) for H in around(h) for W in around(w)), key=lambda hw: (cost(hw), hw))
 
 
 def crop_box(mask: np.ndarray, margin: int, multiple: int = 32) -> tuple[int, int, int, int] | None:
@@ -296,9 +312,11 @@ class DepthEngine:
 
     @property
     def training_focal(self) -> float:
-        """The focal length (net pixels) of the camera the bundle was trained for: its normalised fy x height."""
+        """The focal length (pixels of the training images) of the camera the bundle was trained for: its
+        normalised fy x the training height (the manifest's training config; else the export height)."""
         m = self.bundle.manifest
-        return float(m.intrinsics_norm[1][1]) * m.input_size.height
+        height = (m.training.get("config") or {}).get("height") or m.input_size.height
+        return float(m.intrinsics_norm[1][1]) * float(height)
 
     def geometry_for(self, src_hw: tuple[int, int], K: np.ndarray | None = None) -> NetGeometry:
         """Net geometry for a source of src_hw pixels with intrinsics K (3x3, source pixels; None: the
@@ -439,7 +457,8 @@ class DepthEngine:
             K: np.ndarray | None = None) -> FrameResult:
         """Depth of one frame BGR uint8 [H, W, 3]; prev_bgr overrides the remembered previous frame.
 
-        K: 3x3 intrinsics in pixels of this frame's size (None: the bundle's normalised K scaled).
+        K: 3x3 intrinsics in pixels of this frame's size (None: `default_intrinsics`, square pixels at
+        camera.DEFAULT_FOV_DEG).
         Same as `infer(prepare(...))`.
         """
         return self.infer(self.prepare(frame_bgr, prev_bgr, K))

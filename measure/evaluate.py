@@ -132,11 +132,11 @@ def predict_sequence(engine: DepthEngine, frames: np.ndarray, K: np.ndarray | No
     engine.reset()
     out = []
     bar = _bar(len(frames), "frames", progress)
-    g = engine.geometry
     for i in range(len(frames)):
         ref = reference_index(i, len(frames))
         prepared = engine.prepare(frames[i], prev_bgr=None if ref is None else frames[ref], K=K)
-        if gt_labels is not None:
+        if gt_labels is not None:            # at the net size this frame was prepared for (its fit)
+            g = prepared.geometry or engine.geometry
             prepared = replace(prepared, motion=oracle_motion(prepared, gt_labels[i], (g.height, g.width)))
         res = engine.infer(prepared)
         out.append(res.depth)

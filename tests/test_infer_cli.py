@@ -754,10 +754,9 @@ def test_fit_focal_sizes_the_net_by_the_camera_and_keeps_square_pixels(synth_seq
         run = json.loads((tmp_path / f"fov{fov}" / "run.json").read_text())
         assert run["engine"]["fit"] == "focal"
         sizes[fov] = tuple(run["engine"]["net_size"])
-        h, w = sizes[fov]
-        assert h % 32 == 0 and w % 32 == 0 and abs(w / h - 320 / 180) < 0.45
         assert len(list((tmp_path / f"fov{fov}" / "depth").glob("*.png"))) == 3
-    assert sizes[90][0] * sizes[90][1] > sizes[50][0] * sizes[50][1]
+    # 320x180 at 50 degrees: fy 343 px, 97 x 173 at the training focal; at 90: 209 x 371, capped
+    assert sizes == {50: (96, 160), 90: (192, 320)}
 
 
 def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
@@ -772,6 +771,13 @@ def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth
     notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
     assert notes == ['fit: the 320x180 frames are squashed into the 192x64 net (a 1.69x stretch); '
                      '--fit aspect or --fit focal keep square pixels (README, "Aspect ratio")']
+    # the tiny bundle has one input size: --fit aspect cannot keep the shape there, and says so
     res = _cli(video, "--out", tmp_path / "aspect", "--bundle", tiny_bundle, "--threads", "1", "--fit", "aspect")
+    assert res.exit_code == 0, res.stderr
+    assert [line for line in res.stderr.splitlines() if line.startswith("fit:")] == [
+        "fit: the 320x180 frames go into a 192x64 net (a 1.69x stretch: --fit aspect needs a bundle exported "
+        "with --dynamic-size)"]
+    # the shipped bundle is dynamic-size: the aspect fit keeps the shape, no note
+    res = _cli(video, "--out", tmp_path / "aspect-default", "--threads", "1", "--fit", "aspect")
     assert res.exit_code == 0, res.stderr
     assert not [line for line in res.stderr.splitlines() if line.startswith("fit:")]

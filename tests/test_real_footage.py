@@ -52,25 +52,47 @@ def test_fit_net_size_aspect_keeps_budget(src: tuple[int, int], expect: tuple[in
 
 def test_fit_net_size_focal_puts_the_training_focal_length_on_the_net() -> None:
     """The focal fit resizes so the source's focal lengths become the training camera's (net pixels),
-    square pixels whatever the source's, and caps the pixel count for a wide lens."""
+    square pixels whatever the source's, one scale for both sides, a pixel cap for a wide lens and a side
+    floor for a long one."""
+    def sides_ok(hw: tuple[int, int], src_aspect: float, tol: float) -> bool:
+        return hw[0] % 32 == 0 and hw[1] % 32 == 0 and abs(math.log((hw[1] / hw[0]) / src_aspect)) < tol
+
     kitti = camera.from_params(721.5, 721.5, 609.6, 172.9)
     assert fit_net_size((375, 1242), (96, 320), "focal", 32, kitti, 185.7) == (96, 320)   # the training camera
     wide = camera.from_fov(720, 1280, 70.0)                                             # fy 914 px
-    assert fit_net_size((720, 1280), (96, 320), "focal", 32, wide, 185.7) == (160, 256)
+    assert fit_net_size((720, 1280), (96, 320), "focal", 32, wide, 185.7) == (160, 288)  # 146 x 260 exactly
     # a narrower lens on the same sensor: fewer net pixels, the same scale per radian
-    narrow = camera.from_fov(720, 1280, 40.0)
-    h, w = fit_net_size((720, 1280), (96, 320), "focal", 32, narrow, 185.7)
-    assert h * w < 160 * 256 and abs(w / h - 1280 / 720) < 0.4
+    narrow = fit_net_size((720, 1280), (96, 320), "focal", 32, camera.from_fov(720, 1280, 50.0), 185.7)
+    assert narrow == (96, 160) and sides_ok(narrow, 16 / 9, 0.1)
+    # a long lens: the shorter side at the floor, both sides scaled alike (not a 64 x 64 squash)
+    tele = fit_net_size((720, 1280), (96, 320), "focal", 32, camera.from_fov(720, 1280, 15.0), 185.7)
+    assert tele[0] == 64 and sides_ok(tele, 16 / 9, 0.15)
     # non-square source pixels (fx = 2 fy) come out square: the width follows fx, the height fy
     anamorphic = camera.from_params(1000.0, 500.0, 640.0, 360.0)
     assert fit_net_size((720, 1280), (96, 320), "focal", 32, anamorphic, 185.7) == (256, 224)
-    # a fish-eye-wide lens would need far more pixels than the bundle's: capped at FOCAL_MAX_SHARE x
+    # a fish-eye-wide lens would need far more pixels than the bundle's: capped near FOCAL_MAX_SHARE x
     from dimde_infer.engine import FOCAL_MAX_SHARE
-    fisheye = camera.from_fov(720, 1280, 150.0)
-    h, w = fit_net_size((720, 1280), (96, 320), "focal", 32, fisheye, 185.7)
-    assert h * w <= FOCAL_MAX_SHARE * 96 * 320 * 1.15 and abs(w / h - 1280 / 720) < 0.4
+    fisheye = fit_net_size((720, 1280), (96, 320), "focal", 32, camera.from_fov(720, 1280, 150.0), 185.7)
+    assert fisheye[0] * fisheye[1] <= FOCAL_MAX_SHARE * 96 * 320 and sides_ok(fisheye, 16 / 9, 0.1)
     with pytest.raises(Exception, match="intrinsics"):
         fit_net_size((720, 1280), (96, 320), "focal")
+
+
+def test_the_engine_prepares_the_focal_fits_net_size_from_the_frames_camera() -> None:
+    """What `prepare` feeds the nets follows the K it is given (not only the run record's size)."""
+    from dataclasses import replace as dc_replace
+    from dimde_infer.engine import DepthEngine, EngineConfig
+    eng = DepthEngine(None, dc_replace(EngineConfig(), fit="focal"))
+    frame = np.full((180, 320, 3), 128, np.uint8)
+    for fov, hw in ((50.0, (96, 160)), (90.0, (192, 320))):
+        eng.reset()
+        assert eng.prepare(frame, K=camera.from_fov(180, 320, fov)).x.shape[2:] == hw
+
+
+def test_the_training_focal_is_the_training_cameras() -> None:
+    """The default bundle's training focal: KITTI's fy / H (about 1.93) x the 96-row training images."""
+    from dimde_infer.engine import DepthEngine
+    assert DepthEngine(None).training_focal == pytest.approx(185.7, abs=0.5)
 
 
 def _road_depth(h: int, w: int, K: np.ndarray, height: float) -> np.ndarray:
