@@ -557,6 +557,7 @@ class DepthEngine:
         joined = depth_aware and p.prev_motion_image is not None and m.depth_union and m.photometric
         wanted = m.ground_bound.enabled and (joined or (p.front is not None and motion is None))
         hint = bound_hint(static[1][0, 0], K_net, m.ground_bound) if wanted and static is not None else None
+        pair_ego = None      # the pose of the masks' own pair where it is not motion.ego (the gap pair): the sky test's
         if depth_aware:
             # static net first: its net-size depth drives the rigid (depth-aware) motion test
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
@@ -569,11 +570,12 @@ class DepthEngine:
             else:       # the mask from the t - gap pair; the flow and ego-motion downstream stay t - 1's
                 motion = self._motion(p.gap_motion_image, p.motion_image, p.K_motion, clock, front=p.gap_front,
                                       road=hint, net=net)
+                pair_ego = p.gap_front.ego
                 motion = replace(motion, flow=resize_flow(p.front.flow, (net.height, net.width)),
                                  ego=replace(p.front.ego))
         plane = None                     # the screening's road plane, for the growth below
         if motion is not None and static is not None and motion.objects and self.cfg.screen.enabled:
-            motion, plane = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen)
+            motion, plane = screen_motion(motion, static[1][0, 0], K_net, self.cfg.screen, pair_ego)
             clock.lap("screen")
         if self._last_image is None or p.prev_motion_image is None or \
                 not np.array_equal(p.prev_motion_image, self._last_image):

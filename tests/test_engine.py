@@ -971,3 +971,23 @@ def test_depth_gate_switches_to_the_depth_aware_test_where_the_depth_explains_th
         else:
             assert errors == [None] * 4
     assert flagged[True] == [gate] * 4 and flagged[False] == [False] * 4
+
+
+def test_the_screen_holds_its_horizon_through_the_gap_pairs_pose(tiny_bundle: Path, moving_frames: list,
+                                                                 monkeypatch: pytest.MonkeyPatch) -> None:
+    """Masks from frames t and t - 2: the sky test gets that pair's pose, not the t - 1 pair's that the
+    motion result carries downstream (persistence, fusion)."""
+    import dimde_infer.engine as engine_mod
+    seen: list = []
+    real = engine_mod.screen_motion
+
+    def spy(motion: Any, depth: np.ndarray, K: np.ndarray, cfg: Any, ego: Any = None) -> Any:
+        seen.append((ego, motion.ego))
+        return real(motion, depth, K, cfg, ego)
+
+    monkeypatch.setattr(engine_mod, "screen_motion", spy)
+    eng = _engine(tiny_bundle, iterations=0, mask_gap=2)
+    for frame in moving_frames:
+        eng.run(frame)
+    gapped = seen[1:]                   # from the third frame on, the gap pair exists
+    assert gapped and all(ego is not None and ego is not carried for ego, carried in gapped)

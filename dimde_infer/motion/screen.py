@@ -165,11 +165,12 @@ def _trim_road(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarra
     return out, objects_from_labels(out)
 
 
-def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray,
-                  cfg: ScreenConfig) -> tuple[MotionResult, GroundFit | None]:
+def screen_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig,
+                  ego: EgoMotion | None = None) -> tuple[MotionResult, GroundFit | None]:
     """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) without the screened objects,
-    and the road plane it was screened on (None: no plane, nothing dropped)."""
-    res = screen_objects(motion.labels, motion.objects, depth, K, cfg, ego=motion.ego)
+    and the road plane it was screened on (None: no plane, nothing dropped); `ego`: the pose of the pair
+    the masks came from (default motion.ego), whose travel the sky test's horizon holds."""
+    res = screen_objects(motion.labels, motion.objects, depth, K, cfg, ego=motion.ego if ego is None else ego)
     if res.objects is motion.objects:
         return motion, res.plane
     return replace(motion, labels=res.labels, objects=res.objects, mask=(res.labels > 0).astype(np.uint8)), res.plane
