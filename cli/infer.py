@@ -18,7 +18,7 @@ import click
 from tqdm import tqdm
 
 from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for
-from dimde_infer.engine import FITS, DepthEngine, EngineConfig
+from dimde_infer.engine import FITS, MIN_NET_SIDE, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
@@ -218,10 +218,10 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     return cfg, opts
 
 
-def _fit_note(summary: dict) -> str | None:
+def _fit_note(summary: dict, dynamic_size: bool = True) -> str | None:
     """One line when the frames went into a net of another shape than the camera's (square-pixel aspect
     ratios, the intrinsics' fx / fy counted, more than 15% apart): with the default squash, or where another
-    fit could not keep the shape (a fixed-size bundle)."""
+    fit could not keep the shape (a fixed-size bundle, or the net's 64-pixel shortest side)."""
     src, engine = summary.get("input") or {}, summary.get("engine") or {}
     h, w = src.get("height"), src.get("width")
     net = engine.get("net_size")
@@ -232,12 +232,13 @@ def _fit_note(summary: dict) -> str | None:
     ratio = (w * pixel / h) / (net[1] / net[0])
     if abs(ratio - 1.0) <= 0.15:
         return None
+    stretch = f"a {max(ratio, 1 / ratio):.2f}x stretch"
     if engine.get("fit") == "squash":
-        return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net (a "
-                f"{max(ratio, 1 / ratio):.2f}x stretch); --fit aspect or --fit focal keep square pixels "
-                f"(README, \"Aspect ratio\")")
-    return (f"fit: the {w}x{h} frames go into a {net[1]}x{net[0]} net (a {max(ratio, 1 / ratio):.2f}x stretch: "
-            f"--fit {engine.get('fit')} needs a bundle exported with --dynamic-size)")
+        return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net ({stretch}); --fit aspect "
+                f"or --fit focal keep square pixels (README, \"Aspect ratio\")")
+    why = (f"--fit {engine.get('fit')} needs a bundle exported with --dynamic-size" if not dynamic_size else
+           f"the net's sides are at least {MIN_NET_SIDE} pixels and multiples of 32")
+    return f"fit: the {w}x{h} frames go into a {net[1]}x{net[0]} net ({stretch}: {why})"
 
 
 @click.command("dimde-infer", **COMMAND_SETTINGS)
@@ -267,7 +268,7 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
             click.echo(f"road plane: {summary['ground']['warning']}", err=True)
         if not has_k:
             click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
-        note = _fit_note(summary)
+        note = _fit_note(summary, engine.bundle.manifest.dynamic_size)
         if note:
             click.echo(note, err=True)
     if summary["status"] == "interrupted":

@@ -54,14 +54,25 @@ def check(k: object, where: str) -> np.ndarray:
     return k
 
 
+FOV_LIMITS_DEG = (1.0, 179.0)   # a pinhole camera's field of view across the image, either axis
+
+
 def check_principal_point(k: np.ndarray, hw: tuple[int, int], where: str) -> np.ndarray:
-    """K with its principal point within one image size of the image (height, width) (pixels); InputError
-    otherwise (a principal point far outside the frame is a typo, and sends back-projected rays to
-    infinity)."""
+    """K with its principal point within one image size of the image (height, width) (pixels) and focal
+    lengths that give a field of view of FOV_LIMITS_DEG across it, both axes; InputError otherwise (a
+    principal point far outside the frame is a typo, and sends back-projected rays to infinity; a focal
+    length of a pixel or of 10^5 is a typo or another image's)."""
     h, w = hw
     if not (-w <= k[0, 2] <= 2 * w and -h <= k[1, 2] <= 2 * h):
         raise InputError(f"{where}: principal point ({k[0, 2]:g}, {k[1, 2]:g}) lies far outside the "
                          f"{w}x{h} frame (intrinsics for another image size? give them in this video's pixels)")
+    lo, hi = FOV_LIMITS_DEG
+    for axis, size, f in (("horizontal", w, k[0, 0]), ("vertical", h, k[1, 1])):
+        fov = math.degrees(2.0 * math.atan(0.5 * size / f))
+        if not lo <= fov <= hi:
+            raise InputError(f"{where}: fx, fy = {k[0, 0]:g}, {k[1, 1]:g} give a {axis} field of view of {fov:.1f} "
+                             f"degrees across the {w}x{h} frame ({lo:g} to {hi:g} accepted; intrinsics for another "
+                             f"image size?)")
     return k
 
 

@@ -152,7 +152,8 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
     """Net input size (h, w) pixels for a source of src_hw: base_hw ("squash"); the source's aspect at
     about base_hw's pixel count ("aspect"); or the source resized so that its focal lengths (K 3x3, source
     pixels) become `focal` net pixels, the training camera's, with square pixels ("focal"; at most
-    FOCAL_MAX_SHARE x base_hw's pixels, the shorter side at least MIN_NET_SIDE, one scale for both).
+    FOCAL_MAX_SHARE x base_hw's pixels unless the shorter side's floor, MIN_NET_SIDE, needs more; one
+    scale for both sides).
     Both sides multiples of `multiple`, at least MIN_NET_SIDE."""
     if fit == "squash":
         return base_hw
@@ -167,7 +168,7 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
         if K is None or focal is None:
             raise DimdeError("the focal fit needs the source's intrinsics and the training focal length")
         h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
-        k = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / (h * w)))     # a wide lens: the pixel cap
+        k = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / h) / math.sqrt(w))   # a wide lens: the pixel cap
         k = max(k, MIN_NET_SIDE / min(h, w))                            # a long lens: the side floor
         return _square_sides(h * k, w * k, multiple)
     aspect = src_hw[1] / src_hw[0]

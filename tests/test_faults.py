@@ -226,7 +226,10 @@ def test_usage_errors_are_one_line(module: str) -> None:
     assert ok.exit_code == 0 and "Usage:" in ok.output
 
 
-@pytest.mark.parametrize("k, needle", [("100,100,-5000,1e300", "beyond"), ("100,100,-5000,20", "far outside")])
+@pytest.mark.parametrize("k, needle", [("100,100,-5000,1e300", "beyond"), ("100,100,-5000,20", "far outside"),
+                                      ("1e-300,1e-300,5,5", "field of view of 180.0"),
+                                      ("100000,100000,5,5", "horizontal field of view of 0.1"),
+                                      ("10,1e5,5,5", "vertical field of view")])
 def test_wild_intrinsics_are_refused_before_any_output(tiny_bundle: Path, rgbd: Path, tmp_path: Path,
                                                        k: str, needle: str) -> None:
     out = tmp_path / "out"

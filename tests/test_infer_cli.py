@@ -781,3 +781,13 @@ def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth
     res = _cli(video, "--out", tmp_path / "aspect-default", "--threads", "1", "--fit", "aspect")
     assert res.exit_code == 0, res.stderr
     assert not [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+
+
+def test_the_fit_note_names_the_side_floor_on_a_dynamic_bundle(tmp_path: Path) -> None:
+    """A frame too thin for the net's 64-pixel shortest side: the note says so, not that the bundle is fixed."""
+    img = tmp_path / "tall.png"
+    cv2.imwrite(str(img), np.random.default_rng(0).integers(0, 255, (1000, 50, 3), dtype=np.uint8))
+    res = _cli(img, "--out", tmp_path / "out", "--threads", "1", "--fit", "aspect")
+    assert res.exit_code == 0, res.stderr
+    notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+    assert len(notes) == 1 and "at least 64 pixels" in notes[0] and "--dynamic-size" not in notes[0]
