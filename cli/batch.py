@@ -51,8 +51,9 @@ def main(inputs: tuple[str, ...], out_dir: str, ray_backend: str, workers: int, 
         click.echo(summary_table(rows), err=True, nl=False)
     failed = [r for r in rows if r["status"] == "failed"]
     if failed:
+        rest = "the others are written, see" if len(failed) < len(rows) else "see"
         raise DimdeError(f"{len(failed)} of {len(rows)} videos failed (first: {failed[0]['name']}: "
-                         f"{failed[0].get('error')}); the others are written, see {Path(out_dir) / 'batch.json'}")
+                         f"{failed[0].get('error')}); {rest} {Path(out_dir) / 'batch.json'}")
 
 
 if __name__ == "__main__":

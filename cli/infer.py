@@ -18,7 +18,7 @@ import click
 from tqdm import tqdm
 
 from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for
-from dimde_infer.engine import FITS, MIN_NET_SIDE, DepthEngine, EngineConfig
+from dimde_infer.engine import FITS, FOCAL_MAX_SHARE, MIN_NET_SIDE, DepthEngine, EngineConfig
 from dimde_infer.ground import GroundConfig
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
@@ -241,6 +241,21 @@ def _fit_note(summary: dict, dynamic_size: bool = True) -> str | None:
     return f"fit: the {w}x{h} frames go into a {net[1]}x{net[0]} net ({stretch}: {why})"
 
 
+def _focal_note(summary: dict, training_focal: float) -> str | None:
+    """With --fit focal, one line when the net sees the camera at more than 25% from the training camera's
+    focal length (a wide lens past the pixel cap, a long lens at the side floor)."""
+    src, engine = summary.get("input") or {}, summary.get("engine") or {}
+    K, net, h = (summary.get("intrinsics") or {}).get("K"), engine.get("net_size"), src.get("height")
+    if engine.get("fit") != "focal" or not (K and net and h):
+        return None
+    r = K[1][1] * net[0] / h / training_focal
+    if 0.8 <= r <= 1.25:
+        return None
+    why = (f"at most {FOCAL_MAX_SHARE:g}x the bundle's pixels" if r < 1 else
+           f"the net's sides at least {MIN_NET_SIDE} pixels")
+    return f"fit: the net sees this camera at {r:.2f}x the training camera's focal length ({why})"
+
+
 @click.command("dimde-infer", **COMMAND_SETTINGS)
 @click.argument("input_path", metavar="INPUT", type=click.Path())
 @click.option("--out", "out_dir", required=True, type=click.Path(), help="Output folder.")
@@ -268,9 +283,10 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
             click.echo(f"road plane: {summary['ground']['warning']}", err=True)
         if not has_k:
             click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
-        note = _fit_note(summary, engine.bundle.manifest.dynamic_size)
-        if note:
-            click.echo(note, err=True)
+        for note in (_fit_note(summary, engine.bundle.manifest.dynamic_size),
+                     _focal_note(summary, engine.training_focal)):
+            if note:
+                click.echo(note, err=True)
     if summary["status"] == "interrupted":
         sys.exit(128 + caught[0] if caught else EXIT_INTERRUPTED)   # 130 after Ctrl-C, 143 after SIGTERM
 

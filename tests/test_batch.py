@@ -49,6 +49,7 @@ def test_batch_is_byte_identical_to_infer_and_reports_failures(videos: Path, tin
             "--ray", backend, "--workers", "2", "--quiet"]
     res = CliRunner().invoke(batch_main, args, catch_exceptions=False)
     assert res.exit_code == 2 and "1 of 3 videos failed" in res.stderr and "Traceback" not in res.stderr
+    assert "the others are written" in res.stderr
     rows = json.loads((out / "batch.json").read_text())["videos"]
     assert [r["status"] for r in rows] == ["complete", "complete", "failed"]
     single = tmp_path / "single"
@@ -88,3 +89,11 @@ def test_batch_takes_start_and_end_as_dimde_infer_does(videos: Path, tiny_bundle
     ref = _depths(tmp_path / "i")
     assert 0 < len(ref) < 6 and "000000.png" not in ref
     assert _depths(tmp_path / "b" / "c") == ref
+
+
+def test_a_batch_where_every_video_fails_does_not_say_the_others_are_written(videos: Path, tiny_bundle: Path,
+                                                                            tmp_path: Path) -> None:
+    res = CliRunner().invoke(batch_main, [str(videos / "bad.mp4"), "--out", str(tmp_path / "out"), "--bundle",
+                                          str(tiny_bundle), "--threads", "1", "--ray", "none", "--quiet"],
+                             catch_exceptions=False)
+    assert res.exit_code == 2 and "1 of 1 videos failed" in res.stderr and "the others" not in res.stderr

@@ -757,6 +757,11 @@ def test_fit_focal_sizes_the_net_by_the_camera_and_keeps_square_pixels(synth_seq
         assert len(list((tmp_path / f"fov{fov}" / "depth").glob("*.png"))) == 3
     # 320x180 at 50 degrees: fy 343 px, 97 x 173 at the training focal; at 90: 209 x 371, capped
     assert sizes == {50: (96, 160), 90: (192, 320)}
+    # a fish-eye-wide view past the pixel cap: the net sees it far under the training focal, and says so
+    res = _cli(video, "--out", tmp_path / "fov170", "--threads", "1", "--fit", "focal", "--fov", "170")
+    assert res.exit_code == 0, res.stderr
+    notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+    assert len(notes) == 1 and "0.08x the training camera's focal length" in notes[0], notes
 
 
 def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
