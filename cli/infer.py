@@ -100,6 +100,10 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--bundle", default=None, type=click.Path(), help="Model bundle folder (default: the shipped one)."),
         click.option("--iterations", type=int, default=None, help="IEBins steps T (0..8; default: the bundle's)."),
         click.option("--no-dsa", is_flag=True, help="Paste the dynamic depth without scale alignment."),
+        click.option("--dsa-everywhere", is_flag=True,
+                     help="Paste every aligned object's depth (the paper's rule), not only where the static "
+                          "depth lies behind it (a hole; default: better on generator streets, README, \"DSA "
+                          "only on holes\")."),
         click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere)."),
         click.option("--temporal/--no-temporal", default=None, help="Fuse each frame's depth with the last frames' depths carried along the "
                      "flow and ego-motion (steadier depth; default: on, 3 frames)."),
@@ -199,6 +203,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     motion = dataclasses.replace(defaults.motion, ground_bound=gb)
     mask_gap = mask_gap_for(kw.pop("mask_gap"), bool(motion_depth), motion.ground_bound.enabled, defaults.mask_gap)
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
+                       dsa_hole_tol=None if kw.pop("dsa_everywhere") else defaults.dsa_hole_tol,
                        use_dynamic=not kw.pop("no_dynamic"),
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),

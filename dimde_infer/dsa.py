@@ -264,3 +264,27 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
             put = obj & dyn_ok
             out[put] = (s.beta * dd[put]).astype(np.float32)
     return out.reshape(np.shape(depth_static)), scales
+
+
+def keep_unless_hole(depth_static: np.ndarray, aligned: np.ndarray, labels: np.ndarray,
+                     scales: list[ObjectScale], tol: float) -> tuple[np.ndarray, list[ObjectScale]]:
+    """The aligned depth only on the objects whose static depth is a hole: (depth float32 like
+    depth_static, scales with the others marked as fallbacks).
+
+    DSA exists for the hole a self-supervised static net digs where something moves with the camera: the
+    static depth inside the object lies behind the object's aligned depth. Where the static depth is not
+    behind it by more than `tol` (median ratio static / aligned over the object's pixels, relative), the
+    static net saw the object where it stands, and its depth, sharper than the dynamic net's, is kept.
+    depth_static, aligned float [H, W] (metres), labels int [H, W] (0 static); scales from `align_objects`.
+    """
+    out = np.array(aligned, dtype=np.float32, copy=True)
+    kept: list[ObjectScale] = []
+    for s in scales:
+        if s.beta is not None:
+            obj = (labels == s.label) & _valid(depth_static) & _valid(aligned)
+            ratio = float(np.median(depth_static[obj] / aligned[obj])) if obj.any() else 1.0
+            if ratio <= 1.0 + tol:
+                out[labels == s.label] = depth_static[labels == s.label]
+                s = replace(s, beta=None, fallback=f"static depth no hole (static / aligned {ratio:.2f})")
+        kept.append(s)
+    return out, kept

@@ -27,7 +27,7 @@ from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
 from .imaging import MOTION_FITS, deblock, motion_size, resize as _resize
-from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects
+from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects, keep_unless_hole
 from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError
@@ -65,14 +65,15 @@ class EngineConfig:
     threads: int | None = None
     motion: MotionConfig = field(default_factory=MotionConfig)
     dsa: DSAConfig = field(default_factory=DSAConfig)
-    # True: the static net first, its net-size depth to estimate_motion (depth-aware path: objects along
-    # epipolar lines; README figures); False (default): flow alone (the depth path's false objects cover
-    # more of real frames: the Udacity clip's 0.95% against 0.62% outside its labelled cars)
+    # an object's aligned depth replaces the static only where the static lies behind it by more than this
+    # share (a hole, `dsa.keep_unless_hole`; None: always, the paper's rule; README, "DSA only on holes")
+    dsa_hole_tol: float | None = 0.25
+    # True: the static net first, its depth to estimate_motion (depth-aware path: objects along epipolar
+    # lines); False (default): flow alone (the depth path's false objects cover more of real frames)
     motion_depth: bool = False
     # flow-only masks: a frame whose static depth explains its flow on the static scene (the depth test's
-    # relative parallax error within its tolerance cap, and half a constant depth's or less) is masked by
-    # the depth-aware test instead (frames.jsonl flag "depth_aware"): generator streets measure
-    # 0.05-0.11, the real clips in ../shared/data 0.34-3.4, so real footage stays flow-only
+    # relative parallax error within its tolerance cap, half a constant depth's or less) is masked by the
+    # depth-aware test ("depth_aware" in frames.jsonl): generator streets 0.05-0.11, real clips 0.34-3.4
     depth_gate: DepthGateConfig = field(default_factory=DepthGateConfig)
     # True: the dynamic net on the moving pixels' box (grown by dynamic_margin net pixels, to multiples of
     # 32; a dynamic-size bundle, else the whole frame); its input is M * I, zero outside the objects
@@ -98,22 +99,19 @@ class EngineConfig:
     # source's focal length in net pixels is the training camera's (the bundle's normalised fy x its
     # height), square pixels, whatever the aspect: the scale the net learned its cues at
     fit: str = "squash"
-    # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles;
-    # dimde-bench --size)
+    # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles; bench --size)
     net_size: tuple[int, int] | None = None
     # road-plane scale (dimde_infer.ground): metric depth from a camera height, a steady scale without one
     ground: GroundConfig = field(default_factory=lambda: GroundConfig(enabled=False))
-    # [1, 2, 1] / 4 smoothing of the net-size log depth before upsampling: removes the 2-pixel grid that
-    # the decoder's 2x2 sub-pixel output and nearest upsampling leave (seen as fine streaks at the source
-    # size), with no effect on structures wider than a few net pixels
+    # [1, 2, 1] / 4 smoothing of the net-size log depth before upsampling: removes the 2-pixel grid of the
+    # decoder's 2x2 sub-pixel output (fine streaks at the source size); wider structures are unchanged
     deblock: bool = True
     # DSA between IEBins steps (the paper's placement). Off: the head runs on the static depth alone and
     # DSA composites the aligned objects once, at the end, at the source size: static pixels are then
     # exactly what they are without DSA (between steps, the aligned cells feed the GRU and the ratio
     # upsampling, a head never trained so, and moved 7-19% of static pixels by over 1%)
     dsa_between_steps: bool = False
-    # objects screened against the road plane fitted in the static depth (motion.screen): blobs above
-    # the horizon (sky, tree tops) and flat on the road (markings, shadows) are dropped
+    # objects screened against the static depth's road plane (motion.screen): sky, markings, shadows
     screen: ScreenConfig = field(default_factory=ScreenConfig)
     # an object is declared only where the previous frame also saw motion (motion.persist)
     persist: PersistConfig = field(default_factory=PersistConfig)
@@ -406,6 +404,8 @@ class DepthEngine:
             # Paper Sec. 3.4: D_aligned(o) = beta_o D_dyn(o) replaces the static depth inside o
             # widths are pixels of a 640-wide image, scaled to this net width as in training (L_scale)
             out, scales = align_objects(depth, dyn, labels, self.cfg.dsa.scaled(depth.shape[1] / DSA_REFERENCE_WIDTH))
+            if self.cfg.dsa_hole_tol is not None:      # only where the static depth dug a hole (dsa.keep_unless_hole)
+                out, scales = keep_unless_hole(depth, out, labels, scales, self.cfg.dsa_hole_tol)
             return out.astype(np.float32), list(scales)
         inside = labels > 0
         return np.where(inside, dyn, depth).astype(np.float32), []

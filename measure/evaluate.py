@@ -432,6 +432,7 @@ def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt
     header = {"format": "dimde-eval/1", "bundle": {"name": bundle.name, "path": str(bundle.path),
                                                    "manifest_sha256": bundle.manifest_sha256},
               "engine": {"iterations": cfg.engine.iterations, "use_dsa": cfg.engine.use_dsa,
+                         "dsa_hole_tol": cfg.engine.dsa_hole_tol,
                          "use_dynamic": cfg.engine.use_dynamic, "provider": cfg.engine.provider, "masks": cfg.masks,
                          "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
                          "fit": cfg.engine.fit, "motion_fit": cfg.engine.motion_fit}, "aspect": cfg.aspect}

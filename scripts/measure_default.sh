@@ -50,6 +50,16 @@ dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/abla
   | tee "$FIG/ablation_motion_depth_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-temporal --json "$FIG/ablation_no_temporal.json" | tee "$FIG/ablation_no_temporal.md"
 dimde-eval "${EVAL[@]}" --ablation --masks gt --json "$FIG/ablation_oracle_masks.json" | tee "$FIG/ablation_oracle_masks.md"
+# DSA's composite on every aligned object (the paper's rule) and no dynamic net at all, beside the default's
+# hole rule; with the engine's masks and with oracle masks
+dimde-eval "${EVAL[@]}" --ablation --dsa-everywhere --json "$FIG/ablation_dsa_everywhere.json" | tee "$FIG/ablation_dsa_everywhere.md"
+dimde-eval "${EVAL[@]}" --ablation --masks gt --dsa-everywhere --json "$FIG/ablation_oracle_masks_dsa_everywhere.json" \
+  | tee "$FIG/ablation_oracle_masks_dsa_everywhere.md"
+dimde-eval "${EVAL[@]}" --ablation --no-dynamic --json "$FIG/ablation_no_dynamic.json" | tee "$FIG/ablation_no_dynamic.md"
+dimde-eval "${EVAL[@]}" --ablation --masks gt --no-dynamic --json "$FIG/ablation_oracle_masks_no_dynamic.json" \
+  | tee "$FIG/ablation_oracle_masks_no_dynamic.md"
+dimde-eval "${EVAL[@]}" --scenarios --dsa-everywhere --json "$FIG/scenarios_dsa_everywhere.json" | tee "$FIG/scenarios_dsa_everywhere.md"
+dimde-eval "${EVAL[@]}" --scenarios --no-dynamic --json "$FIG/scenarios_no_dynamic.json" | tee "$FIG/scenarios_no_dynamic.md"
 dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/scenarios.md"
 
 # bent and graded generator streets (the tune seeds scripts/compare_checkpoints.sh scores, never trained on)

@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dimde_infer.dsa import (DSAConfig, ObjectScale, align_objects, border_band, contact_log_ratios, fit_beta,
+from dimde_infer.dsa import (DSAConfig, ObjectScale, align_objects, keep_unless_hole, border_band, contact_log_ratios, fit_beta,
                              support_ring)
 from dimde_infer.motion import resize_labels
 
@@ -203,3 +203,47 @@ def test_ground_contact_beats_a_far_background_and_ring_is_the_fallback() -> Non
     static2, labels2, z2 = ground_scene((140, 70, 179, H - 1))
     _, s2 = align_objects(static2, np.full((H, W), 2.0 * z2, np.float32), labels2, DSAConfig())
     assert s2[0].cue == "ring" and s2[0].beta is not None
+
+
+def test_the_aligned_depth_goes_only_where_the_static_depth_dug_a_hole() -> None:
+    """Two objects, both aligned to 10 m: the static depth shows one at 10.5 m (where it stands: kept) and
+    the other at 25 m (a hole behind it: the aligned depth goes in); tol None would paste both."""
+    static = np.full((40, 80), 30.0, np.float32)
+    labels = np.zeros((40, 80), np.int32)
+    labels[10:20, 10:30], labels[10:20, 50:70] = 1, 2
+    static[labels == 1], static[labels == 2] = 10.5, 25.0
+    aligned = static.copy()
+    aligned[labels > 0] = 10.0
+    scales = [ObjectScale(label=1, beta=1.0, support=50, fallback=None),
+              ObjectScale(label=2, beta=1.0, support=50, fallback=None)]
+    out, kept = keep_unless_hole(static, aligned, labels, scales, tol=0.25)
+    assert np.all(out[labels == 1] == 10.5) and np.all(out[labels == 2] == 10.0)
+    assert np.array_equal(out[labels == 0], static[labels == 0])
+    assert kept[0].beta is None and "no hole" in kept[0].fallback and kept[1].beta == 1.0
+    # an object that already fell back keeps its record
+    fell = [ObjectScale(label=1, beta=None, support=3, fallback="too little support"), scales[1]]
+    assert keep_unless_hole(static, aligned, labels, fell, tol=0.25)[1][0].fallback == "too little support"
+
+
+def test_the_engine_pastes_the_dynamic_depth_only_on_holes_by_default() -> None:
+    """The engine's composite runs the hole rule by default (dsa_hole_tol) and the paper's rule with None.
+    The dynamic depth, aligned to the static ring at 20 m, puts the object at 20 m."""
+    from dataclasses import replace as dc_replace
+    from dimde_infer.engine import DepthEngine, EngineConfig
+    labels = np.zeros((32, 64), np.int32)
+    labels[8:24, 16:48] = 1
+    dyn = np.full((32, 64), 20.0, np.float32)
+    dyn[labels == 1] = 14.0
+    eng = DepthEngine(None)
+    assert eng.cfg.dsa_hole_tol is not None
+    stands = np.full((32, 64), 20.0, np.float32)
+    stands[labels == 1] = 21.0                     # the static net sees the object about where it stands
+    out, scales = eng._composite(stands, dyn, labels)
+    assert np.array_equal(out, stands) and scales[0].beta is None and "no hole" in scales[0].fallback
+    hole = stands.copy()
+    hole[labels == 1] = 40.0                       # the static net's hole behind it
+    out, scales = eng._composite(hole, dyn, labels)
+    assert scales[0].beta is not None and np.allclose(out[labels == 1], 20.0, rtol=0.02)
+    paper = DepthEngine(None, dc_replace(EngineConfig(), dsa_hole_tol=None))
+    out, _ = paper._composite(stands, dyn, labels)
+    assert np.allclose(out[labels == 1], 20.0, rtol=0.02)   # the paper's rule pastes it anyway

@@ -34,8 +34,10 @@ UNBOUNDED = MotionConfig(ground_bound=GroundBoundConfig(enabled=False))
 def _engine(bundle: Path, **kw: Any) -> DepthEngine:
     """An engine whose outputs the tests recompute by hand: the post-filter (deblock), the temporal
     fusion and the colour trim of the written mask (tests/test_colour_trim.py) off, and the mask from
-    the last pair of frames (mask_gap 1; the gap-2 default is tested on its own), unless asked."""
+    the last pair of frames (mask_gap 1; the gap-2 default is tested on its own) and DSA's composite on
+    every aligned object (the paper's rule; the default's hole rule is tested in test_dsa), unless asked."""
     kw.setdefault("deblock", False)
+    kw.setdefault("dsa_hole_tol", None)
     kw.setdefault("mask_gap", 1)
     kw.setdefault("temporal", TemporalConfig(enabled=False))
     kw.setdefault("source_mask", SourceMaskConfig(trim=ColourTrimConfig(enabled=False)))
@@ -991,3 +993,21 @@ def test_the_screen_holds_its_horizon_through_the_gap_pairs_pose(tiny_bundle: Pa
         eng.run(frame)
     gapped = seen[1:]                   # from the third frame on, the gap pair exists
     assert gapped and all(ego is not None and ego is not carried for ego, carried in gapped)
+
+
+def test_cli_dsa_everywhere_reaches_the_run_record(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
+    """--dsa-everywhere turns the hole rule off (the paper's composite), recorded in run.json; default on."""
+    import json
+
+    from click.testing import CliRunner
+
+    from dimde_cli.infer import main
+
+    base = [str(synth_seq / "frames"), "--bundle", str(tiny_bundle), "--threads", "1", "--iterations", "0",
+            "--max-frames", "2", "--quiet"]
+    for extra, expected in (([], EngineConfig().dsa_hole_tol), (["--dsa-everywhere"], None)):
+        out = tmp_path / f"run{len(extra)}"
+        res = CliRunner().invoke(main, base + ["--out", str(out), *extra], catch_exceptions=False)
+        assert res.exit_code == 0, res.stderr
+        assert json.loads((out / "run.json").read_text())["engine"]["dsa_hole_tol"] == expected
+    assert expected is None and EngineConfig().dsa_hole_tol == 0.25
