@@ -165,9 +165,11 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
         raise DimdeError("--data needs a folder, got an empty name")
     if aspect_text is not None and data is None:
         raise DimdeError("--aspect crops the real frames given with --data")
-    if fit != EngineConfig().fit and not (data or ablation or scenarios):
-        raise DimdeError("--fit sizes the net for frames the engine runs on (--data, --ablation, --scenarios); "
-                         "--pred/--gt, --flicker and --boxes score outputs already written")
+    engine_flags = [f for f, on in (("--fit", fit != EngineConfig().fit), ("--no-dsa", no_dsa),
+                                    ("--dsa-everywhere", dsa_everywhere), ("--no-dynamic", no_dynamic)) if on]
+    if engine_flags and not (data or ablation or scenarios):
+        raise DimdeError(f"{engine_flags[0]} sets up the engine for frames it runs on (--data, --ablation, "
+                         f"--scenarios); --pred/--gt, --flicker and --boxes score outputs already written")
     if not (data or pred_dir or ablation or scenarios or flicker_dirs or boxes):
         raise DimdeError("nothing to do: pass --data DIR, --pred DIR --gt DIR, --flicker DIR, --ablation or --scenarios")
     if masks == "gt" and motion_depth:

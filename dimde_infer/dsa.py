@@ -21,18 +21,22 @@ Ours, closed form per object (NumPy + OpenCV, no torch):
   * log beta = weighted median of r, refined by a few IRLS iterations with Huber weights, scale from
     the weighted MAD; beta is clamped to [beta_min, beta_max] (the training loss uses the clamped value);
   * fallback (keep the static depth, beta None, a reason): too little support, support too
-    inconsistent (robust spread of r above ``max_support_spread``), no valid depth, or (at run time,
-    `align_objects`) a scale that hit the bounds.
+    inconsistent (robust spread of r above ``max_support_spread``), no valid depth, (at run time,
+    `align_objects`) a scale that hit the bounds, or (`keep_unless_hole`, the runtime's default) a static
+    depth that is no hole behind the aligned one.
 
-The runtime calls `align_objects` at 1/8 of the net size between IEBins steps and at net size at the
-end: use `DSAConfig.scaled(1 / 8)` there (ring, gap and band widths in pixels scale with the size).
+The runtime calls `align_objects` at net size at the end (and, with `dsa_between_steps`, at 1/8 of it
+between IEBins steps: `DSAConfig.scaled(1 / 8)`; ring, gap and band widths in pixels scale with the size).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
+
+from .errors import DimdeError
 
 _MAD_TO_SIGMA = 1.4826
 
@@ -272,19 +276,32 @@ def keep_unless_hole(depth_static: np.ndarray, aligned: np.ndarray, labels: np.n
     depth_static, scales with the others marked as fallbacks).
 
     DSA exists for the hole a self-supervised static net digs where something moves with the camera: the
-    static depth inside the object lies behind the object's aligned depth. Where the static depth is not
-    behind it by more than `tol` (median ratio static / aligned over the object's pixels, relative), the
-    static net saw the object where it stands, and its depth, sharper than the dynamic net's, is kept.
-    depth_static, aligned float [H, W] (metres), labels int [H, W] (0 static); scales from `align_objects`.
+    static depth inside the object lies behind the object's aligned depth. Where it is not behind it by
+    more than `tol` (median ratio static / aligned over the pixels DSA pasted, relative: nearer, or within
+    tol), the static depth, sharper than the dynamic net's, is kept on the object's valid static pixels.
+    An object without a valid static pixel keeps its aligned depth. depth_static, aligned float [H, W]
+    (metres), labels int [H, W] (0 static); scales from `align_objects`.
     """
     out = np.array(aligned, dtype=np.float32, copy=True)
+    static_ok = _valid(depth_static)
     kept: list[ObjectScale] = []
     for s in scales:
         if s.beta is not None:
-            obj = (labels == s.label) & _valid(depth_static) & _valid(aligned)
-            ratio = float(np.median(depth_static[obj] / aligned[obj])) if obj.any() else 1.0
-            if ratio <= 1.0 + tol:
-                out[labels == s.label] = depth_static[labels == s.label]
-                s = replace(s, beta=None, fallback=f"static depth no hole (static / aligned {ratio:.2f})")
+            obj = labels == s.label
+            pasted = obj & static_ok & _valid(aligned) & (aligned != depth_static)
+            if pasted.any():
+                ratio = float(np.median(depth_static[pasted] / aligned[pasted]))
+                if ratio <= 1.0 + tol:
+                    keep = obj & static_ok
+                    out[keep] = depth_static[keep]
+                    s = replace(s, beta=None, fallback=f"static depth no hole (static / aligned {ratio:.2f})")
         kept.append(s)
     return out, kept
+
+
+def check_hole_tol(tol: float | None, between_steps: bool) -> None:
+    """DimdeError unless the hole rule's tolerance is a finite share >= 0 or None (the paper's rule); it
+    decides once, at the end, so DSA between IEBins steps (the paper's placement) takes None."""
+    if tol is not None and (not math.isfinite(tol) or tol < 0 or between_steps):
+        raise DimdeError(f"dsa_hole_tol {tol!r}: a finite share >= 0, or None (None with dsa_between_steps: "
+                         f"the rule decides at the end)")

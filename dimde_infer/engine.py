@@ -27,7 +27,7 @@ from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
 from .imaging import MOTION_FITS, deblock, motion_size, resize as _resize
-from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects, keep_unless_hole
+from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects, check_hole_tol, keep_unless_hole
 from .ground import GroundConfig, GroundScale
 from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError
@@ -111,8 +111,7 @@ class EngineConfig:
     # exactly what they are without DSA (between steps, the aligned cells feed the GRU and the ratio
     # upsampling, a head never trained so, and moved 7-19% of static pixels by over 1%)
     dsa_between_steps: bool = False
-    # objects screened against the static depth's road plane (motion.screen): sky, markings, shadows
-    screen: ScreenConfig = field(default_factory=ScreenConfig)
+    screen: ScreenConfig = field(default_factory=ScreenConfig)   # objects screened on the road plane (motion.screen)
     # an object is declared only where the previous frame also saw motion (motion.persist)
     persist: PersistConfig = field(default_factory=PersistConfig)
     # the ego vehicle's bonnet (still at the image bottom while the scene flows) is never a mover
@@ -252,6 +251,7 @@ class DepthEngine:
         if not 0 <= self.iterations <= MAX_ITERATIONS:
             raise DimdeError(f"iterations must be in 0..{MAX_ITERATIONS} (got {self.iterations})")
         self.geometry = NetGeometry(m.input_size.height, m.input_size.width, m.iebins.stride)
+        check_hole_tol(self.cfg.dsa_hole_tol, self.cfg.dsa_between_steps)
         for name, value, allowed in (("fit", self.cfg.fit, FITS), ("motion fit", self.cfg.motion_fit, MOTION_FITS),
                                      ("gap flow", self.cfg.gap_flow, GAP_FLOWS)):
             if value not in allowed:

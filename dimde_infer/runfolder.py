@@ -192,8 +192,11 @@ def setting_difference(then: Any, now: Any, where: str = "") -> str:
     """The first setting that differs between two run.json values: 'key: then (folder) vs now (this run)'."""
     if isinstance(then, dict) and isinstance(now, dict):
         for k in sorted(set(then) | set(now)):
-            if then.get(k) != now.get(k):
-                return setting_difference(then.get(k), now.get(k), f"{where}{k}.")
+            if k not in then or k not in now:           # a setting one of the two versions did not have
+                side = "absent in the folder" if k not in then else "absent now"
+                return f"{where}{k}: {side} (a run folder of another version: start a new folder)"
+            if then[k] != now[k]:
+                return setting_difference(then[k], now[k], f"{where}{k}.")
     if isinstance(then, list) and isinstance(now, list) and len(then) == len(now):
         for i, (a, b) in enumerate(zip(then, now)):   # e.g. intrinsics.K.0.0, not two whole matrices
             if a != b:

@@ -247,3 +247,25 @@ def test_the_engine_pastes_the_dynamic_depth_only_on_holes_by_default() -> None:
     paper = DepthEngine(None, dc_replace(EngineConfig(), dsa_hole_tol=None))
     out, _ = paper._composite(stands, dyn, labels)
     assert np.allclose(out[labels == 1], 20.0, rtol=0.02)   # the paper's rule pastes it anyway
+
+
+def test_the_hole_rule_keeps_the_aligned_depth_where_the_static_is_invalid_and_checks_its_tolerance() -> None:
+    from dimde_infer.dsa import check_hole_tol
+    from dimde_infer.errors import DimdeError
+    static = np.full((20, 40), 30.0, np.float32)
+    labels = np.zeros((20, 40), np.int32)
+    labels[5:15, 5:15], labels[5:15, 25:35] = 1, 2
+    static[labels == 1] = np.nan                    # no valid static pixel: nothing to judge, aligned stays
+    static[labels == 2] = 10.0
+    static[5, 25] = 0.0                             # one invalid pixel in an object that is no hole
+    aligned = static.copy()
+    aligned[labels > 0] = 10.5
+    scales = [ObjectScale(label=k, beta=1.0, support=50, fallback=None) for k in (1, 2)]
+    out, kept = keep_unless_hole(static, aligned, labels, scales, tol=0.25)
+    assert np.all(out[labels == 1] == 10.5) and kept[0].beta == 1.0
+    assert kept[1].beta is None and out[6, 26] == 10.0 and out[5, 25] == 10.5 and np.all(np.isfinite(out))
+    for bad, between in ((float("nan"), False), (-0.1, False), (float("inf"), False), (0.25, True)):
+        with pytest.raises(DimdeError):
+            check_hole_tol(bad, between)
+    check_hole_tol(None, True)
+    check_hole_tol(0.0, False)

@@ -1011,3 +1011,17 @@ def test_cli_dsa_everywhere_reaches_the_run_record(tiny_bundle: Path, synth_seq:
         assert res.exit_code == 0, res.stderr
         assert json.loads((out / "run.json").read_text())["engine"]["dsa_hole_tol"] == expected
     assert expected is None and EngineConfig().dsa_hole_tol == 0.25
+
+
+def test_a_hole_rule_that_keeps_every_object_gives_exactly_the_depth_without_the_dynamic_net(
+        tiny_bundle: Path, moving_frames: list) -> None:
+    """No object is a hole at a huge tolerance: the written depth is the depth without the dynamic net, to
+    float rounding (the fusion rescales the pre-composite depth alike: 1e-7 relative); nothing of the
+    dynamic depth leaks through the composite, deblock or temporal fusion."""
+    cfg = dict(iterations=3, deblock=True, temporal=TemporalConfig())
+    kept = _engine(tiny_bundle, dsa_hole_tol=1e9, **cfg)
+    off = _engine(tiny_bundle, use_dynamic=False, **cfg)
+    for frame in moving_frames:
+        a, b = kept.run(frame), off.run(frame)
+        np.testing.assert_allclose(a.depth, b.depth, rtol=1e-5)
+    assert a.objects and all(o.beta is None for o in a.objects)

@@ -611,6 +611,9 @@ def test_a_refused_resume_names_one_number_not_two_matrices() -> None:
     then = {"intrinsics": {"K": [[480.00000000000006, 0.0, 160.0], [0.0, 480.0, 48.0], [0.0, 0.0, 1.0]]}}
     now = {"intrinsics": {"K": [[320.0, 0.0, 160.0], [0.0, 320.0, 48.0], [0.0, 0.0, 1.0]]}}
     assert setting_difference(then, now) == "intrinsics.K.0.0: 480 in the folder, 320 now"
+    # a setting the folder's version did not record, even where its value now is None
+    assert setting_difference({"engine": {"fit": "squash"}}, {"engine": {"fit": "squash", "dsa_hole_tol": None}}) \
+        == "engine.dsa_hole_tol: absent in the folder (a run folder of another version: start a new folder)"
 
 
 def test_the_scale_state_comes_from_the_last_frame_that_has_one() -> None:
