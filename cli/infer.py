@@ -74,7 +74,10 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
     fps = f" ({summary['fps']:.2f} frames/s{p50})" if summary.get("fps") else ""
     skipped = f", {fr['skipped_complete']} already complete" if fr["skipped_complete"] else ""
     status = "" if summary["status"] == "complete" else f" [{summary['status']}]"
-    return (f"wrote {fr['written']} frames{skipped} to {out} in {summary['wall_s']:.1f} s{fps}, "
+    engine = summary.get("engine") or {}
+    net = engine.get("net_size")
+    size = f", net {net[1]}x{net[0]} (--fit {engine.get('fit')})" if net else ""
+    return (f"wrote {fr['written']} frames{skipped} to {out} in {summary['wall_s']:.1f} s{fps}{size}, "
             f"provider {summary['provider'].get('static_net', '?')}{status}")
 
 

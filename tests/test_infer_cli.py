@@ -48,6 +48,7 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     assert res.exit_code == 0, res.stderr
     lines = res.stderr.strip().splitlines()
     assert lines[0].startswith("wrote 6 frames to") and len(lines) == 2
+    assert ", net 192x64 (--fit squash), provider" in lines[0]        # what the net saw, for every fit
     assert lines[1].startswith("intrinsics assumed: square pixels, horizontal field of view 70 degrees")
     gt = np.load(synth_seq / "gt.npz")
     n, h, w = gt["depth"].shape
