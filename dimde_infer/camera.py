@@ -57,7 +57,7 @@ def check(k: object, where: str) -> np.ndarray:
 FOV_LIMITS_DEG = (1.0, 179.0)   # a pinhole camera's field of view across the image, either axis
 
 
-def check_principal_point(k: np.ndarray, hw: tuple[int, int], where: str) -> np.ndarray:
+def check_for_frame(k: np.ndarray, hw: tuple[int, int], where: str) -> np.ndarray:
     """K with its principal point within one image size of the image (height, width) (pixels) and focal
     lengths that give a field of view of FOV_LIMITS_DEG across it, both axes; InputError otherwise (a
     principal point far outside the frame is a typo, and sends back-projected rays to infinity; a focal

@@ -440,7 +440,7 @@ def resolve_intrinsics(engine: DepthEngine, source: FrameSource, opts: InferOpti
     if opts.intrinsics is not None:
         k, where = camera.for_image(opts.intrinsics, (h, w))
         k = camera.check(k, "--intrinsics")
-        return camera.check_principal_point(k, (h, w), "--intrinsics"), where
+        return camera.check_for_frame(k, (h, w), "--intrinsics"), where
     return camera.from_fov(h, w, opts.fov), assumed_intrinsics_text(opts.fov)
 
 
