@@ -62,13 +62,19 @@ def _headline(name: str, metrics: dict[str, Any]) -> str:
 
 
 def _metric_line(name: str, metrics: dict[str, Any], plane: dict[str, int] | None = None) -> str:
-    """The no-scaling figures of a metric run (--camera-height): Abs Rel, the per-frame GT / prediction
-    scale and in how many frames a road plane was found (the others keep the model's own scale)."""
+    """The no-scaling figures of a metric run (--camera-height): Abs Rel, each frame's median of the
+    pixels' GT / prediction and its ratio of medians (the median scale), and in how many frames a road
+    plane was found (the others keep the model's own scale)."""
     r = summarise(metrics, "none")
-    scales = [s for s in metrics["scale_drift"]["frame_scales"] if s == s]
-    med = sorted(scales)[len(scales) // 2] if scales else float("nan")
+    drift = metrics["scale_drift"]
+
+    def listed(values: list[float]) -> str:
+        """Per-frame figures, '-' for a frame without pixels."""
+        return " / ".join("-" if v != v else f"{v:.3f}" for v in values)
+
     return (f"{name} (metric, no scaling): AbsRel {r['abs_rel']:.4f}  RMSE {r['rmse']:.3f}  d1 {r['a1']:.3f}  | "
-            f"median GT/pred scale {med:.3f} (1 = metric)"
+            f"per frame, median GT/pred {listed(drift['frame_median_ratios'])}, median scale "
+            f"{listed(drift['frame_scales'])} (1 = metric)"
             + ("" if plane is None else f"; road plane found in {plane['found']} of {plane['frames']} frames"))
 
 

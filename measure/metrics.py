@@ -125,6 +125,16 @@ def median_scale(pred: np.ndarray, gt: np.ndarray) -> float:
     return float(np.median(gt[ok]) / np.median(pred[ok]))
 
 
+def median_ratio(pred: np.ndarray, gt: np.ndarray) -> float:
+    """Median over valid pixels of gt / pred (1-D arrays, metres; finite, > 0 predictions only): how far a
+    metric prediction's typical pixel is from the ground truth, unlike `median_scale`'s ratio of medians,
+    which the depth distribution's shape moves too."""
+    ok = np.isfinite(pred) & (pred > 0)
+    if not ok.any():
+        return float("nan")
+    return float(np.median(gt[ok] / pred[ok]))
+
+
 def prepare_pred(pred: np.ndarray, scale: float, cfg: MetricsConfig) -> tuple[np.ndarray, int]:
     """Scale a 1-D prediction (metres), set non-finite values to max_depth, clamp to the range: (pred, n non-finite)."""
     out = pred.astype(np.float64) * (scale if math.isfinite(scale) else 1.0)
@@ -230,6 +240,10 @@ class DepthScorer:
         """Per-frame median scales median(gt) / median(pred) (NaN for frames without valid pixels)."""
         return [median_scale(f.pred, f.gt) if f.gt.size else float("nan") for f in self._frames]
 
+    def frame_ratios(self) -> list[float]:
+        """Per-frame median of the pixels' gt / pred, raw predictions (`median_ratio`; NaN without pixels)."""
+        return [median_ratio(f.pred, f.gt) if f.gt.size else float("nan") for f in self._frames]
+
     def global_scales(self) -> dict[int, float]:
         """One scale per sequence id: median of all its GT over median of all its predictions."""
         out = {}
@@ -255,6 +269,8 @@ class DepthScorer:
         finite = np.array([s for s in scales if math.isfinite(s)])
         out["scale_drift"] = {
             "frame_scales": [float(s) for s in scales],
+            # the median of each frame's per-pixel gt / raw prediction (1 = metric; `median_ratio`)
+            "frame_median_ratios": self.frame_ratios(),
             # spread of the per-frame scales (over all sequences: use one scorer per sequence for drift)
         "cv": float(finite.std() / finite.mean()) if finite.size else float("nan"),
             "max_over_min": float(finite.max() / finite.min()) if finite.size else float("nan"),

@@ -147,3 +147,12 @@ def test_global_scale_is_per_sequence() -> None:
     assert split.result()["scalings"]["global"]["all"]["frame_mean"]["abs_rel"] == pytest.approx(0.0, abs=1e-6)
     assert split.result()["scalings"]["global"]["sequence_scales"] == {"0": pytest.approx(0.5), "1": pytest.approx(2.0)}
     assert pooled.result()["scalings"]["global"]["all"]["frame_mean"]["abs_rel"] > 0.1
+
+
+def test_median_ratio_is_the_pixels_median_not_the_ratio_of_medians() -> None:
+    # ratios gt / pred 0.5, 1, 1.5, 2, 0.5: their median is 1, while median(gt) / median(pred) = 3 / 2
+    gt = np.array([[1.0, 2.0, 3.0, 4.0, 5.0]], np.float32)
+    pred = np.array([[2.0, 2.0, 2.0, 2.0, 10.0]], np.float32)
+    res = score_frames([pred], [gt], [None], MetricsConfig(max_depth=80.0))
+    assert res["scale_drift"]["frame_median_ratios"][0] == pytest.approx(1.0, rel=1e-6)
+    assert res["scale_drift"]["frame_scales"][0] == pytest.approx(1.5, rel=1e-6)
