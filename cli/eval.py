@@ -15,7 +15,8 @@ from dimde_cli.common import (COMMAND_SETTINGS, check_output_file, debug_option,
                               parse_size)
 from dimde_infer.atomic import atomic_write_text
 from dimde_infer.bundle import load_bundle
-from dimde_infer.engine import FITS, EngineConfig
+from dimde_infer.engine import EngineConfig
+from dimde_infer.net_size import FITS
 from dimde_infer.ground import GroundConfig
 from dimde_infer.motion import MotionConfig
 from dimde_infer.motion.colour_trim import ColourTrimConfig

@@ -18,7 +18,8 @@ import click
 from tqdm import tqdm
 
 from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for
-from dimde_infer.engine import FITS, FOCAL_MAX_SHARE, MIN_NET_SIDE, DepthEngine, EngineConfig
+from dimde_infer.engine import DepthEngine, EngineConfig
+from dimde_infer.net_size import FITS, FOCAL_MAX_ROWS, FOCAL_MAX_SHARE, MIN_NET_SIDE
 from dimde_infer.ground import GroundConfig
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
@@ -66,8 +67,8 @@ def stop_on_signals(stop: threading.Event) -> Iterator[list[int]]:
             signal.signal(sig, old)
 
 
-def _end_report(summary: dict[str, Any], out: str) -> str:
-    """One-line report of a finished run."""
+def _end_report(summary: dict[str, Any], out: str, dynamic_size: bool = True) -> str:
+    """One-line report of a finished run (the net size and the fit that chose it; a fixed-size bundle's own)."""
     fr = summary["frames"]
     e2e = summary["latency_ms"].get("total", {})
     p50 = f", engine p50 {e2e['p50']:.1f} ms" if e2e else ""
@@ -76,7 +77,8 @@ def _end_report(summary: dict[str, Any], out: str) -> str:
     status = "" if summary["status"] == "complete" else f" [{summary['status']}]"
     engine = summary.get("engine") or {}
     net = engine.get("net_size")
-    size = f", net {net[1]}x{net[0]} (--fit {engine.get('fit')})" if net else ""
+    how = f"--fit {engine.get('fit')}" if dynamic_size else "the bundle's fixed size"
+    size = f", net {net[1]}x{net[0]} ({how})" if net else ""
     return (f"wrote {fr['written']} frames{skipped} to {out} in {summary['wall_s']:.1f} s{fps}{size}, "
             f"provider {summary['provider'].get('static_net', '?')}{status}")
 
@@ -158,11 +160,11 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help=f"Without --intrinsics: the camera's horizontal field of view in degrees (square pixels, "
                           f"principal point at the centre).  [default: {DEFAULT_FOV_DEG:g}]"),
         click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
-                     help="Net input for a frame whose camera differs from the model's: resize to the model's "
-                          "size (squash), keep the aspect at the model's pixel count (aspect), or resize so the "
-                          "camera's focal length in net pixels is the training camera's, square pixels (focal: "
-                          "the net size follows --intrinsics / --fov; better on cropped LiDAR frames, fewer "
-                          "cars masked on the highway clip; README, \"Aspect ratio\")."),
+                     help="Net input for a frame whose camera differs from the model's: resize so the camera's "
+                          "focal length in net pixels is the training camera's, square pixels, at most 4/3 of the "
+                          "training rows (focal: the net size follows --intrinsics / --fov), keep the aspect at "
+                          "the model's pixel count (aspect), or resize to the model's size (squash; README, "
+                          "\"Aspect ratio\")."),
         click.option("--camera-height", type=float, default=None,
                      help="Metres from the road to the camera: fit the road plane in every frame and make the "
                           "depth metric (frames.jsonl / summary.json record the fits)."),
@@ -228,8 +230,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
 
 def _fit_note(summary: dict, dynamic_size: bool = True) -> str | None:
     """One line when the frames went into a net of another shape than the camera's (square-pixel aspect
-    ratios, the intrinsics' fx / fy counted, more than 15% apart): with the default squash, or where another
-    fit could not keep the shape (a fixed-size bundle, or the net's 64-pixel shortest side)."""
+    ratios, the intrinsics' fx / fy counted, more than 15% apart): with --fit squash, or where the fit could
+    not keep the shape (a fixed-size bundle, or the net's 64-pixel shortest side)."""
     src, engine = summary.get("input") or {}, summary.get("engine") or {}
     h, w = src.get("height"), src.get("width")
     net = engine.get("net_size")
@@ -241,26 +243,31 @@ def _fit_note(summary: dict, dynamic_size: bool = True) -> str | None:
     if abs(ratio - 1.0) <= 0.15:
         return None
     stretch = f"a {max(ratio, 1 / ratio):.2f}x stretch"
+    if not dynamic_size:
+        return (f"fit: the {w}x{h} frames are squashed into the bundle's fixed {net[1]}x{net[0]} net ({stretch}); "
+                f"a bundle exported with --dynamic-size keeps square pixels (README, \"Aspect ratio\")")
     if engine.get("fit") == "squash":
-        return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net ({stretch}); --fit aspect "
-                f"or --fit focal keep square pixels (README, \"Aspect ratio\")")
-    why = (f"--fit {engine.get('fit')} needs a bundle exported with --dynamic-size" if not dynamic_size else
-           f"the net's sides are at least {MIN_NET_SIDE} pixels and multiples of 32")
-    return f"fit: the {w}x{h} frames go into a {net[1]}x{net[0]} net ({stretch}: {why})"
+        return (f"fit: the {w}x{h} frames are squashed into the {net[1]}x{net[0]} net ({stretch}); --fit focal "
+                f"(the default) or --fit aspect keep square pixels (README, \"Aspect ratio\")")
+    return (f"fit: the {w}x{h} frames go into a {net[1]}x{net[0]} net ({stretch}: the net's sides are at least "
+            f"{MIN_NET_SIDE} pixels and multiples of 32)")
 
 
-def _focal_note(summary: dict, training_focal: float) -> str | None:
-    """With --fit focal, one line when the net sees the camera at more than 25% from the training camera's
-    focal length (a wide lens past the pixel cap, a long lens at the side floor)."""
+def _focal_note(summary: dict, training_focal: float, training_rows: int, dynamic_size: bool = True) -> str | None:
+    """With --fit focal on a dynamic-size bundle, one line when the net sees the camera at more than 25%
+    from the training camera's focal length (a wide lens past the row or pixel cap, a long lens at the side
+    floor)."""
     src, engine = summary.get("input") or {}, summary.get("engine") or {}
     K, net, h = (summary.get("intrinsics") or {}).get("K"), engine.get("net_size"), src.get("height")
-    if engine.get("fit") != "focal" or not (K and net and h):
+    if engine.get("fit") != "focal" or not (K and net and h and dynamic_size):
         return None
     r = K[1][1] * net[0] / h / training_focal
     if 0.8 <= r <= 1.25:
         return None
-    why = (f"at most {FOCAL_MAX_SHARE:g}x the bundle's pixels" if r < 1 else
-           f"the net's sides at least {MIN_NET_SIDE} pixels")
+    rows = int(FOCAL_MAX_ROWS * training_rows)
+    why = (f"the net's sides at least {MIN_NET_SIDE} pixels" if r > 1 else
+           f"at most {rows} rows, {FOCAL_MAX_ROWS:.3g}x the training images'" if net[0] > rows - 32 else
+           f"at most {FOCAL_MAX_SHARE:g}x the bundle's pixels")
     return f"fit: the net sees this camera at {r:.2f}x the training camera's focal length ({why})"
 
 
@@ -286,13 +293,14 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
               desc="depth", file=sys.stderr) as bar, stop_on_signals(stop) as caught:
         summary = run_video(source, out_dir, engine, opts, on_frame=bar.update, stop=stop)
     if not quiet:
-        click.echo(_end_report(summary, out_dir), err=True)
+        click.echo(_end_report(summary, out_dir, engine.bundle.manifest.dynamic_size), err=True)
         if (summary.get("ground") or {}).get("warning"):
             click.echo(f"road plane: {summary['ground']['warning']}", err=True)
         if not has_k:
             click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
         for note in (_fit_note(summary, engine.bundle.manifest.dynamic_size),
-                     _focal_note(summary, engine.training_focal)):
+                     _focal_note(summary, engine.training_focal, engine.training_rows,
+                                 engine.bundle.manifest.dynamic_size)):
             if note:
                 click.echo(note, err=True)
     if summary["status"] == "interrupted":

@@ -15,7 +15,6 @@ Sessions are created once. This module never imports torch.
 """
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass, field, replace
 from typing import Any, Mapping
@@ -26,6 +25,7 @@ import numpy as np
 from .bundle import Bundle, create_sessions, load_bundle, session_providers
 from .clock import StageClock
 from . import camera
+from .net_size import FITS, FOCAL_MAX_ROWS, fit_net_size
 from .imaging import MOTION_FITS, deblock, motion_size, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects, check_hole_tol, keep_unless_hole
 from .ground import GroundConfig, GroundScale
@@ -94,11 +94,10 @@ class EngineConfig:
     mask_gap: int = 2
     gap_flow: str = "composed"
     # net input size for a source whose camera differs from the bundle's (dynamic-size bundles; `fit_net_size`):
-    # "squash" resizes to the bundle's size whatever the aspect; "aspect" keeps the source's aspect at
-    # about the bundle's pixel count (multiples of 32, pixels stay nearly square); "focal" resizes so the
-    # source's focal length in net pixels is the training camera's (the bundle's normalised fy x its
-    # height), square pixels, whatever the aspect: the scale the net learned its cues at
-    fit: str = "squash"
+    # "squash": the bundle's size whatever the aspect; "aspect": the source's aspect at about the bundle's
+    # pixel count (multiples of 32, nearly square pixels); "focal": the source's focal length in net pixels
+    # the training camera's, square pixels, at most FOCAL_MAX_ROWS x the training rows (README, "Aspect ratio")
+    fit: str = "focal"
     # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles; bench --size)
     net_size: tuple[int, int] | None = None
     # road-plane scale (dimde_infer.ground): metric depth from a camera height, a steady scale without one
@@ -134,57 +133,9 @@ class NetGeometry:
         return self.height // self.stride, self.width // self.stride
 
 
-FITS = ("aspect", "focal", "squash")
-MIN_NET_SIDE = 64
-FOCAL_MAX_SHARE = 2.0    # "focal": at most this many times the bundle's pixels (a wide lens), scaled down beyond
-
-
 def scale_intrinsics(K: np.ndarray, src_hw: tuple[int, int], dst_hw: tuple[int, int]) -> np.ndarray:
     """K 3x3 (pixels of an image src_hw) -> K for the same camera resized to dst_hw (dimde_infer.camera.scale)."""
     return camera.scale(K, src_hw, dst_hw)
-
-
-def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, multiple: int = 32,
-                 K: np.ndarray | None = None, focal: float | None = None) -> tuple[int, int]:
-    """Net input size (h, w) pixels for a source of src_hw: base_hw ("squash"); the source's aspect at
-    about base_hw's pixel count ("aspect"); or the source resized so that its focal lengths (K 3x3, source
-    pixels) become `focal` net pixels, the training camera's, with square pixels ("focal"; at most
-    FOCAL_MAX_SHARE x base_hw's pixels unless the shorter side's floor, MIN_NET_SIDE, needs more; one
-    scale for both sides).
-    Both sides multiples of `multiple`, at least MIN_NET_SIDE."""
-    if fit == "squash":
-        return base_hw
-    if fit not in FITS:
-        raise DimdeError(f"unknown fit {fit!r} (choose from {', '.join(FITS)})")
-
-    def r(v: float) -> int:
-        return max(MIN_NET_SIDE, int(round(v / multiple)) * multiple)
-
-    budget = base_hw[0] * base_hw[1]
-    if fit == "focal":
-        if K is None or focal is None:
-            raise DimdeError("the focal fit needs the source's intrinsics and the training focal length")
-        h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
-        k = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / h) / math.sqrt(w))   # a wide lens: the pixel cap
-        k = max(k, MIN_NET_SIDE / min(h, w))                            # a long lens: the side floor
-        return _square_sides(h * k, w * k, multiple)
-    aspect = src_hw[1] / src_hw[0]
-    h = r(math.sqrt(budget / aspect))
-    return h, r(h * aspect)
-
-
-def _square_sides(h: float, w: float, multiple: int) -> tuple[int, int]:
-    """The multiples of `multiple` (at least MIN_NET_SIDE) nearest an exact size h x w (pixels) that keep
-    its aspect best: each side rounded down or up, scored by the aspect's log error plus the mean scale's."""
-    def around(v: float) -> set[int]:
-        lo = max(MIN_NET_SIDE, int(v // multiple) * multiple)
-        return {lo, max(MIN_NET_SIDE, lo + multiple if lo < v else lo)}
-
-    def cost(hw: tuple[int, int]) -> float:
-        a, b = math.log(hw[0] / h), math.log(hw[1] / w)
-        return abs(b - a) + 0.5 * abs(a + b)
-
-    return min(((H, W) for H in around(h) for W in around(w)), key=lambda hw: (cost(hw), hw))
 
 
 def crop_box(mask: np.ndarray, margin: int, multiple: int = 32) -> tuple[int, int, int, int] | None:
@@ -310,12 +261,16 @@ class DepthEngine:
         return camera.from_fov(height, width, camera.DEFAULT_FOV_DEG)
 
     @property
+    def training_rows(self) -> int:
+        """Rows of the training images (the manifest's training config; else the export height)."""
+        m = self.bundle.manifest
+        return int((m.training.get("config") or {}).get("height") or m.input_size.height)
+
+    @property
     def training_focal(self) -> float:
         """The focal length (pixels of the training images) of the camera the bundle was trained for: its
-        normalised fy x the training height (the manifest's training config; else the export height)."""
-        m = self.bundle.manifest
-        height = (m.training.get("config") or {}).get("height") or m.input_size.height
-        return float(m.intrinsics_norm[1][1]) * float(height)
+        normalised fy x `training_rows`."""
+        return float(self.bundle.manifest.intrinsics_norm[1][1]) * float(self.training_rows)
 
     def geometry_for(self, src_hw: tuple[int, int], K: np.ndarray | None = None) -> NetGeometry:
         """Net geometry for a source of src_hw pixels with intrinsics K (3x3, source pixels; None: the
@@ -328,7 +283,8 @@ class DepthEngine:
             hw = tuple(self.cfg.net_size)
         else:
             K = self.default_intrinsics(*src_hw) if K is None else K
-            hw = fit_net_size(src_hw, base, self.cfg.fit, 32, K, self.training_focal)
+            hw = fit_net_size(src_hw, base, self.cfg.fit, 32, K, self.training_focal,
+                              FOCAL_MAX_ROWS * self.training_rows)
         return NetGeometry(hw[0], hw[1], m.iebins.stride)
 
     # ------------------------------------------------------------------ stages

@@ -381,7 +381,7 @@ def test_eval_aspect_crops_the_real_frames(tiny_bundle: Path, tmp_path: Path) ->
     assert res.exit_code == 2 and res.output.count("\n") == 1 and "pixels a side" in res.output, res.output
     res = _invoke(eval_main, ["--ablation", "--aspect", "16:9"])           # nothing real to crop
     assert res.exit_code == 2 and "--aspect crops the real frames" in res.output, res.output
-    for flag in (["--fit", "focal"], ["--dsa-everywhere"], ["--no-dsa"]):         # outputs already written
+    for flag in (["--fit", "squash"], ["--dsa-everywhere"], ["--no-dsa"]):        # outputs already written
         res = _invoke(eval_main, ["--flicker", "/nonexistent", *flag])
         assert res.exit_code == 2 and res.output.count("\n") == 1 and "sets up the engine" in res.output, res.output
     for args, says in ((["--data", ""], "--data needs a folder"), ([*base, "--json", " "], "--json needs a file name")):

@@ -48,7 +48,7 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     assert res.exit_code == 0, res.stderr
     lines = res.stderr.strip().splitlines()
     assert lines[0].startswith("wrote 6 frames to") and len(lines) == 2
-    assert ", net 192x64 (--fit squash), provider" in lines[0]        # what the net saw, for every fit
+    assert ", net 192x64 (the bundle's fixed size), provider" in lines[0]   # what the net saw, for every fit
     assert lines[1].startswith("intrinsics assumed: square pixels, horizontal field of view 70 degrees")
     gt = np.load(synth_seq / "gt.npz")
     n, h, w = gt["depth"].shape
@@ -89,7 +89,7 @@ def test_end_to_end_on_generator_video(tiny_bundle: Path, synth_seq: Path, tmp_p
     assert s["intrinsics"]["source"].startswith("assumed: square pixels, horizontal field of view 70 degrees")
     K = s["intrinsics"]["K"]
     assert K[0][0] == K[1][1] == pytest.approx(0.5 * w / np.tan(np.radians(35.0)))   # fx = fy
-    assert s["engine"]["fit"] == "squash" and s["engine"]["net_size"][0] % 32 == 0
+    assert s["engine"]["fit"] == "focal" and s["engine"]["net_size"][0] % 32 == 0
     measured = [r["depth_flow_error"] for r in lines if "depth_flow_error" in r]
     df = s["depth_flow"]      # how well the (random) depth explained the flow: measured, never gated
     assert df["frames_measured"] == len(measured) and df["depth_aware_frames"] == 0
@@ -754,18 +754,21 @@ def test_fit_focal_sizes_the_net_by_the_camera_and_keeps_square_pixels(synth_seq
     for fov in (50, 90):
         res = _cli(video, "--out", tmp_path / f"fov{fov}", "--threads", "1", "--fit", "focal", "--fov", str(fov))
         assert res.exit_code == 0, res.stderr
-        assert not [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+        notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+        # 90 degrees: the row cap keeps the net at 128 rows, and the note says the net sees the camera wide
+        assert notes == ([] if fov == 50 else ["fit: the net sees this camera at 0.61x the training camera's "
+                                               "focal length (at most 128 rows, 1.33x the training images')"]), notes
         run = json.loads((tmp_path / f"fov{fov}" / "run.json").read_text())
         assert run["engine"]["fit"] == "focal"
         sizes[fov] = tuple(run["engine"]["net_size"])
         assert len(list((tmp_path / f"fov{fov}" / "depth").glob("*.png"))) == 3
-    # 320x180 at 50 degrees: fy 343 px, 97 x 173 at the training focal; at 90: 209 x 371, capped
-    assert sizes == {50: (96, 160), 90: (192, 320)}
+    # 320x180 at 50 degrees: fy 343 px, 97 x 173 at the training focal; at 90: 209 x 371, capped to 128 rows
+    assert sizes == {50: (96, 160), 90: (128, 224)}
     # a fish-eye-wide view past the pixel cap: the net sees it far under the training focal, and says so
     res = _cli(video, "--out", tmp_path / "fov170", "--threads", "1", "--fit", "focal", "--fov", "170")
     assert res.exit_code == 0, res.stderr
     notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
-    assert len(notes) == 1 and "0.08x the training camera's focal length" in notes[0], notes
+    assert len(notes) == 1 and "0.05x the training camera's focal length (at most 128 rows" in notes[0], notes
 
 
 def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth_seq: Path, tmp_path: Path) -> None:
@@ -778,18 +781,23 @@ def test_a_squashed_wide_video_gets_a_one_line_fit_note(tiny_bundle: Path, synth
     res = _cli(video, "--out", tmp_path / "squash", "--bundle", tiny_bundle, "--threads", "1")
     assert res.exit_code == 0, res.stderr
     notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
-    assert notes == ['fit: the 320x180 frames are squashed into the 192x64 net (a 1.69x stretch); '
-                     '--fit aspect or --fit focal keep square pixels (README, "Aspect ratio")']
+    fixed = ['fit: the 320x180 frames are squashed into the bundle\'s fixed 192x64 net (a 1.69x stretch); a '
+             'bundle exported with --dynamic-size keeps square pixels (README, "Aspect ratio")']
+    assert notes == fixed
     # the tiny bundle has one input size: --fit aspect cannot keep the shape there, and says so
     res = _cli(video, "--out", tmp_path / "aspect", "--bundle", tiny_bundle, "--threads", "1", "--fit", "aspect")
     assert res.exit_code == 0, res.stderr
-    assert [line for line in res.stderr.splitlines() if line.startswith("fit:")] == [
-        "fit: the 320x180 frames go into a 192x64 net (a 1.69x stretch: --fit aspect needs a bundle exported "
-        "with --dynamic-size)"]
+    assert [line for line in res.stderr.splitlines() if line.startswith("fit:")] == fixed
     # the shipped bundle is dynamic-size: the aspect fit keeps the shape, no note
     res = _cli(video, "--out", tmp_path / "aspect-default", "--threads", "1", "--fit", "aspect")
     assert res.exit_code == 0, res.stderr
     assert not [line for line in res.stderr.splitlines() if line.startswith("fit:")]
+    # the squash on the shipped bundle: the stretch named, the square-pixel fits offered
+    res = _cli(video, "--out", tmp_path / "squash-default", "--threads", "1", "--fit", "squash")
+    assert res.exit_code == 0, res.stderr
+    assert [line for line in res.stderr.splitlines() if line.startswith("fit:")] == [
+        'fit: the 320x180 frames are squashed into the 320x96 net (a 1.88x stretch); --fit focal (the default) or '
+        '--fit aspect keep square pixels (README, "Aspect ratio")']
 
 
 def test_the_fit_note_names_the_side_floor_on_a_dynamic_bundle(tmp_path: Path) -> None:

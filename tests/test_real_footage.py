@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dimde_infer import camera
-from dimde_infer.engine import fit_net_size
+from dimde_infer.net_size import fit_net_size
 from dimde_infer.errors import InputError
 from dimde_measure.evaluate import ground_plane_prior
 from dimde_measure.flicker import flicker
@@ -71,9 +71,16 @@ def test_fit_net_size_focal_puts_the_training_focal_length_on_the_net() -> None:
     anamorphic = camera.from_params(1000.0, 500.0, 640.0, 360.0)
     assert fit_net_size((720, 1280), (96, 320), "focal", 32, anamorphic, 185.7) == (256, 224)
     # a fish-eye-wide lens would need far more pixels than the bundle's: capped near FOCAL_MAX_SHARE x
-    from dimde_infer.engine import FOCAL_MAX_SHARE
+    from dimde_infer.net_size import FOCAL_MAX_SHARE
     fisheye = fit_net_size((720, 1280), (96, 320), "focal", 32, camera.from_fov(720, 1280, 150.0), 185.7)
     assert fisheye[0] * fisheye[1] <= FOCAL_MAX_SHARE * 96 * 320 and sides_ok(fisheye, 16 / 9, 0.1)
+    # the row cap: a taller net than 4/3 of the training rows gets its near road wrong, so both sides
+    # shrink alike until the rows fit (16:9 at 70 degrees: 146 x 260 -> 128 x 224; 4:3 at 60 degrees)
+    assert fit_net_size((720, 1280), (96, 320), "focal", 32, wide, 185.7, 128.0) == (128, 224)
+    four_three = fit_net_size((480, 640), (96, 320), "focal", 32, camera.from_fov(480, 640, 60.0), 185.7, 128.0)
+    assert four_three[0] == 128 and sides_ok(four_three, 4 / 3, 0.15)
+    # a camera the training rows already hold is not touched by the cap
+    assert fit_net_size((375, 1242), (96, 320), "focal", 32, kitti, 185.7, 128.0) == (96, 320)
     with pytest.raises(Exception, match="intrinsics"):
         fit_net_size((720, 1280), (96, 320), "focal")
 
@@ -84,7 +91,7 @@ def test_the_engine_prepares_the_focal_fits_net_size_from_the_frames_camera() ->
     from dimde_infer.engine import DepthEngine, EngineConfig
     eng = DepthEngine(None, dc_replace(EngineConfig(), fit="focal"))
     frame = np.full((180, 320, 3), 128, np.uint8)
-    for fov, hw in ((50.0, (96, 160)), (90.0, (192, 320))):
+    for fov, hw in ((50.0, (96, 160)), (90.0, (128, 224))):   # 90 degrees: the row cap (4/3 x 96)
         eng.reset()
         assert eng.prepare(frame, K=camera.from_fov(180, 320, fov)).x.shape[2:] == hw
 
@@ -93,6 +100,18 @@ def test_the_training_focal_is_the_training_cameras() -> None:
     """The default bundle's training focal: KITTI's fy / H (about 1.93) x the 96-row training images."""
     from dimde_infer.engine import DepthEngine
     assert DepthEngine(None).training_focal == pytest.approx(185.7, abs=0.5)
+    assert DepthEngine(None).training_rows == 96
+
+
+def test_the_default_fit_is_the_capped_focal_fit() -> None:
+    """Without --fit a 16:9 clip at the assumed 70 degrees goes into a 224 x 128 net (square pixels, the
+    training focal length capped at 4/3 of the training rows), not the squash's 320 x 96."""
+    from dimde_infer.engine import DepthEngine, EngineConfig
+    assert EngineConfig().fit == "focal"
+    assert DepthEngine(None).geometry_for((720, 1280)).height == 128
+    assert DepthEngine(None).geometry_for((720, 1280)).width == 224
+    kitti = DepthEngine(None).geometry_for((375, 1242), camera.from_params(721.5, 721.5, 609.6, 172.9))
+    assert (kitti.height, kitti.width) == (96, 320)       # the training camera: the squash's size exactly
 
 
 def _road_depth(h: int, w: int, K: np.ndarray, height: float) -> np.ndarray:
