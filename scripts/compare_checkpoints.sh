@@ -9,7 +9,10 @@
 # runtime's default fit), what a 16:9 camera sees of those scenes. The "cars" column: labelled cars of the
 # real clips (Udacity, KITTI raw drive, YOLOP; the boxes in tests/data) that stand out in the depth the
 # runtime writes (`dimde-eval --boxes`: the upper body within at most 1.25x its foot's depth and 1.25x
-# nearer than what is above the box), out of those with a profile.
+# nearer than what is above the box), out of those with a profile. The "cameras" column: generator tune
+# streets of the varied layout seen by four cameras (scripts/render_camera_tune.sh, seeds 12200-12202),
+# the runtime's default fit, the mean over the twelve sequences (the training camera's shape / the 16:9
+# and 4:3 cameras).
 #
 #   scripts/compare_checkpoints.sh CKPT [CKPT...]      (PARITY_TOL: dimde-export --parity-tol, default 1e-4)
 set -euo pipefail
@@ -21,7 +24,8 @@ absrel() {  # absrel JSON FORMAT: the model's all-pixel frame-mean Abs Rel (not 
   python -c "import json,sys; m=json.load(open(sys.argv[1]))['results'][sys.argv[2]]['metrics']; print(f\"{m['scalings']['median']['all']['frame_mean']['abs_rel']:.3f}\")" "$1" "$2"
 }
 "$(dirname "$0")/render_bent_tune.sh" "$TMP/bent"
-printf "| checkpoint | step | generator tune Abs Rel | bent | KITTI | DGP | 16:9 (KITTI / DGP) | stereo | cars |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|\n"
+"$(dirname "$0")/render_camera_tune.sh" "$TMP/cams"
+printf "| checkpoint | step | generator tune Abs Rel | bent | cameras | KITTI | DGP | 16:9 (KITTI / DGP) | stereo | cars |\n|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|\n"
 for ck in "$@"; do
   b="$TMP/bundle"; rm -rf "$b"
   dimde-export "$ck" --out "$b" --height 96 --width 320 --dynamic-size --force --parity-tol "${PARITY_TOL:-1e-4}" >/dev/null
@@ -34,6 +38,16 @@ for ck in "$@"; do
     bent+=("$(absrel "$TMP/bent.json" synthetic)")
   done
   bt="$(python -c "import sys; v=[float(x) for x in sys.argv[1:]]; print(f'{sum(v)/len(v):.3f}')" "${bent[@]}")"
+  cams=()
+  for seq in "$TMP"/cams/*; do
+    dimde-eval --bundle "$b" --data "$seq" --no-progress --json "$TMP/cam.json" >/dev/null
+    cams+=("$(basename "$seq"):$(absrel "$TMP/cam.json" synthetic)")
+  done
+  cm="$(python -c "
+import sys
+v = [(a.startswith('640x192_'), float(x)) for a, x in (s.rsplit(':', 1) for s in sys.argv[1:])]
+mean = lambda xs: sum(xs) / len(xs)
+print(f'{mean([x for _, x in v]):.3f} ({mean([x for own, x in v if own]):.3f} / {mean([x for own, x in v if not own]):.3f})')" "${cams[@]}")"
   k=-; d=-; s=-
   if [ -d "$SHARED/kitti_object" ]; then
     dimde-eval --bundle "$b" --data "$SHARED/kitti_object" --format kitti --no-progress --json "$TMP/k.json" >/dev/null
@@ -71,5 +85,5 @@ for ck in "$@"; do
   done
   c=-
   [ "${cars[1]}" -gt 0 ] && c="${cars[0]} / ${cars[1]}"
-  printf "| %s | %s | %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$k" "$d" "${wide[0]} / ${wide[1]}" "$s" "$c"
+  printf "| %s | %s | %s | %s | %s | %s | %s | %s | %s | %s |\n" "$ck" "$step" "$g" "$bt" "$cm" "$k" "$d" "${wide[0]} / ${wide[1]}" "$s" "$c"
 done

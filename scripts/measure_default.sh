@@ -2,8 +2,9 @@
 # Export the default model from a checkpoint into the package, then measure it. Every figure in the
 # README comes from here (outputs in FIG_DIR):
 #   accuracy  dimde-eval on held-out generator seeds (ablation, scenario tables with mask precision /
-#             recall), on bent and graded generator streets, and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
-#             prior (and centre-cropped to 16:9, 4:3, 2:1 and 5:2, every fit: real_*_16x9.txt ...; the focal fit: real_*_focal.txt);
+#             recall), on bent and graded generator streets, on varied streets seen by other cameras (every fit:
+#             cameras.txt), and on the real LiDAR frames of ../shared/data (KITTI, DGP) beside the ground-plane
+#             prior (and centre-cropped to 16:9, 4:3, 2:1 and 5:2, every fit: real_*_16x9.txt ...; the squash: real_*_squash.txt);
 #             metric depth from --camera-height 1.65 on the KITTI frames;
 #   flicker   road flicker of real clips with and without the temporal fusion and the road-plane scale;
 #   speed     dimde-bench at the net sizes and on a 1280x720 clip with --save color,video;
@@ -62,6 +63,27 @@ dimde-eval "${EVAL[@]}" --scenarios --dsa-everywhere --json "$FIG/scenarios_dsa_
 dimde-eval "${EVAL[@]}" --scenarios --no-dynamic --json "$FIG/scenarios_no_dynamic.json" | tee "$FIG/scenarios_no_dynamic.md"
 dimde-eval "${EVAL[@]}" --scenarios --json "$FIG/scenarios.json" | tee "$FIG/scenarios.md"
 
+# other cameras: varied-layout streets at the training camera's shape, 16:9 (70 and 90 degrees) and 4:3
+# (60 degrees), held-out seeds 30001-30003, each fit (docs/figures/cameras.txt; the mean per camera last)
+: > "$FIG/cameras.txt"
+"$(dirname "$0")/render_camera_tune.sh" "$TMP/cams" 30001
+for seq in "$TMP"/cams/*; do
+  for fit in squash aspect focal; do
+    echo "$(basename "$seq") --fit $fit: $(dimde-eval --bundle "$BUNDLE" --data "$seq" --fit "$fit" --no-progress | head -1)" \
+      | tee -a "$FIG/cameras.txt"
+  done
+done
+python - "$FIG/cameras.txt" <<'PY' | tee -a "$FIG/cameras.txt"
+import re, sys
+rows = {}
+for line in open(sys.argv[1]):
+    m = re.match(r"(\S+)_\d+ --fit (\w+): synthetic: AbsRel ([0-9.]+)", line)
+    if m:
+        rows.setdefault((m.group(1), m.group(2)), []).append(float(m.group(3)))
+for (cam, fit), v in sorted(rows.items()):
+    print(f"mean {cam} --fit {fit}: Abs Rel {sum(v) / len(v):.3f} over {len(v)} sequences")
+PY
+
 # bent and graded generator streets (the tune seeds scripts/compare_checkpoints.sh scores, never trained on)
 : > "$FIG/bent.txt"
 "$(dirname "$0")/render_bent_tune.sh" "$TMP/bent"
@@ -79,8 +101,8 @@ for fmt in kitti:kitti_object dgp:tri_dgp stereo:real_video/kitti_odom_06_pyslam
       --json "$FIG/real_${f}_metric.json" | tee "$FIG/real_${f}_metric.txt"
     dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit aspect --no-progress \
       | tee "$FIG/real_${f}_aspect.txt"
-    dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit focal --no-progress \
-      | tee "$FIG/real_${f}_focal.txt"
+    dimde-eval --bundle "$BUNDLE" --data "$SHARED/$d" --format "$f" --fit squash --no-progress \
+      | tee "$FIG/real_${f}_squash.txt"
     if [ "$f" != stereo ]; then   # what other camera shapes see of the scene: centre crops, every fit
       for a in 16:9 4:3 2:1 5:2; do
         for fit in squash aspect focal; do
@@ -111,7 +133,7 @@ if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-no-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
   for v in "--no-persist" "--no-road-bound" "--no-contact" "--grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim" \
-           "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist" "--fit aspect" "--fit focal"; do
+           "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist" "--fit aspect" "--fit squash"; do
     name="ud$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
     # shellcheck disable=SC2086  # the variant's flags, split on purpose
@@ -119,7 +141,7 @@ if [ -e "$UDACITY" ]; then
     dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/$name" | tee -a "$FIG/udacity_boxes.txt"
   done
   echo "solidWhiteRight --fit aspect: $(dimde-eval --flicker "$TMP/ud-fitaspect")" | tee -a "$FIG/flicker.txt"
-  echo "solidWhiteRight --fit focal: $(dimde-eval --flicker "$TMP/ud-fitfocal")" | tee -a "$FIG/flicker.txt"
+  echo "solidWhiteRight --fit squash: $(dimde-eval --flicker "$TMP/ud-fitsquash")" | tee -a "$FIG/flicker.txt"
   rm -rf "$TMP/ud-motion-fit-squash"
   dimde-infer "$UDACITY" --out "$TMP/ud-motion-fit-squash" --motion-fit squash --save mask --threads 1 --quiet
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/ud-motion-fit-squash" \

@@ -60,10 +60,10 @@ python -c "import json; s=json.load(open('$TMP/out720g1/summary.json')); l=s['la
 rm -rf "$TMP/out720md"
 dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720md" --save color,video --motion-depth --quiet
 python -c "import json; s=json.load(open('$TMP/out720md/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --motion-depth:', s['fps'], 'frames/s;', 'mask p50', l['mask']['p50'], 'ms; upsample p50', l['upsample']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
-# the same with the focal fit (the net size from the camera: 256x160 for this clip's assumed 70 degrees)
-rm -rf "$TMP/out720focal"
-dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720focal" --save color,video --fit focal --quiet
-python -c "import json; s=json.load(open('$TMP/out720focal/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --fit focal:', s['fps'], 'frames/s; net', s['engine']['net_size'], '; static p50', l['static']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
+# the same with the squash (the default fit before the capped focal fit: the bundle's 320x96 whatever the camera)
+rm -rf "$TMP/out720squash"
+dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720squash" --save color,video --fit squash --quiet
+python -c "import json; s=json.load(open('$TMP/out720squash/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --fit squash:', s['fps'], 'frames/s; net', s['engine']['net_size'], '; static p50', l['static']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
 # 1920x1080 (the issue names it beside 720p; no target there)
 upscale "$TMP/clip1080.mp4" 1920 1080
 rm -rf "$TMP/out1080"
