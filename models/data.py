@@ -516,11 +516,14 @@ class TripletDataset(Dataset):
         return {**self.__dict__, "_flow": None}
 
     def reference_k(self) -> np.ndarray:
-        """K (pixels of the training size, float64 [3, 3]) of the first clip, else the generator's nominal
-        camera (a streamed item's camera is random)."""
-        if self.clips:
-            return self.clips[0].k
-        return nominal_k((self.cfg.height, self.cfg.width))
+        """K (pixels of the training size, float64 [3, 3]) of the camera the run trains for, which the
+        runtime's focal fit shows every camera at: the element-wise median of the clips' K with, when the run
+        streams or has no clip, the generator's nominal camera (the centre of its random cameras). Not the
+        first clip's: a run listing a random-camera sequence first recorded that camera."""
+        ks = [c.k for c in self.clips]
+        if self.cfg.stream.slots > 0 or not ks:
+            ks.append(nominal_k((self.cfg.height, self.cfg.width)))
+        return np.median(np.stack(ks), axis=0)
 
     def _clip_at(self, index: int, step: int) -> tuple[Clip, int]:
         """The clip of an item and its target frame: a clip's frame t, or the triplet the stream renders for

@@ -253,6 +253,12 @@ def test_weight_average_of_snapshots(tiny_gt: Path, tmp_path: Path) -> None:
     assert back["averaged_steps"] == [1, 3] and "optimizer" not in back
     with pytest.raises(DimdeError, match="at least two"):
         average([b])
+    # checkpoints recording different training cameras do not average into one that records either
+    other = read_checkpoint(b)
+    other["intrinsics_norm"] = [[2 * v for v in row] for row in other["intrinsics_norm"][:2]] + [[0.0, 0.0, 1.0]]
+    torch.save(other, tmp_path / "other.pt")
+    with pytest.raises(DimdeError, match="different cameras"):
+        average([tmp_path / "s1.pt", tmp_path / "other.pt"])
 
 
 def test_a_time_budget_stops_training_with_a_checkpoint(tiny_gt: Path, tmp_path: Path) -> None:

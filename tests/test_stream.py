@@ -101,7 +101,8 @@ def test_stream_slots_are_ground_truth_items_the_plan_draws(tmp_path: Path) -> N
     plan = BatchPlan(len(ds), 4, 0, 0, 3, ds.gt_items, prior_steps=0, real_fraction=0.5)
     for keys in plan:
         assert sum(k[0] >= 4 for k in keys) == 2                     # half of each batch streamed
-    assert ds.reference_k() is clip.k
+    # the camera the run trains for: the median of the clip's and the stream's nominal camera (their mean here)
+    np.testing.assert_allclose(ds.reference_k(), 0.5 * (clip.k + nominal_k((H, W))))
     np.testing.assert_allclose(_dataset([]).reference_k(), nominal_k((H, W)))   # not a random item's camera
     assert nominal_k((H, W))[0, 0] == pytest.approx(0.58 * W)
     # a batch never holds one slot twice (it would be an identical copy), whichever way it is drawn
@@ -212,3 +213,21 @@ def test_train_bench_nproc_shares_each_batch_between_ranks(tmp_path: Path) -> No
     assert runs[2]["samples_per_s"] == pytest.approx(2 / (runs[2]["step_ms"] / 1e3), rel=1e-6)
     res = CliRunner().invoke(bench_main, ["--train", "--batch", "3", "--nproc", "2"])
     assert res.exit_code == 2 and "divide the batch size" in res.output
+
+
+def test_the_reference_camera_is_the_clips_median_not_the_first_clips(tmp_path: Path) -> None:
+    """A run's recorded camera (the runtime's focal fit shows every camera at it) does not depend on the
+    order of --data: a random-camera sequence listed first had set it to its own narrow lens."""
+    import dataclasses
+    video = tmp_path / "clip"
+    write_sequence(generate(training_config(20003, 3, SynthConfig(height=H, width=W, frames=6))), video)
+    base = open_clips(video, (H, W))[0]
+    clips = []
+    for f in (3.0, 1.0, 1.2):                       # focal lengths as multiples of the clip's
+        k = base.k.copy()
+        k[0, 0] *= f
+        k[1, 1] *= f
+        clips.append(dataclasses.replace(base, k=k))
+    for order in (clips, clips[::-1], clips[1:] + clips[:1]):
+        ref = _dataset(order, StreamConfig(slots=0)).reference_k()
+        assert ref[0, 0] == pytest.approx(1.2 * base.k[0, 0]) and ref[1, 1] == pytest.approx(1.2 * base.k[1, 1])
