@@ -1,10 +1,12 @@
 """Net input size for a camera unlike the training camera (`EngineConfig.fit`): squash it into the bundle's
 size, keep its aspect at the bundle's pixel count, or show the net the training camera's focal length.
 
-The net learned its depth cues from one camera: KITTI's, 96 rows at a focal length of 185.7 net pixels.
-The focal fit resizes a frame so its focal length in net pixels is that one (Metric3D's canonical camera
-does the same for metric depth), with square pixels, and caps the rows at 4/3 of the training rows: on
-taller inputs the near road at the image bottom, which the training images never showed, goes wrong.
+The net learned its depth cues from 320x96 images, KITTI's shape, at horizontal fields of view of 40-95
+degrees around KITTI's focal length (185.7 net pixels). A camera of that shape gets that size. Another
+shape gets the focal fit: the frame resized so its focal length in net pixels is the training camera's
+(Metric3D's canonical camera does the same for metric depth), square pixels, the rows capped at 4/3 of
+the training rows: on taller inputs the near road at the image bottom, which the training images never
+showed, goes wrong.
 """
 from __future__ import annotations
 
@@ -20,6 +22,10 @@ FOCAL_MAX_SHARE = 2.0    # "focal": at most this many times the bundle's pixels 
 # ... and at most this many times the training images' rows: the net's near road fails on taller inputs
 # (generator tune streets, 16:9 at 90 degrees: Abs Rel 0.47 at 192 rows, 0.13 at 128; 4:3 at 60: 0.20 / 0.15)
 FOCAL_MAX_ROWS = 4.0 / 3.0
+# ... and a camera whose view has the bundle's shape within this ratio gets the bundle's size: the net trained
+# at that size over horizontal fields of view of 40-95 degrees (bent tune streets, random cameras at the
+# training shape: Abs Rel 0.092 at the bundle's size, 0.125 at the focal fit's)
+SAME_SHAPE = 1.15
 
 
 def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, multiple: int = 32,
@@ -29,7 +35,7 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
     about base_hw's pixel count ("aspect"); or the source resized so that its focal lengths (K 3x3, source
     pixels) become `focal` net pixels, the training camera's, with square pixels ("focal"; at most
     FOCAL_MAX_SHARE x base_hw's pixels and max_rows rows unless the shorter side's floor, MIN_NET_SIDE,
-    needs more; one scale for both sides).
+    needs more; one scale for both sides; base_hw itself for a view of base_hw's shape within SAME_SHAPE).
     Both sides multiples of `multiple`, at least MIN_NET_SIDE."""
     if fit == "squash":
         return base_hw
@@ -44,6 +50,8 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
         if K is None or focal is None:
             raise DimdeError("the focal fit needs the source's intrinsics and the training focal length")
         h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
+        if abs(math.log((w / h) / (base_hw[1] / base_hw[0]))) <= math.log(SAME_SHAPE):
+            return base_hw                                              # the training camera's shape
         k = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / h) / math.sqrt(w))   # a wide lens: the pixel cap
         k = k if max_rows is None else min(k, max_rows / h)                # ... and the row cap
         k = max(k, MIN_NET_SIDE / min(h, w))                            # a long lens: the side floor

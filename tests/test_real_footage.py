@@ -79,6 +79,13 @@ def test_fit_net_size_focal_puts_the_training_focal_length_on_the_net() -> None:
     assert fit_net_size((720, 1280), (96, 320), "focal", 32, wide, 185.7, 128.0) == (128, 224)
     four_three = fit_net_size((480, 640), (96, 320), "focal", 32, camera.from_fov(480, 640, 60.0), 185.7, 128.0)
     assert four_three[0] == 128 and sides_ok(four_three, 4 / 3, 0.15)
+    # a camera of the training shape gets the bundle's size whatever its lens (the net trained there over
+    # 40-95 degrees): not a 64-row net for a long lens nor a capped one for a wide lens
+    for fov in (40.0, 95.0):
+        assert fit_net_size((375, 1242), (96, 320), "focal", 32, camera.from_fov(375, 1242, fov), 185.7, 128.0) \
+            == (96, 320)
+    assert fit_net_size((200, 640), (96, 320), "focal", 32, camera.from_fov(200, 640, 50.0), 185.7, 128.0) \
+        == (96, 320)                                                   # 3.2:1, within 15% of 3.33:1
     # a camera the training rows already hold is not touched by the cap
     assert fit_net_size((375, 1242), (96, 320), "focal", 32, kitti, 185.7, 128.0) == (96, 320)
     with pytest.raises(Exception, match="intrinsics"):
