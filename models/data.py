@@ -251,7 +251,7 @@ class AugmentConfig:
     crop_prob: float = 0.5
     max_rescale: float = 1.15     # zoom in by up to this factor, then crop back to the training size
     # widen by a log-uniform factor in [1, max_stretch] (pixels become non-square, fx / fy = factor), then
-    # crop back: the squash the runtime's default fit gives a taller source (16:9 into a 10:3 net: 1.9,
+    # crop back: the squash the runtime's `--fit squash` gives a taller source (16:9 into a 10:3 net: 1.9,
     # 4:3: 2.5), which square-pixel training frames never show
     stretch_prob: float = 0.0
     max_stretch: float = 2.5
@@ -312,14 +312,14 @@ class AspectConfig:
     training size. Real clips are then cropped to that aspect about their centre and generator items
     rendered at it (the template's horizontal field of view), for a net that is to run on taller cameras
     at their own aspect (the runtime's `--fit aspect`). With `squash` those items are then resized to the
-    training size (sizes at least that, any multiple): the runtime's default fit of such a camera. Rounds
+    training size (sizes at least that, any multiple): the runtime's `--fit squash` of such a camera. Rounds
     trained either way (runs V, AA, AB, docs/figures/snapshots.md) scored worse on the real frames; the
     shipped recipe leaves it off."""
 
     sizes: tuple[tuple[int, int], ...] = ()
     share: float = 0.0
     # serve those steps' items squashed to the training size instead (square pixels at the size's aspect,
-    # then resized to the net's shape, K's fx and fy apart): the view the runtime's default `--fit squash`
+    # then resized to the net's shape, K's fx and fy apart): the view the runtime's `--fit squash`
     # gives the net of a 16:9 or 4:3 camera; the sizes need not be multiples of 32 then
     squash: bool = False
 
