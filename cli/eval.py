@@ -70,11 +70,14 @@ def _metric_line(name: str, metrics: dict[str, Any], plane: dict[str, int] | Non
     drift = metrics["scale_drift"]
 
     def listed(values: list[float]) -> str:
-        """Per-frame figures, '-' for a frame without pixels."""
-        return " / ".join("-" if v != v else f"{v:.3f}" for v in values)
+        """Per-frame figures in brackets ('-' for a frame without pixels); past 10 frames their median and range."""
+        ok = sorted(v for v in values if v == v)
+        if len(values) > 10 and ok:
+            return f"median {ok[len(ok) // 2]:.3f} over {len(values)} frames, {ok[0]:.3f}-{ok[-1]:.3f}"
+        return "[" + ", ".join("-" if v != v else f"{v:.3f}" for v in values) + "]"
 
     return (f"{name} (metric, no scaling): AbsRel {r['abs_rel']:.4f}  RMSE {r['rmse']:.3f}  d1 {r['a1']:.3f}  | "
-            f"per frame, median GT/pred {listed(drift['frame_median_ratios'])}, median scale "
+            f"per frame: median(GT/pred) {listed(drift['frame_median_ratios'])}; median(GT)/median(pred) "
             f"{listed(drift['frame_scales'])} (1 = metric)"
             + ("" if plane is None else f"; road plane found in {plane['found']} of {plane['frames']} frames"))
 

@@ -15,11 +15,12 @@ from contextlib import contextmanager
 from typing import Any, Callable, Iterator
 
 import click
+import numpy as np
 from tqdm import tqdm
 
 from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for
 from dimde_infer.engine import DepthEngine, EngineConfig
-from dimde_infer.net_size import FITS, FOCAL_MAX_ROWS, FOCAL_MAX_SHARE, MIN_NET_SIDE
+from dimde_infer.net_size import FITS, FOCAL_MAX_ROWS, FOCAL_MAX_SHARE, MIN_NET_SIDE, focal_limit
 from dimde_infer.ground import GroundConfig
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
@@ -162,7 +163,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
         click.option("--fit", type=click.Choice(FITS), default=EngineConfig().fit, show_default=True,
                      help="Net input for a frame whose camera differs from the model's: resize so the camera's "
                           "focal length in net pixels is the training camera's, square pixels, at most 4/3 of the "
-                          "training rows (focal: the net size follows --intrinsics / --fov), keep the aspect at "
+                          "training rows, a camera of the model's shape at the model's size (focal: the net size "
+                          "follows --intrinsics / --fov), keep the aspect at "
                           "the model's pixel count (aspect), or resize to the model's size (squash; README, "
                           "\"Aspect ratio\")."),
         click.option("--camera-height", type=float, default=None,
@@ -253,21 +255,25 @@ def _fit_note(summary: dict, dynamic_size: bool = True) -> str | None:
             f"{MIN_NET_SIDE} pixels and multiples of 32)")
 
 
-def _focal_note(summary: dict, training_focal: float, training_rows: int, dynamic_size: bool = True) -> str | None:
-    """With --fit focal on a dynamic-size bundle, one line when the net sees the camera at more than 25%
-    from the training camera's focal length (a wide lens past the row or pixel cap, a long lens at the side
-    floor)."""
-    src, engine = summary.get("input") or {}, summary.get("engine") or {}
-    K, net, h = (summary.get("intrinsics") or {}).get("K"), engine.get("net_size"), src.get("height")
-    if engine.get("fit") != "focal" or not (K and net and h and dynamic_size):
+def _focal_note(summary: dict, engine: DepthEngine) -> str | None:
+    """With --fit focal on a dynamic-size bundle, one line when the net sees the camera at under half or
+    over 1.25x the training camera's focal length, naming the rule that set the size (`net_size.focal_limit`:
+    a fish-eye past the row or pixel cap, a long lens at the side floor); nothing for a camera of the
+    bundle's shape, which keeps the bundle's size whatever its lens, nor for the row cap's usual 0.6-0.9x."""
+    src, cfg = summary.get("input") or {}, summary.get("engine") or {}
+    K, net, h, w = (summary.get("intrinsics") or {}).get("K"), cfg.get("net_size"), src.get("height"), src.get("width")
+    m = engine.bundle.manifest
+    if cfg.get("fit") != "focal" or not (K and net and h and w and m.dynamic_size):
         return None
-    r = K[1][1] * net[0] / h / training_focal
-    if 0.8 <= r <= 1.25:
+    rows = FOCAL_MAX_ROWS * engine.training_rows
+    reason = focal_limit((h, w), (m.input_size.height, m.input_size.width), np.asarray(K, np.float64),
+                         engine.training_focal, rows)
+    r = K[1][1] * net[0] / h / engine.training_focal
+    if reason in (None, "same shape") or 0.5 <= r <= 1.25:
         return None
-    rows = int(FOCAL_MAX_ROWS * training_rows)
-    why = (f"the net's sides at least {MIN_NET_SIDE} pixels" if r > 1 else
-           f"at most {rows} rows, {FOCAL_MAX_ROWS:.3g}x the training images'" if net[0] > rows - 32 else
-           f"at most {FOCAL_MAX_SHARE:g}x the bundle's pixels")
+    why = {"side floor": f"the net's sides at least {MIN_NET_SIDE} pixels",
+           "row cap": f"at most {rows:.0f} rows, {FOCAL_MAX_ROWS:.3g}x the training images'",
+           "pixel cap": f"at most {FOCAL_MAX_SHARE:g}x the bundle's pixels"}[reason]
     return f"fit: the net sees this camera at {r:.2f}x the training camera's focal length ({why})"
 
 
@@ -299,8 +305,7 @@ def main(input_path: str, out_dir: str, debug: bool, **kw: Any) -> None:
         if not has_k:
             click.echo(f"intrinsics {assumed_intrinsics_text(opts.fov)}", err=True)
         for note in (_fit_note(summary, engine.bundle.manifest.dynamic_size),
-                     _focal_note(summary, engine.training_focal, engine.training_rows,
-                                 engine.bundle.manifest.dynamic_size)):
+                     _focal_note(summary, engine)):
             if note:
                 click.echo(note, err=True)
     if summary["status"] == "interrupted":

@@ -96,7 +96,8 @@ class EngineConfig:
     # net input size for a source whose camera differs from the bundle's (dynamic-size bundles; `fit_net_size`):
     # "squash": the bundle's size whatever the aspect; "aspect": the source's aspect at about the bundle's
     # pixel count (multiples of 32, nearly square pixels); "focal": the source's focal length in net pixels
-    # the training camera's, square pixels, at most FOCAL_MAX_ROWS x the training rows (README, "Aspect ratio")
+    # the training camera's, square pixels, at most FOCAL_MAX_ROWS x the training rows, and a camera of the
+    # bundle's shape at the bundle's size whatever its lens (`net_size`; README, "Aspect ratio")
     fit: str = "focal"
     # a fixed net input size (H, W pixels, multiples of 32) instead of `fit` (dynamic-size bundles; bench --size)
     net_size: tuple[int, int] | None = None

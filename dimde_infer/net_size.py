@@ -28,6 +28,23 @@ FOCAL_MAX_ROWS = 4.0 / 3.0
 SAME_SHAPE = 1.15
 
 
+def focal_limit(src_hw: tuple[int, int], base_hw: tuple[int, int], K: np.ndarray, focal: float,
+                max_rows: float | None = None) -> str | None:
+    """Which rule of the focal fit (`fit_net_size`) set the scale for a source of src_hw pixels with K 3x3:
+    "same shape", "row cap", "pixel cap", "side floor", or None where the training focal length held."""
+    h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
+    if abs(math.log((w / h) / (base_hw[1] / base_hw[0]))) <= math.log(SAME_SHAPE):
+        return "same shape"
+    pixel = math.sqrt(FOCAL_MAX_SHARE * base_hw[0] * base_hw[1] / (h * w))
+    row = math.inf if max_rows is None else max_rows / h
+    k = min(1.0, pixel, row)
+    if k < MIN_NET_SIDE / min(h, w):
+        return "side floor"
+    if k < 1.0:
+        return "row cap" if row <= pixel else "pixel cap"
+    return None
+
+
 def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, multiple: int = 32,
                  K: np.ndarray | None = None, focal: float | None = None,
                  max_rows: float | None = None) -> tuple[int, int]:
@@ -36,7 +53,8 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
     pixels) become `focal` net pixels, the training camera's, with square pixels ("focal"; at most
     FOCAL_MAX_SHARE x base_hw's pixels and max_rows rows unless the shorter side's floor, MIN_NET_SIDE,
     needs more; one scale for both sides; base_hw itself for a view of base_hw's shape within SAME_SHAPE).
-    Both sides multiples of `multiple`, at least MIN_NET_SIDE."""
+    Both sides multiples of `multiple`, at least MIN_NET_SIDE; the caps hold before that rounding, which
+    may pass them by part of a multiple (`focal_limit` says which rule set the scale)."""
     if fit == "squash":
         return base_hw
     if fit not in FITS:

@@ -90,11 +90,12 @@ def average(paths: list[str | Path]) -> dict[str, Any]:
     ckpts = [_widen(read_checkpoint(p)) for p in paths]
     if any(c.get("config") != ckpts[0].get("config") for c in ckpts):
         raise DimdeError("the checkpoints have different model configs; average snapshots of one run only")
-    cams = [np.asarray(c["intrinsics_norm"], np.float64) for c in ckpts if c.get("intrinsics_norm") is not None]
-    if any(not np.allclose(k, cams[0], rtol=0.01) for k in cams):
+    cams = [None if c.get("intrinsics_norm") is None else np.asarray(c["intrinsics_norm"], np.float64) for c in ckpts]
+    if any((k is None) != (cams[0] is None) or (k is not None and not np.allclose(k, cams[0], rtol=0.01))
+           for k in cams):
         # the runtime's focal fit shows every camera at the recorded one: an average must record one camera
-        raise DimdeError("the checkpoints were trained for different cameras (intrinsics_norm); average "
-                         "snapshots of one run, or checkpoints recording the same camera")
+        raise DimdeError("the checkpoints were trained for different cameras (intrinsics_norm, or one records "
+                         "none); average snapshots of one run, or checkpoints recording the same camera")
     out = dict(ckpts[-1])
     for name in NETS:
         dicts = [c.get(name) for c in ckpts]

@@ -518,8 +518,9 @@ class TripletDataset(Dataset):
     def reference_k(self) -> np.ndarray:
         """K (pixels of the training size, float64 [3, 3]) of the camera the run trains for, which the
         runtime's focal fit shows every camera at: the element-wise median of the clips' K with, when the run
-        streams or has no clip, the generator's nominal camera (the centre of its random cameras). Not the
-        first clip's: a run listing a random-camera sequence first recorded that camera."""
+        streams or has no clip, the generator's nominal camera (the centre of its random cameras), each entry
+        on its own (fx and fy may come from different clips where their pixel shapes differ). Not the first
+        clip's: a run listing a random-camera sequence first recorded that camera."""
         ks = [c.k for c in self.clips]
         if self.cfg.stream.slots > 0 or not ks:
             ks.append(nominal_k((self.cfg.height, self.cfg.width)))

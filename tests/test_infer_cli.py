@@ -755,9 +755,8 @@ def test_fit_focal_sizes_the_net_by_the_camera_and_keeps_square_pixels(synth_seq
         res = _cli(video, "--out", tmp_path / f"fov{fov}", "--threads", "1", "--fit", "focal", "--fov", str(fov))
         assert res.exit_code == 0, res.stderr
         notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
-        # 90 degrees: the row cap keeps the net at 128 rows, and the note says the net sees the camera wide
-        assert notes == ([] if fov == 50 else ["fit: the net sees this camera at 0.61x the training camera's "
-                                               "focal length (at most 128 rows, 1.33x the training images')"]), notes
+        # 90 degrees: the row cap keeps the net at 128 rows (0.61x the training focal, by design: no note)
+        assert notes == [], notes
         run = json.loads((tmp_path / f"fov{fov}" / "run.json").read_text())
         assert run["engine"]["fit"] == "focal"
         sizes[fov] = tuple(run["engine"]["net_size"])

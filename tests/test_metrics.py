@@ -156,3 +156,15 @@ def test_median_ratio_is_the_pixels_median_not_the_ratio_of_medians() -> None:
     res = score_frames([pred], [gt], [None], MetricsConfig(max_depth=80.0))
     assert res["scale_drift"]["frame_median_ratios"][0] == pytest.approx(1.0, rel=1e-6)
     assert res["scale_drift"]["frame_scales"][0] == pytest.approx(1.5, rel=1e-6)
+
+
+def test_the_metric_line_lists_each_frame_and_summarises_many() -> None:
+    """dimde-eval --camera-height's line: both statistics per frame in brackets; past 10 frames a median
+    and range instead of an ever longer list."""
+    from dimde_cli.eval import _metric_line
+    gt = np.array([[1.0, 2.0, 3.0, 4.0, 5.0]], np.float32)
+    pred = np.array([[2.0, 2.0, 2.0, 2.0, 10.0]], np.float32)
+    two = _metric_line("kitti", score_frames([pred, gt], [gt, gt], None, MetricsConfig(max_depth=80.0)))
+    assert "median(GT/pred) [1.000, 1.000]; median(GT)/median(pred) [1.500, 1.000]" in two, two
+    many = _metric_line("dgp", score_frames([pred] * 6 + [gt] * 6, [gt] * 12, None, MetricsConfig(max_depth=80.0)))
+    assert "median(GT)/median(pred) median 1.500 over 12 frames, 1.000-1.500" in many, many

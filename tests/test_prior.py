@@ -259,6 +259,10 @@ def test_weight_average_of_snapshots(tiny_gt: Path, tmp_path: Path) -> None:
     torch.save(other, tmp_path / "other.pt")
     with pytest.raises(DimdeError, match="different cameras"):
         average([tmp_path / "s1.pt", tmp_path / "other.pt"])
+    other.pop("intrinsics_norm")                     # one recording no camera: refused too, not skipped
+    torch.save(other, tmp_path / "other.pt")
+    with pytest.raises(DimdeError, match="different cameras"):
+        average([tmp_path / "s1.pt", tmp_path / "other.pt"])
 
 
 def test_a_time_budget_stops_training_with_a_checkpoint(tiny_gt: Path, tmp_path: Path) -> None:

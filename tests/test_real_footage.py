@@ -86,10 +86,22 @@ def test_fit_net_size_focal_puts_the_training_focal_length_on_the_net() -> None:
             == (96, 320)
     assert fit_net_size((200, 640), (96, 320), "focal", 32, camera.from_fov(200, 640, 50.0), 185.7, 128.0) \
         == (96, 320)                                                   # 3.2:1, within 15% of 3.33:1
-    # a camera the training rows already hold is not touched by the cap
-    assert fit_net_size((375, 1242), (96, 320), "focal", 32, kitti, 185.7, 128.0) == (96, 320)
+    # a camera of another shape that the training rows already hold is not touched by the cap (2:1, 50 deg)
+    long_2x1 = camera.from_fov(360, 720, 50.0)
+    assert fit_net_size((360, 720), (96, 320), "focal", 32, long_2x1, 185.7, 128.0) \
+        == fit_net_size((360, 720), (96, 320), "focal", 32, long_2x1, 185.7) == (96, 192)
     with pytest.raises(Exception, match="intrinsics"):
         fit_net_size((720, 1280), (96, 320), "focal")
+
+
+def test_focal_limit_names_the_rule_that_set_the_size() -> None:
+    """Which rule sized the net: the fit notes name it (a KITTI-shaped long lens is the same-shape rule, not
+    the side floor; a 4:1 fish-eye the pixel cap, not the row cap)."""
+    from dimde_infer.net_size import focal_limit
+    cases = [((375, 1242), 20.0, "same shape"), ((720, 1280), 70.0, "row cap"), ((360, 720), 50.0, None),
+             ((720, 1280), 10.0, "side floor"), ((240, 960), 120.0, "pixel cap")]
+    for src, fov, rule in cases:
+        assert focal_limit(src, (96, 320), camera.from_fov(src[0], src[1], fov), 185.7, 128.0) == rule, (src, fov)
 
 
 def test_the_engine_prepares_the_focal_fits_net_size_from_the_frames_camera() -> None:
