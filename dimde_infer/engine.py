@@ -306,10 +306,12 @@ class DepthEngine:
         return self.sessions[name].run(None, feeds)
 
     def motion_size(self, src_hw: tuple[int, int]) -> tuple[int, int]:
-        """Size (h, w) the motion masks are computed at for a source of src_hw pixels (imaging.motion_size)."""
-        g = self.geometry
-        return motion_size(src_hw, (g.height, g.width), self.cfg.motion_scale, self.cfg.motion_fit,
-                           self.cfg.motion.residual_step)
+        """Size (h, w) the motion masks are computed at for a source of src_hw pixels (imaging.motion_size),
+        from the bundle's size or a fixed `net_size`, not the fit's: the focal fit's smaller net for a 16:9
+        clip (224x128) had cut the flow to 448 px wide and the Udacity cars its raw masks cover 11 -> 5."""
+        m = self.bundle.manifest
+        ref = tuple(self.cfg.net_size) if self.cfg.net_size is not None else (m.input_size.height, m.input_size.width)
+        return motion_size(src_hw, ref, self.cfg.motion_scale, self.cfg.motion_fit, self.cfg.motion.residual_step)
 
     def _motion(self, prev_img: np.ndarray | None, img: np.ndarray, K_motion: np.ndarray, clock: StageClock,
                 depth: np.ndarray | None = None, front: MotionFront | None = None,

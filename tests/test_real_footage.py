@@ -504,3 +504,15 @@ def test_shipped_kitti_raw_box_labels_are_well_formed() -> None:
     assert sorted(int(k) for k in frames) == [0, 12, 24, 36, 48] and len(boxes) == 32
     assert all(0 <= b["box"][0] < b["box"][2] <= 1242 and 0 <= b["box"][1] < b["box"][3] <= 375 for b in boxes)
     assert sum(b.get("main", False) for b in boxes) == 17
+
+
+def test_the_masks_flow_keeps_the_bundles_size_under_the_focal_fit() -> None:
+    """The motion masks' image comes from the bundle's size, not the focal fit's smaller net: a 16:9 clip's
+    flow stays as wide as under the squash (the 224x128 net had cut it to 448 px and the cars found)."""
+    from dimde_infer.engine import DepthEngine
+    from dimde_infer.imaging import motion_size
+    eng = DepthEngine(None)
+    eng.prepare(np.full((540, 960, 3), 128, np.uint8))
+    assert (eng.geometry.height, eng.geometry.width) == (128, 224)
+    assert eng.motion_size((540, 960)) == motion_size((540, 960), (96, 320), 2, "aspect", 4)
+    assert eng.motion_size((540, 960))[1] == 640
