@@ -284,11 +284,12 @@ def keep_unless_hole(depth_static: np.ndarray, aligned: np.ndarray, labels: np.n
     """
     out = np.array(aligned, dtype=np.float32, copy=True)
     static_ok = _valid(depth_static)
+    pasted_ok = static_ok & _valid(aligned) & (aligned != depth_static)   # once, not per object
     kept: list[ObjectScale] = []
     for s in scales:
         if s.beta is not None:
             obj = labels == s.label
-            pasted = obj & static_ok & _valid(aligned) & (aligned != depth_static)
+            pasted = obj & pasted_ok
             if pasted.any():
                 ratio = float(np.median(depth_static[pasted] / aligned[pasted]))
                 if ratio <= 1.0 + tol:

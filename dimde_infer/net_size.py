@@ -28,21 +28,29 @@ FOCAL_MAX_ROWS = 4.0 / 3.0
 SAME_SHAPE = 1.15
 
 
+def _focal_scale(src_hw: tuple[int, int], base_hw: tuple[int, int], K: np.ndarray, focal: float,
+                 max_rows: float | None) -> tuple[float, float, float, str | None]:
+    """The focal fit before rounding: the source's size at the training focal (h, w net pixels), the scale
+    k applied to it, and the rule that set k ("same shape": k unused, base_hw itself; "row cap", "pixel
+    cap", "side floor"; None: k = 1)."""
+    h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
+    if abs(math.log((w / h) / (base_hw[1] / base_hw[0]))) <= math.log(SAME_SHAPE):
+        return h, w, 1.0, "same shape"                                  # the training camera's shape
+    pixel = math.sqrt(FOCAL_MAX_SHARE * base_hw[0] * base_hw[1] / (h * w))   # a wide lens: the pixel cap
+    row = math.inf if max_rows is None else max_rows / h                 # ... and the row cap
+    k = min(1.0, pixel, row)
+    if k < MIN_NET_SIDE / min(h, w):                                      # a long lens: the side floor
+        return h, w, MIN_NET_SIDE / min(h, w), "side floor"
+    if k < 1.0:
+        return h, w, k, "row cap" if row <= pixel else "pixel cap"
+    return h, w, k, None
+
+
 def focal_limit(src_hw: tuple[int, int], base_hw: tuple[int, int], K: np.ndarray, focal: float,
                 max_rows: float | None = None) -> str | None:
     """Which rule of the focal fit (`fit_net_size`) set the scale for a source of src_hw pixels with K 3x3:
     "same shape", "row cap", "pixel cap", "side floor", or None where the training focal length held."""
-    h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
-    if abs(math.log((w / h) / (base_hw[1] / base_hw[0]))) <= math.log(SAME_SHAPE):
-        return "same shape"
-    pixel = math.sqrt(FOCAL_MAX_SHARE * base_hw[0] * base_hw[1] / (h * w))
-    row = math.inf if max_rows is None else max_rows / h
-    k = min(1.0, pixel, row)
-    if k < MIN_NET_SIDE / min(h, w):
-        return "side floor"
-    if k < 1.0:
-        return "row cap" if row <= pixel else "pixel cap"
-    return None
+    return _focal_scale(src_hw, base_hw, K, focal, max_rows)[3]
 
 
 def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, multiple: int = 32,
@@ -67,13 +75,8 @@ def fit_net_size(src_hw: tuple[int, int], base_hw: tuple[int, int], fit: str, mu
     if fit == "focal":
         if K is None or focal is None:
             raise DimdeError("the focal fit needs the source's intrinsics and the training focal length")
-        h, w = src_hw[0] * focal / float(K[1, 1]), src_hw[1] * focal / float(K[0, 0])
-        if abs(math.log((w / h) / (base_hw[1] / base_hw[0]))) <= math.log(SAME_SHAPE):
-            return base_hw                                              # the training camera's shape
-        k = min(1.0, math.sqrt(FOCAL_MAX_SHARE * budget / h) / math.sqrt(w))   # a wide lens: the pixel cap
-        k = k if max_rows is None else min(k, max_rows / h)                # ... and the row cap
-        k = max(k, MIN_NET_SIDE / min(h, w))                            # a long lens: the side floor
-        return _square_sides(h * k, w * k, multiple)
+        h, w, k, rule = _focal_scale(src_hw, base_hw, K, focal, max_rows)
+        return base_hw if rule == "same shape" else _square_sides(h * k, w * k, multiple)
     aspect = src_hw[1] / src_hw[0]
     h = r(math.sqrt(budget / aspect))
     return h, r(h * aspect)
