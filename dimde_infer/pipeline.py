@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from . import writers
 from .atomic import atomic_write_text
@@ -50,10 +51,19 @@ RUN_FORMAT = "dimde-run/1"
 GIL_SWITCH_S = 0.02
 
 
+# threads of NumPy's BLAS (OpenBLAS) in a video process. Its calls there are tiny (the road plane's RANSAC
+# scores [2000, 3] x [3, 150], a few 3x3 solves) and two OpenBLAS threads keep spinning after each one,
+# taking a core from the five pipeline threads: the 720p clip with --save color,video at 9.0-12.8 frames/s
+# with NumPy's default of one BLAS thread per core, 11.0-15.5 with one (four alternating pairs of runs)
+BLAS_THREADS = 1
+
+
 def tune_process_for_pipeline() -> None:
-    """Set this process's GIL switch interval to GIL_SWITCH_S: process-wide, so only for a process that
-    exists to run videos (dimde-infer, dimde-batch and its pool workers, dimde-bench), never on import."""
+    """Set this process's GIL switch interval to GIL_SWITCH_S and its BLAS pools to BLAS_THREADS:
+    process-wide, so only for a process that exists to run videos (dimde-infer, dimde-batch and its pool
+    workers, dimde-bench), never on import."""
     sys.setswitchinterval(GIL_SWITCH_S)
+    threadpool_limits(limits=BLAS_THREADS, user_api="blas")
 
 
 @dataclass(frozen=True)

@@ -704,15 +704,20 @@ def test_run_json_records_every_engine_setting_that_shapes_the_output(tiny_bundl
     assert wanted <= set(engine), sorted(wanted - set(engine))
 
 
-def test_the_pipeline_processes_tune_the_gil_switch_interval_and_importing_does_not(
+def test_the_pipeline_processes_tune_the_gil_switch_interval_and_blas_and_importing_does_not(
         tiny_bundle: Path, synth_seq: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """dimde-infer's process runs with GIL_SWITCH_S; importing the library leaves the interpreter's
-    default alone (a library must not change its host process)."""
-    code = ("import sys; d = sys.getswitchinterval(); import dimde_infer, dimde_infer.pipeline as p; "
-            "assert sys.getswitchinterval() == d, 'import changed it'; p.tune_process_for_pipeline(); "
-            "print(sys.getswitchinterval() == p.GIL_SWITCH_S)")
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0 and proc.stdout.strip() == "True", proc.stderr
+    """dimde-infer's process runs with GIL_SWITCH_S and BLAS_THREADS BLAS threads (the child is started
+    with two, as on this 2-core machine); importing the library leaves both alone (a library must not
+    change its host process)."""
+    code = ("import sys; from threadpoolctl import threadpool_info as info; d = sys.getswitchinterval(); "
+            "import dimde_infer, dimde_infer.pipeline as p; "
+            "blas = lambda: {i['num_threads'] for i in info() if i['user_api'] == 'blas'}; b = blas(); "
+            "assert sys.getswitchinterval() == d and b and b != {p.BLAS_THREADS}, ('import changed it', b); "
+            "p.tune_process_for_pipeline(); "
+            "print(sys.getswitchinterval() == p.GIL_SWITCH_S, blas() == {p.BLAS_THREADS})")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"})
+    assert proc.returncode == 0 and proc.stdout.strip() == "True True", proc.stderr
     from dimde_cli import infer as infer_cli
     calls: list[int] = []
     monkeypatch.setattr(infer_cli, "tune_process_for_pipeline", lambda: calls.append(1))
