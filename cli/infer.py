@@ -143,7 +143,7 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                           "object coloured like its surroundings; default: on)."),
         click.option("--grow/--no-grow", default=None,
                      help="Grow each declared moving object over the static depth's pixels of its own depth, "
-                          "off the road (default: on with --motion-depth, off without)."),
+                          "off the road (default: on)."),
         click.option("--motion-scale", type=click.IntRange(1, 4), default=EngineConfig().motion_scale,
                      show_default=True, help="Motion masks at this multiple of the net size when the source is "
                                              "that large (1 = at the net size: faster, misses small and slow objects)."),
@@ -224,9 +224,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        source_mask=_source_mask_config(defaults.source_mask, trim),
                        persist=defaults.persist if persist is None else
                        dataclasses.replace(defaults.persist, enabled=persist),
-                       # None: with the depth-aware test (--motion-depth, or a frame the depth gate passes)
                        screen=dataclasses.replace(defaults.screen, grow=dataclasses.replace(
-                           defaults.screen.grow, enabled=grow)))
+                           defaults.screen.grow, enabled=defaults.screen.grow.enabled if grow is None else grow)))
     return cfg, opts
 
 

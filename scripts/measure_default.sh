@@ -30,7 +30,7 @@ dimde-eval "${EVAL[@]}" --ablation --json "$FIG/ablation.json" | tee "$FIG/ablat
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --json "$FIG/ablation_motion_depth.json" | tee "$FIG/ablation_motion_depth.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-grow --json "$FIG/ablation_motion_depth_no_grow.json" \
   | tee "$FIG/ablation_motion_depth_no_grow.md"
-dimde-eval "${EVAL[@]}" --ablation --grow --json "$FIG/ablation_grow.json" | tee "$FIG/ablation_grow.md"
+dimde-eval "${EVAL[@]}" --ablation --no-grow --json "$FIG/ablation_no_grow.json" | tee "$FIG/ablation_no_grow.md"
 dimde-eval "${EVAL[@]}" --ablation --no-contact --json "$FIG/ablation_no_contact.json" | tee "$FIG/ablation_no_contact.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
@@ -132,7 +132,7 @@ done
 if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-no-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
-  for v in "--no-persist" "--no-road-bound" "--no-contact" "--grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim" \
+  for v in "--no-persist" "--no-road-bound" "--no-contact" "--no-grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim" \
            "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist" "--fit aspect" "--fit squash"; do
     name="ud$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
@@ -150,7 +150,7 @@ fi
 # lorries and cars queueing beside and ahead (the KITTI raw drive, its intrinsics) against the boxes shipped with the tests
 if [ -e "$KITTI_RAW" ]; then
   : > "$FIG/kitti_raw_boxes.txt"
-  for v in "" "--no-contact" "--no-trim" "--mask-gap 1 --no-trim" "--motion-depth"; do
+  for v in "" "--no-contact" "--no-grow" "--no-trim" "--mask-gap 1 --no-trim" "--motion-depth"; do
     name="kraw$(echo "${v:---default}" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
     # shellcheck disable=SC2086  # the variant's flags, split on purpose
@@ -168,7 +168,7 @@ if [ -e "$YOLOP" ]; then
     dimde-infer "$YOLOP" --out "$TMP/yolop-$m" --motion-fit $m --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/yolop-$m" | tee -a "$FIG/yolop_boxes.txt"
   done
-  for v in "--no-contact" "--mask-gap 1 --no-trim"; do
+  for v in "--no-contact" "--no-grow" "--mask-gap 1 --no-trim"; do
     name="yolop$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
     # shellcheck disable=SC2086  # the variant's flags, split on purpose

@@ -131,9 +131,10 @@ def test_grow_motion_fits_a_plane_or_leaves_the_motion() -> None:
     assert grow_motion(motion, sky, K, ScreenConfig()) is motion
 
 
-def test_grows_follows_the_masks_by_default() -> None:
-    assert grows(ScreenConfig(), motion_depth=True) and not grows(ScreenConfig(), motion_depth=False)
-    assert grows(ScreenConfig(grow=GrowConfig(enabled=True)), motion_depth=False)
+def test_every_mask_grows_by_default_and_none_means_the_depth_aware_ones() -> None:
+    assert grows(ScreenConfig(), motion_depth=True) and grows(ScreenConfig(), motion_depth=False)
+    none = ScreenConfig(grow=GrowConfig(enabled=None))
+    assert grows(none, motion_depth=True) and not grows(none, motion_depth=False)
     assert not grows(ScreenConfig(grow=GrowConfig(enabled=False)), motion_depth=True)
     assert not grows(ScreenConfig(enabled=False), motion_depth=True)           # no screening, no plane
 
@@ -148,7 +149,8 @@ def _engine(bundle: Path, **kw: Any) -> DepthEngine:
 def test_engine_grows_after_persistence(tiny_bundle: Path, synth_seq: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Persistence judges the detections, then the declared objects grow: a small blob seen in every frame
     stays declared although it grows into another region each frame (grown first, each frame's object
-    would overlap the last frame's by far under 20%); the flow-only path does not grow unless asked."""
+    would overlap the last frame's by far under 20%); the flow-only path grows too, unless told not to
+    (or told to grow the depth-aware masks' objects only)."""
     import dimde_infer.engine as engine_mod
 
     seq = read_sequence(synth_seq)
@@ -184,11 +186,13 @@ def test_engine_grows_after_persistence(tiny_bundle: Path, synth_seq: Path, monk
     assert [bool(m[int(0.6 * h), w // 4]) for m in masks] == [True, False, True]   # declared and grown
     assert [bool(m[int(0.6 * h), 3 * w // 4]) for m in masks] == [False, True, False]
     calls.clear()
-    flow_only = [_engine(tiny_bundle, iterations=0, persist=persist).run(*f, K=seq.K) for f in frames]
-    assert not calls and not flow_only[-1].mask[int(0.6 * h), w // 4]
-    asked = _engine(tiny_bundle, iterations=0, persist=persist,
-                    screen=ScreenConfig(grow=GrowConfig(enabled=True))).run(*frames[0], K=seq.K)
-    assert calls and asked.mask[int(0.6 * h), w // 4]
+    for enabled in (False, None):
+        told = ScreenConfig(grow=GrowConfig(enabled=enabled))
+        flow_only = [_engine(tiny_bundle, iterations=0, persist=persist, screen=told).run(*f, K=seq.K)
+                     for f in frames]
+        assert not calls and not flow_only[-1].mask[int(0.6 * h), w // 4]
+    default = _engine(tiny_bundle, iterations=0, persist=persist).run(*frames[0], K=seq.K)
+    assert calls and default.mask[int(0.6 * h), w // 4]
 
 
 def test_engine_keeps_the_bonnet_out_of_grown_objects(tiny_bundle: Path, synth_seq: Path,
@@ -227,12 +231,12 @@ def test_engine_keeps_the_bonnet_out_of_grown_objects(tiny_bundle: Path, synth_s
 
 
 @pytest.mark.parametrize("flag, motion_depth, recorded, flow_only, depth_aware",
-                         [([], [], None, False, True), ([], ["--motion-depth"], None, False, True),
+                         [([], [], True, True, True), ([], ["--motion-depth"], True, True, True),
                           (["--grow"], [], True, True, True), (["--no-grow"], ["--motion-depth"], False, False, False)])
 def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], recorded: bool | None, flow_only: bool,
                              depth_aware: bool) -> None:
-    """Without --grow / --no-grow the engine grows the objects the depth-aware test found (--motion-depth,
-    or a frame the depth gate passed) and not the flow-only ones; run.json records None for that."""
+    """Without --grow / --no-grow the engine grows every declared object, the flow-only masks' too;
+    --no-grow grows none; run.json records the setting."""
     from dimde_cli.infer import main, settings_from
     from dimde_infer.motion.screen import grows
 

@@ -30,9 +30,13 @@ class GrowConfig:
     """Object growth settings: tolerances relative (inverse depth) or in camera heights, margins as a
     share of the object's box size, with a floor in pixels of the labels' grid."""
 
-    # None: with the depth-aware masks only (generator tune seeds: the flow-only masks miss most movers
-    # outright, so growth adds little there, and on the Udacity clip it grew their false blobs)
-    enabled: bool | None = None
+    # True: every declared object grows; None: those of the depth-aware masks only (the default before:
+    # growth had grown the flow-only masks' false blobs on the Udacity clip). Flow-only masks measured
+    # with and without growth: generator tune seeds 20003-20005 (`dimde-eval --no-depth-gate`) mask IoU
+    # 0.269 -> 0.310 mixed, higher precision and recall in each of the ten scenarios; the Udacity clip 8 ->
+    # 11 of 30 labelled cars found (near 8 -> 11 of 14) at 0.16 -> 0.29% of the frame outside them; the
+    # KITTI raw drive 0 -> 0 of 32 at 0.49 -> 0.51%, YOLOP's clip 0 -> 0 of 19 at 0.38 -> 0.44%
+    enabled: bool | None = True
     tol: float = 0.1          # relative inverse-depth tolerance around the object's median
     margin: float = 0.5       # the box grows by this share of its width / height on each side ...
     min_margin_px: int = 3    # ... and at least this many pixels; downwards only by below_px: a mover's
