@@ -23,7 +23,7 @@ from dimde_infer.motion.colour_trim import ColourTrimConfig
 from dimde_infer.motion.config import DepthGateConfig
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.motion.persist import PersistConfig
-from dimde_infer.motion.screen import ScreenConfig
+from dimde_infer.motion.screen import ScreenConfig, with_grow
 from dimde_infer.errors import DimdeError
 from dimde_measure.evaluate import (EVAL_SEEDS, FORMATS, MASK_SOURCES, SYNTH_METRICS, EvalConfig, evaluate, markdown_ablation,
                                   markdown_results, markdown_scenarios, run_ablation, run_scenarios, score_dirs,
@@ -130,8 +130,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
               "dimde-infer --no-depth-gate).")
 @click.option("--no-persist", is_flag=True, help="Declare every object the two-frame motion test finds (as dimde-infer --no-persist).")
 @click.option("--grow/--no-grow", default=None,
-              help="Grow declared objects over their own static depth (as dimde-infer; default: on with "
-                   "--motion-depth).")
+              help="Grow declared objects over their own static depth (as dimde-infer; default: on).")
 @click.option("--mask-gap", type=click.IntRange(1, 3), default=None,
               help=f"Road-bounded flow-only masks from frames t and t - N (as dimde-infer --mask-gap).  "
                    f"[default: {EngineConfig().mask_gap}]")
@@ -197,7 +196,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                           mask_gap=mask_gap,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),
                           persist=PersistConfig(enabled=not no_persist), source_mask=SourceMaskConfig(trim=ColourTrimConfig(enabled=not no_trim)),
-                          screen=replace(ScreenConfig(), grow=replace(ScreenConfig().grow, enabled=grow)),
+                          screen=with_grow(ScreenConfig(), grow),
                           motion=replace(MotionConfig(), ground_bound=replace(MotionConfig().ground_bound,
                                                                               enabled=not no_road_bound,
                                                                               contact=not no_contact)),

@@ -25,6 +25,7 @@ from dimde_infer.ground import GroundConfig
 from dimde_infer.source_mask import SourceMaskConfig
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import MOTION_FITS
+from dimde_infer.motion.screen import with_grow
 from dimde_infer.camera import DEFAULT_FOV_DEG, read_intrinsics
 from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video, tune_process_for_pipeline
 from dimde_infer.sources import SourceOptions, open_source
@@ -224,8 +225,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        source_mask=_source_mask_config(defaults.source_mask, trim),
                        persist=defaults.persist if persist is None else
                        dataclasses.replace(defaults.persist, enabled=persist),
-                       screen=dataclasses.replace(defaults.screen, grow=dataclasses.replace(
-                           defaults.screen.grow, enabled=defaults.screen.grow.enabled if grow is None else grow)))
+                       screen=with_grow(defaults.screen, grow))
     return cfg, opts
 
 

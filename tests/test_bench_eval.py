@@ -170,6 +170,7 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     assert "| Without IEBins (T = 0) |" in res.output and "| Without both |" in res.output
     r = json.loads(out.read_text())["ablation"]
     assert set(r["table"]) == {"full", "no_iebins", "no_dsa", "neither"} and r["seeds"] == [10000]
+    assert r["grow"] is True and "objects grown over their depth" in res.output    # dimde-infer's default
     for row in r["table"].values():
         assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1
         assert row["mask_iou"] is None or math.isnan(row["mask_iou"]) or 0 <= row["mask_iou"] <= 1

@@ -182,6 +182,11 @@ def grows(cfg: ScreenConfig, motion_depth: bool) -> bool:
     return cfg.enabled and (motion_depth if cfg.grow.enabled is None else cfg.grow.enabled)
 
 
+def with_grow(cfg: ScreenConfig, grow: bool | None) -> ScreenConfig:
+    """cfg with growth switched on or off as a command line asked (None: cfg's own setting)."""
+    return cfg if grow is None else replace(cfg, grow=replace(cfg.grow, enabled=grow))
+
+
 def grow_motion(motion: MotionResult, depth: np.ndarray, K: np.ndarray, cfg: ScreenConfig,
                 plane: GroundFit | None = None) -> MotionResult:
     """`motion` (at the size of depth float32 [H, W], K 3x3 in its pixels) with each object grown over its
