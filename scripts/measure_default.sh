@@ -40,8 +40,8 @@ dimde-eval "${EVAL[@]}" --ablation --no-depth-gate --json "$FIG/ablation_no_dept
   | tee "$FIG/ablation_no_depth_gate.md"
 dimde-eval "${EVAL[@]}" --scenarios --no-depth-gate --json "$FIG/scenarios_no_depth_gate.json" \
   | tee "$FIG/scenarios_no_depth_gate.md"
-# the masks of two versions ago: the last pair of frames, no trim, no depth gate
-dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --no-trim --no-depth-gate --json "$FIG/ablation_mask_gap1_no_trim.json" \
+# the masks of three versions ago: the last pair of frames, no trim, no depth gate, no growth
+dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --no-trim --no-grow --no-depth-gate --json "$FIG/ablation_mask_gap1_no_trim.json" \
   | tee "$FIG/ablation_mask_gap1_no_trim.md"
 dimde-eval "${EVAL[@]}" --scenarios --no-road-bound --json "$FIG/scenarios_no_road_bound.json" \
   | tee "$FIG/scenarios_no_road_bound.md"
@@ -132,7 +132,7 @@ done
 if [ -e "$UDACITY" ]; then
   dimde-eval --boxes tests/data/udacity_solidWhiteRight_boxes.json --run "$TMP/solidWhiteRight-no-ground-scale" \
     --json "$FIG/udacity_boxes.json" | tee "$FIG/udacity_boxes.txt"
-  for v in "--no-persist" "--no-road-bound" "--no-contact" "--no-grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim" \
+  for v in "--no-persist" "--no-road-bound" "--no-contact" "--no-grow" "--no-trim" "--mask-gap 1" "--mask-gap 1 --no-trim --no-grow" \
            "--motion-depth" "--motion-depth --no-grow" "--motion-depth --no-persist" "--fit aspect" "--fit squash"; do
     name="ud$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
@@ -150,7 +150,7 @@ fi
 # lorries and cars queueing beside and ahead (the KITTI raw drive, its intrinsics) against the boxes shipped with the tests
 if [ -e "$KITTI_RAW" ]; then
   : > "$FIG/kitti_raw_boxes.txt"
-  for v in "" "--no-contact" "--no-grow" "--no-trim" "--mask-gap 1 --no-trim" "--motion-depth"; do
+  for v in "" "--no-contact" "--no-grow" "--no-trim" "--mask-gap 1 --no-trim --no-grow" "--motion-depth"; do
     name="kraw$(echo "${v:---default}" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
     # shellcheck disable=SC2086  # the variant's flags, split on purpose
@@ -168,7 +168,7 @@ if [ -e "$YOLOP" ]; then
     dimde-infer "$YOLOP" --out "$TMP/yolop-$m" --motion-fit $m --save mask --threads 1 --quiet
     dimde-eval --boxes tests/data/yolop_input1_boxes.json --run "$TMP/yolop-$m" | tee -a "$FIG/yolop_boxes.txt"
   done
-  for v in "--no-contact" "--no-grow" "--mask-gap 1 --no-trim"; do
+  for v in "--no-contact" "--no-grow" "--mask-gap 1 --no-trim --no-grow"; do
     name="yolop$(echo "$v" | tr -d ' ' | sed 's/--/-/g')"
     rm -rf "$TMP/$name"
     # shellcheck disable=SC2086  # the variant's flags, split on purpose

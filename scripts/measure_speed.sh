@@ -52,10 +52,10 @@ upscale "$TMP/clip720.mp4" 1280 720
 rm -rf "$TMP/out720"
 dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720" --save color,video --quiet
 python -c "import json; s=json.load(open('$TMP/out720/summary.json')); print('1280x720 --save color,video:', s['fps'], 'frames/s;', 'write p50', s['latency_ms']['write']['p50'], 'ms; K', s['intrinsics']['K'][0][0], s['intrinsics']['K'][1][1])" | tee "$FIG/speed_720p.txt"
-# the same with the masks before this version (the last pair of frames, no colour trim)
+# the same with the masks of three versions ago (the last pair of frames, no colour trim, no growth)
 rm -rf "$TMP/out720g1"
-dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720g1" --save color,video --mask-gap 1 --no-trim --quiet
-python -c "import json; s=json.load(open('$TMP/out720g1/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --mask-gap 1 --no-trim:', s['fps'], 'frames/s;', 'flow p50', l['flow']['p50'], 'ms; upsample p50', l['upsample']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
+dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720g1" --save color,video --mask-gap 1 --no-trim --no-grow --quiet
+python -c "import json; s=json.load(open('$TMP/out720g1/summary.json')); l=s['latency_ms']; print('1280x720 --save color,video --mask-gap 1 --no-trim --no-grow:', s['fps'], 'frames/s;', 'flow p50', l['flow']['p50'], 'ms; upsample p50', l['upsample']['p50'], 'ms')" | tee -a "$FIG/speed_720p.txt"
 # the same with the depth-aware masks (the mask test waits for the static net, more objects to composite)
 rm -rf "$TMP/out720md"
 dimde-infer "$TMP/clip720.mp4" --bundle "$BUNDLE" --out "$TMP/out720md" --save color,video --motion-depth --quiet

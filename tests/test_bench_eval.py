@@ -171,6 +171,9 @@ def test_eval_ablation_layout(tiny_bundle: Path, tmp_path: Path) -> None:
     r = json.loads(out.read_text())["ablation"]
     assert set(r["table"]) == {"full", "no_iebins", "no_dsa", "neither"} and r["seeds"] == [10000]
     assert r["grow"] is True and "objects grown over their depth" in res.output    # dimde-infer's default
+    off = _invoke(eval_main, ["--bundle", str(tiny_bundle), "--ablation", "--frames", "2", "--seed", "10000",
+                              "--json", str(out), "--no-grow", "--no-progress"])
+    assert off.exit_code == 0 and json.loads(out.read_text())["ablation"]["grow"] is False, off.output
     for row in r["table"].values():
         assert 0 < row["abs_rel"] < 10 and 0 <= row["a1"] <= 1
         assert row["mask_iou"] is None or math.isnan(row["mask_iou"]) or 0 <= row["mask_iou"] <= 1

@@ -131,6 +131,14 @@ def test_grow_motion_fits_a_plane_or_leaves_the_motion() -> None:
     assert grow_motion(motion, sky, K, ScreenConfig()) is motion
 
 
+def test_with_grow_keeps_the_config_unless_told() -> None:
+    from dimde_infer.motion.screen import with_grow
+    cfg = ScreenConfig(grow=GrowConfig(enabled=None))
+    assert with_grow(cfg, None) is cfg
+    assert with_grow(cfg, False).grow.enabled is False and with_grow(cfg, True).grow.enabled is True
+    assert with_grow(cfg, False).grow.tol == cfg.grow.tol
+
+
 def test_every_mask_grows_by_default_and_none_means_the_depth_aware_ones() -> None:
     assert grows(ScreenConfig(), motion_depth=True) and grows(ScreenConfig(), motion_depth=False)
     none = ScreenConfig(grow=GrowConfig(enabled=None))
@@ -232,11 +240,11 @@ def test_engine_keeps_the_bonnet_out_of_grown_objects(tiny_bundle: Path, synth_s
 
 @pytest.mark.parametrize("flag, motion_depth, recorded, flow_only, depth_aware",
                          [([], [], True, True, True), ([], ["--motion-depth"], True, True, True),
-                          (["--grow"], [], True, True, True), (["--no-grow"], ["--motion-depth"], False, False, False)])
-def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], recorded: bool | None, flow_only: bool,
+                          (["--no-grow"], [], False, False, False), (["--no-grow"], ["--motion-depth"], False, False, False)])
+def test_infer_cli_grow_flag(flag: list[str], motion_depth: list[str], recorded: bool, flow_only: bool,
                              depth_aware: bool) -> None:
     """Without --grow / --no-grow the engine grows every declared object, the flow-only masks' too;
-    --no-grow grows none; run.json records the setting."""
+    --no-grow grows none (the engine config the command builds, which run.json records)."""
     from dimde_cli.infer import main, settings_from
     from dimde_infer.motion.screen import grows
 

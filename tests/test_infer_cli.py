@@ -709,15 +709,20 @@ def test_the_pipeline_processes_tune_the_gil_switch_interval_and_blas_and_import
     """dimde-infer's process runs with GIL_SWITCH_S and BLAS_THREADS BLAS threads (the child is started
     with two, as on this 2-core machine); importing the library leaves both alone (a library must not
     change its host process)."""
-    code = ("import sys; from threadpoolctl import threadpool_info as info; d = sys.getswitchinterval(); "
-            "import dimde_infer, dimde_infer.pipeline as p; "
+    code = ("import sys, threading; from threadpoolctl import threadpool_info as info; "
+            "d = sys.getswitchinterval(); import dimde_infer, dimde_infer.pipeline as p; "
             "blas = lambda: {i['num_threads'] for i in info() if i['user_api'] == 'blas'}; b = blas(); "
-            "assert sys.getswitchinterval() == d and b and b != {p.BLAS_THREADS}, ('import changed it', b); "
-            "p.tune_process_for_pipeline(); "
-            "print(sys.getswitchinterval() == p.GIL_SWITCH_S, blas() == {p.BLAS_THREADS})")
+            "b or print('no BLAS') or sys.exit(); b == {p.BLAS_THREADS} and (print('BLAS already at', b) or sys.exit()); "
+            "assert sys.getswitchinterval() == d, 'import changed it'; "
+            "p.tune_process_for_pipeline(); seen = []; "
+            "t = threading.Thread(target=lambda: seen.append(blas())); t.start(); t.join(); "   # a pipeline thread's view
+            "print(sys.getswitchinterval() == p.GIL_SWITCH_S, blas() == seen[0] == {p.BLAS_THREADS})")
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
                           env={**os.environ, "OPENBLAS_NUM_THREADS": "2", "OMP_NUM_THREADS": "2"})
-    assert proc.returncode == 0 and proc.stdout.strip() == "True True", proc.stderr
+    assert proc.returncode == 0, proc.stderr
+    if proc.stdout.startswith(("no BLAS", "BLAS already")):
+        pytest.skip(f"this NumPy's BLAS cannot show the limit: {proc.stdout.strip()}")
+    assert proc.stdout.strip() == "True True", proc.stdout
     from dimde_cli import infer as infer_cli
     calls: list[int] = []
     monkeypatch.setattr(infer_cli, "tune_process_for_pipeline", lambda: calls.append(1))
