@@ -51,11 +51,12 @@ RUN_FORMAT = "dimde-run/1"
 GIL_SWITCH_S = 0.02
 
 
-# threads of NumPy's BLAS in a video process (process-wide for the pthreads OpenBLAS NumPy's wheels carry;
-# threadpoolctl limits the BLAS libraries loaded when it is called). Its calls there are tiny (the road plane's RANSAC
-# scores [2000, 3] x [3, 150], a few 3x3 solves) and two OpenBLAS threads keep spinning after each one,
-# taking a core from the five pipeline threads: the 720p clip with --save color,video at 9.0-12.8 frames/s
-# with NumPy's default of one BLAS thread per core, 11.0-15.5 with one (four alternating pairs of runs)
+# threads of NumPy's BLAS in a video process (process-wide for the pthreads OpenBLAS NumPy's wheels
+# carry; threadpoolctl limits the BLAS libraries loaded when it is called). Its calls there are tiny (the
+# road plane's RANSAC scores [2000, 3] x [3, 150], a few 3x3 solves) and two OpenBLAS threads keep
+# spinning after each one, taking a core from the five pipeline threads: the 720p clip with --save
+# color,video at 9.0-12.8 frames/s with NumPy's default of one BLAS thread per core, 11.0-15.5 with one
+# (four alternating pairs of runs)
 BLAS_THREADS = 1
 
 
