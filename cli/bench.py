@@ -14,12 +14,12 @@ import click
 import numpy as np
 
 from dimde_cli.common import COMMAND_SETTINGS, check_output_file, debug_option, handle_errors
-from dimde_cli.common import parse_size
+from dimde_cli.common import parse_save, parse_size
 from dimde_measure.bench import BenchConfig, TorchRunner, markdown, parse_sweep, run_bench, text_summary, write_json
 from dimde_infer.engine import EngineConfig
 from dimde_infer.bundle import GRAPH_IO, load_bundle, sha256_file
 from dimde_infer.errors import DimdeError
-from dimde_infer.pipeline import tune_process_for_pipeline
+from dimde_infer.pipeline import SAVE_KINDS, tune_process_for_pipeline
 from dimde_measure.projection import TARGETS, Efficiency
 
 
@@ -115,6 +115,9 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
 @click.option("--warmup", type=int, default=5, show_default=True, help="Untimed warm-up frames.")
 @click.option("--iterations", type=int, default=None, help="IEBins steps T (default: the bundle's).")
 @click.option("--input", "input_video", default=None, help="Video to decode (default: a generator video in a temp folder).")
+@click.option("--save", default=None,
+              help=f"Extra outputs of the timed pipeline run, as dimde-infer --save ({','.join(SAVE_KINDS)}), "
+                   f"written to a temp folder: e.g. --input clip.mp4 --save color,video times the whole pipeline.")
 @click.option("--scenario", default="mixed", show_default=True, help="Generator scenario for the default video.")
 @click.option("--seed", type=int, default=10_000, show_default=True, help="Generator seed for the default video.")
 @click.option("--target", type=click.Choice(sorted(TARGETS) + ["all"]), default="all", show_default=True,
@@ -147,7 +150,7 @@ def _train_bench(preset: str, phase: str, size: str | None, batch: int, steps: i
 @debug_option
 @handle_errors
 def main(bundle: str | None, provider: str, threads: int | None, size: str | None, frames: int, warmup: int,
-         iterations: int | None, input_video: str | None, scenario: str, seed: int, target: str,
+         iterations: int | None, input_video: str | None, save: str | None, scenario: str, seed: int, target: str,
          efficiency: float | None, json_path: str | None, as_markdown: bool, sweep: str | None,
          checkpoint: str | None, no_pytorch: bool, train_mode: bool, preset: str, phase: str, batch: int,
          steps: int, workers: int, stream_slots: int, nproc: int, progress: bool, debug: bool) -> None:
@@ -157,6 +160,9 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
     for given, name in ((stream_slots, "--stream-synth"), (nproc > 1, "--nproc")):
         if given and not train_mode:
             raise DimdeError(f"{name} goes with --train")
+    if save and train_mode:
+        raise DimdeError("--save times the video pipeline; it does not combine with --train")
+    saved = parse_save(save)
     if train_mode:
         _train_bench(preset, phase, size, batch, steps, warmup, workers, threads, iterations, json_path,
                      stream_slots, nproc)
@@ -169,7 +175,7 @@ def main(bundle: str | None, provider: str, threads: int | None, size: str | Non
                       frames=frames, warmup=warmup, size=parse_size(size) if size else None,
                       input_video=input_video, scenario=scenario, seed=seed,
                       targets=tuple(sorted(TARGETS)) if target == "all" else (target,),
-                      efficiency=eff, progress=progress)
+                      efficiency=eff, progress=progress, save=saved)
     runner, skip = None, None
     if no_pytorch:
         skip = "--no-pytorch"

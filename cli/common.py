@@ -23,6 +23,7 @@ import click
 
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import parse_size  # noqa: F401 (the one parser, re-exported for the CLIs)
+from dimde_infer.pipeline import SAVE_KINDS
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -164,3 +165,14 @@ def mask_gap_for(mask_gap: int | None, motion_depth: bool, road_bound: bool, def
         raise DimdeError("--mask-gap applies to the road-bounded flow-only masks; it does not combine with "
                          "--no-road-bound")
     return mask_gap
+
+
+def parse_save(text: str | None) -> tuple[str, ...]:
+    """`npy,color,...` -> tuple of output kinds (dimde-infer's --save); DimdeError naming an unknown kind."""
+    if not text:
+        return ()
+    kinds = tuple(dict.fromkeys(k.strip().lower() for k in text.split(",") if k.strip()))
+    bad = [k for k in kinds if k not in SAVE_KINDS]
+    if bad:
+        raise DimdeError(f"unknown --save kind(s) {', '.join(bad)} (choose from {', '.join(SAVE_KINDS)})")
+    return kinds

@@ -18,7 +18,7 @@ import click
 import numpy as np
 from tqdm import tqdm
 
-from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for
+from dimde_cli.common import COMMAND_SETTINGS, EXIT_INTERRUPTED, debug_option, handle_errors, mask_gap_for, parse_save
 from dimde_infer.engine import DepthEngine, EngineConfig
 from dimde_infer.net_size import FITS, FOCAL_MAX_ROWS, FOCAL_MAX_SHARE, MIN_NET_SIDE, focal_limit
 from dimde_infer.ground import GroundConfig
@@ -29,17 +29,6 @@ from dimde_infer.motion.screen import with_grow
 from dimde_infer.camera import DEFAULT_FOV_DEG, read_intrinsics
 from dimde_infer.pipeline import SAVE_KINDS, InferOptions, assumed_intrinsics_text, run_video, tune_process_for_pipeline
 from dimde_infer.sources import SourceOptions, open_source
-
-
-def parse_save(text: str | None) -> tuple[str, ...]:
-    """`npy,color,...` -> tuple of output kinds; DimdeError naming an unknown kind."""
-    if not text:
-        return ()
-    kinds = tuple(dict.fromkeys(k.strip().lower() for k in text.split(",") if k.strip()))
-    bad = [k for k in kinds if k not in SAVE_KINDS]
-    if bad:
-        raise DimdeError(f"unknown --save kind(s) {', '.join(bad)} (choose from {', '.join(SAVE_KINDS)})")
-    return kinds
 
 
 @contextmanager

@@ -18,8 +18,9 @@ JSON schema (`--json FILE`, "dimde-bench/1"; ms = milliseconds, all keys always 
   iterations, frames, warmup, input ("generator:<scenario>:seed" or the video path)
   stages.<name>.{p50_ms, p90_ms, p99_ms, mean_ms, runs}
   end_to_end.{p50_ms, p90_ms, p99_ms, mean_ms, fps}          (fps = timed frames / their total time)
-  pipeline {frames, wall_s, fps, note}                        (the threaded dimde-infer pipeline, decode to
-                                                               written depth PNG, on the same video)
+  pipeline {frames, wall_s, fps, save, write_ms, note}       (the threaded dimde-infer pipeline, decode to
+                                                               written depth PNG and the --save outputs,
+                                                               on the same video; write_ms: writer p50/90/99)
   peak_rss_mb                                                 (process peak resident set, MB)
   graphs.<name>.{gflops, gmacs, mbytes, weight_mbytes, params_m, input_shapes, by_op_gflops, uncounted_ops}
       or graphs = {"note": "FLOPs need `pip install onnx`"}
@@ -88,6 +89,7 @@ class BenchConfig:
     efficiency: Efficiency = field(default_factory=Efficiency)
     calibrate: bool = True
     progress: bool = False
+    save: tuple[str, ...] = ()   # extra outputs of the timed pipeline run (dimde-infer --save kinds)
 
 
 def percentiles(samples: list[float]) -> dict[str, float]:
@@ -213,19 +215,29 @@ def time_frames(engine: DepthEngine, video: Path, frames: int, warmup: int, out_
     return stages, e2e, sample
 
 
-def time_pipeline(engine: DepthEngine, video: Path, frames: int, out_dir: Path) -> dict[str, Any]:
-    """Throughput of the threaded dimde-infer pipeline (decode -> prepare -> nets -> 16-bit PNG) on
-    the first `frames` frames of video: {frames, wall_s, fps, note}."""
+def time_pipeline(engine: DepthEngine, video: Path, frames: int, out_dir: Path,
+                  save: tuple[str, ...] = ()) -> dict[str, Any]:
+    """Throughput of the threaded dimde-infer pipeline (decode -> prepare -> nets -> 16-bit PNG and the
+    `save` outputs) on the first `frames` frames of video: {frames, wall_s, fps, save, write_ms, note};
+    write_ms: the writer's per-frame percentiles (ms)."""
     from dimde_infer.pipeline import InferOptions, run_video
     from dimde_infer.sources import SourceOptions
 
     source = open_source(video, SourceOptions(max_frames=frames))
-    summary = run_video(source, out_dir, engine, InferOptions(overwrite=True))
+    summary = run_video(source, out_dir, engine, InferOptions(overwrite=True, save=save))
     if summary["status"] != "complete":
         raise DimdeError(f"pipeline run on {video} ended {summary['status']}: {summary['error']}")
+    write = (summary.get("latency_ms") or {}).get("write") or {}
     return {"frames": summary["frames"]["written"], "wall_s": summary["wall_s"], "fps": summary["fps"],
+            "save": list(save), "write_ms": {k: write[k] for k in ("p50", "p90", "p99") if k in write},
             "note": "dimde-infer's threaded pipeline (decode, prepare, nets, finish, writer) after one warm-up "
                     "pass; fps = frames written / wall time"}
+
+
+def _saved(pipeline: dict[str, Any]) -> str:
+    """', and --save a,b' for a pipeline run that wrote extra outputs, else ''."""
+    save = pipeline.get("save") or []
+    return f", and --save {','.join(save)}" if save else ""
 
 
 def _progress(total: int, desc: str, enabled: bool) -> Any:
@@ -364,7 +376,7 @@ def run_bench(bundle_path: str | os.PathLike | None, cfg: BenchConfig, sweep: tu
             src_name = f"generator:{cfg.scenario}:{cfg.seed}"
         engine, samples, e2e, frame = _one_run(bundle, cfg, size, video, work)
         engine.reset()
-        pipeline = time_pipeline(engine, video, cfg.frames + cfg.warmup, work / "pipeline")
+        pipeline = time_pipeline(engine, video, cfg.frames + cfg.warmup, work / "pipeline", cfg.save)
         costs = graph_costs(bundle, size)
         result: dict[str, Any] = {
             "format": FORMAT,
@@ -455,7 +467,8 @@ def markdown(result: dict[str, Any]) -> str:
     pl = result.get("pipeline")
     if pl:
         lines += ["", f"Threaded pipeline (dimde-infer: decode, prepare, nets, finish, writer threads; decode to written "
-                      f"16-bit PNG): **{_f(pl['fps'], 1)} frames/s** ({pl['frames']} frames in {_f(pl['wall_s'])} s)."]
+                      f"16-bit PNG{_saved(pl)}): **{_f(pl['fps'], 1)} frames/s** ({pl['frames']} frames in "
+                      f"{_f(pl['wall_s'])} s)."]
     graphs = result["graphs"]
     lines += [""]
     if "note" in graphs:
@@ -524,8 +537,9 @@ def text_summary(result: dict[str, Any]) -> str:
            f"{e['fps']:.1f} fps serial; peak RSS {result['peak_rss_mb']:.0f} MB"]
     pl = result.get("pipeline")
     if pl:
-        out.append(f"threaded pipeline (decode to written PNG): {pl['fps']:.1f} frames/s "
-                   f"({pl['frames']} frames in {pl['wall_s']:.2f} s)")
+        out.append(f"threaded pipeline (decode to written PNG{_saved(pl)}): {pl['fps']:.1f} frames/s "
+                   f"({pl['frames']} frames in {pl['wall_s']:.2f} s; writer p50 "
+                   f"{(pl.get('write_ms') or {}).get('p50', float('nan')):.1f} ms)")
     out += [f"  {n:<10} p50 {s['p50_ms']:8.2f} ms  p90 {s['p90_ms']:8.2f} ms  ({s['runs']} runs)"
             for n, s in result["stages"].items()]
     if "note" not in result["per_frame"]:

@@ -89,6 +89,33 @@ def test_bench_json_has_every_field(tiny_bundle: Path, tmp_path: Path) -> None:
         assert "skipped" in pt
 
 
+def test_bench_save_times_the_pipeline_with_those_outputs(tiny_bundle: Path, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """dimde-bench --save color,video runs the timed pipeline with those outputs (the issue's whole-pipeline
+    figure) and reports the writer's time; an unknown kind, or --save with --train, exits 2."""
+    import dimde_infer.pipeline as pipeline_mod
+    real, seen = pipeline_mod.run_video, []
+
+    def spy(source: Any, out_dir: Any, engine: Any, opts: Any, *a: Any, **kw: Any) -> dict[str, Any]:
+        summary = real(source, out_dir, engine, opts, *a, **kw)
+        seen.append((opts.save, sorted(p.name for p in Path(out_dir).iterdir())))
+        return summary
+
+    monkeypatch.setattr(pipeline_mod, "run_video", spy)
+    out = tmp_path / "bench.json"
+    res = _invoke(bench_main, ["--bundle", str(tiny_bundle), "--frames", "2", "--warmup", "0", "--iterations", "1",
+                               "--save", "color,video", "--json", str(out), "--no-progress", "--no-pytorch"])
+    assert res.exit_code == 0, res.output
+    assert seen and seen[0][0] == ("color", "video") and {"color", "preview.mp4"} <= set(seen[0][1])
+    pl = json.loads(out.read_text())["pipeline"]
+    assert pl["save"] == ["color", "video"] and pl["write_ms"]["p50"] > 0
+    assert "and --save color,video" in res.output
+    bad = _invoke(bench_main, ["--bundle", str(tiny_bundle), "--save", "colour", "--no-progress"])
+    assert bad.exit_code == 2 and "unknown --save kind(s) colour" in bad.output
+    train = _invoke(bench_main, ["--train", "--save", "color", "--no-progress"])
+    assert train.exit_code == 2 and "does not combine with --train" in train.output
+
+
 def test_bench_iteration_sweep_and_errors(tiny_bundle: Path, tmp_path: Path) -> None:
     out = tmp_path / "sweep.json"
     res = _invoke(bench_main, ["--bundle", str(tiny_bundle), "--frames", "2", "--warmup", "0", "--iterations", "1",
