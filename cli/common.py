@@ -23,7 +23,6 @@ import click
 
 from dimde_infer.errors import DimdeError
 from dimde_infer.imaging import parse_size  # noqa: F401 (the one parser, re-exported for the CLIs)
-from dimde_infer.pipeline import SAVE_KINDS
 
 EXIT_USER_ERROR = 2
 EXIT_INTERRUPTED = 130
@@ -169,6 +168,8 @@ def mask_gap_for(mask_gap: int | None, motion_depth: bool, road_bound: bool, def
 
 def parse_save(text: str | None) -> tuple[str, ...]:
     """`npy,color,...` -> tuple of output kinds (dimde-infer's --save); DimdeError naming an unknown kind."""
+    from dimde_infer.pipeline import SAVE_KINDS     # here, so the commands that write no video stay light
+
     if not text:
         return ()
     kinds = tuple(dict.fromkeys(k.strip().lower() for k in text.split(",") if k.strip()))
