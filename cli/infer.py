@@ -100,6 +100,9 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help="Paste every aligned object's depth (the paper's rule), not only where the static "
                           "depth lies behind it (a hole; default: better on generator streets, README, \"DSA "
                           "only on holes\")."),
+        click.option("--foot-horizon/--no-foot-horizon", default=None,
+                     help="DSA's ground samples below each object moved back to its foot along the road plane "
+                          "(objects come out less near; default: on where the road plane is found)."),
         click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere)."),
         click.option("--temporal/--no-temporal", default=None, help="Fuse each frame's depth with the last frames' depths carried along the "
                      "flow and ego-motion (steadier depth; default: on, 3 frames)."),
@@ -192,7 +195,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     road_bound, grow, contact, trim = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact"), kw.pop("trim")
-    depth_gate = kw.pop("depth_gate")
+    depth_gate, foot_horizon = kw.pop("depth_gate"), kw.pop("foot_horizon")
     motion_depth = defaults.motion_depth if motion_depth is None else motion_depth
     gb = defaults.motion.ground_bound
     gb = dataclasses.replace(gb, enabled=gb.enabled if road_bound is None else road_bound,
@@ -202,6 +205,8 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        dsa_hole_tol=None if kw.pop("dsa_everywhere") else defaults.dsa_hole_tol,
                        use_dynamic=not kw.pop("no_dynamic"),
+                       dsa=defaults.dsa if foot_horizon is None else
+                       dataclasses.replace(defaults.dsa, foot_horizon=foot_horizon),
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
                        motion_depth=motion_depth, motion=motion,

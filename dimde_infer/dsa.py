@@ -62,6 +62,9 @@ class DSAConfig:
     contact_px: int = 3               # ground rows below the object's lowest pixel per column (px)
     min_contact: int = 8              # fewest ground-contact pairs for a contact fit
     max_contact_spread: float = 0.6   # robust spread of contact log ratios above which the ring is used
+    # the contact samples moved back to the object's foot along the road plane (its horizon; the runtime
+    # gives it where it finds the plane, `contact_log_ratios`); False: the samples as they are
+    foot_horizon: bool = True
 
     def scaled(self, factor: float) -> "DSAConfig":
         """The same settings for an array `factor` times the size (e.g. 1/8): widths x factor, areas x factor^2."""
@@ -130,16 +133,21 @@ def ground_contact(obj_mask: np.ndarray) -> np.ndarray:
 
 
 def contact_log_ratios(depth_static: np.ndarray, depth_dyn: np.ndarray, obj: np.ndarray, others: np.ndarray,
-                       cfg: DSAConfig) -> np.ndarray:
+                       cfg: DSAConfig, horizon: np.ndarray | None = None) -> np.ndarray:
     """log D_static(ground below) - log D_dyn(object's lowest pixel), one per valid (column, row below)
-    pair: float64 [N]. depth float [H, W] metres; obj, others bool [H, W].
+    pair: float64 [N]. depth float [H, W] metres; obj, others bool [H, W]; horizon float [W]: the row
+    (pixels of this array) of the road plane's vanishing line in each column, or None.
 
-    The ground k = gap_px + 1 .. gap_px + contact_px rows below the contact row is a little nearer than
-    the contact point (on a ground plane by about (k + 0.5) / rows-from-the-horizon: beta comes out
-    5-10 % low for an object 30 rows below the horizon). Moving the samples back along a fitted
-    inverse-depth slope removes that on a clean plane but, measured on held-out generator sequences
-    with the trained nets, halved the share of objects with a consistent fit (the static net's depth
-    just below an object is not plane-like), so the samples are used as they are.
+    The ground k = gap_px + 1 .. gap_px + contact_px rows below the contact row is nearer than the
+    contact point: on a ground plane depth goes as 1 / (rows below the horizon), and the object's foot
+    is the lower edge of its lowest pixel (half a row below that pixel's centre). Given the horizon, each
+    sample is moved back to the foot by that ratio, log((b + k) / (b + 0.5)) for a lowest pixel b rows
+    below the horizon, and pairs whose lowest pixel is not a row below the horizon (not standing on this
+    plane) are left out; without it the samples are used as they are, and beta comes out low (the object
+    too near) by about (k - 0.5) / b: held-out generator streets with oracle masks, median |log error|
+    of beta 0.086 -> 0.046 (vehicles), 0.099 -> 0.066 (targets). A slope fitted to the static depth just
+    below each object instead (an earlier version) halved the share of consistent fits: the net's depth
+    there is not plane-like, and the horizon comes from the whole road's plane.
     """
     h = obj.shape[0]
     cols = np.flatnonzero(obj.any(axis=0))
@@ -154,7 +162,12 @@ def contact_log_ratios(depth_static: np.ndarray, depth_dyn: np.ndarray, obj: np.
         r, c, d = rows[inside], cols[inside], d_obj[inside]
         ds = depth_static[r, c].astype(np.float64)
         ok = ~obj[r, c] & ~others[r, c] & np.isfinite(ds) & (ds > 0) & np.isfinite(d) & (d > 0)
-        out.append(np.log(ds[ok]) - np.log(d[ok]))
+        lr = np.log(ds[ok]) - np.log(d[ok])
+        if horizon is not None:
+            below = (r - k)[ok] - horizon[c[ok]]          # the lowest pixel's rows below the horizon
+            keep = below >= 1.0
+            lr = lr[keep] + np.log((below[keep] + k) / (below[keep] + 0.5))   # ground at b + k -> foot at b + 0.5
+        out.append(lr)
     return np.concatenate(out) if out else np.zeros(0)
 
 
@@ -188,8 +201,9 @@ def robust_log_scale(r: np.ndarray, w: np.ndarray, cfg: DSAConfig) -> tuple[floa
 
 
 def fit_beta(depth_static: np.ndarray, depth_dyn: np.ndarray, obj_mask: np.ndarray,
-             others_mask: np.ndarray, cfg: DSAConfig, label: int = 1) -> ObjectScale:
-    """Scale beta for one object from float [H, W] static/dynamic depth (metres) and bool masks [H, W]."""
+             others_mask: np.ndarray, cfg: DSAConfig, label: int = 1, horizon: np.ndarray | None = None) -> ObjectScale:
+    """Scale beta for one object from float [H, W] static/dynamic depth (metres) and bool masks [H, W];
+    horizon float [W] (rows of the road's vanishing line, `contact_log_ratios`) or None."""
     obj = obj_mask.astype(bool)
     ring = support_ring(obj, others_mask, cfg) & _valid(depth_static)
     band = border_band(obj, cfg) & _valid(depth_dyn)
@@ -200,7 +214,7 @@ def fit_beta(depth_static: np.ndarray, depth_dyn: np.ndarray, obj_mask: np.ndarr
         return ObjectScale(label, None, support, f"support too small ({support} < {cfg.min_support} px)")
     # Paper Sec. 3.4: beta_o minimises |beta_o D_dyn(o) - D_static(nearby static)|; ours in log space,
     # on the ground-contact pairs when there are enough of them and they agree, else on the ring
-    r = contact_log_ratios(depth_static, depth_dyn, obj, others_mask.astype(bool), cfg)
+    r = contact_log_ratios(depth_static, depth_dyn, obj, others_mask.astype(bool), cfg, horizon)
     cue = "contact"
     mu, spread = robust_log_scale(r, np.ones_like(r), cfg) if r.size >= cfg.min_contact else (np.nan, np.inf)
     if not np.isfinite(mu) or spread > cfg.max_contact_spread:
@@ -237,11 +251,12 @@ def object_crop(obj: np.ndarray, margin: int) -> tuple[slice, slice]:
 
 
 def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.ndarray,
-                  cfg: DSAConfig) -> tuple[np.ndarray, list[ObjectScale]]:
+                  cfg: DSAConfig, horizon: np.ndarray | None = None) -> tuple[np.ndarray, list[ObjectScale]]:
     """Static depth with each object replaced by beta D_dyn: (float32, same shape as depth_static; scales).
 
     depth_static, depth_dyn: float [H, W] or [1, 1, H, W] (metres); labels int [H, W] or [1, 1, H, W]
-    (0 = static, k = object k). Objects that fall back, or whose scale hits the bounds, keep the static
+    (0 = static, k = object k); horizon float [W]: the road's vanishing line's row per column (pixels of
+    these arrays) for the ground-contact samples (`contact_log_ratios`), or None. Objects that fall back, or whose scale hits the bounds, keep the static
     depth; invalid dynamic depth (NaN, inf, <= 0) inside an object keeps the static depth there too.
     """
     ds, dd, lab = _as_2d(depth_static, "depth_static"), _as_2d(depth_dyn, "depth_dyn"), _as_2d(labels, "labels")
@@ -256,7 +271,8 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
         obj = lab == k
         rs, cs = object_crop(obj, margin)
         o = obj[rs, cs]
-        s = fit_beta(ds[rs, cs], dd[rs, cs], o, any_obj[rs, cs] & ~o, cfg, label=int(k))
+        hz = None if horizon is None else horizon[cs] - rs.start
+        s = fit_beta(ds[rs, cs], dd[rs, cs], o, any_obj[rs, cs] & ~o, cfg, label=int(k), horizon=hz)
         if s.clamped:
             # the dynamic net's depth of this object is off by more than the bounds allow: the bound would
             # paste a wrong depth (a lorry alongside at 24 m), so the object keeps the static depth (the

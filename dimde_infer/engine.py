@@ -28,7 +28,7 @@ from . import camera
 from .net_size import FITS, FOCAL_MAX_ROWS, fit_net_size
 from .imaging import MOTION_FITS, deblock, motion_size, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects, check_hole_tol, keep_unless_hole
-from .ground import GroundConfig, GroundScale
+from .ground import GroundConfig, GroundFit, GroundScale, fit_ground
 from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
@@ -42,7 +42,7 @@ from .motion.chain import FrameChain
 from .motion.segment import labels_at, resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
-from .motion.screen import ScreenConfig, grow_motion, grows, road_snapped, screen_motion
+from .motion.screen import ScreenConfig, grow_motion, grows, horizon_rows, road_snapped, screen_motion
 from .finish import FrameResult, NetFrame, finish
 from .source_mask import SourceMaskConfig
 from .sources import as_frame
@@ -66,8 +66,10 @@ class EngineConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     dsa: DSAConfig = field(default_factory=DSAConfig)
     # an object's aligned depth replaces the static only where the static lies behind it by more than this
-    # share (a hole, `dsa.keep_unless_hole`; None: always, the paper's rule; README, "DSA only on holes")
-    dsa_hole_tol: float | None = 0.25
+    # share (a hole, `dsa.keep_unless_hole`; None: always, the paper's rule; README, "DSA only on holes"):
+    # 0.10, above the static net's own error (Abs Rel 0.06-0.07), chosen on the tune seeds with the foot
+    # horizon (DSAConfig.foot_horizon)
+    dsa_hole_tol: float | None = 0.10
     # True: the static net first, its depth to estimate_motion (depth-aware path: objects along epipolar
     # lines); False (default): flow alone (the depth path's false objects cover more of real frames)
     motion_depth: bool = False
@@ -357,12 +359,25 @@ class DepthEngine:
         out[y0:y1, x0:x1] = self._run("dynamic_net", feeds)[1][0, 0]
         return out
 
-    def _composite(self, depth: np.ndarray, dyn: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, list[Any]]:
-        """Objects' depth into `depth` [h, w]: DSA-aligned (beta D_dyn) or, with DSA off, D_dyn as is."""
+    def _foot_horizon(self, depth: np.ndarray, labels: np.ndarray, K_net: np.ndarray,
+                      plane: GroundFit | None) -> np.ndarray | None:
+        """Row (net pixels) of the road plane's vanishing line per column, float64 [W], for DSA's contact
+        samples: the screening's plane, else one fitted in depth [H, W] (metres) without the objects;
+        None without a plane or with `dsa.foot_horizon` off."""
+        if not (self.cfg.use_dsa and self.cfg.dsa.foot_horizon):
+            return None
+        plane = plane if plane is not None else fit_ground(depth, K_net, labels > 0, self.cfg.screen.ground)
+        return None if plane is None else horizon_rows(plane, K_net, np.arange(depth.shape[1]))
+
+    def _composite(self, depth: np.ndarray, dyn: np.ndarray, labels: np.ndarray,
+                   horizon: np.ndarray | None = None) -> tuple[np.ndarray, list[Any]]:
+        """Objects' depth into `depth` [h, w]: DSA-aligned (beta D_dyn) or, with DSA off, D_dyn as is;
+        horizon float [w]: the road's vanishing line (`_foot_horizon`) or None."""
         if self.cfg.use_dsa:
             # Paper Sec. 3.4: D_aligned(o) = beta_o D_dyn(o) replaces the static depth inside o
             # widths are pixels of a 640-wide image, scaled to this net width as in training (L_scale)
-            out, scales = align_objects(depth, dyn, labels, self.cfg.dsa.scaled(depth.shape[1] / DSA_REFERENCE_WIDTH))
+            out, scales = align_objects(depth, dyn, labels, self.cfg.dsa.scaled(depth.shape[1] / DSA_REFERENCE_WIDTH),
+                                        horizon)
             if self.cfg.dsa_hole_tol is not None:      # only where the static depth dug a hole (dsa.keep_unless_hole)
                 out, scales = keep_unless_hole(depth, out, labels, scales, self.cfg.dsa_hole_tol)
             return out.astype(np.float32), list(scales)
@@ -560,7 +575,8 @@ class DepthEngine:
             motion = grow_motion(motion, static[1][0, 0], K_net, self.cfg.screen, plane)
             motion = motion if vehicle is None else cut_out(motion, vehicle)
             clock.lap("grow")
-        depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags, net)
+        depth_net, background, sigma_lr, scales, labels_net = self._net_depth(x, static, motion, clock, flags, net,
+                                                                             K_net, plane)
         scale, temporal = 1.0, None
         if depth_net is None:
             self._fusion.reset()         # the carried depths would skip this frame
@@ -616,13 +632,15 @@ class DepthEngine:
         return outs
 
     def _net_depth(self, x: np.ndarray, static: list[np.ndarray] | None, motion: MotionResult | None,
-                   clock: StageClock, flags: list[str], g: NetGeometry,
+                   clock: StageClock, flags: list[str], g: NetGeometry, K_net: np.ndarray | None = None,
+                   plane: GroundFit | None = None,
                    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
         """Depth [H, W], the depth before objects were composited (None without objects), sigma [h, w] at
         the net size (metres), object scales, labels used; None on NaN.
 
         static: this frame's static net outputs (`_static`), None when they were not finite; g: the
-        geometry the frame was prepared for.
+        geometry the frame was prepared for; K_net 3x3 (net pixels) and the screening's road plane (or
+        None) give DSA the road's horizon (`_foot_horizon`; no K_net: none).
         """
         if static is None:
             return None, None, None, [], None
@@ -653,7 +671,8 @@ class DepthEngine:
         background = None
         if dyn is not None and labels is not None:
             background = depth2.astype(np.float32)
-            depth2, scales = self._composite(depth2, dyn, labels)
+            horizon = None if K_net is None else self._foot_horizon(depth2, labels, K_net, plane)
+            depth2, scales = self._composite(depth2, dyn, labels, horizon)
             clock.lap("dsa")
         return depth2.astype(np.float32), background, sigma_lr, scales, labels
 

@@ -369,6 +369,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
             "masks": cfg.masks, "motion_depth": ec.motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": ec.persist.enabled, "grow": grows(ec.screen, ec.motion_depth), "depth_gate": ec.depth_gate.enabled,
             "road_bound": ec.motion.ground_bound.enabled, "contact": ec.motion.ground_bound.contact,
+            "foot_horizon": ec.dsa.foot_horizon,
             "motion_fit": ec.motion_fit, "mask_gap": ec.mask_gap, "trim": ec.source_mask.trim.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
 
@@ -432,7 +433,7 @@ def evaluate(bundle_path: str | os.PathLike | None, data: str | os.PathLike, fmt
     header = {"format": "dimde-eval/1", "bundle": {"name": bundle.name, "path": str(bundle.path),
                                                    "manifest_sha256": bundle.manifest_sha256},
               "engine": {"iterations": cfg.engine.iterations, "use_dsa": cfg.engine.use_dsa,
-                         "dsa_hole_tol": cfg.engine.dsa_hole_tol,
+                         "dsa_hole_tol": cfg.engine.dsa_hole_tol, "foot_horizon": cfg.engine.dsa.foot_horizon,
                          "use_dynamic": cfg.engine.use_dynamic, "provider": cfg.engine.provider, "masks": cfg.masks,
                          "motion_depth": engine_config(cfg).motion_depth, "motion_scale": cfg.engine.motion_scale,
                          "fit": cfg.engine.fit, "motion_fit": cfg.engine.motion_fit}, "aspect": cfg.aspect}

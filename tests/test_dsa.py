@@ -269,3 +269,39 @@ def test_the_hole_rule_keeps_the_aligned_depth_where_the_static_is_invalid_and_c
             check_hole_tol(bad, between)
     check_hole_tol(None, True)
     check_hole_tol(0.0, False)
+
+
+def test_the_road_horizon_moves_the_contact_samples_to_the_foot() -> None:
+    """An object standing on the plane has the depth of the ground at its foot, the lower edge of its
+    lowest pixel; the ground rows DSA samples below it are nearer. With the plane's horizon the samples
+    are moved back to the foot (beta within 2%); without it beta comes out low (the object too near)."""
+    box = (140, 40, 179, 61)
+    static, labels, _ = ground_scene(box)
+    z_foot = float(FOCAL * CAM_HEIGHT / (box[3] + 1.0 - CY))          # the ground at the box's lower edge
+    dyn = np.full((H, W), 2.0 * z_foot, np.float32)
+    horizon = np.full(W, CY - 0.5)        # ground_scene's depth is 1 / (row - (CY - 0.5)), rows at pixel centres
+    cfg = DSAConfig()
+    with_h = fit_beta(static, dyn, labels == 1, np.zeros((H, W), bool), cfg, horizon=horizon)
+    without = fit_beta(static, dyn, labels == 1, np.zeros((H, W), bool), cfg)
+    assert with_h.cue == "contact" and with_h.beta * 2.0 == pytest.approx(1.0, abs=0.02)
+    assert without.beta * 2.0 < 0.95
+    out, scales = align_objects(static, dyn, labels, cfg, horizon)
+    assert scales[0].beta == pytest.approx(with_h.beta) and np.allclose(out[labels == 1], z_foot, rtol=0.02)
+    # an object whose lowest pixel is not a row below the horizon does not stand on this plane: no pairs
+    r = contact_log_ratios(static, dyn, labels == 1, np.zeros((H, W), bool), cfg, np.full(W, box[3] - 0.5))
+    assert r.size == 0
+
+
+def test_the_engine_gives_dsa_the_road_planes_horizon() -> None:
+    """The engine fits the road plane in the depth without the objects when the screening found none, and
+    gives DSA its horizon row per column; `dsa.foot_horizon` off gives none."""
+    from dataclasses import replace as dc_replace
+    from dimde_infer.engine import DepthEngine, EngineConfig
+    static, labels, _ = ground_scene((140, 40, 179, 61))
+    K = np.array([[FOCAL, 0.0, W / 2 - 0.5], [0.0, FOCAL, CY - 0.5], [0.0, 0.0, 1.0]])
+    eng = DepthEngine(None)
+    horizon = eng._foot_horizon(static, labels, K, None)
+    assert horizon is not None and horizon.shape == (W,)
+    np.testing.assert_allclose(horizon, CY - 0.5, atol=0.5)
+    off = DepthEngine(None, dc_replace(EngineConfig(), dsa=dc_replace(DSAConfig(), foot_horizon=False)))
+    assert off._foot_horizon(static, labels, K, None) is None

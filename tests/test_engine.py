@@ -701,6 +701,11 @@ def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_s
     gb = json.loads((out / "run.json").read_text())["engine"]["motion"]["ground_bound"]
     assert gb["contact"] is False and gb["enabled"] is True
     assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["motion"]["ground_bound"]["contact"] is True
+    out = tmp_path / "no-foot-horizon"
+    res = CliRunner().invoke(main, base + ["--out", str(out), "--no-foot-horizon"], catch_exceptions=False)
+    assert res.exit_code == 0, res.stderr
+    assert json.loads((out / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is False
+    assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is True
 
 
 def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, moving_frames: list,
@@ -1010,7 +1015,7 @@ def test_cli_dsa_everywhere_reaches_the_run_record(tiny_bundle: Path, synth_seq:
         res = CliRunner().invoke(main, base + ["--out", str(out), *extra], catch_exceptions=False)
         assert res.exit_code == 0, res.stderr
         assert json.loads((out / "run.json").read_text())["engine"]["dsa_hole_tol"] == expected
-    assert expected is None and EngineConfig().dsa_hole_tol == 0.25
+    assert expected is None and EngineConfig().dsa_hole_tol == 0.10
 
 
 def test_a_hole_rule_that_keeps_every_object_gives_exactly_the_depth_without_the_dynamic_net(
