@@ -8,6 +8,7 @@ nets' sigmoid output. `M_dyn` is a float mask [B, 1, H, W] (1 = moving), `labels
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+import math
 
 import numpy as np
 import torch
@@ -42,6 +43,11 @@ class LossConfig:
     ssim_grey: bool = True
     dyn_weight: float = 1.0          # dynamic-region photometric + smoothness (Paper Sec. 3.1.2)
     scale_weight: float = 0.1        # lambda_scale (Paper Sec. 3.3/3.4)
+    # L_scale on each object's log-mean depth: |mean_o log(beta_o D_dyn) - log D_ring|, a uniform pull in
+    # log depth that scales the object and keeps its shape (the dynamic net's own near and far parts);
+    # False: the paper's per-pixel |beta_o D_dyn - D_ring| / D_ring, which pulls every pixel of the object
+    # to one depth and flattens it (the "paper" preset, and the rounds that made the shipped model)
+    scale_keeps_shape: bool = True
     iebins_weight: float = 1.0       # IEBins stage photometric losses
     iebins_gamma: float = 0.8        # stage t of T weighted gamma^(T - t)
     automask: bool = True            # Monodepth2 auto-masking on static pixels
@@ -283,9 +289,11 @@ def object_scales(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Ten
 
 
 def scale_alignment_loss(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Tensor,
-                         cfg: DSAConfig) -> torch.Tensor:
+                         cfg: DSAConfig, keep_shape: bool = False) -> torch.Tensor:
     """Paper Sec. 3.3/3.4: L_scale = sum_o |beta_o D_dyn(o) - D_static(ring_o)| (relative, mean over o's pixels).
 
+    keep_shape: |mean over o of log(beta_o D_dyn) - log D_static(ring_o)| instead, the object's scale
+    only (its gradient is the same in log depth on every pixel of o, so the object's shape is kept).
     d_static, d_dyn [B, 1, H, W] (metres), labels int [B, H, W]. Summed over objects, averaged over the
     batch; gradients reach D_dyn only (beta_o and the ring's static depth are detached).
     """
@@ -293,8 +301,12 @@ def scale_alignment_loss(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: to
     for b in range(d_dyn.shape[0]):
         for k, beta, ring in object_scales(d_static[b, 0], d_dyn[b, 0], labels[b], cfg):
             obj = (labels[b] == k).to(d_dyn.dtype)[None, None]
-            diff = (beta * d_dyn[b:b + 1] - ring).abs() / ring
-            total = total + masked_mean(diff, obj)
+            if keep_shape:
+                log_mean = masked_mean(torch.log((beta * d_dyn[b:b + 1]).clamp(min=1e-6)), obj)
+                total = total + (log_mean - math.log(ring)).abs()
+            else:
+                diff = (beta * d_dyn[b:b + 1] - ring).abs() / ring
+                total = total + masked_mean(diff, obj)
     return total / d_dyn.shape[0]
 
 
@@ -358,7 +370,8 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
         terms["photo_dyn"] = dynamic_photometric(views, dyn_depth, cfg, identity)
         terms["smooth_dyn"] = smoothness(dyn_disp, views.target, views.mask) * cfg.smooth_coef
         terms["scale"] = scale_alignment_loss(depths[0], dyn_depth, views.labels,
-                                               cfg.scale_align.scaled(w / DSA_REFERENCE_WIDTH))
+                                               cfg.scale_align.scaled(w / DSA_REFERENCE_WIDTH),
+                                               cfg.scale_keeps_shape)
     terms["iebins"] = iebins_stage_loss(views, stage_depths, cfg, identity)
     # Paper Sec. 3.3: L_T = l_photo L_photo + l_smooth L_smooth + l_scale L_scale + l_multi L_multiscale
     terms["total"] = (cfg.photo_weight * terms["photo"] + cfg.smooth_weight * terms["smooth"]

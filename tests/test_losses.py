@@ -1,6 +1,8 @@
 """Losses: SSIM, photometric error, minimum reprojection + auto-masking, smoothness, L_scale, total."""
 from __future__ import annotations
 
+import math
+
 import pytest
 
 torch = pytest.importorskip("torch")
@@ -217,6 +219,33 @@ def test_scale_loss_zero_when_dynamic_depth_matches_ring_and_grows_with_mismatch
     # a scale beyond beta's bounds cannot be absorbed: |0.2 * 100 - 10| / 10 = 1
     d_static, d_dyn, labels = _object_scene(1.0, scale=10.0)
     assert scale_alignment_loss(d_static, d_dyn, labels, cfg).item() == pytest.approx(1.0, rel=1e-4)
+
+
+def test_the_shape_keeping_scale_loss_scales_the_object_and_keeps_its_shape():
+    """keep_shape: the gradient in log depth is the same on every pixel of the object (a pull on its scale
+    only), zero for a uniform scale error beta absorbs, and grows with the object's mean log offset; the
+    paper's per-pixel loss pulls the core and the border apart (it flattens the object)."""
+    cfg = DSAConfig().scaled(0.1)
+    d_static, d_dyn, labels = _object_scene(1.0, scale=2.5)
+    assert scale_alignment_loss(d_static, d_dyn, labels, cfg, keep_shape=True).item() == pytest.approx(0.0, abs=1e-5)
+    losses = []
+    for keep in (True, False):
+        d_static, d_dyn, labels = _object_scene(1.5)
+        loss = scale_alignment_loss(d_static, d_dyn, labels, cfg, keep_shape=keep)
+        loss.backward()
+        obj = labels[0] == 1
+        g_log = (d_dyn.grad * d_dyn.detach())[0, 0][obj]      # dL / d log D on the object's pixels
+        assert float(d_dyn.grad[0, 0][~obj].abs().sum()) == 0.0 and float(g_log.abs().max()) > 0
+        spread = float(g_log.max() - g_log.min()) / float(g_log.abs().max())
+        if keep:
+            assert spread < 1e-5
+        else:
+            assert spread > 0.5
+        losses.append(loss.item())
+    assert losses[0] > 0
+    # a 1.5x core on a 20x24 object raises its log-mean by 96 / 480 * log 1.5
+    assert losses[0] == pytest.approx(96 / 480 * math.log(1.5), rel=0.05)
+    assert LossConfig().scale_keeps_shape is True
 
 
 def test_object_scales_on_crops_equal_the_full_frame_fit():
