@@ -28,7 +28,7 @@ from . import camera
 from .net_size import FITS, FOCAL_MAX_ROWS, fit_net_size
 from .imaging import MOTION_FITS, deblock, motion_size, resize as _resize
 from .dsa import DSA_REFERENCE_WIDTH, DSAConfig, align_objects, check_hole_tol, keep_unless_hole
-from .ground import GroundConfig, GroundFit, GroundScale, fit_ground
+from .ground import GroundConfig, GroundFit, GroundScale
 from .horizon import RoadDirection, road_direction
 from .errors import BundleError, DimdeError
 from .iebins import IEBinsConfig, elastic_update, initial_bins
@@ -42,7 +42,7 @@ from .motion.chain import FrameChain
 from .motion.segment import labels_at, resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
-from .motion.screen import ScreenConfig, grow_motion, grows, horizon_rows, road_snapped, screen_motion
+from .motion.screen import ScreenConfig, grow_motion, grows, road_horizon, road_snapped, screen_motion
 from .finish import FrameResult, NetFrame, finish
 from .source_mask import SourceMaskConfig
 from .sources import as_frame
@@ -366,8 +366,7 @@ class DepthEngine:
         None without a plane or with `dsa.foot_horizon` off."""
         if not (self.cfg.use_dsa and self.cfg.dsa.foot_horizon):
             return None
-        plane = plane if plane is not None else fit_ground(depth, K_net, labels > 0, self.cfg.screen.ground)
-        return None if plane is None else horizon_rows(plane, K_net, np.arange(depth.shape[1]))
+        return road_horizon(depth, K_net, labels > 0, self.cfg.screen.ground, plane)
 
     def _composite(self, depth: np.ndarray, dyn: np.ndarray, labels: np.ndarray,
                    horizon: np.ndarray | None = None) -> tuple[np.ndarray, list[Any]]:

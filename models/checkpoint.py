@@ -143,7 +143,8 @@ RUN_CONTROL = {"epochs", "ckpt_every", "snapshot_every", "log_every", "num_worke
 # what a checkpoint written before a key existed did (keys are dotted paths into TrainConfig.to_dict)
 LEGACY = {"pose_scale": 1.0, "loss.photo_scales": 4, "motion.corner_texture": 0.0, "augment.stretch_prob": 0.0,
           "stream.slots": 0, "amp": "off", "loss.ssim_grey": False, "loss.sup_object_weight": 1.0,
-          "aspects.squash": False, "loss.scale_keeps_shape": False}
+          "aspects.squash": False, "loss.scale_keeps_shape": False,
+          "loss.scale_align.foot_horizon": False}
 
 
 def _flat(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:

@@ -16,6 +16,8 @@ import torch.nn.functional as F
 
 from dimde_infer.errors import DimdeError
 from dimde_infer.dsa import DSA_REFERENCE_WIDTH, DSAConfig, fit_beta, ground_contact, object_crop, support_ring
+from dimde_infer.ground import GroundConfig
+from dimde_infer.motion.screen import ScreenConfig, road_horizon
 from dimde_models.geometry import warp
 
 
@@ -54,6 +56,9 @@ class LossConfig:
     dyn_automask: bool = False       # auto-masking also inside M_dyn (off: moving objects are what it drops)
     identity_noise: float = 1e-5     # tiny noise added to identity errors (breaks ties)
     scale_align: DSAConfig = field(default_factory=DSAConfig)  # widths for a 640 px wide image, scaled to W
+    # the road plane L_scale's contact samples read the horizon from (scale_align.foot_horizon): the
+    # runtime's screening settings, so training fits beta as the runtime does
+    scale_ground: GroundConfig = field(default_factory=lambda: ScreenConfig().ground)
     # supervised prior on ground-truth depth (generator sequences): scale-invariant log loss
     silog_lambda: float = 0.85       # Eigen et al. 2014 variance weight: 1 fully scale-invariant, 0 plain log-L2
     sup_min_depth: float = 0.5       # metres: GT outside [min, max] is not used
@@ -263,12 +268,15 @@ def ring_depth(d_static: np.ndarray, obj: np.ndarray, others: np.ndarray, cfg: D
 
 
 def object_scales(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Tensor,
-                  cfg: DSAConfig) -> list[tuple[int, float, float]]:
+                  cfg: DSAConfig, k: torch.Tensor | None = None,
+                  ground: GroundConfig | None = None) -> list[tuple[int, float, float]]:
     """Closed-form (label, beta_o, ring depth) per object of one image, detached (NumPy, dimde_infer.dsa).
 
     Paper Sec. 3.4: beta_o aligns D_dyn on the object's border band to D_static on the ring around it
     (dimde_infer.dsa.fit_beta: robust log-ratio fit, bounded); objects that fall back are left out.
-    d_static, d_dyn [H, W] (metres), labels int [H, W].
+    d_static, d_dyn [H, W] (metres), labels int [H, W]; k [3, 3] (pixels of this size) and the road
+    plane's settings: with `cfg.foot_horizon` the contact samples read the road's horizon as at run time
+    (`road_horizon` in the static depth without the objects); without either, as they are.
     """
     ds = d_static.detach().float().cpu().numpy()
     dd = d_dyn.detach().float().cpu().numpy()
@@ -276,31 +284,38 @@ def object_scales(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Ten
     found = []
     any_obj = lab > 0
     margin = cfg.crop_margin()
-    for k in np.unique(lab[any_obj]):
-        obj = lab == k
+    horizon = None
+    if cfg.foot_horizon and k is not None and ground is not None and any_obj.any():
+        horizon = road_horizon(ds, k.detach().double().cpu().numpy(), any_obj, ground)
+    for label in np.unique(lab[any_obj]):
+        obj = lab == label
         # the object's box and what its fit reads around it (the runtime's align_objects crops alike)
         rs, cs = object_crop(obj, margin)
         o, others, s_crop = obj[rs, cs], any_obj[rs, cs] & ~obj[rs, cs], ds[rs, cs]
-        fit = fit_beta(s_crop, dd[rs, cs], o, others, cfg, label=int(k))
+        hz = None if horizon is None else horizon[cs] - rs.start
+        fit = fit_beta(s_crop, dd[rs, cs], o, others, cfg, label=int(label), horizon=hz)
         ring = ring_depth(s_crop, o, others, cfg) if fit.beta is not None else None
         if fit.beta is not None and ring is not None:
-            found.append((int(k), fit.beta, ring))
+            found.append((int(label), fit.beta, ring))
     return found
 
 
 def scale_alignment_loss(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: torch.Tensor,
-                         cfg: DSAConfig, keep_shape: bool = False) -> torch.Tensor:
+                         cfg: DSAConfig, keep_shape: bool = False, k: torch.Tensor | None = None,
+                         ground: GroundConfig | None = None) -> torch.Tensor:
     """Paper Sec. 3.3/3.4: L_scale = sum_o |beta_o D_dyn(o) - D_static(ring_o)| (relative, mean over o's pixels).
 
     keep_shape: |mean over o of log(beta_o D_dyn) - log D_static(ring_o)| instead, the object's scale
     only (its gradient is the same in log depth on every pixel of o, so the object's shape is kept).
-    d_static, d_dyn [B, 1, H, W] (metres), labels int [B, H, W]. Summed over objects, averaged over the
-    batch; gradients reach D_dyn only (beta_o and the ring's static depth are detached).
+    d_static, d_dyn [B, 1, H, W] (metres), labels int [B, H, W]; k [B, 3, 3] and ground: the road's
+    horizon for the contact samples (`object_scales`). Summed over objects, averaged over the batch;
+    gradients reach D_dyn only (beta_o and the ring's static depth are detached).
     """
     total = d_dyn.sum() * 0.0
     for b in range(d_dyn.shape[0]):
-        for k, beta, ring in object_scales(d_static[b, 0], d_dyn[b, 0], labels[b], cfg):
-            obj = (labels[b] == k).to(d_dyn.dtype)[None, None]
+        kb = None if k is None else k[b]
+        for label, beta, ring in object_scales(d_static[b, 0], d_dyn[b, 0], labels[b], cfg, kb, ground):
+            obj = (labels[b] == label).to(d_dyn.dtype)[None, None]
             if keep_shape:
                 log_mean = masked_mean(torch.log((beta * d_dyn[b:b + 1]).clamp(min=1e-6)), obj)
                 total = total + (log_mean - math.log(ring)).abs()
@@ -371,7 +386,7 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
         terms["smooth_dyn"] = smoothness(dyn_disp, views.target, views.mask) * cfg.smooth_coef
         terms["scale"] = scale_alignment_loss(depths[0], dyn_depth, views.labels,
                                                cfg.scale_align.scaled(w / DSA_REFERENCE_WIDTH),
-                                               cfg.scale_keeps_shape)
+                                               cfg.scale_keeps_shape, views.k, cfg.scale_ground)
     terms["iebins"] = iebins_stage_loss(views, stage_depths, cfg, identity)
     # Paper Sec. 3.3: L_T = l_photo L_photo + l_smooth L_smooth + l_scale L_scale + l_multi L_multiscale
     terms["total"] = (cfg.photo_weight * terms["photo"] + cfg.smooth_weight * terms["smooth"]

@@ -52,15 +52,18 @@ done
 
 # the rounds A to H scored SSIM per colour channel (loss.ssim_grey false, pinned: the trainer's default
 # is SSIM on luma since); round I trains with SSIM on luma, as run W did (docs/figures/snapshots.md)
-# every round trained the paper's per-pixel L_scale (loss.scale_keeps_shape false, pinned: the trainer's
-# default keeps each object's shape since)
+# every round trained the paper's per-pixel L_scale with the contact samples as they are
+# (loss.scale_keeps_shape and loss.scale_align.foot_horizon false, pinned: the trainer's defaults keep each
+# object's shape and move the samples to its foot since)
 # the runs made their training motion masks with the pose of the time (every point of a 16-px grid,
 # before MotionConfig's corner-only default): pinned, so a rerun trains on the same masks
 OLD_MOTION='"motion": {"grid_step": 16, "corner_texture": 0.0},'
 cat > "$WORK/config_a.json" <<JSON
 {"train": {$OLD_MOTION "seed": $SEED, "batch_size": 8, "lr": 3e-4, "lr_decay_epochs": 3, "prior_steps": $STEPS_A,
            "iebins_steps": 5, "num_workers": 1, "ckpt_every": 100, "log_every": 10, "pose_scale": 1.0,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3}, "loss": {"sky_depth": 80.0, "photo_scales": 4, "ssim_grey": false, "scale_keeps_shape": false}}}
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3},
+           "loss": {"sky_depth": 80.0, "photo_scales": 4, "ssim_grey": false, "scale_keeps_shape": false,
+                    "scale_align": {"foot_horizon": false}}}}
 JSON
 mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_JSON] [AUGMENT_JSON] [LOSS_JSON]: the mixed
                   # recipe (B to I); LOSS_JSON replaces the pinned '"ssim_grey": false' loss entry
@@ -68,7 +71,7 @@ mixed_config() {  # mixed_config FILE SEED POSE_SCALE PHOTO_SCALES [LR] [STREAM_
 {"train": {$OLD_MOTION "seed": $2, "batch_size": 8, "lr": ${5:-1e-4}, "prior_steps": 0, "supervised_weight": 0.5,
            "real_fraction": 0.5, "iebins_steps": 5, "iebins_photo_stages": 1, "num_workers": 1,
            "ckpt_every": 50, "snapshot_every": 200, "log_every": 10, "pose_scale": $3,
-           "augment": {"blur_prob": 0.3, "noise_prob": 0.3${7:+, $7}}, "loss": {"sky_depth": 80.0, "photo_scales": $4, "scale_keeps_shape": false, ${8:-\"ssim_grey\": false}}${6:+, $6}}}
+           "augment": {"blur_prob": 0.3, "noise_prob": 0.3${7:+, $7}}, "loss": {"sky_depth": 80.0, "photo_scales": $4, "scale_keeps_shape": false, "scale_align": {"foot_horizon": false}, ${8:-\"ssim_grey\": false}}${6:+, $6}}}
 JSON
 }
 mixed_config "$WORK/config_b.json" $((SEED + 1)) 1.0 4      # the paper's pose size and loss scales

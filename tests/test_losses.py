@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import pytest
 
@@ -10,6 +11,7 @@ torch = pytest.importorskip("torch")
 from dimde_infer.dsa import DSAConfig  # noqa: E402
 from dimde_models.layers import pose_to_matrix  # noqa: E402
 from dimde_models.losses import (LossConfig, Views, box3, identity_errors, luma, min_reprojection,  # noqa: E402
+                                 object_scales,
                                  photometric_error, reprojection_errors, scale_alignment_loss, smoothness,
                                  ssim, ssim_target, static_photometric, total_loss)
 
@@ -246,6 +248,35 @@ def test_the_shape_keeping_scale_loss_scales_the_object_and_keeps_its_shape():
     # a 1.5x core on a 20x24 object raises its log-mean by 96 / 480 * log 1.5
     assert losses[0] == pytest.approx(96 / 480 * math.log(1.5), rel=0.05)
     assert LossConfig().scale_keeps_shape is True
+
+
+def test_training_fits_beta_with_the_road_horizon_as_the_runtime_does():
+    """With K (and the screening's ground settings) the training's closed-form beta moves the contact samples
+    to the object's foot along the road plane fitted in the static depth, as the runtime's DSA does: the
+    same beta as align_objects given road_horizon, and the object's foot at the ground's depth there;
+    without K the samples are used as they are and beta comes out low (the object too near)."""
+    import numpy as np
+    from dimde_infer.dsa import align_objects
+    from dimde_infer.motion.screen import road_horizon
+    h, w, f, cy, cam = 96, 320, 230.0, 30.0, 1.5
+    rows = np.arange(h, dtype=np.float64)[:, None] - cy       # the horizon at row cy (pixel centres)
+    static = np.broadcast_to(np.where(rows > 2, f * cam / np.maximum(rows, 1e-3), 80.0).clip(max=80.0),
+                             (h, w)).astype(np.float32).copy()
+    lab = np.zeros((h, w), np.int64)
+    lab[40:62, 140:180] = 1
+    z_foot = f * cam / (61.5 - cy)                             # the ground at the box's lower edge
+    dyn = np.full((h, w), 2.0 * z_foot, np.float32)
+    static[lab == 1] = 70.0
+    K = np.array([[f, 0.0, w / 2], [0.0, f, cy], [0.0, 0.0, 1.0]])
+    cfg, ground = LossConfig().scale_align, LossConfig().scale_ground
+    t = [torch.from_numpy(a) for a in (static, dyn, lab)]
+    (_, beta, _), = object_scales(*t, cfg, torch.from_numpy(K), ground)
+    (_, plain, _), = object_scales(*t, cfg)
+    assert beta * 2.0 == pytest.approx(1.0, abs=0.02) and plain * 2.0 < 0.95
+    _, scales = align_objects(static, dyn, lab, cfg, road_horizon(static, K, lab > 0, ground))
+    assert scales[0].beta == pytest.approx(beta, rel=1e-9)
+    off = replace(cfg, foot_horizon=False)
+    assert object_scales(*t, off, torch.from_numpy(K), ground)[0][1] == pytest.approx(plain, rel=1e-9)
 
 
 def test_object_scales_on_crops_equal_the_full_frame_fit():

@@ -76,6 +76,16 @@ def horizon_rows(fit: GroundFit | None, K: np.ndarray, cols: np.ndarray) -> np.n
     return K[1, 2] - K[1, 1] * (n2 + n0 * (cols - K[0, 2]) / K[0, 0]) / n1
 
 
+def road_horizon(depth: np.ndarray, K: np.ndarray, objects: np.ndarray, cfg: GroundConfig,
+                 plane: GroundFit | None = None) -> np.ndarray | None:
+    """Row (pixels of depth's size, float64 [W]) of the road plane's vanishing line per column, for DSA's
+    ground-contact samples (`dsa.contact_log_ratios`): `plane` when given, else a plane fitted in depth
+    float [H, W] (metres) with K 3x3 (pixels) without the objects (bool [H, W]); None without a plane.
+    The runtime (`DepthEngine._foot_horizon`) and the training L_scale (`dimde_models.losses`) both call it."""
+    plane = plane if plane is not None else fit_ground(depth, K, objects, cfg)
+    return None if plane is None else horizon_rows(plane, K, np.arange(depth.shape[1]))
+
+
 def plane_depth(fit: GroundFit, K: np.ndarray, hw: tuple[int, int]) -> np.ndarray:
     """Depth (z, the fit's units) of the road plane at every pixel, float32 [H, W]; 0 at and above the horizon."""
     h, w = hw
