@@ -45,10 +45,11 @@ class LossConfig:
     ssim_grey: bool = True
     dyn_weight: float = 1.0          # dynamic-region photometric + smoothness (Paper Sec. 3.1.2)
     scale_weight: float = 0.1        # lambda_scale (Paper Sec. 3.3/3.4)
-    # L_scale on each object's log-mean depth: |mean_o log(beta_o D_dyn) - log D_ring|, a uniform pull in
-    # log depth that scales the object and keeps its shape (the dynamic net's own near and far parts);
-    # False: the paper's per-pixel |beta_o D_dyn - D_ring| / D_ring, which pulls every pixel of the object
-    # to one depth and flattens it (the "paper" preset, and the rounds that made the shipped model)
+    # L_scale as |log beta_o| pulled through each object's log-mean dynamic depth: a uniform pull in log
+    # depth towards the static scene's scale (beta_o -> 1) that keeps the object's shape (the dynamic
+    # net's own near and far parts); False: the paper's per-pixel |beta_o D_dyn - D_ring| / D_ring, which
+    # pulls every pixel of the object to one depth and flattens it (the "paper" preset, and the rounds
+    # that made the shipped model)
     scale_keeps_shape: bool = True
     iebins_weight: float = 1.0       # IEBins stage photometric losses
     iebins_gamma: float = 0.8        # stage t of T weighted gamma^(T - t)
@@ -305,8 +306,9 @@ def scale_alignment_loss(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: to
                          ground: GroundConfig | None = None) -> torch.Tensor:
     """Paper Sec. 3.3/3.4: L_scale = sum_o |beta_o D_dyn(o) - D_static(ring_o)| (relative, mean over o's pixels).
 
-    keep_shape: |mean over o of log(beta_o D_dyn) - log D_static(ring_o)| instead, the object's scale
-    only (its gradient is the same in log depth on every pixel of o, so the object's shape is kept).
+    keep_shape: |log beta_o| instead, with its gradient on the mean over o of log D_dyn (the same pull in
+    log depth on every pixel of o): the dynamic net learns the static scene's scale and keeps the
+    object's shape (the ring depth is not used).
     d_static, d_dyn [B, 1, H, W] (metres), labels int [B, H, W]; k [B, 3, 3] and ground: the road's
     horizon for the contact samples (`object_scales`). Summed over objects, averaged over the batch;
     gradients reach D_dyn only (beta_o and the ring's static depth are detached).
@@ -317,8 +319,11 @@ def scale_alignment_loss(d_static: torch.Tensor, d_dyn: torch.Tensor, labels: to
         for label, beta, ring in object_scales(d_static[b, 0], d_dyn[b, 0], labels[b], cfg, kb, ground):
             obj = (labels[b] == label).to(d_dyn.dtype)[None, None]
             if keep_shape:
-                log_mean = masked_mean(torch.log((beta * d_dyn[b:b + 1]).clamp(min=1e-6)), obj)
-                total = total + (log_mean - math.log(ring)).abs()
+                # beta is refitted from D_dyn every step, so beta D_dyn does not move when D_dyn is scaled:
+                # the term pulls D_dyn's own log-mean by log beta_o (its value |log beta_o|), towards the
+                # static scene's scale (beta_o -> 1), the same pull on every pixel of o
+                log_mean = masked_mean(torch.log(d_dyn[b:b + 1].clamp(min=1e-6)), obj)
+                total = total + (log_mean - (log_mean.detach() + math.log(beta))).abs()
             else:
                 diff = (beta * d_dyn[b:b + 1] - ring).abs() / ring
                 total = total + masked_mean(diff, obj)
@@ -384,9 +389,10 @@ def total_loss(views: Views, static_depths: list[torch.Tensor], static_disps: li
     if dyn_depth is not None and dyn_disp is not None and views.mask.sum() > 0:
         terms["photo_dyn"] = dynamic_photometric(views, dyn_depth, cfg, identity)
         terms["smooth_dyn"] = smoothness(dyn_disp, views.target, views.mask) * cfg.smooth_coef
-        terms["scale"] = scale_alignment_loss(depths[0], dyn_depth, views.labels,
-                                               cfg.scale_align.scaled(w / DSA_REFERENCE_WIDTH),
-                                               cfg.scale_keeps_shape, views.k, cfg.scale_ground)
+        if cfg.scale_weight:             # its closed-form fits (and road planes) cost CPU a step
+            terms["scale"] = scale_alignment_loss(depths[0], dyn_depth, views.labels,
+                                                   cfg.scale_align.scaled(w / DSA_REFERENCE_WIDTH),
+                                                   cfg.scale_keeps_shape, views.k, cfg.scale_ground)
     terms["iebins"] = iebins_stage_loss(views, stage_depths, cfg, identity)
     # Paper Sec. 3.3: L_T = l_photo L_photo + l_smooth L_smooth + l_scale L_scale + l_multi L_multiscale
     terms["total"] = (cfg.photo_weight * terms["photo"] + cfg.smooth_weight * terms["smooth"]

@@ -283,7 +283,7 @@ def test_the_road_horizon_moves_the_contact_samples_to_the_foot() -> None:
     cfg = DSAConfig()
     with_h = fit_beta(static, dyn, labels == 1, np.zeros((H, W), bool), cfg, horizon=horizon)
     without = fit_beta(static, dyn, labels == 1, np.zeros((H, W), bool), cfg)
-    assert with_h.cue == "contact" and with_h.beta * 2.0 == pytest.approx(1.0, abs=0.02)
+    assert with_h.cue == "contact" and with_h.beta * 2.0 == pytest.approx(1.0, abs=1e-3)
     assert without.beta * 2.0 < 0.95
     out, scales = align_objects(static, dyn, labels, cfg, horizon)
     assert scales[0].beta == pytest.approx(with_h.beta) and np.allclose(out[labels == 1], z_foot, rtol=0.02)

@@ -223,16 +223,17 @@ def test_scale_loss_zero_when_dynamic_depth_matches_ring_and_grows_with_mismatch
     assert scale_alignment_loss(d_static, d_dyn, labels, cfg).item() == pytest.approx(1.0, rel=1e-4)
 
 
-def test_the_shape_keeping_scale_loss_scales_the_object_and_keeps_its_shape():
-    """keep_shape: the gradient in log depth is the same on every pixel of the object (a pull on its scale
-    only), zero for a uniform scale error beta absorbs, and grows with the object's mean log offset; the
-    paper's per-pixel loss pulls the core and the border apart (it flattens the object)."""
+def test_the_shape_keeping_scale_loss_pulls_the_dynamic_scale_to_the_scenes_and_keeps_the_shape():
+    """keep_shape: the value is |log beta| (0 when the dynamic depth has the static scene's scale, whatever
+    the object's shape), the gradient in log depth is the same on every pixel of the object (a pull on its
+    scale only), and a step along it lowers the loss refitted afterwards (beta is refitted from D_dyn every
+    step, so a pull on beta D_dyn would move nothing); the paper's per-pixel loss pulls the core and the
+    border apart (it flattens the object)."""
     cfg = DSAConfig().scaled(0.1)
-    d_static, d_dyn, labels = _object_scene(1.0, scale=2.5)
+    d_static, d_dyn, labels = _object_scene(1.5)
     assert scale_alignment_loss(d_static, d_dyn, labels, cfg, keep_shape=True).item() == pytest.approx(0.0, abs=1e-5)
-    losses = []
     for keep in (True, False):
-        d_static, d_dyn, labels = _object_scene(1.5)
+        d_static, d_dyn, labels = _object_scene(1.5, scale=2.5)
         loss = scale_alignment_loss(d_static, d_dyn, labels, cfg, keep_shape=keep)
         loss.backward()
         obj = labels[0] == 1
@@ -240,13 +241,15 @@ def test_the_shape_keeping_scale_loss_scales_the_object_and_keeps_its_shape():
         assert float(d_dyn.grad[0, 0][~obj].abs().sum()) == 0.0 and float(g_log.abs().max()) > 0
         spread = float(g_log.max() - g_log.min()) / float(g_log.abs().max())
         if keep:
-            assert spread < 1e-5
+            assert spread < 1e-5 and loss.item() == pytest.approx(math.log(2.5), rel=1e-3)
+            unit = d_dyn.grad * d_dyn.detach() / g_log.abs().max()             # 1 on the object, 0 off it
+            stepped = (d_dyn.detach() * torch.exp(-0.5 * unit)).requires_grad_(True)   # 0.5 down the pull
+            after = scale_alignment_loss(d_static, stepped, labels, cfg, keep_shape=True).item()
+            assert after < loss.item() - 0.4
+            core = stepped.detach()[0, 0, 22:30, 26:38] / stepped.detach()[0, 0, 16, 20]
+            assert torch.allclose(core, torch.tensor(1.5), rtol=1e-4)         # the shape is kept
         else:
             assert spread > 0.5
-        losses.append(loss.item())
-    assert losses[0] > 0
-    # a 1.5x core on a 20x24 object raises its log-mean by 96 / 480 * log 1.5
-    assert losses[0] == pytest.approx(96 / 480 * math.log(1.5), rel=0.05)
     assert LossConfig().scale_keeps_shape is True
 
 
@@ -272,7 +275,7 @@ def test_training_fits_beta_with_the_road_horizon_as_the_runtime_does():
     t = [torch.from_numpy(a) for a in (static, dyn, lab)]
     (_, beta, _), = object_scales(*t, cfg, torch.from_numpy(K), ground)
     (_, plain, _), = object_scales(*t, cfg)
-    assert beta * 2.0 == pytest.approx(1.0, abs=0.02) and plain * 2.0 < 0.95
+    assert beta * 2.0 == pytest.approx(1.0, abs=1e-3) and plain * 2.0 < 0.95
     _, scales = align_objects(static, dyn, lab, cfg, road_horizon(static, K, lab > 0, ground))
     assert scales[0].beta == pytest.approx(beta, rel=1e-9)
     off = replace(cfg, foot_horizon=False)
