@@ -168,6 +168,33 @@ def test_dsa_composites_aligned_object_depth(tiny_bundle: Path, moving_frames: l
     assert (x0, y0, x1, y1) == (xs.min(), ys.min(), xs.max(), ys.max())
 
 
+def test_the_engine_hands_dsa_the_road_horizon(tiny_bundle: Path, moving_frames: list,
+                                                monkeypatch: pytest.MonkeyPatch) -> None:
+    """Each frame's road horizon (engine.road_horizon, given the net-size K and the objects) reaches
+    align_objects through _net_depth and _composite; with dsa.foot_horizon off none is computed or passed."""
+    import dimde_infer.engine as engine_mod
+    seen: list = []
+    given: list = []
+
+    def fake_horizon(depth: np.ndarray, K: np.ndarray, objects: np.ndarray, cfg: Any, plane: Any = None) -> np.ndarray:
+        assert depth.shape == objects.shape and objects.any() and K.shape == (3, 3)
+        given.append(np.full(depth.shape[1], 7.25))
+        return given[-1]
+
+    def spy(*args: Any, **kw: Any) -> Any:
+        seen.append(args[4] if len(args) > 4 else kw.get("horizon"))
+        return align_objects(*args, **kw)
+
+    monkeypatch.setattr(engine_mod, "road_horizon", fake_horizon)
+    monkeypatch.setattr(engine_mod, "align_objects", spy)
+    prev, cur = moving_frames[1], moving_frames[2]
+    r = _engine(tiny_bundle, iterations=0, motion_depth=False).run(cur, prev_bgr=prev)
+    assert len(r.objects) == 1 and len(seen) == 1 and len(given) == 1 and seen[0] is given[0]
+    seen.clear()
+    _engine(tiny_bundle, iterations=0, motion_depth=False, dsa=DSAConfig(foot_horizon=False)).run(cur, prev_bgr=prev)
+    assert seen == [None]
+
+
 def test_object_bbox_encloses_the_written_mask_at_the_source_size(tiny_bundle: Path, moving_frames: list) -> None:
     """At a source size above the net's, the written labels follow the frame's edges (up to 2 net px off
     the net-size mask): each object's bbox is the exact extent of its written label."""
