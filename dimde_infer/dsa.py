@@ -256,8 +256,9 @@ def align_objects(depth_static: np.ndarray, depth_dyn: np.ndarray, labels: np.nd
 
     depth_static, depth_dyn: float [H, W] or [1, 1, H, W] (metres); labels int [H, W] or [1, 1, H, W]
     (0 = static, k = object k); horizon float [W]: the road's vanishing line's row per column (pixels of
-    these arrays) for the ground-contact samples (`contact_log_ratios`), or None. Objects that fall back, or whose scale hits the bounds, keep the static
-    depth; invalid dynamic depth (NaN, inf, <= 0) inside an object keeps the static depth there too.
+    these arrays) for the ground-contact samples (`contact_log_ratios`), or None. Objects that fall
+    back, or whose scale hits the bounds, keep the static depth; invalid dynamic depth (NaN, inf, <= 0)
+    inside an object keeps the static depth there too.
     """
     ds, dd, lab = _as_2d(depth_static, "depth_static"), _as_2d(depth_dyn, "depth_dyn"), _as_2d(labels, "labels")
     if ds.shape != dd.shape or ds.shape != lab.shape:
