@@ -122,8 +122,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
 @click.option("--dsa-everywhere", is_flag=True,
               help="DSA pastes every aligned object's depth (the paper's rule; as dimde-infer --dsa-everywhere).")
-@click.option("--no-foot-horizon", is_flag=True,
-              help="DSA's ground samples as they are, not moved back to each object's foot (as dimde-infer --no-foot-horizon).")
+@click.option("--foot-horizon", is_flag=True,
+              help="DSA's ground samples moved back to each object's foot along the road plane (as dimde-infer --foot-horizon).")
 @click.option("--no-dynamic", is_flag=True, help="Turn the dynamic net off.")
 @click.option("--motion-depth/--no-motion-depth", default=None,
               help="Depth-aware motion masks (static net first) or flow-only ones (default), as dimde-infer "
@@ -164,7 +164,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | None, gt_dir: str | None,
          flicker_dirs: tuple[str, ...], boxes: str | None, run_dir: str | None,
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
-         frames: int, size: str | None, iterations: int | None, no_dsa: bool, dsa_everywhere: bool, no_foot_horizon: bool,
+         frames: int, size: str | None, iterations: int | None, no_dsa: bool, dsa_everywhere: bool, foot_horizon: bool,
          no_dynamic: bool,
          motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, aspect_text: str | None, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
@@ -178,7 +178,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     if aspect_text is not None and data is None:
         raise DimdeError("--aspect crops the real frames given with --data")
     engine_flags = [f for f, on in (("--fit", fit != EngineConfig().fit), ("--no-dsa", no_dsa),
-                                    ("--dsa-everywhere", dsa_everywhere), ("--no-foot-horizon", no_foot_horizon),
+                                    ("--dsa-everywhere", dsa_everywhere), ("--foot-horizon", foot_horizon),
                                     ("--no-dynamic", no_dynamic)) if on]
     if engine_flags and not (data or ablation or scenarios):
         raise DimdeError(f"{engine_flags[0]} sets up the engine for frames it runs on (--data, --ablation, "
@@ -195,7 +195,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     mask_gap = mask_gap_for(mask_gap, bool(motion_depth), not no_road_bound, EngineConfig().mask_gap)
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           dsa_hole_tol=None if dsa_everywhere else EngineConfig().dsa_hole_tol,
-                          dsa=replace(EngineConfig().dsa, foot_horizon=not no_foot_horizon),
+                          dsa=replace(EngineConfig().dsa, foot_horizon=foot_horizon),
                           threads=threads, motion_depth=bool(motion_depth), depth_gate=DepthGateConfig(enabled=not no_depth_gate),
                           motion_scale=motion_scale, fit=fit,
                           mask_gap=mask_gap,

@@ -102,7 +102,7 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                           "only on holes\")."),
         click.option("--foot-horizon/--no-foot-horizon", default=None,
                      help="DSA's ground samples below each object moved back to its foot along the road plane "
-                          "(objects come out less near; default: on where the road plane is found)."),
+                          "(objects come out less near; default: off, README \"DSA\")."),
         click.option("--no-dynamic", is_flag=True, help="Skip the dynamic-object net (static depth everywhere)."),
         click.option("--temporal/--no-temporal", default=None, help="Fuse each frame's depth with the last frames' depths carried along the "
                      "flow and ego-motion (steadier depth; default: on, 3 frames)."),

@@ -63,8 +63,11 @@ class DSAConfig:
     min_contact: int = 8              # fewest ground-contact pairs for a contact fit
     max_contact_spread: float = 0.6   # robust spread of contact log ratios above which the ring is used
     # the contact samples moved back to the object's foot along the road plane (its horizon; the runtime
-    # gives it where it finds the plane, `contact_log_ratios`); False: the samples as they are
-    foot_horizon: bool = True
+    # gives it where it finds the plane, `contact_log_ratios`); False (default): the samples as they are.
+    # Off by default: on the tune seeds it helps only with oracle masks and no hole rule, and with the
+    # hole rule at a tolerance low enough for it to pay it pasted the dynamic net's poor real-footage depth
+    # on twice the objects of the KITTI drive (README, "DSA")
+    foot_horizon: bool = False
 
     def scaled(self, factor: float) -> "DSAConfig":
         """The same settings for an array `factor` times the size (e.g. 1/8): widths x factor, areas x factor^2."""

@@ -66,10 +66,8 @@ class EngineConfig:
     motion: MotionConfig = field(default_factory=MotionConfig)
     dsa: DSAConfig = field(default_factory=DSAConfig)
     # an object's aligned depth replaces the static only where the static lies behind it by more than this
-    # share (a hole, `dsa.keep_unless_hole`; None: always, the paper's rule; README, "DSA only on holes"):
-    # 0.10, above the static net's own error (Abs Rel 0.06-0.07), chosen on the tune seeds with the foot
-    # horizon (DSAConfig.foot_horizon)
-    dsa_hole_tol: float | None = 0.10
+    # share (a hole, `dsa.keep_unless_hole`; None: always, the paper's rule; README, "DSA only on holes")
+    dsa_hole_tol: float | None = 0.25
     # True: the static net first, its depth to estimate_motion (depth-aware path: objects along epipolar
     # lines); False (default): flow alone (the depth path's false objects cover more of real frames)
     motion_depth: bool = False

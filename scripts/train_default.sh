@@ -53,8 +53,8 @@ done
 # the rounds A to H scored SSIM per colour channel (loss.ssim_grey false, pinned: the trainer's default
 # is SSIM on luma since); round I trains with SSIM on luma, as run W did (docs/figures/snapshots.md)
 # every round trained the paper's per-pixel L_scale with the contact samples as they are
-# (loss.scale_keeps_shape and loss.scale_align.foot_horizon false, pinned: the trainer's defaults keep each
-# object's shape and move the samples to its foot since)
+# (loss.scale_keeps_shape and loss.scale_align.foot_horizon false, pinned: the trainer's default keeps each
+# object's shape since; the foot horizon is an option, off by default)
 # the runs made their training motion masks with the pose of the time (every point of a 16-px grid,
 # before MotionConfig's corner-only default): pinned, so a rerun trains on the same masks
 OLD_MOTION='"motion": {"grid_step": 16, "corner_texture": 0.0},'

@@ -299,7 +299,7 @@ def test_the_engine_gives_dsa_the_road_planes_horizon() -> None:
     from dimde_infer.engine import DepthEngine, EngineConfig
     static, labels, _ = ground_scene((140, 40, 179, 61))
     K = np.array([[FOCAL, 0.0, W / 2 - 0.5], [0.0, FOCAL, CY - 0.5], [0.0, 0.0, 1.0]])
-    eng = DepthEngine(None)
+    eng = DepthEngine(None, dc_replace(EngineConfig(), dsa=DSAConfig(foot_horizon=True)))
     horizon = eng._foot_horizon(static, labels, K, None)
     assert horizon is not None and horizon.shape == (W,)
     np.testing.assert_allclose(horizon, CY - 0.5, atol=0.5)

@@ -188,7 +188,7 @@ def test_the_engine_hands_dsa_the_road_horizon(tiny_bundle: Path, moving_frames:
     monkeypatch.setattr(engine_mod, "road_horizon", fake_horizon)
     monkeypatch.setattr(engine_mod, "align_objects", spy)
     prev, cur = moving_frames[1], moving_frames[2]
-    r = _engine(tiny_bundle, iterations=0, motion_depth=False).run(cur, prev_bgr=prev)
+    r = _engine(tiny_bundle, iterations=0, motion_depth=False, dsa=DSAConfig(foot_horizon=True)).run(cur, prev_bgr=prev)
     assert len(r.objects) == 1 and len(seen) == 1 and len(given) == 1 and seen[0] is given[0]
     seen.clear()
     _engine(tiny_bundle, iterations=0, motion_depth=False, dsa=DSAConfig(foot_horizon=False)).run(cur, prev_bgr=prev)
@@ -728,11 +728,11 @@ def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_s
     gb = json.loads((out / "run.json").read_text())["engine"]["motion"]["ground_bound"]
     assert gb["contact"] is False and gb["enabled"] is True
     assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["motion"]["ground_bound"]["contact"] is True
-    out = tmp_path / "no-foot-horizon"
-    res = CliRunner().invoke(main, base + ["--out", str(out), "--no-foot-horizon"], catch_exceptions=False)
+    out = tmp_path / "foot-horizon"
+    res = CliRunner().invoke(main, base + ["--out", str(out), "--foot-horizon"], catch_exceptions=False)
     assert res.exit_code == 0, res.stderr
-    assert json.loads((out / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is False
-    assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is True
+    assert json.loads((out / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is True
+    assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is False
 
 
 def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, moving_frames: list,
@@ -1042,7 +1042,7 @@ def test_cli_dsa_everywhere_reaches_the_run_record(tiny_bundle: Path, synth_seq:
         res = CliRunner().invoke(main, base + ["--out", str(out), *extra], catch_exceptions=False)
         assert res.exit_code == 0, res.stderr
         assert json.loads((out / "run.json").read_text())["engine"]["dsa_hole_tol"] == expected
-    assert expected is None and EngineConfig().dsa_hole_tol == 0.10
+    assert expected is None and EngineConfig().dsa_hole_tol == 0.25
 
 
 def test_a_hole_rule_that_keeps_every_object_gives_exactly_the_depth_without_the_dynamic_net(

@@ -271,7 +271,7 @@ def test_training_fits_beta_with_the_road_horizon_as_the_runtime_does():
     dyn = np.full((h, w), 2.0 * z_foot, np.float32)
     static[lab == 1] = 70.0
     K = np.array([[f, 0.0, w / 2], [0.0, f, cy], [0.0, 0.0, 1.0]])
-    cfg, ground = LossConfig().scale_align, LossConfig().scale_ground
+    cfg, ground = replace(LossConfig().scale_align, foot_horizon=True), LossConfig().scale_ground
     t = [torch.from_numpy(a) for a in (static, dyn, lab)]
     (_, beta, _), = object_scales(*t, cfg, torch.from_numpy(K), ground)
     (_, plain, _), = object_scales(*t, cfg)
