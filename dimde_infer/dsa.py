@@ -64,9 +64,9 @@ class DSAConfig:
     max_contact_spread: float = 0.6   # robust spread of contact log ratios above which the ring is used
     # the contact samples moved back to the object's foot along the road plane (its horizon; the runtime
     # gives it where it finds the plane, `contact_log_ratios`); False (default): the samples as they are.
-    # Off by default: on the tune seeds it helps only with oracle masks and no hole rule, and with the
-    # hole rule at a tolerance low enough for it to pay it pasted the dynamic net's poor real-footage depth
-    # on twice the objects of the KITTI drive (README, "DSA")
+    # Off by default: on the tune seeds it pays only with a hole-rule tolerance lower than the default's
+    # (oracle masks; flat with the engine's), and at such a tolerance it pasted the dynamic net's poor
+    # real-footage depth on twice the objects of the KITTI drive (README, "DSA")
     foot_horizon: bool = False
 
     def scaled(self, factor: float) -> "DSAConfig":
@@ -204,7 +204,8 @@ def robust_log_scale(r: np.ndarray, w: np.ndarray, cfg: DSAConfig) -> tuple[floa
 
 
 def fit_beta(depth_static: np.ndarray, depth_dyn: np.ndarray, obj_mask: np.ndarray,
-             others_mask: np.ndarray, cfg: DSAConfig, label: int = 1, horizon: np.ndarray | None = None) -> ObjectScale:
+             others_mask: np.ndarray, cfg: DSAConfig, label: int = 1,
+             horizon: np.ndarray | None = None) -> ObjectScale:
     """Scale beta for one object from float [H, W] static/dynamic depth (metres) and bool masks [H, W];
     horizon float [W] (rows of the road's vanishing line, `contact_log_ratios`) or None."""
     obj = obj_mask.astype(bool)
