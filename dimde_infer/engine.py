@@ -629,15 +629,15 @@ class DepthEngine:
         return outs
 
     def _net_depth(self, x: np.ndarray, static: list[np.ndarray] | None, motion: MotionResult | None,
-                   clock: StageClock, flags: list[str], g: NetGeometry, K_net: np.ndarray | None = None,
-                   plane: GroundFit | None = None,
+                   clock: StageClock, flags: list[str], g: NetGeometry, K_net: np.ndarray,
+                   plane: GroundFit | None,
                    ) -> tuple[np.ndarray | None, np.ndarray | None, np.ndarray | None, list[Any], np.ndarray | None]:
         """Depth [H, W], the depth before objects were composited (None without objects), sigma [h, w] at
         the net size (metres), object scales, labels used; None on NaN.
 
         static: this frame's static net outputs (`_static`), None when they were not finite; g: the
         geometry the frame was prepared for; K_net 3x3 (net pixels) and the screening's road plane (or
-        None) give DSA the road's horizon (`_foot_horizon`; no K_net: none).
+        None) give DSA the road's horizon (`_foot_horizon`).
         """
         if static is None:
             return None, None, None, [], None
@@ -668,8 +668,7 @@ class DepthEngine:
         background = None
         if dyn is not None and labels is not None:
             background = depth2.astype(np.float32)
-            horizon = None if K_net is None else self._foot_horizon(depth2, labels, K_net, plane)
-            depth2, scales = self._composite(depth2, dyn, labels, horizon)
+            depth2, scales = self._composite(depth2, dyn, labels, self._foot_horizon(depth2, labels, K_net, plane))
             clock.lap("dsa")
         return depth2.astype(np.float32), background, sigma_lr, scales, labels
 

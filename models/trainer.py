@@ -30,7 +30,6 @@ from torch.utils.data import DataLoader
 
 from dimde_infer import camera
 from dimde_infer.atomic import atomic_path, atomic_write_text
-from dimde_infer.dsa import DSAConfig
 from dimde_infer.errors import DimdeError
 from dimde_infer.motion import MotionConfig
 
@@ -131,8 +130,7 @@ class TrainConfig:
             return cls(height=192, width=640, batch_size=16, lr=1e-4, weight_decay=1e-6, epochs=50,
                        lr_decay_epochs=20, lr_decay_factor=0.1, seed=42, iebins_steps=3, ckpt_every=2000,
                        log_every=50, num_workers=2, pose_scale=1.0,
-                       loss=LossConfig(photo_scales=4, ssim_grey=False, scale_keeps_shape=False,
-                                       scale_align=DSAConfig(foot_horizon=False)))
+                       loss=LossConfig(photo_scales=4, ssim_grey=False, scale_keeps_shape=False))
         raise DimdeError(f"unknown training preset {name!r} (choose from cpu, paper)")
 
     def to_dict(self) -> dict[str, Any]:
