@@ -357,9 +357,10 @@ def _complete_frames(out_dir: Path, save: tuple[str, ...]) -> tuple[set[int], li
 
 def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K: np.ndarray,
                 k_source: str) -> dict[str, Any]:
-    """What this run is (input, bundle, settings): the content of run.json."""
+    """What this run is (input, bundle, settings): the content of run.json, as it reads back (tuples as
+    lists), so that --resume compares like with like."""
     cfg = engine.cfg
-    return {"format": RUN_FORMAT, "run_id": new_run_id(), "input": str(Path(source.path).resolve()),
+    return json.loads(json.dumps({"format": RUN_FORMAT, "run_id": new_run_id(), "input": str(Path(source.path).resolve()),
             "input_kind": source.kind, "input_fingerprint": fingerprint(source.path),
             "source_size": {"height": int(source.size[0]), "width": int(source.size[1])},
             "bundle": {"name": engine.bundle.name, "path": str(engine.bundle.path),
@@ -377,7 +378,7 @@ def _run_record(source: FrameSource, engine: DepthEngine, opts: InferOptions, K:
             "intrinsics": {"K": K.tolist(), "source": k_source},
             "stride": opts.source.stride, "first_frame": first_frame(source),
             "save": list(opts.save), "side_by_side": opts.side_by_side,
-            "colour_range": None}
+            "colour_range": None}))
 
 
 def _start_run(out_dir: Path, run: dict[str, Any], opts: InferOptions,

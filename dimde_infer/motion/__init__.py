@@ -53,7 +53,11 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
       test of step 3 (road bound included) joins in (`depth_union`): it finds crossing and fast objects
       where the depth is wrong (tune seeds with the net's depth: IoU 0.25 -> 0.29, mixed 0.36 -> 0.48);
    d. after segmentation each object snaps to the depth-consistent pixels connected to its detection
-      (`refine_with_depth`): fills untextured insides, trims the background the block grid added.
+      (`refine_with_depth`): fills untextured insides, trims the background the block grid added;
+   e. an object that a static surface nearer than its depth explains, where the road below it is that
+      near, is dropped (`nearer`: thin posts the net put at the wall's depth; oncoming traffic, whose
+      road is at its depth, stays; tune seeds 20003-20009, eleven mover scenarios: mask precision up in
+      each, mean IoU 0.280 -> 0.298).
 5. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual (or the
    photometric error) instead, then a morphological open/close and connected components with a
    minimum area give the objects.
@@ -98,6 +102,7 @@ from .flow import FlowEstimator, _check_pair, compute_flow, to_gray  # noqa: F40
 from .ego import _apply_homography, _cross, _depth_signs, _grid_correspondences, _pose_from_essential, corner_strength, estimate_ego  # noqa: F401
 from .residual import _Blocks, _Residual, _aperture_norm, _blocks, _half_line_offset, _residual_blocks, _rigid_residual, _structure_tensor, _upsample, ego_residual, half_line_distance  # noqa: F401
 from .rigid import _block_coords, _fit_mask, _rigid_points, _rotated_rays, depth_error_ratio, fit_translation, inverse_depth, occluded_in_previous  # noqa: F401
+from .nearer import drop_nearer_static  # noqa: F401
 from .photometric import _brightness_offset, _channel_max, _half_sample_error, _half_sample_range, _rigid_warps, _screened_boxes, _window_error, photo_threshold, photometric_residual  # noqa: F401
 from .ground_bound import RoadHint, road_hint  # noqa: F401
 from .segment import _kernel, motion_channels, resize_labels, resize_motion, motion_threshold, objects_from_labels, reference_index, refine_with_depth, segment_objects  # noqa: F401
@@ -201,6 +206,11 @@ def estimate_motion(prev_bgr: np.ndarray, cur_bgr: np.ndarray, K: np.ndarray, cf
     mask, labels, objects = segment_objects(score, 1.0, cfg, step, (h, w))
     if depth is not None and cfg.depth_refine and ego.depth_scale is not None and objects:
         labels, objects = refine_with_depth(labels, objects, depth, cfg)
+        mask = (labels > 0).astype(np.uint8)
+    if r.photo is not None and ego.t_depth is not None and objects:
+        labels, objects = drop_nearer_static(prev_bgr, cur_bgr, inverse_depth(depth), K, ego.R, ego.t_depth,
+                                             labels, objects, ego.photo_threshold, ego.depth_tol or 0.0,
+                                             road, cfg.nearer)
         mask = (labels > 0).astype(np.uint8)
     residual = _upsample(r.residual, h, w)
     t4 = time.perf_counter()

@@ -58,6 +58,17 @@ class GroundBoundConfig:
 
 
 @dataclass(frozen=True)
+class NearerConfig:
+    """The depth path's nearer-static-surface test (`nearer.drop_nearer_static`): inverse-depth factors
+    (> 1: nearer) a flagged object's rigid warp is tried at, and what the road below must show."""
+
+    enabled: bool = True
+    factors: tuple[float, ...] = (1.25, 1.6, 2.0, 2.5, 3.2, 4.0)   # up to max_nearer's 4
+    min_columns: int = 3          # columns with road below the object needed for the road's verdict
+    smooth_px: int = 5            # box filter (px) on the per-pixel warp error before the object's mean
+
+
+@dataclass(frozen=True)
 class MotionConfig:
     """Motion-mask settings; all lengths in pixels of the image passed in (the net size at run time)."""
 
@@ -125,6 +136,9 @@ class MotionConfig:
     # the cars 1.9% -> 1.0%; oncoming traffic at the camera's speed is 2x): the photometric test does not
     # judge it; 0 = off
     max_nearer: float = 4.0
+    # depth path: drop the objects that a static surface nearer than the depth, standing on the road
+    # below, explains (thin near posts the net puts at the wall's depth behind them; `nearer`)
+    nearer: NearerConfig = field(default_factory=NearerConfig)
     occlusion_margin: float = 0.1     # relative inverse-depth margin of the occlusion (z-buffer) test
     depth_refine: bool = True         # snap each object to its depth-consistent pixels ...
     refine_grow_px: int = 8           # ... within this margin (px) of its box
