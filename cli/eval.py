@@ -138,6 +138,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
                    f"[default: {EngineConfig().mask_gap}]")
 @click.option("--no-road-bound", is_flag=True, help="Flow-only masks without the road's bound on static parallax (as dimde-infer --no-road-bound).")
 @click.option("--no-contact", is_flag=True, help="The road bound without each object's foot (as dimde-infer --no-contact).")
+@click.option("--no-nearer", is_flag=True, help="Depth-aware masks keep the objects a nearer static surface explains (as dimde-infer --no-nearer).")
 @click.option("--no-trim", is_flag=True, help="Object masks as the flow gives them, not cut to their colours (as dimde-infer --no-trim).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
 @click.option("--motion-scale", type=click.IntRange(1, 4), default=2, show_default=True,
@@ -166,7 +167,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, dsa_everywhere: bool, foot_horizon: bool,
          no_dynamic: bool,
-         motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, aspect_text: str | None, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_nearer: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, aspect_text: str | None, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -204,7 +205,8 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                           screen=with_grow(ScreenConfig(), grow),
                           motion=replace(MotionConfig(), ground_bound=replace(MotionConfig().ground_bound,
                                                                               enabled=not no_road_bound,
-                                                                              contact=not no_contact)),
+                                                                              contact=not no_contact),
+                                         nearer=replace(MotionConfig().nearer, enabled=not no_nearer)),
                           temporal=replace(EngineConfig().temporal, enabled=not no_temporal))
     cfg = EvalConfig(engine=engine, progress=progress, masks=masks, aspect=_aspect(aspect_text))
     out: dict[str, Any] = {}

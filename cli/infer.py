@@ -119,6 +119,10 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                      help="Road bound at each object's foot: what the static depth shows standing on the road "
                           "is bounded by the road's parallax at its foot, from both sides (finds more cars on "
                           "generated streets; more false area on real clips whose depth is off; default: on)."),
+        click.option("--nearer/--no-nearer", default=None,
+                     help="Depth-aware masks: drop an object that a static surface nearer than its depth explains "
+                          "where the road below it is that near (thin posts the net put at the wall's depth "
+                          "behind them; default: on)."),
         click.option("--road-bound/--no-road-bound", default=None,
                      help="Flow-only masks: below the horizon flow short of the road's parallax is a mover (cars "
                           "at the camera's speed, cars pulling away; the road plane from the static depth; "
@@ -195,12 +199,14 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     defaults = EngineConfig()
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     road_bound, grow, contact, trim = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact"), kw.pop("trim")
-    depth_gate, foot_horizon = kw.pop("depth_gate"), kw.pop("foot_horizon")
+    depth_gate, foot_horizon, nearer = kw.pop("depth_gate"), kw.pop("foot_horizon"), kw.pop("nearer")
     motion_depth = defaults.motion_depth if motion_depth is None else motion_depth
     gb = defaults.motion.ground_bound
     gb = dataclasses.replace(gb, enabled=gb.enabled if road_bound is None else road_bound,
                              contact=gb.contact if contact is None else contact)
     motion = dataclasses.replace(defaults.motion, ground_bound=gb)
+    if nearer is not None:
+        motion = dataclasses.replace(motion, nearer=dataclasses.replace(motion.nearer, enabled=nearer))
     mask_gap = mask_gap_for(kw.pop("mask_gap"), bool(motion_depth), motion.ground_bound.enabled, defaults.mask_gap)
     cfg = EngineConfig(iterations=kw.pop("iterations"), use_dsa=not kw.pop("no_dsa"),
                        dsa_hole_tol=None if kw.pop("dsa_everywhere") else defaults.dsa_hole_tol,

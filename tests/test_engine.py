@@ -733,6 +733,11 @@ def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_s
     assert res.exit_code == 0, res.stderr
     assert json.loads((out / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is True
     assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["dsa"]["foot_horizon"] is False
+    out = tmp_path / "no-nearer"
+    res = CliRunner().invoke(main, base + ["--out", str(out), "--no-nearer"], catch_exceptions=False)
+    assert res.exit_code == 0, res.stderr
+    assert json.loads((out / "run.json").read_text())["engine"]["motion"]["nearer"]["enabled"] is False
+    assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["motion"]["nearer"]["enabled"] is True
 
 
 def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, moving_frames: list,

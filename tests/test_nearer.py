@@ -51,6 +51,18 @@ def test_a_post_standing_on_the_road_is_dropped() -> None:
     assert kept == [] and not out.any()
 
 
+def test_a_post_and_the_wall_beside_it_in_one_object_are_dropped() -> None:
+    """The object also covers a strip of the wall beside the square, which its depth explains: each
+    pixel is judged by the better of the two warps (the nearer surface's alone fails on the strip)."""
+    prev, cur, inv, K, labels, objects, hint = _scene(5.0)
+    x0, y0, x1, y1 = objects[0].bbox
+    labels = labels.copy()
+    labels[y0:y1 + 1, x1 + 1:x1 + 21] = 1
+    obj = [MotionObject(1, int((labels == 1).sum()), (x0, y0, x1 + 20, y1))]
+    out, kept = _run(prev, cur, inv, K, labels, obj, hint)
+    assert kept == [] and not out.any()
+
+
 def test_an_object_whose_road_is_at_its_depth_is_kept() -> None:
     """Same pixels, but the road below says the square stands at 10 m: a nearer surface would float
     over it (oncoming traffic), so it stays an object, unchanged."""

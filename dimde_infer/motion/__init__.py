@@ -56,8 +56,8 @@ Pipeline per frame pair (previous frame t-1, current frame t; the runtime and th
       (`refine_with_depth`): fills untextured insides, trims the background the block grid added;
    e. an object that a static surface nearer than its depth explains, where the road below it is that
       near, is dropped (`nearer`: thin posts the net put at the wall's depth; oncoming traffic, whose
-      road is at its depth, stays; tune seeds 20003-20009, eleven mover scenarios: mask precision up in
-      each, mean IoU 0.280 -> 0.298).
+      road is at its depth, stays; tune seeds 20003-20009, eleven mover scenarios: mask IoU and
+      precision up in each, mean IoU 0.280 -> 0.306, recall within 0.007).
 5. Paper Sec. 3.1.1: M_dyn = |F| > T_motion; ours thresholds the ego-compensated residual (or the
    photometric error) instead, then a morphological open/close and connected components with a
    minimum area give the objects.

@@ -9,8 +9,10 @@ its inverse depth, f times the depth's there (road ratio f). Oncoming traffic is
 surface too (f about 2 at the camera's speed: twice the parallax), but the road below it is at its
 depth (road ratio 1). So the road decides between the two hypotheses, the surface's (ratio f) and the
 depth's own (ratio 1), by the nearer in log: factors up to the road ratio squared are allowed
-(`largest_factor`). An object that an allowed factor's warp explains, under the photometric test's
-threshold and better than its depth's, is dropped; one with too little road below it is kept.
+(`largest_factor`). An object that the warp at its depth does not explain (mean error over the
+photometric test's threshold) but the warps at its depth and at one allowed factor do, each pixel by
+the better of the two (a post and the wall beside it often make one object), is dropped; one with too
+little road below it, or one its depth already explains (the depth-free test's), is kept.
 """
 from __future__ import annotations
 
@@ -30,11 +32,10 @@ def largest_factor(road_ratio: float) -> float:
     return road_ratio * road_ratio
 
 
-def _object_error(prev_img: np.ndarray, cur_img: np.ndarray, inv: np.ndarray, H: np.ndarray, kt: np.ndarray,
-                  box: tuple[int, int, int, int], inside: np.ndarray, factor: float, depth_tol: float,
-                  smooth_px: int) -> float:
-    """Mean rigid-warp error (grey levels) over the object's pixels `inside` (bool, the box's shape) of
-    the box (x0, y0, x1, y1 inclusive, px) with its inverse depth inv [H, W] times `factor`."""
+def _box_error(prev_img: np.ndarray, cur_img: np.ndarray, inv: np.ndarray, H: np.ndarray, kt: np.ndarray,
+               box: tuple[int, int, int, int], factor: float, depth_tol: float, smooth_px: int) -> np.ndarray:
+    """Rigid-warp error (grey levels) of the box (x0, y0, x1, y1 inclusive, px) with its inverse depth
+    inv [H, W] times `factor`, box-filtered over smooth_px: float32 [y1 - y0 + 1, x1 - x0 + 1]."""
     x0, y0, x1, y1 = box
     xs = np.arange(x0, x1 + 1, dtype=np.float32)
     ys = np.arange(y0, y1 + 1, dtype=np.float32)
@@ -44,7 +45,7 @@ def _object_error(prev_img: np.ndarray, cur_img: np.ndarray, inv: np.ndarray, H:
     err = _window_error(np.ascontiguousarray(cur_img[y0:y1 + 1, x0:x1 + 1]), warps).astype(np.float32)
     if smooth_px > 1:
         err = cv2.blur(err, (smooth_px, smooth_px))
-    return float(err[inside].mean())
+    return err
 
 
 def road_below_ratio(labels: np.ndarray, obj: MotionObject, inv: np.ndarray, road: np.ndarray,
@@ -96,11 +97,13 @@ def drop_nearer_static(prev_img: np.ndarray, cur_img: np.ndarray, inv: np.ndarra
         allowed = () if ratio is None else tuple(f for f in cfg.factors if f <= largest_factor(ratio))
         if allowed:
             inside = labels[o.bbox[1]:o.bbox[3] + 1, o.bbox[0]:o.bbox[2] + 1] == o.label
-            errs = [_object_error(prev_img, cur_img, inv, H, kt, o.bbox, inside, f, depth_tol, cfg.smooth_px)
-                    for f in (1.0,) + allowed]
+            own, *nearer = [_box_error(prev_img, cur_img, inv, H, kt, o.bbox, f, depth_tol, cfg.smooth_px)
+                            for f in (1.0,) + allowed]
+            # each pixel by its depth or by the nearer surface (a post and the wall beside it in one object)
+            errs = [float(own[inside].mean())] + [float(np.minimum(own, e)[inside].mean()) for e in nearer]
             best = int(np.argmin(errs))
-            if best > 0 and errs[best] < threshold:
-                continue          # a static surface the road allows explains it better than its depth
+            if errs[0] >= threshold > errs[best]:
+                continue          # its depth fails, a static surface the road allows with it explains it
         keep.append(o)
     if len(keep) == len(objects):
         return labels, objects
