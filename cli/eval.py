@@ -138,6 +138,7 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
                    f"[default: {EngineConfig().mask_gap}]")
 @click.option("--no-road-bound", is_flag=True, help="Flow-only masks without the road's bound on static parallax (as dimde-infer --no-road-bound).")
 @click.option("--no-contact", is_flag=True, help="The road bound without each object's foot (as dimde-infer --no-contact).")
+@click.option("--no-join-flow", is_flag=True, help="Gated frames keep the depth-aware test's objects alone (as dimde-infer --no-join-flow).")
 @click.option("--no-nearer", is_flag=True, help="Depth-aware masks keep the objects a nearer static surface explains (as dimde-infer --no-nearer).")
 @click.option("--no-trim", is_flag=True, help="Object masks as the flow gives them, not cut to their colours (as dimde-infer --no-trim).")
 @click.option("--no-temporal", is_flag=True, help="No temporal fusion across frames (as dimde-infer --no-temporal).")
@@ -167,7 +168,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
          max_depth: float | None, crop: str | None, ablation: bool, scenarios: bool, seed_text: str | None,
          frames: int, size: str | None, iterations: int | None, no_dsa: bool, dsa_everywhere: bool, foot_horizon: bool,
          no_dynamic: bool,
-         motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_nearer: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, aspect_text: str | None, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
+         motion_depth: bool | None, no_depth_gate: bool, no_persist: bool, grow: bool | None, mask_gap: int | None, no_road_bound: bool, no_contact: bool, no_join_flow: bool, no_nearer: bool, no_trim: bool, no_temporal: bool, motion_scale: int, masks: str, camera_height: float | None, fit: str, aspect_text: str | None, provider: str, threads: int | None, json_path: str | None, as_markdown: bool, progress: bool, debug: bool) -> None:
     """Score depth against ground truth: all / static / dynamic pixels, object scale errors, boundaries."""
     check_output_file(json_path, "--json")
     if (pred_dir is None) != (gt_dir is None):
@@ -197,7 +198,7 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           dsa_hole_tol=None if dsa_everywhere else EngineConfig().dsa_hole_tol,
                           dsa=replace(EngineConfig().dsa, foot_horizon=foot_horizon),
-                          threads=threads, motion_depth=bool(motion_depth), depth_gate=DepthGateConfig(enabled=not no_depth_gate),
+                          threads=threads, motion_depth=bool(motion_depth), depth_gate=DepthGateConfig(enabled=not no_depth_gate, join_flow=not no_join_flow),
                           motion_scale=motion_scale, fit=fit,
                           mask_gap=mask_gap,
                           ground=GroundConfig(camera_height=camera_height, enabled=camera_height is not None),

@@ -115,6 +115,9 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                           "static scene (within the depth test's tolerance), mask with the depth-aware test instead "
                           "(generated streets; the real clips measured stay flow-only; frames.jsonl flags "
                           "'depth_aware'; default: on)."),
+        click.option("--join-flow/--no-join-flow", default=None,
+                     help="On a frame the depth gate hands to the depth-aware test, also keep the flow-only "
+                          "test's objects from the gap pair (cars at the camera's speed; default: on)."),
         click.option("--contact/--no-contact", default=None,
                      help="Road bound at each object's foot: what the static depth shows standing on the road "
                           "is bounded by the road's parallax at its foot, from both sides (finds more cars on "
@@ -200,6 +203,9 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
     temporal, motion_depth, persist = kw.pop("temporal"), kw.pop("motion_depth"), kw.pop("persist")
     road_bound, grow, contact, trim = kw.pop("road_bound"), kw.pop("grow"), kw.pop("contact"), kw.pop("trim")
     depth_gate, foot_horizon, nearer = kw.pop("depth_gate"), kw.pop("foot_horizon"), kw.pop("nearer")
+    join_flow = kw.pop("join_flow")
+    gate = defaults.depth_gate if depth_gate is None else dataclasses.replace(defaults.depth_gate, enabled=depth_gate)
+    gate = gate if join_flow is None else dataclasses.replace(gate, join_flow=join_flow)
     motion_depth = defaults.motion_depth if motion_depth is None else motion_depth
     gb = defaults.motion.ground_bound
     gb = dataclasses.replace(gb, enabled=gb.enabled if road_bound is None else road_bound,
@@ -216,8 +222,7 @@ def settings_from(kw: dict[str, Any]) -> tuple[EngineConfig, InferOptions]:
                        temporal=defaults.temporal if temporal is None else
                        dataclasses.replace(defaults.temporal, enabled=temporal),
                        motion_depth=motion_depth, motion=motion,
-                       depth_gate=defaults.depth_gate if depth_gate is None else
-                       dataclasses.replace(defaults.depth_gate, enabled=depth_gate),
+                       depth_gate=gate,
                        motion_scale=kw.pop("motion_scale"), motion_fit=kw.pop("motion_fit"), mask_gap=mask_gap, provider=kw.pop("provider"),
                        threads=kw.pop("threads"),
                        fit=kw.pop("fit"),

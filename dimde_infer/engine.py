@@ -39,7 +39,7 @@ from .motion.ground_bound import RoadHint, bound_hint
 from .motion.config import DepthGateConfig
 from .motion.residual import depth_agreement, depth_gate
 from .motion.chain import FrameChain
-from .motion.segment import labels_at, resize_flow
+from .motion.segment import joined_motion, labels_at, resize_flow
 from .motion.bonnet import BonnetConfig, EgoVehicle, cut_out, not_static
 from .motion.persist import PersistConfig, Persistence
 from .motion.screen import ScreenConfig, grow_motion, grows, road_horizon, road_snapped, screen_motion
@@ -535,6 +535,10 @@ class DepthEngine:
             depth_m = None if static is None else road_snapped(static[1][0, 0], K_net, self.cfg.screen)
             motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, depth_m, p.front,
                                   road=hint, net=net)
+            if gated and self.cfg.depth_gate.join_flow and p.gap_front is not None and motion is not None:
+                flow_only = self._motion(p.gap_motion_image, p.motion_image, p.K_motion, clock, front=p.gap_front,
+                                         road=hint, net=net)
+                motion = joined_motion(motion, flow_only)
         elif p.front is not None and motion is None:      # flow only (oracle labels already there are kept)
             if p.gap_front is None:
                 motion = self._motion(p.prev_motion_image, p.motion_image, p.K_motion, clock, front=p.front,

@@ -369,6 +369,7 @@ def _run_tables(bundle: Bundle, cfg: EvalConfig, groups: dict[str, tuple[str, ..
             "masks": cfg.masks, "motion_depth": ec.motion_depth, "motion_scale": cfg.engine.motion_scale,
             "persist": ec.persist.enabled, "grow": grows(ec.screen, ec.motion_depth), "depth_gate": ec.depth_gate.enabled,
             "road_bound": ec.motion.ground_bound.enabled, "contact": ec.motion.ground_bound.contact,
+            "nearer": ec.motion.nearer.enabled, "join_flow": ec.depth_gate.join_flow,
             "foot_horizon": ec.dsa.foot_horizon,
             "motion_fit": ec.motion_fit, "mask_gap": ec.mask_gap, "trim": ec.source_mask.trim.enabled,
             "metrics_protocol": _protocol_text(SYNTH_METRICS)}
@@ -484,7 +485,9 @@ def _mask_text(res: dict[str, Any]) -> str:
         kind += f", mask gap {res['mask_gap']}" if res.get("mask_gap", 1) != 1 else ""
         gated = res.get("depth_gate") and res.get("road_bound") is not False    # the gate needs the bound
         kind += ", depth-aware where the static depth agrees with the flow" if gated else ""
+        kind += " (its objects alone)" if gated and res.get("join_flow") is False else ""
     kind += ", no foot contact" if res.get("contact") is False else ""
+    kind += ", no nearer-surface test" if res.get("nearer") is False else ""
     kind += ", objects grown over their depth" if res.get("grow") else ""
     kind += ", trimmed to their colours" if res.get("trim") else ""
     return "the engine's own motion masks" + kind + (", no persistence)" if res.get("persist") is False else ")")

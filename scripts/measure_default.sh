@@ -32,6 +32,8 @@ dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-grow --json "$FIG/ablatio
   | tee "$FIG/ablation_motion_depth_no_grow.md"
 dimde-eval "${EVAL[@]}" --ablation --no-grow --json "$FIG/ablation_no_grow.json" | tee "$FIG/ablation_no_grow.md"
 dimde-eval "${EVAL[@]}" --ablation --no-contact --json "$FIG/ablation_no_contact.json" | tee "$FIG/ablation_no_contact.md"
+dimde-eval "${EVAL[@]}" --ablation --no-nearer --json "$FIG/ablation_no_nearer.json" | tee "$FIG/ablation_no_nearer.md"
+dimde-eval "${EVAL[@]}" --ablation --no-join-flow --json "$FIG/ablation_no_join_flow.json" | tee "$FIG/ablation_no_join_flow.md"
 dimde-eval "${EVAL[@]}" --ablation --no-persist --json "$FIG/ablation_no_persist.json" | tee "$FIG/ablation_no_persist.md"
 dimde-eval "${EVAL[@]}" --ablation --no-road-bound --json "$FIG/ablation_no_road_bound.json" | tee "$FIG/ablation_no_road_bound.md"
 dimde-eval "${EVAL[@]}" --ablation --no-trim --json "$FIG/ablation_no_trim.json" | tee "$FIG/ablation_no_trim.md"
@@ -45,6 +47,9 @@ dimde-eval "${EVAL[@]}" --ablation --mask-gap 1 --no-trim --no-grow --no-depth-g
   | tee "$FIG/ablation_mask_gap1_no_trim.md"
 dimde-eval "${EVAL[@]}" --scenarios --no-road-bound --json "$FIG/scenarios_no_road_bound.json" \
   | tee "$FIG/scenarios_no_road_bound.md"
+dimde-eval "${EVAL[@]}" --scenarios --no-nearer --json "$FIG/scenarios_no_nearer.json" | tee "$FIG/scenarios_no_nearer.md"
+dimde-eval "${EVAL[@]}" --scenarios --no-join-flow --json "$FIG/scenarios_no_join_flow.json" \
+  | tee "$FIG/scenarios_no_join_flow.md"
 dimde-eval "${EVAL[@]}" --scenarios --motion-depth --json "$FIG/scenarios_motion_depth.json" \
   | tee "$FIG/scenarios_motion_depth.md"
 dimde-eval "${EVAL[@]}" --ablation --motion-depth --no-persist --json "$FIG/ablation_motion_depth_no_persist.json" \

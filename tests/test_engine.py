@@ -738,6 +738,12 @@ def test_cli_motion_fit_reaches_engine_and_run_record(tiny_bundle: Path, synth_s
     assert res.exit_code == 0, res.stderr
     assert json.loads((out / "run.json").read_text())["engine"]["motion"]["nearer"]["enabled"] is False
     assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["motion"]["nearer"]["enabled"] is True
+    out = tmp_path / "no-join-flow"
+    res = CliRunner().invoke(main, base + ["--out", str(out), "--no-join-flow"], catch_exceptions=False)
+    assert res.exit_code == 0, res.stderr
+    gate = json.loads((out / "run.json").read_text())["engine"]["depth_gate"]
+    assert gate == {"enabled": True, "skill": 0.5, "join_flow": False}
+    assert json.loads((tmp_path / "motion_fit-None" / "run.json").read_text())["engine"]["depth_gate"]["join_flow"] is True
 
 
 def test_the_engine_asks_the_hint_for_feet_only_with_contact(tiny_bundle: Path, moving_frames: list,
@@ -1062,3 +1068,35 @@ def test_a_hole_rule_that_keeps_every_object_gives_exactly_the_depth_without_the
         a, b = kept.run(frame), off.run(frame)
         np.testing.assert_allclose(a.depth, b.depth, rtol=1e-5)
     assert a.objects and all(o.beta is None for o in a.objects)
+
+
+@pytest.mark.parametrize("join", [True, False])
+def test_gated_frames_join_the_flow_only_gap_pairs_objects(tiny_bundle: Path, join: bool,
+                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    """A frame the depth gate hands to the depth-aware test also keeps the flow-only test's objects
+    from the gap pair (`DepthGateConfig.join_flow`): joined once per gated frame that has a gap pair,
+    never with join_flow off (fails if the engine drops the join)."""
+    import dimde_infer.engine as engine_mod
+    from dimde_synth import SynthConfig, generate
+    from conftest import TINY_H, TINY_W
+    calls: list = []
+    real = engine_mod.joined_motion
+
+    def spy(base: Any, extra: Any) -> Any:
+        calls.append((base.mask.shape, extra.mask.shape))
+        out = real(base, extra)
+        assert np.all(out.mask >= base.mask) and np.all(out.mask >= extra.mask)
+        return out
+
+    monkeypatch.setattr(engine_mod, "joined_motion", spy)
+    seq = generate(SynthConfig(height=2 * TINY_H, width=2 * TINY_W, frames=5, seed=3, scenario="vehicle"))
+    eng = _engine(tiny_bundle, mask_gap=2, depth_gate=DepthGateConfig(join_flow=join))
+    stand_in = _ExactDepth(eng.sessions["static_net"])
+    eng.sessions["static_net"] = stand_in
+    gated = 0
+    for t in range(5):
+        stand_in.depth = cv2.resize(seq.depth[t], (TINY_W, TINY_H), interpolation=cv2.INTER_AREA)
+        r = eng.run(seq.frames[t], K=seq.K)
+        gated += t >= 2 and "depth_aware" in r.flags
+    assert gated >= 2
+    assert len(calls) == (gated if join else 0)

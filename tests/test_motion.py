@@ -592,3 +592,27 @@ def test_depth_agreement_is_the_depth_tests_error_and_tells_good_depth_from_bad(
     assert bad is not None and cfg.depth_tol_gain * bad > cfg.depth_tol_max
     still = motion_front(cur, cur, K, cfg)
     assert depth_agreement(still.flow, K, still.ego, cfg, to_gray(cur), exact) is None
+
+
+def test_joined_motion_is_the_union_of_both_masks() -> None:
+    """Two results' moving pixels joined: the union's components relabelled 1..k, the base's flow and
+    pose kept; nothing to add returns the base; other grids are refused."""
+    from dimde_infer.motion import MotionResult
+    from dimde_infer.motion.segment import joined_motion, objects_from_labels
+
+    def result(boxes: list[tuple[int, int, int, int]], flow_value: float) -> MotionResult:
+        labels = np.zeros((40, 60), np.int32)
+        for k, (y0, y1, x0, x1) in enumerate(boxes, start=1):
+            labels[y0:y1, x0:x1] = k
+        return MotionResult(flow=np.full((40, 60, 2), flow_value, np.float32), residual=np.zeros((40, 60), np.float32),
+                            mask=(labels > 0).astype(np.uint8), labels=labels, objects=objects_from_labels(labels))
+
+    base = result([(5, 15, 5, 15)], 1.0)
+    extra = result([(10, 20, 12, 22), (30, 35, 40, 50)], 2.0)
+    out = joined_motion(base, extra)
+    assert np.array_equal(out.mask > 0, (base.mask > 0) | (extra.mask > 0))
+    assert [o.label for o in out.objects] == [1, 2] and sorted(o.area for o in out.objects) == [50, 100 + 100 - 15]
+    assert np.all(out.flow == 1.0)
+    assert joined_motion(base, result([], 2.0)) is base
+    with pytest.raises(InputError):
+        joined_motion(base, replace(extra, mask=extra.mask[:-1]))

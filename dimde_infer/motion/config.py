@@ -165,6 +165,9 @@ class DepthGateConfig:
 
     enabled: bool = True        # --no-depth-gate: off
     skill: float = 0.5          # error ratio against a constant depth's (unitless)
+    # a gated frame also keeps the flow-only test's objects from the gap pair (twice the parallax of the
+    # depth-aware test's pair: cars at the camera's speed); False: the depth-aware test's alone
+    join_flow: bool = True
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,8 @@
 """Masks to objects: thresholds, morphology, connected components, depth refinement, resizing, channels."""
 from __future__ import annotations
 
+from dataclasses import replace
+
 import cv2
 import numpy as np
 
@@ -95,6 +97,19 @@ def keep_objects(labels: np.ndarray, objects: list[MotionObject],
         lut[lab] = k + 1
     new = lut[labels]
     return new, objects_from_labels(new, list(range(1, len(keep) + 1)))
+
+
+def joined_motion(base: MotionResult, extra: MotionResult) -> MotionResult:
+    """`base` with `extra`'s moving pixels added (same grid): objects are the union's 8-connected
+    components, relabelled 1..k; base's flow, residual, pose and timings are kept."""
+    if extra.mask.shape != base.mask.shape:
+        raise InputError(f"joined masks differ in shape: {base.mask.shape} and {extra.mask.shape}")
+    if not extra.objects:
+        return base
+    mask = ((base.mask > 0) | (extra.mask > 0)).astype(np.uint8)
+    _, labels = cv2.connectedComponents(mask, connectivity=8)
+    labels = labels.astype(np.int32)
+    return replace(base, mask=mask, labels=labels, objects=objects_from_labels(labels))
 
 
 def refine_with_depth(labels: np.ndarray, objects: list[MotionObject], depth: np.ndarray,
