@@ -25,6 +25,7 @@ from .config import MotionObject, NearerConfig
 from .ground_bound import RoadHint
 from .photometric import _rigid_warps, _window_error
 
+
 def largest_factor(road_ratio: float) -> float:
     """Largest inverse-depth factor f the road below allows (unitless): its ratio (`road_below_ratio`)
     must lie nearer in log to the surface's hypothesis (f) than to the depth's own (1):
