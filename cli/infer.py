@@ -116,16 +116,17 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                           "(generated streets; the real clips measured stay flow-only; frames.jsonl flags "
                           "'depth_aware'; default: on)."),
         click.option("--join-flow/--no-join-flow", default=None,
-                     help="On a frame the depth gate hands to the depth-aware test, also keep the flow-only "
-                          "test's objects from the gap pair (cars at the camera's speed; default: on)."),
+                     help="On a frame the depth gate hands to the depth-aware test, also keep the objects the "
+                          "flow-only test finds between frames t and t - 2 (--mask-gap; twice the parallax: more "
+                          "of the cars moving at the camera's speed; default: on)."),
         click.option("--contact/--no-contact", default=None,
                      help="Road bound at each object's foot: what the static depth shows standing on the road "
                           "is bounded by the road's parallax at its foot, from both sides (finds more cars on "
                           "generated streets; more false area on real clips whose depth is off; default: on)."),
         click.option("--nearer/--no-nearer", default=None,
-                     help="Depth-aware masks: drop an object that a static surface nearer than its depth explains "
-                          "where the road below it is that near (thin posts the net put at the wall's depth "
-                          "behind them; default: on)."),
+                     help="Depth-aware masks: drop false objects on thin near posts. The net's depth often puts a "
+                          "lamp post at the depth of the wall behind it; an object that looks static at a nearer "
+                          "depth, with the road just below it that near too, is dropped (default: on)."),
         click.option("--road-bound/--no-road-bound", default=None,
                      help="Flow-only masks: below the horizon flow short of the road's parallax is a mover (cars "
                           "at the camera's speed, cars pulling away; the road plane from the static depth; "
