@@ -37,9 +37,12 @@ def _seeds(text: str | None) -> tuple[int, ...]:
     if not text:
         return EVAL_SEEDS
     try:
-        return tuple(int(s) for s in text.split(",") if s.strip())
+        seeds = tuple(int(s) for s in text.split(",") if s.strip())
     except ValueError:
         raise DimdeError(f"bad --seed {text!r}: expected integers separated by commas") from None
+    if not seeds:
+        raise DimdeError(f"bad --seed {text!r}: no seed in it (expected integers separated by commas)")
+    return seeds
 
 
 def _aspect(text: str | None) -> float | None:
@@ -116,7 +119,8 @@ def _row_line(name: str, r: dict[str, Any]) -> str:
 @click.option("--ablation", is_flag=True, help="Full / no IEBins / no DSA / neither on generator scenarios (paper Table 2).")
 @click.option("--scenarios", is_flag=True, help="Moving-target tables on generator scenarios (paper Tables 6-8).")
 @click.option("--seed", "seed_text", default=None, help=f"Generator seeds, comma separated (default {','.join(map(str, EVAL_SEEDS))}).")
-@click.option("--frames", type=int, default=8, show_default=True, help="Frames per generated sequence.")
+@click.option("--frames", type=click.IntRange(1, 1000), default=8, show_default=True,
+              help="Frames per generated sequence (1-1000).")
 @click.option("--size", default=None, help="Generated sequence size WxH (default: the bundle's net size).")
 @click.option("--iterations", type=int, default=None, help="IEBins steps T (default: the bundle's).")
 @click.option("--no-dsa", is_flag=True, help="Turn dynamic scale alignment off.")
@@ -192,8 +196,6 @@ def main(bundle: str | None, data: str | None, fmt: str | None, pred_dir: str | 
                          "does not combine with it")
     if masks == "gt" and grow:
         raise DimdeError("--masks gt replaces the motion masks; --grow (a way to shape them) does not combine with it")
-    if frames < 1:
-        raise DimdeError(f"--frames must be >= 1 (got {frames})")
     mask_gap = mask_gap_for(mask_gap, bool(motion_depth), not no_road_bound, EngineConfig().mask_gap)
     engine = EngineConfig(iterations=iterations, use_dsa=not no_dsa, use_dynamic=not no_dynamic, provider=provider,
                           dsa_hole_tol=None if dsa_everywhere else EngineConfig().dsa_hole_tol,

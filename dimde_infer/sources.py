@@ -7,6 +7,7 @@ naming the first bad source index.
 """
 from __future__ import annotations
 
+import math
 import re
 import struct
 from dataclasses import dataclass
@@ -40,6 +41,20 @@ class SourceOptions:
     max_frames: int | None = None
     start_s: float | None = None
     end_s: float | None = None
+
+    def __post_init__(self) -> None:
+        """InputError (one line) for a stride or frame cap under 1, or --start / --end not finite seconds
+        (--start >= 0, --end > 0 and after --start): checked before any folder is made."""
+        if self.stride < 1:
+            raise InputError(f"stride must be >= 1 (got {self.stride})")
+        if self.max_frames is not None and self.max_frames < 1:
+            raise InputError(f"max-frames must be >= 1 (got {self.max_frames})")
+        start, end = self.start_s, self.end_s
+        if (start is not None and not (math.isfinite(start) and start >= 0)) or \
+                (end is not None and not (math.isfinite(end) and end > 0)):
+            raise InputError("--start must be >= 0 and --end > 0 seconds, both finite")
+        if start is not None and end is not None and end <= start:
+            raise InputError(f"--end ({end:g} s) must come after --start ({start:g} s)")
 
 
 @dataclass(frozen=True)
@@ -336,15 +351,7 @@ def _count_after(total: int, opts: SourceOptions) -> int:
 
 def open_source(path: str | Path, opts: SourceOptions | None = None) -> FrameSource:
     """Open a video file, an image folder or one image as a frame source (InputError if unusable)."""
-    opts = opts or SourceOptions()
-    if opts.stride < 1:
-        raise InputError(f"stride must be >= 1 (got {opts.stride})")
-    if opts.max_frames is not None and opts.max_frames < 1:
-        raise InputError(f"max-frames must be >= 1 (got {opts.max_frames})")
-    if (opts.start_s is not None and not opts.start_s >= 0) or (opts.end_s is not None and not opts.end_s > 0):
-        raise InputError("--start must be >= 0 and --end > 0 seconds")
-    if opts.start_s is not None and opts.end_s is not None and opts.end_s <= opts.start_s:
-        raise InputError(f"--end ({opts.end_s:g} s) must come after --start ({opts.start_s:g} s)")
+    opts = opts or SourceOptions()          # its own checks ran when it was made
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")

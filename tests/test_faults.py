@@ -264,3 +264,30 @@ def test_eval_without_a_valid_ground_truth_pixel_is_an_error(tmp_path: Path) -> 
     res = CliRunner().invoke(eval_main, ["--pred", str(tmp_path / "pred"), "--gt", str(tmp_path / "gt"),
                                          "--no-progress"])
     assert_one_line_error(res, "no valid ground-truth pixel")
+
+
+@pytest.mark.parametrize("flag, value", [("--end", "inf"), ("--start", "inf"), ("--end", "nan")])
+def test_infinite_start_or_end_is_a_one_line_error_before_any_output(tiny_bundle: Path, synth_seq: Path,
+                                                                      tmp_path: Path, flag: str, value: str) -> None:
+    """--end inf once reached int(round(inf * fps)) (an OverflowError traceback); dimde-batch also left
+    its --out folder behind. Both now refuse it when the options are read."""
+    from dimde_cli.batch import main as batch_main
+
+    out = tmp_path / "out"
+    assert_one_line_error(_infer(synth_seq / "video.mp4", "--out", out, "--bundle", tiny_bundle, flag, value),
+                          "finite")
+    assert not out.exists()
+    res = CliRunner().invoke(batch_main, [str(synth_seq / "video.mp4"), "--out", str(out), "--bundle",
+                                          str(tiny_bundle), flag, value], catch_exceptions=False)
+    assert_one_line_error(res, "finite")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("args, needle", [(["--seed", ","], "no seed"), (["--seed", " "], "no seed"),
+                                          (["--frames", "100000"], "--frames")])
+def test_eval_refuses_no_seed_and_huge_sequences(args: list, needle: str) -> None:
+    """`--seed ,` scored nothing and exited 0; `--frames 10**20` grew without bound (20 GB in 10 min)."""
+    from dimde_cli.eval import main as eval_main
+
+    res = CliRunner().invoke(eval_main, ["--ablation", "--no-progress", *args], catch_exceptions=False)
+    assert_one_line_error(res, needle)

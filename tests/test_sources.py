@@ -106,9 +106,9 @@ def test_bad_inputs_raise_one_line(tmp_path: Path, case: str) -> None:
         path.write_bytes(b"\x89PNG\r\n\x1a\n garbage")
     elif case == "stride0":
         path = _write_video(tmp_path / "v.avi", _frames(2))
-        opts = SourceOptions(stride=0)
+        opts = None                     # refused when the options are made, before any source opens
     with pytest.raises(InputError) as exc:
-        list(open_source(path, opts))
+        list(open_source(path, SourceOptions(stride=0) if opts is None else opts))
     msg = str(exc.value)
     assert "\n" not in msg and msg
     expected = {"missing": "no such file", "text_as_mp4": "not a video", "empty_file": "empty",
