@@ -133,8 +133,8 @@ def run_options(fn: Callable[..., Any]) -> Callable[..., Any]:
                           "default: on)."),
         click.option("--mask-gap", type=click.IntRange(1, 3), default=None,
                      help="Road-bounded flow-only masks from frames t and t - N (1: the last two frames, half the "
-                          "parallax, misses more cars moving with the camera; not with --motion-depth or "
-                          f"--no-road-bound).  [default: {EngineConfig().mask_gap}]"),
+                          "parallax, misses more cars moving with the camera; 2 and 3 not with --motion-depth or "
+                          f"--no-road-bound, which use the last two frames).  [default: {EngineConfig().mask_gap}]"),
         click.option("--persist/--no-persist", default=None,
                      help="Declare a moving object only where the previous frame also saw motion, and carry "
                           "it through one missed frame (default: the engine's, on)."),

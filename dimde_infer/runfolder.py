@@ -16,7 +16,7 @@ import os
 import re
 import uuid
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 from .atomic import atomic_write_text
 from .errors import DimdeError
@@ -188,18 +188,29 @@ def write_marker(out_dir: Path, run: dict[str, Any]) -> None:
     atomic_write_text(out_dir / "run.json", json.dumps(run, indent=2) + "\n")
 
 
-def setting_difference(then: Any, now: Any, where: str = "") -> str:
-    """The first setting that differs between two run.json values: 'key: then (folder) vs now (this run)'."""
+def _differences(then: Any, now: Any, where: str = "") -> Iterator[str]:
+    """Every setting that differs between two run.json values, in key order: 'key: then vs now'."""
     if isinstance(then, dict) and isinstance(now, dict):
         for k in sorted(set(then) | set(now)):
             if k not in then or k not in now:           # a setting one of the two versions did not have
                 side = "absent in the folder" if k not in then else "absent now"
-                return f"{where}{k}: {side} (a run folder of another version: start a new folder)"
-            if then[k] != now[k]:
-                return setting_difference(then[k], now[k], f"{where}{k}.")
+                yield f"{where}{k}: {side} (a run folder of another version: start a new folder)"
+            elif then[k] != now[k]:
+                yield from _differences(then[k], now[k], f"{where}{k}.")
+        return
     if isinstance(then, list) and isinstance(now, list) and len(then) == len(now):
         for i, (a, b) in enumerate(zip(then, now)):   # e.g. intrinsics.K.0.0, not two whole matrices
             if a != b:
-                return setting_difference(a, b, f"{where}{i}.")
+                yield from _differences(a, b, f"{where}{i}.")
+        return
     shown = (lambda v: f"{v:.6g}" if isinstance(v, float) else repr(v))
-    return f"{where.rstrip('.') or 'value'}: {shown(then)} in the folder, {shown(now)} now"
+    yield f"{where.rstrip('.') or 'value'}: {shown(then)} in the folder, {shown(now)} now"
+
+
+def setting_difference(then: Any, now: Any, where: str = "", most: int = 3) -> str:
+    """The settings that differ between two run.json values, at most `most` of them ('; '-joined, then
+    'and N more'): a flag such as --motion-depth changes several recorded settings at once, and the
+    first in key order alone can name one the user never typed."""
+    found = list(_differences(then, now, where))
+    text = "; ".join(found[:most])
+    return text + (f"; and {len(found) - most} more" if len(found) > most else "")

@@ -611,7 +611,8 @@ def test_a_refused_resume_names_one_number_not_two_matrices() -> None:
 
     then = {"intrinsics": {"K": [[480.00000000000006, 0.0, 160.0], [0.0, 480.0, 48.0], [0.0, 0.0, 1.0]]}}
     now = {"intrinsics": {"K": [[320.0, 0.0, 160.0], [0.0, 320.0, 48.0], [0.0, 0.0, 1.0]]}}
-    assert setting_difference(then, now) == "intrinsics.K.0.0: 480 in the folder, 320 now"
+    assert setting_difference(then, now) == ("intrinsics.K.0.0: 480 in the folder, 320 now; "
+                                             "intrinsics.K.1.1: 480 in the folder, 320 now")
     # a setting the folder's version did not record, even where its value now is None
     assert setting_difference({"engine": {"fit": "squash"}}, {"engine": {"fit": "squash", "dsa_hole_tol": None}}) \
         == "engine.dsa_hole_tol: absent in the folder (a run folder of another version: start a new folder)"
@@ -817,3 +818,16 @@ def test_the_fit_note_names_the_side_floor_on_a_dynamic_bundle(tmp_path: Path) -
     assert res.exit_code == 0, res.stderr
     notes = [line for line in res.stderr.splitlines() if line.startswith("fit:")]
     assert len(notes) == 1 and "at least 64 pixels" in notes[0] and "--dynamic-size" not in notes[0]
+
+
+def test_a_refused_resume_names_every_setting_that_differs() -> None:
+    """--motion-depth changes mask_gap too; the first key in order alone (mask_gap) pointed the user at a
+    flag they never typed, so the message lists the differences (at most three, then a count)."""
+    from dimde_infer.runfolder import setting_difference
+
+    then = {"engine": {"mask_gap": 1, "motion_depth": True, "fit": "focal"}}
+    now = {"engine": {"mask_gap": 2, "motion_depth": False, "fit": "focal"}}
+    msg = setting_difference(then, now)
+    assert msg == "engine.mask_gap: 1 in the folder, 2 now; engine.motion_depth: True in the folder, False now"
+    many = setting_difference({k: 0 for k in "abcde"}, {k: 1 for k in "abcde"})
+    assert many.count(" in the folder") == 3 and many.endswith("; and 2 more")
