@@ -23,7 +23,7 @@ import numpy as np
 
 from .config import MotionObject, NearerConfig
 from .ground_bound import RoadHint
-from .photometric import _rigid_warps, _window_error
+from .photometric import _rigid_warps, _window_error, box_grid
 
 
 def largest_factor(road_ratio: float) -> float:
@@ -38,10 +38,7 @@ def _box_error(prev_img: np.ndarray, cur_img: np.ndarray, inv: np.ndarray, H: np
     """Rigid-warp error (grey levels) of the box (x0, y0, x1, y1 inclusive, px) with its inverse depth
     inv [H, W] times `factor`, box-filtered over smooth_px: float32 [y1 - y0 + 1, x1 - x0 + 1]."""
     x0, y0, x1, y1 = box
-    xs = np.arange(x0, x1 + 1, dtype=np.float32)
-    ys = np.arange(y0, y1 + 1, dtype=np.float32)
-    xc = np.broadcast_to(xs[None, :], (len(ys), len(xs)))
-    yc = np.broadcast_to(ys[:, None], (len(ys), len(xs)))
+    xc, yc = box_grid(x0, y0, x1 + 1, y1 + 1)
     warps, _, _ = _rigid_warps(prev_img, H, kt, inv[y0:y1 + 1, x0:x1 + 1] * np.float32(factor), xc, yc, depth_tol)
     err = _window_error(np.ascontiguousarray(cur_img[y0:y1 + 1, x0:x1 + 1]), warps).astype(np.float32)
     if smooth_px > 1:

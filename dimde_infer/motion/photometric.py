@@ -78,6 +78,13 @@ def _channel_max(err: np.ndarray) -> np.ndarray:
     return out
 
 
+def box_grid(x0: int, y0: int, x1: int, y1: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pixel coordinates (x, y) of the box [y0, y1) x [x0, x1) (exclusive ends): float32 [y1 - y0, x1 - x0] each."""
+    xs = np.arange(x0, x1, dtype=np.float32)
+    ys = np.arange(y0, y1, dtype=np.float32)
+    return np.broadcast_to(xs[None, :], (len(ys), len(xs))), np.broadcast_to(ys[:, None], (len(ys), len(xs)))
+
+
 def _rigid_warps(prev_img: np.ndarray, H: np.ndarray, kt: np.ndarray, inv: np.ndarray, x: np.ndarray,
                  y: np.ndarray, depth_tol: float) -> tuple[list[np.ndarray], np.ndarray, np.ndarray]:
     """The previous frame sampled at the rigid end points of pixels (x, y) (image px, float32 [h, w]) of inverse
@@ -146,9 +153,7 @@ def photometric_residual(prev_img: np.ndarray, cur_img: np.ndarray, inv_full: np
     screen = (photo > cfg.photo_screen * photo_threshold(photo, judged, cfg, skip)).astype(np.uint8)
     for bx, by, bw, bh in _screened_boxes(screen, cfg.photo_screen_blocks):
         x0, y0, x1, y1 = bx * step, by * step, min(w, (bx + bw) * step), min(h, (by + bh) * step)
-        xs = np.arange(x0, x1, dtype=np.float32)
-        ys = np.arange(y0, y1, dtype=np.float32)
-        xc, yc = np.broadcast_to(xs[None, :], (len(ys), len(xs))), np.broadcast_to(ys[:, None], (len(ys), len(xs)))
+        xc, yc = box_grid(x0, y0, x1, y1)
         fw, _, _ = _rigid_warps(prev_img, H, kt, inv_full[y0:y1, x0:x1], xc, yc, depth_tol)
         cc = cur_img[y0:y1, x0:x1]
         cc = cv2.subtract(cc, offset) if shift else cc
